@@ -1,0 +1,507 @@
+//! `build.toml`: the manifest that describes one build's measurements.
+//!
+//! The same file describes a real machine's exports and a synthetic build; every key is
+//! documented in README.md ("The manifest").
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::Grid;
+use crate::error::{IngestError, Result};
+
+/// The manifest format this version reads and writes.
+pub const MANIFEST_VERSION: u32 = 1;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    /// Manifest format version (1).
+    #[serde(default = "default_version")]
+    pub format_version: u32,
+    /// Build name, shown in titles and reports.
+    pub name: String,
+    /// Powder material.
+    #[serde(default)]
+    pub material: String,
+    /// Nominal layer thickness in um.
+    pub layer_thickness_um: f64,
+    /// Platform drop per layer in um (dZ_platform in the thickness formula).
+    pub platform_drop_um: f64,
+    /// Spacing of the regular grid the surfaces are resampled onto, in um.
+    #[serde(default = "default_spacing")]
+    pub grid_spacing_um: f64,
+    /// First and last layer numbers, inclusive.
+    pub first_layer: u32,
+    pub last_layer: u32,
+    pub region: Region,
+    pub calibration: Calibration,
+    pub spread: Spread,
+    pub files: Files,
+}
+
+fn default_version() -> u32 {
+    MANIFEST_VERSION
+}
+
+fn default_spacing() -> f64 {
+    240.0
+}
+
+/// The analysed sub-region of the platform in world mm.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Region {
+    pub x_mm: [f64; 2],
+    pub y_mm: [f64; 2],
+}
+
+/// Stereo calibration figures that decide the measurement uncertainty (chapter 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Calibration {
+    pub baseline_mm: f64,
+    pub focal_length_px: f64,
+    pub working_distance_mm: f64,
+    pub reprojection_error_px: f64,
+    /// Sub-pixel interpolation error of the correlation (about 1/16 px).
+    #[serde(default = "default_interp_error")]
+    pub interpolation_error_px: f64,
+    /// Sensor pixel size, when known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pixel_size_um: Option<f64>,
+    /// DIC subset size and step in pixels (55 and 5 in the reference set-up).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub subset_px: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub step_px: Option<u32>,
+}
+
+fn default_interp_error() -> f64 {
+    // 1/16 px, rounded as the dissertation quotes it.
+    0.063
+}
+
+impl Calibration {
+    /// Pointwise out-of-plane uncertainty `Z^2 (min_dD + eps) / (B f)`, in um.
+    pub fn z_error_um(&self) -> f64 {
+        let z = self.working_distance_mm;
+        z * z * (self.interpolation_error_px + self.reprojection_error_px)
+            / (self.baseline_mm * self.focal_length_px)
+            * 1000.0
+    }
+}
+
+/// Which way the spreader moves on each layer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Spread {
+    /// Axis the blade travels along: "x" or "y".
+    pub axis: Axis,
+    /// Direction on `first_layer`: "+" or "-".
+    pub first_direction: Sign,
+    /// "alternate" (direction flips every layer) or "constant".
+    pub rule: SpreadRule,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Axis {
+    X,
+    Y,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Sign {
+    #[serde(rename = "+")]
+    Plus,
+    #[serde(rename = "-")]
+    Minus,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SpreadRule {
+    Alternate,
+    Constant,
+}
+
+/// The spread direction of one layer as a unit vector in world XY.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SpreadDir {
+    pub axis: Axis,
+    pub sign: Sign,
+}
+
+impl SpreadDir {
+    pub fn vector(&self) -> [f64; 2] {
+        let s = match self.sign {
+            Sign::Plus => 1.0,
+            Sign::Minus => -1.0,
+        };
+        match self.axis {
+            Axis::X => [s, 0.0],
+            Axis::Y => [0.0, s],
+        }
+    }
+
+    pub fn label(&self) -> &'static str {
+        match (self.axis, self.sign) {
+            (Axis::X, Sign::Plus) => "+X",
+            (Axis::X, Sign::Minus) => "-X",
+            (Axis::Y, Sign::Plus) => "+Y",
+            (Axis::Y, Sign::Minus) => "-Y",
+        }
+    }
+}
+
+/// File-name patterns relative to the build directory. `{layer}` is the layer number,
+/// `{layer:04}` the same zero-padded to 4 digits. A `.csv` surface is a Vic-3D point cloud,
+/// a `.tif`/`.tiff` one a float32 height map already on the grid.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Files {
+    pub unfused: String,
+    pub fused: String,
+    /// Left-camera grayscale image of the fused surface (8-bit TIFF/PNG), registered through
+    /// the control points' pixel coordinates.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image: Option<String>,
+    /// Gray level above which a registered image pixel counts as part (0-255).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_threshold: Option<f64>,
+    /// A geometry mask already on the grid (8-bit PNG/TIFF, non-zero = part); wins over `image`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mask: Option<String>,
+    /// A powder-thickness map on the grid (float32 TIFF, mm) used instead of computing T.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub thickness: Option<String>,
+    /// The platform surface Z_fused,0 on the grid (float32 TIFF, mm); zeros when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub platform: Option<String>,
+}
+
+impl Manifest {
+    /// Reads and checks `path`; errors name the file, line and column, and an unknown key
+    /// gets the nearest valid one suggested.
+    pub fn load(path: &Path) -> Result<Manifest> {
+        let text = std::fs::read_to_string(path).map_err(|e| IngestError::io(path, e))?;
+        Manifest::parse(&text, path)
+    }
+
+    pub fn parse(text: &str, path: &Path) -> Result<Manifest> {
+        let text = text.strip_prefix('\u{feff}').unwrap_or(text);
+        let manifest: Manifest = toml::from_str(text).map_err(|e| {
+            let (line, column) = e
+                .span()
+                .map(|s| line_col(text, s.start))
+                .unwrap_or((1, 1));
+            IngestError::Text {
+                path: path.to_path_buf(),
+                line,
+                column,
+                msg: with_suggestion(e.message()),
+            }
+        })?;
+        manifest.validate(path)?;
+        Ok(manifest)
+    }
+
+    fn validate(&self, path: &Path) -> Result<()> {
+        let bad = |msg: String| Err(IngestError::format(path, msg));
+        if self.format_version != MANIFEST_VERSION {
+            return bad(format!(
+                "format_version {} is not supported (this version reads {MANIFEST_VERSION})",
+                self.format_version
+            ));
+        }
+        if !(self.grid_spacing_um.is_finite() && self.grid_spacing_um > 0.0) {
+            return bad(format!(
+                "grid_spacing_um must be positive, got {}",
+                self.grid_spacing_um
+            ));
+        }
+        for (key, v) in [
+            ("layer_thickness_um", self.layer_thickness_um),
+            ("platform_drop_um", self.platform_drop_um),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(format!("{key} must be a finite non-negative number, got {v}"));
+            }
+        }
+        if self.last_layer < self.first_layer {
+            return bad(format!(
+                "last_layer {} is before first_layer {}",
+                self.last_layer, self.first_layer
+            ));
+        }
+        if self.first_layer == 0 {
+            return bad("first_layer must be 1 or more (layer 0 is the platform)".into());
+        }
+        let [x0, x1] = self.region.x_mm;
+        let [y0, y1] = self.region.y_mm;
+        if !(x0.is_finite() && x1.is_finite() && y0.is_finite() && y1.is_finite())
+            || x1 <= x0
+            || y1 <= y0
+        {
+            return bad(format!(
+                "region must have x_mm and y_mm as [min, max] with max > min, got {:?} {:?}",
+                self.region.x_mm, self.region.y_mm
+            ));
+        }
+        let g = self.grid();
+        if g.nx < 2 || g.ny < 2 {
+            return bad(format!(
+                "region {:?} x {:?} mm at {} um gives a {} x {} grid; need at least 2 x 2",
+                self.region.x_mm, self.region.y_mm, self.grid_spacing_um, g.nx, g.ny
+            ));
+        }
+        let c = &self.calibration;
+        for (key, v) in [
+            ("calibration.baseline_mm", c.baseline_mm),
+            ("calibration.focal_length_px", c.focal_length_px),
+            ("calibration.working_distance_mm", c.working_distance_mm),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(format!("{key} must be positive, got {v}"));
+            }
+        }
+        for (key, pattern) in self.patterns() {
+            if let Err(msg) = check_pattern(pattern) {
+                return bad(format!("files.{key} = {pattern:?}: {msg}"));
+            }
+        }
+        Ok(())
+    }
+
+    fn patterns(&self) -> Vec<(&'static str, &str)> {
+        let f = &self.files;
+        let mut v = vec![("unfused", f.unfused.as_str()), ("fused", f.fused.as_str())];
+        for (k, p) in [
+            ("image", &f.image),
+            ("mask", &f.mask),
+            ("thickness", &f.thickness),
+            ("platform", &f.platform),
+        ] {
+            if let Some(p) = p {
+                v.push((k, p.as_str()));
+            }
+        }
+        v
+    }
+
+    pub fn grid(&self) -> Grid {
+        Grid::over_region(
+            self.region.x_mm,
+            self.region.y_mm,
+            self.grid_spacing_um / 1000.0,
+        )
+    }
+
+    pub fn layer_spacing_mm(&self) -> f64 {
+        self.layer_thickness_um / 1000.0
+    }
+
+    pub fn layers(&self) -> std::ops::RangeInclusive<u32> {
+        self.first_layer..=self.last_layer
+    }
+
+    pub fn spread_dir(&self, layer: u32) -> SpreadDir {
+        let flip = self.spread.rule == SpreadRule::Alternate
+            && (layer.wrapping_sub(self.first_layer)) % 2 == 1;
+        let sign = match (self.spread.first_direction, flip) {
+            (s, false) => s,
+            (Sign::Plus, true) => Sign::Minus,
+            (Sign::Minus, true) => Sign::Plus,
+        };
+        SpreadDir {
+            axis: self.spread.axis,
+            sign,
+        }
+    }
+
+    /// The path of a per-layer file under `build_dir`.
+    pub fn layer_path(build_dir: &Path, pattern: &str, layer: u32) -> PathBuf {
+        build_dir.join(expand_pattern(pattern, layer))
+    }
+
+    pub fn to_toml(&self) -> String {
+        // Serialising plain data with no maps keyed by non-strings cannot fail.
+        toml::to_string(self).unwrap_or_default()
+    }
+}
+
+/// Replaces `{layer}` / `{layer:0N}` in `pattern`.
+pub fn expand_pattern(pattern: &str, layer: u32) -> String {
+    let mut out = String::with_capacity(pattern.len() + 8);
+    let mut rest = pattern;
+    while let Some(start) = rest.find('{') {
+        out.push_str(&rest[..start]);
+        let Some(end) = rest[start..].find('}') else {
+            out.push_str(&rest[start..]);
+            return out;
+        };
+        let spec = &rest[start + 1..start + end];
+        match spec.strip_prefix("layer") {
+            Some("") => out.push_str(&layer.to_string()),
+            Some(fmt) => {
+                let width: usize = fmt
+                    .strip_prefix(":0")
+                    .and_then(|w| w.parse().ok())
+                    .unwrap_or(0);
+                out.push_str(&format!("{layer:0width$}"));
+            }
+            None => out.push_str(&rest[start..=start + end]),
+        }
+        rest = &rest[start + end + 1..];
+    }
+    out.push_str(rest);
+    out
+}
+
+fn check_pattern(pattern: &str) -> std::result::Result<(), String> {
+    if pattern.trim().is_empty() {
+        return Err("empty file pattern".into());
+    }
+    let mut rest = pattern;
+    while let Some(start) = rest.find('{') {
+        let Some(end) = rest[start..].find('}') else {
+            return Err("unclosed '{'".into());
+        };
+        let spec = &rest[start + 1..start + end];
+        let ok = spec == "layer"
+            || spec
+                .strip_prefix("layer:0")
+                .is_some_and(|w| w.parse::<u8>().is_ok_and(|w| (1..=12).contains(&w)));
+        if !ok {
+            return Err(format!(
+                "unknown placeholder {{{spec}}}; use {{layer}} or {{layer:04}}"
+            ));
+        }
+        rest = &rest[start + end + 1..];
+    }
+    Ok(())
+}
+
+/// 1-based line and column (in characters) of byte offset `at`.
+pub fn line_col(text: &str, at: usize) -> (usize, usize) {
+    let at = at.min(text.len());
+    let before = &text[..text.floor_char_boundary(at)];
+    let line = before.matches('\n').count() + 1;
+    let col = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+    (line, col)
+}
+
+/// serde says "unknown field `x`, expected one of `a`, `b`": add the nearest valid key.
+fn with_suggestion(msg: &str) -> String {
+    let msg = msg.trim_end();
+    if !(msg.starts_with("unknown field") || msg.starts_with("unknown variant")) {
+        return msg.to_string();
+    }
+    let quoted: Vec<&str> = msg.split('`').skip(1).step_by(2).collect();
+    let Some((unknown, candidates)) = quoted.split_first() else {
+        return msg.to_string();
+    };
+    let best = candidates
+        .iter()
+        .map(|c| (strsim::damerau_levenshtein(unknown, c), *c))
+        .min();
+    match best {
+        Some((d, c)) if d <= unknown.len().max(3) / 2 + 1 => format!("{msg}; did you mean `{c}`?"),
+        _ => msg.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) const SAMPLE: &str = r#"
+name = "test build"
+material = "316L"
+layer_thickness_um = 60.0
+platform_drop_um = 60.0
+grid_spacing_um = 240.0
+first_layer = 1
+last_layer = 3
+
+[region]
+x_mm = [0.0, 102.0]
+y_mm = [0.0, 76.0]
+
+[calibration]
+baseline_mm = 676.0
+focal_length_px = 11328.0
+working_distance_mm = 600.0
+reprojection_error_px = 0.064
+
+[spread]
+axis = "x"
+first_direction = "+"
+rule = "alternate"
+
+[files]
+unfused = "layers/{layer:04}-unfused.csv"
+fused = "layers/{layer:04}-fused.csv"
+"#;
+
+    #[test]
+    fn parses_and_derives_grid_and_spread() {
+        let m = Manifest::parse(SAMPLE, Path::new("build.toml")).unwrap();
+        assert_eq!((m.grid().nx, m.grid().ny), (425, 316));
+        assert_eq!(m.spread_dir(1).label(), "+X");
+        assert_eq!(m.spread_dir(2).label(), "-X");
+        assert_eq!(m.spread_dir(3).label(), "+X");
+        // Table 2.1, second configuration: +-6.0 um.
+        assert!((m.calibration.z_error_um() - 5.97).abs() < 0.01);
+    }
+
+    #[test]
+    fn typo_gets_line_column_and_suggestion() {
+        let text = SAMPLE.replace("layer_thickness_um", "layer_thicknes_um");
+        let err = Manifest::parse(&text, Path::new("b/build.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("b/build.toml:4:1:"), "{err}");
+        assert!(err.contains("did you mean `layer_thickness_um`?"), "{err}");
+    }
+
+    #[test]
+    fn typo_in_a_table_is_found_too() {
+        let text = SAMPLE.replace("baseline_mm", "baseline_m");
+        let err = Manifest::parse(&text, Path::new("build.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("did you mean `baseline_mm`?"), "{err}");
+    }
+
+    #[test]
+    fn bad_values_are_refused() {
+        for (from, to, needle) in [
+            ("last_layer = 3", "last_layer = 0", "before first_layer"),
+            ("grid_spacing_um = 240.0", "grid_spacing_um = -1.0", "positive"),
+            ("{layer:04}-unfused", "{lyr}-unfused", "unknown placeholder"),
+            ("x_mm = [0.0, 102.0]", "x_mm = [5.0, 1.0]", "max > min"),
+        ] {
+            let text = SAMPLE.replace(from, to);
+            let err = Manifest::parse(&text, Path::new("build.toml"))
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(needle), "{from} -> {to}: {err}");
+        }
+    }
+
+    #[test]
+    fn patterns_expand() {
+        assert_eq!(expand_pattern("l/{layer:04}-u.csv", 7), "l/0007-u.csv");
+        assert_eq!(expand_pattern("{layer}.tif", 12), "12.tif");
+        assert_eq!(expand_pattern("plain.tif", 12), "plain.tif");
+    }
+
+    #[test]
+    fn round_trips_through_toml() {
+        let m = Manifest::parse(SAMPLE, Path::new("build.toml")).unwrap();
+        let again = Manifest::parse(&m.to_toml(), Path::new("build.toml")).unwrap();
+        assert_eq!(m, again);
+    }
+}

@@ -1,0 +1,303 @@
+//! Gridded maps and images as TIFF (and PNG for masks): float32 height maps in mm, 8-bit
+//! masks and camera images.
+
+use std::fs::File;
+use std::io::{BufReader, BufWriter, Write};
+use std::path::Path;
+
+use tiff::ColorType;
+use tiff::decoder::{Decoder, DecodingResult};
+use tiff::encoder::{TiffEncoder, colortype};
+
+use crate::error::{IngestError, Limits, Result};
+use crate::{Grid, Map2, Mask2};
+
+/// An 8-bit single-band raster (a mask or a grayscale camera image).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gray8 {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+fn tiff_err(path: &Path, e: tiff::TiffError) -> IngestError {
+    match e {
+        tiff::TiffError::IoError(source) => IngestError::io(path, source),
+        other => IngestError::format(path, format!("not a readable TIFF: {other}")),
+    }
+}
+
+fn open_decoder(path: &Path, limits: &Limits) -> Result<(Decoder<BufReader<File>>, usize, usize)> {
+    let file = File::open(path).map_err(|e| IngestError::io(path, e))?;
+    let mut dec = Decoder::new(BufReader::new(file)).map_err(|e| tiff_err(path, e))?;
+    let (w, h) = dec.dimensions().map_err(|e| tiff_err(path, e))?;
+    let (w, h) = (w as usize, h as usize);
+    if w > limits.max_side || h > limits.max_side || w.saturating_mul(h) > limits.max_samples {
+        return Err(IngestError::Limits {
+            path: path.to_path_buf(),
+            msg: format!("image of {w} x {h} samples is larger than allowed"),
+        });
+    }
+    let mut tl = tiff::decoder::Limits::default();
+    tl.decoding_buffer_size = limits.max_samples.saturating_mul(4);
+    Ok((dec.with_limits(tl), w, h))
+}
+
+fn band_check(path: &Path, dec: &mut Decoder<BufReader<File>>, want: &str) -> Result<u8> {
+    match dec.colortype().map_err(|e| tiff_err(path, e))? {
+        ColorType::Gray(bits) => Ok(bits),
+        other => Err(IngestError::format(
+            path,
+            format!(
+                "expected one band of {want}, found {} ({other:?})",
+                describe_bands(other)
+            ),
+        )),
+    }
+}
+
+fn describe_bands(c: ColorType) -> &'static str {
+    match c {
+        ColorType::RGB(_) | ColorType::YCbCr(_) | ColorType::Lab(_) => "3 bands",
+        ColorType::RGBA(_) | ColorType::CMYK(_) => "4 bands",
+        ColorType::GrayA(_) => "2 bands",
+        ColorType::Palette(_) => "a palette image",
+        _ => "a multi-band image",
+    }
+}
+
+/// Reads a float32 height map that must match `grid` exactly.
+pub fn read_f32_map(path: &Path, grid: &Grid, limits: &Limits) -> Result<Map2> {
+    let (mut dec, w, h) = open_decoder(path, limits)?;
+    if (w, h) != (grid.nx, grid.ny) {
+        return Err(IngestError::format(
+            path,
+            format!(
+                "map is {w} x {h} but the grid is {} x {} (nx x ny)",
+                grid.nx, grid.ny
+            ),
+        ));
+    }
+    band_check(path, &mut dec, "32-bit float")?;
+    match dec.read_image().map_err(|e| tiff_err(path, e))? {
+        DecodingResult::F32(data) if data.len() == w * h => Ok(Map2 {
+            nx: w,
+            ny: h,
+            data,
+        }),
+        other => Err(IngestError::format(
+            path,
+            format!(
+                "expected 32-bit float samples, found {}",
+                sample_kind(&other)
+            ),
+        )),
+    }
+}
+
+fn sample_kind(r: &DecodingResult) -> &'static str {
+    match r {
+        DecodingResult::U8(_) => "8-bit unsigned",
+        DecodingResult::U16(_) => "16-bit unsigned",
+        DecodingResult::U32(_) => "32-bit unsigned",
+        DecodingResult::U64(_) => "64-bit unsigned",
+        DecodingResult::F32(_) => "32-bit float (wrong count)",
+        DecodingResult::F64(_) => "64-bit float",
+        DecodingResult::I8(_) => "8-bit signed",
+        DecodingResult::I16(_) => "16-bit signed",
+        DecodingResult::I32(_) => "32-bit signed",
+        DecodingResult::I64(_) => "64-bit signed",
+        _ => "another sample type",
+    }
+}
+
+/// Reads an 8-bit grayscale TIFF or PNG of any size (within `limits`).
+pub fn read_gray8(path: &Path, limits: &Limits) -> Result<Gray8> {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
+    if ext.as_deref() == Some("png") {
+        return read_png_gray8(path, limits);
+    }
+    let (mut dec, w, h) = open_decoder(path, limits)?;
+    band_check(path, &mut dec, "8-bit gray")?;
+    match dec.read_image().map_err(|e| tiff_err(path, e))? {
+        DecodingResult::U8(data) if data.len() == w * h => Ok(Gray8 {
+            width: w,
+            height: h,
+            data,
+        }),
+        other => Err(IngestError::format(
+            path,
+            format!("expected 8-bit unsigned samples, found {}", sample_kind(&other)),
+        )),
+    }
+}
+
+fn read_png_gray8(path: &Path, limits: &Limits) -> Result<Gray8> {
+    let reader = image::ImageReader::open(path)
+        .map_err(|e| IngestError::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| IngestError::io(path, e))?;
+    let (w, h) = reader
+        .into_dimensions()
+        .map_err(|e| IngestError::format(path, format!("not a readable PNG: {e}")))?;
+    let (w, h) = (w as usize, h as usize);
+    if w > limits.max_side || h > limits.max_side || w.saturating_mul(h) > limits.max_samples {
+        return Err(IngestError::Limits {
+            path: path.to_path_buf(),
+            msg: format!("image of {w} x {h} samples is larger than allowed"),
+        });
+    }
+    let img = image::open(path)
+        .map_err(|e| IngestError::format(path, format!("not a readable PNG: {e}")))?;
+    match img {
+        image::DynamicImage::ImageLuma8(g) => Ok(Gray8 {
+            width: w,
+            height: h,
+            data: g.into_raw(),
+        }),
+        other => Err(IngestError::format(
+            path,
+            format!("expected an 8-bit grayscale PNG, found {:?}", other.color()),
+        )),
+    }
+}
+
+/// Reads a geometry mask that must match `grid` (non-zero = part).
+pub fn read_mask(path: &Path, grid: &Grid, limits: &Limits) -> Result<Mask2> {
+    let g = read_gray8(path, limits)?;
+    if (g.width, g.height) != (grid.nx, grid.ny) {
+        return Err(IngestError::format(
+            path,
+            format!(
+                "mask is {} x {} but the grid is {} x {} (nx x ny)",
+                g.width, g.height, grid.nx, grid.ny
+            ),
+        ));
+    }
+    Ok(Mask2 {
+        nx: g.width,
+        ny: g.height,
+        data: g.data,
+    })
+}
+
+fn create(path: &Path) -> Result<BufWriter<File>> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| IngestError::io(dir, e))?;
+    }
+    File::create(path)
+        .map(BufWriter::new)
+        .map_err(|e| IngestError::io(path, e))
+}
+
+fn finish(path: &Path, mut w: BufWriter<File>) -> Result<()> {
+    w.flush().map_err(|e| IngestError::io(path, e))
+}
+
+/// Writes a float32 map (mm) as a one-band TIFF.
+pub fn write_f32_map(path: &Path, map: &Map2) -> Result<()> {
+    let mut w = create(path)?;
+    TiffEncoder::new(&mut w)
+        .and_then(|mut enc| {
+            enc.write_image::<colortype::Gray32Float>(map.nx as u32, map.ny as u32, &map.data)
+        })
+        .map_err(|e| tiff_err(path, e))?;
+    finish(path, w)
+}
+
+/// Writes an 8-bit one-band TIFF.
+pub fn write_gray8(path: &Path, width: usize, height: usize, data: &[u8]) -> Result<()> {
+    let mut w = create(path)?;
+    TiffEncoder::new(&mut w)
+        .and_then(|mut enc| enc.write_image::<colortype::Gray8>(width as u32, height as u32, data))
+        .map_err(|e| tiff_err(path, e))?;
+    finish(path, w)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid(nx: usize, ny: usize) -> Grid {
+        Grid {
+            origin_mm: [0.0, 0.0],
+            spacing_mm: 0.24,
+            nx,
+            ny,
+        }
+    }
+
+    #[test]
+    fn f32_round_trip_keeps_nan() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.tif");
+        let mut m = Map2::filled(5, 3, 0.125);
+        m.set(2, 1, f32::NAN);
+        m.set(4, 2, -0.0625);
+        write_f32_map(&p, &m).unwrap();
+        let back = read_f32_map(&p, &grid(5, 3), &Limits::default()).unwrap();
+        assert!(back.get(2, 1).is_nan());
+        assert_eq!(back.get(4, 2), -0.0625);
+        assert_eq!(back.get(0, 0), 0.125);
+    }
+
+    #[test]
+    fn wrong_size_type_and_bands_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.tif");
+        write_f32_map(&p, &Map2::filled(5, 3, 0.0)).unwrap();
+        let e = read_f32_map(&p, &grid(6, 3), &Limits::default()).unwrap_err();
+        assert!(e.to_string().contains("map is 5 x 3 but the grid is 6 x 3"), "{e}");
+
+        let p8 = dir.path().join("u8.tif");
+        write_gray8(&p8, 5, 3, &[0; 15]).unwrap();
+        let e = read_f32_map(&p8, &grid(5, 3), &Limits::default()).unwrap_err();
+        assert!(e.to_string().contains("expected 32-bit float samples, found 8-bit"), "{e}");
+
+        let prgb = dir.path().join("rgb.tif");
+        let mut f = File::create(&prgb).unwrap();
+        TiffEncoder::new(&mut f)
+            .unwrap()
+            .write_image::<colortype::RGB32Float>(5, 3, &[0.0; 45])
+            .unwrap();
+        drop(f);
+        let e = read_f32_map(&prgb, &grid(5, 3), &Limits::default()).unwrap_err();
+        assert!(e.to_string().contains("3 bands"), "{e}");
+        assert!(e.to_string().contains("rgb.tif"), "{e}");
+    }
+
+    #[test]
+    fn not_a_tiff_and_limits() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("junk.tif");
+        std::fs::write(&p, b"hello, not a tiff").unwrap();
+        let e = read_f32_map(&p, &grid(5, 3), &Limits::default()).unwrap_err();
+        assert!(e.to_string().contains("junk.tif: not a readable TIFF"), "{e}");
+
+        let p = dir.path().join("big.tif");
+        write_gray8(&p, 50, 40, &[7; 2000]).unwrap();
+        let tight = Limits {
+            max_samples: 1000,
+            ..Limits::default()
+        };
+        let e = read_gray8(&p, &tight).unwrap_err();
+        assert!(matches!(e, IngestError::Limits { .. }), "{e}");
+    }
+
+    #[test]
+    fn mask_size_checked_and_png_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("mask.png");
+        image::GrayImage::from_raw(4, 2, vec![0, 255, 0, 255, 1, 2, 3, 4])
+            .unwrap()
+            .save(&p)
+            .unwrap();
+        let m = read_mask(&p, &grid(4, 2), &Limits::default()).unwrap();
+        assert_eq!(m.data, vec![0, 255, 0, 255, 1, 2, 3, 4]);
+        let e = read_mask(&p, &grid(4, 3), &Limits::default()).unwrap_err();
+        assert!(e.to_string().contains("mask is 4 x 2 but the grid is 4 x 3"), "{e}");
+    }
+}

@@ -1,0 +1,192 @@
+//! The `stereoct` command: one subcommand per job.
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use stereoct_ingest::synth::{self, Preset, SurfaceFormat, SynthParams};
+
+mod demo;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "stereoct",
+    version,
+    about = "Stereo-CT: quasi-tomographic build volumes from layer-wise stereo measurements of a powder bed",
+    long_about = None,
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Write a deterministic synthetic build (Vic-3D CSVs, camera images, build.toml, truth/)
+    Synth(SynthArgs),
+    /// Resample a build's measurements, compute the build variance metrics, write the store
+    Ingest(NotYet),
+    /// Summarise a store: grid, layers, channels, calibration, per-layer means
+    Info(NotYet),
+    /// Render a store to PNG (GPU raymarcher with a CPU reference)
+    Render(NotYet),
+    /// Export a store for Drishti, ParaView/VTK, NRRD readers, Fiji or raw
+    Export(NotYet),
+    /// 2-D maps of one layer as PNG
+    Maps(NotYet),
+    /// Measurement uncertainty of the stereo set-up and of the metrics
+    Uncertainty(NotYet),
+    /// The main job on the built-in sample: synthesise, ingest, render, export
+    Demo(demo::DemoArgs),
+}
+
+/// Arguments of a command that is not available yet.
+#[derive(clap::Args, Debug)]
+struct NotYet {
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+    rest: Vec<String>,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum PresetArg {
+    Extrusion,
+    Turbine,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum SurfacesArg {
+    Csv,
+    Tiff,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct SynthArgs {
+    /// Output directory (created; existing files of the same names are replaced)
+    #[arg(long)]
+    out: PathBuf,
+    /// Number of layers
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    layers: u32,
+    /// Seed: the same seed gives byte-identical files
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Part layout and material
+    #[arg(long, value_enum, default_value_t = PresetArg::Extrusion)]
+    preset: PresetArg,
+    /// Fraction of control points left uncorrelated (sigma = -1)
+    #[arg(long, default_value_t = 0.01)]
+    hole_fraction: f64,
+    /// Surfaces as Vic-3D point clouds (csv) or gridded float TIFF height maps (tiff)
+    #[arg(long, value_enum, default_value_t = SurfacesArg::Csv)]
+    surfaces: SurfacesArg,
+    /// Skip the left-camera images (the manifest then names the true masks)
+    #[arg(long)]
+    no_images: bool,
+    /// Print the summary as JSON
+    #[arg(long)]
+    json: bool,
+}
+
+impl SynthArgs {
+    pub fn params(&self) -> SynthParams {
+        SynthParams {
+            layers: self.layers,
+            seed: self.seed,
+            preset: match self.preset {
+                PresetArg::Extrusion => Preset::Extrusion,
+                PresetArg::Turbine => Preset::Turbine,
+            },
+            hole_fraction: self.hole_fraction,
+            surfaces: match self.surfaces {
+                SurfacesArg::Csv => SurfaceFormat::Csv,
+                SurfacesArg::Tiff => SurfaceFormat::Tiff,
+            },
+            images: !self.no_images,
+        }
+    }
+}
+
+/// A progress bar on a terminal, nothing otherwise (CI logs stay clean).
+pub fn progress(len: u64, what: &str) -> ProgressBar {
+    if !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len);
+    if let Ok(style) = ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} {eta}") {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_message(what.to_string());
+    bar
+}
+
+/// How a command failed: runtime errors exit 1, usage errors 2.
+pub enum Failure {
+    Runtime(anyhow::Error),
+    Usage(String),
+}
+
+impl<E: Into<anyhow::Error>> From<E> for Failure {
+    fn from(e: E) -> Self {
+        let e: anyhow::Error = e.into();
+        match e.downcast_ref::<stereoct_ingest::IngestError>() {
+            Some(ie) if ie.is_usage() => Failure::Usage(ie.to_string()),
+            _ => Failure::Runtime(e),
+        }
+    }
+}
+
+pub type CmdResult = Result<(), Failure>;
+
+pub fn run_synth(args: &SynthArgs) -> CmdResult {
+    let params = args.params();
+    let bar = progress(params.layers as u64, "synth");
+    let summary = synth::synth(&args.out, &params, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "wrote {} layers to {} ({} points a surface, grid {} x {}, {:.2}% uncorrelated)",
+            summary.layers,
+            summary.dir.display(),
+            summary.points_per_surface,
+            summary.grid[0],
+            summary.grid[1],
+            summary.hole_fraction * 100.0
+        );
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Synth(a) => run_synth(a),
+        Command::Demo(a) => demo::run(a),
+        Command::Ingest(_) => not_yet("ingest"),
+        Command::Info(_) => not_yet("info"),
+        Command::Render(_) => not_yet("render"),
+        Command::Export(_) => not_yet("export"),
+        Command::Maps(_) => not_yet("maps"),
+        Command::Uncertainty(_) => not_yet("uncertainty"),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(Failure::Runtime(e)) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(1)
+        }
+        Err(Failure::Usage(msg)) => {
+            eprintln!("error: {msg}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn not_yet(cmd: &str) -> CmdResult {
+    Err(Failure::Usage(format!(
+        "`stereoct {cmd}` is not yet implemented in this version"
+    )))
+}
