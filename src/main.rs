@@ -9,6 +9,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use stereoct_ingest::synth::{self, Preset, SurfaceFormat, SynthParams};
 
 mod demo;
+mod ingest_cmd;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -27,9 +28,9 @@ enum Command {
     /// Write a deterministic synthetic build (Vic-3D CSVs, camera images, build.toml, truth/)
     Synth(SynthArgs),
     /// Resample a build's measurements, compute the build variance metrics, write the store
-    Ingest(NotYet),
+    Ingest(ingest_cmd::IngestArgs),
     /// Summarise a store: grid, layers, channels, calibration, per-layer means
-    Info(NotYet),
+    Info(ingest_cmd::InfoArgs),
     /// Render a store to PNG (GPU raymarcher with a CPU reference)
     Render(NotYet),
     /// Export a store for Drishti, ParaView/VTK, NRRD readers, Fiji or raw
@@ -165,8 +166,8 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Synth(a) => run_synth(a),
         Command::Demo(a) => demo::run(a),
-        Command::Ingest(_) => not_yet("ingest"),
-        Command::Info(_) => not_yet("info"),
+        Command::Ingest(a) => ingest_cmd::run_ingest(a),
+        Command::Info(a) => ingest_cmd::run_info(a),
         Command::Render(_) => not_yet("render"),
         Command::Export(_) => not_yet("export"),
         Command::Maps(_) => not_yet("maps"),

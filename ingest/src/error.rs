@@ -34,8 +34,8 @@ pub enum IngestError {
         role: &'static str,
     },
     /// The store could not be created, opened or written.
-    #[error("{0}")]
-    Store(String),
+    #[error(transparent)]
+    Store(#[from] crate::store::StoreError),
     /// The request itself makes no sense (not the files).
     #[error("{0}")]
     Usage(String),

@@ -7,11 +7,13 @@
 pub mod error;
 pub mod grid;
 pub mod manifest;
+pub mod metrics;
+pub mod pipeline;
 pub mod resample;
-pub mod tiffio;
-pub mod vic3d;
 pub mod store;
 pub mod synth;
+pub mod tiffio;
+pub mod vic3d;
 
 pub use error::{IngestError, Limits, Result};
 pub use grid::{Grid, Map2, Mask2};

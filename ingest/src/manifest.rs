@@ -192,10 +192,7 @@ impl Manifest {
     pub fn parse(text: &str, path: &Path) -> Result<Manifest> {
         let text = text.strip_prefix('\u{feff}').unwrap_or(text);
         let manifest: Manifest = toml::from_str(text).map_err(|e| {
-            let (line, column) = e
-                .span()
-                .map(|s| line_col(text, s.start))
-                .unwrap_or((1, 1));
+            let (line, column) = e.span().map(|s| line_col(text, s.start)).unwrap_or((1, 1));
             IngestError::Text {
                 path: path.to_path_buf(),
                 line,
@@ -226,7 +223,9 @@ impl Manifest {
             ("platform_drop_um", self.platform_drop_um),
         ] {
             if !(v.is_finite() && v >= 0.0) {
-                return bad(format!("{key} must be a finite non-negative number, got {v}"));
+                return bad(format!(
+                    "{key} must be a finite non-negative number, got {v}"
+                ));
             }
         }
         if self.last_layer < self.first_layer {
@@ -479,7 +478,11 @@ fused = "layers/{layer:04}-fused.csv"
     fn bad_values_are_refused() {
         for (from, to, needle) in [
             ("last_layer = 3", "last_layer = 0", "before first_layer"),
-            ("grid_spacing_um = 240.0", "grid_spacing_um = -1.0", "positive"),
+            (
+                "grid_spacing_um = 240.0",
+                "grid_spacing_um = -1.0",
+                "positive",
+            ),
             ("{layer:04}-unfused", "{lyr}-unfused", "unknown placeholder"),
             ("x_mm = [0.0, 102.0]", "x_mm = [5.0, 1.0]", "max > min"),
         ] {

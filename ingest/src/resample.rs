@@ -20,6 +20,7 @@
 use std::collections::HashMap;
 use std::collections::hash_map::Entry;
 use std::hash::{BuildHasherDefault, Hasher};
+use std::ops::Range;
 use std::time::{Duration, Instant};
 
 use delaunator::{EMPTY, Point, next_halfedge, triangulate};
@@ -132,7 +133,9 @@ pub fn resample_many(
 struct Timings {
     prepare: Duration,
     delaunay: Duration,
-    setup: Duration,
+    mesh: Duration,
+    adjacency: Duration,
+    system: Duration,
     gradients: Duration,
     evaluate: Duration,
     /// Gauss-Seidel sweeps per value set (cubic only).
@@ -157,19 +160,26 @@ fn run(
     timings.prepare = clock.elapsed();
 
     let clock = Instant::now();
-    let mesh = Mesh::build(prepared.pts)?;
+    let tri = triangulate(&prepared.pts);
     timings.delaunay = clock.elapsed();
+
+    let clock = Instant::now();
+    let pts = prepared.pts.iter().map(|p| [p.x, p.y]).collect();
+    let mesh = Mesh::new(pts, tri)?;
+    timings.mesh = clock.elapsed();
 
     let clock = Instant::now();
     let adjacency = match params.interp {
         Interp::Linear => None,
         Interp::Cubic | Interp::Nearest => Some(Adjacency::build(&mesh)),
     };
+    timings.adjacency = clock.elapsed();
+    let clock = Instant::now();
     let system = match (&adjacency, params.interp) {
         (Some(adj), Interp::Cubic) => Some(Curvature::build(&mesh, adj)),
         _ => None,
     };
-    timings.setup = clock.elapsed();
+    timings.system = clock.elapsed();
 
     let clock = Instant::now();
     let mut gradients = Vec::new();
@@ -300,13 +310,18 @@ fn cross(a: [f64; 2], b: [f64; 2]) -> f64 {
     a[0] * b[1] - a[1] * b[0]
 }
 
+/// Marks a hull halfedge in [`Mesh::twins`].
+const NO_TWIN: u32 = u32::MAX;
+
 /// The Delaunay triangulation of the distinct points.
 struct Mesh {
     pts: Vec<[f64; 2]>,
-    /// Vertex triples (delaunator's layout: halfedge `e` runs from `tris[e]` to
-    /// `tris[next_halfedge(e)]` and belongs to triangle `e / 3`).
-    tris: Vec<usize>,
-    halfedges: Vec<usize>,
+    /// Vertex triples in delaunator's layout: halfedge `e` runs from `tris[e]` to
+    /// `tris[next_halfedge(e)]` and belongs to triangle `e / 3`. u32 halves the memory the
+    /// walks touch.
+    tris: Vec<u32>,
+    /// The opposite halfedge of each halfedge, [`NO_TWIN`] on the hull.
+    twins: Vec<u32>,
     /// +1 when the triangles run counter-clockwise in (x, y), -1 otherwise; measured rather
     /// than assumed because delaunator documents a y-down convention.
     orient: f64,
@@ -315,68 +330,119 @@ struct Mesh {
 }
 
 impl Mesh {
-    fn build(points: Vec<Point>) -> Result<Mesh, ResampleError> {
-        let tri = triangulate(&points);
-        let pts: Vec<[f64; 2]> = points.iter().map(|p| [p.x, p.y]).collect();
-        let mut mesh = Mesh {
-            pts,
-            tris: tri.triangles,
-            halfedges: tri.halfedges,
-            orient: 0.0,
-            bbox: [0.0; 4],
-        };
+    fn new(pts: Vec<[f64; 2]>, tri: delaunator::Triangulation) -> Result<Mesh, ResampleError> {
         let mut bbox = [
             f64::INFINITY,
             f64::NEG_INFINITY,
             f64::INFINITY,
             f64::NEG_INFINITY,
         ];
-        for p in &mesh.pts {
+        for p in &pts {
             bbox[0] = bbox[0].min(p[0]);
             bbox[1] = bbox[1].max(p[0]);
             bbox[2] = bbox[2].min(p[1]);
             bbox[3] = bbox[3].max(p[1]);
         }
+        let ntri = tri.triangles.len() / 3;
+        let corners = |t: usize| {
+            let v = &tri.triangles[3 * t..3 * t + 3];
+            [pts[v[0]], pts[v[1]], pts[v[2]]]
+        };
         // Points collinear in decimal are rarely collinear in binary: delaunator then returns
         // slivers instead of nothing, so the test is on the covered area relative to the
         // extent. The largest triangle, far from degenerate, gives the orientation.
         let (mut area2, mut largest) = (0.0, 0.0f64);
-        for t in 0..mesh.tris.len() / 3 {
-            let a = mesh.signed_area2(t);
-            area2 += a.abs();
-            if a.abs() > largest.abs() {
-                largest = a;
+        let mut keys = Vec::with_capacity(ntri);
+        let (w, h) = (bbox[1] - bbox[0], bbox[3] - bbox[2]);
+        let n = pts.len();
+        // Triangles are renumbered in row-major order of their centroids on cells about one
+        // point spacing wide. delaunator numbers them in insertion order (a spiral about its
+        // seed), so triangles next to each other along a grid row would lie megabytes apart;
+        // in row order the walks and patch lookups stay in cache. The second bound keeps the
+        // cell count near n for very elongated data.
+        let cell = (w * h / n as f64).sqrt().max(w.max(h) / n as f64);
+        let ncx = ((w / cell) as usize + 1).min(n);
+        let ncy = ((h / cell) as usize + 1).min(n);
+        for t in 0..ntri {
+            let [a, b, c] = corners(t);
+            let s = cross(sub(b, a), sub(c, a));
+            area2 += s.abs();
+            if s.abs() > largest.abs() {
+                largest = s;
+            }
+            let cx = (((a[0] + b[0] + c[0]) / 3.0 - bbox[0]) / cell) as usize;
+            let cy = (((a[1] + b[1] + c[1]) / 3.0 - bbox[2]) / cell) as usize;
+            keys.push(cy.min(ncy - 1) * ncx + cx.min(ncx - 1));
+        }
+        let extent = w.max(h);
+        if !(area2 > 1e-10 * extent * extent) {
+            return Err(ResampleError::Collinear(n));
+        }
+        // Stable counting sort of the triangles by cell.
+        let mut next = vec![0usize; ncx * ncy + 1];
+        for &k in &keys {
+            next[k + 1] += 1;
+        }
+        for k in 0..ncx * ncy {
+            next[k + 1] += next[k];
+        }
+        let mut order = vec![0usize; ntri];
+        let mut rank = vec![0u32; ntri];
+        let ident = std::env::var("NOSORT").is_ok();
+        for (t, &k) in keys.iter().enumerate() {
+            let k = if ident { 0 } else { k };
+            order[next[k]] = t;
+            rank[t] = next[k] as u32;
+            next[k] += 1;
+        }
+        let mut tris = Vec::with_capacity(3 * ntri);
+        let mut twins = Vec::with_capacity(3 * ntri);
+        for &t in &order {
+            for e in 3 * t..3 * t + 3 {
+                tris.push(tri.triangles[e] as u32);
+                let twin = tri.halfedges[e];
+                twins.push(if twin == EMPTY {
+                    NO_TWIN
+                } else {
+                    3 * rank[twin / 3] + (twin % 3) as u32
+                });
             }
         }
-        let extent = (bbox[1] - bbox[0]).max(bbox[3] - bbox[2]);
-        if !(area2 > 1e-10 * extent * extent) {
-            return Err(ResampleError::Collinear(mesh.pts.len()));
-        }
-        mesh.orient = largest.signum();
-        let slack = 1e-9 * (bbox[1] - bbox[0] + bbox[3] - bbox[2]);
-        mesh.bbox = [
-            bbox[0] - slack,
-            bbox[1] + slack,
-            bbox[2] - slack,
-            bbox[3] + slack,
-        ];
-        Ok(mesh)
+        let slack = 1e-9 * (w + h);
+        Ok(Mesh {
+            pts,
+            tris,
+            twins,
+            orient: largest.signum(),
+            bbox: [
+                bbox[0] - slack,
+                bbox[1] + slack,
+                bbox[2] - slack,
+                bbox[3] + slack,
+            ],
+        })
+    }
+
+    /// The twin of halfedge `e`, if `e` is not on the hull.
+    #[inline]
+    fn twin(&self, e: usize) -> Option<usize> {
+        let t = self.twins[e];
+        (t != NO_TWIN).then_some(t as usize)
     }
 
     #[inline]
     fn vertices(&self, t: usize) -> [usize; 3] {
-        [self.tris[3 * t], self.tris[3 * t + 1], self.tris[3 * t + 2]]
+        [
+            self.tris[3 * t] as usize,
+            self.tris[3 * t + 1] as usize,
+            self.tris[3 * t + 2] as usize,
+        ]
     }
 
     #[inline]
     fn corners(&self, t: usize) -> [[f64; 2]; 3] {
         let [a, b, c] = self.vertices(t);
         [self.pts[a], self.pts[b], self.pts[c]]
-    }
-
-    fn signed_area2(&self, t: usize) -> f64 {
-        let [a, b, c] = self.corners(t);
-        cross(sub(b, a), sub(c, a))
     }
 
     fn centroid(&self, t: usize) -> [f64; 2] {
@@ -391,8 +457,8 @@ impl Mesh {
     /// Whether `p` lies beyond halfedge `e`, i.e. outside its triangle across that edge.
     #[inline]
     fn beyond(&self, e: usize, p: [f64; 2]) -> bool {
-        let a = self.pts[self.tris[e]];
-        let b = self.pts[self.tris[next_halfedge(e)]];
+        let a = self.pts[self.tris[e] as usize];
+        let b = self.pts[self.tris[next_halfedge(e)] as usize];
         let ab = sub(b, a);
         self.orient * cross(ab, sub(p, a)) < -EDGE_EPS * dot(ab, ab)
     }
@@ -403,7 +469,7 @@ impl Mesh {
     fn locate(&self, p: [f64; 2], mut t: usize) -> (usize, bool) {
         let ntri = self.tris.len() / 3;
         // The halfedge we came in through has `p` on its inner side; skipping it saves a test.
-        let mut entry = EMPTY;
+        let mut entry = usize::MAX;
         // A walk in a Delaunay triangulation never revisits a triangle; the cap only guards
         // against rounding in degenerate (cocircular) configurations.
         for _ in 0..ntri + 8 {
@@ -411,10 +477,9 @@ impl Mesh {
             match exit {
                 None => return (t, true),
                 Some(e) => {
-                    let twin = self.halfedges[e];
-                    if twin == EMPTY {
+                    let Some(twin) = self.twin(e) else {
                         return (t, false);
-                    }
+                    };
                     t = twin / 3;
                     entry = twin;
                 }
@@ -455,10 +520,10 @@ impl Adjacency {
         let n = mesh.pts.len();
         let mut start = vec![0u32; n + 1];
         for e in 0..mesh.tris.len() {
-            start[mesh.tris[e] + 1] += 1;
+            start[mesh.tris[e] as usize + 1] += 1;
             // A hull edge has a single halfedge: count it for its end vertex too.
-            if mesh.halfedges[e] == EMPTY {
-                start[mesh.tris[next_halfedge(e)] + 1] += 1;
+            if mesh.twins[e] == NO_TWIN {
+                start[mesh.tris[next_halfedge(e)] as usize + 1] += 1;
             }
         }
         for i in 0..n {
@@ -466,15 +531,15 @@ impl Adjacency {
         }
         let mut fill: Vec<u32> = start[..n].to_vec();
         let mut nbr = vec![0u32; start[n] as usize];
-        let mut push = |from: usize, to: usize| {
-            nbr[fill[from] as usize] = to as u32;
-            fill[from] += 1;
+        let mut push = |from: u32, to: u32| {
+            nbr[fill[from as usize] as usize] = to;
+            fill[from as usize] += 1;
         };
         for e in 0..mesh.tris.len() {
             let a = mesh.tris[e];
             let b = mesh.tris[next_halfedge(e)];
             push(a, b);
-            if mesh.halfedges[e] == EMPTY {
+            if mesh.twins[e] == NO_TWIN {
                 push(b, a);
             }
         }
@@ -482,7 +547,7 @@ impl Adjacency {
     }
 
     #[inline]
-    fn range(&self, i: usize) -> std::ops::Range<usize> {
+    fn range(&self, i: usize) -> Range<usize> {
         self.start[i] as usize..self.start[i + 1] as usize
     }
 }
@@ -500,100 +565,190 @@ struct Curvature {
     qinv: Vec<[f64; 3]>,
     /// `e / L^(3/2)` per adjacency entry, so that `e e^T / L^3 = w w^T`.
     w: Vec<[f64; 2]>,
-    /// `1 / L^(3/2)` per adjacency entry.
-    s: Vec<f64>,
+    /// The vertices grouped by colour, no two neighbours sharing one: the vertices of one
+    /// colour depend only on other colours, so each colour updates in parallel and the result
+    /// does not depend on the thread count.
+    order: Vec<u32>,
+    classes: Vec<Range<usize>>,
 }
 
 impl Curvature {
     fn build(mesh: &Mesh, adj: &Adjacency) -> Curvature {
         let n = mesh.pts.len();
-        let mut qinv = Vec::with_capacity(n);
-        let mut w = vec![[0.0; 2]; adj.nbr.len()];
-        let mut s = vec![0.0; adj.nbr.len()];
-        for i in 0..n {
-            let pi = mesh.pts[i];
-            let (mut qxx, mut qxy, mut qyy) = (0.0, 0.0, 0.0);
-            for k in adj.range(i) {
-                let e = sub(mesh.pts[adj.nbr[k] as usize], pi);
-                let len = dot(e, e).sqrt();
-                let sk = 1.0 / (len * len.sqrt());
-                let wk = [e[0] * sk, e[1] * sk];
-                qxx += 4.0 * wk[0] * wk[0];
-                qxy += 4.0 * wk[0] * wk[1];
-                qyy += 4.0 * wk[1] * wk[1];
-                w[k] = wk;
-                s[k] = sk;
-            }
-            let det = qxx * qyy - qxy * qxy;
-            let trace = qxx + qyy;
-            // Singular only for a vertex whose edges are all parallel (or that no triangle
-            // uses); its gradient then stays zero instead of poisoning its neighbours.
-            qinv.push(if det > 1e-12 * trace * trace {
-                [qyy / det, -qxy / det, qxx / det]
-            } else {
-                [0.0; 3]
-            });
+        // The colouring is independent of the weights: build both at once.
+        let (w, (order, classes)) = rayon::join(|| edge_weights(mesh, adj), || colour(adj, n));
+        let qinv = (0..n)
+            .into_par_iter()
+            .map(|i| {
+                let (mut qxx, mut qxy, mut qyy) = (0.0, 0.0, 0.0);
+                for wk in &w[adj.range(i)] {
+                    qxx += 4.0 * wk[0] * wk[0];
+                    qxy += 4.0 * wk[0] * wk[1];
+                    qyy += 4.0 * wk[1] * wk[1];
+                }
+                let det = qxx * qyy - qxy * qxy;
+                let trace = qxx + qyy;
+                // Singular only for a vertex whose edges are all parallel (or that no triangle
+                // uses); its gradient then stays zero instead of poisoning its neighbours.
+                if det > 1e-12 * trace * trace {
+                    [qyy / det, -qxy / det, qxx / det]
+                } else {
+                    [0.0; 3]
+                }
+            })
+            .collect();
+        Curvature {
+            qinv,
+            w,
+            order,
+            classes,
         }
-        Curvature { qinv, w, s }
     }
 
     /// Vertex gradients for the values `f`, and the number of sweeps used.
     fn solve(&self, adj: &Adjacency, f: &[f64]) -> (Vec<[f64; 2]>, usize) {
         let n = f.len();
-        let mut c = Vec::with_capacity(n);
-        let mut g = Vec::with_capacity(n);
-        for (i, &fi) in f.iter().enumerate() {
-            let r = adj.range(i);
-            let (mut cx, mut cy) = (0.0, 0.0);
-            for ((&j, wk), &sk) in adj.nbr[r.clone()]
-                .iter()
-                .zip(&self.w[r.clone()])
-                .zip(&self.s[r])
-            {
-                let d = 6.0 * (f[j as usize] - fi) * sk;
-                cx += d * wk[0];
-                cy += d * wk[1];
-            }
-            c.push([cx, cy]);
-            // Start from the weighted least-squares plane through the neighbours. It is what
-            // the update gives when every neighbour's slope matches its edge's difference
-            // quotient, so linear data are solved before the first sweep (exact to rounding
-            // instead of to the tolerance), and smooth data need fewer sweeps.
-            let q = self.qinv[i];
-            let (rx, ry) = (2.0 / 3.0 * cx, 2.0 / 3.0 * cy);
-            g.push([q[0] * rx + q[1] * ry, q[1] * rx + q[2] * ry]);
-        }
-        for sweep in 1..=GRADIENT_MAXITER {
-            let mut err: f64 = 0.0;
-            for i in 0..n {
-                let q = self.qinv[i];
-                if q == [0.0; 3] {
-                    continue;
-                }
+        // Right-hand side `6 sum_j (f_j - f_i) e / L^3`, with `1 / L^(3/2) = |w|^3`.
+        let c: Vec<[f64; 2]> = (0..n)
+            .into_par_iter()
+            .map(|i| {
                 let r = adj.range(i);
-                let (mut ax, mut ay) = (0.0, 0.0);
+                let (mut cx, mut cy) = (0.0, 0.0);
                 for (&j, wk) in adj.nbr[r.clone()].iter().zip(&self.w[r]) {
-                    let gj = g[j as usize];
-                    let d = wk[0] * gj[0] + wk[1] * gj[1];
-                    ax += d * wk[0];
-                    ay += d * wk[1];
+                    let w2 = dot(*wk, *wk);
+                    let d = 6.0 * (f[j as usize] - f[i]) * w2 * w2.sqrt();
+                    cx += d * wk[0];
+                    cy += d * wk[1];
                 }
-                let rx = c[i][0] - 2.0 * ax;
-                let ry = c[i][1] - 2.0 * ay;
-                let new = [q[0] * rx + q[1] * ry, q[1] * rx + q[2] * ry];
-                // scipy's rule: absolute change for small gradients, relative for large.
-                let change = (new[0] - g[i][0]).abs().max((new[1] - g[i][1]).abs())
-                    / new[0].abs().max(new[1].abs()).max(1.0);
-                err = err.max(change);
-                g[i] = new;
+                [cx, cy]
+            })
+            .collect();
+        // Start from the weighted least-squares plane through the neighbours. It is what the
+        // update gives when every neighbour's slope matches its edge's difference quotient, so
+        // linear data are solved before the first sweep (exact to rounding instead of to the
+        // tolerance), and smooth data need fewer sweeps.
+        let mut g: Vec<[f64; 2]> = self
+            .qinv
+            .par_iter()
+            .zip(&c)
+            .map(|(q, ci)| {
+                let (rx, ry) = (2.0 / 3.0 * ci[0], 2.0 / 3.0 * ci[1]);
+                [q[0] * rx + q[1] * ry, q[1] * rx + q[2] * ry]
+            })
+            .collect();
+        let widest = self.classes.iter().map(|r| r.len()).max().unwrap_or(0);
+        let mut updated = vec![([0.0; 2], true); widest];
+        for sweep in 1..=GRADIENT_MAXITER {
+            let mut converged = true;
+            for class in &self.classes {
+                let verts = &self.order[class.clone()];
+                let out = &mut updated[..verts.len()];
+                out.par_iter_mut()
+                    .zip(verts.par_iter())
+                    .with_min_len(1024)
+                    .for_each(|(o, &i)| *o = self.update(adj, &c, &g, i as usize));
+                for (&i, &(new, ok)) in verts.iter().zip(out.iter()) {
+                    g[i as usize] = new;
+                    converged &= ok;
+                }
             }
-            if err < GRADIENT_TOL {
+            if converged {
                 return (g, sweep);
             }
         }
         // Like scipy, keep the last iterate if the tolerance was not reached.
         (g, GRADIENT_MAXITER)
     }
+
+    /// The Gauss-Seidel update of vertex `i`, and whether it moved by less than the tolerance
+    /// (scipy's rule: absolute for gradients below 1, relative above).
+    #[inline]
+    fn update(
+        &self,
+        adj: &Adjacency,
+        c: &[[f64; 2]],
+        g: &[[f64; 2]],
+        i: usize,
+    ) -> ([f64; 2], bool) {
+        let q = self.qinv[i];
+        if q == [0.0; 3] {
+            return (g[i], true);
+        }
+        let r = adj.range(i);
+        let (mut ax, mut ay) = (0.0, 0.0);
+        for (&j, wk) in adj.nbr[r.clone()].iter().zip(&self.w[r]) {
+            let gj = g[j as usize];
+            let d = wk[0] * gj[0] + wk[1] * gj[1];
+            ax += d * wk[0];
+            ay += d * wk[1];
+        }
+        let rx = c[i][0] - 2.0 * ax;
+        let ry = c[i][1] - 2.0 * ay;
+        let new = [q[0] * rx + q[1] * ry, q[1] * rx + q[2] * ry];
+        let change = (new[0] - g[i][0]).abs().max((new[1] - g[i][1]).abs());
+        let scale = new[0].abs().max(new[1].abs()).max(1.0);
+        (new, change < GRADIENT_TOL * scale)
+    }
+}
+
+/// `e / L^(3/2)` for every adjacency entry (edge `e` of length `L`).
+fn edge_weights(mesh: &Mesh, adj: &Adjacency) -> Vec<[f64; 2]> {
+    const CHUNK: usize = 4096;
+    let mut w = vec![[0.0; 2]; adj.nbr.len()];
+    w.par_chunks_mut(CHUNK)
+        .enumerate()
+        .for_each(|(chunk, out)| {
+            let k0 = chunk * CHUNK;
+            // The vertex whose row holds entry k0 (start[0] = 0, so the point is at least 1).
+            let mut i = adj.start.partition_point(|&s| s as usize <= k0) - 1;
+            for (k, wk) in (k0..).zip(out.iter_mut()) {
+                while adj.start[i + 1] as usize <= k {
+                    i += 1;
+                }
+                let e = sub(mesh.pts[adj.nbr[k] as usize], mesh.pts[i]);
+                let len = dot(e, e).sqrt();
+                let sk = 1.0 / (len * len.sqrt());
+                *wk = [e[0] * sk, e[1] * sk];
+            }
+        });
+    w
+}
+
+/// Greedy colouring of the vertex graph in index order; returns the vertices sorted by colour
+/// (by index within a colour) and each colour's range in that list.
+fn colour(adj: &Adjacency, n: usize) -> (Vec<u32>, Vec<Range<usize>>) {
+    let mut colour = vec![usize::MAX; n];
+    // seen[c] == i: colour c is taken by a neighbour of vertex i.
+    let mut seen: Vec<usize> = Vec::new();
+    for i in 0..n {
+        for &j in &adj.nbr[adj.range(i)] {
+            let cj = colour[j as usize];
+            if cj != usize::MAX {
+                seen[cj] = i;
+            }
+        }
+        let c = (0..seen.len())
+            .find(|&c| seen[c] != i)
+            .unwrap_or(seen.len());
+        if c == seen.len() {
+            seen.push(usize::MAX);
+        }
+        colour[i] = c;
+    }
+    let mut next = vec![0usize; seen.len() + 1];
+    for &c in &colour {
+        next[c + 1] += 1;
+    }
+    for c in 0..seen.len() {
+        next[c + 1] += next[c];
+    }
+    let classes = (0..seen.len()).map(|c| next[c]..next[c + 1]).collect();
+    let mut order = vec![0u32; n];
+    for (i, &c) in colour.iter().enumerate() {
+        order[next[c]] = i as u32;
+        next[c] += 1;
+    }
+    (order, classes)
 }
 
 /// The value-independent part of the Clough-Tocher patch at one grid node.
@@ -619,10 +774,9 @@ impl Patch {
             // direction (so the surface is C1 across the edge) and the choice is affine
             // invariant (no blow-up on slivers), as in scipy. On the hull the direction is
             // from the edge midpoint to the centroid, i.e. sigma = 1/2.
-            let twin = mesh.halfedges[3 * t + m];
-            if twin == EMPTY {
+            let Some(twin) = mesh.twin(3 * t + m) else {
                 continue;
-            }
+            };
             let dir = sub(mesh.centroid(twin / 3), centroid);
             let pm = p[m];
             let pn = p[(m + 1) % 3];
@@ -872,6 +1026,11 @@ mod tests {
         pts
     }
 
+    fn mesh_of(xy: &[[f64; 2]]) -> Mesh {
+        let pts: Vec<Point> = xy.iter().map(|&[x, y]| Point { x, y }).collect();
+        Mesh::new(xy.to_vec(), triangulate(&pts)).unwrap()
+    }
+
     fn params(interp: Interp) -> ResampleParams {
         ResampleParams {
             interp,
@@ -944,8 +1103,7 @@ mod tests {
     fn quadratics_are_reproduced_given_exact_gradients() {
         let pitch = 0.24;
         let xy = lattice(12, 10, pitch, 0.35, 2);
-        let pts: Vec<Point> = xy.iter().map(|&[x, y]| Point { x, y }).collect();
-        let mesh = Mesh::build(pts).unwrap();
+        let mesh = mesh_of(&xy);
         let quad = |x: f64, y: f64| 0.5 + x - 2.0 * y + 1.5 * x * x - 0.8 * x * y + 2.5 * y * y;
         let f: Vec<f64> = xy.iter().map(|p| quad(p[0], p[1])).collect();
         let g: Vec<[f64; 2]> = xy
@@ -1290,8 +1448,7 @@ mod tests {
         let map = resample(&xy, &z, &grid, &p).unwrap();
         let mut checked = 0;
         let mut not_a_corner = 0;
-        let pts: Vec<Point> = xy.iter().map(|&[x, y]| Point { x, y }).collect();
-        let mesh = Mesh::build(pts).unwrap();
+        let mesh = mesh_of(&xy);
         for j in 0..grid.ny {
             for i in 0..grid.nx {
                 let v = map.get(i, j);
@@ -1371,12 +1528,14 @@ mod tests {
                 return fields;
             };
             println!(
-                "{name:<26} total {:7.1} ms | dedup {:5.1} delaunay {:5.1} setup {:5.1} \
-                 gradients {:6.1} ({:?} sweeps) evaluate {:5.1}",
+                "{name:<26} total {:6.1} ms | dedup {:4.1} delaunay {:4.1} mesh {:4.1} \
+                 adjacency {:4.1} system {:4.1} gradients {:4.1} {:?} sweeps, evaluate {:4.1}",
                 ms(total),
                 ms(t.prepare),
                 ms(t.delaunay),
-                ms(t.setup),
+                ms(t.mesh),
+                ms(t.adjacency),
+                ms(t.system),
                 ms(t.gradients),
                 t.sweeps,
                 ms(t.evaluate),

@@ -6,7 +6,7 @@
 //! Particle-scale roughness below the correlation's resolution enters the point clouds as
 //! measurement noise only, so `truth/` is what an ideal stereo system would report.
 
-use std::f64::consts::PI;
+use std::f64::consts::{FRAC_1_SQRT_2, PI};
 use std::fmt::Write as _;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -97,9 +97,9 @@ fn mix(mut z: u64) -> u64 {
 }
 
 fn hash(parts: &[u64]) -> u64 {
-    parts
-        .iter()
-        .fold(0x9e37_79b9_7f4a_7c15, |h, &p| mix(h ^ p.wrapping_add(0x9e37_79b9)))
+    parts.iter().fold(0x9e37_79b9_7f4a_7c15, |h, &p| {
+        mix(h ^ p.wrapping_add(0x9e37_79b9))
+    })
 }
 
 /// Uniform in [0, 1).
@@ -236,9 +236,7 @@ impl Primitive {
     /// Bounding box [x0, x1, y0, y1].
     fn bounds(&self) -> [f64; 4] {
         match *self {
-            Primitive::Rect {
-                cx, cy, hx, hy, ..
-            } => {
+            Primitive::Rect { cx, cy, hx, hy, .. } => {
                 let r = (hx * hx + hy * hy).sqrt();
                 [cx - r, cx + r, cy - r, cy + r]
             }
@@ -425,8 +423,11 @@ impl World {
                 height_um: 120.0,
             },
             Preset::Turbine => Lifting {
-                corner_mm: [82.0 - 7.0 * 0.7071, 22.0 + 7.0 * 0.7071],
-                edges: [[0.7071, -0.7071], [0.7071, -0.7071]],
+                corner_mm: [82.0 - 7.0 * FRAC_1_SQRT_2, 22.0 + 7.0 * FRAC_1_SQRT_2],
+                edges: [
+                    [FRAC_1_SQRT_2, -FRAC_1_SQRT_2],
+                    [FRAC_1_SQRT_2, -FRAC_1_SQRT_2],
+                ],
                 length_mm: 4.0,
                 width_mm: 0.5,
                 first_layer: (n * 3 / 10).max(2).min(n),
@@ -451,13 +452,17 @@ impl World {
                 }
             })
             .collect();
-        let bb = anchor_parts.iter().fold(
-            [f64::MAX, f64::MIN, f64::MAX, f64::MIN],
-            |a, p| {
+        let bb = anchor_parts
+            .iter()
+            .fold([f64::MAX, f64::MIN, f64::MAX, f64::MIN], |a, p| {
                 let b = p.bounds();
-                [a[0].min(b[0]), a[1].max(b[1]), a[2].min(b[2]), a[3].max(b[3])]
-            },
-        );
+                [
+                    a[0].min(b[0]),
+                    a[1].max(b[1]),
+                    a[2].min(b[2]),
+                    a[3].max(b[3]),
+                ]
+            });
         let band = Band {
             box_mm: [bb[0], bb[1], bb[2] + 4.0, bb[3] - 4.0],
             falloff_mm: 5.0,
@@ -626,7 +631,10 @@ impl LayerRaster {
     fn sample(&self, field: &[f32], x: f64, y: f64) -> f64 {
         let gx = (x / PIXEL_MM + RASTER_MARGIN_PX as f64).clamp(0.0, (self.nx - 1) as f64);
         let gy = (y / PIXEL_MM + RASTER_MARGIN_PX as f64).clamp(0.0, (self.ny - 1) as f64);
-        let (i, j) = ((gx as usize).min(self.nx - 2), (gy as usize).min(self.ny - 2));
+        let (i, j) = (
+            (gx as usize).min(self.nx - 2),
+            (gy as usize).min(self.ny - 2),
+        );
         let (fx, fy) = (gx - i as f64, gy - j as f64);
         let at = |i: usize, j: usize| field[j * self.nx + i] as f64;
         let a = at(i, j) + (at(i + 1, j) - at(i, j)) * fx;
@@ -695,7 +703,9 @@ fn make_layer(world: &World, layer: u32) -> LayerRaster {
         Lattice::new(hash(&[s, 52, lk]), 0.3, ext),
     ];
     let melt = Lattice::new(hash(&[s, 71, lk]), 0.3, ext);
-    let cols: Vec<[(f64, f64); 3]> = (0..nx).map(|i| world.col_terms(LayerRaster::x_mm(i))).collect();
+    let cols: Vec<[(f64, f64); 3]> = (0..nx)
+        .map(|i| world.col_terms(LayerRaster::x_mm(i)))
+        .collect();
     let same_below = world.params.preset == Preset::Extrusion;
     let mut unfused = vec![0f32; nx * ny];
     let mut fused = vec![0f32; nx * ny];
@@ -774,10 +784,7 @@ impl Camera {
         Camera {
             width: w,
             height: h,
-            center_mm: [
-                0.5 * (region[0] + region[1]),
-                0.5 * (region[2] + region[3]),
-            ],
+            center_mm: [0.5 * (region[0] + region[1]), 0.5 * (region[2] + region[3])],
             cos,
             sin,
         }
@@ -979,7 +986,10 @@ fn write_truth(out: &Path, grid: &Grid, r: &LayerRaster, layer: u32) -> Result<(
         m
     };
     let dir = out.join("truth");
-    tiffio::write_f32_map(&dir.join(format!("{layer:04}-unfused.tif")), &pick(&r.unfused))?;
+    tiffio::write_f32_map(
+        &dir.join(format!("{layer:04}-unfused.tif")),
+        &pick(&r.unfused),
+    )?;
     tiffio::write_f32_map(&dir.join(format!("{layer:04}-fused.tif")), &pick(&r.fused))?;
     let mut mask = vec![0u8; grid.len()];
     for j in 0..grid.ny {
@@ -1086,11 +1096,7 @@ fn surface_csv(
                 let (x, y, z) = camera.surface_point(raster, field, u, v);
                 let noise = NOISE_Z_MM * normal(&[s, 91, layer as u64, sk, k as u64]);
                 let sigma = 0.006 + 0.02 * unit(&[s, 92, layer as u64, sk, k as u64]);
-                let _ = writeln!(
-                    line,
-                    "{:.6},{u},{y:.5},{sigma:.4},{x:.5},{v}",
-                    z + noise
-                );
+                let _ = writeln!(line, "{:.6},{u},{y:.5},{sigma:.4},{x:.5},{v}", z + noise);
             }
             line
         })
@@ -1202,7 +1208,10 @@ mod tests {
     fn camera_gives_about_425_by_316_points_covering_the_region() {
         let cam = Camera::new([0.0, 102.0, 0.0, 76.0]);
         let (cu, cv) = cam.control_points();
-        assert!((425..460).contains(&cu) && (316..345).contains(&cv), "{cu} x {cv}");
+        assert!(
+            (425..460).contains(&cu) && (316..345).contains(&cv),
+            "{cu} x {cv}"
+        );
         let (x0, y0) = cam.plane_point(27.0, 27.0);
         let (x1, y1) = cam.plane_point(
             (27 + STEP_PX * (cu - 1)) as f64,

@@ -80,11 +80,7 @@ pub fn read_f32_map(path: &Path, grid: &Grid, limits: &Limits) -> Result<Map2> {
     }
     band_check(path, &mut dec, "32-bit float")?;
     match dec.read_image().map_err(|e| tiff_err(path, e))? {
-        DecodingResult::F32(data) if data.len() == w * h => Ok(Map2 {
-            nx: w,
-            ny: h,
-            data,
-        }),
+        DecodingResult::F32(data) if data.len() == w * h => Ok(Map2 { nx: w, ny: h, data }),
         other => Err(IngestError::format(
             path,
             format!(
@@ -130,7 +126,10 @@ pub fn read_gray8(path: &Path, limits: &Limits) -> Result<Gray8> {
         }),
         other => Err(IngestError::format(
             path,
-            format!("expected 8-bit unsigned samples, found {}", sample_kind(&other)),
+            format!(
+                "expected 8-bit unsigned samples, found {}",
+                sample_kind(&other)
+            ),
         )),
     }
 }
@@ -250,12 +249,19 @@ mod tests {
         let p = dir.path().join("m.tif");
         write_f32_map(&p, &Map2::filled(5, 3, 0.0)).unwrap();
         let e = read_f32_map(&p, &grid(6, 3), &Limits::default()).unwrap_err();
-        assert!(e.to_string().contains("map is 5 x 3 but the grid is 6 x 3"), "{e}");
+        assert!(
+            e.to_string().contains("map is 5 x 3 but the grid is 6 x 3"),
+            "{e}"
+        );
 
         let p8 = dir.path().join("u8.tif");
         write_gray8(&p8, 5, 3, &[0; 15]).unwrap();
         let e = read_f32_map(&p8, &grid(5, 3), &Limits::default()).unwrap_err();
-        assert!(e.to_string().contains("expected 32-bit float samples, found 8-bit"), "{e}");
+        assert!(
+            e.to_string()
+                .contains("expected 32-bit float samples, found 8-bit"),
+            "{e}"
+        );
 
         let prgb = dir.path().join("rgb.tif");
         let mut f = File::create(&prgb).unwrap();
@@ -275,7 +281,10 @@ mod tests {
         let p = dir.path().join("junk.tif");
         std::fs::write(&p, b"hello, not a tiff").unwrap();
         let e = read_f32_map(&p, &grid(5, 3), &Limits::default()).unwrap_err();
-        assert!(e.to_string().contains("junk.tif: not a readable TIFF"), "{e}");
+        assert!(
+            e.to_string().contains("junk.tif: not a readable TIFF"),
+            "{e}"
+        );
 
         let p = dir.path().join("big.tif");
         write_gray8(&p, 50, 40, &[7; 2000]).unwrap();
@@ -298,6 +307,10 @@ mod tests {
         let m = read_mask(&p, &grid(4, 2), &Limits::default()).unwrap();
         assert_eq!(m.data, vec![0, 255, 0, 255, 1, 2, 3, 4]);
         let e = read_mask(&p, &grid(4, 3), &Limits::default()).unwrap_err();
-        assert!(e.to_string().contains("mask is 4 x 2 but the grid is 4 x 3"), "{e}");
+        assert!(
+            e.to_string()
+                .contains("mask is 4 x 2 but the grid is 4 x 3"),
+            "{e}"
+        );
     }
 }

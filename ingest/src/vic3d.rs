@@ -59,7 +59,9 @@ fn text_err(path: &Path, line: usize, column: usize, msg: impl Into<String>) -> 
 }
 
 fn clean_name(raw: &str) -> String {
-    raw.chars().filter(|c| *c != '"' && !c.is_whitespace()).collect()
+    raw.chars()
+        .filter(|c| *c != '"' && !c.is_whitespace())
+        .collect()
 }
 
 fn parse_header(path: &Path, header: &str) -> Result<Columns> {
@@ -67,10 +69,7 @@ fn parse_header(path: &Path, header: &str) -> Result<Columns> {
         .into_iter()
         .max_by_key(|d| header.bytes().filter(|b| b == d).count())
         .unwrap_or(b',');
-    let names: Vec<String> = header
-        .split(delimiter as char)
-        .map(clean_name)
-        .collect();
+    let names: Vec<String> = header.split(delimiter as char).map(clean_name).collect();
     let mut index: HashMap<&str, usize> = HashMap::new();
     for (k, name) in names.iter().enumerate() {
         if name.is_empty() {
@@ -90,7 +89,9 @@ fn parse_header(path: &Path, header: &str) -> Result<Columns> {
             let hint = names
                 .iter()
                 .find(|n| n.eq_ignore_ascii_case(name))
-                .map(|n| format!(" (found \"{n}\": names are case-sensitive, x/y are pixels, X/Y/Z mm)"))
+                .map(|n| {
+                    format!(" (found \"{n}\": names are case-sensitive, x/y are pixels, X/Y/Z mm)")
+                })
                 .unwrap_or_default();
             text_err(
                 path,
@@ -150,11 +151,23 @@ struct Row {
     correlated: bool,
 }
 
-fn parse_field(path: &Path, line_no: usize, line: &str, cols: &Columns, k: usize, name: &str, field: &str) -> Result<f64> {
+fn parse_field(
+    path: &Path,
+    line_no: usize,
+    line: &str,
+    cols: &Columns,
+    k: usize,
+    name: &str,
+    field: &str,
+) -> Result<f64> {
     let t = field.trim().trim_matches('"').trim();
     // Rust's parser takes "NaN", "inf", "infinity" in any case, as exports write them.
     t.parse::<f64>().map_err(|_| {
-        let shown = if t.is_empty() { "an empty cell".to_string() } else { format!("\"{t}\"") };
+        let shown = if t.is_empty() {
+            "an empty cell".to_string()
+        } else {
+            format!("\"{t}\"")
+        };
         text_err(
             path,
             line_no,
@@ -171,7 +184,11 @@ fn parse_row(path: &Path, line_no: usize, line: &str, cols: &Columns) -> Result<
             path,
             line_no,
             line.chars().count() + 1,
-            format!("row has {} fields, the header has {}", fields.len(), cols.count),
+            format!(
+                "row has {} fields, the header has {}",
+                fields.len(),
+                cols.count
+            ),
         ));
     }
     let get = |k: usize, name: &str| parse_field(path, line_no, line, cols, k, name, fields[k]);
@@ -180,15 +197,25 @@ fn parse_row(path: &Path, line_no: usize, line: &str, cols: &Columns) -> Result<
         None => 0.0,
     };
     let correlated = sigma.is_finite() && sigma >= 0.0;
-    let (x, y, z) = (get(cols.x_mm, "X")?, get(cols.y_mm, "Y")?, get(cols.z_mm, "Z")?);
+    let (x, y, z) = (
+        get(cols.x_mm, "X")?,
+        get(cols.y_mm, "Y")?,
+        get(cols.z_mm, "Z")?,
+    );
     if correlated {
-        for (v, name, k) in [(x, "X", cols.x_mm), (y, "Y", cols.y_mm), (z, "Z", cols.z_mm)] {
+        for (v, name, k) in [
+            (x, "X", cols.x_mm),
+            (y, "Y", cols.y_mm),
+            (z, "Z", cols.z_mm),
+        ] {
             if !v.is_finite() {
                 return Err(text_err(
                     path,
                     line_no,
                     column_of(line, cols.delimiter, k),
-                    format!("column \"{name}\" is {v} on a point whose sigma ({sigma}) says it correlated"),
+                    format!(
+                        "column \"{name}\" is {v} on a point whose sigma ({sigma}) says it correlated"
+                    ),
                 ));
             }
         }
@@ -215,7 +242,11 @@ pub fn read_csv(path: &Path, opts: &ReadOptions, limits: &Limits) -> Result<Poin
     if meta.len() > limits.max_text_bytes {
         return Err(IngestError::Limits {
             path: path.to_path_buf(),
-            msg: format!("file is {} bytes, more than {}", meta.len(), limits.max_text_bytes),
+            msg: format!(
+                "file is {} bytes, more than {}",
+                meta.len(),
+                limits.max_text_bytes
+            ),
         });
     }
     let bytes = std::fs::read(path).map_err(|e| IngestError::io(path, e))?;
@@ -233,7 +264,10 @@ pub fn parse_csv(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<PointC
     })?;
     let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     if text.trim().is_empty() {
-        return Err(IngestError::format(path, "empty file: expected a header row and data rows"));
+        return Err(IngestError::format(
+            path,
+            "empty file: expected a header row and data rows",
+        ));
     }
     let header_end = text.find('\n').unwrap_or(text.len());
     let header = text[..header_end].trim_end_matches('\r');
@@ -280,7 +314,10 @@ pub fn parse_csv(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<PointC
         .collect::<Result<_>>()?;
     let rows: Vec<Row> = parsed.into_iter().flatten().collect();
     if rows.is_empty() {
-        return Err(IngestError::format(path, "header only: the file has no data rows"));
+        return Err(IngestError::format(
+            path,
+            "header only: the file has no data rows",
+        ));
     }
 
     let mut cloud = PointCloud {
@@ -322,7 +359,10 @@ pub fn parse_csv(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<PointC
     if cloud.uncorrelated == cloud.rows {
         return Err(IngestError::format(
             path,
-            format!("no correlated points: all {} rows have sigma < 0 (or NaN)", cloud.rows),
+            format!(
+                "no correlated points: all {} rows have sigma < 0 (or NaN)",
+                cloud.rows
+            ),
         ));
     }
     if cloud.xy.len() < 3 {
@@ -383,14 +423,18 @@ mod tests {
         assert_eq!(c.xy[1], [2.75, 1.5]);
         let semi = "X;Y;Z;sigma\n1;1;0.5;0\n2;1;0.25;0\n1;2;0.125;0\n";
         assert_eq!(parse(semi).unwrap().z, vec![0.5, 0.25, 0.125]);
-        let nan_sigma = "X,Y,Z,sigma\n1,1,0.5,0\n2,1,0.25,0\n1,2,0.125,0\n3,3,0.1,NaN\n4,4,0.1,inf\n";
+        let nan_sigma =
+            "X,Y,Z,sigma\n1,1,0.5,0\n2,1,0.25,0\n1,2,0.125,0\n3,3,0.1,NaN\n4,4,0.1,inf\n";
         assert_eq!(parse(nan_sigma).unwrap().uncorrelated, 2);
     }
 
     #[test]
     fn missing_column_is_named() {
         let e = err("\"X\",\"Y\",\"sigma\"\n1,2,0\n");
-        assert!(e.starts_with("s.csv:1:1: missing required column \"Z\""), "{e}");
+        assert!(
+            e.starts_with("s.csv:1:1: missing required column \"Z\""),
+            "{e}"
+        );
         let e = err("\"X\",\"Y\",\"z\"\n1,2,0\n");
         assert!(e.contains("found \"z\": names are case-sensitive"), "{e}");
     }
@@ -399,9 +443,15 @@ mod tests {
     fn non_numeric_cell_has_line_and_column() {
         let text = GOOD.replace("0.02,32,1.5", "0.02,32,abc");
         let e = err(&text);
-        assert_eq!(e, "s.csv:3:9: column \"Y\": expected a number, found \"abc\"");
+        assert_eq!(
+            e,
+            "s.csv:3:9: column \"Y\": expected a number, found \"abc\""
+        );
         let text = GOOD.replace("0.04,32,1.75,0.02", "0.04,32,,0.02");
-        assert!(err(&text).starts_with("s.csv:5:9: column \"Y\": expected a number, found an empty cell"));
+        assert!(
+            err(&text)
+                .starts_with("s.csv:5:9: column \"Y\": expected a number, found an empty cell")
+        );
     }
 
     #[test]
@@ -416,19 +466,33 @@ mod tests {
     #[test]
     fn nan_coordinates_on_correlated_points_are_refused() {
         let e = err("X,Y,Z,sigma\n1,1,0.5,0\n2,1,NaN,0.01\n1,2,0.1,0\n");
-        assert_eq!(e, "s.csv:3:5: column \"Z\" is NaN on a point whose sigma (0.01) says it correlated");
+        assert_eq!(
+            e,
+            "s.csv:3:5: column \"Z\" is NaN on a point whose sigma (0.01) says it correlated"
+        );
         let e = err("X,Y,Z,sigma\n1,1,0.5,0\n2,inf,0.1,0.01\n1,2,0.1,0\n");
         assert!(e.starts_with("s.csv:3:3: column \"Y\" is inf"), "{e}");
         // NaN on an uncorrelated point is what some exports write: dropped, not an error.
-        assert_eq!(parse("X,Y,Z,sigma\n1,1,0.5,0\n2,1,0.1,0\n1,2,0.1,0\nNaN,NaN,NaN,-1\n").unwrap().uncorrelated, 1);
+        assert_eq!(
+            parse("X,Y,Z,sigma\n1,1,0.5,0\n2,1,0.1,0\n1,2,0.1,0\nNaN,NaN,NaN,-1\n")
+                .unwrap()
+                .uncorrelated,
+            1
+        );
     }
 
     #[test]
     fn duplicates_and_short_rows() {
         let e = err("X,Y,Z\n1,1,0.5\n2,1,0.25\n1,1,0.125\n");
-        assert_eq!(e, "s.csv:4:1: duplicate point: X = 1, Y = 1 was already given on line 2");
+        assert_eq!(
+            e,
+            "s.csv:4:1: duplicate point: X = 1, Y = 1 was already given on line 2"
+        );
         let e = err("X,Y,Z\n1,1,0.5\n2,1\n");
-        assert!(e.starts_with("s.csv:3:4: row has 2 fields, the header has 3"), "{e}");
+        assert!(
+            e.starts_with("s.csv:3:4: row has 2 fields, the header has 3"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -444,8 +508,13 @@ mod tests {
             keep_mm: Some([50.0, 60.0, 50.0, 60.0]),
             need_pixels: false,
         };
-        let e = parse_csv(Path::new("s.csv"), text.as_bytes(), &opts).unwrap_err().to_string();
-        assert!(e.contains("only 0 correlated points inside the region of interest (4 outside"), "{e}");
+        let e = parse_csv(Path::new("s.csv"), text.as_bytes(), &opts)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("only 0 correlated points inside the region of interest (4 outside"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -454,7 +523,9 @@ mod tests {
             keep_mm: None,
             need_pixels: true,
         };
-        let e = parse_csv(Path::new("s.csv"), b"X,Y,Z\n1,1,0\n", &opts).unwrap_err().to_string();
+        let e = parse_csv(Path::new("s.csv"), b"X,Y,Z\n1,1,0\n", &opts)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("missing pixel columns"), "{e}");
     }
 

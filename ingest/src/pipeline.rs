@@ -1,0 +1,595 @@
+//! `stereoct ingest`: a build directory -> the build-volume store.
+//!
+//! Layers are read and resampled a few at a time in parallel (memory stays bounded by a
+//! few layers, not the build), then their metrics are computed in layer order, since each
+//! layer's thickness and height need the layer below, and written to the store.
+
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+use serde::Serialize;
+use serde_json::{Value, json};
+use sha2::{Digest, Sha256};
+
+use crate::error::{IngestError, Limits, Result};
+use crate::manifest::Manifest;
+use crate::metrics::{self, Below};
+use crate::resample::{self, Interp, ResampleParams};
+use crate::store::{Channel, LayerData, Store, StoreError, StoreHeader};
+use crate::tiffio;
+use crate::vic3d::{self, ReadOptions};
+use crate::{Grid, Map2, Mask2};
+
+/// How to ingest.
+#[derive(Debug, Clone)]
+pub struct IngestOptions {
+    pub out: PathBuf,
+    /// Add to (or replace layers in) an existing store.
+    pub append: bool,
+    /// Replace an existing store.
+    pub force: bool,
+    /// Only these layers (inclusive); the manifest's range when `None`.
+    pub layers: Option<(u32, u32)>,
+    pub interp: Interp,
+    /// Grid nodes under a gap in the point cloud wider than this stay NaN; 4 grid spacings
+    /// when `None`.
+    pub max_gap_mm: Option<f64>,
+    /// Layers read and resampled at once.
+    pub batch: usize,
+    pub limits: Limits,
+}
+
+impl IngestOptions {
+    pub fn new(out: impl Into<PathBuf>) -> IngestOptions {
+        IngestOptions {
+            out: out.into(),
+            append: false,
+            force: false,
+            layers: None,
+            interp: Interp::Cubic,
+            max_gap_mm: None,
+            batch: 2,
+            limits: Limits::default(),
+        }
+    }
+}
+
+/// What an ingest did.
+#[derive(Debug, Clone, Serialize)]
+pub struct IngestSummary {
+    pub store: PathBuf,
+    pub layers_written: Vec<u32>,
+    /// Layers above the written ones whose metrics were recomputed (re-ingest in the middle).
+    pub layers_recomputed: Vec<u32>,
+    pub points_read: usize,
+    pub points_uncorrelated: usize,
+    pub points_outside_region: usize,
+}
+
+/// One layer read from the build and resampled onto the grid.
+struct Resampled {
+    layer: u32,
+    unfused: Map2,
+    fused: Map2,
+    geometry: Mask2,
+    thickness: Option<Map2>,
+    provenance: Value,
+    counts: [usize; 3],
+}
+
+fn file_record(path: &Path, build_dir: &Path, bytes: &[u8]) -> Value {
+    let name = path.strip_prefix(build_dir).unwrap_or(path);
+    json!({
+        "file": name.display().to_string(),
+        "bytes": bytes.len(),
+        "sha256": format!("{:x}", Sha256::digest(bytes)),
+    })
+}
+
+fn read_bytes(path: &Path, limits: &Limits) -> Result<Vec<u8>> {
+    let meta = std::fs::metadata(path).map_err(|e| IngestError::io(path, e))?;
+    if meta.len() > limits.max_text_bytes {
+        return Err(IngestError::Limits {
+            path: path.to_path_buf(),
+            msg: format!(
+                "file is {} bytes, more than {}",
+                meta.len(),
+                limits.max_text_bytes
+            ),
+        });
+    }
+    std::fs::read(path).map_err(|e| IngestError::io(path, e))
+}
+
+fn is_csv(path: &Path) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("csv"))
+}
+
+/// A surface, read as a point cloud and resampled, or as a gridded map. With `image`, the
+/// camera image is registered through the same control points (appendix D) and comes
+/// back as a second map of intensities.
+struct Surface {
+    map: Map2,
+    intensity: Option<Map2>,
+    record: Value,
+    counts: [usize; 3],
+}
+
+fn read_surface(
+    path: &Path,
+    build_dir: &Path,
+    grid: &Grid,
+    image: Option<&tiffio::Gray8>,
+    image_path: Option<&Path>,
+    params: &ResampleParams,
+    limits: &Limits,
+) -> Result<Surface> {
+    let bytes = read_bytes(path, limits)?;
+    let mut record = file_record(path, build_dir, &bytes);
+    if !is_csv(path) {
+        drop(bytes);
+        let map = tiffio::read_f32_map(path, grid, limits)?;
+        return Ok(Surface {
+            map,
+            intensity: None,
+            record,
+            counts: [grid.len(), 0, 0],
+        });
+    }
+    // Points a little beyond the region still shape the interpolant at its border.
+    let pad = 3.0 * grid.spacing_mm;
+    let [x0, x1, y0, y1] = grid.node_bounds_mm();
+    let opts = ReadOptions {
+        keep_mm: Some([x0 - pad, x1 + pad, y0 - pad, y1 + pad]),
+        need_pixels: image.is_some(),
+    };
+    let cloud = vic3d::parse_csv(path, &bytes, &opts)?;
+    drop(bytes);
+    let resample_err = |e: resample::ResampleError| IngestError::format(path, e.to_string());
+    let counts = [cloud.rows, cloud.uncorrelated, cloud.outside];
+    record["points"] = json!({
+        "rows": cloud.rows, "uncorrelated": cloud.uncorrelated, "outside_region": cloud.outside,
+        "used": cloud.xy.len(),
+    });
+    match (image, cloud.pixel.as_ref()) {
+        (Some(img), Some(px)) => {
+            let ipath = image_path.unwrap_or(path);
+            let mut intensity = Vec::with_capacity(px.len());
+            for p in px {
+                // appendix D samples the image at the control point's own pixel
+                let (u, v) = (p[0].round(), p[1].round());
+                if !(u >= 0.0 && v >= 0.0 && (u as usize) < img.width && (v as usize) < img.height)
+                {
+                    return Err(IngestError::format(
+                        path,
+                        format!(
+                            "control point pixel ({}, {}) lies outside the {} x {} image {}",
+                            p[0],
+                            p[1],
+                            img.width,
+                            img.height,
+                            ipath.display()
+                        ),
+                    ));
+                }
+                intensity.push(img.data[v as usize * img.width + u as usize] as f64);
+            }
+            let mut maps =
+                resample::resample_many(&cloud.xy, &[&cloud.z, &intensity], grid, params)
+                    .map_err(resample_err)?;
+            let intensity = maps.pop();
+            let map = maps.pop().unwrap_or_else(|| Map2::nan(grid));
+            Ok(Surface {
+                map,
+                intensity,
+                record,
+                counts,
+            })
+        }
+        _ => Ok(Surface {
+            map: resample::resample(&cloud.xy, &cloud.z, grid, params).map_err(resample_err)?,
+            intensity: None,
+            record,
+            counts,
+        }),
+    }
+}
+
+/// Otsu's threshold on the finite values (0-255) of a registered image.
+pub fn otsu_threshold(values: &[f32]) -> f64 {
+    let mut hist = [0u64; 256];
+    for &v in values.iter().filter(|v| v.is_finite()) {
+        hist[v.round().clamp(0.0, 255.0) as usize] += 1;
+    }
+    let total: u64 = hist.iter().sum();
+    if total == 0 {
+        return 128.0;
+    }
+    let sum_all: f64 = hist
+        .iter()
+        .enumerate()
+        .map(|(k, &c)| k as f64 * c as f64)
+        .sum();
+    let (mut w0, mut sum0, mut best, mut best_t) = (0.0, 0.0, -1.0, 128.0);
+    for (t, &c) in hist.iter().enumerate() {
+        w0 += c as f64;
+        sum0 += t as f64 * c as f64;
+        let w1 = total as f64 - w0;
+        if w0 == 0.0 || w1 == 0.0 {
+            continue;
+        }
+        let (m0, m1) = (sum0 / w0, (sum_all - sum0) / w1);
+        let between = w0 * w1 * (m0 - m1) * (m0 - m1);
+        if between > best {
+            best = between;
+            best_t = t as f64 + 0.5;
+        }
+    }
+    best_t
+}
+
+fn read_layer(
+    m: &Manifest,
+    build_dir: &Path,
+    layer: u32,
+    params: &ResampleParams,
+    limits: &Limits,
+) -> Result<Resampled> {
+    let grid = m.grid();
+    let path_of = |pattern: &str| Manifest::layer_path(build_dir, pattern, layer);
+    let unfused_path = path_of(&m.files.unfused);
+    let fused_path = path_of(&m.files.fused);
+    let mask_path = m.files.mask.as_deref().map(path_of);
+    let image_path = if mask_path.is_none() {
+        m.files.image.as_deref().map(path_of)
+    } else {
+        None
+    };
+    let image = match &image_path {
+        Some(p) => {
+            if !is_csv(&fused_path) {
+                return Err(IngestError::format(
+                    &fused_path,
+                    "files.image needs the fused surface as a point cloud (its control points register the image); give files.mask instead",
+                ));
+            }
+            Some(tiffio::read_gray8(p, limits)?)
+        }
+        None => None,
+    };
+    let (unfused, fused) = rayon::join(
+        || read_surface(&unfused_path, build_dir, &grid, None, None, params, limits),
+        || {
+            read_surface(
+                &fused_path,
+                build_dir,
+                &grid,
+                image.as_ref(),
+                image_path.as_deref(),
+                params,
+                limits,
+            )
+        },
+    );
+    let (unfused, fused) = (unfused?, fused?);
+    let mut files = json!({ "unfused": unfused.record, "fused": fused.record });
+    let geometry = if let Some(p) = &mask_path {
+        let mask = tiffio::read_mask(p, &grid, limits)?;
+        let bytes = read_bytes(p, limits)?;
+        files["mask"] = file_record(p, build_dir, &bytes);
+        Mask2 {
+            nx: mask.nx,
+            ny: mask.ny,
+            data: mask
+                .data
+                .iter()
+                .map(|&v| if v != 0 { 255 } else { 0 })
+                .collect(),
+        }
+    } else if let (Some(intensity), Some(p)) = (&fused.intensity, &image_path) {
+        let bytes = read_bytes(p, limits)?;
+        files["image"] = file_record(p, build_dir, &bytes);
+        let threshold = m
+            .files
+            .image_threshold
+            .unwrap_or_else(|| otsu_threshold(&intensity.data));
+        files["image"]["threshold"] = json!(threshold);
+        Mask2 {
+            nx: grid.nx,
+            ny: grid.ny,
+            data: intensity
+                .data
+                .iter()
+                .map(|&v| if v as f64 >= threshold { 255 } else { 0 })
+                .collect(),
+        }
+    } else {
+        Mask2 {
+            nx: grid.nx,
+            ny: grid.ny,
+            data: vec![0; grid.len()],
+        }
+    };
+    let thickness = match m.files.thickness.as_deref().map(path_of) {
+        Some(p) => {
+            let map = tiffio::read_f32_map(&p, &grid, limits)?;
+            let bytes = read_bytes(&p, limits)?;
+            files["thickness"] = file_record(&p, build_dir, &bytes);
+            Some(map)
+        }
+        None => None,
+    };
+    let counts = [
+        unfused.counts[0] + fused.counts[0],
+        unfused.counts[1] + fused.counts[1],
+        unfused.counts[2] + fused.counts[2],
+    ];
+    Ok(Resampled {
+        layer,
+        unfused: unfused.map,
+        fused: fused.map,
+        geometry,
+        provenance: json!({
+            "files": files,
+            "interp": params.interp,
+            "max_gap_mm": params.max_edge_mm,
+            "thickness_measured": thickness.is_some(),
+            "spread_direction": m.spread_dir(layer).label(),
+        }),
+        thickness,
+        counts,
+    })
+}
+
+fn required_files(m: &Manifest, build_dir: &Path, layer: u32) -> Vec<(PathBuf, &'static str)> {
+    let f = &m.files;
+    let mut v = vec![
+        (
+            Manifest::layer_path(build_dir, &f.unfused, layer),
+            "unfused surface",
+        ),
+        (
+            Manifest::layer_path(build_dir, &f.fused, layer),
+            "fused surface",
+        ),
+    ];
+    if let Some(p) = &f.mask {
+        v.push((Manifest::layer_path(build_dir, p, layer), "geometry mask"));
+    } else if let Some(p) = &f.image {
+        v.push((Manifest::layer_path(build_dir, p, layer), "camera image"));
+    }
+    if let Some(p) = &f.thickness {
+        v.push((
+            Manifest::layer_path(build_dir, p, layer),
+            "powder thickness",
+        ));
+    }
+    v
+}
+
+fn store_err(e: StoreError) -> IngestError {
+    IngestError::Store(e)
+}
+
+/// Ingests `build_dir` (which holds `build.toml`) into the store `opts.out`.
+/// `tick` is called once a layer.
+pub fn ingest(
+    build_dir: &Path,
+    opts: &IngestOptions,
+    tick: &(dyn Fn() + Sync),
+) -> Result<IngestSummary> {
+    let manifest_path = build_dir.join("build.toml");
+    if !manifest_path.exists() {
+        return Err(IngestError::format(
+            &manifest_path,
+            "no build manifest here (a build directory holds build.toml; see README)",
+        ));
+    }
+    let m = Manifest::load(&manifest_path)?;
+    let grid = m.grid();
+    let (first, last) = opts.layers.unwrap_or((m.first_layer, m.last_layer));
+    if first > last {
+        return Err(IngestError::Usage(format!(
+            "empty layer range {first}..{last}"
+        )));
+    }
+    if first < m.first_layer || last > m.last_layer {
+        return Err(IngestError::Usage(format!(
+            "layers {first}..{last} are outside the build's {}..{} ({})",
+            m.first_layer,
+            m.last_layer,
+            manifest_path.display()
+        )));
+    }
+    if last - first >= opts.limits.max_layers {
+        return Err(IngestError::Limits {
+            path: manifest_path,
+            msg: format!("{} layers asked for", last - first + 1),
+        });
+    }
+    if grid.len() > opts.limits.max_samples
+        || grid.nx > opts.limits.max_side
+        || grid.ny > opts.limits.max_side
+    {
+        return Err(IngestError::Limits {
+            path: manifest_path,
+            msg: format!("a {} x {} grid", grid.nx, grid.ny),
+        });
+    }
+    // Every file must be there before anything is written.
+    for layer in first..=last {
+        for (path, role) in required_files(&m, build_dir, layer) {
+            if !path.is_file() {
+                return Err(IngestError::MissingFile { path, layer, role });
+            }
+        }
+    }
+    let platform = match &m.files.platform {
+        Some(p) => tiffio::read_f32_map(&build_dir.join(p), &grid, &opts.limits)?,
+        None => Map2::filled(grid.nx, grid.ny, 0.0),
+    };
+
+    let manifest_json = serde_json::to_value(&m).unwrap_or(Value::Null);
+    let mut calibration = serde_json::to_value(&m.calibration).unwrap_or(Value::Null);
+    let z_error_um = m.calibration.z_error_um();
+    calibration["z_error_um"] = json!(z_error_um);
+    calibration["metric_error_um"] = json!(2.0 * z_error_um);
+    calibration["metric_error_with_platform_um"] =
+        json!(2.0 * z_error_um + 0.002 * m.platform_drop_um);
+    let header = StoreHeader {
+        grid,
+        layer_spacing_mm: m.layer_spacing_mm(),
+        first_layer: m.first_layer,
+        manifest: manifest_json,
+        calibration,
+    };
+    let exists = opts.out.exists();
+    let mut store = if exists && opts.append {
+        let s = Store::open(&opts.out).map_err(store_err)?;
+        let h = s.header();
+        if h.grid != grid || h.first_layer != m.first_layer {
+            return Err(IngestError::format(
+                &opts.out,
+                format!(
+                    "the store's grid ({} x {} at {} mm from {:?}, first layer {}) differs from the build's ({} x {} at {} mm from {:?}, first layer {})",
+                    h.grid.nx,
+                    h.grid.ny,
+                    h.grid.spacing_mm,
+                    h.grid.origin_mm,
+                    h.first_layer,
+                    grid.nx,
+                    grid.ny,
+                    grid.spacing_mm,
+                    grid.origin_mm,
+                    m.first_layer
+                ),
+            ));
+        }
+        s
+    } else if exists && !opts.force {
+        return Err(IngestError::format(
+            &opts.out,
+            "already exists; use --append to add layers to it or --force to replace it",
+        ));
+    } else {
+        Store::create(&opts.out, header, opts.force).map_err(store_err)?
+    };
+    if first > m.first_layer && !store.layers().contains(&(first - 1)) {
+        return Err(IngestError::Usage(format!(
+            "layer {first} needs layer {} in the store (thickness and height build on the layer below); ingest from layer {} or --append to a store that has it",
+            first - 1,
+            m.first_layer
+        )));
+    }
+
+    let params = ResampleParams {
+        interp: opts.interp,
+        max_edge_mm: opts.max_gap_mm.unwrap_or(4.0 * grid.spacing_mm),
+    };
+    let drop_mm = m.platform_drop_um / 1000.0;
+    let mut below = if first == m.first_layer {
+        Below {
+            fused: platform.clone(),
+            height: Map2::filled(grid.nx, grid.ny, 0.0),
+        }
+    } else {
+        Below {
+            fused: store
+                .read_map(Channel::Fused, first - 1)
+                .map_err(store_err)?,
+            height: store
+                .read_map(Channel::Height, first - 1)
+                .map_err(store_err)?,
+        }
+    };
+    let mut summary = IngestSummary {
+        store: opts.out.clone(),
+        layers_written: Vec::new(),
+        layers_recomputed: Vec::new(),
+        points_read: 0,
+        points_uncorrelated: 0,
+        points_outside_region: 0,
+    };
+    let layers: Vec<u32> = (first..=last).collect();
+    for batch in layers.chunks(opts.batch.max(1)) {
+        let read: Vec<Resampled> = batch
+            .par_iter()
+            .map(|&layer| read_layer(&m, build_dir, layer, &params, &opts.limits))
+            .collect::<Result<_>>()?;
+        for r in read {
+            let met = metrics::compute(&r.unfused, &r.fused, &below, drop_mm, r.thickness.as_ref());
+            let data = LayerData {
+                layer: r.layer,
+                unfused: r.unfused,
+                fused: r.fused,
+                thickness: met.thickness,
+                densification: met.densification,
+                fused_thickness: met.fused_thickness,
+                height: met.height,
+                geometry: r.geometry,
+            };
+            store.write_layer(&data, r.provenance).map_err(store_err)?;
+            summary.layers_written.push(r.layer);
+            summary.points_read += r.counts[0];
+            summary.points_uncorrelated += r.counts[1];
+            summary.points_outside_region += r.counts[2];
+            below = Below {
+                fused: data.fused,
+                height: data.height,
+            };
+            tick();
+        }
+    }
+    // Layers above a re-ingested range were computed against the old surfaces: recompute
+    // their metrics from the stored surfaces so the store stays consistent.
+    let above: Vec<u32> = store
+        .layers()
+        .iter()
+        .copied()
+        .filter(|&l| l > last)
+        .collect();
+    let mut expect = last + 1;
+    for layer in above {
+        if layer != expect {
+            break;
+        }
+        expect += 1;
+        let unfused = store.read_map(Channel::Unfused, layer).map_err(store_err)?;
+        let fused = store.read_map(Channel::Fused, layer).map_err(store_err)?;
+        let geometry = store.read_geometry(layer).map_err(store_err)?;
+        let provenance = store
+            .record(layer)
+            .map(|r| r.provenance.clone())
+            .unwrap_or(Value::Null);
+        let measured = provenance["thickness_measured"].as_bool() == Some(true);
+        let stored_t = if measured {
+            Some(
+                store
+                    .read_map(Channel::Thickness, layer)
+                    .map_err(store_err)?,
+            )
+        } else {
+            None
+        };
+        let met = metrics::compute(&unfused, &fused, &below, drop_mm, stored_t.as_ref());
+        let data = LayerData {
+            layer,
+            unfused,
+            fused,
+            thickness: met.thickness,
+            densification: met.densification,
+            fused_thickness: met.fused_thickness,
+            height: met.height,
+            geometry,
+        };
+        store.write_layer(&data, provenance).map_err(store_err)?;
+        summary.layers_recomputed.push(layer);
+        below = Below {
+            fused: data.fused,
+            height: data.height,
+        };
+    }
+    Ok(summary)
+}

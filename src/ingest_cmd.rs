@@ -1,0 +1,279 @@
+//! `stereoct ingest` and `stereoct info`.
+
+use std::path::PathBuf;
+
+use clap::ValueEnum;
+use serde_json::{Value, json};
+use stereoct_ingest::pipeline::{self, IngestOptions};
+use stereoct_ingest::resample::Interp;
+use stereoct_ingest::store::{Channel, Store};
+
+use crate::{CmdResult, Failure, progress};
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum InterpArg {
+    Cubic,
+    Linear,
+    Nearest,
+}
+
+/// An inclusive layer range "A..B" (or one layer "A").
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LayerRange(pub u32, pub u32);
+
+impl std::str::FromStr for LayerRange {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let num = |t: &str| {
+            t.trim()
+                .parse::<u32>()
+                .map_err(|_| format!("expected a layer range A..B, got {s:?}"))
+        };
+        let r = match s.split_once("..") {
+            Some((a, b)) => LayerRange(num(a)?, num(b.trim_start_matches('='))?),
+            None => {
+                let a = num(s)?;
+                LayerRange(a, a)
+            }
+        };
+        if r.0 > r.1 {
+            return Err(format!("empty layer range {s:?}: {} is after {}", r.0, r.1));
+        }
+        Ok(r)
+    }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct IngestArgs {
+    /// Build directory holding build.toml and the files it names
+    build_dir: PathBuf,
+    /// The store to write (a directory, by convention NAME.zarr)
+    #[arg(long)]
+    out: PathBuf,
+    /// Add layers to an existing store (layers already there are replaced)
+    #[arg(long)]
+    append: bool,
+    /// Replace an existing store
+    #[arg(long, conflicts_with = "append")]
+    force: bool,
+    /// Only these layers, e.g. 1..20 (inclusive)
+    #[arg(long)]
+    layers: Option<LayerRange>,
+    /// Interpolation of the point clouds onto the grid
+    #[arg(long, value_enum, default_value_t = InterpArg::Cubic)]
+    interp: InterpArg,
+    /// Gaps in a point cloud wider than this stay "no data" (mm; default 4 grid spacings)
+    #[arg(long)]
+    max_gap_mm: Option<f64>,
+    /// Layers read and resampled at once (memory grows with it)
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=64))]
+    batch: u32,
+    /// Print the summary as JSON
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run_ingest(a: &IngestArgs) -> CmdResult {
+    if let Some(g) = a.max_gap_mm
+        && !(g.is_finite() && g > 0.0)
+    {
+        return Err(Failure::Usage(format!(
+            "--max-gap-mm must be positive, got {g}"
+        )));
+    }
+    let mut opts = IngestOptions::new(&a.out);
+    opts.append = a.append;
+    opts.force = a.force;
+    opts.layers = a.layers.map(|r| (r.0, r.1));
+    opts.interp = match a.interp {
+        InterpArg::Cubic => Interp::Cubic,
+        InterpArg::Linear => Interp::Linear,
+        InterpArg::Nearest => Interp::Nearest,
+    };
+    opts.max_gap_mm = a.max_gap_mm;
+    opts.batch = a.batch as usize;
+    let total = a.layers.map_or(0, |r| (r.1 - r.0 + 1) as u64);
+    let bar = progress(total, "ingest");
+    let t0 = std::time::Instant::now();
+    let summary = pipeline::ingest(&a.build_dir, &opts, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    let secs = t0.elapsed().as_secs_f64();
+    if a.json {
+        let mut v = serde_json::to_value(&summary)?;
+        v["seconds"] = json!(secs);
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        let n = summary.layers_written.len();
+        println!(
+            "ingested {n} layer{} into {} in {secs:.1} s ({} points read, {} uncorrelated, {} outside the region){}",
+            if n == 1 { "" } else { "s" },
+            summary.store.display(),
+            summary.points_read,
+            summary.points_uncorrelated,
+            summary.points_outside_region,
+            if summary.layers_recomputed.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    "; recomputed the metrics of {} layers above",
+                    summary.layers_recomputed.len()
+                )
+            }
+        );
+    }
+    Ok(())
+}
+
+#[derive(clap::Args, Debug)]
+pub struct InfoArgs {
+    /// The store (written by `stereoct ingest`)
+    store: PathBuf,
+    /// Print as JSON
+    #[arg(long)]
+    json: bool,
+}
+
+fn fold_channel(store: &Store, ch: Channel) -> Value {
+    let (mut lo, mut hi, mut nan, mut n) = (f64::INFINITY, f64::NEG_INFINITY, 0.0, 0usize);
+    for &l in store.layers() {
+        if let Some(s) = store.record(l).and_then(|r| r.stats.channel(ch)) {
+            if let Some(v) = s.min {
+                lo = lo.min(v);
+            }
+            if let Some(v) = s.max {
+                hi = hi.max(v);
+            }
+            nan += s.nan_fraction;
+            n += 1;
+        }
+    }
+    json!({
+        "name": ch.name(),
+        "dtype": if ch == Channel::Geometry { "uint8" } else { "float32" },
+        "unit": if ch == Channel::Geometry { "mask" } else { "mm" },
+        "min_mm": lo.is_finite().then_some(lo),
+        "max_mm": hi.is_finite().then_some(hi),
+        "nan_fraction": if n > 0 { nan / n as f64 } else { 1.0 },
+    })
+}
+
+pub fn info_json(store: &Store) -> Value {
+    let h = store.header();
+    let g = h.grid;
+    let layers = store.layers();
+    let channels: Vec<Value> = Channel::FLOAT
+        .iter()
+        .map(|&c| fold_channel(store, c))
+        .collect();
+    let per_layer: Vec<Value> = layers
+        .iter()
+        .filter_map(|&l| store.record(l).map(|r| (l, &r.stats)))
+        .map(|(l, s)| {
+            let um = |v: Option<f64>| v.map(|v| v * 1000.0);
+            json!({
+                "layer": l,
+                "part_fraction": s.part_fraction,
+                "thickness_mean_um": { "part": um(s.thickness_mean_part), "powder": um(s.thickness_mean_powder) },
+                "densification_mean_um": { "part": um(s.densification_mean_part), "powder": um(s.densification_mean_powder) },
+            })
+        })
+        .collect();
+    let nz = layers
+        .last()
+        .map_or(0, |&l| (l - h.first_layer + 1) as usize);
+    json!({
+        "store": store.path().display().to_string(),
+        "name": h.manifest["name"],
+        "layers": layers,
+        "layer_range": [layers.first(), layers.last()],
+        "grid": [nz, g.ny, g.nx],
+        "spacing_mm": [h.layer_spacing_mm, g.spacing_mm, g.spacing_mm],
+        "origin_mm": [(h.first_layer as f64 - 1.0) * h.layer_spacing_mm, g.origin_mm[1], g.origin_mm[0]],
+        "channels": channels,
+        "geometry": { "dtype": "uint8", "values": {"0": "powder", "255": "part"} },
+        "calibration": h.calibration,
+        "per_layer": per_layer,
+    })
+}
+
+pub fn run_info(a: &InfoArgs) -> CmdResult {
+    let store = Store::open(&a.store)?;
+    let v = info_json(&store);
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    let h = store.header();
+    let g = h.grid;
+    let layers = store.layers();
+    println!("store       {}", store.path().display());
+    if let Some(name) = h.manifest["name"].as_str() {
+        println!("build       {name}");
+    }
+    println!(
+        "grid        {} x {} nodes at {:.3} mm, origin ({:.3}, {:.3}) mm; layer spacing {:.3} mm",
+        g.nx, g.ny, g.spacing_mm, g.origin_mm[0], g.origin_mm[1], h.layer_spacing_mm
+    );
+    match (layers.first(), layers.last()) {
+        (Some(a), Some(b)) => println!("layers      {} complete ({a}..{b})", layers.len()),
+        _ => println!("layers      none complete"),
+    }
+    let c = &h.calibration;
+    println!(
+        "calibration baseline {} mm, focal {} px, distance {} mm, reprojection {} px: z error +-{:.1} um, metric +-{:.1} um",
+        c["baseline_mm"],
+        c["focal_length_px"],
+        c["working_distance_mm"],
+        c["reprojection_error_px"],
+        c["z_error_um"].as_f64().unwrap_or(f64::NAN),
+        c["metric_error_um"].as_f64().unwrap_or(f64::NAN)
+    );
+    println!("\nchannel            min um     max um   no data");
+    for ch in v["channels"].as_array().into_iter().flatten() {
+        let um = |k: &str| {
+            ch[k]
+                .as_f64()
+                .map_or("-".to_string(), |x| format!("{:.1}", x * 1000.0))
+        };
+        println!(
+            "{:<16} {:>8} {:>10} {:>8.2}%",
+            ch["name"].as_str().unwrap_or(""),
+            um("min_mm"),
+            um("max_mm"),
+            ch["nan_fraction"].as_f64().unwrap_or(1.0) * 100.0
+        );
+    }
+    println!("\nlayer   parts   T part   T powder   D part   D powder   (means, um)");
+    for r in v["per_layer"].as_array().into_iter().flatten() {
+        let f = |x: &Value| x.as_f64().map_or("-".to_string(), |v| format!("{v:.1}"));
+        println!(
+            "{:>5} {:>6.1}% {:>8} {:>10} {:>8} {:>10}",
+            r["layer"],
+            r["part_fraction"].as_f64().unwrap_or(0.0) * 100.0,
+            f(&r["thickness_mean_um"]["part"]),
+            f(&r["thickness_mean_um"]["powder"]),
+            f(&r["densification_mean_um"]["part"]),
+            f(&r["densification_mean_um"]["powder"]),
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layer_ranges() {
+        assert_eq!("3..7".parse::<LayerRange>().unwrap(), LayerRange(3, 7));
+        assert_eq!("3..=7".parse::<LayerRange>().unwrap(), LayerRange(3, 7));
+        assert_eq!("5".parse::<LayerRange>().unwrap(), LayerRange(5, 5));
+        assert!(
+            "7..3"
+                .parse::<LayerRange>()
+                .unwrap_err()
+                .contains("empty layer range")
+        );
+        assert!("a..3".parse::<LayerRange>().is_err());
+    }
+}
