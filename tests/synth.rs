@@ -3,6 +3,9 @@
 
 use std::path::Path;
 
+mod common;
+use common::all_bytes;
+
 use stereoct_ingest::synth::{self, SynthParams};
 use stereoct_ingest::tiffio;
 use stereoct_ingest::vic3d::{self, ReadOptions};
@@ -46,24 +49,6 @@ fn line_amplitude_um(m: &Map2, grid: &Grid, y_mm: f64, off: usize) -> f64 {
             })
             .collect(),
     )
-}
-
-fn all_bytes(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                let rel = p.strip_prefix(dir).unwrap().display().to_string();
-                out.push((rel, std::fs::read(&p).unwrap()));
-            }
-        }
-    }
-    out.sort();
-    out
 }
 
 #[test]

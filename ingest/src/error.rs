@@ -6,12 +6,9 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum IngestError {
     /// The file could not be read or written at all.
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    // The io error is part of the message, not a separate cause, so it prints once.
+    #[error("{}: {err}", path.display())]
+    Io { path: PathBuf, err: std::io::Error },
     /// A text file breaks its format at a known place (1-based line and column).
     #[error("{}:{line}:{column}: {msg}", path.display())]
     Text {
@@ -45,7 +42,7 @@ impl IngestError {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> IngestError {
         IngestError::Io {
             path: path.into(),
-            source,
+            err: source,
         }
     }
 

@@ -23,7 +23,7 @@ use std::hash::{BuildHasherDefault, Hasher};
 use std::ops::Range;
 use std::time::{Duration, Instant};
 
-use delaunator::{EMPTY, Point, next_halfedge, triangulate};
+use delaunator::{EMPTY, Point, triangulate};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -310,18 +310,25 @@ fn cross(a: [f64; 2], b: [f64; 2]) -> f64 {
     a[0] * b[1] - a[1] * b[0]
 }
 
-/// Marks a hull halfedge in [`Mesh::twins`].
+/// Marks a hull edge in [`Tri::twin`].
 const NO_TWIN: u32 = u32::MAX;
+
+/// Triangles per parallel work item when building the mesh.
+const TRI_CHUNK: usize = 8192;
+
+/// One triangle: edge `k` runs from `v[k]` to `v[(k + 1) % 3]`; `twin[k]` is `3 t + k'` for
+/// the same edge as edge `k'` of neighbour `t`, or [`NO_TWIN`] on the hull. One 24-byte record
+/// per triangle keeps a walk step to one cache line.
+#[derive(Clone, Copy)]
+struct Tri {
+    v: [u32; 3],
+    twin: [u32; 3],
+}
 
 /// The Delaunay triangulation of the distinct points.
 struct Mesh {
     pts: Vec<[f64; 2]>,
-    /// Vertex triples in delaunator's layout: halfedge `e` runs from `tris[e]` to
-    /// `tris[next_halfedge(e)]` and belongs to triangle `e / 3`. u32 halves the memory the
-    /// walks touch.
-    tris: Vec<u32>,
-    /// The opposite halfedge of each halfedge, [`NO_TWIN`] on the hull.
-    twins: Vec<u32>,
+    tri: Vec<Tri>,
     /// +1 when the triangles run counter-clockwise in (x, y), -1 otherwise; measured rather
     /// than assumed because delaunator documents a y-down convention.
     orient: f64,
@@ -330,7 +337,7 @@ struct Mesh {
 }
 
 impl Mesh {
-    fn new(pts: Vec<[f64; 2]>, tri: delaunator::Triangulation) -> Result<Mesh, ResampleError> {
+    fn new(pts: Vec<[f64; 2]>, dt: delaunator::Triangulation) -> Result<Mesh, ResampleError> {
         let mut bbox = [
             f64::INFINITY,
             f64::NEG_INFINITY,
@@ -343,42 +350,58 @@ impl Mesh {
             bbox[2] = bbox[2].min(p[1]);
             bbox[3] = bbox[3].max(p[1]);
         }
-        let ntri = tri.triangles.len() / 3;
-        let corners = |t: usize| {
-            let v = &tri.triangles[3 * t..3 * t + 3];
-            [pts[v[0]], pts[v[1]], pts[v[2]]]
-        };
-        // Points collinear in decimal are rarely collinear in binary: delaunator then returns
-        // slivers instead of nothing, so the test is on the covered area relative to the
-        // extent. The largest triangle, far from degenerate, gives the orientation.
-        let (mut area2, mut largest) = (0.0, 0.0f64);
-        let mut keys = Vec::with_capacity(ntri);
-        let (w, h) = (bbox[1] - bbox[0], bbox[3] - bbox[2]);
         let n = pts.len();
+        let (w, h) = (bbox[1] - bbox[0], bbox[3] - bbox[2]);
         // Triangles are renumbered in row-major order of their centroids on cells about one
         // point spacing wide. delaunator numbers them in insertion order (a spiral about its
-        // seed), so triangles next to each other along a grid row would lie megabytes apart;
+        // seed), so triangles next to each other along a grid row lie far apart in memory;
         // in row order the walks and patch lookups stay in cache. The second bound keeps the
         // cell count near n for very elongated data.
         let cell = (w * h / n as f64).sqrt().max(w.max(h) / n as f64);
         let ncx = ((w / cell) as usize + 1).min(n);
         let ncy = ((h / cell) as usize + 1).min(n);
-        for t in 0..ntri {
-            let [a, b, c] = corners(t);
-            let s = cross(sub(b, a), sub(c, a));
-            area2 += s.abs();
-            if s.abs() > largest.abs() {
-                largest = s;
+        let corners = |t: usize| {
+            let v = &dt.triangles[3 * t..3 * t + 3];
+            [pts[v[0]], pts[v[1]], pts[v[2]]]
+        };
+        let ntri = dt.triangles.len() / 3;
+        let mut keys = vec![0usize; ntri];
+        // Per chunk: summed |area| and the largest signed area. Fixed chunks summed in order
+        // keep the (rounded) total independent of the thread count.
+        let parts: Vec<(f64, f64)> = keys
+            .par_chunks_mut(TRI_CHUNK)
+            .enumerate()
+            .map(|(chunk, keys)| {
+                let (mut area2, mut largest) = (0.0, 0.0f64);
+                for (t, key) in (chunk * TRI_CHUNK..).zip(keys.iter_mut()) {
+                    let [a, b, c] = corners(t);
+                    let s = cross(sub(b, a), sub(c, a));
+                    area2 += s.abs();
+                    if s.abs() > largest.abs() {
+                        largest = s;
+                    }
+                    let cx = (((a[0] + b[0] + c[0]) / 3.0 - bbox[0]) / cell) as usize;
+                    let cy = (((a[1] + b[1] + c[1]) / 3.0 - bbox[2]) / cell) as usize;
+                    *key = cy.min(ncy - 1) * ncx + cx.min(ncx - 1);
+                }
+                (area2, largest)
+            })
+            .collect();
+        let (mut area2, mut largest) = (0.0, 0.0f64);
+        for (a, l) in parts {
+            area2 += a;
+            if l.abs() > largest.abs() {
+                largest = l;
             }
-            let cx = (((a[0] + b[0] + c[0]) / 3.0 - bbox[0]) / cell) as usize;
-            let cy = (((a[1] + b[1] + c[1]) / 3.0 - bbox[2]) / cell) as usize;
-            keys.push(cy.min(ncy - 1) * ncx + cx.min(ncx - 1));
         }
+        // Points collinear in decimal are rarely collinear in binary: delaunator then returns
+        // slivers instead of nothing, so the test is on the covered area relative to the
+        // extent. The largest triangle, far from degenerate, gives the orientation.
         let extent = w.max(h);
         if !(area2 > 1e-10 * extent * extent) {
             return Err(ResampleError::Collinear(n));
         }
-        // Stable counting sort of the triangles by cell.
+        // Stable counting sort of the triangles by cell: rank = new index of each old one.
         let mut next = vec![0usize; ncx * ncy + 1];
         for &k in &keys {
             next[k + 1] += 1;
@@ -388,31 +411,39 @@ impl Mesh {
         }
         let mut order = vec![0usize; ntri];
         let mut rank = vec![0u32; ntri];
-        let ident = std::env::var("NOSORT").is_ok();
         for (t, &k) in keys.iter().enumerate() {
-            let k = if ident { 0 } else { k };
             order[next[k]] = t;
             rank[t] = next[k] as u32;
             next[k] += 1;
         }
-        let mut tris = Vec::with_capacity(3 * ntri);
-        let mut twins = Vec::with_capacity(3 * ntri);
-        for &t in &order {
-            for e in 3 * t..3 * t + 3 {
-                tris.push(tri.triangles[e] as u32);
-                let twin = tri.halfedges[e];
-                twins.push(if twin == EMPTY {
-                    NO_TWIN
-                } else {
-                    3 * rank[twin / 3] + (twin % 3) as u32
-                });
-            }
-        }
+        // Records in the old order first: neighbours were created close together in time, so
+        // the rank look-ups stay local; the reordering then moves one record per triangle.
+        let mut old = vec![
+            Tri {
+                v: [0; 3],
+                twin: [NO_TWIN; 3]
+            };
+            ntri
+        ];
+        old.par_chunks_mut(TRI_CHUNK)
+            .enumerate()
+            .for_each(|(chunk, recs)| {
+                for (t, rec) in (chunk * TRI_CHUNK..).zip(recs.iter_mut()) {
+                    for k in 0..3 {
+                        let e = 3 * t + k;
+                        rec.v[k] = dt.triangles[e] as u32;
+                        let twin = dt.halfedges[e];
+                        if twin != EMPTY {
+                            rec.twin[k] = 3 * rank[twin / 3] + (twin % 3) as u32;
+                        }
+                    }
+                }
+            });
+        let tri = order.par_iter().map(|&t| old[t]).collect();
         let slack = 1e-9 * (w + h);
         Ok(Mesh {
             pts,
-            tris,
-            twins,
+            tri,
             orient: largest.signum(),
             bbox: [
                 bbox[0] - slack,
@@ -423,20 +454,17 @@ impl Mesh {
         })
     }
 
-    /// The twin of halfedge `e`, if `e` is not on the hull.
+    /// Across edge `k` of triangle `t`: the neighbour and the edge's index there, if `k` is
+    /// not a hull edge.
     #[inline]
-    fn twin(&self, e: usize) -> Option<usize> {
-        let t = self.twins[e];
-        (t != NO_TWIN).then_some(t as usize)
+    fn twin(&self, t: usize, k: usize) -> Option<(usize, usize)> {
+        let e = self.tri[t].twin[k];
+        (e != NO_TWIN).then_some((e as usize / 3, e as usize % 3))
     }
 
     #[inline]
     fn vertices(&self, t: usize) -> [usize; 3] {
-        [
-            self.tris[3 * t] as usize,
-            self.tris[3 * t + 1] as usize,
-            self.tris[3 * t + 2] as usize,
-        ]
+        self.tri[t].v.map(|v| v as usize)
     }
 
     #[inline]
@@ -454,11 +482,12 @@ impl Mesh {
         p[0] >= self.bbox[0] && p[0] <= self.bbox[1] && p[1] >= self.bbox[2] && p[1] <= self.bbox[3]
     }
 
-    /// Whether `p` lies beyond halfedge `e`, i.e. outside its triangle across that edge.
+    /// Whether `p` lies beyond edge `k` of triangle `t`, i.e. outside it across that edge.
     #[inline]
-    fn beyond(&self, e: usize, p: [f64; 2]) -> bool {
-        let a = self.pts[self.tris[e] as usize];
-        let b = self.pts[self.tris[next_halfedge(e)] as usize];
+    fn beyond(&self, t: usize, k: usize, p: [f64; 2]) -> bool {
+        let v = self.tri[t].v;
+        let a = self.pts[v[k] as usize];
+        let b = self.pts[v[(k + 1) % 3] as usize];
         let ab = sub(b, a);
         self.orient * cross(ab, sub(p, a)) < -EDGE_EPS * dot(ab, ab)
     }
@@ -467,25 +496,25 @@ impl Mesh {
     /// Returns `(triangle, true)` for the triangle holding `p`, or `(triangle, false)` when the
     /// walk would leave through a hull edge: the hull is convex, so `p` is then outside it.
     fn locate(&self, p: [f64; 2], mut t: usize) -> (usize, bool) {
-        let ntri = self.tris.len() / 3;
-        // The halfedge we came in through has `p` on its inner side; skipping it saves a test.
-        let mut entry = usize::MAX;
+        let ntri = self.tri.len();
+        // The edge we came in through has `p` on its inner side; skipping it saves a test.
+        let mut entry = 3;
         // A walk in a Delaunay triangulation never revisits a triangle; the cap only guards
         // against rounding in degenerate (cocircular) configurations.
         for _ in 0..ntri + 8 {
-            let exit = (3 * t..3 * t + 3).find(|&e| e != entry && self.beyond(e, p));
+            let exit = (0..3).find(|&k| k != entry && self.beyond(t, k, p));
             match exit {
                 None => return (t, true),
-                Some(e) => {
-                    let Some(twin) = self.twin(e) else {
+                Some(k) => {
+                    let Some((next, back)) = self.twin(t, k) else {
                         return (t, false);
                     };
-                    t = twin / 3;
-                    entry = twin;
+                    t = next;
+                    entry = back;
                 }
             }
         }
-        match (0..ntri).find(|&s| (3 * s..3 * s + 3).all(|e| !self.beyond(e, p))) {
+        match (0..ntri).find(|&s| (0..3).all(|k| !self.beyond(s, k, p))) {
             Some(s) => (s, true),
             None => (t, false),
         }
@@ -519,11 +548,13 @@ impl Adjacency {
     fn build(mesh: &Mesh) -> Adjacency {
         let n = mesh.pts.len();
         let mut start = vec![0u32; n + 1];
-        for e in 0..mesh.tris.len() {
-            start[mesh.tris[e] as usize + 1] += 1;
-            // A hull edge has a single halfedge: count it for its end vertex too.
-            if mesh.twins[e] == NO_TWIN {
-                start[mesh.tris[next_halfedge(e)] as usize + 1] += 1;
+        for tri in &mesh.tri {
+            for k in 0..3 {
+                start[tri.v[k] as usize + 1] += 1;
+                // A hull edge belongs to one triangle only: count it for its end vertex too.
+                if tri.twin[k] == NO_TWIN {
+                    start[tri.v[(k + 1) % 3] as usize + 1] += 1;
+                }
             }
         }
         for i in 0..n {
@@ -535,12 +566,13 @@ impl Adjacency {
             nbr[fill[from as usize] as usize] = to;
             fill[from as usize] += 1;
         };
-        for e in 0..mesh.tris.len() {
-            let a = mesh.tris[e];
-            let b = mesh.tris[next_halfedge(e)];
-            push(a, b);
-            if mesh.twins[e] == NO_TWIN {
-                push(b, a);
+        for tri in &mesh.tri {
+            for k in 0..3 {
+                let (a, b) = (tri.v[k], tri.v[(k + 1) % 3]);
+                push(a, b);
+                if tri.twin[k] == NO_TWIN {
+                    push(b, a);
+                }
             }
         }
         Adjacency { start, nbr }
@@ -774,10 +806,10 @@ impl Patch {
             // direction (so the surface is C1 across the edge) and the choice is affine
             // invariant (no blow-up on slivers), as in scipy. On the hull the direction is
             // from the edge midpoint to the centroid, i.e. sigma = 1/2.
-            let Some(twin) = mesh.twin(3 * t + m) else {
+            let Some((twin, _)) = mesh.twin(t, m) else {
                 continue;
             };
-            let dir = sub(mesh.centroid(twin / 3), centroid);
+            let dir = sub(mesh.centroid(twin), centroid);
             let pm = p[m];
             let pn = p[(m + 1) % 3];
             let q = cross(sub(centroid, pm), dir) / cross(sub(pn, pm), dir);
@@ -1117,7 +1149,7 @@ mod tests {
             .collect();
         let mut rng = Rng(3);
         let mut checked = 0;
-        for t in 0..mesh.tris.len() / 3 {
+        for t in 0..mesh.tri.len() {
             for _ in 0..5 {
                 let (a, b) = (rng.next(), rng.next());
                 let (a, b) = if a + b > 1.0 {

@@ -22,6 +22,9 @@ pub struct Gray8 {
 
 fn tiff_err(path: &Path, e: tiff::TiffError) -> IngestError {
     match e {
+        tiff::TiffError::IoError(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => {
+            IngestError::format(path, "not a readable TIFF: the file is truncated")
+        }
         tiff::TiffError::IoError(source) => IngestError::io(path, source),
         other => IngestError::format(path, format!("not a readable TIFF: {other}")),
     }
