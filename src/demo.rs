@@ -2,13 +2,15 @@
 
 use std::path::PathBuf;
 
+use stereoct_ingest::pipeline::{self, IngestOptions};
+use stereoct_ingest::store::Store;
 use stereoct_ingest::synth::{self, SynthParams};
 
-use crate::{CmdResult, progress};
+use crate::{CmdResult, ingest_cmd, progress};
 
 #[derive(clap::Args, Debug)]
 pub struct DemoArgs {
-    /// Output directory: build/ (the synthetic build) and what later steps produce
+    /// Output directory: build/ (the synthetic build), build.zarr (the store), info.json
     #[arg(long)]
     out: PathBuf,
     /// Number of layers of the sample build
@@ -26,10 +28,33 @@ pub fn run(args: &DemoArgs) -> CmdResult {
     let summary = synth::synth(&build, &params, &|| bar.inc(1))?;
     bar.finish_and_clear();
     println!(
-        "synth: {} layers, {} points a surface -> {}",
+        "synth:  {} layers, {} points a surface -> {}",
         summary.layers,
         summary.points_per_surface,
         build.display()
     );
+
+    let store_path = args.out.join("build.zarr");
+    let mut opts = IngestOptions::new(&store_path);
+    // The demo owns its output folder, so a rerun replaces its own store.
+    opts.force = true;
+    let bar = progress(params.layers as u64, "ingest");
+    let t0 = std::time::Instant::now();
+    let ing = pipeline::ingest(&build, &opts, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    println!(
+        "ingest: {} layers in {:.1} s -> {}",
+        ing.layers_written.len(),
+        t0.elapsed().as_secs_f64(),
+        store_path.display()
+    );
+
+    let store = Store::open(&store_path)?;
+    let info = ingest_cmd::info_json(&store);
+    let info_path = args.out.join("info.json");
+    std::fs::write(&info_path, serde_json::to_string_pretty(&info)?)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", info_path.display()))?;
+    println!("info:   {}", info_path.display());
+    println!("next:   stereoct info {}", store_path.display());
     Ok(())
 }

@@ -15,7 +15,10 @@
 //!   [`ResampleParams::max_edge_mm`], for all three methods alike.
 //!
 //! Results are bit-identical across runs and thread counts: every grid row walks from a start
-//! triangle found in one sequential pass, and each gradient solve is sequential.
+//! triangle found in one sequential pass, and the gradient sweeps update the vertices one
+//! colour class at a time (no two neighbours share a colour), so the parallel updates never
+//! read each other's results. That order differs from scipy's plain index order only within
+//! the iteration tolerance.
 
 use std::collections::HashMap;
 use std::collections::hash_map::Entry;
@@ -53,6 +56,7 @@ pub enum Interp {
     Nearest,
 }
 
+/// Options of [`resample`] and [`resample_many`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct ResampleParams {
@@ -63,10 +67,11 @@ pub struct ResampleParams {
 
 impl Default for ResampleParams {
     fn default() -> Self {
-        // Intact data gives edges up to ~1.5 pitches (cell diagonals of the jittered lattice),
-        // and a few dropped control points stretch that to 2-3 pitches, still safe to bridge.
-        // Longer edges span a real gap in the correlation (spatter, glare, a part edge) and
-        // must stay NaN rather than be invented.
+        // Intact data give edges up to ~2 pitches (cell diagonals of the jittered lattice),
+        // and one or two dropped control points stretch that to ~3 pitches, still safe to
+        // bridge. Longer edges span a real gap in the correlation (spatter, glare, a part
+        // edge) or are the slivers the convex hull adds along a ragged outline; both must stay
+        // NaN rather than be invented.
         ResampleParams {
             interp: Interp::Cubic,
             max_edge_mm: 4.0 * CONTROL_PITCH_MM,
@@ -74,6 +79,7 @@ impl Default for ResampleParams {
     }
 }
 
+/// Why [`resample`] could not run; bad input never panics.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ResampleError {
     #[error("{points} points but {values} values")]
@@ -82,6 +88,8 @@ pub enum ResampleError {
     TooFewPoints(usize),
     #[error("all {0} distinct points are collinear: there is no area to interpolate over")]
     Collinear(usize),
+    #[error("{0} distinct points are more than the triangulation indices can address")]
+    TooManyPoints(usize),
     #[error("max_edge_mm must be positive, got {0}")]
     InvalidMaxEdge(f64),
 }
@@ -89,12 +97,14 @@ pub enum ResampleError {
 /// Resamples the values `z` at the points `xy` (mm) onto `grid`.
 ///
 /// Points with a non-finite coordinate or value are dropped. Points with identical (X, Y) are
-/// merged into one carrying the mean of their values (the mean does not depend on the order
-/// of the input). Nodes outside the convex hull of the data, or inside a triangle with an edge
-/// longer than `params.max_edge_mm`, are NaN.
+/// merged into one carrying the mean of their values: with repeated exports of a point the
+/// mean is the better estimate, and it does not favour whichever copy came first. Nodes
+/// outside the convex hull of the data, or inside a triangle with an edge longer than
+/// `params.max_edge_mm`, are NaN.
 ///
 /// Errors: `xy` and `z` differ in length, fewer than 3 distinct usable points, all of them
-/// collinear, or a `max_edge_mm` that is not positive.
+/// collinear, more points than the u32 indices allow, or a `max_edge_mm` that is not
+/// positive.
 pub fn resample(
     xy: &[[f64; 2]],
     z: &[f64],
@@ -150,8 +160,7 @@ fn run(
     grid: &Grid,
     params: &ResampleParams,
 ) -> Result<(Vec<Vec<f64>>, Timings), ResampleError> {
-    // `!(x > 0)` also rejects NaN.
-    if !(params.max_edge_mm > 0.0) {
+    if params.max_edge_mm.is_nan() || params.max_edge_mm <= 0.0 {
         return Err(ResampleError::InvalidMaxEdge(params.max_edge_mm));
     }
     let mut timings = Timings::default();
@@ -184,7 +193,7 @@ fn run(
     let clock = Instant::now();
     let mut gradients = Vec::new();
     if let (Some(adj), Some(system)) = (&adjacency, &system) {
-        // One sequential solve per value set keeps the result independent of the thread count.
+        // The value sets are independent systems on the same matrix: solve them side by side.
         let solved: Vec<(Vec<[f64; 2]>, usize)> = prepared
             .values
             .par_iter()
@@ -266,6 +275,10 @@ fn prepare(xy: &[[f64; 2]], values: &[&[f64]]) -> Result<Prepared, ResampleError
     }
     if pts.len() < 3 {
         return Err(ResampleError::TooFewPoints(pts.len()));
+    }
+    // Halfedge ids (3 per triangle, up to 2 triangles per point) must fit in u32.
+    if pts.len() > (u32::MAX / 8) as usize {
+        return Err(ResampleError::TooManyPoints(pts.len()));
     }
     Ok(Prepared { pts, values: sums })
 }
@@ -398,7 +411,7 @@ impl Mesh {
         // slivers instead of nothing, so the test is on the covered area relative to the
         // extent. The largest triangle, far from degenerate, gives the orientation.
         let extent = w.max(h);
-        if !(area2 > 1e-10 * extent * extent) {
+        if area2.is_nan() || area2 <= 1e-10 * extent * extent {
             return Err(ResampleError::Collinear(n));
         }
         // Stable counting sort of the triangles by cell: rank = new index of each old one.
@@ -1177,7 +1190,8 @@ mod tests {
         let (nx, ny) = (120, 90);
         let xy = lattice(nx, ny, pitch, 0.3, 4);
         let grid = inner_grid(nx, ny, pitch);
-        let surfaces: [(&str, fn(f64, f64) -> f64); 2] = [
+        type Surface = fn(f64, f64) -> f64;
+        let surfaces: [(&str, Surface); 2] = [
             ("gentle", |x, y| (x / 7.0).sin() * (y / 5.0).cos()),
             ("wavy", |x, y| {
                 0.2 * (x / 1.1).sin() * (y / 0.9).cos() + 0.05 * x
@@ -1185,13 +1199,25 @@ mod tests {
         ];
         for (name, fun) in surfaces {
             let z: Vec<f64> = xy.iter().map(|p| fun(p[0], p[1])).collect();
-            let cubic = field(&xy, &z, &grid, Interp::Cubic).unwrap();
-            let linear = field(&xy, &z, &grid, Interp::Linear).unwrap();
-            let (ec, nc) = max_error(&grid, &cubic, fun);
-            let (el, nl) = max_error(&grid, &linear, fun);
-            assert_eq!(nc, grid.len(), "{name}: the inner grid has no NaN");
-            assert_eq!(nl, grid.len());
-            assert!(ec < el / 5.0, "{name}: cubic {ec} vs linear {el}");
+            // (max, rms) error over the grid, which lies inside the data: no NaN allowed.
+            let stats = |out: &[f64]| {
+                let (mut max, mut sum2) = (0.0f64, 0.0);
+                for j in 0..grid.ny {
+                    for i in 0..grid.nx {
+                        let (x, y) = (grid.x_mm(i), grid.y_mm(j));
+                        let e = (out[j * grid.nx + i] - fun(x, y)).abs();
+                        assert!(e.is_finite(), "{name}: NaN at ({x}, {y})");
+                        max = max.max(e);
+                        sum2 += e * e;
+                    }
+                }
+                (max, (sum2 / grid.len() as f64).sqrt())
+            };
+            let c = stats(&field(&xy, &z, &grid, Interp::Cubic).unwrap());
+            let l = stats(&field(&xy, &z, &grid, Interp::Linear).unwrap());
+            let msg = format!("{name}: cubic (max, rms) {c:?}, linear {l:?}");
+            assert!(c.0 < l.0 / 5.0, "{msg}");
+            assert!(c.1 < l.1 / 8.0, "{msg}");
         }
     }
 

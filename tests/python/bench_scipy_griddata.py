@@ -96,6 +96,10 @@ def main():
         print(f"rust  cubic                max err {emax:.3e}   rms {erms:.3e}   ({nan} NaN)")
         sc = results["cubic"]
         both = np.isfinite(rust) & np.isfinite(sc)
+        # Rust also blanks triangles with overlong edges (hull slivers, holes): compare on
+        # the nodes both fill, too.
+        emax, erms, _ = errors(np.where(both, sc, np.nan), gx, gy)
+        print(f"scipy cubic on the nodes rust fills: max err {emax:.3e}   rms {erms:.3e}")
         d = rust[both] - sc[both]
         print(f"rust - scipy cubic: max {np.abs(d).max():.3e}   rms {np.sqrt(np.mean(d * d)):.3e}"
               f"   NaN only in rust {int((np.isnan(rust) & ~np.isnan(sc)).sum())},"

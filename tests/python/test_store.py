@@ -36,7 +36,7 @@ ALL_CHANNELS = FLOAT_CHANNELS + ["geometry"]
 def store_path() -> Path:
     path = os.environ.get("STEREOCT_TEST_STORE")
     if not path:
-        pytest.skip("STEREOCT_TEST_STORE is not set")
+        pytest.fail("STEREOCT_TEST_STORE is not set (tests/run.sh sets it)")
     p = Path(path)
     assert (p / "zarr.json").is_file(), f"{p} has no zarr.json"
     return p
