@@ -1,6 +1,8 @@
 //! `stereoct ingest` and `stereoct info`: metrics, accuracy against the truth, in-situ
 //! appends, and every kind of bad input.
 
+#![allow(clippy::unwrap_used, clippy::needless_range_loop)]
+
 use std::path::Path;
 
 use stereoct_ingest::pipeline::{IngestOptions, ingest};
@@ -49,7 +51,11 @@ fn metrics_exact_on_hand_made_gridded_maps() {
         tiffio::write_f32_map(&dir.path().join(format!("f{l}.tif")), &zf(l)).unwrap();
     }
     // 62.5 um = 64/1024 mm
-    std::fs::write(dir.path().join("build.toml"), manifest(3, nx, ny, 62.5, TIFF_FILES)).unwrap();
+    std::fs::write(
+        dir.path().join("build.toml"),
+        manifest(3, nx, ny, 62.5, TIFF_FILES),
+    )
+    .unwrap();
     let out = dir.path().join("s.zarr");
     ingest(dir.path(), &IngestOptions::new(&out), &|| {}).unwrap();
     let store = Store::open(&out).unwrap();
@@ -70,10 +76,18 @@ fn metrics_exact_on_hand_made_gridded_maps() {
             let want_f = want_t - want_d;
             let want_h = h_prev[k] + want_f;
             let same = |got: f32, want: f64| (got.is_nan() && want.is_nan()) || got as f64 == want;
-            assert!(same(t.data[k], want_t), "T layer {l} at {k}: {} vs {want_t}", t.data[k]);
+            assert!(
+                same(t.data[k], want_t),
+                "T layer {l} at {k}: {} vs {want_t}",
+                t.data[k]
+            );
             assert!(same(d.data[k], want_d), "D layer {l} at {k}");
             assert!(same(ft.data[k], want_f), "F layer {l} at {k}");
-            assert!(same(h.data[k], want_h), "H layer {l} at {k}: {} vs {want_h}", h.data[k]);
+            assert!(
+                same(h.data[k], want_h),
+                "H layer {l} at {k}: {} vs {want_h}",
+                h.data[k]
+            );
             h_prev[k] = want_h;
         }
     }
@@ -116,10 +130,18 @@ fn resampled_surfaces_match_the_truth() {
     let g = m.grid();
     for (ch, what) in [(Channel::Unfused, "unfused"), (Channel::Fused, "fused")] {
         let got = store.read_map(ch, 2).unwrap();
-        let truth = tiffio::read_f32_map(&dir.path().join(format!("truth/0002-{what}.tif")), &g, &Limits::default()).unwrap();
+        let truth = tiffio::read_f32_map(
+            &dir.path().join(format!("truth/0002-{what}.tif")),
+            &g,
+            &Limits::default(),
+        )
+        .unwrap();
         let (rms, max, n) = error_um(&got, &truth);
         let nan = got.data.iter().filter(|v| v.is_nan()).count() as f64 / got.data.len() as f64;
-        eprintln!("{what}: rms {rms:.2} um, max {max:.1} um over {n} nodes, {:.2}% no data", nan * 100.0);
+        eprintln!(
+            "{what}: rms {rms:.2} um, max {max:.1} um over {n} nodes, {:.2}% no data",
+            nan * 100.0
+        );
         // The points carry 2.5 um of measurement noise; sharp part edges dominate the rest.
         // scipy's cubic griddata on the same points: see tests/python/test_accuracy_vs_scipy.py.
         assert!(rms < 6.0, "{what}: rms {rms} um");
@@ -128,7 +150,8 @@ fn resampled_surfaces_match_the_truth() {
     }
     // Registered geometry against the true mask.
     let geo = store.read_geometry(2).unwrap();
-    let truth = tiffio::read_gray8(&dir.path().join("truth/0002-mask.tif"), &Limits::default()).unwrap();
+    let truth =
+        tiffio::read_gray8(&dir.path().join("truth/0002-mask.tif"), &Limits::default()).unwrap();
     let (mut inter, mut union) = (0, 0);
     for (a, b) in geo.data.iter().zip(&truth.data) {
         inter += usize::from(*a != 0 && *b != 0);
@@ -152,25 +175,63 @@ fn append_equals_one_go_and_reingest_is_idempotent() {
     ingest(dir.path(), &IngestOptions::new(&whole), &|| {}).unwrap();
 
     let parts = dir.path().join("parts.zarr");
-    let (c, _, e) = run(&["ingest", dir.path().to_str().unwrap(), "--out", parts.to_str().unwrap(), "--layers", "1..2"]);
+    let (c, _, e) = run(&[
+        "ingest",
+        dir.path().to_str().unwrap(),
+        "--out",
+        parts.to_str().unwrap(),
+        "--layers",
+        "1..2",
+    ]);
     assert_eq!(c, 0, "{e}");
     // Appending out of sequence is refused before anything is written.
-    let (c, _, e) = run(&["ingest", dir.path().to_str().unwrap(), "--out", parts.to_str().unwrap(), "--append", "--layers", "4..4"]);
+    let (c, _, e) = run(&[
+        "ingest",
+        dir.path().to_str().unwrap(),
+        "--out",
+        parts.to_str().unwrap(),
+        "--append",
+        "--layers",
+        "4..4",
+    ]);
     assert_eq!(c, 2, "{e}");
     assert!(e.contains("layer 4 needs layer 3 in the store"), "{e}");
-    let (c, _, e) = run(&["ingest", dir.path().to_str().unwrap(), "--out", parts.to_str().unwrap(), "--append", "--layers", "3..4"]);
+    let (c, _, e) = run(&[
+        "ingest",
+        dir.path().to_str().unwrap(),
+        "--out",
+        parts.to_str().unwrap(),
+        "--append",
+        "--layers",
+        "3..4",
+    ]);
     assert_eq!(c, 0, "{e}");
     let (a, b) = (Store::open(&whole).unwrap(), Store::open(&parts).unwrap());
     assert_eq!(a.layers(), b.layers());
     for ch in Channel::FLOAT {
         for l in 1..=4 {
             let (x, y) = (a.read_map(ch, l).unwrap(), b.read_map(ch, l).unwrap());
-            assert!(x.data.iter().zip(&y.data).all(|(p, q)| p.to_bits() == q.to_bits()), "{ch} layer {l}");
+            assert!(
+                x.data
+                    .iter()
+                    .zip(&y.data)
+                    .all(|(p, q)| p.to_bits() == q.to_bits()),
+                "{ch} layer {l}"
+            );
         }
     }
     // Re-ingesting a layer in the middle gives the same bytes, and recomputes those above.
     let before = all_bytes(&parts);
-    let (c, out, e) = run(&["ingest", dir.path().to_str().unwrap(), "--out", parts.to_str().unwrap(), "--append", "--layers", "2", "--json"]);
+    let (c, out, e) = run(&[
+        "ingest",
+        dir.path().to_str().unwrap(),
+        "--out",
+        parts.to_str().unwrap(),
+        "--append",
+        "--layers",
+        "2",
+        "--json",
+    ]);
     assert_eq!(c, 0, "{e}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["layers_recomputed"], serde_json::json!([3, 4]));
@@ -180,9 +241,20 @@ fn append_equals_one_go_and_reingest_is_idempotent() {
 #[test]
 fn interrupted_ingest_lists_only_complete_layers() {
     let dir = tempfile::tempdir().unwrap();
-    let b = csv_build(dir.path(), 3, 10, 8, |l, x, _| 0.001 * l as f64 + 0.002 * x, |l, _, y| -0.05 - 0.001 * (l as f64) * y);
+    let b = csv_build(
+        dir.path(),
+        3,
+        10,
+        8,
+        |l, x, _| 0.001 * l as f64 + 0.002 * x,
+        |l, _, y| -0.05 - 0.001 * (l as f64) * y,
+    );
     // Layer 3 is corrupt: the run fails there, after layers 1 and 2 are written.
-    std::fs::write(b.join("layers/0003-fused.csv"), "\"X\",\"Y\",\"Z\"\n1,2,oops\n").unwrap();
+    std::fs::write(
+        b.join("layers/0003-fused.csv"),
+        "\"X\",\"Y\",\"Z\"\n1,2,oops\n",
+    )
+    .unwrap();
     let out = dir.path().join("s.zarr");
     let mut opts = IngestOptions::new(&out);
     opts.batch = 1;
@@ -197,14 +269,26 @@ fn interrupted_ingest_lists_only_complete_layers() {
 }
 
 fn ok_build(dir: &Path) -> std::path::PathBuf {
-    csv_build(dir, 2, 10, 8, |_, x, y| 0.01 * x - 0.005 * y, |_, x, _| -0.08 + 0.001 * x)
+    csv_build(
+        dir,
+        2,
+        10,
+        8,
+        |_, x, y| 0.01 * x - 0.005 * y,
+        |_, x, _| -0.08 + 0.001 * x,
+    )
 }
 
 /// Runs ingest on a build with one fault; it must exit 1, name `needle`, and leave no
 /// store that claims the failed layer.
 fn assert_fails(build: &Path, extra: &[&str], code: i32, needle: &[&str]) {
     let out = build.join("s.zarr");
-    let mut args = vec!["ingest", build.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    let mut args = vec![
+        "ingest",
+        build.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
     args.extend_from_slice(extra);
     let (c, _, e) = run(&args);
     assert_eq!(c, code, "exit code for {needle:?}: {e}");
@@ -215,7 +299,10 @@ fn assert_fails(build: &Path, extra: &[&str], code: i32, needle: &[&str]) {
     if out.exists()
         && let Ok(s) = Store::open(&out)
     {
-        assert!(s.layers().len() < 2, "a failed ingest left a complete-looking store");
+        assert!(
+            s.layers().len() < 2,
+            "a failed ingest left a complete-looking store"
+        );
     }
 }
 
@@ -228,18 +315,54 @@ fn with_file(name: &str, contents: &str, needle: &[&str]) {
 
 #[test]
 fn bad_csv_files() {
-    with_file("layers/0001-unfused.csv", "\"X\",\"Y\",\"sigma\"\n1,2,0\n", &["0001-unfused.csv:1:1", "missing required column \"Z\""]);
-    with_file("layers/0002-fused.csv", "\"X\",\"Y\",\"Z\"\n1,2,0.1\n1,2.5,x1\n", &["0002-fused.csv:3:7", "expected a number"]);
-    with_file("layers/0001-fused.csv", "", &["0001-fused.csv", "empty file"]);
-    with_file("layers/0001-fused.csv", "\"X\",\"Y\",\"Z\",\"sigma\"\r\n", &["0001-fused.csv", "header only"]);
-    with_file("layers/0001-fused.csv", "X,Y,Z,sigma\n0,0,0,-1\n0,0,0,-1\n", &["0001-fused.csv", "no correlated points"]);
-    with_file("layers/0001-fused.csv", "X,Y,Z,sigma\n0,0,0,0\n1,0,NaN,0.01\n", &["0001-fused.csv:3:5", "NaN"]);
-    with_file("layers/0001-fused.csv", "X,Y,Z,sigma\n0,0,0,0\n1,0,inf,0.01\n", &["0001-fused.csv:3:5", "inf"]);
-    with_file("layers/0001-fused.csv", "X,Y,Z\n0,0,0\n1,0,0\n0,0,0.1\n", &["0001-fused.csv:4:1", "duplicate point"]);
+    with_file(
+        "layers/0001-unfused.csv",
+        "\"X\",\"Y\",\"sigma\"\n1,2,0\n",
+        &["0001-unfused.csv:1:1", "missing required column \"Z\""],
+    );
+    with_file(
+        "layers/0002-fused.csv",
+        "\"X\",\"Y\",\"Z\"\n1,2,0.1\n1,2.5,x1\n",
+        &["0002-fused.csv:3:7", "expected a number"],
+    );
+    with_file(
+        "layers/0001-fused.csv",
+        "",
+        &["0001-fused.csv", "empty file"],
+    );
+    with_file(
+        "layers/0001-fused.csv",
+        "\"X\",\"Y\",\"Z\",\"sigma\"\r\n",
+        &["0001-fused.csv", "header only"],
+    );
+    with_file(
+        "layers/0001-fused.csv",
+        "X,Y,Z,sigma\n0,0,0,-1\n0,0,0,-1\n",
+        &["0001-fused.csv", "no correlated points"],
+    );
+    with_file(
+        "layers/0001-fused.csv",
+        "X,Y,Z,sigma\n0,0,0,0\n1,0,NaN,0.01\n",
+        &["0001-fused.csv:3:5", "NaN"],
+    );
+    with_file(
+        "layers/0001-fused.csv",
+        "X,Y,Z,sigma\n0,0,0,0\n1,0,inf,0.01\n",
+        &["0001-fused.csv:3:5", "inf"],
+    );
+    with_file(
+        "layers/0001-fused.csv",
+        "X,Y,Z\n0,0,0\n1,0,0\n0,0,0.1\n",
+        &["0001-fused.csv:4:1", "duplicate point"],
+    );
     with_file(
         "layers/0001-fused.csv",
         "X,Y,Z\n100,100,0\n101,100,0\n100,101,0\n",
-        &["0001-fused.csv", "0 correlated points inside the region", "3 outside"],
+        &[
+            "0001-fused.csv",
+            "0 correlated points inside the region",
+            "3 outside",
+        ],
     );
 }
 
@@ -248,14 +371,29 @@ fn missing_layers_and_files() {
     let dir = tempfile::tempdir().unwrap();
     let b = ok_build(dir.path());
     std::fs::remove_file(b.join("layers/0002-fused.csv")).unwrap();
-    assert_fails(&b, &[], 1, &["0002-fused.csv", "layer 2 fused surface file is missing"]);
+    assert_fails(
+        &b,
+        &[],
+        1,
+        &["0002-fused.csv", "layer 2 fused surface file is missing"],
+    );
     // Fewer layers on disk than the manifest says: the first absent one is named, and
     // nothing is written.
     let dir = tempfile::tempdir().unwrap();
     let b = ok_build(dir.path());
-    let m = std::fs::read_to_string(b.join("build.toml")).unwrap().replace("last_layer = 2", "last_layer = 5");
+    let m = std::fs::read_to_string(b.join("build.toml"))
+        .unwrap()
+        .replace("last_layer = 2", "last_layer = 5");
     std::fs::write(b.join("build.toml"), m).unwrap();
-    assert_fails(&b, &[], 1, &["0003-unfused.csv", "layer 3 unfused surface file is missing"]);
+    assert_fails(
+        &b,
+        &[],
+        1,
+        &[
+            "0003-unfused.csv",
+            "layer 3 unfused surface file is missing",
+        ],
+    );
     assert!(!b.join("s.zarr").exists());
     // No manifest at all.
     let dir = tempfile::tempdir().unwrap();
@@ -270,8 +408,10 @@ fn bad_tiffs_and_masks() {
         let b = ok_build(dir.path());
         std::fs::write(b.join("build.toml"), manifest(2, nx, ny, 60.0, files)).unwrap();
         for l in 1..=2 {
-            tiffio::write_f32_map(&b.join(format!("u{l}.tif")), &Map2::filled(nx, ny, 0.0)).unwrap();
-            tiffio::write_f32_map(&b.join(format!("f{l}.tif")), &Map2::filled(nx, ny, -0.1)).unwrap();
+            tiffio::write_f32_map(&b.join(format!("u{l}.tif")), &Map2::filled(nx, ny, 0.0))
+                .unwrap();
+            tiffio::write_f32_map(&b.join(format!("f{l}.tif")), &Map2::filled(nx, ny, -0.1))
+                .unwrap();
         }
         dir
     };
@@ -279,11 +419,21 @@ fn bad_tiffs_and_masks() {
     // Wrong size.
     let dir = setup(files);
     tiffio::write_f32_map(&dir.path().join("f2.tif"), &Map2::filled(nx + 1, ny, 0.0)).unwrap();
-    assert_fails(dir.path(), &[], 1, &["f2.tif", "map is 11 x 8 but the grid is 10 x 8"]);
+    assert_fails(
+        dir.path(),
+        &[],
+        1,
+        &["f2.tif", "map is 11 x 8 but the grid is 10 x 8"],
+    );
     // Wrong type.
     let dir = setup(files);
     tiffio::write_gray8(&dir.path().join("u1.tif"), nx, ny, &vec![3; nx * ny]).unwrap();
-    assert_fails(dir.path(), &[], 1, &["u1.tif", "expected 32-bit float samples, found 8-bit"]);
+    assert_fails(
+        dir.path(),
+        &[],
+        1,
+        &["u1.tif", "expected 32-bit float samples, found 8-bit"],
+    );
     // Wrong band count.
     let dir = setup(files);
     let rgb = image::RgbImage::new(nx as u32, ny as u32);
@@ -296,9 +446,16 @@ fn bad_tiffs_and_masks() {
     // Mask of the wrong size.
     let dir = setup(&format!("{files}\nmask = \"m{{layer}}.png\""));
     for l in 1..=2 {
-        image::GrayImage::new(nx as u32, ny as u32 + 2).save(dir.path().join(format!("m{l}.png"))).unwrap();
+        image::GrayImage::new(nx as u32, ny as u32 + 2)
+            .save(dir.path().join(format!("m{l}.png")))
+            .unwrap();
     }
-    assert_fails(dir.path(), &[], 1, &["m1.png", "mask is 10 x 10 but the grid is 10 x 8"]);
+    assert_fails(
+        dir.path(),
+        &[],
+        1,
+        &["m1.png", "mask is 10 x 10 but the grid is 10 x 8"],
+    );
 }
 
 #[test]
@@ -328,7 +485,9 @@ fn absurd_dimensions_are_capped() {
     tif.extend_from_slice(&[0; 4]);
     tif.resize(204, 0);
     std::fs::write(b.join("platform.tif"), &tif).unwrap();
-    let m = std::fs::read_to_string(b.join("build.toml")).unwrap().replace("[files]\n", "[files]\nplatform = \"platform.tif\"\n");
+    let m = std::fs::read_to_string(b.join("build.toml"))
+        .unwrap()
+        .replace("[files]\n", "[files]\nplatform = \"platform.tif\"\n");
     std::fs::write(b.join("build.toml"), m).unwrap();
     assert_fails(&b, &[], 1, &["platform.tif"]);
     // And a manifest whose region asks for an absurd grid.
@@ -345,25 +504,66 @@ fn manifest_typo_and_store_exists() {
     let dir = tempfile::tempdir().unwrap();
     let b = ok_build(dir.path());
     let good = std::fs::read_to_string(b.join("build.toml")).unwrap();
-    std::fs::write(b.join("build.toml"), good.replace("platform_drop_um", "platfrom_drop_um")).unwrap();
-    assert_fails(&b, &[], 1, &["build.toml:4:1", "unknown field `platfrom_drop_um`", "did you mean `platform_drop_um`?"]);
+    std::fs::write(
+        b.join("build.toml"),
+        good.replace("platform_drop_um", "platfrom_drop_um"),
+    )
+    .unwrap();
+    assert_fails(
+        &b,
+        &[],
+        1,
+        &[
+            "build.toml:4:1",
+            "unknown field `platfrom_drop_um`",
+            "did you mean `platform_drop_um`?",
+        ],
+    );
     std::fs::write(b.join("build.toml"), &good).unwrap();
 
     let out = b.join("s.zarr");
-    let (c, _, e) = run(&["ingest", b.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let (c, _, e) = run(&[
+        "ingest",
+        b.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(c, 0, "{e}");
     let before = all_bytes(&out);
-    let (c, _, e) = run(&["ingest", b.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let (c, _, e) = run(&[
+        "ingest",
+        b.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(c, 1);
-    assert!(e.contains("s.zarr") && e.contains("already exists; use --append"), "{e}");
-    assert!(all_bytes(&out) == before, "a refused ingest touched the store");
-    let (c, _, e) = run(&["ingest", b.to_str().unwrap(), "--out", out.to_str().unwrap(), "--force"]);
+    assert!(
+        e.contains("s.zarr") && e.contains("already exists; use --append"),
+        "{e}"
+    );
+    assert!(
+        all_bytes(&out) == before,
+        "a refused ingest touched the store"
+    );
+    let (c, _, e) = run(&[
+        "ingest",
+        b.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--force",
+    ]);
     assert_eq!(c, 0, "{e}");
     // A directory that is not a store is never replaced, even with --force.
     let other = dir.path().join("precious");
     std::fs::create_dir_all(&other).unwrap();
     std::fs::write(other.join("notes.txt"), "keep me").unwrap();
-    let (c, _, _) = run(&["ingest", b.to_str().unwrap(), "--out", other.to_str().unwrap(), "--force"]);
+    let (c, _, _) = run(&[
+        "ingest",
+        b.to_str().unwrap(),
+        "--out",
+        other.to_str().unwrap(),
+        "--force",
+    ]);
     assert_eq!(c, 1);
     assert!(other.join("notes.txt").exists());
 }
@@ -392,7 +592,12 @@ fn info_reports_the_store() {
     let dir = tempfile::tempdir().unwrap();
     let b = ok_build(dir.path());
     let out = b.join("s.zarr");
-    let (c, _, e) = run(&["ingest", b.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let (c, _, e) = run(&[
+        "ingest",
+        b.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(c, 0, "{e}");
     let (c, text, e) = run(&["info", out.to_str().unwrap(), "--json"]);
     assert_eq!(c, 0, "{e}");
@@ -411,7 +616,10 @@ fn info_reports_the_store() {
     assert!((v["calibration"]["z_error_um"].as_f64().unwrap() - 5.97).abs() < 0.01);
     let (c, text, _) = run(&["info", out.to_str().unwrap()]);
     assert_eq!(c, 0);
-    assert!(text.contains("10 x 8 nodes at 0.240 mm") && text.contains("densification"), "{text}");
+    assert!(
+        text.contains("10 x 8 nodes at 0.240 mm") && text.contains("densification"),
+        "{text}"
+    );
     let (c, _, e) = run(&["info", dir.path().to_str().unwrap()]);
     assert_eq!(c, 1);
     assert!(e.contains("not a stereoct store"), "{e}");

@@ -1,6 +1,8 @@
 //! The synthetic build: deterministic, readable by name, and carrying every phenomenon it
 //! claims, measured in the truth it writes.
 
+#![allow(clippy::unwrap_used)]
+
 use std::path::Path;
 
 mod common;

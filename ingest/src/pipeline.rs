@@ -550,12 +550,11 @@ pub fn ingest(
         .copied()
         .filter(|&l| l > last)
         .collect();
-    let mut expect = last + 1;
-    for layer in above {
+    // Only the contiguous run above: past a gap, layers wait for their own re-ingest.
+    for (layer, expect) in above.into_iter().zip(last + 1..) {
         if layer != expect {
             break;
         }
-        expect += 1;
         let unfused = store.read_map(Channel::Unfused, layer).map_err(store_err)?;
         let fused = store.read_map(Channel::Fused, layer).map_err(store_err)?;
         let geometry = store.read_geometry(layer).map_err(store_err)?;

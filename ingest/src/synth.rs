@@ -1025,8 +1025,7 @@ fn holes(
     }
     let key = [params.seed, 81, layer as u64, surface_key(role)];
     let mut count = 0;
-    if cols > 0 {
-        let rows = n_points / cols;
+    if let Some(rows) = n_points.checked_div(cols) {
         // Half in clusters of radius 2-4 points.
         let mut c = 0u64;
         while count < target / 2 && c < 10_000 {

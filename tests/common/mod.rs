@@ -1,5 +1,5 @@
 //! Helpers shared by the integration tests: small hand-made builds and the CLI.
-#![allow(dead_code)]
+#![allow(dead_code, clippy::unwrap_used)]
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -64,7 +64,12 @@ pub fn csv_surface(nx: usize, ny: usize, f: impl Fn(f64, f64) -> f64) -> String 
             let jitter = |k: usize| ((k * 7919 % 13) as f64 / 13.0 - 0.5) * 0.03;
             let x = (i as f64 - 2.0) * 0.24 + jitter(i + 3 * j);
             let y = (j as f64 - 2.0) * 0.24 + jitter(2 * i + j + 1);
-            s.push_str(&format!("{},{},{:.7},0.01,{x:.6},{y:.6}\n", 5 * i + 27, 5 * j + 27, f(x, y)));
+            s.push_str(&format!(
+                "{},{},{:.7},0.01,{x:.6},{y:.6}\n",
+                5 * i + 27,
+                5 * j + 27,
+                f(x, y)
+            ));
         }
     }
     s
@@ -81,7 +86,11 @@ pub fn csv_build(
     fused: impl Fn(u32, f64, f64) -> f64,
 ) -> PathBuf {
     std::fs::create_dir_all(dir.join("layers")).unwrap();
-    std::fs::write(dir.join("build.toml"), manifest(layers, nx, ny, 60.0, CSV_FILES)).unwrap();
+    std::fs::write(
+        dir.join("build.toml"),
+        manifest(layers, nx, ny, 60.0, CSV_FILES),
+    )
+    .unwrap();
     for l in 1..=layers {
         let u = csv_surface(nx, ny, |x, y| unfused(l, x, y));
         let f = csv_surface(nx, ny, |x, y| fused(l, x, y));
