@@ -10,6 +10,7 @@ use stereoct_ingest::synth::{self, Preset, SurfaceFormat, SynthParams};
 
 mod demo;
 mod ingest_cmd;
+mod render_cmd;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -32,7 +33,7 @@ enum Command {
     /// Summarise a store: grid, layers, channels, calibration, per-layer means
     Info(ingest_cmd::InfoArgs),
     /// Render a store to PNG (GPU raymarcher with a CPU reference)
-    Render(NotYet),
+    Render(Box<render_cmd::RenderArgs>),
     /// Export a store for Drishti, ParaView/VTK, NRRD readers, Fiji or raw
     Export(NotYet),
     /// 2-D maps of one layer as PNG
@@ -131,10 +132,15 @@ pub enum Failure {
 impl<E: Into<anyhow::Error>> From<E> for Failure {
     fn from(e: E) -> Self {
         let e: anyhow::Error = e.into();
-        match e.downcast_ref::<stereoct_ingest::IngestError>() {
-            Some(ie) if ie.is_usage() => Failure::Usage(ie.to_string()),
-            _ => Failure::Runtime(e),
+        if let Some(ie) = e.downcast_ref::<stereoct_ingest::IngestError>()
+            && ie.is_usage()
+        {
+            return Failure::Usage(ie.to_string());
         }
+        if let Some(stereoct_engine::render::RenderError::Usage(m)) = e.downcast_ref() {
+            return Failure::Usage(m.clone());
+        }
+        Failure::Runtime(e)
     }
 }
 
@@ -168,7 +174,7 @@ fn main() -> ExitCode {
         Command::Demo(a) => demo::run(a),
         Command::Ingest(a) => ingest_cmd::run_ingest(a),
         Command::Info(a) => ingest_cmd::run_info(a),
-        Command::Render(_) => not_yet("render"),
+        Command::Render(a) => render_cmd::run_render(a),
         Command::Export(_) => not_yet("export"),
         Command::Maps(_) => not_yet("maps"),
         Command::Uncertainty(_) => not_yet("uncertainty"),

@@ -3,4 +3,13 @@
 //! Transfer functions and colormaps, the wgpu offscreen raymarcher with its CPU reference,
 //! annotations, and exports for the tools reviewers already use.
 
+pub mod annotate;
+pub mod colormap;
+pub mod compare;
+pub mod cpu;
 pub mod export;
+pub mod gpu;
+pub mod render;
+pub mod scene;
+pub mod tf;
+pub mod volume;

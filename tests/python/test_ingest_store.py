@@ -71,7 +71,12 @@ def test_zarr_python_sees_shape_scale_and_values(store):
     h = root["height/0"][:]
     np.testing.assert_allclose(d, u - f, atol=1e-6)
     np.testing.assert_allclose(t[1], u[1] - f[0] + 0.060, atol=1e-6)
-    np.testing.assert_allclose(h[2], (f[2] - f[1] + 0.06) + (f[1] - f[0] + 0.06) + (f[0] + 0.06), atol=1e-5)
+    ft = root["fused_thickness/0"][:].astype(np.float64)
+    np.testing.assert_allclose(ft, t.astype(np.float64) - d, atol=1e-6)
+    np.testing.assert_allclose(h, np.cumsum(ft, axis=0), atol=1e-5)
+    # Where the surfaces are known, H telescopes to Zf_N - Zf_0 + N dZ (Zf_0 = 0 here).
+    known = np.all(np.isfinite(u) & np.isfinite(f), axis=0)
+    np.testing.assert_allclose(h[2][known], (f[2] + 3 * 0.06)[known], atol=1e-5)
     # Parts are fused lower than the powder: mean D inside parts is 50-200 um.
     part = geo[1] != 0
     assert 0.05 < np.nanmean(d[1][part]) < 0.2
@@ -108,9 +113,12 @@ def test_cubic_resampling_at_least_as_accurate_as_scipy(build, store):
         # Stated bound: no worse than scipy's error plus 2 % (and below 6 um outright).
         assert rms_ours <= rms_ref * 1.02, (rms_ours, rms_ref)
         assert rms_ours < 6.0
-        # "No data" only where the point cloud has a gap: no valid point right there.
+        # "No data" only where the point cloud has a gap: a fully covered node has about
+        # 13 points within 0.5 mm; a node left NaN must have clearly fewer.
         nan_nodes = np.argwhere(~np.isfinite(ours))
         if len(nan_nodes):
-            dist, _ = cKDTree(xy).query(np.c_[gx[nan_nodes[:, 1]], gy[nan_nodes[:, 0]]])
-            assert np.min(dist) > 0.05, np.min(dist)
+            tree = cKDTree(xy)
+            pts = np.c_[gx[nan_nodes[:, 1]], gy[nan_nodes[:, 0]]]
+            counts = np.array([len(c) for c in tree.query_ball_point(pts, 0.5)])
+            assert counts.max() <= 10, counts.max()
         assert np.mean(~np.isfinite(ours)) < 0.02

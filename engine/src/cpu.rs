@@ -1,0 +1,272 @@
+//! The CPU reference raymarcher: the same integration as `shaders/raymarch.wgsl`, written
+//! to be read side by side with it (same names, same order, f32 arithmetic). It is the
+//! oracle the GPU images are tested against and the fallback when no adapter exists.
+
+use rayon::prelude::*;
+
+use crate::scene::{FLAG_GEOMETRY, FLAG_JITTER, FLAG_SKIP, GpuBox, GpuNode, RayParams, Scene};
+use crate::tf::lut_index;
+use crate::volume::Packed;
+
+const STACK: usize = 64;
+/// A ray never takes more samples than this (a guard, far above any real volume).
+const MAX_SAMPLES: u32 = 1 << 20;
+
+#[inline]
+fn pcg(v: u32) -> u32 {
+    let state = v.wrapping_mul(747_796_405).wrapping_add(2_891_336_453);
+    let word = ((state >> ((state >> 28) + 4)) ^ state).wrapping_mul(277_803_737);
+    (word >> 22) ^ word
+}
+
+/// Per-pixel jitter of the first sample, in [0, 1).
+#[inline]
+pub fn jitter(px: u32, py: u32) -> f32 {
+    (pcg(px.wrapping_add(pcg(py))) >> 8) as f32 / 16_777_216.0
+}
+
+#[derive(Clone, Copy)]
+struct Ray {
+    o: [f32; 3],
+    d: [f32; 3],
+    inv: [f32; 3],
+}
+
+fn safe_inv(d: f32) -> f32 {
+    // Axis-parallel rays: a tiny slope keeps the slab test free of 0 * inf.
+    let s = if d.abs() < 1e-9 { if d < 0.0 { -1e-9 } else { 1e-9 } } else { d };
+    1.0 / s
+}
+
+/// Entry and exit distance of a ray through a box.
+#[inline]
+fn slab(r: &Ray, bmin: [f32; 3], bmax: [f32; 3]) -> (f32, f32) {
+    let mut t0 = f32::NEG_INFINITY;
+    let mut t1 = f32::INFINITY;
+    for c in 0..3 {
+        let ta = (bmin[c] - r.o[c]) * r.inv[c];
+        let tb = (bmax[c] - r.o[c]) * r.inv[c];
+        t0 = t0.max(ta.min(tb));
+        t1 = t1.min(ta.max(tb));
+    }
+    (t0, t1)
+}
+
+fn camera_ray(p: &RayParams, px: u32, py: u32) -> Ray {
+    let u = (px as f32 + 0.5) / p.image[0] as f32 * 2.0 - 1.0;
+    let v = 1.0 - (py as f32 + 0.5) / p.image[1] as f32 * 2.0;
+    let (r, up, f) = (p.cam_right, p.cam_up, p.cam_forward);
+    let (o, d) = if p.cam_origin[3] > 0.5 {
+        let d = [
+            f[0] + r[0] * u * r[3] + up[0] * v * up[3],
+            f[1] + r[1] * u * r[3] + up[1] * v * up[3],
+            f[2] + r[2] * u * r[3] + up[2] * v * up[3],
+        ];
+        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        ([p.cam_origin[0], p.cam_origin[1], p.cam_origin[2]], [d[0] / n, d[1] / n, d[2] / n])
+    } else {
+        let o = [
+            p.cam_origin[0] + r[0] * u * r[3] + up[0] * v * up[3],
+            p.cam_origin[1] + r[1] * u * r[3] + up[1] * v * up[3],
+            p.cam_origin[2] + r[2] * u * r[3] + up[2] * v * up[3],
+        ];
+        (o, [f[0], f[1], f[2]])
+    };
+    Ray {
+        o,
+        d,
+        inv: [safe_inv(d[0]), safe_inv(d[1]), safe_inv(d[2])],
+    }
+}
+
+/// The first occupied box the ray is inside of or enters at or after `t`: (entry clamped
+/// to `t`, exit). Boxes are disjoint, so taking them in this order walks the ray front to
+/// back through exactly the occupied intervals.
+fn next_box(r: &Ray, t: f32, nodes: &[GpuNode], boxes: &[GpuBox]) -> Option<(f32, f32)> {
+    let mut best_a = f32::INFINITY;
+    let mut best_b = 0.0f32;
+    let mut stack = [0u32; STACK];
+    let mut sp = 1usize;
+    while sp > 0 {
+        sp -= 1;
+        let n = nodes[stack[sp] as usize];
+        let (a, b) = slab(r, n.min, n.max);
+        if b <= t || a > b || a.max(t) >= best_a {
+            continue;
+        }
+        if n.count > 0 {
+            for k in n.first..n.first + n.count {
+                let bx = boxes[k as usize];
+                let (pa, pb) = slab(r, bx.min, bx.max);
+                let pa = pa.max(t);
+                if pb > t && pa <= pb && pa < best_a {
+                    best_a = pa;
+                    best_b = pb;
+                }
+            }
+        } else if sp + 2 <= STACK {
+            // Nearer child on top of the stack.
+            let (c0, c1) = (nodes[n.first as usize], nodes[n.first as usize + 1]);
+            let t0 = slab(r, c0.min, c0.max).0;
+            let t1 = slab(r, c1.min, c1.max).0;
+            if t0 <= t1 {
+                stack[sp] = n.first + 1;
+                stack[sp + 1] = n.first;
+            } else {
+                stack[sp] = n.first;
+                stack[sp + 1] = n.first + 1;
+            }
+            sp += 2;
+        }
+    }
+    (best_a < f32::INFINITY).then_some((best_a, best_b))
+}
+
+struct Acc {
+    rgb: [f32; 3],
+    t: f32,
+    best: u32,
+    found: bool,
+}
+
+#[inline]
+fn sample(p: &RayParams, vol: &Packed, lut: &[[f32; 4]], r: &Ray, t: f32, acc: &mut Acc) {
+    let pos = [r.o[0] + r.d[0] * t, r.o[1] + r.d[1] * t, r.o[2] + r.d[2] * t];
+    let cn = [p.clip[0], p.clip[1], p.clip[2]];
+    if cn != [0.0; 3] && cn[0] * pos[0] + cn[1] * pos[1] + cn[2] * pos[2] > p.clip[3] {
+        return;
+    }
+    let mut ijk = [0usize; 3];
+    for c in 0..3 {
+        let f = ((pos[c] - p.box_min[c]) / p.voxel[c]).floor();
+        ijk[c] = (f.max(0.0) as usize).min(p.dims[c] as usize - 1);
+    }
+    let idx = (ijk[2] * p.dims[1] as usize + ijk[1]) * p.dims[0] as usize + ijk[0];
+    let q = vol.value(idx);
+    let mut sigma_v = 0.0f32;
+    let mut col_v = [0.0f32; 3];
+    if q != 0 {
+        let e = lut[lut_index(q)];
+        sigma_v = e[3];
+        col_v = [e[0], e[1], e[2]];
+    }
+    let mode = p.image[2];
+    if mode != 0 {
+        if sigma_v > 0.0 {
+            let better = if mode == 1 { q as u32 > acc.best } else { (q as u32) < acc.best };
+            if !acc.found || better {
+                acc.best = q as u32;
+                acc.found = true;
+            }
+        }
+        return;
+    }
+    let sigma_g = if p.dims[3] & FLAG_GEOMETRY != 0 && vol.geometry(idx) != 0 { p.geometry[3] } else { 0.0 };
+    let sigma = sigma_v + sigma_g;
+    if sigma > 0.0 {
+        let alpha = 1.0 - (-sigma * p.voxel[3]).exp();
+        for c in 0..3 {
+            let col = (col_v[c] * sigma_v + p.geometry[c] * sigma_g) / sigma;
+            acc.rgb[c] += acc.t * alpha * col;
+        }
+        acc.t *= 1.0 - alpha;
+    }
+}
+
+/// Colour of one pixel, [r, g, b] in 0-1 over the background.
+pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
+    let p = &scene.params;
+    let bg = [p.background[0], p.background[1], p.background[2]];
+    let r = camera_ray(p, px, py);
+    let (t_enter, t_exit) = slab(&r, [p.box_min[0], p.box_min[1], p.box_min[2]], [p.box_max[0], p.box_max[1], p.box_max[2]]);
+    let t_enter = t_enter.max(0.0);
+    if t_enter >= t_exit {
+        return bg;
+    }
+    let step = p.voxel[3];
+    let jit = if p.dims[3] & FLAG_JITTER != 0 { jitter(px, py) } else { 0.5 };
+    let mut acc = Acc { rgb: [0.0; 3], t: 1.0, best: 0, found: false };
+    let stop = p.misc[0];
+    let composite = p.image[2] == 0;
+    let mut taken = 0u32;
+    if p.dims[3] & FLAG_SKIP != 0 {
+        if p.image[3] > 0 {
+            let mut t = t_enter;
+            let mut k_next = 0.0f32;
+            while let Some((a, b)) = next_box(&r, t, &scene.nodes, &scene.boxes) {
+                let b = b.min(t_exit);
+                if a >= t_exit {
+                    break;
+                }
+                // The same sample positions as the brute-force march, restricted to [a, b).
+                let mut k = k_next.max(((a - t_enter) / step - jit).floor());
+                loop {
+                    let tk = t_enter + (k + jit) * step;
+                    if tk >= b || taken >= MAX_SAMPLES {
+                        break;
+                    }
+                    if tk >= t_enter {
+                        sample(p, vol, &scene.lut, &r, tk, &mut acc);
+                        taken += 1;
+                    }
+                    k += 1.0;
+                    if composite && acc.t < stop {
+                        break;
+                    }
+                }
+                k_next = k;
+                if (composite && acc.t < stop) || b >= t_exit {
+                    break;
+                }
+                t = b;
+            }
+        }
+    } else {
+        let mut k = 0.0f32;
+        loop {
+            let tk = t_enter + (k + jit) * step;
+            if tk >= t_exit || taken >= MAX_SAMPLES {
+                break;
+            }
+            sample(p, vol, &scene.lut, &r, tk, &mut acc);
+            taken += 1;
+            k += 1.0;
+            if composite && acc.t < stop {
+                break;
+            }
+        }
+    }
+    if composite {
+        [acc.rgb[0] + acc.t * bg[0], acc.rgb[1] + acc.t * bg[1], acc.rgb[2] + acc.t * bg[2]]
+    } else if acc.found {
+        let e = scene.lut[lut_index(acc.best as u16)];
+        [e[0], e[1], e[2]]
+    } else {
+        bg
+    }
+}
+
+/// Renders the whole frame: RGB floats, row-major, top row first.
+pub fn render(scene: &Scene, vol: &Packed) -> Vec<[f32; 3]> {
+    let [w, h, ..] = scene.params.image;
+    let mut out = vec![[0.0f32; 3]; (w * h) as usize];
+    out.par_chunks_mut(w as usize).enumerate().for_each(|(py, row)| {
+        for (px, o) in row.iter_mut().enumerate() {
+            *o = pixel(scene, vol, px as u32, py as u32);
+        }
+    });
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jitter_is_deterministic_and_spread() {
+        assert_eq!(jitter(3, 4), jitter(3, 4));
+        let mean: f32 = (0..64).flat_map(|x| (0..64).map(move |y| jitter(x, y))).sum::<f32>() / 4096.0;
+        assert!((mean - 0.5).abs() < 0.03, "{mean}");
+        assert!((0..1000).all(|k| (0.0..1.0).contains(&jitter(k, 7))));
+    }
+}

@@ -1,0 +1,116 @@
+//! Files written under temporary names and moved into place together.
+
+use std::fs::{self, File, OpenOptions};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use super::{ExportError, io_err};
+
+/// Write buffer of each output file.
+const BUFFER: usize = 1 << 20;
+
+struct Entry {
+    tmp: PathBuf,
+    dest: PathBuf,
+    /// Headers are moved last, so a header never names data that is not in place.
+    header: bool,
+    moved: bool,
+}
+
+/// The files of one export. Dropping it before [`Staging::commit`] removes them.
+#[derive(Default)]
+pub(crate) struct Staging {
+    entries: Vec<Entry>,
+}
+
+/// `DIR/.NAME.partial-PID`: hidden, and named so nobody takes it for a finished file.
+fn temp_path(dest: &Path) -> PathBuf {
+    let name = dest
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = format!(".{name}.partial-{}", std::process::id());
+    match dest.parent() {
+        Some(dir) => dir.join(tmp),
+        None => PathBuf::from(tmp),
+    }
+}
+
+impl Staging {
+    /// Creates the temporary file for `dest` (read-write: some formats patch what they wrote).
+    pub(crate) fn create(
+        &mut self,
+        dest: &Path,
+        header: bool,
+    ) -> Result<BufWriter<File>, ExportError> {
+        let tmp = temp_path(dest);
+        let file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .open(&tmp)
+            .map_err(io_err(dest))?;
+        self.entries.push(Entry {
+            tmp,
+            dest: dest.to_path_buf(),
+            header,
+            moved: false,
+        });
+        Ok(BufWriter::with_capacity(BUFFER, file))
+    }
+
+    /// Moves every file into place: data files first, then headers. Returns them in that
+    /// order.
+    pub(crate) fn commit(mut self) -> Result<Vec<PathBuf>, ExportError> {
+        let mut order: Vec<usize> = (0..self.entries.len()).collect();
+        order.sort_by_key(|&i| self.entries[i].header);
+        let mut moved = Vec::with_capacity(order.len());
+        for i in order {
+            let e = &mut self.entries[i];
+            fs::rename(&e.tmp, &e.dest).map_err(io_err(&e.dest))?;
+            e.moved = true;
+            moved.push(e.dest.clone());
+        }
+        // The renames themselves survive a crash once their directories are synced.
+        let mut dirs: Vec<&Path> = self
+            .entries
+            .iter()
+            .map(|e| match e.dest.parent() {
+                Some(d) if !d.as_os_str().is_empty() => d,
+                _ => Path::new("."),
+            })
+            .collect();
+        dirs.sort();
+        dirs.dedup();
+        for d in dirs {
+            if let Ok(dir) = File::open(d) {
+                // Not every platform can sync a directory; the files themselves are synced.
+                let _ = dir.sync_all();
+            }
+        }
+        Ok(moved)
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        for e in self.entries.iter().filter(|e| !e.moved) {
+            let _ = fs::remove_file(&e.tmp);
+        }
+    }
+}
+
+/// Flushes and fsyncs a finished file; `dest` names it in errors.
+pub(crate) fn close(w: BufWriter<File>, dest: &Path) -> Result<(), ExportError> {
+    let file = w
+        .into_inner()
+        .map_err(|e| io_err(dest)(e.into_error()))?;
+    file.sync_all().map_err(io_err(dest))?;
+    Ok(())
+}
+
+/// Writes `bytes`, naming `dest` in errors.
+pub(crate) fn put(w: &mut impl Write, bytes: &[u8], dest: &Path) -> Result<(), ExportError> {
+    w.write_all(bytes).map_err(io_err(dest))
+}

@@ -1,0 +1,242 @@
+//! The wgpu offscreen raymarcher: one compute pass of `shaders/raymarch.wgsl` into a
+//! storage buffer, read back to the CPU.
+
+use std::time::Duration;
+
+use wgpu::util::DeviceExt;
+
+use crate::scene::Scene;
+use crate::volume::Packed;
+
+pub const RAYMARCH_WGSL: &str = include_str!("../../shaders/raymarch.wgsl");
+
+#[derive(Debug, thiserror::Error)]
+pub enum GpuError {
+    /// No adapter on this machine (no driver, or none that wgpu can use).
+    #[error("no GPU adapter: {0}")]
+    NoAdapter(String),
+    /// The adapter refused a device with the limits the volume needs.
+    #[error("GPU device: {0}")]
+    Device(String),
+    /// The volume is larger than the adapter's storage buffers allow.
+    #[error("the volume needs a {needed} byte buffer, the adapter allows {allowed}")]
+    TooLarge { needed: u64, allowed: u64 },
+    /// Submitting or reading back the frame failed.
+    #[error("GPU frame: {0}")]
+    Frame(String),
+}
+
+/// A device and the compiled raymarch pipeline, reusable across frames.
+pub struct GpuContext {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    pipeline: wgpu::ComputePipeline,
+    layout: wgpu::BindGroupLayout,
+    pub adapter_name: String,
+    pub backend: String,
+    max_buffer: u64,
+}
+
+fn storage_entry(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
+    wgpu::BindGroupLayoutEntry {
+        binding,
+        visibility: wgpu::ShaderStages::COMPUTE,
+        ty: wgpu::BindingType::Buffer {
+            ty: wgpu::BufferBindingType::Storage { read_only },
+            has_dynamic_offset: false,
+            min_binding_size: None,
+        },
+        count: None,
+    }
+}
+
+impl GpuContext {
+    /// Opens an adapter: `STEREOCT_ADAPTER=cpu` prefers a software one (lavapipe/llvmpipe).
+    pub fn new() -> Result<GpuContext, GpuError> {
+        // Vulkan first (lavapipe in CI); GL only when there is no Vulkan adapter, since
+        // probing it is noisy on headless machines. WGPU_BACKEND overrides both.
+        let make = |backends: wgpu::Backends| {
+            let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+            desc.backends = backends;
+            wgpu::Instance::new(desc.with_env())
+        };
+        let mut adapters = pollster::block_on(make(wgpu::Backends::VULKAN).enumerate_adapters(wgpu::Backends::all()));
+        if adapters.is_empty() {
+            adapters = pollster::block_on(make(wgpu::Backends::all()).enumerate_adapters(wgpu::Backends::all()));
+        }
+        let prefer_cpu = std::env::var("STEREOCT_ADAPTER").is_ok_and(|v| v.eq_ignore_ascii_case("cpu"));
+        let pick = |want: &dyn Fn(&wgpu::AdapterInfo) -> bool| {
+            adapters.iter().find(|a| want(&a.get_info()) && a.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::COMPUTE_SHADERS))
+        };
+        let is_cpu = |i: &wgpu::AdapterInfo| i.device_type == wgpu::DeviceType::Cpu;
+        let adapter = if prefer_cpu {
+            pick(&|i| is_cpu(i) && i.backend == wgpu::Backend::Vulkan).or_else(|| pick(&is_cpu))
+        } else {
+            None
+        }
+        .or_else(|| pick(&|i| !is_cpu(i) && i.backend == wgpu::Backend::Vulkan))
+        .or_else(|| pick(&|i| i.backend == wgpu::Backend::Vulkan))
+        .or_else(|| pick(&|_| true))
+        .ok_or_else(|| {
+            let seen: Vec<String> = adapters.iter().map(|a| format!("{} ({:?})", a.get_info().name, a.get_info().backend)).collect();
+            GpuError::NoAdapter(if seen.is_empty() {
+                "none found (install a Vulkan driver, e.g. Debian's mesa-vulkan-drivers)".into()
+            } else {
+                format!("none with compute shaders among {}", seen.join(", "))
+            })
+        })?;
+        let info = adapter.get_info();
+        let limits = adapter.limits();
+        let required_limits = wgpu::Limits {
+            max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
+            max_buffer_size: limits.max_buffer_size,
+            max_storage_buffers_per_shader_stage: 6,
+            ..wgpu::Limits::downlevel_defaults()
+        };
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("stereoct"),
+            required_features: wgpu::Features::empty(),
+            required_limits,
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| GpuError::Device(e.to_string()))?;
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("raymarch.wgsl"),
+            source: wgpu::ShaderSource::Wgsl(RAYMARCH_WGSL.into()),
+        });
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("raymarch"),
+            entries: &[
+                wgpu::BindGroupLayoutEntry {
+                    binding: 0,
+                    visibility: wgpu::ShaderStages::COMPUTE,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: false,
+                        min_binding_size: None,
+                    },
+                    count: None,
+                },
+                storage_entry(1, true),
+                storage_entry(2, true),
+                storage_entry(3, true),
+                storage_entry(4, true),
+                storage_entry(5, true),
+                storage_entry(6, false),
+            ],
+        });
+        let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("raymarch"),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some("raymarch"),
+            layout: Some(&pl),
+            module: &module,
+            entry_point: Some("main"),
+            compilation_options: Default::default(),
+            cache: None,
+        });
+        Ok(GpuContext {
+            device,
+            queue,
+            pipeline,
+            layout,
+            adapter_name: info.name.clone(),
+            backend: format!("{:?}", info.backend),
+            max_buffer: (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size),
+        })
+    }
+
+    /// Renders one frame; RGB floats row-major, top row first (as [`crate::cpu::render`]).
+    pub fn render(&self, scene: &Scene, vol: &Packed) -> Result<Vec<[f32; 3]>, GpuError> {
+        let [w, h, ..] = scene.params.image;
+        let n_px = (w as u64) * (h as u64);
+        let out_bytes = n_px * 16;
+        let needed = (vol.values.len() as u64 * 4).max(out_bytes);
+        if needed > self.max_buffer {
+            return Err(GpuError::TooLarge {
+                needed,
+                allowed: self.max_buffer,
+            });
+        }
+        let d = &self.device;
+        let init = |label: &str, bytes: &[u8], usage: wgpu::BufferUsages| {
+            // Empty bindings are not allowed: pad to one element.
+            let pad = [0u8; 32];
+            let contents = if bytes.is_empty() { &pad[..] } else { bytes };
+            d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents,
+                usage,
+            })
+        };
+        let storage = wgpu::BufferUsages::STORAGE;
+        let params = init("params", bytemuck::bytes_of(&scene.params), wgpu::BufferUsages::UNIFORM);
+        let values = init("values", bytemuck::cast_slice(&vol.values), storage);
+        let geometry = init("geometry", bytemuck::cast_slice(&vol.geometry), storage);
+        let lut = init("lut", bytemuck::cast_slice(&scene.lut), storage);
+        let nodes = init("nodes", bytemuck::cast_slice(&scene.nodes), storage);
+        let boxes = init("boxes", bytemuck::cast_slice(&scene.boxes), storage);
+        let out = d.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("out"),
+            size: out_bytes,
+            usage: storage | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let readback = d.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: out_bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let entries: Vec<wgpu::BindGroupEntry> = [&params, &values, &geometry, &lut, &nodes, &boxes, &out]
+            .iter()
+            .enumerate()
+            .map(|(k, b)| wgpu::BindGroupEntry {
+                binding: k as u32,
+                resource: b.as_entire_binding(),
+            })
+            .collect();
+        let bind = d.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("raymarch"),
+            layout: &self.layout,
+            entries: &entries,
+        });
+        let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("raymarch") });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("raymarch"),
+                timestamp_writes: None,
+            });
+            pass.set_pipeline(&self.pipeline);
+            pass.set_bind_group(0, &bind, &[]);
+            pass.dispatch_workgroups(w.div_ceil(8), h.div_ceil(8), 1);
+        }
+        enc.copy_buffer_to_buffer(&out, 0, &readback, 0, out_bytes);
+        self.queue.submit([enc.finish()]);
+        let slice = readback.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        // Software adapters can take a while on big frames.
+        d.poll(wgpu::PollType::Wait {
+            submission_index: None,
+            timeout: Some(Duration::from_secs(600)),
+        })
+        .map_err(|e| GpuError::Frame(e.to_string()))?;
+        rx.recv()
+            .map_err(|e| GpuError::Frame(e.to_string()))?
+            .map_err(|e| GpuError::Frame(e.to_string()))?;
+        let data = slice.get_mapped_range().map_err(|e| GpuError::Frame(e.to_string()))?;
+        let px: &[[f32; 4]] = bytemuck::cast_slice(&data);
+        let rgb = px.iter().map(|p| [p[0], p[1], p[2]]).collect();
+        drop(data);
+        readback.unmap();
+        Ok(rgb)
+    }
+}

@@ -1,0 +1,588 @@
+//! A render, end to end: the spec (presets, a TOML file, overrides) -> the volume from the
+//! store -> the scene -> GPU or CPU march -> annotated RGBA image.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use stereoct_ingest::store::{Channel, Store, StoreError};
+
+use crate::annotate::{self, Annotation, Canvas, ColorBar};
+use crate::colormap::Colormap;
+use crate::cpu;
+use crate::gpu::{GpuContext, GpuError};
+use crate::scene::{CameraSpec, Scene, SceneSpec};
+use crate::tf::{Mode, TransferSpec, lut_index};
+use crate::volume::{Packed, Quantizer, Volume};
+
+/// The figures of chapter 4 as starting points.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    /// Figure 4.7: grayscale, every value shown.
+    Raw,
+    /// Figure 4.8: values within +-30 um of 0 hidden, the rest cool-warm.
+    Enhanced,
+    /// Figure 4.9: the registered as-built geometry alone, translucent grey.
+    Geometry,
+    /// Figure 4.10: the enhanced volume over the geometry.
+    Overlay,
+    /// Figure 4.12: powder layer thickness, 60 +- 30 um hidden.
+    Thickness,
+}
+
+impl Preset {
+    pub const ALL: [Preset; 5] = [
+        Preset::Raw,
+        Preset::Enhanced,
+        Preset::Geometry,
+        Preset::Overlay,
+        Preset::Thickness,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Preset::Raw => "raw",
+            Preset::Enhanced => "enhanced",
+            Preset::Geometry => "geometry",
+            Preset::Overlay => "overlay",
+            Preset::Thickness => "thickness",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Preset> {
+        Preset::ALL.into_iter().find(|p| p.name() == s)
+    }
+
+    /// The full spec this preset stands for.
+    pub fn spec(self) -> RenderSpec {
+        let base = RenderSpec::default();
+        let enhanced = TransferSpec {
+            colormap: Colormap::CoolWarm,
+            range_um: [-200.0, 200.0],
+            hidden_band_um: Some([0.0, 30.0]),
+            opacity: 0.7,
+            ..TransferSpec::default()
+        };
+        match self {
+            Preset::Raw => RenderSpec {
+                preset: Some(self),
+                transfer: TransferSpec {
+                    colormap: Colormap::Grayscale,
+                    range_um: [-200.0, 200.0],
+                    opacity: 0.25,
+                    ..TransferSpec::default()
+                },
+                background: [0.0, 0.0, 0.0],
+                ..base
+            },
+            Preset::Enhanced => RenderSpec {
+                preset: Some(self),
+                transfer: enhanced,
+                ..base
+            },
+            Preset::Geometry => RenderSpec {
+                preset: Some(self),
+                channel: "fused".into(),
+                transfer: TransferSpec {
+                    opacity: 0.0,
+                    ..enhanced
+                },
+                geometry: GeometrySpec {
+                    overlay: true,
+                    opacity: 0.35,
+                    ..GeometrySpec::default()
+                },
+                ..base
+            },
+            Preset::Overlay => RenderSpec {
+                preset: Some(self),
+                transfer: enhanced,
+                geometry: GeometrySpec {
+                    overlay: true,
+                    opacity: 0.12,
+                    ..GeometrySpec::default()
+                },
+                ..base
+            },
+            Preset::Thickness => RenderSpec {
+                preset: Some(self),
+                channel: "thickness".into(),
+                quant_range_um: Some([-100.0, 300.0]),
+                transfer: TransferSpec {
+                    colormap: Colormap::CoolWarm,
+                    // 60 um, the nominal layer, sits in the middle of the colour range
+                    range_um: [-80.0, 200.0],
+                    hidden_band_um: Some([60.0, 30.0]),
+                    opacity: 0.7,
+                    ..TransferSpec::default()
+                },
+                ..base
+            },
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GeometrySpec {
+    /// Draw the registered as-built mask as a translucent solid.
+    pub overlay: bool,
+    pub color: [f32; 3],
+    /// Opacity over the transfer function's `opacity_ref_mm`.
+    pub opacity: f64,
+}
+
+impl Default for GeometrySpec {
+    fn default() -> Self {
+        GeometrySpec {
+            overlay: false,
+            color: [0.62, 0.62, 0.64],
+            opacity: 0.2,
+        }
+    }
+}
+
+/// A clip plane: points with `dot(normal, p) > offset_mm` (world mm) are cut away.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClipPlane {
+    pub normal: [f64; 3],
+    pub offset_mm: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// The GPU when an adapter exists, else the CPU reference (with a warning).
+    #[default]
+    Auto,
+    Gpu,
+    Cpu,
+}
+
+/// Everything a render needs. A TOML spec file fills it (see `samples/*.toml`); presets
+/// fill it first and the file's keys override theirs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RenderSpec {
+    pub preset: Option<Preset>,
+    /// unfused, fused, thickness, densification, fused_thickness or height.
+    pub channel: String,
+    /// Image width and height in pixels.
+    pub size: [u32; 2],
+    /// Named view: iso, top, front or side; `camera` refines it.
+    pub view: Option<String>,
+    pub camera: CameraSpec,
+    /// Inclusive layer range; all complete layers when absent.
+    pub layers: Option<[u32; 2]>,
+    /// XY crop `[x0, x1, y0, y1]` in world mm.
+    pub crop_mm: Option<[f64; 4]>,
+    pub clip_plane: Option<ClipPlane>,
+    /// Vertical exaggeration; 1 is true proportions.
+    pub z_exaggeration: f64,
+    /// Values mapped to the 16-bit texture's ends (um); [-200, 200] for heights.
+    pub quant_range_um: Option<[f64; 2]>,
+    pub transfer: TransferSpec,
+    pub geometry: GeometrySpec,
+    pub background: [f32; 3],
+    /// Sampling step as a fraction of the shortest voxel side (at most 0.5).
+    pub step_fraction: f64,
+    /// Empty-space skipping over the BVH of occupied bricks.
+    pub skipping: bool,
+    /// Per-pixel jitter of the first sample, against wood-grain artefacts.
+    pub jitter: bool,
+    /// Draw title, colour bar, scale bar, axis triad and spread direction.
+    pub annotate: bool,
+    pub title: Option<String>,
+    pub backend: Backend,
+}
+
+impl Default for RenderSpec {
+    fn default() -> Self {
+        RenderSpec {
+            preset: None,
+            channel: "unfused".into(),
+            size: [1024, 768],
+            view: None,
+            camera: CameraSpec::default(),
+            layers: None,
+            crop_mm: None,
+            clip_plane: None,
+            z_exaggeration: 1.0,
+            quant_range_um: None,
+            transfer: TransferSpec::default(),
+            geometry: GeometrySpec::default(),
+            background: [0.97, 0.97, 0.98],
+            step_fraction: 0.5,
+            skipping: true,
+            jitter: true,
+            annotate: true,
+            title: None,
+            backend: Backend::Auto,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    /// The spec file cannot be read or parsed (line and column when known).
+    #[error("{path}: {msg}")]
+    Spec { path: String, msg: String },
+    /// The spec asks for something impossible (unknown channel, empty range, ...).
+    #[error("{0}")]
+    Usage(String),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error(transparent)]
+    Gpu(#[from] GpuError),
+    /// The image could not be written.
+    #[error("{path}: {msg}")]
+    Output { path: String, msg: String },
+}
+
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+impl RenderSpec {
+    /// Parses a spec file: its `preset` (if any) first, then its keys over it.
+    pub fn from_toml(text: &str, path: &Path) -> Result<RenderSpec, RenderError> {
+        let err = |msg: String| RenderError::Spec {
+            path: path.display().to_string(),
+            msg,
+        };
+        let pos = |e: &toml::de::Error| {
+            e.span()
+                .map(|s| stereoct_ingest::manifest::line_col(text, s.start))
+                .map_or(String::new(), |(l, c)| format!("{l}:{c}: "))
+        };
+        let table: toml::Table = toml::from_str(text).map_err(|e| err(format!("{}{}", pos(&e), e.message())))?;
+        let preset = match table.get("preset") {
+            Some(toml::Value::String(s)) => Some(Preset::parse(s).ok_or_else(|| {
+                err(format!(
+                    "unknown preset {s:?}; presets: raw, enhanced, geometry, overlay, thickness"
+                ))
+            })?),
+            Some(_) => return Err(err("preset must be a string".into())),
+            None => None,
+        };
+        let base = preset.map_or_else(RenderSpec::default, Preset::spec);
+        let mut merged = toml::Table::try_from(&base).map_err(|e| err(e.to_string()))?;
+        merge(&mut merged, table);
+        let text2 = toml::to_string(&merged).map_err(|e| err(e.to_string()))?;
+        toml::from_str::<RenderSpec>(&text2).map_err(|e| err(e.message().to_string()))
+    }
+
+    pub fn channel(&self) -> Result<Channel, RenderError> {
+        match Channel::parse(&self.channel) {
+            Some(c) if c != Channel::Geometry => Ok(c),
+            _ => Err(RenderError::Usage(format!(
+                "unknown channel {:?}; channels: unfused, fused, thickness, densification, fused_thickness, height",
+                self.channel
+            ))),
+        }
+    }
+}
+
+/// One rendered frame.
+pub struct Frame {
+    pub width: u32,
+    pub height: u32,
+    /// Straight RGBA8, row-major, top row first.
+    pub rgba: Vec<u8>,
+    /// Which backend drew it: "gpu: <adapter> (<api>)" or "cpu reference".
+    pub backend: String,
+}
+
+/// Converts the marchers' float output to 8-bit (the one conversion both backends share).
+pub fn to_rgba8(rgb: &[[f32; 3]]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(rgb.len() * 4);
+    for p in rgb {
+        for c in p {
+            out.push((c.clamp(0.0, 1.0) * 255.0).round() as u8);
+        }
+        out.push(255);
+    }
+    out
+}
+
+/// A volume and its spec turned into what the marchers need.
+pub struct Prepared {
+    pub scene: Scene,
+    pub packed: Packed,
+    pub quant: Quantizer,
+}
+
+/// Builds the scene for `volume` under `spec` (the spec's layers/crop are already applied).
+pub fn prepare(volume: &Volume, spec: &RenderSpec, camera: CameraSpec) -> Prepared {
+    let quant = match spec.quant_range_um {
+        Some([lo, hi]) if hi > lo => Quantizer {
+            lo_mm: lo / 1000.0,
+            hi_mm: hi / 1000.0,
+        },
+        _ if volume.channel == "height" => {
+            let (lo, hi) = volume.finite_range().unwrap_or((0.0, 1.0));
+            Quantizer {
+                lo_mm: lo as f64,
+                hi_mm: (hi as f64).max(lo as f64 + 1e-3),
+            }
+        }
+        _ => Quantizer::HEIGHTS,
+    };
+    let packed = Packed::new(volume, quant);
+    let lut = spec.transfer.lut(&quant);
+    let geo_sigma = crate::tf::sigma_from_opacity(spec.geometry.opacity, spec.transfer.opacity_ref_mm);
+    let scene = Scene::build(
+        &packed,
+        volume.box_min_mm,
+        volume.voxel_mm,
+        lut,
+        &SceneSpec {
+            width: spec.size[0],
+            height: spec.size[1],
+            camera,
+            z_exaggeration: spec.z_exaggeration,
+            mode: spec.transfer.mode,
+            step_fraction: spec.step_fraction,
+            skipping: spec.skipping,
+            jitter: spec.jitter,
+            geometry: (spec.geometry.overlay && !volume.geometry.is_empty())
+                .then_some((spec.geometry.color, geo_sigma)),
+            background: spec.background,
+            clip_plane: spec.clip_plane.map(|c| (c.normal, c.offset_mm)),
+        },
+    );
+    Prepared {
+        scene,
+        packed,
+        quant,
+    }
+}
+
+/// The camera the spec asks for (named view, then its azimuth/elevation/zoom).
+pub fn camera_of(spec: &RenderSpec) -> Result<CameraSpec, RenderError> {
+    let mut cam = spec.camera;
+    if let Some(v) = &spec.view {
+        let named = CameraSpec::view(v).ok_or_else(|| {
+            RenderError::Usage(format!("unknown view {v:?}; views: iso, top, front, side"))
+        })?;
+        cam.azimuth_deg = named.azimuth_deg;
+        cam.elevation_deg = named.elevation_deg;
+    }
+    Ok(cam)
+}
+
+/// The backend a render will use, opened once (a GPU context can render many frames).
+pub enum Marcher {
+    Gpu(Box<GpuContext>),
+    Cpu,
+}
+
+impl Marcher {
+    /// Opens the backend; `auto` falls back to the CPU reference with a warning unless
+    /// `STEREOCT_REQUIRE_GPU=1`, which makes a missing adapter an error.
+    pub fn open(backend: Backend) -> Result<Marcher, RenderError> {
+        let require = std::env::var("STEREOCT_REQUIRE_GPU").is_ok_and(|v| v == "1");
+        match backend {
+            Backend::Cpu => Ok(Marcher::Cpu),
+            Backend::Gpu => Ok(Marcher::Gpu(Box::new(GpuContext::new()?))),
+            Backend::Auto => match GpuContext::new() {
+                Ok(g) => Ok(Marcher::Gpu(Box::new(g))),
+                Err(e) if require => Err(e.into()),
+                Err(e) => {
+                    eprintln!("warning: {e}; rendering with the CPU reference");
+                    Ok(Marcher::Cpu)
+                }
+            },
+        }
+    }
+
+    pub fn describe(&self) -> String {
+        match self {
+            Marcher::Gpu(g) => format!("gpu: {} ({})", g.adapter_name, g.backend),
+            Marcher::Cpu => "cpu reference".into(),
+        }
+    }
+
+    pub fn march(&self, p: &Prepared) -> Result<Vec<[f32; 3]>, RenderError> {
+        match self {
+            Marcher::Gpu(g) => Ok(g.render(&p.scene, &p.packed)?),
+            Marcher::Cpu => Ok(cpu::render(&p.scene, &p.packed)),
+        }
+    }
+}
+
+fn channel_label(channel: &str) -> &str {
+    match channel {
+        "unfused" => "unfused surface Z",
+        "fused" => "fused surface Z",
+        "thickness" => "powder layer thickness T",
+        "densification" => "densification D",
+        "fused_thickness" => "fused layer thickness F",
+        "height" => "build height H",
+        other => other,
+    }
+}
+
+/// Context a title and annotations need that the volume does not carry.
+#[derive(Debug, Clone, Default)]
+pub struct FrameInfo {
+    pub build_name: String,
+    /// Screen-independent spread direction of the top layer, e.g. ([1, 0], "+X").
+    pub spread: Option<([f64; 2], String)>,
+}
+
+/// Draws the annotations of `spec` onto a marched frame.
+pub fn annotate_frame(frame: &mut Frame, volume: &Volume, spec: &RenderSpec, prepared: &Prepared, info: &FrameInfo) {
+    if !spec.annotate {
+        return;
+    }
+    let quant = prepared.quant;
+    let tf = &spec.transfer;
+    let colorbar = (!(spec.preset == Some(Preset::Geometry))).then(|| {
+        let [lo, hi] = tf.range_um;
+        let colors = (0..256)
+            .map(|k| {
+                let v_um = lo + (hi - lo) * k as f64 / 255.0;
+                let q = quant.quantize((v_um / 1000.0) as f32);
+                let e = prepared.scene.lut[lut_index(q.max(1))];
+                let alpha = 1.0 - (-(e[3] as f64) * tf.opacity_ref_mm).exp();
+                [e[0], e[1], e[2], alpha as f32]
+            })
+            .collect();
+        ColorBar {
+            colors,
+            lo_um: lo,
+            hi_um: hi,
+            label: format!("{} (um)", channel_label(&volume.channel)),
+        }
+    });
+    let last = volume.first_layer + volume.dims[2] as u32 - 1;
+    let mode = match tf.mode {
+        Mode::Composite => "",
+        Mode::Mip => " · MIP",
+        Mode::Minip => " · MinIP",
+    };
+    let title = spec.title.clone().unwrap_or_else(|| {
+        let preset = spec.preset.map_or("custom".to_string(), |p| p.name().to_string());
+        if info.build_name.is_empty() {
+            format!("{} · {preset}", channel_label(&volume.channel))
+        } else {
+            format!("{} · {} · {preset}", info.build_name, channel_label(&volume.channel))
+        }
+    });
+    let hidden = tf
+        .hidden_band_um
+        .map_or(String::new(), |[c, w]| format!(" · hidden {c:.0} +- {w:.0} um"));
+    let subtitle = format!(
+        "layers {}-{} · z x{} · {:.0} x {:.0} x {:.0} um voxels{hidden}{mode}",
+        volume.first_layer,
+        last,
+        spec.z_exaggeration,
+        volume.voxel_mm[0] * 1000.0,
+        volume.voxel_mm[1] * 1000.0,
+        volume.voxel_mm[2] * 1000.0,
+    );
+    let axes = prepared.scene.framing.axes;
+    let spread = info.spread.as_ref().and_then(|(d, label)| {
+        let s = [
+            d[0] as f32 * axes[0][0] + d[1] as f32 * axes[1][0],
+            d[0] as f32 * axes[0][1] + d[1] as f32 * axes[1][1],
+        ];
+        let n = (s[0] * s[0] + s[1] * s[1]).sqrt();
+        (n > 1e-3).then(|| ([s[0] / n, s[1] / n], format!("spread {label}")))
+    });
+    let bg = spec.background;
+    let a = Annotation {
+        title,
+        subtitle,
+        colorbar,
+        scale_bar_mm_per_px: (spec.camera.projection == crate::scene::Projection::Orthographic)
+            .then_some(prepared.scene.framing.mm_per_px),
+        triad: Some(axes),
+        spread,
+        dark_background: (bg[0] + bg[1] + bg[2]) / 3.0 < 0.5,
+    };
+    let mut canvas = Canvas {
+        width: frame.width,
+        height: frame.height,
+        rgba: &mut frame.rgba,
+    };
+    annotate::annotate(&mut canvas, &a);
+}
+
+/// Renders `spec` from `store` with an open backend.
+pub fn render_store(store: &Store, spec: &RenderSpec, marcher: &Marcher, info: &FrameInfo) -> Result<Frame, RenderError> {
+    let (volume, prepared) = load(store, spec)?;
+    let rgb = marcher.march(&prepared)?;
+    let mut frame = Frame {
+        width: spec.size[0],
+        height: spec.size[1],
+        rgba: to_rgba8(&rgb),
+        backend: marcher.describe(),
+    };
+    annotate_frame(&mut frame, &volume, spec, &prepared, info);
+    Ok(frame)
+}
+
+/// Loads the spec's volume from the store and prepares its scene.
+pub fn load(store: &Store, spec: &RenderSpec) -> Result<(Volume, Prepared), RenderError> {
+    let channel = spec.channel()?;
+    let [w, h] = spec.size;
+    if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
+        return Err(RenderError::Usage(format!("image size {w} x {h} must be 16-8192 a side")));
+    }
+    if !(spec.z_exaggeration.is_finite() && spec.z_exaggeration > 0.0) {
+        return Err(RenderError::Usage("z exaggeration must be positive".into()));
+    }
+    let layers = store.layers();
+    let (first, last) = match (layers.first(), layers.last()) {
+        (Some(&a), Some(&b)) => (a, b),
+        _ => return Err(RenderError::Usage(format!("{} has no complete layers", store.path().display()))),
+    };
+    let (a, b) = match spec.layers {
+        Some([a, b]) => (a, b),
+        None => (first, last),
+    };
+    if a > b {
+        return Err(RenderError::Usage(format!("empty layer range {a}..{b}")));
+    }
+    if let Some(missing) = (a..=b).find(|l| !layers.contains(l)) {
+        return Err(RenderError::Usage(format!(
+            "layer {missing} is not in the store (it has {first}..{last}{})",
+            if layers.len() as u32 == last - first + 1 { "" } else { " with gaps" }
+        )));
+    }
+    let with_geometry = spec.geometry.overlay;
+    let volume = Volume::from_store(store, channel, (a, b), spec.crop_mm, with_geometry)?;
+    if volume.dims[0] == 0 || volume.dims[1] == 0 {
+        return Err(RenderError::Usage(format!("crop {:?} mm leaves no voxels", spec.crop_mm)));
+    }
+    let camera = camera_of(spec)?;
+    let prepared = prepare(&volume, spec, camera);
+    Ok((volume, prepared))
+}
+
+/// Writes a frame as PNG via a temporary name, so a failed write leaves no partial file.
+pub fn save_png(frame: &Frame, path: &Path) -> Result<(), RenderError> {
+    let out_err = |msg: String| RenderError::Output {
+        path: path.display().to_string(),
+        msg,
+    };
+    let img = image::RgbaImage::from_raw(frame.width, frame.height, frame.rgba.clone())
+        .ok_or_else(|| out_err("frame buffer has the wrong size".into()))?;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| out_err(e.to_string()))?;
+    }
+    let tmp = path.with_extension("png.partial");
+    img.save_with_format(&tmp, image::ImageFormat::Png)
+        .map_err(|e| out_err(e.to_string()))?;
+    std::fs::rename(&tmp, path).map_err(|e| out_err(e.to_string()))
+}

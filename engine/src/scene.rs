@@ -1,0 +1,380 @@
+//! Everything one frame of ray marching needs, in the exact layout the shader reads:
+//! camera, volume box, quantised volume, transfer-function table and the BVH over the
+//! bricks the transfer function can make visible. Built once on the CPU and handed to
+//! either backend.
+
+use bytemuck::{Pod, Zeroable};
+use glam::Vec3;
+use obvhs::aabb::Aabb;
+use obvhs::{BvhBuildParams, bvh2::builder::build_bvh2};
+use serde::{Deserialize, Serialize};
+
+use crate::tf::{LUT_LEN, Mode, lut_index};
+use crate::volume::{NO_DATA, Packed};
+
+/// Bricks for empty-space skipping are this many voxels a side.
+pub const BRICK: usize = 8;
+
+/// Flag bits of [`RayParams::dims`]`[3]`.
+pub const FLAG_SKIP: u32 = 1;
+pub const FLAG_JITTER: u32 = 2;
+pub const FLAG_GEOMETRY: u32 = 4;
+
+/// Uniform block of `shaders/raymarch.wgsl` (keep in sync with `struct Params` there).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct RayParams {
+    /// Camera position (perspective) or view-plane centre (orthographic); w = 1 perspective.
+    pub cam_origin: [f32; 4],
+    /// Unit right vector; w = half width of the view (mm, or tan of the half angle x aspect).
+    pub cam_right: [f32; 4],
+    /// Unit up vector; w = half height (mm, or tan of the half angle).
+    pub cam_up: [f32; 4],
+    /// Unit view direction; w unused.
+    pub cam_forward: [f32; 4],
+    /// World box of the volume (mm, z exaggerated); w unused.
+    pub box_min: [f32; 4],
+    pub box_max: [f32; 4],
+    /// World voxel size (x, y, z); w = sampling step (mm).
+    pub voxel: [f32; 4],
+    /// nx, ny, nz, flags.
+    pub dims: [u32; 4],
+    /// width, height, mode (0 composite, 1 MIP, 2 MinIP), BVH node count.
+    pub image: [u32; 4],
+    /// Clip plane: samples with dot(n, p) > d are cut; n = 0 disables it.
+    pub clip: [f32; 4],
+    /// Background colour (linear in the image's 0-1 sRGB values), alpha 1.
+    pub background: [f32; 4],
+    /// Geometry overlay colour (rgb) and extinction per mm (w).
+    pub geometry: [f32; 4],
+    /// x: transmittance below which a ray stops; y: the LUT length; z, w unused.
+    pub misc: [f32; 4],
+}
+
+/// A BVH node as the shader reads it (keep in sync with `struct Node`): `count == 0` is an
+/// inner node whose children are `first` and `first + 1`; otherwise a leaf over
+/// `boxes[first .. first + count]`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct GpuNode {
+    pub min: [f32; 3],
+    pub count: u32,
+    pub max: [f32; 3],
+    pub first: u32,
+}
+
+/// An occupied box (a run of visible bricks), world mm (keep in sync with `struct Box3`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct GpuBox {
+    pub min: [f32; 3],
+    pub _pad0: u32,
+    pub max: [f32; 3],
+    pub _pad1: u32,
+}
+
+/// Camera of a render.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraSpec {
+    pub projection: Projection,
+    /// Degrees; 0 looks from +X towards -X, -90 from -Y (the front).
+    pub azimuth_deg: f64,
+    /// Degrees above the build plane; 90 looks straight down.
+    pub elevation_deg: f64,
+    /// >1 magnifies.
+    pub zoom: f64,
+    /// Vertical field of view of the perspective camera.
+    pub fov_deg: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Projection {
+    #[default]
+    Orthographic,
+    Perspective,
+}
+
+impl Default for CameraSpec {
+    fn default() -> Self {
+        CameraSpec::view("iso").unwrap_or(CameraSpec {
+            projection: Projection::Orthographic,
+            azimuth_deg: -60.0,
+            elevation_deg: 35.0,
+            zoom: 1.0,
+            fov_deg: 30.0,
+        })
+    }
+}
+
+impl CameraSpec {
+    /// Named views: iso, top, front, side.
+    pub fn view(name: &str) -> Option<CameraSpec> {
+        let (az, el) = match name {
+            "iso" => (-60.0, 35.0),
+            "top" => (-90.0, 90.0),
+            "front" => (-90.0, 0.0),
+            "side" => (0.0, 0.0),
+            _ => return None,
+        };
+        Some(CameraSpec {
+            projection: Projection::Orthographic,
+            azimuth_deg: az,
+            elevation_deg: el,
+            zoom: 1.0,
+            fov_deg: 30.0,
+        })
+    }
+}
+
+/// The screen placement of a frame: where world directions point, how big a mm is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Framing {
+    /// mm per pixel at the view plane (orthographic), or at the volume centre (perspective).
+    pub mm_per_px: f64,
+    /// Screen directions (x right, y down) of world +X, +Y, +Z.
+    pub axes: [[f32; 2]; 3],
+}
+
+/// Fraction of the image the volume may fill, leaving room for title and colour bar.
+const FILL_W: f64 = 0.80;
+const FILL_H: f64 = 0.72;
+/// Where the volume's centre lands, as a fraction of the image (x right, y down).
+const CENTER_AT: [f64; 2] = [0.45, 0.53];
+
+pub struct Scene {
+    pub params: RayParams,
+    pub lut: Vec<[f32; 4]>,
+    pub nodes: Vec<GpuNode>,
+    pub boxes: Vec<GpuBox>,
+    pub framing: Framing,
+}
+
+/// Inputs of [`Scene::build`] besides the volume.
+#[derive(Debug, Clone)]
+pub struct SceneSpec {
+    pub width: u32,
+    pub height: u32,
+    pub camera: CameraSpec,
+    pub z_exaggeration: f64,
+    pub mode: Mode,
+    /// Sampling step as a fraction of the shortest world voxel side (<= 0.5).
+    pub step_fraction: f64,
+    pub skipping: bool,
+    pub jitter: bool,
+    /// Geometry overlay colour and extinction per mm (None = off).
+    pub geometry: Option<([f32; 3], f64)>,
+    pub background: [f32; 3],
+    /// Clip plane in world mm (before exaggeration): keep points with dot(n, p) <= d.
+    pub clip_plane: Option<([f64; 3], f64)>,
+}
+
+fn v3(a: Vec3) -> [f32; 4] {
+    [a.x, a.y, a.z, 0.0]
+}
+
+impl Scene {
+    pub fn build(packed: &Packed, box_min_mm: [f64; 3], voxel_mm: [f64; 3], lut: Vec<[f32; 4]>, s: &SceneSpec) -> Scene {
+        let k = s.z_exaggeration.max(1e-6);
+        let vox = Vec3::new(voxel_mm[0] as f32, voxel_mm[1] as f32, (voxel_mm[2] * k) as f32);
+        let bmin = Vec3::new(box_min_mm[0] as f32, box_min_mm[1] as f32, (box_min_mm[2] * k) as f32);
+        let [nx, ny, nz] = packed.dims;
+        let bmax = bmin + vox * Vec3::new(nx as f32, ny as f32, nz as f32);
+        let step = (vox.min_element() as f64 * s.step_fraction.clamp(0.01, 0.5)) as f32;
+
+        // Camera basis.
+        let (az, el) = (s.camera.azimuth_deg.to_radians(), s.camera.elevation_deg.to_radians());
+        let to_eye = Vec3::new((el.cos() * az.cos()) as f32, (el.cos() * az.sin()) as f32, el.sin() as f32);
+        let forward = -to_eye;
+        let mut right = forward.cross(Vec3::Z);
+        if right.length_squared() < 1e-8 {
+            // Looking straight down: keep +Y up on screen by taking right from the azimuth.
+            right = Vec3::new(-(az.sin() as f32), az.cos() as f32, 0.0);
+        }
+        let right = right.normalize_or_zero();
+        let up = right.cross(forward).normalize_or_zero();
+        let center = 0.5 * (bmin + bmax);
+        let corners: Vec<Vec3> = (0..8)
+            .map(|c| {
+                Vec3::new(
+                    if c & 1 == 0 { bmin.x } else { bmax.x },
+                    if c & 2 == 0 { bmin.y } else { bmax.y },
+                    if c & 4 == 0 { bmin.z } else { bmax.z },
+                )
+            })
+            .collect();
+        let (w, h) = (s.width.max(1) as f64, s.height.max(1) as f64);
+        let aspect = w / h;
+        let zoom = s.camera.zoom.max(1e-3);
+        let radius = corners.iter().map(|c| (*c - center).length()).fold(0.0f32, f32::max).max(1e-3);
+        let (origin, half_w, half_h, persp, mm_per_px);
+        match s.camera.projection {
+            Projection::Orthographic => {
+                let ext_r = corners.iter().map(|c| (*c - center).dot(right).abs()).fold(0.0f32, f32::max) as f64;
+                let ext_u = corners.iter().map(|c| (*c - center).dot(up).abs()).fold(0.0f32, f32::max) as f64;
+                // half sizes so that the extents fill FILL_W x FILL_H of the image
+                let hh = (ext_u / FILL_H).max(ext_r / FILL_W / aspect).max(1e-3) / zoom;
+                let hw = hh * aspect;
+                half_w = hw as f32;
+                half_h = hh as f32;
+                mm_per_px = 2.0 * hh / h;
+                // Shift the view so the centre lands at CENTER_AT.
+                let du = (0.5 - CENTER_AT[0]) * 2.0 * hw;
+                let dv = (CENTER_AT[1] - 0.5) * 2.0 * hh;
+                let view_center = center + right * du as f32 + up * dv as f32;
+                origin = view_center - forward * (2.0 * radius + 1.0);
+                persp = 0.0;
+            }
+            Projection::Perspective => {
+                let tan_half = (s.camera.fov_deg.clamp(5.0, 120.0).to_radians() / 2.0).tan();
+                let fit = (radius as f64 / FILL_H).max(radius as f64 / FILL_W / aspect);
+                let dist = fit / tan_half / zoom + radius as f64;
+                half_h = tan_half as f32;
+                half_w = (tan_half * aspect) as f32;
+                mm_per_px = 2.0 * (dist - 0.0) * tan_half / h;
+                let du = (0.5 - CENTER_AT[0]) * 2.0 * tan_half * aspect * dist;
+                let dv = (CENTER_AT[1] - 0.5) * 2.0 * tan_half * dist;
+                origin = center - forward * dist as f32 + right * du as f32 + up * dv as f32;
+                persp = 1.0;
+            }
+        }
+        let screen = |d: Vec3| {
+            let v = [d.dot(right), -d.dot(up)];
+            let n = (v[0] * v[0] + v[1] * v[1]).sqrt();
+            if n < 1e-4 { [0.0, 0.0] } else { [v[0] / n, v[1] / n] }
+        };
+        let framing = Framing {
+            mm_per_px,
+            axes: [screen(Vec3::X), screen(Vec3::Y), screen(Vec3::Z)],
+        };
+
+        let mut flags = 0;
+        if s.skipping {
+            flags |= FLAG_SKIP;
+        }
+        if s.jitter {
+            flags |= FLAG_JITTER;
+        }
+        let (geo_rgb, geo_sigma) = s.geometry.unwrap_or(([0.0; 3], 0.0));
+        if s.geometry.is_some() {
+            flags |= FLAG_GEOMETRY;
+        }
+        let clip = match s.clip_plane {
+            // The plane is given in real mm; the march runs in exaggerated z.
+            Some((n, d)) => [n[0] as f32, n[1] as f32, (n[2] / k) as f32, d as f32],
+            None => [0.0; 4],
+        };
+        let (nodes, boxes) = if s.skipping {
+            occupied_bvh(packed, &lut, bmin, vox, s.geometry.is_some())
+        } else {
+            (Vec::new(), Vec::new())
+        };
+        let params = RayParams {
+            cam_origin: [origin.x, origin.y, origin.z, persp],
+            cam_right: [right.x, right.y, right.z, half_w],
+            cam_up: [up.x, up.y, up.z, half_h],
+            cam_forward: v3(forward),
+            box_min: v3(bmin),
+            box_max: v3(bmax),
+            voxel: [vox.x, vox.y, vox.z, step],
+            dims: [nx as u32, ny as u32, nz as u32, flags],
+            image: [s.width, s.height, s.mode.code(), nodes.len() as u32],
+            clip,
+            background: [s.background[0], s.background[1], s.background[2], 1.0],
+            geometry: [geo_rgb[0], geo_rgb[1], geo_rgb[2], geo_sigma as f32],
+            misc: [0.002, LUT_LEN as f32, 0.0, 0.0],
+        };
+        Scene {
+            params,
+            lut,
+            nodes,
+            boxes,
+            framing,
+        }
+    }
+}
+
+/// Bricks the transfer function can make visible, merged into runs along x, and a BVH over
+/// them (obvhs), flattened into the shader's node layout.
+pub fn occupied_bvh(packed: &Packed, lut: &[[f32; 4]], bmin: Vec3, vox: Vec3, geometry: bool) -> (Vec<GpuNode>, Vec<GpuBox>) {
+    let [nx, ny, nz] = packed.dims;
+    let (bx, by, bz) = (nx.div_ceil(BRICK), ny.div_ceil(BRICK), nz.div_ceil(BRICK));
+    let visible_q: Vec<bool> = lut.iter().map(|e| e[3] > 0.0).collect();
+    let mut visible = vec![false; bx * by * bz];
+    for k in 0..nz {
+        for j in 0..ny {
+            let row = (k * ny + j) * nx;
+            for i in 0..nx {
+                let idx = row + i;
+                let q = packed.value(idx);
+                let vis = (q != NO_DATA && visible_q[lut_index(q)]) || (geometry && packed.geometry(idx) != 0);
+                if vis {
+                    visible[((k / BRICK) * by + j / BRICK) * bx + i / BRICK] = true;
+                }
+            }
+        }
+    }
+    let mut boxes = Vec::new();
+    for k in 0..bz {
+        for j in 0..by {
+            let mut i = 0;
+            while i < bx {
+                if !visible[(k * by + j) * bx + i] {
+                    i += 1;
+                    continue;
+                }
+                let start = i;
+                while i < bx && visible[(k * by + j) * bx + i] {
+                    i += 1;
+                }
+                let lo = [start * BRICK, j * BRICK, k * BRICK];
+                let hi = [(i * BRICK).min(nx), ((j + 1) * BRICK).min(ny), ((k + 1) * BRICK).min(nz)];
+                let w = |c: usize, n: usize| bmin[c] + vox[c] * n as f32;
+                boxes.push(GpuBox {
+                    min: [w(0, lo[0]), w(1, lo[1]), w(2, lo[2])],
+                    _pad0: 0,
+                    max: [w(0, hi[0]), w(1, hi[1]), w(2, hi[2])],
+                    _pad1: 0,
+                });
+            }
+        }
+    }
+    if boxes.is_empty() {
+        return (Vec::new(), Vec::new());
+    }
+    let aabbs: Vec<Aabb> = boxes
+        .iter()
+        .map(|b| Aabb::new(Vec3::from(b.min).into(), Vec3::from(b.max).into()))
+        .collect();
+    let mut build_time = std::time::Duration::ZERO;
+    let bvh = build_bvh2(&aabbs, BvhBuildParams::fast_build(), &mut build_time);
+    // Leaves index boxes in BVH order so each leaf's boxes are contiguous.
+    let ordered: Vec<GpuBox> = bvh.primitive_indices.iter().map(|&p| boxes[p as usize]).collect();
+    let nodes = bvh
+        .nodes
+        .iter()
+        .map(|n| GpuNode {
+            min: [n.aabb.min.x, n.aabb.min.y, n.aabb.min.z],
+            count: n.prim_count,
+            max: [n.aabb.max.x, n.aabb.max.y, n.aabb.max.z],
+            first: n.first_index,
+        })
+        .collect();
+    (nodes, ordered)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layouts_match_the_shader() {
+        assert_eq!(std::mem::size_of::<RayParams>(), 13 * 16);
+        assert_eq!(std::mem::size_of::<GpuNode>(), 32);
+        assert_eq!(std::mem::offset_of!(GpuNode, max), 16);
+        assert_eq!(std::mem::offset_of!(GpuNode, first), 28);
+        assert_eq!(std::mem::size_of::<GpuBox>(), 32);
+        assert_eq!(std::mem::offset_of!(RayParams, misc), 12 * 16);
+    }
+}

@@ -1,0 +1,219 @@
+//! The volume a render marches through: one channel of the store (or a volume built in
+//! memory), quantised linearly to 16 bits with the mapping kept, plus the geometry mask.
+
+use stereoct_ingest::store::{Channel, Store, StoreError};
+
+/// Stored integer reserved for "no data" (NaN): fully transparent in every transfer function.
+pub const NO_DATA: u16 = 0;
+
+/// A linear quantisation of mm values: `lo_mm -> 1`, `hi_mm -> 65535`; NaN -> [`NO_DATA`].
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Quantizer {
+    pub lo_mm: f64,
+    pub hi_mm: f64,
+}
+
+impl Quantizer {
+    /// The mapping of chapter 4: [-0.200, 0.200] mm.
+    pub const HEIGHTS: Quantizer = Quantizer {
+        lo_mm: -0.200,
+        hi_mm: 0.200,
+    };
+
+    /// mm per quantisation step.
+    pub fn step_mm(&self) -> f64 {
+        (self.hi_mm - self.lo_mm) / 65534.0
+    }
+
+    pub fn quantize(&self, v: f32) -> u16 {
+        if v.is_nan() {
+            return NO_DATA;
+        }
+        let t = (v as f64 - self.lo_mm) / (self.hi_mm - self.lo_mm);
+        (1.0 + (t.clamp(0.0, 1.0) * 65534.0).round()) as u16
+    }
+
+    /// The mm value a stored integer stands for (NaN for [`NO_DATA`]).
+    pub fn value_mm(&self, q: u16) -> f64 {
+        if q == NO_DATA {
+            return f64::NAN;
+        }
+        self.lo_mm + (q as f64 - 1.0) * self.step_mm()
+    }
+}
+
+/// A channel volume on its grid. World coordinates are mm: voxel (i, j, k) spans
+/// `box_min + [i, j, k] * voxel_mm` to one voxel further, z up through the layers.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Volume {
+    pub dims: [usize; 3],
+    /// Voxel size in mm (x, y, z = layer spacing).
+    pub voxel_mm: [f64; 3],
+    /// World position of the lower corner of voxel (0, 0, 0), mm.
+    pub box_min_mm: [f64; 3],
+    /// Values in mm, x fastest then y then z; NaN = no data.
+    pub values: Vec<f32>,
+    /// Part mask (non-zero = part), same layout; empty when not loaded.
+    pub geometry: Vec<u8>,
+    /// Layer number of z index 0.
+    pub first_layer: u32,
+    pub channel: String,
+}
+
+impl Volume {
+    pub fn len(&self) -> usize {
+        self.dims[0] * self.dims[1] * self.dims[2]
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    pub fn index(&self, i: usize, j: usize, k: usize) -> usize {
+        (k * self.dims[1] + j) * self.dims[0] + i
+    }
+
+    /// Finite min and max in mm (None when all NaN).
+    pub fn finite_range(&self) -> Option<(f32, f32)> {
+        let mut it = self.values.iter().copied().filter(|v| v.is_finite());
+        let first = it.next()?;
+        Some(it.fold((first, first), |(lo, hi), v| (lo.min(v), hi.max(v))))
+    }
+
+    /// Loads `channel` for `layers` (inclusive) from the store, optionally cropped to
+    /// `crop_mm = [x0, x1, y0, y1]`, with the geometry mask when `with_geometry`.
+    pub fn from_store(
+        store: &Store,
+        channel: Channel,
+        layers: (u32, u32),
+        crop_mm: Option<[f64; 4]>,
+        with_geometry: bool,
+    ) -> Result<Volume, StoreError> {
+        let h = store.header();
+        let g = h.grid;
+        let (i0, i1, j0, j1) = match crop_mm {
+            Some([x0, x1, y0, y1]) => {
+                let idx = |v: f64, o: f64, n: usize| {
+                    (((v - o) / g.spacing_mm).round().max(0.0) as usize).min(n)
+                };
+                (
+                    idx(x0, g.origin_mm[0], g.nx),
+                    idx(x1, g.origin_mm[0], g.nx),
+                    idx(y0, g.origin_mm[1], g.ny),
+                    idx(y1, g.origin_mm[1], g.ny),
+                )
+            }
+            None => (0, g.nx, 0, g.ny),
+        };
+        let (nx, ny) = (i1.saturating_sub(i0), j1.saturating_sub(j0));
+        let nz = (layers.1 - layers.0 + 1) as usize;
+        let mut values = Vec::with_capacity(nx * ny * nz);
+        let mut geometry = Vec::new();
+        for layer in layers.0..=layers.1 {
+            let m = store.read_map(channel, layer)?;
+            for j in j0..j1 {
+                values.extend_from_slice(&m.data[j * g.nx + i0..j * g.nx + i1]);
+            }
+            if with_geometry {
+                let gm = store.read_geometry(layer)?;
+                for j in j0..j1 {
+                    geometry.extend_from_slice(&gm.data[j * g.nx + i0..j * g.nx + i1]);
+                }
+            }
+        }
+        let dz = h.layer_spacing_mm;
+        Ok(Volume {
+            dims: [nx, ny, nz],
+            voxel_mm: [g.spacing_mm, g.spacing_mm, dz],
+            box_min_mm: [
+                g.origin_mm[0] + (i0 as f64 - 0.5) * g.spacing_mm,
+                g.origin_mm[1] + (j0 as f64 - 0.5) * g.spacing_mm,
+                (layers.0 - h.first_layer) as f64 * dz,
+            ],
+            values,
+            geometry,
+            first_layer: layers.0,
+            channel: channel.name().to_string(),
+        })
+    }
+}
+
+/// The quantised volume as the raymarchers read it (GPU buffers and CPU alike): u16 values
+/// packed two to a u32 (low half first), geometry packed four to a u32.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Packed {
+    pub dims: [usize; 3],
+    pub values: Vec<u32>,
+    pub geometry: Vec<u32>,
+    pub quant: Quantizer,
+}
+
+impl Packed {
+    pub fn new(v: &Volume, quant: Quantizer) -> Packed {
+        let n = v.len();
+        let mut values = vec![0u32; n.div_ceil(2)];
+        for (k, &x) in v.values.iter().enumerate() {
+            values[k >> 1] |= (quant.quantize(x) as u32) << ((k & 1) * 16);
+        }
+        let mut geometry = vec![0u32; n.div_ceil(4)];
+        if v.geometry.len() == n {
+            for (k, &g) in v.geometry.iter().enumerate() {
+                let bit = u32::from(g != 0) * 255;
+                geometry[k >> 2] |= bit << ((k & 3) * 8);
+            }
+        }
+        Packed {
+            dims: v.dims,
+            values,
+            geometry,
+            quant,
+        }
+    }
+
+    #[inline]
+    pub fn value(&self, idx: usize) -> u16 {
+        ((self.values[idx >> 1] >> ((idx & 1) * 16)) & 0xffff) as u16
+    }
+
+    #[inline]
+    pub fn geometry(&self, idx: usize) -> u8 {
+        ((self.geometry[idx >> 2] >> ((idx & 3) * 8)) & 0xff) as u8
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantisation_keeps_the_mapping() {
+        let q = Quantizer::HEIGHTS;
+        assert_eq!(q.quantize(f32::NAN), NO_DATA);
+        assert_eq!(q.quantize(-0.2), 1);
+        assert_eq!(q.quantize(0.2), 65535);
+        assert_eq!(q.quantize(5.0), 65535);
+        assert_eq!(q.quantize(0.0), 32768);
+        for v in [-0.1234f32, 0.0456, 0.1999] {
+            let back = q.value_mm(q.quantize(v));
+            assert!((back - v as f64).abs() <= q.step_mm() / 2.0 + 1e-9, "{v} -> {back}");
+        }
+    }
+
+    #[test]
+    fn packing_round_trips() {
+        let v = Volume {
+            dims: [3, 1, 1],
+            voxel_mm: [0.24, 0.24, 0.06],
+            box_min_mm: [0.0; 3],
+            values: vec![0.1, f32::NAN, -0.2],
+            geometry: vec![0, 7, 0],
+            first_layer: 1,
+            channel: "unfused".into(),
+        };
+        let p = Packed::new(&v, Quantizer::HEIGHTS);
+        assert_eq!(p.value(1), NO_DATA);
+        assert_eq!(p.value(2), 1);
+        assert_eq!(p.value(0), Quantizer::HEIGHTS.quantize(0.1));
+        assert_eq!((p.geometry(0), p.geometry(1), p.geometry(2)), (0, 255, 0));
+    }
+}

@@ -1,0 +1,333 @@
+//! Analytic properties of the ray march, on the CPU reference and (where an adapter exists)
+//! the GPU, and GPU-vs-CPU agreement. `STEREOCT_REQUIRE_GPU=1` makes a missing adapter fail.
+
+#![allow(clippy::unwrap_used)]
+
+use stereoct_engine::cpu;
+use stereoct_engine::gpu::GpuContext;
+use stereoct_engine::scene::{CameraSpec, Projection, Scene, SceneSpec};
+use stereoct_engine::tf::{Mode, TfPoint, TransferSpec, sigma_from_opacity};
+use stereoct_engine::volume::{Packed, Quantizer, Volume};
+
+fn volume(dims: [usize; 3], f: impl Fn(usize, usize, usize) -> f32) -> Volume {
+    let mut values = Vec::with_capacity(dims[0] * dims[1] * dims[2]);
+    for k in 0..dims[2] {
+        for j in 0..dims[1] {
+            for i in 0..dims[0] {
+                values.push(f(i, j, k));
+            }
+        }
+    }
+    Volume {
+        dims,
+        voxel_mm: [0.24, 0.24, 0.06],
+        box_min_mm: [0.0, 0.0, 0.0],
+        values,
+        geometry: Vec::new(),
+        first_layer: 1,
+        channel: "unfused".into(),
+    }
+}
+
+/// White everywhere with one opacity (per 0.24 mm).
+fn white(opacity: f64) -> TransferSpec {
+    TransferSpec {
+        points: Some(vec![
+            TfPoint { value_um: -200.0, color: [1.0; 3], opacity },
+            TfPoint { value_um: 200.0, color: [1.0; 3], opacity },
+        ]),
+        ..TransferSpec::default()
+    }
+}
+
+fn spec(w: u32, h: u32, camera: CameraSpec) -> SceneSpec {
+    SceneSpec {
+        width: w,
+        height: h,
+        camera,
+        z_exaggeration: 1.0,
+        mode: Mode::Composite,
+        step_fraction: 0.5,
+        skipping: true,
+        jitter: true,
+        geometry: None,
+        background: [0.0; 3],
+        clip_plane: None,
+    }
+}
+
+fn scene(v: &Volume, tf: &TransferSpec, s: &SceneSpec) -> (Scene, Packed) {
+    let packed = Packed::new(v, Quantizer::HEIGHTS);
+    let lut = tf.lut(&Quantizer::HEIGHTS);
+    (Scene::build(&packed, v.box_min_mm, v.voxel_mm, lut, s), packed)
+}
+
+fn gpu() -> Option<GpuContext> {
+    match GpuContext::new() {
+        Ok(g) => Some(g),
+        Err(e) => {
+            if std::env::var("STEREOCT_REQUIRE_GPU").is_ok_and(|v| v == "1") {
+                panic!("STEREOCT_REQUIRE_GPU=1 but {e}");
+            }
+            eprintln!("skipping the GPU half: {e}");
+            None
+        }
+    }
+}
+
+/// Both backends' images of a scene (the GPU's when an adapter exists).
+fn both(scene: &Scene, packed: &Packed) -> Vec<(&'static str, Vec<[f32; 3]>)> {
+    let mut v = vec![("cpu", cpu::render(scene, packed))];
+    if let Some(g) = gpu() {
+        v.push(("gpu", g.render(scene, packed).unwrap()));
+    }
+    v
+}
+
+fn top() -> CameraSpec {
+    CameraSpec::view("top").unwrap()
+}
+
+#[test]
+fn uniform_slab_transmits_exp_minus_sigma_l() {
+    let opacity = 0.3;
+    let v = volume([20, 20, 10], |_, _, _| 0.05);
+    let tf = white(opacity);
+    let (scene, packed) = scene(&v, &tf, &spec(64, 48, top()));
+    let sigma = sigma_from_opacity(opacity, 0.24);
+    let l = 10.0 * 0.06;
+    let want = 1.0 - (-sigma * l).exp();
+    for (name, img) in both(&scene, &packed) {
+        let c = img[24 * 64 + 28][0] as f64;
+        assert!((c - want).abs() < 2e-4, "{name}: {c} vs 1 - exp(-sigma L) = {want}");
+    }
+    // A slab twice as thick transmits the square.
+    let v2 = volume([20, 20, 20], |_, _, _| 0.05);
+    let (scene2, packed2) = self::scene(&v2, &tf, &spec(64, 48, top()));
+    let c2 = cpu::render(&scene2, &packed2)[24 * 64 + 28][0] as f64;
+    assert!((c2 - (1.0 - (-sigma * 2.0 * l).exp())).abs() < 2e-4, "{c2}");
+}
+
+#[test]
+fn one_bright_voxel_lands_on_the_predicted_pixel() {
+    let (ti, tj, tk) = (30usize, 10usize, 2usize);
+    let v = volume([50, 40, 5], |i, j, k| if (i, j, k) == (ti, tj, tk) { 0.1 } else { f32::NAN });
+    let (w, h) = (500u32, 400u32);
+    let tf = TransferSpec { opacity_ref_mm: 0.06, ..white(0.99) };
+    let (scene, packed) = scene(&v, &tf, &spec(w, h, top()));
+    // Project the voxel centre with the camera the scene built.
+    let p = scene.params;
+    let c = [(ti as f32 + 0.5) * 0.24, (tj as f32 + 0.5) * 0.24, (tk as f32 + 0.5) * 0.06];
+    let rel = [c[0] - p.cam_origin[0], c[1] - p.cam_origin[1], c[2] - p.cam_origin[2]];
+    let u = (rel[0] * p.cam_right[0] + rel[1] * p.cam_right[1] + rel[2] * p.cam_right[2]) / p.cam_right[3];
+    let vv = (rel[0] * p.cam_up[0] + rel[1] * p.cam_up[1] + rel[2] * p.cam_up[2]) / p.cam_up[3];
+    let px = (u + 1.0) / 2.0 * w as f32;
+    let py = (1.0 - vv) / 2.0 * h as f32;
+    for (name, img) in both(&scene, &packed) {
+        let lit: Vec<(f32, f32)> = (0..img.len())
+            .filter(|&k| img[k][0] > 0.5)
+            .map(|k| ((k % w as usize) as f32 + 0.5, (k / w as usize) as f32 + 0.5))
+            .collect();
+        // 0.24 mm at this framing is a few pixels across: a small square, nothing else.
+        assert!((4..400).contains(&lit.len()), "{name}: {} lit pixels", lit.len());
+        let n = lit.len() as f32;
+        let cx = lit.iter().map(|p| p.0).sum::<f32>() / n;
+        let cy = lit.iter().map(|p| p.1).sum::<f32>() / n;
+        assert!((cx - px).abs() <= 1.0 && (cy - py).abs() <= 1.0, "{name}: drawn at ({cx}, {cy}), predicted ({px}, {py})");
+        assert!(img.iter().map(|c| c[0]).fold(0.0, f32::max) > 0.9, "{name}: the voxel is too faint");
+    }
+}
+
+#[test]
+fn block_of_10_by_10_by_40_voxels_is_square_from_the_front() {
+    let v = volume([30, 30, 60], |i, j, k| {
+        if (10..20).contains(&i) && (10..20).contains(&j) && (10..50).contains(&k) { 0.05 } else { f32::NAN }
+    });
+    let front = CameraSpec { projection: Projection::Orthographic, ..CameraSpec::view("front").unwrap() };
+    let (scene, packed) = scene(&v, &white(0.99), &spec(400, 400, front));
+    for (name, img) in both(&scene, &packed) {
+        let lit: Vec<(usize, usize)> = (0..400 * 400).filter(|&k| img[k][0] > 0.5).map(|k| (k % 400, k / 400)).collect();
+        let (x0, x1) = (lit.iter().map(|p| p.0).min().unwrap(), lit.iter().map(|p| p.0).max().unwrap());
+        let (y0, y1) = (lit.iter().map(|p| p.1).min().unwrap(), lit.iter().map(|p| p.1).max().unwrap());
+        let (bw, bh) = ((x1 - x0 + 1) as i64, (y1 - y0 + 1) as i64);
+        assert!(bw > 40, "{name}: block only {bw} px wide");
+        assert!((bw - bh).abs() <= 2, "{name}: {bw} x {bh} px, not square");
+    }
+}
+
+#[test]
+fn nan_voxels_and_the_hidden_band_are_invisible() {
+    let v = volume([20, 20, 6], |_, _, _| f32::NAN);
+    let (scene, packed) = scene(&v, &white(0.9), &spec(64, 48, CameraSpec::default()));
+    assert!(scene.nodes.is_empty(), "an all-NaN volume has no occupied bricks");
+    for (name, img) in both(&scene, &packed) {
+        assert!(img.iter().all(|c| *c == [0.0; 3]), "{name}: NaN drew something");
+    }
+    // Left half 29 um (inside +-30 um), right half 31 um: only the right half shows.
+    let v = volume([40, 20, 6], |i, _, _| if i < 20 { 0.029 } else { 0.031 });
+    let tf = TransferSpec {
+        hidden_band_um: Some([0.0, 30.0]),
+        ..white(0.9)
+    };
+    let (scene, packed) = self::scene(&v, &tf, &spec(200, 100, top()));
+    for (name, img) in both(&scene, &packed) {
+        let row = &img[50 * 200..51 * 200];
+        let lit: Vec<usize> = (0..200).filter(|&x| row[x][0] > 0.5).collect();
+        assert!(!lit.is_empty(), "{name}: the visible half is missing");
+        let mid = lit[0];
+        assert!((90..=110).contains(&mid), "{name}: visible from x = {mid}, expected the middle");
+        assert!((0..mid).all(|x| row[x][0] == 0.0), "{name}: the hidden half shows");
+    }
+}
+
+#[test]
+fn skipping_matches_brute_force() {
+    // Sparse blobs in a hidden background: what skipping is for.
+    let v = volume([80, 60, 30], |i, j, k| {
+        let blob = |ci: f32, cj: f32, ck: f32, r: f32| {
+            let d = ((i as f32 - ci).powi(2) + (j as f32 - cj).powi(2) + ((k as f32 - ck) * 0.5).powi(2)).sqrt();
+            d < r
+        };
+        if blob(20.0, 20.0, 10.0, 6.0) {
+            0.12
+        } else if blob(60.0, 40.0, 20.0, 8.0) {
+            -0.1
+        } else if (i + j + k) % 17 == 0 {
+            f32::NAN
+        } else {
+            0.01
+        }
+    });
+    let tf = TransferSpec {
+        hidden_band_um: Some([0.0, 30.0]),
+        opacity: 0.6,
+        ..TransferSpec::default()
+    };
+    for camera in [CameraSpec::default(), top(), CameraSpec::view("front").unwrap(), CameraSpec { projection: Projection::Perspective, ..CameraSpec::default() }] {
+        let mut s = spec(160, 120, camera);
+        let (with, packed) = scene(&v, &tf, &s);
+        s.skipping = false;
+        let (without, _) = scene(&v, &tf, &s);
+        assert!(!with.nodes.is_empty() && with.boxes.len() < 80 * 60 * 30 / 512);
+        let (a, b) = (cpu::render(&with, &packed), cpu::render(&without, &packed));
+        let worst = a.iter().zip(&b).flat_map(|(x, y)| (0..3).map(move |c| (x[c] - y[c]).abs())).fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "{camera:?}: skipping differs from brute force by {worst}");
+        assert!(a.iter().any(|c| c[0] > 0.3), "nothing drawn");
+        if let Some(g) = gpu() {
+            let ga = g.render(&with, &packed).unwrap();
+            let gb = g.render(&without, &packed).unwrap();
+            let worst = ga.iter().zip(&gb).flat_map(|(x, y)| (0..3).map(move |c| (x[c] - y[c]).abs())).fold(0.0f32, f32::max);
+            assert!(worst < 1e-4, "gpu {camera:?}: skipping differs from brute force by {worst}");
+        }
+    }
+}
+
+#[test]
+fn mip_and_minip_pick_the_extremes() {
+    let vals = [0.05f32, 0.15, 0.1, -0.12];
+    let v = volume([10, 10, 4], |_, _, k| vals[k]);
+    let tf = TransferSpec {
+        colormap: stereoct_engine::colormap::Colormap::Grayscale,
+        ..TransferSpec::default()
+    };
+    let mut s = spec(40, 40, top());
+    s.mode = Mode::Mip;
+    let (scene, packed) = scene(&v, &tf, &s);
+    let gray = |mm: f64| ((mm + 0.2) / 0.4) as f32;
+    for (name, img) in both(&scene, &packed) {
+        assert!((img[20 * 40 + 20][0] - gray(0.15)).abs() < 2e-3, "{name}: MIP {:?}", img[20 * 40 + 20]);
+    }
+    s.mode = Mode::Minip;
+    let (scene, packed) = self::scene(&v, &tf, &s);
+    for (name, img) in both(&scene, &packed) {
+        assert!((img[20 * 40 + 20][0] - gray(-0.12)).abs() < 2e-3, "{name}: MinIP {:?}", img[20 * 40 + 20]);
+    }
+}
+
+#[test]
+fn gpu_matches_the_cpu_reference() {
+    let Some(g) = gpu() else { return };
+    let v = volume([120, 90, 40], |i, j, k| {
+        let x = i as f32 * 0.24;
+        let y = j as f32 * 0.24;
+        let z = 0.08 * (x / 3.0).sin() * (y / 4.0).cos() + 0.002 * k as f32;
+        if (i * 7 + j * 3 + k) % 29 == 0 { f32::NAN } else { z }
+    });
+    let tf = TransferSpec { hidden_band_um: Some([0.0, 30.0]), opacity: 0.5, ..TransferSpec::default() };
+    let mut s = spec(256, 192, CameraSpec::default());
+    s.background = [0.97, 0.97, 0.98];
+    let (scene, packed) = scene(&v, &tf, &s);
+    let (c, gp) = (cpu::render(&scene, &packed), g.render(&scene, &packed).unwrap());
+    let to8 = |img: &[[f32; 3]]| stereoct_engine_rgba(img);
+    let dir = std::env::temp_dir().join("stereoct-test-failures");
+    let r = stereoct_engine::compare::check(&to8(&c), &to8(&gp), 256, 192, 3, 0.002, &dir.join("gpu_vs_cpu.png"));
+    assert!(r.is_ok(), "{}", r.unwrap_err());
+}
+
+fn stereoct_engine_rgba(img: &[[f32; 3]]) -> Vec<u8> {
+    img.iter()
+        .flat_map(|p| [p[0], p[1], p[2], 1.0].map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8))
+        .collect()
+}
+
+#[test]
+fn shaders_validate_with_naga() {
+    let mut checked = 0;
+    for entry in std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../shaders")).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "wgsl") {
+            let src = std::fs::read_to_string(&path).unwrap();
+            let module = naga::front::wgsl::parse_str(&src).unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)));
+            naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
+                .validate(&module)
+                .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)));
+            checked += 1;
+        }
+    }
+    assert!(checked >= 1, "no shaders found");
+    assert_eq!(stereoct_engine::gpu::RAYMARCH_WGSL, include_str!("../../shaders/raymarch.wgsl"));
+}
+
+#[test]
+fn shader_struct_offsets_match_rust() {
+    let src = stereoct_engine::gpu::RAYMARCH_WGSL;
+    let module = naga::front::wgsl::parse_str(src).unwrap();
+    let mut layouter = naga::proc::Layouter::default();
+    layouter.update(module.to_ctx()).unwrap();
+    let find = |name: &str| {
+        module
+            .types
+            .iter()
+            .find(|(_, t)| t.name.as_deref() == Some(name))
+            .map(|(h, t)| (h, t.inner.clone()))
+            .unwrap()
+    };
+    let check = |name: &str, size: usize, offsets: &[(&str, usize)]| {
+        let (h, inner) = find(name);
+        assert_eq!(layouter[h].size as usize, size, "{name} size");
+        if let naga::TypeInner::Struct { members, .. } = inner {
+            for (field, off) in offsets {
+                let m = members.iter().find(|m| m.name.as_deref() == Some(*field)).unwrap();
+                assert_eq!(m.offset as usize, *off, "{name}.{field}");
+            }
+        } else {
+            panic!("{name} is not a struct");
+        }
+    };
+    use std::mem::{offset_of, size_of};
+    use stereoct_engine::scene::{GpuBox, GpuNode, RayParams};
+    check(
+        "Params",
+        size_of::<RayParams>(),
+        &[
+            ("cam_origin", offset_of!(RayParams, cam_origin)),
+            ("voxel", offset_of!(RayParams, voxel)),
+            ("dims", offset_of!(RayParams, dims)),
+            ("image", offset_of!(RayParams, image)),
+            ("geometry", offset_of!(RayParams, geometry)),
+            ("misc", offset_of!(RayParams, misc)),
+        ],
+    );
+    check("Node", size_of::<GpuNode>(), &[("count", offset_of!(GpuNode, count)), ("max", offset_of!(GpuNode, max)), ("first", offset_of!(GpuNode, first))]);
+    check("Box3", size_of::<GpuBox>(), &[("max", offset_of!(GpuBox, max))]);
+}

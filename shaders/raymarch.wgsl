@@ -1,0 +1,284 @@
+// Front-to-back emission-absorption ray marching through a quantised build volume, with
+// empty-space skipping over a BVH of occupied boxes. Mirrors engine/src/cpu.rs line by line;
+// change both together.
+
+// Keep in sync with RayParams in engine/src/scene.rs.
+struct Params {
+    cam_origin: vec4<f32>,
+    cam_right: vec4<f32>,
+    cam_up: vec4<f32>,
+    cam_forward: vec4<f32>,
+    box_min: vec4<f32>,
+    box_max: vec4<f32>,
+    voxel: vec4<f32>,
+    dims: vec4<u32>,
+    image: vec4<u32>,
+    clip: vec4<f32>,
+    background: vec4<f32>,
+    geometry: vec4<f32>,
+    misc: vec4<f32>,
+}
+
+// Keep in sync with GpuNode / GpuBox in engine/src/scene.rs.
+struct Node {
+    min: vec3<f32>,
+    count: u32,
+    max: vec3<f32>,
+    first: u32,
+}
+
+struct Box3 {
+    min: vec3<f32>,
+    pad0: u32,
+    max: vec3<f32>,
+    pad1: u32,
+}
+
+const FLAG_SKIP: u32 = 1u;
+const FLAG_JITTER: u32 = 2u;
+const FLAG_GEOMETRY: u32 = 4u;
+const STACK: u32 = 64u;
+const MAX_SAMPLES: u32 = 1048576u;
+const LUT_LEN: u32 = 1024u;
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> values: array<u32>;
+@group(0) @binding(2) var<storage, read> geometry: array<u32>;
+@group(0) @binding(3) var<storage, read> lut: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read> nodes: array<Node>;
+@group(0) @binding(5) var<storage, read> boxes: array<Box3>;
+@group(0) @binding(6) var<storage, read_write> out_rgb: array<vec4<f32>>;
+
+fn pcg(v: u32) -> u32 {
+    let state = v * 747796405u + 2891336453u;
+    let word = ((state >> ((state >> 28u) + 4u)) ^ state) * 277803737u;
+    return (word >> 22u) ^ word;
+}
+
+fn jitter(px: u32, py: u32) -> f32 {
+    return f32(pcg(px + pcg(py)) >> 8u) / 16777216.0;
+}
+
+struct Ray {
+    o: vec3<f32>,
+    d: vec3<f32>,
+    inv: vec3<f32>,
+}
+
+fn safe_inv(d: f32) -> f32 {
+    var s = d;
+    if (abs(d) < 1e-9) {
+        if (d < 0.0) { s = -1e-9; } else { s = 1e-9; }
+    }
+    return 1.0 / s;
+}
+
+fn slab(r: Ray, bmin: vec3<f32>, bmax: vec3<f32>) -> vec2<f32> {
+    let ta = (bmin - r.o) * r.inv;
+    let tb = (bmax - r.o) * r.inv;
+    let lo = min(ta, tb);
+    let hi = max(ta, tb);
+    return vec2<f32>(max(max(lo.x, lo.y), lo.z), min(min(hi.x, hi.y), hi.z));
+}
+
+fn camera_ray(px: u32, py: u32) -> Ray {
+    let u = (f32(px) + 0.5) / f32(p.image.x) * 2.0 - 1.0;
+    let v = 1.0 - (f32(py) + 0.5) / f32(p.image.y) * 2.0;
+    let r = p.cam_right;
+    let up = p.cam_up;
+    var ray: Ray;
+    if (p.cam_origin.w > 0.5) {
+        let d = p.cam_forward.xyz + r.xyz * (u * r.w) + up.xyz * (v * up.w);
+        ray.o = p.cam_origin.xyz;
+        ray.d = d / sqrt(dot(d, d));
+    } else {
+        ray.o = p.cam_origin.xyz + r.xyz * (u * r.w) + up.xyz * (v * up.w);
+        ray.d = p.cam_forward.xyz;
+    }
+    ray.inv = vec3<f32>(safe_inv(ray.d.x), safe_inv(ray.d.y), safe_inv(ray.d.z));
+    return ray;
+}
+
+// x: entry (clamped to t), y: exit, z: 1 when a box was found.
+fn next_box(r: Ray, t: f32) -> vec3<f32> {
+    var best_a = 3.0e38;
+    var best_b = 0.0;
+    var found = false;
+    var stack: array<u32, 64>;
+    var sp = 1u;
+    stack[0] = 0u;
+    while (sp > 0u) {
+        sp = sp - 1u;
+        let n = nodes[stack[sp]];
+        let ab = slab(r, n.min, n.max);
+        if (ab.y <= t || ab.x > ab.y || max(ab.x, t) >= best_a) {
+            continue;
+        }
+        if (n.count > 0u) {
+            for (var k = n.first; k < n.first + n.count; k = k + 1u) {
+                let bx = boxes[k];
+                let pab = slab(r, bx.min, bx.max);
+                let pa = max(pab.x, t);
+                if (pab.y > t && pa <= pab.y && pa < best_a) {
+                    best_a = pa;
+                    best_b = pab.y;
+                    found = true;
+                }
+            }
+        } else if (sp + 2u <= STACK) {
+            let c0 = nodes[n.first];
+            let c1 = nodes[n.first + 1u];
+            let t0 = slab(r, c0.min, c0.max).x;
+            let t1 = slab(r, c1.min, c1.max).x;
+            if (t0 <= t1) {
+                stack[sp] = n.first + 1u;
+                stack[sp + 1u] = n.first;
+            } else {
+                stack[sp] = n.first;
+                stack[sp + 1u] = n.first + 1u;
+            }
+            sp = sp + 2u;
+        }
+    }
+    var f = 0.0;
+    if (found) { f = 1.0; }
+    return vec3<f32>(best_a, best_b, f);
+}
+
+fn lut_index(q: u32) -> u32 {
+    return ((q - 1u) * (LUT_LEN - 1u) + 32767u) / 65534u;
+}
+
+fn value_at(idx: u32) -> u32 {
+    return (values[idx >> 1u] >> ((idx & 1u) * 16u)) & 0xffffu;
+}
+
+fn geometry_at(idx: u32) -> u32 {
+    return (geometry[idx >> 2u] >> ((idx & 3u) * 8u)) & 0xffu;
+}
+
+struct Acc {
+    rgb: vec3<f32>,
+    t: f32,
+    best: u32,
+    found: bool,
+}
+
+fn sample(r: Ray, t: f32, acc: ptr<function, Acc>) {
+    let pos = r.o + r.d * t;
+    let cn = p.clip.xyz;
+    if (any(cn != vec3<f32>(0.0)) && dot(cn, pos) > p.clip.w) {
+        return;
+    }
+    let f = floor((pos - p.box_min.xyz) / p.voxel.xyz);
+    let hi = vec3<f32>(f32(p.dims.x - 1u), f32(p.dims.y - 1u), f32(p.dims.z - 1u));
+    let ijk = vec3<u32>(min(max(f, vec3<f32>(0.0)), hi));
+    let idx = (ijk.z * p.dims.y + ijk.y) * p.dims.x + ijk.x;
+    let q = value_at(idx);
+    var sigma_v = 0.0;
+    var col_v = vec3<f32>(0.0);
+    if (q != 0u) {
+        let e = lut[lut_index(q)];
+        sigma_v = e.w;
+        col_v = e.xyz;
+    }
+    let mode = p.image.z;
+    if (mode != 0u) {
+        if (sigma_v > 0.0) {
+            var better = q < (*acc).best;
+            if (mode == 1u) { better = q > (*acc).best; }
+            if (!(*acc).found || better) {
+                (*acc).best = q;
+                (*acc).found = true;
+            }
+        }
+        return;
+    }
+    var sigma_g = 0.0;
+    if ((p.dims.w & FLAG_GEOMETRY) != 0u && geometry_at(idx) != 0u) {
+        sigma_g = p.geometry.w;
+    }
+    let sigma = sigma_v + sigma_g;
+    if (sigma > 0.0) {
+        let alpha = 1.0 - exp(-sigma * p.voxel.w);
+        let col = (col_v * sigma_v + p.geometry.xyz * sigma_g) / sigma;
+        (*acc).rgb = (*acc).rgb + (*acc).t * alpha * col;
+        (*acc).t = (*acc).t * (1.0 - alpha);
+    }
+}
+
+fn shade(px: u32, py: u32) -> vec3<f32> {
+    let bg = p.background.xyz;
+    let r = camera_ray(px, py);
+    let te = slab(r, p.box_min.xyz, p.box_max.xyz);
+    let t_enter = max(te.x, 0.0);
+    let t_exit = te.y;
+    if (t_enter >= t_exit) {
+        return bg;
+    }
+    let step = p.voxel.w;
+    var jit = 0.5;
+    if ((p.dims.w & FLAG_JITTER) != 0u) {
+        jit = jitter(px, py);
+    }
+    var acc: Acc;
+    acc.rgb = vec3<f32>(0.0);
+    acc.t = 1.0;
+    acc.best = 0u;
+    acc.found = false;
+    let stop = p.misc.x;
+    let composite = p.image.z == 0u;
+    var taken = 0u;
+    if ((p.dims.w & FLAG_SKIP) != 0u) {
+        if (p.image.w > 0u) {
+            var t = t_enter;
+            var k_next = 0.0;
+            loop {
+                let nb = next_box(r, t);
+                if (nb.z < 0.5) { break; }
+                let a = nb.x;
+                let b = min(nb.y, t_exit);
+                if (a >= t_exit) { break; }
+                var k = max(k_next, floor((a - t_enter) / step - jit));
+                loop {
+                    let tk = t_enter + (k + jit) * step;
+                    if (tk >= b || taken >= MAX_SAMPLES) { break; }
+                    if (tk >= t_enter) {
+                        sample(r, tk, &acc);
+                        taken = taken + 1u;
+                    }
+                    k = k + 1.0;
+                    if (composite && acc.t < stop) { break; }
+                }
+                k_next = k;
+                if ((composite && acc.t < stop) || b >= t_exit) { break; }
+                t = b;
+            }
+        }
+    } else {
+        var k = 0.0;
+        loop {
+            let tk = t_enter + (k + jit) * step;
+            if (tk >= t_exit || taken >= MAX_SAMPLES) { break; }
+            sample(r, tk, &acc);
+            taken = taken + 1u;
+            k = k + 1.0;
+            if (composite && acc.t < stop) { break; }
+        }
+    }
+    if (composite) {
+        return acc.rgb + acc.t * bg;
+    }
+    if (acc.found) {
+        return lut[lut_index(acc.best)].xyz;
+    }
+    return bg;
+}
+
+@compute @workgroup_size(8, 8, 1)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if (gid.x >= p.image.x || gid.y >= p.image.y) {
+        return;
+    }
+    out_rgb[gid.y * p.image.x + gid.x] = vec4<f32>(shade(gid.x, gid.y), 1.0);
+}
