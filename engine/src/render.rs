@@ -58,7 +58,7 @@ impl Preset {
         let base = RenderSpec::default();
         let enhanced = TransferSpec {
             colormap: Colormap::CoolWarm,
-            range_um: [-200.0, 200.0],
+            range_um: [-120.0, 120.0],
             hidden_band_um: Some([0.0, 30.0]),
             opacity: 0.7,
             ..TransferSpec::default()

@@ -420,7 +420,7 @@ impl World {
                 length_mm: 7.0,
                 width_mm: 0.5,
                 first_layer: (n * 3 / 10).max(2).min(n),
-                height_um: 120.0,
+                height_um: 220.0,
             },
             Preset::Turbine => Lifting {
                 corner_mm: [82.0 - 7.0 * FRAC_1_SQRT_2, 22.0 + 7.0 * FRAC_1_SQRT_2],
@@ -431,7 +431,7 @@ impl World {
                 length_mm: 4.0,
                 width_mm: 0.5,
                 first_layer: (n * 3 / 10).max(2).min(n),
-                height_um: 120.0,
+                height_um: 220.0,
             },
         };
         let pocket_count = 2 + n / 10;
@@ -463,10 +463,15 @@ impl World {
                     a[3].max(b[3]),
                 ]
             });
+        // A broad depression across the spread span of the parts it runs over: the lower
+        // row of extrusions, or the turbine.
         let band = Band {
-            box_mm: [bb[0], bb[1], bb[2] + 4.0, bb[3] - 4.0],
-            falloff_mm: 5.0,
-            depth_um: 45.0,
+            box_mm: match params.preset {
+                Preset::Extrusion => [bb[0], bb[1], 12.0, 30.0],
+                Preset::Turbine => [bb[0], bb[1], bb[2] + 4.0, bb[3] - 4.0],
+            },
+            falloff_mm: 4.0,
+            depth_um: 50.0,
         };
         let waves = (0..3u64)
             .map(|k| {

@@ -29,10 +29,11 @@ fn tiff_err(path: &Path) -> impl Fn(tiff::TiffError) -> ExportError + '_ {
     }
 }
 
-/// `x` as a reduced fraction `n / d` with `d <= 10^6`.
-fn rational(x: f64) -> Rational {
-    let d = 1_000_000u64;
-    let n = (x * d as f64).round().clamp(1.0, f64::from(u32::MAX)) as u64;
+/// Pixels per millimetre for a pixel of `spacing_mm`, as the reduced fraction
+/// `10^6 / round(spacing_um * 1000)` (0.24 mm gives 25 / 6).
+fn per_mm(spacing_mm: f64) -> Rational {
+    let n = 1_000_000u64;
+    let d = (spacing_mm * 1e6).round().clamp(1.0, f64::from(u32::MAX)) as u64;
     let (mut a, mut b) = (n, d);
     while b != 0 {
         (a, b) = (b, a % b);
@@ -126,8 +127,8 @@ fn page_tags(
     } else {
         1
     };
-    let res_x = rational(1.0 / ctx.spacing_mm[0]);
-    let res_y = rational(1.0 / ctx.spacing_mm[1]);
+    let res_x = per_mm(ctx.spacing_mm[0]);
+    let res_y = per_mm(ctx.spacing_mm[1]);
     dir.write_tag(Tag::NewSubfileType, 0u32)?;
     dir.write_tag(Tag::ImageWidth, u32::try_from(ctx.nx)?)?;
     dir.write_tag(Tag::ImageLength, u32::try_from(ctx.ny)?)?;

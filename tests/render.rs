@@ -1,0 +1,162 @@
+//! Renders of the synthetic sample: golden images per preset (CPU reference), GPU against
+//! CPU on every preset, and the render command's errors.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use stereoct_engine::compare;
+use stereoct_engine::render::{self, Backend, FrameInfo, Marcher, Preset, RenderSpec};
+use stereoct_ingest::pipeline::{IngestOptions, ingest};
+use stereoct_ingest::store::Store;
+use stereoct_ingest::synth::{self, SynthParams};
+
+mod common;
+use common::run;
+
+/// One small sample store shared by the tests of this file.
+fn sample() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("stereoct-render-sample-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let params = SynthParams {
+            layers: 6,
+            seed: 1,
+            ..SynthParams::default()
+        };
+        synth::synth(&dir.join("build"), &params, &|| {}).unwrap();
+        let mut opts = IngestOptions::new(dir.join("s.zarr"));
+        opts.force = true;
+        ingest(&dir.join("build"), &opts, &|| {}).unwrap();
+        dir.join("s.zarr")
+    })
+}
+
+fn spec(preset: Preset, backend: Backend) -> RenderSpec {
+    RenderSpec {
+        size: [320, 240],
+        backend,
+        ..preset.spec()
+    }
+}
+
+fn frame(store: &Store, spec: &RenderSpec, m: &Marcher) -> Vec<u8> {
+    let info = FrameInfo {
+        build_name: "sample".into(),
+        spread: Some(([1.0, 0.0], "+X".into())),
+    };
+    render::render_store(store, spec, m, &info).unwrap().rgba
+}
+
+fn failures() -> PathBuf {
+    std::env::temp_dir().join("stereoct-test-failures")
+}
+
+/// Golden images were made by the CPU reference on this kind of machine
+/// (`STEREOCT_BLESS=1 cargo test --release --test render golden`); bounded by 2 levels a
+/// channel on at most 0.5 % of the pixels, which allows for libm differences in exp().
+#[test]
+fn golden_images_per_preset() {
+    let store = Store::open(sample()).unwrap();
+    let bless = std::env::var("STEREOCT_BLESS").is_ok_and(|v| v == "1");
+    let golden_dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden");
+    for preset in Preset::ALL {
+        let got = frame(&store, &spec(preset, Backend::Cpu), &Marcher::Cpu);
+        let path = golden_dir.join(format!("{}.png", preset.name()));
+        if bless {
+            image::RgbaImage::from_raw(320, 240, got.clone()).unwrap().save(&path).unwrap();
+        }
+        let want = image::open(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).to_rgba8().into_raw();
+        let r = compare::check(&want, &got, 320, 240, 2, 0.005, &failures().join(format!("golden-{}.png", preset.name())));
+        assert!(r.is_ok(), "{}: {}", preset.name(), r.unwrap_err());
+        // Not a blank frame: the volume covers a good part of it.
+        let bg = &got[..4];
+        let drawn = got.chunks_exact(4).filter(|p| p != &bg).count();
+        assert!(drawn > 320 * 240 / 10, "{}: only {drawn} pixels drawn", preset.name());
+    }
+}
+
+#[test]
+fn gpu_matches_cpu_on_every_preset() {
+    let gpu = match Marcher::open(Backend::Gpu) {
+        Ok(m) => m,
+        Err(e) => {
+            assert!(
+                !std::env::var("STEREOCT_REQUIRE_GPU").is_ok_and(|v| v == "1"),
+                "STEREOCT_REQUIRE_GPU=1 but {e}"
+            );
+            eprintln!("no GPU adapter, skipping: {e}");
+            return;
+        }
+    };
+    let store = Store::open(sample()).unwrap();
+    for preset in Preset::ALL {
+        let cpu = frame(&store, &spec(preset, Backend::Cpu), &Marcher::Cpu);
+        let g = frame(&store, &spec(preset, Backend::Gpu), &gpu);
+        // f32 on both sides; exp() and fused multiply-adds differ in the last bits, which
+        // moves a pixel by a level at most, on a handful of pixels.
+        let r = compare::check(&cpu, &g, 320, 240, 3, 0.002, &failures().join(format!("gpu-{}.png", preset.name())));
+        assert!(r.is_ok(), "{} on {}: {}", preset.name(), gpu.describe(), r.unwrap_err());
+    }
+}
+
+#[test]
+fn render_command_writes_pngs_and_rejects_bad_requests() {
+    let s = sample().to_str().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("a.png");
+    let o = out.to_str().unwrap();
+    let (c, text, e) = run(&["render", s, "--preset", "thickness", "--size", "200x150", "--backend", "cpu", "--out", o, "--json"]);
+    assert_eq!(c, 0, "{e}");
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(v["backend"], "cpu reference");
+    let img = image::open(&out).unwrap();
+    assert_eq!((img.width(), img.height()), (200, 150));
+    // Turntable: N numbered frames.
+    let (c, _, e) = run(&["render", s, "--size", "64x48", "--backend", "cpu", "--turntable", "3", "--no-annotate", "--out", o]);
+    assert_eq!(c, 0, "{e}");
+    for k in 0..3 {
+        assert!(dir.path().join(format!("a-{k:03}.png")).exists());
+    }
+    // A spec file with a typo names its line.
+    let spec = dir.path().join("s.toml");
+    std::fs::write(&spec, "preset = \"enhanced\"\nsize = [64, 48]\n[transfer]\nopacty = 0.5\n").unwrap();
+    let (c, _, e) = run(&["render", s, "--spec", spec.to_str().unwrap(), "--out", o]);
+    assert_eq!(c, 1, "{e}");
+    assert!(e.contains("s.toml") && e.contains("opacty"), "{e}");
+    for (args, code, needle) in [
+        (vec!["--channel", "nope"], 2, "unknown channel"),
+        (vec!["--preset", "fancy"], 2, "unknown preset"),
+        (vec!["--layers", "3..40"], 2, "layer 7 is not in the store"),
+        (vec!["--view", "diagonal"], 2, "unknown view"),
+        (vec!["--colormap", "rainbow"], 2, "unknown colormap"),
+        (vec!["--size", "10x10"], 2, "16-8192"),
+    ] {
+        let mut a = vec!["render", s, "--backend", "cpu", "--out", o];
+        a.extend(args.iter());
+        let (c, _, e) = run(&a);
+        assert_eq!(c, code, "{args:?}: {e}");
+        assert!(e.contains(needle), "{args:?}: {e}");
+    }
+    let (c, _, e) = run(&["render", dir.path().to_str().unwrap(), "--out", o]);
+    assert_eq!(c, 1);
+    assert!(e.contains("not a stereoct store"), "{e}");
+}
+
+#[test]
+fn sample_specs_parse() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("samples");
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "toml") {
+            let text = std::fs::read_to_string(&p).unwrap();
+            let s = RenderSpec::from_toml(&text, &p).unwrap_or_else(|e| panic!("{e}"));
+            s.channel().unwrap();
+            n += 1;
+        }
+    }
+    assert!(n >= 3, "{n} sample specs");
+}
