@@ -99,17 +99,17 @@ fn camera_ray(px: u32, py: u32) -> Ray {
     return ray;
 }
 
-// x: entry (clamped to t), y: exit, z: 1 when a box was found.
-fn next_box(r: Ray, t: f32) -> vec3<f32> {
+// x: entry (clamped to t), y: exit, z: 1 when a box was found. The stack lives in the
+// caller so it is not zeroed again on every call.
+fn next_box(r: Ray, t: f32, stack: ptr<function, array<u32, 64>>) -> vec3<f32> {
     var best_a = 3.0e38;
     var best_b = 0.0;
     var found = false;
-    var stack: array<u32, 64>;
     var sp = 1u;
-    stack[0] = 0u;
+    (*stack)[0] = 0u;
     while (sp > 0u) {
         sp = sp - 1u;
-        let n = nodes[stack[sp]];
+        let n = nodes[(*stack)[sp]];
         let ab = slab(r, n.min, n.max);
         if (ab.y <= t || ab.x > ab.y || max(ab.x, t) >= best_a) {
             continue;
@@ -131,11 +131,11 @@ fn next_box(r: Ray, t: f32) -> vec3<f32> {
             let t0 = slab(r, c0.min, c0.max).x;
             let t1 = slab(r, c1.min, c1.max).x;
             if (t0 <= t1) {
-                stack[sp] = n.first + 1u;
-                stack[sp + 1u] = n.first;
+                (*stack)[sp] = n.first + 1u;
+                (*stack)[sp + 1u] = n.first;
             } else {
-                stack[sp] = n.first;
-                stack[sp + 1u] = n.first + 1u;
+                (*stack)[sp] = n.first;
+                (*stack)[sp + 1u] = n.first + 1u;
             }
             sp = sp + 2u;
         }
@@ -233,8 +233,9 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
         if (p.image.w > 0u) {
             var t = t_enter;
             var k_next = 0.0;
+            var stack: array<u32, 64>;
             loop {
-                let nb = next_box(r, t);
+                let nb = next_box(r, t, &stack);
                 if (nb.z < 0.5) { break; }
                 let a = nb.x;
                 let b = min(nb.y, t_exit);

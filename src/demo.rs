@@ -6,7 +6,9 @@ use stereoct_ingest::pipeline::{self, IngestOptions};
 use stereoct_ingest::store::Store;
 use stereoct_ingest::synth::{self, SynthParams};
 
-use crate::{CmdResult, ingest_cmd, progress};
+use stereoct_engine::render::{Marcher, Preset, RenderSpec};
+
+use crate::{CmdResult, ingest_cmd, progress, render_cmd};
 
 #[derive(clap::Args, Debug)]
 pub struct DemoArgs {
@@ -55,6 +57,29 @@ pub fn run(args: &DemoArgs) -> CmdResult {
     std::fs::write(&info_path, serde_json::to_string_pretty(&info)?)
         .map_err(|e| anyhow::anyhow!("{}: {e}", info_path.display()))?;
     println!("info:   {}", info_path.display());
+
+    // Every preset of chapter 4, on the GPU when there is one.
+    let marcher = Marcher::open(stereoct_engine::render::Backend::Auto)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let renders = args.out.join("renders");
+    let t0 = std::time::Instant::now();
+    for preset in Preset::ALL {
+        let mut spec: RenderSpec = preset.spec();
+        if preset == Preset::Enhanced || preset == Preset::Overlay || preset == Preset::Raw {
+            spec.channel = "unfused".into();
+        }
+        render_cmd::render_to(&store, &spec, &marcher, &renders.join(format!("{}.png", preset.name())), None)?;
+    }
+    let mut fused = Preset::Enhanced.spec();
+    fused.channel = "fused".into();
+    render_cmd::render_to(&store, &fused, &marcher, &renders.join("enhanced-fused.png"), None)?;
+    println!(
+        "render: {} presets with the {} in {:.1} s -> {}",
+        Preset::ALL.len() + 1,
+        marcher.describe(),
+        t0.elapsed().as_secs_f64(),
+        renders.display()
+    );
     println!("next:   stereoct info {}", store_path.display());
     Ok(())
 }

@@ -97,7 +97,11 @@ fn build_store(path: &Path, layers: &[u32]) -> Store {
             geometry: Mask2 {
                 nx: NX,
                 ny: NY,
-                data: map(Channel::Geometry).data.iter().map(|&v| v as u8).collect(),
+                data: map(Channel::Geometry)
+                    .data
+                    .iter()
+                    .map(|&v| v as u8)
+                    .collect(),
             },
         };
         store.write_layer(&data, json!({"layer": layer})).unwrap();
@@ -224,11 +228,17 @@ fn check_drishti(path: &Path, bytes_per_voxel: usize, nz: usize) -> (String, Vec
     let text = fs::read_to_string(path).unwrap();
     let lines: Vec<&str> = text.lines().collect();
     assert_eq!(lines[0], "<!DOCTYPE Drishti_Header>");
-    assert_eq!(lines[1], "<PvlDotNcFileHeader>", "line 2 must be exactly this");
+    assert_eq!(
+        lines[1], "<PvlDotNcFileHeader>",
+        "line 2 must be exactly this"
+    );
     assert!(!text.contains("<?xml"));
     assert!(text.trim_end().ends_with("</PvlDotNcFileHeader>"));
     assert_eq!(tag(&text, "rawfile"), "");
-    assert_eq!(numbers(tag(&text, "gridsize")), [nz as f64, NY as f64, NX as f64]);
+    assert_eq!(
+        numbers(tag(&text, "gridsize")),
+        [nz as f64, NY as f64, NX as f64]
+    );
     assert_eq!(numbers(tag(&text, "voxelsize")), [0.24, 0.24, 0.06]);
     assert_eq!(tag(&text, "voxelunit"), "millimeter");
     let slab: usize = tag(&text, "slabsize").parse().unwrap();
@@ -316,7 +326,10 @@ fn drishti_channels_follow_the_reader_rules_on_one_grid() {
         .count();
     assert!(no_data > 0);
     assert_eq!(thick.no_data_voxels, no_data as u64);
-    assert!(matches!(thick.mapping, ValueMapping::Linear { no_data: 0, .. }));
+    assert!(matches!(
+        thick.mapping,
+        ValueMapping::Linear { no_data: 0, .. }
+    ));
 }
 
 #[test]
@@ -350,7 +363,10 @@ fn drishti_refuses_float_and_more_than_four_volumes() {
         &with(opts(Format::Drishti, &out), |o| o.dtype = Some(Dtype::F32)),
     )
     .unwrap_err();
-    assert!(err.is_usage() && err.to_string().contains("8- or 16-bit"), "{err}");
+    assert!(
+        err.is_usage() && err.to_string().contains("8- or 16-bit"),
+        "{err}"
+    );
     let err = export::export(
         &fx.store,
         &with(opts(Format::Drishti, &out), |o| {
@@ -358,7 +374,10 @@ fn drishti_refuses_float_and_more_than_four_volumes() {
         }),
     )
     .unwrap_err();
-    assert!(err.is_usage() && err.to_string().contains("at most 4"), "{err}");
+    assert!(
+        err.is_usage() && err.to_string().contains("at most 4"),
+        "{err}"
+    );
     assert!(fx.outputs().is_empty());
 }
 
@@ -418,7 +437,7 @@ fn vti_holds_every_channel_and_decodes_to_the_store() {
     let fx = fixture();
     let out = fx.out("all.vti");
     let s = fx.export(&with(opts(Format::Vti, &out), |o| o.layers = Some((4, 6))));
-    assert_eq!(s.files, [out.clone()]);
+    assert_eq!(s.files.as_slice(), std::slice::from_ref(&out));
     let v = read_vti(&out);
     let file_tag = &v.header[v.header.find("<VTKFile").unwrap()..];
     assert_eq!(attr(file_tag, "type"), "ImageData");
@@ -426,11 +445,17 @@ fn vti_holds_every_channel_and_decodes_to_the_store() {
     assert_eq!(attr(file_tag, "byte_order"), "LittleEndian");
     assert!(!file_tag[..file_tag.find('>').unwrap()].contains("compressor"));
     let image = &v.header[v.header.find("<ImageData").unwrap()..];
-    assert_eq!(attr(image, "WholeExtent"), format!("0 {} 0 {} 0 2", NX - 1, NY - 1));
+    assert_eq!(
+        attr(image, "WholeExtent"),
+        format!("0 {} 0 {} 0 2", NX - 1, NY - 1)
+    );
     assert_eq!(numbers(attr(image, "Spacing")), [0.24, 0.24, 0.06]);
     let origin = numbers(attr(image, "Origin"));
     assert_eq!(origin[..2], ORIGIN);
-    assert!((origin[2] - 3.0 * 0.06).abs() < 1e-12, "layer 4 sits at z = 0.18 mm");
+    assert!(
+        (origin[2] - 3.0 * 0.06).abs() < 1e-12,
+        "layer 4 sits at z = 0.18 mm"
+    );
     let names: Vec<&str> = v.arrays.iter().map(|a| a.0.as_str()).collect();
     let all: Vec<&str> = Channel::ALL.iter().map(|c| c.name()).collect();
     assert_eq!(names, all);
@@ -439,7 +464,10 @@ fn vti_holds_every_channel_and_decodes_to_the_store() {
     let mut expected_offset = 0;
     for (name, ty, offset) in &v.arrays {
         let ch = Channel::parse(name).unwrap();
-        assert_eq!(*offset, expected_offset, "{name}: offsets follow each other");
+        assert_eq!(
+            *offset, expected_offset,
+            "{name}: offsets follow each other"
+        );
         let size = u64_at(&v.appended, *offset) as usize;
         let body = &v.appended[offset + 8..offset + 8 + size];
         let want = expected_volume(ch, 4..=6);
@@ -500,7 +528,12 @@ fn vti_zlib_blocks_are_laid_out_as_vtk_reads_them() {
 // NRRD
 
 /// Header fields, key/values, comment lines, data after the header.
-type Nrrd = (Vec<(String, String)>, Vec<(String, String)>, Vec<String>, Vec<u8>);
+type Nrrd = (
+    Vec<(String, String)>,
+    Vec<(String, String)>,
+    Vec<String>,
+    Vec<u8>,
+);
 
 fn read_nrrd(bytes: &[u8]) -> Nrrd {
     let end = bytes
@@ -623,9 +656,7 @@ fn tiff_stack_is_an_imagej_hyperstack_with_contiguous_pages() {
     let mut d = Decoder::new(std::io::Cursor::new(bytes)).unwrap();
     let desc = d.get_tag_ascii_string(Tag::ImageDescription).unwrap();
     assert!(
-        desc.starts_with(
-            "ImageJ=1.11a\nimages=4\nslices=4\nunit=mm\nspacing=0.06\nloop=false\n"
-        ),
+        desc.starts_with("ImageJ=1.11a\nimages=4\nslices=4\nunit=mm\nspacing=0.06\nloop=false\n"),
         "{desc:?}"
     );
     let (lo, hi) = desc
@@ -655,7 +686,11 @@ fn tiff_stack_is_an_imagej_hyperstack_with_contiguous_pages() {
         let strips = d.get_tag_u32_vec(Tag::StripOffsets).unwrap();
         assert_eq!(strips.len(), 1);
         let first = *first_strip.get_or_insert(strips[0] as usize);
-        assert_eq!(strips[0] as usize, first + pages * page, "pages back to back");
+        assert_eq!(
+            strips[0] as usize,
+            first + pages * page,
+            "pages back to back"
+        );
         let DecodingResult::F32(img) = d.read_image().unwrap() else {
             panic!("not float32");
         };
@@ -696,7 +731,10 @@ fn tiff_u8_carries_an_imagej_calibration() {
     assert_eq!(key("cf"), 0.0);
     let step = 0.4 / 254.0;
     assert!((key("c1") - step).abs() < 1e-12);
-    assert!((key("c0") - (-0.2 - step)).abs() < 1e-12, "value = c0 + c1 * p");
+    assert!(
+        (key("c0") - (-0.2 - step)).abs() < 1e-12,
+        "value = c0 + c1 * p"
+    );
     assert!(desc.contains("vunit=mm\n") && desc.contains("stereoct_no_data=0\n"));
     let mut stored = Vec::new();
     loop {
@@ -745,7 +783,11 @@ fn raw_sidecar_describes_the_voxels() {
     assert_eq!(side["layers"], json!([5, 6]));
     let data = fs::read(&out).unwrap();
     assert_eq!(data.len(), NX * NY * 2 * 4);
-    assert_same_f32(&f32s(&data), &expected_volume(Channel::Height, 5..=6), "raw");
+    assert_same_f32(
+        &f32s(&data),
+        &expected_volume(Channel::Height, 5..=6),
+        "raw",
+    );
 }
 
 #[test]
@@ -758,7 +800,12 @@ fn raw_u8_several_channels_and_their_mapping() {
     }));
     assert_eq!(
         fx.outputs(),
-        ["m-geometry", "m-geometry.json", "m-thickness", "m-thickness.json"]
+        [
+            "m-geometry",
+            "m-geometry.json",
+            "m-thickness",
+            "m-thickness.json"
+        ]
     );
     let side: Value =
         serde_json::from_slice(&fs::read(fx.out("m-thickness.json")).unwrap()).unwrap();
@@ -766,7 +813,10 @@ fn raw_u8_several_channels_and_their_mapping() {
     assert_eq!(side["no_data"], 0);
     let m = &side["value_mapping"];
     assert_eq!(m["kind"], "linear");
-    assert_eq!((m["stored_min"].clone(), m["stored_max"].clone()), (json!(1), json!(255)));
+    assert_eq!(
+        (m["stored_min"].clone(), m["stored_max"].clone()),
+        (json!(1), json!(255))
+    );
     let lo = m["lo_mm"].as_f64().unwrap();
     let step = m["step_mm"].as_f64().unwrap();
     assert_eq!((lo, m["hi_mm"].as_f64().unwrap()), (-0.1, 0.3));
@@ -816,9 +866,16 @@ fn a_range_that_cuts_data_is_refused_then_clipped() {
         other => panic!("{other}"),
     }
     let msg = err.to_string();
-    assert!(msg.contains(&format!("{outside} of")) && msg.contains("--clip"), "{msg}");
+    assert!(
+        msg.contains(&format!("{outside} of")) && msg.contains("--clip"),
+        "{msg}"
+    );
     assert!(msg.contains("cut.raw"), "{msg}");
-    assert!(fx.outputs().is_empty(), "nothing written: {:?}", fx.outputs());
+    assert!(
+        fx.outputs().is_empty(),
+        "nothing written: {:?}",
+        fx.outputs()
+    );
 
     let s = fx.export(&with(base, |o| o.clip = true));
     assert_eq!(s.volumes[0].clipped_voxels, outside);
@@ -885,7 +942,10 @@ fn existing_outputs_need_force() {
     let data = fx.out("t.pvl.nc.001");
     fs::write(&data, b"old").unwrap();
     let err = export::export(&fx.store, &opts(Format::Drishti, &out)).unwrap_err();
-    assert!(matches!(err, ExportError::Exists { .. }) && !err.is_usage(), "{err}");
+    assert!(
+        matches!(err, ExportError::Exists { .. }) && !err.is_usage(),
+        "{err}"
+    );
     assert!(err.to_string().contains("t.pvl.nc.001"), "{err}");
     assert_eq!(fs::read(&data).unwrap(), b"old");
     assert!(!out.exists());
@@ -911,9 +971,18 @@ fn bad_requests_are_usage_errors_naming_the_output() {
         with(raw.clone(), |o| o.layers = Some((1, 4))),
         "layers 1..2 of 1..4 are not in the store, which holds 3..6",
     );
-    usage(with(raw.clone(), |o| o.layers = Some((5, 4))), "empty layer range");
-    usage(with(raw.clone(), |o| o.layers = Some((7, 7))), "layer 7 of 7..7 is not");
-    usage(with(raw.clone(), |o| o.gzip = true), "--gzip applies to vti and nrrd");
+    usage(
+        with(raw.clone(), |o| o.layers = Some((5, 4))),
+        "empty layer range",
+    );
+    usage(
+        with(raw.clone(), |o| o.layers = Some((7, 7))),
+        "layer 7 of 7..7 is not",
+    );
+    usage(
+        with(raw.clone(), |o| o.gzip = true),
+        "--gzip applies to vti and nrrd",
+    );
     usage(
         with(raw.clone(), |o| o.range_um = Some((0.0, 1.0))),
         "apply to u8/u16",
@@ -927,10 +996,15 @@ fn bad_requests_are_usage_errors_naming_the_output() {
         "LO < HI",
     );
     usage(
-        with(opts(Format::Vti, &fx.out("v.vti")), |o| o.dtype = Some(Dtype::U16)),
+        with(opts(Format::Vti, &fx.out("v.vti")), |o| {
+            o.dtype = Some(Dtype::U16)
+        }),
         "--dtype must be f32",
     );
-    usage(opts(Format::Tiff, &fx.out("t.png")), "ending in .tif or .tiff");
+    usage(
+        opts(Format::Tiff, &fx.out("t.png")),
+        "ending in .tif or .tiff",
+    );
     usage(opts(Format::Nrrd, &fx.out("t.nrd")), ".nrrd or .nhdr");
     assert!(fx.outputs().is_empty());
 }
@@ -943,8 +1017,11 @@ fn a_store_with_a_gap_needs_a_layer_range() {
     let err = export::export(&store, &opts(Format::Raw, &out)).unwrap_err();
     assert!(err.is_usage());
     assert!(err.to_string().contains("layer 5 of 3..6 is not"), "{err}");
-    let s = export::export(&store, &with(opts(Format::Raw, &out), |o| o.layers = Some((3, 4))))
-        .unwrap();
+    let s = export::export(
+        &store,
+        &with(opts(Format::Raw, &out), |o| o.layers = Some((3, 4))),
+    )
+    .unwrap();
     assert_eq!(s.layers, [3, 4]);
 }
 
@@ -970,17 +1047,31 @@ fn cli_exit_codes_and_messages() {
     // Overwrite: runtime error (1) naming the file; --force replaces.
     let (code, _, stderr) = common::run(&["export", store, "--format", "drishti", "--out", out]);
     assert_eq!(code, 1, "{stderr}");
-    assert!(stderr.contains("c.pvl.nc") && stderr.contains("--force"), "{stderr}");
-    let (code, _, stderr) =
-        common::run(&["export", store, "--format", "drishti", "--out", out, "--force"]);
+    assert!(
+        stderr.contains("c.pvl.nc") && stderr.contains("--force"),
+        "{stderr}"
+    );
+    let (code, _, stderr) = common::run(&[
+        "export", store, "--format", "drishti", "--out", out, "--force",
+    ]);
     assert_eq!(code, 0, "{stderr}");
 
     // Usage errors: 2.
     let (code, _, stderr) = common::run(&[
-        "export", store, "--format", "raw", "--out", out, "--channel", "bogus",
+        "export",
+        store,
+        "--format",
+        "raw",
+        "--out",
+        out,
+        "--channel",
+        "bogus",
     ]);
     assert_eq!(code, 2);
-    assert!(stderr.contains("fused_thickness") && stderr.contains("geometry"), "{stderr}");
+    assert!(
+        stderr.contains("fused_thickness") && stderr.contains("geometry"),
+        "{stderr}"
+    );
     let cut = fx.out("cut.raw");
     let (code, _, stderr) = common::run(&[
         "export",
@@ -995,7 +1086,10 @@ fn cli_exit_codes_and_messages() {
         "-10,50",
     ]);
     assert_eq!(code, 2, "{stderr}");
-    assert!(stderr.contains("voxels of thickness") && stderr.contains("--clip"), "{stderr}");
+    assert!(
+        stderr.contains("voxels of thickness") && stderr.contains("--clip"),
+        "{stderr}"
+    );
     assert!(!cut.exists());
     let (code, _, stderr) = common::run(&[
         "export",
@@ -1016,7 +1110,9 @@ fn cli_exit_codes_and_messages() {
         vec!["--layers", "1..9"],
         vec!["--dtype", "f32"],
     ] {
-        let mut args = vec!["export", store, "--format", "drishti", "--out", out, "--force"];
+        let mut args = vec![
+            "export", store, "--format", "drishti", "--out", out, "--force",
+        ];
         args.extend(bad.iter());
         let (code, _, stderr) = common::run(&args);
         assert_eq!(code, 2, "{bad:?}: {stderr}");
@@ -1094,17 +1190,25 @@ fn bench_export_formats() {
             geometry: Mask2 {
                 nx,
                 ny,
-                data: (0..nx * ny).map(|k| if k % 5 == 0 { 255 } else { 0 }).collect(),
+                data: (0..nx * ny)
+                    .map(|k| if k % 5 == 0 { 255 } else { 0 })
+                    .collect(),
             },
         };
         store.write_layer(&data, json!(layer)).unwrap();
     }
-    println!("store: {layers} layers written in {:.1} s", t0.elapsed().as_secs_f64());
+    println!(
+        "store: {layers} layers written in {:.1} s",
+        t0.elapsed().as_secs_f64()
+    );
     let store = Store::open(&path).unwrap();
     let out = dir.path().join("out");
     fs::create_dir(&out).unwrap();
     let cases: Vec<(&str, ExportOptions)> = vec![
-        ("drishti u8 thickness", opts(Format::Drishti, &out.join("a.pvl.nc"))),
+        (
+            "drishti u8 thickness",
+            opts(Format::Drishti, &out.join("a.pvl.nc")),
+        ),
         (
             "drishti u16 thickness",
             with(opts(Format::Drishti, &out.join("b.pvl.nc")), |o| {
@@ -1116,10 +1220,16 @@ fn bench_export_formats() {
             "vti all 7 channels --gzip",
             with(opts(Format::Vti, &out.join("b.vti")), |o| o.gzip = true),
         ),
-        ("vti thickness", with(opts(Format::Vti, &out.join("c.vti")), |o| {
-            o.channels = vec![Channel::Thickness]
-        })),
-        ("nrrd f32 thickness", opts(Format::Nrrd, &out.join("a.nrrd"))),
+        (
+            "vti thickness",
+            with(opts(Format::Vti, &out.join("c.vti")), |o| {
+                o.channels = vec![Channel::Thickness]
+            }),
+        ),
+        (
+            "nrrd f32 thickness",
+            opts(Format::Nrrd, &out.join("a.nrrd")),
+        ),
         (
             "nrrd f32 thickness --gzip",
             with(opts(Format::Nrrd, &out.join("b.nrrd")), |o| o.gzip = true),
@@ -1128,19 +1238,21 @@ fn bench_export_formats() {
         ("raw f32 thickness", opts(Format::Raw, &out.join("a.raw"))),
     ];
     println!(
-        "{:<28} {:>9} {:>9} {:>8} {:>10} {:>10}",
-        "export", "voxel MB", "file MB", "s", "MB/s", "peak RSS"
+        "{:<28} {:>9} {:>9} {:>8} {:>8} {:>8} {:>9}",
+        "export", "voxel MB", "file MB", "s", "MB/s", "Mvox/s", "peak RSS"
     );
     for (name, o) in cases {
         reset_peak();
         let s = export::export(&store, &o).unwrap();
         let rss = peak_rss_kb().map_or("-".to_string(), |kb| format!("{} MB", kb / 1024));
+        let voxels = (s.dims[0] * s.dims[1] * s.dims[2] * s.volumes.len()) as f64;
         println!(
-            "{name:<28} {:>9.1} {:>9.1} {:>8.3} {:>10.0} {:>10}",
+            "{name:<28} {:>9.1} {:>9.1} {:>8.3} {:>8.0} {:>8.1} {:>9}",
             s.voxel_bytes as f64 / 1e6,
             s.bytes as f64 / 1e6,
             s.seconds,
             s.voxel_bytes as f64 / 1e6 / s.seconds,
+            voxels / 1e6 / s.seconds,
             rss
         );
     }

@@ -61,7 +61,11 @@ pub fn check(
                 let a = actual.get(k + c).copied().unwrap_or(0);
                 strip[(row + x) * 4 + c] = e;
                 strip[(row + 2 * w + x) * 4 + c] = a;
-                strip[(row + w + x) * 4 + c] = if c == 3 { 255 } else { e.abs_diff(a).saturating_mul(8) };
+                strip[(row + w + x) * 4 + c] = if c == 3 {
+                    255
+                } else {
+                    e.abs_diff(a).saturating_mul(8)
+                };
             }
         }
     }
@@ -77,7 +81,10 @@ pub fn check(
         d.pixels,
         d.max_channel,
         if saved {
-            format!("expected | difference | actual written to {}", fail_png.display())
+            format!(
+                "expected | difference | actual written to {}",
+                fail_png.display()
+            )
         } else {
             "could not write the comparison image".into()
         }
@@ -110,10 +117,17 @@ mod tests {
         assert!(check(&a, &b, 40, 30, 2, 0.0, &out).is_ok());
         let c = image(40, 30, |x, y| {
             let base = [x as u8 * 5, y as u8 * 7, 100, 255];
-            if (10..20).contains(&x) && (5..15).contains(&y) { [base[0], base[1], 160, 255] } else { base }
+            if (10..20).contains(&x) && (5..15).contains(&y) {
+                [base[0], base[1], 160, 255]
+            } else {
+                base
+            }
         });
         let e = check(&a, &c, 40, 30, 2, 0.05, &out).unwrap_err();
-        assert!(e.contains("100 of 1200 pixels differ by more than 2"), "{e}");
+        assert!(
+            e.contains("100 of 1200 pixels differ by more than 2"),
+            "{e}"
+        );
         assert!(out.exists(), "the comparison strip must be written");
         let strip = image::open(&out).unwrap();
         assert_eq!((strip.width(), strip.height()), (120, 30));

@@ -34,7 +34,11 @@ struct Ray {
 
 fn safe_inv(d: f32) -> f32 {
     // Axis-parallel rays: a tiny slope keeps the slab test free of 0 * inf.
-    let s = if d.abs() < 1e-9 { if d < 0.0 { -1e-9 } else { 1e-9 } } else { d };
+    let s = if d.abs() < 1e-9 {
+        if d < 0.0 { -1e-9 } else { 1e-9 }
+    } else {
+        d
+    };
     1.0 / s
 }
 
@@ -63,7 +67,10 @@ fn camera_ray(p: &RayParams, px: u32, py: u32) -> Ray {
             f[2] + r[2] * u * r[3] + up[2] * v * up[3],
         ];
         let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        ([p.cam_origin[0], p.cam_origin[1], p.cam_origin[2]], [d[0] / n, d[1] / n, d[2] / n])
+        (
+            [p.cam_origin[0], p.cam_origin[1], p.cam_origin[2]],
+            [d[0] / n, d[1] / n, d[2] / n],
+        )
     } else {
         let o = [
             p.cam_origin[0] + r[0] * u * r[3] + up[0] * v * up[3],
@@ -131,7 +138,11 @@ struct Acc {
 
 #[inline]
 fn sample(p: &RayParams, vol: &Packed, lut: &[[f32; 4]], r: &Ray, t: f32, acc: &mut Acc) {
-    let pos = [r.o[0] + r.d[0] * t, r.o[1] + r.d[1] * t, r.o[2] + r.d[2] * t];
+    let pos = [
+        r.o[0] + r.d[0] * t,
+        r.o[1] + r.d[1] * t,
+        r.o[2] + r.d[2] * t,
+    ];
     let cn = [p.clip[0], p.clip[1], p.clip[2]];
     if cn != [0.0; 3] && cn[0] * pos[0] + cn[1] * pos[1] + cn[2] * pos[2] > p.clip[3] {
         return;
@@ -153,7 +164,11 @@ fn sample(p: &RayParams, vol: &Packed, lut: &[[f32; 4]], r: &Ray, t: f32, acc: &
     let mode = p.image[2];
     if mode != 0 {
         if sigma_v > 0.0 {
-            let better = if mode == 1 { q as u32 > acc.best } else { (q as u32) < acc.best };
+            let better = if mode == 1 {
+                q as u32 > acc.best
+            } else {
+                (q as u32) < acc.best
+            };
             if !acc.found || better {
                 acc.best = q as u32;
                 acc.found = true;
@@ -161,7 +176,11 @@ fn sample(p: &RayParams, vol: &Packed, lut: &[[f32; 4]], r: &Ray, t: f32, acc: &
         }
         return;
     }
-    let sigma_g = if p.dims[3] & FLAG_GEOMETRY != 0 && vol.geometry(idx) != 0 { p.geometry[3] } else { 0.0 };
+    let sigma_g = if p.dims[3] & FLAG_GEOMETRY != 0 && vol.geometry(idx) != 0 {
+        p.geometry[3]
+    } else {
+        0.0
+    };
     let sigma = sigma_v + sigma_g;
     if sigma > 0.0 {
         let alpha = 1.0 - (-sigma * p.voxel[3]).exp();
@@ -178,14 +197,27 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
     let p = &scene.params;
     let bg = [p.background[0], p.background[1], p.background[2]];
     let r = camera_ray(p, px, py);
-    let (t_enter, t_exit) = slab(&r, [p.box_min[0], p.box_min[1], p.box_min[2]], [p.box_max[0], p.box_max[1], p.box_max[2]]);
+    let (t_enter, t_exit) = slab(
+        &r,
+        [p.box_min[0], p.box_min[1], p.box_min[2]],
+        [p.box_max[0], p.box_max[1], p.box_max[2]],
+    );
     let t_enter = t_enter.max(0.0);
     if t_enter >= t_exit {
         return bg;
     }
     let step = p.voxel[3];
-    let jit = if p.dims[3] & FLAG_JITTER != 0 { jitter(px, py) } else { 0.5 };
-    let mut acc = Acc { rgb: [0.0; 3], t: 1.0, best: 0, found: false };
+    let jit = if p.dims[3] & FLAG_JITTER != 0 {
+        jitter(px, py)
+    } else {
+        0.5
+    };
+    let mut acc = Acc {
+        rgb: [0.0; 3],
+        t: 1.0,
+        best: 0,
+        found: false,
+    };
     let stop = p.misc[0];
     let composite = p.image[2] == 0;
     let mut taken = 0u32;
@@ -237,7 +269,11 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
         }
     }
     if composite {
-        [acc.rgb[0] + acc.t * bg[0], acc.rgb[1] + acc.t * bg[1], acc.rgb[2] + acc.t * bg[2]]
+        [
+            acc.rgb[0] + acc.t * bg[0],
+            acc.rgb[1] + acc.t * bg[1],
+            acc.rgb[2] + acc.t * bg[2],
+        ]
     } else if acc.found {
         let e = scene.lut[lut_index(acc.best as u16)];
         [e[0], e[1], e[2]]
@@ -250,11 +286,13 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
 pub fn render(scene: &Scene, vol: &Packed) -> Vec<[f32; 3]> {
     let [w, h, ..] = scene.params.image;
     let mut out = vec![[0.0f32; 3]; (w * h) as usize];
-    out.par_chunks_mut(w as usize).enumerate().for_each(|(py, row)| {
-        for (px, o) in row.iter_mut().enumerate() {
-            *o = pixel(scene, vol, px as u32, py as u32);
-        }
-    });
+    out.par_chunks_mut(w as usize)
+        .enumerate()
+        .for_each(|(py, row)| {
+            for (px, o) in row.iter_mut().enumerate() {
+                *o = pixel(scene, vol, px as u32, py as u32);
+            }
+        });
     out
 }
 
@@ -265,7 +303,10 @@ mod tests {
     #[test]
     fn jitter_is_deterministic_and_spread() {
         assert_eq!(jitter(3, 4), jitter(3, 4));
-        let mean: f32 = (0..64).flat_map(|x| (0..64).map(move |y| jitter(x, y))).sum::<f32>() / 4096.0;
+        let mean: f32 = (0..64)
+            .flat_map(|x| (0..64).map(move |y| jitter(x, y)))
+            .sum::<f32>()
+            / 4096.0;
         assert!((mean - 0.5).abs() < 0.03, "{mean}");
         assert!((0..1000).all(|k| (0.0..1.0).contains(&jitter(k, 7))));
     }

@@ -60,13 +60,23 @@ impl GpuContext {
             desc.backends = backends;
             wgpu::Instance::new(desc.with_env())
         };
-        let mut adapters = pollster::block_on(make(wgpu::Backends::VULKAN).enumerate_adapters(wgpu::Backends::all()));
+        let mut adapters = pollster::block_on(
+            make(wgpu::Backends::VULKAN).enumerate_adapters(wgpu::Backends::all()),
+        );
         if adapters.is_empty() {
-            adapters = pollster::block_on(make(wgpu::Backends::all()).enumerate_adapters(wgpu::Backends::all()));
+            adapters = pollster::block_on(
+                make(wgpu::Backends::all()).enumerate_adapters(wgpu::Backends::all()),
+            );
         }
-        let prefer_cpu = std::env::var("STEREOCT_ADAPTER").is_ok_and(|v| v.eq_ignore_ascii_case("cpu"));
+        let prefer_cpu =
+            std::env::var("STEREOCT_ADAPTER").is_ok_and(|v| v.eq_ignore_ascii_case("cpu"));
         let pick = |want: &dyn Fn(&wgpu::AdapterInfo) -> bool| {
-            adapters.iter().find(|a| want(&a.get_info()) && a.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::COMPUTE_SHADERS))
+            adapters.iter().find(|a| {
+                want(&a.get_info())
+                    && a.get_downlevel_capabilities()
+                        .flags
+                        .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
+            })
         };
         let is_cpu = |i: &wgpu::AdapterInfo| i.device_type == wgpu::DeviceType::Cpu;
         let adapter = if prefer_cpu {
@@ -78,7 +88,10 @@ impl GpuContext {
         .or_else(|| pick(&|i| i.backend == wgpu::Backend::Vulkan))
         .or_else(|| pick(&|_| true))
         .ok_or_else(|| {
-            let seen: Vec<String> = adapters.iter().map(|a| format!("{} ({:?})", a.get_info().name, a.get_info().backend)).collect();
+            let seen: Vec<String> = adapters
+                .iter()
+                .map(|a| format!("{} ({:?})", a.get_info().name, a.get_info().backend))
+                .collect();
             GpuError::NoAdapter(if seen.is_empty() {
                 "none found (install a Vulkan driver, e.g. Debian's mesa-vulkan-drivers)".into()
             } else {
@@ -175,7 +188,11 @@ impl GpuContext {
             })
         };
         let storage = wgpu::BufferUsages::STORAGE;
-        let params = init("params", bytemuck::bytes_of(&scene.params), wgpu::BufferUsages::UNIFORM);
+        let params = init(
+            "params",
+            bytemuck::bytes_of(&scene.params),
+            wgpu::BufferUsages::UNIFORM,
+        );
         let values = init("values", bytemuck::cast_slice(&vol.values), storage);
         let geometry = init("geometry", bytemuck::cast_slice(&vol.geometry), storage);
         let lut = init("lut", bytemuck::cast_slice(&scene.lut), storage);
@@ -193,20 +210,23 @@ impl GpuContext {
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let entries: Vec<wgpu::BindGroupEntry> = [&params, &values, &geometry, &lut, &nodes, &boxes, &out]
-            .iter()
-            .enumerate()
-            .map(|(k, b)| wgpu::BindGroupEntry {
-                binding: k as u32,
-                resource: b.as_entire_binding(),
-            })
-            .collect();
+        let entries: Vec<wgpu::BindGroupEntry> =
+            [&params, &values, &geometry, &lut, &nodes, &boxes, &out]
+                .iter()
+                .enumerate()
+                .map(|(k, b)| wgpu::BindGroupEntry {
+                    binding: k as u32,
+                    resource: b.as_entire_binding(),
+                })
+                .collect();
         let bind = d.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("raymarch"),
             layout: &self.layout,
             entries: &entries,
         });
-        let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("raymarch") });
+        let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+            label: Some("raymarch"),
+        });
         {
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some("raymarch"),
@@ -232,7 +252,9 @@ impl GpuContext {
         rx.recv()
             .map_err(|e| GpuError::Frame(e.to_string()))?
             .map_err(|e| GpuError::Frame(e.to_string()))?;
-        let data = slice.get_mapped_range().map_err(|e| GpuError::Frame(e.to_string()))?;
+        let data = slice
+            .get_mapped_range()
+            .map_err(|e| GpuError::Frame(e.to_string()))?;
         let px: &[[f32; 4]] = bytemuck::cast_slice(&data);
         let rgb = px.iter().map(|p| [p[0], p[1], p[2]]).collect();
         drop(data);

@@ -9,6 +9,7 @@ pub mod compare;
 pub mod cpu;
 pub mod export;
 pub mod gpu;
+pub mod maps;
 pub mod render;
 pub mod scene;
 pub mod tf;

@@ -263,7 +263,8 @@ impl RenderSpec {
                 .map(|s| stereoct_ingest::manifest::line_col(text, s.start))
                 .map_or(String::new(), |(l, c)| format!("{l}:{c}: "))
         };
-        let table: toml::Table = toml::from_str(text).map_err(|e| err(format!("{}{}", pos(&e), e.message())))?;
+        let table: toml::Table =
+            toml::from_str(text).map_err(|e| err(format!("{}{}", pos(&e), e.message())))?;
         let preset = match table.get("preset") {
             Some(toml::Value::String(s)) => Some(Preset::parse(s).ok_or_else(|| {
                 err(format!(
@@ -338,7 +339,8 @@ pub fn prepare(volume: &Volume, spec: &RenderSpec, camera: CameraSpec) -> Prepar
     };
     let packed = Packed::new(volume, quant);
     let lut = spec.transfer.lut(&quant);
-    let geo_sigma = crate::tf::sigma_from_opacity(spec.geometry.opacity, spec.transfer.opacity_ref_mm);
+    let geo_sigma =
+        crate::tf::sigma_from_opacity(spec.geometry.opacity, spec.transfer.opacity_ref_mm);
     let scene = Scene::build(
         &packed,
         volume.box_min_mm,
@@ -440,13 +442,19 @@ pub struct FrameInfo {
 }
 
 /// Draws the annotations of `spec` onto a marched frame.
-pub fn annotate_frame(frame: &mut Frame, volume: &Volume, spec: &RenderSpec, prepared: &Prepared, info: &FrameInfo) {
+pub fn annotate_frame(
+    frame: &mut Frame,
+    volume: &Volume,
+    spec: &RenderSpec,
+    prepared: &Prepared,
+    info: &FrameInfo,
+) {
     if !spec.annotate {
         return;
     }
     let quant = prepared.quant;
     let tf = &spec.transfer;
-    let colorbar = (!(spec.preset == Some(Preset::Geometry))).then(|| {
+    let colorbar = (spec.preset != Some(Preset::Geometry)).then(|| {
         let [lo, hi] = tf.range_um;
         let colors = (0..256)
             .map(|k| {
@@ -471,16 +479,22 @@ pub fn annotate_frame(frame: &mut Frame, volume: &Volume, spec: &RenderSpec, pre
         Mode::Minip => " · MinIP",
     };
     let title = spec.title.clone().unwrap_or_else(|| {
-        let preset = spec.preset.map_or("custom".to_string(), |p| p.name().to_string());
+        let preset = spec
+            .preset
+            .map_or("custom".to_string(), |p| p.name().to_string());
         if info.build_name.is_empty() {
             format!("{} · {preset}", channel_label(&volume.channel))
         } else {
-            format!("{} · {} · {preset}", info.build_name, channel_label(&volume.channel))
+            format!(
+                "{} · {} · {preset}",
+                info.build_name,
+                channel_label(&volume.channel)
+            )
         }
     });
-    let hidden = tf
-        .hidden_band_um
-        .map_or(String::new(), |[c, w]| format!(" · hidden {c:.0} +- {w:.0} um"));
+    let hidden = tf.hidden_band_um.map_or(String::new(), |[c, w]| {
+        format!(" · hidden {c:.0} +- {w:.0} um")
+    });
     let subtitle = format!(
         "layers {}-{} · z x{} · {:.0} x {:.0} x {:.0} um voxels{hidden}{mode}",
         volume.first_layer,
@@ -519,7 +533,12 @@ pub fn annotate_frame(frame: &mut Frame, volume: &Volume, spec: &RenderSpec, pre
 }
 
 /// Renders `spec` from `store` with an open backend.
-pub fn render_store(store: &Store, spec: &RenderSpec, marcher: &Marcher, info: &FrameInfo) -> Result<Frame, RenderError> {
+pub fn render_store(
+    store: &Store,
+    spec: &RenderSpec,
+    marcher: &Marcher,
+    info: &FrameInfo,
+) -> Result<Frame, RenderError> {
     let (volume, prepared) = load(store, spec)?;
     let rgb = marcher.march(&prepared)?;
     let mut frame = Frame {
@@ -537,7 +556,9 @@ pub fn load(store: &Store, spec: &RenderSpec) -> Result<(Volume, Prepared), Rend
     let channel = spec.channel()?;
     let [w, h] = spec.size;
     if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
-        return Err(RenderError::Usage(format!("image size {w} x {h} must be 16-8192 a side")));
+        return Err(RenderError::Usage(format!(
+            "image size {w} x {h} must be 16-8192 a side"
+        )));
     }
     if !(spec.z_exaggeration.is_finite() && spec.z_exaggeration > 0.0) {
         return Err(RenderError::Usage("z exaggeration must be positive".into()));
@@ -545,7 +566,12 @@ pub fn load(store: &Store, spec: &RenderSpec) -> Result<(Volume, Prepared), Rend
     let layers = store.layers();
     let (first, last) = match (layers.first(), layers.last()) {
         (Some(&a), Some(&b)) => (a, b),
-        _ => return Err(RenderError::Usage(format!("{} has no complete layers", store.path().display()))),
+        _ => {
+            return Err(RenderError::Usage(format!(
+                "{} has no complete layers",
+                store.path().display()
+            )));
+        }
     };
     let (a, b) = match spec.layers {
         Some([a, b]) => (a, b),
@@ -557,13 +583,20 @@ pub fn load(store: &Store, spec: &RenderSpec) -> Result<(Volume, Prepared), Rend
     if let Some(missing) = (a..=b).find(|l| !layers.contains(l)) {
         return Err(RenderError::Usage(format!(
             "layer {missing} is not in the store (it has {first}..{last}{})",
-            if layers.len() as u32 == last - first + 1 { "" } else { " with gaps" }
+            if layers.len() as u32 == last - first + 1 {
+                ""
+            } else {
+                " with gaps"
+            }
         )));
     }
     let with_geometry = spec.geometry.overlay;
     let volume = Volume::from_store(store, channel, (a, b), spec.crop_mm, with_geometry)?;
     if volume.dims[0] == 0 || volume.dims[1] == 0 {
-        return Err(RenderError::Usage(format!("crop {:?} mm leaves no voxels", spec.crop_mm)));
+        return Err(RenderError::Usage(format!(
+            "crop {:?} mm leaves no voxels",
+            spec.crop_mm
+        )));
     }
     let camera = camera_of(spec)?;
     let prepared = prepare(&volume, spec, camera);

@@ -12,8 +12,9 @@ use serde::{Deserialize, Serialize};
 use crate::tf::{LUT_LEN, Mode, lut_index};
 use crate::volume::{NO_DATA, Packed};
 
-/// Bricks for empty-space skipping are this many voxels a side.
-pub const BRICK: usize = 8;
+/// Bricks for empty-space skipping, in voxels (x, y, z): about 2 x 2 x 1 mm at the
+/// default 240 x 240 x 60 um voxels, so a brick is not a thin slab in world space.
+pub const BRICK: [usize; 3] = [8, 8, 16];
 
 /// Flag bits of [`RayParams::dims`]`[3]`.
 pub const FLAG_SKIP: u32 = 1;
@@ -175,17 +176,38 @@ fn v3(a: Vec3) -> [f32; 4] {
 }
 
 impl Scene {
-    pub fn build(packed: &Packed, box_min_mm: [f64; 3], voxel_mm: [f64; 3], lut: Vec<[f32; 4]>, s: &SceneSpec) -> Scene {
+    pub fn build(
+        packed: &Packed,
+        box_min_mm: [f64; 3],
+        voxel_mm: [f64; 3],
+        lut: Vec<[f32; 4]>,
+        s: &SceneSpec,
+    ) -> Scene {
         let k = s.z_exaggeration.max(1e-6);
-        let vox = Vec3::new(voxel_mm[0] as f32, voxel_mm[1] as f32, (voxel_mm[2] * k) as f32);
-        let bmin = Vec3::new(box_min_mm[0] as f32, box_min_mm[1] as f32, (box_min_mm[2] * k) as f32);
+        let vox = Vec3::new(
+            voxel_mm[0] as f32,
+            voxel_mm[1] as f32,
+            (voxel_mm[2] * k) as f32,
+        );
+        let bmin = Vec3::new(
+            box_min_mm[0] as f32,
+            box_min_mm[1] as f32,
+            (box_min_mm[2] * k) as f32,
+        );
         let [nx, ny, nz] = packed.dims;
         let bmax = bmin + vox * Vec3::new(nx as f32, ny as f32, nz as f32);
         let step = (vox.min_element() as f64 * s.step_fraction.clamp(0.01, 0.5)) as f32;
 
         // Camera basis.
-        let (az, el) = (s.camera.azimuth_deg.to_radians(), s.camera.elevation_deg.to_radians());
-        let to_eye = Vec3::new((el.cos() * az.cos()) as f32, (el.cos() * az.sin()) as f32, el.sin() as f32);
+        let (az, el) = (
+            s.camera.azimuth_deg.to_radians(),
+            s.camera.elevation_deg.to_radians(),
+        );
+        let to_eye = Vec3::new(
+            (el.cos() * az.cos()) as f32,
+            (el.cos() * az.sin()) as f32,
+            el.sin() as f32,
+        );
         let forward = -to_eye;
         let mut right = forward.cross(Vec3::Z);
         if right.length_squared() < 1e-8 {
@@ -207,12 +229,22 @@ impl Scene {
         let (w, h) = (s.width.max(1) as f64, s.height.max(1) as f64);
         let aspect = w / h;
         let zoom = s.camera.zoom.max(1e-3);
-        let radius = corners.iter().map(|c| (*c - center).length()).fold(0.0f32, f32::max).max(1e-3);
+        let radius = corners
+            .iter()
+            .map(|c| (*c - center).length())
+            .fold(0.0f32, f32::max)
+            .max(1e-3);
         let (origin, half_w, half_h, persp, mm_per_px);
         match s.camera.projection {
             Projection::Orthographic => {
-                let ext_r = corners.iter().map(|c| (*c - center).dot(right).abs()).fold(0.0f32, f32::max) as f64;
-                let ext_u = corners.iter().map(|c| (*c - center).dot(up).abs()).fold(0.0f32, f32::max) as f64;
+                let ext_r = corners
+                    .iter()
+                    .map(|c| (*c - center).dot(right).abs())
+                    .fold(0.0f32, f32::max) as f64;
+                let ext_u = corners
+                    .iter()
+                    .map(|c| (*c - center).dot(up).abs())
+                    .fold(0.0f32, f32::max) as f64;
                 // half sizes so that the extents fill FILL_W x FILL_H of the image
                 let hh = (ext_u / FILL_H).max(ext_r / FILL_W / aspect).max(1e-3) / zoom;
                 let hw = hh * aspect;
@@ -242,7 +274,11 @@ impl Scene {
         let screen = |d: Vec3| {
             let v = [d.dot(right), -d.dot(up)];
             let n = (v[0] * v[0] + v[1] * v[1]).sqrt();
-            if n < 1e-4 { [0.0, 0.0] } else { [v[0] / n, v[1] / n] }
+            if n < 1e-4 {
+                [0.0, 0.0]
+            } else {
+                [v[0] / n, v[1] / n]
+            }
         };
         let framing = Framing {
             mm_per_px,
@@ -297,9 +333,15 @@ impl Scene {
 
 /// Bricks the transfer function can make visible, merged into runs along x, and a BVH over
 /// them (obvhs), flattened into the shader's node layout.
-pub fn occupied_bvh(packed: &Packed, lut: &[[f32; 4]], bmin: Vec3, vox: Vec3, geometry: bool) -> (Vec<GpuNode>, Vec<GpuBox>) {
+pub fn occupied_bvh(
+    packed: &Packed,
+    lut: &[[f32; 4]],
+    bmin: Vec3,
+    vox: Vec3,
+    geometry: bool,
+) -> (Vec<GpuNode>, Vec<GpuBox>) {
     let [nx, ny, nz] = packed.dims;
-    let (bx, by, bz) = (nx.div_ceil(BRICK), ny.div_ceil(BRICK), nz.div_ceil(BRICK));
+    let (bx, by, bz) = (nx.div_ceil(BRICK[0]), ny.div_ceil(BRICK[1]), nz.div_ceil(BRICK[2]));
     let visible_q: Vec<bool> = lut.iter().map(|e| e[3] > 0.0).collect();
     let mut visible = vec![false; bx * by * bz];
     for k in 0..nz {
@@ -308,28 +350,47 @@ pub fn occupied_bvh(packed: &Packed, lut: &[[f32; 4]], bmin: Vec3, vox: Vec3, ge
             for i in 0..nx {
                 let idx = row + i;
                 let q = packed.value(idx);
-                let vis = (q != NO_DATA && visible_q[lut_index(q)]) || (geometry && packed.geometry(idx) != 0);
+                let vis = (q != NO_DATA && visible_q[lut_index(q)])
+                    || (geometry && packed.geometry(idx) != 0);
                 if vis {
-                    visible[((k / BRICK) * by + j / BRICK) * bx + i / BRICK] = true;
+                    visible[((k / BRICK[2]) * by + j / BRICK[1]) * bx + i / BRICK[0]] = true;
                 }
             }
         }
     }
+    // Greedy 3-D merge of visible bricks into disjoint boxes (x runs, grown along y, then
+    // z): fewer, larger boxes mean fewer traversals per ray.
+    let at = |i: usize, j: usize, k: usize| (k * by + j) * bx + i;
+    let mut claimed = vec![false; visible.len()];
+    let free = |claimed: &[bool], i: usize, j: usize, k: usize| visible[at(i, j, k)] && !claimed[at(i, j, k)];
     let mut boxes = Vec::new();
     for k in 0..bz {
         for j in 0..by {
-            let mut i = 0;
-            while i < bx {
-                if !visible[(k * by + j) * bx + i] {
-                    i += 1;
+            for i in 0..bx {
+                if !free(&claimed, i, j, k) {
                     continue;
                 }
-                let start = i;
-                while i < bx && visible[(k * by + j) * bx + i] {
-                    i += 1;
+                let mut i1 = i + 1;
+                while i1 < bx && free(&claimed, i1, j, k) {
+                    i1 += 1;
                 }
-                let lo = [start * BRICK, j * BRICK, k * BRICK];
-                let hi = [(i * BRICK).min(nx), ((j + 1) * BRICK).min(ny), ((k + 1) * BRICK).min(nz)];
+                let mut j1 = j + 1;
+                while j1 < by && (i..i1).all(|ii| free(&claimed, ii, j1, k)) {
+                    j1 += 1;
+                }
+                let mut k1 = k + 1;
+                while k1 < bz && (j..j1).all(|jj| (i..i1).all(|ii| free(&claimed, ii, jj, k1))) {
+                    k1 += 1;
+                }
+                for kk in k..k1 {
+                    for jj in j..j1 {
+                        for ii in i..i1 {
+                            claimed[at(ii, jj, kk)] = true;
+                        }
+                    }
+                }
+                let lo = [i * BRICK[0], j * BRICK[1], k * BRICK[2]];
+                let hi = [(i1 * BRICK[0]).min(nx), (j1 * BRICK[1]).min(ny), (k1 * BRICK[2]).min(nz)];
                 let w = |c: usize, n: usize| bmin[c] + vox[c] * n as f32;
                 boxes.push(GpuBox {
                     min: [w(0, lo[0]), w(1, lo[1]), w(2, lo[2])],
@@ -350,7 +411,11 @@ pub fn occupied_bvh(packed: &Packed, lut: &[[f32; 4]], bmin: Vec3, vox: Vec3, ge
     let mut build_time = std::time::Duration::ZERO;
     let bvh = build_bvh2(&aabbs, BvhBuildParams::fast_build(), &mut build_time);
     // Leaves index boxes in BVH order so each leaf's boxes are contiguous.
-    let ordered: Vec<GpuBox> = bvh.primitive_indices.iter().map(|&p| boxes[p as usize]).collect();
+    let ordered: Vec<GpuBox> = bvh
+        .primitive_indices
+        .iter()
+        .map(|&p| boxes[p as usize])
+        .collect();
     let nodes = bvh
         .nodes
         .iter()

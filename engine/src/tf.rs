@@ -92,7 +92,11 @@ fn piecewise(points: &[[f64; 2]], x: f64) -> f64 {
             for w in points.windows(2) {
                 let (a, b) = (w[0], w[1]);
                 if x <= b[0] {
-                    let t = if b[0] > a[0] { (x - a[0]) / (b[0] - a[0]) } else { 1.0 };
+                    let t = if b[0] > a[0] {
+                        (x - a[0]) / (b[0] - a[0])
+                    } else {
+                        1.0
+                    };
                     return a[1] + t * (b[1] - a[1]);
                 }
             }
@@ -121,8 +125,10 @@ impl TransferSpec {
         }
         if let Some(points) = &self.points {
             let col = |c: usize| {
-                let p: Vec<[f64; 2]> =
-                    points.iter().map(|p| [p.value_um, p.color[c] as f64]).collect();
+                let p: Vec<[f64; 2]> = points
+                    .iter()
+                    .map(|p| [p.value_um, p.color[c] as f64])
+                    .collect();
                 piecewise(&p, value_um) as f32
             };
             let op: Vec<[f64; 2]> = points.iter().map(|p| [p.value_um, p.opacity]).collect();
@@ -132,7 +138,11 @@ impl TransferSpec {
             );
         }
         let [lo, hi] = self.range_um;
-        let t = if hi > lo { (value_um - lo) / (hi - lo) } else { 0.5 };
+        let t = if hi > lo {
+            (value_um - lo) / (hi - lo)
+        } else {
+            0.5
+        };
         let color = self.colormap.sample(t.clamp(0.0, 1.0) as f32);
         let factor = self
             .opacity_curve
@@ -200,8 +210,16 @@ mod tests {
     fn piecewise_points() {
         let tf = TransferSpec {
             points: Some(vec![
-                TfPoint { value_um: 0.0, color: [0.0, 0.0, 1.0], opacity: 0.0 },
-                TfPoint { value_um: 100.0, color: [1.0, 0.0, 0.0], opacity: 0.5 },
+                TfPoint {
+                    value_um: 0.0,
+                    color: [0.0, 0.0, 1.0],
+                    opacity: 0.0,
+                },
+                TfPoint {
+                    value_um: 100.0,
+                    color: [1.0, 0.0, 0.0],
+                    opacity: 0.5,
+                },
             ]),
             ..TransferSpec::default()
         };

@@ -195,7 +195,10 @@ mod tests {
         assert_eq!(q.quantize(0.0), 32768);
         for v in [-0.1234f32, 0.0456, 0.1999] {
             let back = q.value_mm(q.quantize(v));
-            assert!((back - v as f64).abs() <= q.step_mm() / 2.0 + 1e-9, "{v} -> {back}");
+            assert!(
+                (back - v as f64).abs() <= q.step_mm() / 2.0 + 1e-9,
+                "{v} -> {back}"
+            );
         }
     }
 

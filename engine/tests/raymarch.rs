@@ -33,8 +33,16 @@ fn volume(dims: [usize; 3], f: impl Fn(usize, usize, usize) -> f32) -> Volume {
 fn white(opacity: f64) -> TransferSpec {
     TransferSpec {
         points: Some(vec![
-            TfPoint { value_um: -200.0, color: [1.0; 3], opacity },
-            TfPoint { value_um: 200.0, color: [1.0; 3], opacity },
+            TfPoint {
+                value_um: -200.0,
+                color: [1.0; 3],
+                opacity,
+            },
+            TfPoint {
+                value_um: 200.0,
+                color: [1.0; 3],
+                opacity,
+            },
         ]),
         ..TransferSpec::default()
     }
@@ -59,7 +67,10 @@ fn spec(w: u32, h: u32, camera: CameraSpec) -> SceneSpec {
 fn scene(v: &Volume, tf: &TransferSpec, s: &SceneSpec) -> (Scene, Packed) {
     let packed = Packed::new(v, Quantizer::HEIGHTS);
     let lut = tf.lut(&Quantizer::HEIGHTS);
-    (Scene::build(&packed, v.box_min_mm, v.voxel_mm, lut, s), packed)
+    (
+        Scene::build(&packed, v.box_min_mm, v.voxel_mm, lut, s),
+        packed,
+    )
 }
 
 fn gpu() -> Option<GpuContext> {
@@ -99,7 +110,10 @@ fn uniform_slab_transmits_exp_minus_sigma_l() {
     let want = 1.0 - (-sigma * l).exp();
     for (name, img) in both(&scene, &packed) {
         let c = img[24 * 64 + 28][0] as f64;
-        assert!((c - want).abs() < 2e-4, "{name}: {c} vs 1 - exp(-sigma L) = {want}");
+        assert!(
+            (c - want).abs() < 2e-4,
+            "{name}: {c} vs 1 - exp(-sigma L) = {want}"
+        );
     }
     // A slab twice as thick transmits the square.
     let v2 = volume([20, 20, 20], |_, _, _| 0.05);
@@ -111,15 +125,33 @@ fn uniform_slab_transmits_exp_minus_sigma_l() {
 #[test]
 fn one_bright_voxel_lands_on_the_predicted_pixel() {
     let (ti, tj, tk) = (30usize, 10usize, 2usize);
-    let v = volume([50, 40, 5], |i, j, k| if (i, j, k) == (ti, tj, tk) { 0.1 } else { f32::NAN });
+    let v = volume([50, 40, 5], |i, j, k| {
+        if (i, j, k) == (ti, tj, tk) {
+            0.1
+        } else {
+            f32::NAN
+        }
+    });
     let (w, h) = (500u32, 400u32);
-    let tf = TransferSpec { opacity_ref_mm: 0.06, ..white(0.99) };
+    let tf = TransferSpec {
+        opacity_ref_mm: 0.06,
+        ..white(0.99)
+    };
     let (scene, packed) = scene(&v, &tf, &spec(w, h, top()));
     // Project the voxel centre with the camera the scene built.
     let p = scene.params;
-    let c = [(ti as f32 + 0.5) * 0.24, (tj as f32 + 0.5) * 0.24, (tk as f32 + 0.5) * 0.06];
-    let rel = [c[0] - p.cam_origin[0], c[1] - p.cam_origin[1], c[2] - p.cam_origin[2]];
-    let u = (rel[0] * p.cam_right[0] + rel[1] * p.cam_right[1] + rel[2] * p.cam_right[2]) / p.cam_right[3];
+    let c = [
+        (ti as f32 + 0.5) * 0.24,
+        (tj as f32 + 0.5) * 0.24,
+        (tk as f32 + 0.5) * 0.06,
+    ];
+    let rel = [
+        c[0] - p.cam_origin[0],
+        c[1] - p.cam_origin[1],
+        c[2] - p.cam_origin[2],
+    ];
+    let u = (rel[0] * p.cam_right[0] + rel[1] * p.cam_right[1] + rel[2] * p.cam_right[2])
+        / p.cam_right[3];
     let vv = (rel[0] * p.cam_up[0] + rel[1] * p.cam_up[1] + rel[2] * p.cam_up[2]) / p.cam_up[3];
     let px = (u + 1.0) / 2.0 * w as f32;
     let py = (1.0 - vv) / 2.0 * h as f32;
@@ -129,26 +161,52 @@ fn one_bright_voxel_lands_on_the_predicted_pixel() {
             .map(|k| ((k % w as usize) as f32 + 0.5, (k / w as usize) as f32 + 0.5))
             .collect();
         // 0.24 mm at this framing is a few pixels across: a small square, nothing else.
-        assert!((4..400).contains(&lit.len()), "{name}: {} lit pixels", lit.len());
+        assert!(
+            (4..400).contains(&lit.len()),
+            "{name}: {} lit pixels",
+            lit.len()
+        );
         let n = lit.len() as f32;
         let cx = lit.iter().map(|p| p.0).sum::<f32>() / n;
         let cy = lit.iter().map(|p| p.1).sum::<f32>() / n;
-        assert!((cx - px).abs() <= 1.0 && (cy - py).abs() <= 1.0, "{name}: drawn at ({cx}, {cy}), predicted ({px}, {py})");
-        assert!(img.iter().map(|c| c[0]).fold(0.0, f32::max) > 0.9, "{name}: the voxel is too faint");
+        assert!(
+            (cx - px).abs() <= 1.0 && (cy - py).abs() <= 1.0,
+            "{name}: drawn at ({cx}, {cy}), predicted ({px}, {py})"
+        );
+        assert!(
+            img.iter().map(|c| c[0]).fold(0.0, f32::max) > 0.9,
+            "{name}: the voxel is too faint"
+        );
     }
 }
 
 #[test]
 fn block_of_10_by_10_by_40_voxels_is_square_from_the_front() {
     let v = volume([30, 30, 60], |i, j, k| {
-        if (10..20).contains(&i) && (10..20).contains(&j) && (10..50).contains(&k) { 0.05 } else { f32::NAN }
+        if (10..20).contains(&i) && (10..20).contains(&j) && (10..50).contains(&k) {
+            0.05
+        } else {
+            f32::NAN
+        }
     });
-    let front = CameraSpec { projection: Projection::Orthographic, ..CameraSpec::view("front").unwrap() };
+    let front = CameraSpec {
+        projection: Projection::Orthographic,
+        ..CameraSpec::view("front").unwrap()
+    };
     let (scene, packed) = scene(&v, &white(0.99), &spec(400, 400, front));
     for (name, img) in both(&scene, &packed) {
-        let lit: Vec<(usize, usize)> = (0..400 * 400).filter(|&k| img[k][0] > 0.5).map(|k| (k % 400, k / 400)).collect();
-        let (x0, x1) = (lit.iter().map(|p| p.0).min().unwrap(), lit.iter().map(|p| p.0).max().unwrap());
-        let (y0, y1) = (lit.iter().map(|p| p.1).min().unwrap(), lit.iter().map(|p| p.1).max().unwrap());
+        let lit: Vec<(usize, usize)> = (0..400 * 400)
+            .filter(|&k| img[k][0] > 0.5)
+            .map(|k| (k % 400, k / 400))
+            .collect();
+        let (x0, x1) = (
+            lit.iter().map(|p| p.0).min().unwrap(),
+            lit.iter().map(|p| p.0).max().unwrap(),
+        );
+        let (y0, y1) = (
+            lit.iter().map(|p| p.1).min().unwrap(),
+            lit.iter().map(|p| p.1).max().unwrap(),
+        );
         let (bw, bh) = ((x1 - x0 + 1) as i64, (y1 - y0 + 1) as i64);
         assert!(bw > 40, "{name}: block only {bw} px wide");
         assert!((bw - bh).abs() <= 2, "{name}: {bw} x {bh} px, not square");
@@ -159,9 +217,15 @@ fn block_of_10_by_10_by_40_voxels_is_square_from_the_front() {
 fn nan_voxels_and_the_hidden_band_are_invisible() {
     let v = volume([20, 20, 6], |_, _, _| f32::NAN);
     let (scene, packed) = scene(&v, &white(0.9), &spec(64, 48, CameraSpec::default()));
-    assert!(scene.nodes.is_empty(), "an all-NaN volume has no occupied bricks");
+    assert!(
+        scene.nodes.is_empty(),
+        "an all-NaN volume has no occupied bricks"
+    );
     for (name, img) in both(&scene, &packed) {
-        assert!(img.iter().all(|c| *c == [0.0; 3]), "{name}: NaN drew something");
+        assert!(
+            img.iter().all(|c| *c == [0.0; 3]),
+            "{name}: NaN drew something"
+        );
     }
     // Left half 29 um (inside +-30 um), right half 31 um: only the right half shows.
     let v = volume([40, 20, 6], |i, _, _| if i < 20 { 0.029 } else { 0.031 });
@@ -175,8 +239,14 @@ fn nan_voxels_and_the_hidden_band_are_invisible() {
         let lit: Vec<usize> = (0..200).filter(|&x| row[x][0] > 0.5).collect();
         assert!(!lit.is_empty(), "{name}: the visible half is missing");
         let mid = lit[0];
-        assert!((90..=110).contains(&mid), "{name}: visible from x = {mid}, expected the middle");
-        assert!((0..mid).all(|x| row[x][0] == 0.0), "{name}: the hidden half shows");
+        assert!(
+            (90..=110).contains(&mid),
+            "{name}: visible from x = {mid}, expected the middle"
+        );
+        assert!(
+            (0..mid).all(|x| row[x][0] == 0.0),
+            "{name}: the hidden half shows"
+        );
     }
 }
 
@@ -185,7 +255,10 @@ fn skipping_matches_brute_force() {
     // Sparse blobs in a hidden background: what skipping is for.
     let v = volume([80, 60, 30], |i, j, k| {
         let blob = |ci: f32, cj: f32, ck: f32, r: f32| {
-            let d = ((i as f32 - ci).powi(2) + (j as f32 - cj).powi(2) + ((k as f32 - ck) * 0.5).powi(2)).sqrt();
+            let d = ((i as f32 - ci).powi(2)
+                + (j as f32 - cj).powi(2)
+                + ((k as f32 - ck) * 0.5).powi(2))
+            .sqrt();
             d < r
         };
         if blob(20.0, 20.0, 10.0, 6.0) {
@@ -203,21 +276,43 @@ fn skipping_matches_brute_force() {
         opacity: 0.6,
         ..TransferSpec::default()
     };
-    for camera in [CameraSpec::default(), top(), CameraSpec::view("front").unwrap(), CameraSpec { projection: Projection::Perspective, ..CameraSpec::default() }] {
+    for camera in [
+        CameraSpec::default(),
+        top(),
+        CameraSpec::view("front").unwrap(),
+        CameraSpec {
+            projection: Projection::Perspective,
+            ..CameraSpec::default()
+        },
+    ] {
         let mut s = spec(160, 120, camera);
         let (with, packed) = scene(&v, &tf, &s);
         s.skipping = false;
         let (without, _) = scene(&v, &tf, &s);
         assert!(!with.nodes.is_empty() && with.boxes.len() < 80 * 60 * 30 / 512);
         let (a, b) = (cpu::render(&with, &packed), cpu::render(&without, &packed));
-        let worst = a.iter().zip(&b).flat_map(|(x, y)| (0..3).map(move |c| (x[c] - y[c]).abs())).fold(0.0f32, f32::max);
-        assert!(worst < 1e-5, "{camera:?}: skipping differs from brute force by {worst}");
+        let worst = a
+            .iter()
+            .zip(&b)
+            .flat_map(|(x, y)| (0..3).map(move |c| (x[c] - y[c]).abs()))
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst < 1e-5,
+            "{camera:?}: skipping differs from brute force by {worst}"
+        );
         assert!(a.iter().any(|c| c[0] > 0.3), "nothing drawn");
         if let Some(g) = gpu() {
             let ga = g.render(&with, &packed).unwrap();
             let gb = g.render(&without, &packed).unwrap();
-            let worst = ga.iter().zip(&gb).flat_map(|(x, y)| (0..3).map(move |c| (x[c] - y[c]).abs())).fold(0.0f32, f32::max);
-            assert!(worst < 1e-4, "gpu {camera:?}: skipping differs from brute force by {worst}");
+            let worst = ga
+                .iter()
+                .zip(&gb)
+                .flat_map(|(x, y)| (0..3).map(move |c| (x[c] - y[c]).abs()))
+                .fold(0.0f32, f32::max);
+            assert!(
+                worst < 1e-4,
+                "gpu {camera:?}: skipping differs from brute force by {worst}"
+            );
         }
     }
 }
@@ -235,12 +330,20 @@ fn mip_and_minip_pick_the_extremes() {
     let (scene, packed) = scene(&v, &tf, &s);
     let gray = |mm: f64| ((mm + 0.2) / 0.4) as f32;
     for (name, img) in both(&scene, &packed) {
-        assert!((img[20 * 40 + 20][0] - gray(0.15)).abs() < 2e-3, "{name}: MIP {:?}", img[20 * 40 + 20]);
+        assert!(
+            (img[20 * 40 + 20][0] - gray(0.15)).abs() < 2e-3,
+            "{name}: MIP {:?}",
+            img[20 * 40 + 20]
+        );
     }
     s.mode = Mode::Minip;
     let (scene, packed) = self::scene(&v, &tf, &s);
     for (name, img) in both(&scene, &packed) {
-        assert!((img[20 * 40 + 20][0] - gray(-0.12)).abs() < 2e-3, "{name}: MinIP {:?}", img[20 * 40 + 20]);
+        assert!(
+            (img[20 * 40 + 20][0] - gray(-0.12)).abs() < 2e-3,
+            "{name}: MinIP {:?}",
+            img[20 * 40 + 20]
+        );
     }
 }
 
@@ -251,16 +354,35 @@ fn gpu_matches_the_cpu_reference() {
         let x = i as f32 * 0.24;
         let y = j as f32 * 0.24;
         let z = 0.08 * (x / 3.0).sin() * (y / 4.0).cos() + 0.002 * k as f32;
-        if (i * 7 + j * 3 + k) % 29 == 0 { f32::NAN } else { z }
+        if (i * 7 + j * 3 + k) % 29 == 0 {
+            f32::NAN
+        } else {
+            z
+        }
     });
-    let tf = TransferSpec { hidden_band_um: Some([0.0, 30.0]), opacity: 0.5, ..TransferSpec::default() };
+    let tf = TransferSpec {
+        hidden_band_um: Some([0.0, 30.0]),
+        opacity: 0.5,
+        ..TransferSpec::default()
+    };
     let mut s = spec(256, 192, CameraSpec::default());
     s.background = [0.97, 0.97, 0.98];
     let (scene, packed) = scene(&v, &tf, &s);
-    let (c, gp) = (cpu::render(&scene, &packed), g.render(&scene, &packed).unwrap());
+    let (c, gp) = (
+        cpu::render(&scene, &packed),
+        g.render(&scene, &packed).unwrap(),
+    );
     let to8 = |img: &[[f32; 3]]| stereoct_engine_rgba(img);
     let dir = std::env::temp_dir().join("stereoct-test-failures");
-    let r = stereoct_engine::compare::check(&to8(&c), &to8(&gp), 256, 192, 3, 0.002, &dir.join("gpu_vs_cpu.png"));
+    let r = stereoct_engine::compare::check(
+        &to8(&c),
+        &to8(&gp),
+        256,
+        192,
+        3,
+        0.002,
+        &dir.join("gpu_vs_cpu.png"),
+    );
     assert!(r.is_ok(), "{}", r.unwrap_err());
 }
 
@@ -277,15 +399,22 @@ fn shaders_validate_with_naga() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "wgsl") {
             let src = std::fs::read_to_string(&path).unwrap();
-            let module = naga::front::wgsl::parse_str(&src).unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)));
-            naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
-                .validate(&module)
+            let module = naga::front::wgsl::parse_str(&src)
                 .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)));
+            naga::valid::Validator::new(
+                naga::valid::ValidationFlags::all(),
+                naga::valid::Capabilities::all(),
+            )
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{}: {}", path.display(), e.emit_to_string(&src)));
             checked += 1;
         }
     }
     assert!(checked >= 1, "no shaders found");
-    assert_eq!(stereoct_engine::gpu::RAYMARCH_WGSL, include_str!("../../shaders/raymarch.wgsl"));
+    assert_eq!(
+        stereoct_engine::gpu::RAYMARCH_WGSL,
+        include_str!("../../shaders/raymarch.wgsl")
+    );
 }
 
 #[test]
@@ -307,7 +436,10 @@ fn shader_struct_offsets_match_rust() {
         assert_eq!(layouter[h].size as usize, size, "{name} size");
         if let naga::TypeInner::Struct { members, .. } = inner {
             for (field, off) in offsets {
-                let m = members.iter().find(|m| m.name.as_deref() == Some(*field)).unwrap();
+                let m = members
+                    .iter()
+                    .find(|m| m.name.as_deref() == Some(*field))
+                    .unwrap();
                 assert_eq!(m.offset as usize, *off, "{name}.{field}");
             }
         } else {
@@ -328,6 +460,18 @@ fn shader_struct_offsets_match_rust() {
             ("misc", offset_of!(RayParams, misc)),
         ],
     );
-    check("Node", size_of::<GpuNode>(), &[("count", offset_of!(GpuNode, count)), ("max", offset_of!(GpuNode, max)), ("first", offset_of!(GpuNode, first))]);
-    check("Box3", size_of::<GpuBox>(), &[("max", offset_of!(GpuBox, max))]);
+    check(
+        "Node",
+        size_of::<GpuNode>(),
+        &[
+            ("count", offset_of!(GpuNode, count)),
+            ("max", offset_of!(GpuNode, max)),
+            ("first", offset_of!(GpuNode, first)),
+        ],
+    );
+    check(
+        "Box3",
+        size_of::<GpuBox>(),
+        &[("max", offset_of!(GpuBox, max))],
+    );
 }

@@ -13,6 +13,7 @@ pub mod resample;
 pub mod store;
 pub mod synth;
 pub mod tiffio;
+pub mod uncertainty;
 pub mod vic3d;
 
 pub use error::{IngestError, Limits, Result};

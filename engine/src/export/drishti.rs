@@ -22,7 +22,11 @@ use super::{
 /// Bytes before the voxels in the `.001` file.
 pub(crate) const DATA_HEADER_BYTES: usize = 13;
 
-pub(crate) fn write(ctx: &Ctx, vols: &mut [Volume], stage: &mut Staging) -> Result<(), ExportError> {
+pub(crate) fn write(
+    ctx: &Ctx,
+    vols: &mut [Volume],
+    stage: &mut Staging,
+) -> Result<(), ExportError> {
     let dim = |n: usize, what: &str, vol: &Volume| -> Result<i32, ExportError> {
         i32::try_from(n).map_err(|_| ExportError::TooLarge {
             path: vol.file.clone(),
@@ -53,11 +57,9 @@ pub(crate) fn write(ctx: &Ctx, vols: &mut [Volume], stage: &mut Staging) -> Resu
 
         let mut w = stage.create(&data_path, false)?;
         put(&mut w, &head, &data_path)?;
-        let mut buf = Vec::new();
-        for layer in ctx.layers() {
-            ctx.encode_layer(vol, layer, Order::Little, &data_path, &mut buf)?;
-            put(&mut w, &buf, &data_path)?;
-        }
+        ctx.stream(vol, Order::Little, &data_path, |b| {
+            put(&mut w, b, &data_path)
+        })?;
         close(w, &data_path)?;
 
         let text = header_text(ctx, vol);

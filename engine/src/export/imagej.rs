@@ -44,7 +44,11 @@ fn per_mm(spacing_mm: f64) -> Rational {
     }
 }
 
-pub(crate) fn write(ctx: &Ctx, vols: &mut [Volume], stage: &mut Staging) -> Result<(), ExportError> {
+pub(crate) fn write(
+    ctx: &Ctx,
+    vols: &mut [Volume],
+    stage: &mut Staging,
+) -> Result<(), ExportError> {
     for vol in vols.iter_mut() {
         let path = vol.file.clone();
         let page = ctx.layer_bytes(vol) as u64;
@@ -94,7 +98,10 @@ fn description(ctx: &Ctx, vol: &Volume) -> String {
         }
     }
     d.push_str(&format!("stereoct_channel={}\n", vol.channel));
-    d.push_str(&format!("stereoct_meaning={}\n", channel_meaning(vol.channel)));
+    d.push_str(&format!(
+        "stereoct_meaning={}\n",
+        channel_meaning(vol.channel)
+    ));
     d.push_str(&format!("stereoct_layers={}..{}\n", ctx.first, ctx.last));
     d.push_str(&format!(
         "stereoct_origin_mm={},{},{}\n",
@@ -161,12 +168,11 @@ fn write_stack(
             .map_err(&te)?;
         page_tags(&mut dir, ctx, vol, page).map_err(&te)?;
         let mut first = None;
-        let mut buf = Vec::new();
-        for layer in ctx.layers() {
-            ctx.encode_layer(vol, layer, Order::Native, &path, &mut buf)?;
-            let at = dir.write_data(buf.as_slice()).map_err(&te)?;
+        ctx.stream(vol, Order::Native, &path, |b| {
+            let at = dir.write_data(b).map_err(&te)?;
             first.get_or_insert(at);
-        }
+            Ok(())
+        })?;
         let first = first.unwrap_or(0);
         if (first + page * ctx.nz as u64) % 2 == 1 {
             // Directories start on a word boundary.

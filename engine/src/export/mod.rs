@@ -45,6 +45,7 @@ mod vti;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use rayon::prelude::*;
 use serde::Serialize;
 use stereoct_ingest::store::{Channel, Store, StoreError};
 
@@ -645,8 +646,7 @@ fn resolve_layers(have: &[u32], requested: Option<(u32, u32)>) -> Result<(u32, u
 fn split_ext<'a>(name: &'a str, exts: &[&str]) -> Option<(&'a str, &'a str)> {
     let lower = name.to_ascii_lowercase();
     exts.iter().find_map(|e| {
-        (lower.ends_with(e) && name.len() > e.len())
-            .then(|| name.split_at(name.len() - e.len()))
+        (lower.ends_with(e) && name.len() > e.len()).then(|| name.split_at(name.len() - e.len()))
     })
 }
 
@@ -855,6 +855,30 @@ pub(crate) struct Volume {
     pub counts: Counts,
 }
 
+/// Layers read ahead at most (each one layer of one channel).
+const PREFETCH: usize = 4;
+
+/// One layer as read from the store.
+enum Slice {
+    Float(Vec<f32>),
+    Mask(Vec<u8>),
+}
+
+/// One layer of `channel` as stored.
+fn read_layer(
+    store: &Store,
+    channel: Channel,
+    enc: Encoding,
+    layer: u32,
+) -> Result<Slice, StoreError> {
+    Ok(match enc {
+        Encoding::Mask => Slice::Mask(store.read_geometry(layer)?.data),
+        Encoding::F32 | Encoding::Quant { .. } => {
+            Slice::Float(store.read_map(channel, layer)?.data)
+        }
+    })
+}
+
 /// Byte order of the encoded samples.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Order {
@@ -900,36 +924,94 @@ impl Ctx<'_> {
         }
     }
 
-    /// Reads `layer` of `vol`'s channel and encodes it into `buf` (replacing its contents).
-    pub(crate) fn encode_layer(
+    /// Streams `vol` layer by layer, first to last: each layer is read, encoded in `order`
+    /// and handed to `sink`. A reader thread decompresses up to [`PREFETCH`] layers at once
+    /// on the rayon pool while this thread encodes and writes; at most about twice that many
+    /// layers are in memory.
+    pub(crate) fn stream(
         &self,
         vol: &mut Volume,
-        layer: u32,
         order: Order,
         file: &Path,
-        buf: &mut Vec<u8>,
+        mut sink: impl FnMut(&[u8]) -> Result<(), ExportError>,
     ) -> Result<(), ExportError> {
+        let store = self.store;
+        let (channel, enc) = (vol.channel, vol.enc);
+        let layers: Vec<u32> = self.layers().collect();
+        let batch = rayon::current_num_threads().clamp(1, PREFETCH);
+        let mut buf = Vec::with_capacity(self.layer_bytes(vol));
+        let mut counts = vol.counts;
+        let vol_ref: &Volume = vol;
+        let result = std::thread::scope(|scope| -> Result<(), ExportError> {
+            let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Slice, StoreError>>(batch);
+            let layers = &layers;
+            scope.spawn(move || {
+                for ls in layers.chunks(batch) {
+                    let slices: Vec<Result<Slice, StoreError>> = ls
+                        .par_iter()
+                        .map(|&l| read_layer(store, channel, enc, l))
+                        .collect();
+                    for slice in slices {
+                        let failed = slice.is_err();
+                        // A closed channel means the writer stopped: so does the reader.
+                        if tx.send(slice).is_err() || failed {
+                            return;
+                        }
+                    }
+                }
+            });
+            for _ in 0..layers.len() {
+                let slice = rx.recv().map_err(|_| ExportError::Io {
+                    path: file.to_path_buf(),
+                    source: std::io::Error::other("the store reader stopped"),
+                })?;
+                let slice = slice.map_err(self.store_err(file))?;
+                self.encode(enc, &slice, order, &mut buf, &mut counts);
+                if counts.outside > 0 && !self.clip {
+                    return Err(self.cut_error(vol_ref, counts.outside, file));
+                }
+                sink(&buf)?;
+                let done = self.ticks.get() + 1;
+                self.ticks.set(done);
+                (self.progress)(done, self.total_ticks);
+            }
+            Ok(())
+        });
+        vol.counts = counts;
+        result
+    }
+
+    /// Encodes one layer into `buf` (replacing its contents), counting into `counts`.
+    fn encode(
+        &self,
+        enc: Encoding,
+        slice: &Slice,
+        order: Order,
+        buf: &mut Vec<u8>,
+        counts: &mut Counts,
+    ) {
         buf.clear();
-        buf.reserve(self.layer_bytes(vol));
         let little = match order {
             Order::Little => true,
             Order::Native => cfg!(target_endian = "little"),
         };
-        let counts = &mut vol.counts;
-        match vol.enc {
-            Encoding::Mask => {
-                let mask = self
-                    .store
-                    .read_geometry(layer)
-                    .map_err(self.store_err(file))?;
-                buf.extend_from_slice(&mask.data);
+        match (enc, slice) {
+            (_, Slice::Mask(bytes)) => buf.extend_from_slice(bytes),
+            (Encoding::Quant { max, .. }, Slice::Float(values)) if max > 255 => {
+                for &v in values {
+                    let c = enc.code(v, counts) as u16;
+                    buf.extend_from_slice(&if little {
+                        c.to_le_bytes()
+                    } else {
+                        c.to_be_bytes()
+                    });
+                }
             }
-            Encoding::F32 => {
-                let map = self
-                    .store
-                    .read_map(vol.channel, layer)
-                    .map_err(self.store_err(file))?;
-                for &v in &map.data {
+            (Encoding::Quant { .. }, Slice::Float(values)) => {
+                buf.extend(values.iter().map(|&v| enc.code(v, counts) as u8));
+            }
+            (_, Slice::Float(values)) => {
+                for &v in values {
                     if v.is_nan() {
                         counts.no_data += 1;
                     }
@@ -940,32 +1022,7 @@ impl Ctx<'_> {
                     });
                 }
             }
-            enc @ Encoding::Quant { max, .. } => {
-                let map = self
-                    .store
-                    .read_map(vol.channel, layer)
-                    .map_err(self.store_err(file))?;
-                if max > 255 {
-                    for &v in &map.data {
-                        let c = enc.code(v, counts) as u16;
-                        buf.extend_from_slice(&if little {
-                            c.to_le_bytes()
-                        } else {
-                            c.to_be_bytes()
-                        });
-                    }
-                } else {
-                    buf.extend(map.data.iter().map(|&v| enc.code(v, counts) as u8));
-                }
-            }
         }
-        if vol.counts.outside > 0 && !self.clip {
-            return Err(self.cut_error(vol, vol.counts.outside, file));
-        }
-        let done = self.ticks.get() + 1;
-        self.ticks.set(done);
-        (self.progress)(done, self.total_ticks);
-        Ok(())
     }
 
     fn cut_error(&self, vol: &Volume, outside: u64, file: &Path) -> ExportError {
@@ -1106,8 +1163,16 @@ mod tests {
         assert!(e.contains("holds 1..2, 4..5"), "{e}");
         let e = resolve_layers(&[1, 2], Some((2, 6))).unwrap_err();
         assert!(e.contains("layers 3..6"), "{e}");
-        assert!(resolve_layers(&[1, 2], Some((2, 1))).unwrap_err().contains("empty"));
-        assert!(resolve_layers(&[], None).unwrap_err().contains("no complete"));
+        assert!(
+            resolve_layers(&[1, 2], Some((2, 1)))
+                .unwrap_err()
+                .contains("empty")
+        );
+        assert!(
+            resolve_layers(&[], None)
+                .unwrap_err()
+                .contains("no complete")
+        );
         assert!(resolve_layers(&[5], Some((u32::MAX - 1, u32::MAX))).is_err());
     }
 
@@ -1140,7 +1205,11 @@ mod tests {
             p(Format::Vti, "v.vti", &two, false).unwrap(),
             vec![("v.vti".into(), None), ("v.vti".into(), None)]
         );
-        assert!(p(Format::Tiff, "v.png", &one, false).unwrap_err().contains(".tif"));
+        assert!(
+            p(Format::Tiff, "v.png", &one, false)
+                .unwrap_err()
+                .contains(".tif")
+        );
         assert!(p(Format::Drishti, ".pvl.nc", &one, false).is_err());
     }
 

@@ -17,7 +17,11 @@ use super::{Ctx, Encoding, ExportError, Order, Volume, channel_meaning, io_err, 
 /// gzip level of `--gzip`: see the note on vti's level.
 const GZIP_LEVEL: u32 = 1;
 
-pub(crate) fn write(ctx: &Ctx, vols: &mut [Volume], stage: &mut Staging) -> Result<(), ExportError> {
+pub(crate) fn write(
+    ctx: &Ctx,
+    vols: &mut [Volume],
+    stage: &mut Staging,
+) -> Result<(), ExportError> {
     for vol in vols.iter_mut() {
         let header_path = vol.file.clone();
         let data_name = vol
@@ -53,20 +57,13 @@ fn write_data<W: Write>(
     w: W,
     path: &std::path::Path,
 ) -> Result<W, ExportError> {
-    let mut buf = Vec::new();
     if ctx.gzip {
         let mut z = GzEncoder::new(w, Compression::new(GZIP_LEVEL));
-        for layer in ctx.layers() {
-            ctx.encode_layer(vol, layer, Order::Little, path, &mut buf)?;
-            put(&mut z, &buf, path)?;
-        }
+        ctx.stream(vol, Order::Little, path, |b| put(&mut z, b, path))?;
         z.finish().map_err(io_err(path))
     } else {
         let mut w = w;
-        for layer in ctx.layers() {
-            ctx.encode_layer(vol, layer, Order::Little, path, &mut buf)?;
-            put(&mut w, &buf, path)?;
-        }
+        ctx.stream(vol, Order::Little, path, |b| put(&mut w, b, path))?;
         Ok(w)
     }
 }

@@ -7,18 +7,18 @@ use serde_json::json;
 use super::stage::{Staging, close, put};
 use super::{Ctx, Encoding, ExportError, Order, Volume, channel_meaning, io_err};
 
-pub(crate) fn write(ctx: &Ctx, vols: &mut [Volume], stage: &mut Staging) -> Result<(), ExportError> {
+pub(crate) fn write(
+    ctx: &Ctx,
+    vols: &mut [Volume],
+    stage: &mut Staging,
+) -> Result<(), ExportError> {
     for vol in vols.iter_mut() {
         let Some(sidecar) = vol.extra.clone() else {
             continue;
         };
         let path = vol.file.clone();
         let mut w = stage.create(&path, false)?;
-        let mut buf = Vec::new();
-        for layer in ctx.layers() {
-            ctx.encode_layer(vol, layer, Order::Little, &path, &mut buf)?;
-            put(&mut w, &buf, &path)?;
-        }
+        ctx.stream(vol, Order::Little, &path, |b| put(&mut w, b, &path))?;
         close(w, &path)?;
 
         let no_data = match vol.enc {

@@ -103,9 +103,7 @@ impl Drop for Staging {
 
 /// Flushes and fsyncs a finished file; `dest` names it in errors.
 pub(crate) fn close(w: BufWriter<File>, dest: &Path) -> Result<(), ExportError> {
-    let file = w
-        .into_inner()
-        .map_err(|e| io_err(dest)(e.into_error()))?;
+    let file = w.into_inner().map_err(|e| io_err(dest)(e.into_error()))?;
     file.sync_all().map_err(io_err(dest))?;
     Ok(())
 }

@@ -29,7 +29,11 @@ const ZLIB_LEVEL: u32 = 1;
 /// Width of an `offset` value that is patched later (u64 has at most 20 digits).
 const OFFSET_WIDTH: usize = 20;
 
-pub(crate) fn write(ctx: &Ctx, vols: &mut [Volume], stage: &mut Staging) -> Result<(), ExportError> {
+pub(crate) fn write(
+    ctx: &Ctx,
+    vols: &mut [Volume],
+    stage: &mut Staging,
+) -> Result<(), ExportError> {
     let Some(path) = vols.first().map(|v| v.file.clone()) else {
         return Ok(());
     };
@@ -119,18 +123,16 @@ pub(crate) fn write(ctx: &Ctx, vols: &mut [Volume], stage: &mut Staging) -> Resu
     let base = xml.len() as u64;
     let mut pos = 0u64;
     let mut starts = Vec::with_capacity(vols.len());
-    let mut buf = Vec::new();
     let mut zbuf = Vec::new();
     for (v, &size) in vols.iter_mut().zip(&sizes) {
         starts.push(pos);
         if !ctx.gzip {
             put(&mut w, &size.to_le_bytes(), &path)?;
             pos += 8;
-            for layer in ctx.layers() {
-                ctx.encode_layer(v, layer, Order::Little, &path, &mut buf)?;
-                put(&mut w, &buf, &path)?;
-                pos += buf.len() as u64;
-            }
+            ctx.stream(v, Order::Little, &path, |b| {
+                pos += b.len() as u64;
+                put(&mut w, b, &path)
+            })?;
             continue;
         }
         let head_at = base + pos;
@@ -138,16 +140,16 @@ pub(crate) fn write(ctx: &Ctx, vols: &mut [Volume], stage: &mut Staging) -> Resu
         put(&mut w, &vec![0u8; head_len], &path)?;
         pos += head_len as u64;
         let mut block_sizes = Vec::with_capacity(nz);
-        for layer in ctx.layers() {
-            ctx.encode_layer(v, layer, Order::Little, &path, &mut buf)?;
+        ctx.stream(v, Order::Little, &path, |b| {
             zbuf.clear();
             let mut z = ZlibEncoder::new(&mut zbuf, Compression::new(ZLIB_LEVEL));
-            z.write_all(&buf).map_err(io_err(&path))?;
+            z.write_all(b).map_err(io_err(&path))?;
             z.finish().map_err(io_err(&path))?;
             put(&mut w, &zbuf, &path)?;
             pos += zbuf.len() as u64;
             block_sizes.push(zbuf.len() as u64);
-        }
+            Ok(())
+        })?;
         let mut head = Vec::with_capacity(head_len);
         for x in [nz as u64, ctx.layer_bytes(v) as u64, 0]
             .into_iter()

@@ -1,0 +1,650 @@
+//! Per-layer statistics of the build variance metrics (chapter 3), read from a store one
+//! layer at a time.
+//!
+//! For every layer: mean, standard deviation and 1st / 99th percentile of the powder layer
+//! thickness T, the densification D and the fused layer thickness F, inside parts (geometry
+//! != 0) and in powder; the build height H inside parts against the nominal build height
+//! `N x layer thickness` (figure 3.11) and its drift; and the fraction of the layer whose T
+//! deviates from the nominal layer thickness by more than the metric uncertainty
+//! (`calibration.metric_error_um`, twice the pointwise Z error). Besides the table, a map of
+//! the largest |T - nominal| each grid node saw over the build.
+//!
+//! All values are micrometres. Memory stays at a few layers whatever the build's length.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use stereoct_ingest::store::{Channel, Store, StoreError};
+use stereoct_ingest::{Grid, Manifest, Map2};
+
+use crate::colormap::Colormap;
+use crate::plot::{self, Chart, MapFigure, PlotError, Series, Whiskers};
+
+/// Mean, standard deviation and 1st / 99th percentile of one set of values (um). `None`
+/// where the set is empty (JSON has no NaN).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Summary {
+    pub count: usize,
+    pub mean: Option<f64>,
+    pub std: Option<f64>,
+    pub p1: Option<f64>,
+    pub p99: Option<f64>,
+}
+
+impl Summary {
+    /// The summary of `values` (reordered in place); NaN values must already be left out.
+    pub fn of(values: &mut [f32]) -> Summary {
+        let n = values.len();
+        if n == 0 {
+            return Summary::default();
+        }
+        let mean = values.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+        let var = values
+            .iter()
+            .map(|&v| (v as f64 - mean).powi(2))
+            .sum::<f64>()
+            / n as f64;
+        values.sort_unstable_by(f32::total_cmp);
+        Summary {
+            count: n,
+            mean: Some(mean),
+            std: Some(var.sqrt()),
+            p1: Some(percentile_sorted(values, 1.0)),
+            p99: Some(percentile_sorted(values, 99.0)),
+        }
+    }
+}
+
+/// Percentile `q` (0..100) of sorted values, linear between order statistics (numpy's
+/// default). `values` must not be empty.
+pub fn percentile_sorted(values: &[f32], q: f64) -> f64 {
+    let n = values.len();
+    if n == 1 {
+        return values[0] as f64;
+    }
+    let pos = (q / 100.0).clamp(0.0, 1.0) * (n - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = (lo + 1).min(n - 1);
+    let f = pos - lo as f64;
+    values[lo] as f64 + (values[hi] as f64 - values[lo] as f64) * f
+}
+
+/// One metric split by the layer's geometry.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Split {
+    pub part: Summary,
+    pub powder: Summary,
+}
+
+/// The statistics of one layer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LayerSummary {
+    pub layer: u32,
+    /// Layers built up to and including this one, counted from the store's first layer
+    /// (the N of H_N).
+    pub n: u32,
+    /// Fraction of grid nodes that are part.
+    pub part_fraction: f64,
+    pub thickness: Split,
+    pub densification: Split,
+    pub fused_thickness: Split,
+    /// Build height H inside parts.
+    pub height_part: Summary,
+    /// `N x nominal layer thickness`.
+    pub nominal_height_um: f64,
+    /// Mean H in parts minus the nominal height.
+    pub height_drift_um: Option<f64>,
+    /// Fraction of the nodes with a thickness whose |T - nominal| exceeds the tolerance.
+    pub thickness_outside: f64,
+    pub thickness_outside_part: f64,
+    pub thickness_outside_powder: f64,
+}
+
+/// The statistics of a whole store.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BuildStats {
+    pub store: PathBuf,
+    pub name: String,
+    pub grid: Grid,
+    pub first_layer: u32,
+    /// Nominal layer thickness (um): the manifest's, else the store's layer spacing.
+    pub nominal_layer_um: f64,
+    /// Half width of the band around the nominal thickness that counts as "on nominal".
+    pub tolerance_um: f64,
+    /// Where the tolerance came from.
+    pub tolerance_source: String,
+    pub layers: Vec<LayerSummary>,
+    /// Per grid node, the largest |T - nominal| over the layers (um; NaN where no layer
+    /// measured it). Not serialised.
+    #[serde(skip)]
+    pub max_deviation: Option<Map2>,
+}
+
+/// Nominal layer thickness (um) of a store.
+pub fn nominal_layer_um(store: &Store) -> f64 {
+    let h = store.header();
+    h.manifest
+        .get("layer_thickness_um")
+        .and_then(|v| v.as_f64())
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .unwrap_or(h.layer_spacing_mm * 1000.0)
+}
+
+/// The metric uncertainty (um) and where it came from: the calibration's
+/// `metric_error_um`, else twice its `z_error_um`, else twice the Z error computed from the
+/// manifest's calibration, else 12 um (Table 3.1's +-12.0 um).
+pub fn tolerance_um(store: &Store) -> (f64, String) {
+    let cal = &store.header().calibration;
+    let num = |k: &str| cal.get(k).and_then(|v| v.as_f64()).filter(|v| v.is_finite() && *v > 0.0);
+    if let Some(v) = num("metric_error_um") {
+        return (v, "calibration metric_error_um".into());
+    }
+    if let Some(v) = num("z_error_um") {
+        return (2.0 * v, "2 x calibration z_error_um".into());
+    }
+    if let Some(m) = manifest(store) {
+        let z = m.calibration.z_error_um();
+        if z.is_finite() && z > 0.0 {
+            return (2.0 * z, "2 x Z error of the manifest's calibration".into());
+        }
+    }
+    (12.0, "default (+-12 um, Table 3.1)".into())
+}
+
+/// The build manifest the store keeps, when it parses.
+pub fn manifest(store: &Store) -> Option<Manifest> {
+    serde_json::from_value(store.header().manifest.clone()).ok()
+}
+
+/// Build name from the manifest (empty when unknown).
+pub fn build_name(store: &Store) -> String {
+    store
+        .header()
+        .manifest
+        .get("name")
+        .and_then(|v| v.as_str())
+        .unwrap_or_default()
+        .to_string()
+}
+
+struct Counter {
+    outside: usize,
+    total: usize,
+}
+
+impl Counter {
+    fn fraction(&self) -> f64 {
+        if self.total == 0 {
+            0.0
+        } else {
+            self.outside as f64 / self.total as f64
+        }
+    }
+}
+
+/// Computes the statistics of every layer of `store`, reading one layer at a time.
+/// `tick` is called after each layer with its number.
+pub fn compute(store: &Store, tick: &dyn Fn(u32)) -> Result<BuildStats, StoreError> {
+    let header = store.header();
+    let grid = header.grid;
+    let nominal = nominal_layer_um(store);
+    let (tol, tol_source) = tolerance_um(store);
+    let mut max_dev = Map2::nan(&grid);
+    let mut layers = Vec::with_capacity(store.layers().len());
+    let um = |v: f32| v * 1000.0;
+    for &layer in store.layers() {
+        let geometry = store.read_geometry(layer)?;
+        let n = layer.saturating_sub(header.first_layer) + 1;
+        let mut split = |channel: Channel| -> Result<(Split, Map2), StoreError> {
+            let map = store.read_map(channel, layer)?;
+            let (mut part, mut powder) = (Vec::new(), Vec::new());
+            for (&v, &g) in map.data.iter().zip(&geometry.data) {
+                if v.is_finite() {
+                    if g != 0 {
+                        part.push(um(v));
+                    } else {
+                        powder.push(um(v));
+                    }
+                }
+            }
+            Ok((
+                Split {
+                    part: Summary::of(&mut part),
+                    powder: Summary::of(&mut powder),
+                },
+                map,
+            ))
+        };
+        let (thickness, t_map) = split(Channel::Thickness)?;
+        let (densification, _) = split(Channel::Densification)?;
+        let (fused_thickness, _) = split(Channel::FusedThickness)?;
+        let (height, _) = split(Channel::Height)?;
+        let mut part = Counter { outside: 0, total: 0 };
+        let mut powder = Counter { outside: 0, total: 0 };
+        for (k, (&t, &g)) in t_map.data.iter().zip(&geometry.data).enumerate() {
+            if !t.is_finite() {
+                continue;
+            }
+            let dev = (um(t) as f64 - nominal).abs();
+            let c = if g != 0 { &mut part } else { &mut powder };
+            c.total += 1;
+            if dev > tol {
+                c.outside += 1;
+            }
+            let m = &mut max_dev.data[k];
+            if m.is_nan() || dev as f32 > *m {
+                *m = dev as f32;
+            }
+        }
+        let all = Counter {
+            outside: part.outside + powder.outside,
+            total: part.total + powder.total,
+        };
+        let parts = geometry.data.iter().filter(|&&g| g != 0).count();
+        let nominal_height_um = n as f64 * nominal;
+        layers.push(LayerSummary {
+            layer,
+            n,
+            part_fraction: parts as f64 / grid.len().max(1) as f64,
+            thickness,
+            densification,
+            fused_thickness,
+            height_part: height.part,
+            nominal_height_um,
+            height_drift_um: height.part.mean.map(|m| m - nominal_height_um),
+            thickness_outside: all.fraction(),
+            thickness_outside_part: part.fraction(),
+            thickness_outside_powder: powder.fraction(),
+        });
+        tick(layer);
+    }
+    Ok(BuildStats {
+        store: store.path().to_path_buf(),
+        name: build_name(store),
+        grid,
+        first_layer: header.first_layer,
+        nominal_layer_um: nominal,
+        tolerance_um: tol,
+        tolerance_source: tol_source,
+        layers,
+        max_deviation: Some(max_dev),
+    })
+}
+
+fn f1(v: Option<f64>) -> String {
+    v.map_or_else(|| "-".into(), |v| format!("{v:.1}"))
+}
+
+fn f0(v: Option<f64>) -> String {
+    v.map_or_else(|| "-".into(), |v| format!("{v:.0}"))
+}
+
+fn csv_num(v: Option<f64>) -> String {
+    v.map_or_else(String::new, |v| format!("{v:.4}"))
+}
+
+impl BuildStats {
+    /// The human-readable table `stereoct stats` prints.
+    pub fn to_table(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "{}: nominal layer {:.1} um, tolerance +-{:.1} um ({})",
+            if self.name.is_empty() { "build" } else { &self.name },
+            self.nominal_layer_um,
+            self.tolerance_um,
+            self.tolerance_source
+        );
+        let _ = writeln!(
+            s,
+            "all values um; T/D/F as mean [p1, p99]; H = mean build height in parts\n"
+        );
+        let _ = writeln!(
+            s,
+            "{:>5} {:>8} {:>8} {:>6} {:>7}  {:>18} {:>18} {:>6} {:>6} {:>6} {:>8}",
+            "layer",
+            "H nom",
+            "H parts",
+            "std",
+            "drift",
+            "T parts",
+            "T powder",
+            "D part",
+            "D pow",
+            "F part",
+            "T out %"
+        );
+        let bracket = |m: &Summary| {
+            format!("{} [{}, {}]", f1(m.mean), f0(m.p1), f0(m.p99))
+        };
+        for l in &self.layers {
+            let _ = writeln!(
+                s,
+                "{:>5} {:>8.1} {:>8} {:>6} {:>7}  {:>18} {:>18} {:>6} {:>6} {:>6} {:>8.1}",
+                l.layer,
+                l.nominal_height_um,
+                f1(l.height_part.mean),
+                f1(l.height_part.std),
+                f1(l.height_drift_um),
+                bracket(&l.thickness.part),
+                bracket(&l.thickness.powder),
+                f1(l.densification.part.mean),
+                f1(l.densification.powder.mean),
+                f1(l.fused_thickness.part.mean),
+                100.0 * l.thickness_outside,
+            );
+        }
+        s
+    }
+
+    /// One row per layer, every figure in its own column (um; fractions 0..1; empty where
+    /// there is no value).
+    pub fn to_csv(&self) -> String {
+        let mut head = vec![
+            "layer".to_string(),
+            "n".into(),
+            "part_fraction".into(),
+            "nominal_height_um".into(),
+        ];
+        for stat in ["mean", "std", "p1", "p99"] {
+            head.push(format!("height_part_{stat}_um"));
+        }
+        head.push("height_drift_um".into());
+        for metric in ["thickness", "densification", "fused_thickness"] {
+            for region in ["part", "powder"] {
+                for stat in ["mean", "std", "p1", "p99"] {
+                    head.push(format!("{metric}_{region}_{stat}_um"));
+                }
+            }
+        }
+        head.extend([
+            "thickness_outside_fraction".into(),
+            "thickness_outside_part_fraction".into(),
+            "thickness_outside_powder_fraction".into(),
+        ]);
+        let mut s = head.join(",");
+        s.push('\n');
+        let stats = |m: &Summary| [m.mean, m.std, m.p1, m.p99].map(csv_num);
+        for l in &self.layers {
+            let mut row = vec![
+                l.layer.to_string(),
+                l.n.to_string(),
+                format!("{:.6}", l.part_fraction),
+                format!("{:.4}", l.nominal_height_um),
+            ];
+            row.extend(stats(&l.height_part));
+            row.push(csv_num(l.height_drift_um));
+            for split in [&l.thickness, &l.densification, &l.fused_thickness] {
+                row.extend(stats(&split.part));
+                row.extend(stats(&split.powder));
+            }
+            row.extend([
+                format!("{:.6}", l.thickness_outside),
+                format!("{:.6}", l.thickness_outside_part),
+                format!("{:.6}", l.thickness_outside_powder),
+            ]);
+            s.push_str(&row.join(","));
+            s.push('\n');
+        }
+        s
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Plots
+
+/// The files [`write_plots`] writes, in `dir`.
+pub const PLOT_FILES: [&str; 5] = [
+    "build_height.png",
+    "thickness.png",
+    "densification.png",
+    "fused_thickness.png",
+    "thickness_deviation_map.png",
+];
+
+const BLUE: [u8; 4] = [31, 119, 180, 255];
+const ORANGE: [u8; 4] = [230, 120, 20, 255];
+const GREY: [u8; 4] = [90, 90, 90, 255];
+
+fn xs(stats: &BuildStats) -> Vec<f64> {
+    stats.layers.iter().map(|l| l.layer as f64).collect()
+}
+
+/// Figure 3.11: the mean build height in parts (band: +-1 std) against the nominal build
+/// height, and below it the drift with the metric uncertainty band.
+pub fn build_height_chart(stats: &BuildStats) -> Vec<Chart> {
+    let x = xs(stats);
+    let mean: Vec<(f64, f64)> = stats
+        .layers
+        .iter()
+        .zip(&x)
+        .map(|(l, &x)| (x, l.height_part.mean.unwrap_or(f64::NAN)))
+        .collect();
+    let band: Vec<(f64, f64, f64)> = stats
+        .layers
+        .iter()
+        .zip(&x)
+        .map(|(l, &x)| match (l.height_part.mean, l.height_part.std) {
+            (Some(m), Some(s)) => (x, m - s, m + s),
+            _ => (x, f64::NAN, f64::NAN),
+        })
+        .collect();
+    let nominal: Vec<(f64, f64)> = stats
+        .layers
+        .iter()
+        .zip(&x)
+        .map(|(l, &x)| (x, l.nominal_height_um))
+        .collect();
+    let drift: Vec<(f64, f64)> = stats
+        .layers
+        .iter()
+        .zip(&x)
+        .map(|(l, &x)| (x, l.height_drift_um.unwrap_or(f64::NAN)))
+        .collect();
+    let top = Chart {
+        title: "Incremental build height in parts vs nominal".into(),
+        subtitle: format!(
+            "mean H over part nodes, band +-1 std; nominal N x {:.0} µm",
+            stats.nominal_layer_um
+        ),
+        x_label: "layer".into(),
+        y_label: "build height H (µm)".into(),
+        integer_x: true,
+        bands: vec![plot::Band {
+            label: "+-1 std".into(),
+            color: [31, 119, 180, 60],
+            points: band,
+        }],
+        series: vec![
+            Series::line("nominal N x layer", GREY, nominal).dashed(),
+            Series::line("measured mean H", BLUE, mean).with_markers(),
+        ],
+        ..Chart::default()
+    };
+    let tol = stats.tolerance_um;
+    let bottom = Chart {
+        title: "Build height drift".into(),
+        subtitle: format!("mean H - nominal; shaded: +-{tol:.1} µm metric uncertainty"),
+        x_label: "layer".into(),
+        y_label: "drift (µm)".into(),
+        integer_x: true,
+        bands: vec![plot::Band {
+            label: format!("+-{tol:.1} µm"),
+            color: [120, 120, 120, 45],
+            points: x.iter().map(|&x| (x, -tol, tol)).collect(),
+        }],
+        series: vec![Series::line("drift", ORANGE, drift).with_markers()],
+        hlines: vec![(0.0, GREY)],
+        ..Chart::default()
+    };
+    vec![top, bottom]
+}
+
+/// A metric's per-layer mean with 1-99 % whiskers, parts and powder side by side.
+pub fn metric_chart(
+    stats: &BuildStats,
+    title: &str,
+    y_label: &str,
+    pick: impl Fn(&LayerSummary) -> Split,
+    nominal: Option<f64>,
+) -> Chart {
+    let mut part = Vec::new();
+    let mut powder = Vec::new();
+    for l in &stats.layers {
+        let s = pick(l);
+        let x = l.layer as f64;
+        let w = |m: &Summary| match (m.mean, m.p1, m.p99) {
+            (Some(a), Some(lo), Some(hi)) => (x, a, lo, hi),
+            _ => (x, f64::NAN, f64::NAN, f64::NAN),
+        };
+        part.push(w(&s.part));
+        powder.push(w(&s.powder));
+    }
+    let tol = stats.tolerance_um;
+    let mut chart = Chart {
+        title: title.into(),
+        subtitle: "per layer: mean, whiskers 1st-99th percentile".into(),
+        x_label: "layer".into(),
+        y_label: y_label.into(),
+        integer_x: true,
+        whiskers: vec![
+            Whiskers {
+                label: "parts".into(),
+                color: BLUE,
+                points: part,
+                offset: -0.17,
+            },
+            Whiskers {
+                label: "powder".into(),
+                color: ORANGE,
+                points: powder,
+                offset: 0.17,
+            },
+        ],
+        ..Chart::default()
+    };
+    if let Some(n) = nominal {
+        let (x0, x1) = match (stats.layers.first(), stats.layers.last()) {
+            (Some(a), Some(b)) => (a.layer as f64 - 0.5, b.layer as f64 + 0.5),
+            _ => (0.0, 1.0),
+        };
+        chart.bands.push(plot::Band {
+            label: format!("nominal {n:.0} +-{tol:.1} µm"),
+            color: [120, 120, 120, 45],
+            points: vec![(x0, n - tol, n + tol), (x1, n - tol, n + tol)],
+        });
+        chart.hlines.push((n, GREY));
+    }
+    chart
+}
+
+/// The map of the largest |T - nominal| per node over the build.
+pub fn deviation_map_figure(stats: &BuildStats) -> Option<MapFigure<'_>> {
+    let map = stats.max_deviation.as_ref()?;
+    let mut vals: Vec<f32> = map.data.iter().copied().filter(|v| v.is_finite()).collect();
+    if vals.is_empty() {
+        return None;
+    }
+    vals.sort_unstable_by(f32::total_cmp);
+    let hi = percentile_sorted(&vals, 99.5).max(2.0 * stats.tolerance_um);
+    let (a, b) = match (stats.layers.first(), stats.layers.last()) {
+        (Some(a), Some(b)) => (a.layer, b.layer),
+        _ => (0, 0),
+    };
+    Some(MapFigure {
+        title: "Largest powder-thickness deviation per node".into(),
+        subtitle: format!(
+            "max over layers {a}-{b} of |T - {:.0} µm|; nodes within +-{:.1} µm never left tolerance",
+            stats.nominal_layer_um, stats.tolerance_um
+        ),
+        map,
+        grid: stats.grid,
+        colormap: Colormap::Viridis,
+        range: [0.0, hi],
+        colorbar_label: "max |T - nominal| (µm)".into(),
+        markers: Vec::new(),
+        neutral_below: Some(stats.tolerance_um),
+    })
+}
+
+/// Writes the plots of [`PLOT_FILES`] into `dir` (created); returns the paths written.
+pub fn write_plots(stats: &BuildStats, dir: &Path) -> Result<Vec<PathBuf>, PlotError> {
+    std::fs::create_dir_all(dir).map_err(|e| PlotError::io(dir, e))?;
+    let mut out = Vec::new();
+    let mut save = |name: &str, img: plot::Image| -> Result<(), PlotError> {
+        let path = dir.join(name);
+        img.save_png(&path)?;
+        out.push(path);
+        Ok(())
+    };
+    save(PLOT_FILES[0], plot::charts_image(&build_height_chart(stats), 1000, 760))?;
+    let nom = stats.nominal_layer_um;
+    save(
+        PLOT_FILES[1],
+        plot::charts_image(
+            &[metric_chart(
+                stats,
+                "Powder layer thickness T",
+                "T (µm)",
+                |l| l.thickness,
+                Some(nom),
+            )],
+            1000,
+            440,
+        ),
+    )?;
+    save(
+        PLOT_FILES[2],
+        plot::charts_image(
+            &[metric_chart(
+                stats,
+                "Material densification D",
+                "D (µm)",
+                |l| l.densification,
+                None,
+            )],
+            1000,
+            440,
+        ),
+    )?;
+    save(
+        PLOT_FILES[3],
+        plot::charts_image(
+            &[metric_chart(
+                stats,
+                "Fused layer thickness F",
+                "F (µm)",
+                |l| l.fused_thickness,
+                Some(nom),
+            )],
+            1000,
+            440,
+        ),
+    )?;
+    if let Some(fig) = deviation_map_figure(stats) {
+        save(PLOT_FILES[4], plot::map_image(&fig, 1000))?;
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn summary_matches_numpy() {
+        let mut v: Vec<f32> = (0..=100).map(|k| k as f32).collect();
+        let s = Summary::of(&mut v);
+        assert_eq!(s.count, 101);
+        assert_eq!(s.mean, Some(50.0));
+        assert_eq!(s.p1, Some(1.0));
+        assert_eq!(s.p99, Some(99.0));
+        let mut w = [1.0f32, 2.0, 3.0, 4.0];
+        let s = Summary::of(&mut w);
+        // numpy.percentile([1, 2, 3, 4], 99) = 3.97
+        assert!((s.p99.unwrap_or(0.0) - 3.97).abs() < 1e-6);
+        assert!((s.std.unwrap_or(0.0) - 1.118_034).abs() < 1e-5);
+        assert_eq!(Summary::of(&mut []), Summary::default());
+    }
+}
