@@ -319,6 +319,7 @@ pub fn run_render(a: &RenderArgs) -> CmdResult {
     if a.bench {
         return bench(&store, &spec, a.frames.max(1));
     }
+    warn_below_uncertainty(&store, &spec);
     let marcher = Marcher::open(spec.backend).map_err(render_err)?;
     let out = a.out.clone().ok_or_else(|| usage("--out is required"))?;
     let t0 = Instant::now();
@@ -334,6 +335,20 @@ pub fn run_render(a: &RenderArgs) -> CmdResult {
         println!("rendered {} frame(s) with the {} in {secs:.2} s -> {}", written.len(), marcher.describe(), out.display());
     }
     Ok(())
+}
+
+/// A hidden band narrower than the metric uncertainty shows noise as if it were signal.
+pub fn warn_below_uncertainty(store: &Store, spec: &RenderSpec) {
+    let cal = &store.header().calibration;
+    let key = if matches!(spec.channel.as_str(), "unfused" | "fused") { "z_error_um" } else { "metric_error_with_platform_um" };
+    if let (Some([_, half]), Some(u)) = (spec.transfer.hidden_band_um, cal[key].as_f64())
+        && half < u
+    {
+        eprintln!(
+            "warning: the hidden band (+-{half} um) is narrower than the measurement uncertainty of {} (+-{u:.1} um): what it shows may be noise",
+            spec.channel
+        );
+    }
 }
 
 fn median_ms(mut v: Vec<f64>) -> f64 {

@@ -114,6 +114,12 @@ fn render_command_writes_pngs_and_rejects_bad_requests() {
     assert_eq!(v["backend"], "cpu reference");
     let img = image::open(&out).unwrap();
     assert_eq!((img.width(), img.height()), (200, 150));
+    // A hidden band narrower than the uncertainty (+-6 um here) is worth a warning.
+    let (c, _, e) = run(&["render", s, "--size", "64x48", "--backend", "cpu", "--threshold-um", "4", "--out", o]);
+    assert_eq!(c, 0, "{e}");
+    assert!(e.contains("narrower than the measurement uncertainty"), "{e}");
+    let (_, _, e) = run(&["render", s, "--size", "64x48", "--backend", "cpu", "--threshold-um", "30", "--out", o]);
+    assert!(!e.contains("narrower"), "{e}");
     // Turntable: N numbered frames.
     let (c, _, e) = run(&["render", s, "--size", "64x48", "--backend", "cpu", "--turntable", "3", "--no-annotate", "--out", o]);
     assert_eq!(c, 0, "{e}");

@@ -1,0 +1,1105 @@
+//! Flags what reviewers look for in a build (chapter 4), layer by layer, with a place in mm
+//! and a score:
+//!
+//! * **streaks** parallel to the spread direction (blade wear or damage): lines across the
+//!   bed whose median height, along the spread, stands off the neighbouring lines, and that
+//!   persist (a running median over layers keeps them);
+//! * a **gouge**: a depressed line that appears for a few layers and is gone again (what
+//!   stands below that running median), told apart from streaks that persist and grow;
+//! * **part lifting**: part regions whose fused surface rises against its local level
+//!   relative to the powder (less powder and less densification over a lifted corner), from
+//!   the layer it appears, confirmed when it persists over at least 3 consecutive layers at
+//!   the same place;
+//! * **low-powder pockets**: compact regions of the unfused surface well below a smoothed
+//!   background (default 40 um over at least 1 mm^2) in one layer.
+//!
+//! Everything is robust statistics: running and windowed medians, noise from the median
+//! absolute deviation, so measurement noise (a few um) and powder texture (+-10 um) raise
+//! nothing. The store is read one layer at a time; the detector keeps a few layers of
+//! history and one height profile per layer.
+
+use std::collections::VecDeque;
+use std::fmt::Write as _;
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use stereoct_ingest::manifest::Axis;
+use stereoct_ingest::store::{Channel, Store, StoreError};
+use stereoct_ingest::{Grid, Manifest};
+
+/// What a flag is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kind {
+    Streak,
+    Gouge,
+    Lifting,
+    Pocket,
+}
+
+impl Kind {
+    pub const ALL: [Kind; 4] = [Kind::Streak, Kind::Gouge, Kind::Lifting, Kind::Pocket];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Kind::Streak => "streak",
+            Kind::Gouge => "gouge",
+            Kind::Lifting => "lifting",
+            Kind::Pocket => "pocket",
+        }
+    }
+
+    /// What the kind means, for tables and reports.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Kind::Streak => "line parallel to the spread that persists (blade wear or damage)",
+            Kind::Gouge => "depressed line parallel to the spread that lasts a few layers",
+            Kind::Lifting => "part region standing above its local level over consecutive layers",
+            Kind::Pocket => "compact low-powder region of the unfused surface",
+        }
+    }
+}
+
+impl std::fmt::Display for Kind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Thresholds and windows. Defaults suit 240 um grids and 30-60 um layers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DetectParams {
+    /// Half window (mm) of the smooth background of a line profile.
+    pub line_background_mm: f64,
+    /// A streak stands at least this far (um) and this many noise sigmas off its neighbours.
+    pub streak_min_um: f64,
+    pub streak_sigmas: f64,
+    /// A gouge lies at least this far (um) and this many sigmas below its persistent level.
+    pub gouge_min_um: f64,
+    pub gouge_sigmas: f64,
+    /// A gouge lasts at least / at most this many layers (the running median spans twice
+    /// the most plus one).
+    pub gouge_min_layers: u32,
+    pub gouge_max_layers: u32,
+    /// A pocket lies at least this far (um) below the smoothed background of the unfused
+    /// surface over at least this area (mm^2).
+    pub pocket_depth_um: f64,
+    pub pocket_min_area_mm2: f64,
+    /// Half window (mm) of that background.
+    pub pocket_background_mm: f64,
+    /// A lifted region appears at least this far (um) above its own history and stays at
+    /// least `lift_keep_um` above it for `lift_min_layers` consecutive layers.
+    pub lift_onset_um: f64,
+    pub lift_keep_um: f64,
+    pub lift_min_layers: u32,
+    pub lift_min_area_mm2: f64,
+    /// Half window (mm) of the local level of the part surface.
+    pub lift_level_mm: f64,
+    /// Earlier layers that make a node's history.
+    pub lift_history: usize,
+}
+
+impl Default for DetectParams {
+    fn default() -> Self {
+        DetectParams {
+            line_background_mm: 2.4,
+            streak_min_um: 4.0,
+            streak_sigmas: 6.0,
+            gouge_min_um: 15.0,
+            gouge_sigmas: 6.0,
+            gouge_min_layers: 2,
+            gouge_max_layers: 5,
+            pocket_depth_um: 40.0,
+            pocket_min_area_mm2: 1.0,
+            pocket_background_mm: 4.0,
+            lift_onset_um: 12.0,
+            lift_keep_um: 10.0,
+            lift_min_layers: 3,
+            lift_min_area_mm2: 0.5,
+            lift_level_mm: 2.4,
+            lift_history: 4,
+        }
+    }
+}
+
+/// One finding in one layer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Flag {
+    pub kind: Kind,
+    pub layer: u32,
+    /// The most pronounced point (mm).
+    pub x_mm: f64,
+    pub y_mm: f64,
+    /// `[x0, x1, y0, y1]` (mm) of what was flagged.
+    pub bbox_mm: [f64; 4],
+    /// Signed height against the reference (um): negative is below it.
+    pub amplitude_um: f64,
+    pub area_mm2: f64,
+    /// |amplitude| over the layer's robust noise.
+    pub score: f64,
+}
+
+/// A finding over its layers: the flags of one place grouped.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Anomaly {
+    pub kind: Kind,
+    pub layers: Vec<u32>,
+    pub first_layer: u32,
+    pub last_layer: u32,
+    pub x_mm: f64,
+    pub y_mm: f64,
+    pub bbox_mm: [f64; 4],
+    /// The largest |amplitude| of its flags, signed.
+    pub amplitude_um: f64,
+    pub score: f64,
+}
+
+impl Anomaly {
+    /// "10-13", "6", or "2-5, 8" for gaps.
+    pub fn layer_text(&self) -> String {
+        layer_ranges(&self.layers)
+    }
+}
+
+/// Noise levels the thresholds were scaled by (um).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LayerNoise {
+    pub layer: u32,
+    /// Robust sigma of the line profile residual.
+    pub line_um: f64,
+    /// Robust sigma of the unfused surface against its background.
+    pub pocket_um: f64,
+    /// Robust sigma of the part level's change against its history (`None` before there is
+    /// history).
+    pub lift_um: Option<f64>,
+}
+
+/// Everything the detector found.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Detection {
+    /// "x" or "y": the axis the spreader travels along (lines run along it).
+    pub spread_axis: String,
+    pub layers: Vec<u32>,
+    pub params: DetectParams,
+    pub noise: Vec<LayerNoise>,
+    pub flags: Vec<Flag>,
+    pub anomalies: Vec<Anomaly>,
+}
+
+impl Detection {
+    pub fn flags_of(&self, kind: Kind) -> impl Iterator<Item = &Flag> {
+        self.flags.iter().filter(move |f| f.kind == kind)
+    }
+
+    pub fn anomalies_of(&self, kind: Kind) -> impl Iterator<Item = &Anomaly> {
+        self.anomalies.iter().filter(move |a| a.kind == kind)
+    }
+
+    /// Layers with at least one flag of `kind`, ascending.
+    pub fn layers_flagged(&self, kind: Kind) -> Vec<u32> {
+        let mut v: Vec<u32> = self.flags_of(kind).map(|f| f.layer).collect();
+        v.sort_unstable();
+        v.dedup();
+        v
+    }
+
+    /// The anomaly list as a text table.
+    pub fn to_table(&self) -> String {
+        let mut s = String::new();
+        let _ = writeln!(
+            s,
+            "{:<8} {:<12} {:>8} {:>8} {:>26} {:>10} {:>7}",
+            "kind", "layers", "x mm", "y mm", "extent x0..x1, y0..y1 mm", "height um", "score"
+        );
+        for a in &self.anomalies {
+            let b = a.bbox_mm;
+            let _ = writeln!(
+                s,
+                "{:<8} {:<12} {:>8.2} {:>8.2} {:>26} {:>10.1} {:>7.1}",
+                a.kind.name(),
+                a.layer_text(),
+                a.x_mm,
+                a.y_mm,
+                format!("{:.1}..{:.1}, {:.1}..{:.1}", b[0], b[1], b[2], b[3]),
+                a.amplitude_um,
+                a.score
+            );
+        }
+        s
+    }
+}
+
+/// "1-4, 7, 9-10".
+pub fn layer_ranges(layers: &[u32]) -> String {
+    let mut v = layers.to_vec();
+    v.sort_unstable();
+    v.dedup();
+    let mut parts = Vec::new();
+    let mut k = 0;
+    while k < v.len() {
+        let start = v[k];
+        let mut end = start;
+        while k + 1 < v.len() && v[k + 1] == end + 1 {
+            k += 1;
+            end = v[k];
+        }
+        parts.push(if start == end {
+            start.to_string()
+        } else {
+            format!("{start}-{end}")
+        });
+        k += 1;
+    }
+    parts.join(", ")
+}
+
+// ---------------------------------------------------------------------------------------------
+// Robust helpers
+
+/// Median of finite values (reordered in place); NaN when there are none.
+fn median(v: &mut [f32]) -> f32 {
+    if v.is_empty() {
+        return f32::NAN;
+    }
+    let mid = v.len() / 2;
+    let (_, m, _) = v.select_nth_unstable_by(mid, f32::total_cmp);
+    let m = *m;
+    if v.len() % 2 == 1 {
+        m
+    } else {
+        let lo = v[..mid].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        0.5 * (lo + m)
+    }
+}
+
+/// 1.4826 x the median absolute deviation of the finite values (a Gaussian sigma), sampling
+/// every `stride`-th value.
+fn robust_sigma(values: &[f32], stride: usize) -> f64 {
+    let mut v: Vec<f32> = values
+        .iter()
+        .step_by(stride.max(1))
+        .copied()
+        .filter(|x| x.is_finite())
+        .collect();
+    if v.len() < 3 {
+        return 0.0;
+    }
+    let m = median(&mut v);
+    for x in &mut v {
+        *x = (*x - m).abs();
+    }
+    1.4826 * median(&mut v) as f64
+}
+
+/// Medians of the nodes with `valid` within `radius` nodes, on a coarse lattice every `step`
+/// nodes (NaN where fewer than `min_count` are valid), then interpolated back to every node.
+fn smooth_level(
+    data: &[f32],
+    valid: &[bool],
+    nx: usize,
+    ny: usize,
+    step: usize,
+    radius: usize,
+    min_count: usize,
+) -> Vec<f32> {
+    let step = step.max(1);
+    let (cx, cy) = (nx.div_ceil(step) + 1, ny.div_ceil(step) + 1);
+    let coarse: Vec<f32> = (0..cy)
+        .into_par_iter()
+        .flat_map_iter(|q| {
+            let mut buf = Vec::with_capacity((2 * radius + 1).pow(2));
+            (0..cx)
+                .map(|p| {
+                    let (ci, cj) = ((p * step).min(nx - 1), (q * step).min(ny - 1));
+                    buf.clear();
+                    for j in cj.saturating_sub(radius)..(cj + radius + 1).min(ny) {
+                        let row = j * nx;
+                        for i in ci.saturating_sub(radius)..(ci + radius + 1).min(nx) {
+                            if valid[row + i] {
+                                buf.push(data[row + i]);
+                            }
+                        }
+                    }
+                    if buf.len() < min_count {
+                        f32::NAN
+                    } else {
+                        median(&mut buf)
+                    }
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let mut out = vec![f32::NAN; nx * ny];
+    out.par_chunks_mut(nx).enumerate().for_each(|(j, row)| {
+        let gy = j as f32 / step as f32;
+        let q = (gy.floor() as usize).min(cy - 1);
+        let fy = gy - q as f32;
+        let q1 = (q + 1).min(cy - 1);
+        for (i, o) in row.iter_mut().enumerate() {
+            let gx = i as f32 / step as f32;
+            let p = (gx.floor() as usize).min(cx - 1);
+            let fx = gx - p as f32;
+            let p1 = (p + 1).min(cx - 1);
+            let mut acc = 0.0f32;
+            let mut wsum = 0.0f32;
+            for (pp, qq, w) in [
+                (p, q, (1.0 - fx) * (1.0 - fy)),
+                (p1, q, fx * (1.0 - fy)),
+                (p, q1, (1.0 - fx) * fy),
+                (p1, q1, fx * fy),
+            ] {
+                let v = coarse[qq * cx + pp];
+                if v.is_finite() && w > 0.0 {
+                    acc += w * v;
+                    wsum += w;
+                }
+            }
+            *o = if wsum > 1e-6 { acc / wsum } else { f32::NAN };
+        }
+    });
+    out
+}
+
+/// Mean of the finite values in each node's 3 x 3 neighbourhood; NaN where the node is.
+fn smooth3(data: &[f32], nx: usize, ny: usize) -> Vec<f32> {
+    let mut out = vec![f32::NAN; nx * ny];
+    out.par_chunks_mut(nx).enumerate().for_each(|(j, row)| {
+        for (i, o) in row.iter_mut().enumerate() {
+            if !data[j * nx + i].is_finite() {
+                continue;
+            }
+            let (mut s, mut n) = (0.0f32, 0u32);
+            for jj in j.saturating_sub(1)..(j + 2).min(ny) {
+                for ii in i.saturating_sub(1)..(i + 2).min(nx) {
+                    let v = data[jj * nx + ii];
+                    if v.is_finite() {
+                        s += v;
+                        n += 1;
+                    }
+                }
+            }
+            *o = s / n as f32;
+        }
+    });
+    out
+}
+
+/// 8-connected components of `mask`, as node lists.
+fn components(mask: &[bool], nx: usize, ny: usize) -> Vec<Vec<usize>> {
+    let mut seen = vec![false; mask.len()];
+    let mut out = Vec::new();
+    let mut stack = Vec::new();
+    for start in 0..mask.len() {
+        if !mask[start] || seen[start] {
+            continue;
+        }
+        seen[start] = true;
+        stack.push(start);
+        let mut comp = Vec::new();
+        while let Some(k) = stack.pop() {
+            comp.push(k);
+            let (i, j) = (k % nx, k / nx);
+            for jj in j.saturating_sub(1)..(j + 2).min(ny) {
+                for ii in i.saturating_sub(1)..(i + 2).min(nx) {
+                    let n = jj * nx + ii;
+                    if mask[n] && !seen[n] {
+                        seen[n] = true;
+                        stack.push(n);
+                    }
+                }
+            }
+        }
+        out.push(comp);
+    }
+    out
+}
+
+// ---------------------------------------------------------------------------------------------
+// Line profiles
+
+/// How lines run: along the spread axis. `across` indexes the profile, `along` the line.
+#[derive(Debug, Clone, Copy)]
+struct Lines {
+    axis: Axis,
+    nx: usize,
+    ny: usize,
+}
+
+impl Lines {
+    fn across_len(&self) -> usize {
+        match self.axis {
+            Axis::X => self.ny,
+            Axis::Y => self.nx,
+        }
+    }
+
+    fn along_len(&self) -> usize {
+        match self.axis {
+            Axis::X => self.nx,
+            Axis::Y => self.ny,
+        }
+    }
+
+    fn node(&self, along: usize, across: usize) -> usize {
+        match self.axis {
+            Axis::X => across * self.nx + along,
+            Axis::Y => along * self.nx + across,
+        }
+    }
+
+    fn across_of(&self, k: usize) -> usize {
+        match self.axis {
+            Axis::X => k / self.nx,
+            Axis::Y => k % self.nx,
+        }
+    }
+
+    /// Median height of each line over its powder nodes (NaN with under a quarter valid).
+    fn profile(&self, z: &[f32], geometry: &[u8]) -> Vec<f32> {
+        let along = self.along_len();
+        (0..self.across_len())
+            .into_par_iter()
+            .map(|a| {
+                let mut v: Vec<f32> = (0..along)
+                    .map(|t| self.node(t, a))
+                    .filter(|&k| geometry[k] == 0 && z[k].is_finite())
+                    .map(|k| z[k])
+                    .collect();
+                if v.len() * 4 < along {
+                    f32::NAN
+                } else {
+                    median(&mut v)
+                }
+            })
+            .collect()
+    }
+}
+
+/// The narrow part of a profile: the profile minus a robust smooth background (a running
+/// median, then twice a local quadratic fit over the values that are not outliers, so the
+/// background follows broad curvature without following lines).
+fn detrend(p: &[f32], half: usize) -> Vec<f32> {
+    let n = p.len();
+    let half = half.max(2);
+    let mut bg: Vec<f32> = (0..n)
+        .map(|j| {
+            let mut w: Vec<f32> = p[j.saturating_sub(half)..(j + half + 1).min(n)]
+                .iter()
+                .copied()
+                .filter(|v| v.is_finite())
+                .collect();
+            median(&mut w)
+        })
+        .collect();
+    for _ in 0..2 {
+        let res: Vec<f32> = p.iter().zip(&bg).map(|(a, b)| a - b).collect();
+        let cut = (3.0 * robust_sigma(&res, 1)).max(1.0) as f32;
+        let keep: Vec<bool> = res.iter().map(|r| r.is_finite() && r.abs() <= cut).collect();
+        let next: Vec<f32> = (0..n)
+            .map(|j| {
+                // Weighted least squares of a + b u + c u^2, u = k - j, tricube weights.
+                let mut m = [[0.0f64; 3]; 3];
+                let mut rhs = [0.0f64; 3];
+                let mut count = 0;
+                for k in j.saturating_sub(half)..(j + half + 1).min(n) {
+                    if !keep[k] {
+                        continue;
+                    }
+                    let u = (k as f64 - j as f64) / (half as f64 + 1.0);
+                    let w = (1.0 - u.abs().powi(3)).powi(3);
+                    let basis = [1.0, u, u * u];
+                    for r in 0..3 {
+                        for c in 0..3 {
+                            m[r][c] += w * basis[r] * basis[c];
+                        }
+                        rhs[r] += w * basis[r] * p[k] as f64;
+                    }
+                    count += 1;
+                }
+                if count < 6 {
+                    return bg[j];
+                }
+                solve3(m, rhs).map_or(bg[j], |x| x[0] as f32)
+            })
+            .collect();
+        bg = next;
+    }
+    p.iter().zip(&bg).map(|(a, b)| a - b).collect()
+}
+
+/// Solves a 3 x 3 system by Cramer's rule; `None` when it is (nearly) singular.
+fn solve3(m: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
+    let det = |a: [[f64; 3]; 3]| {
+        a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+            + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
+    };
+    let d = det(m);
+    let scale = m[0][0].abs().max(1e-300);
+    if d.abs() < 1e-12 * scale * scale * scale {
+        return None;
+    }
+    let mut x = [0.0; 3];
+    for (c, xc) in x.iter_mut().enumerate() {
+        let mut a = m;
+        for r in 0..3 {
+            a[r][c] = b[r];
+        }
+        *xc = det(a) / d;
+    }
+    Some(x)
+}
+
+/// Peaks of `sign * v` at least `thr`, each the largest within `reach` entries.
+fn peaks(v: &[f32], sign: f32, thr: f32, reach: usize) -> Vec<usize> {
+    let n = v.len();
+    (0..n)
+        .filter(|&j| {
+            let x = sign * v[j];
+            if !(x.is_finite() && x >= thr) {
+                return false;
+            }
+            (j.saturating_sub(reach)..(j + reach + 1).min(n)).all(|k| {
+                let y = sign * v[k];
+                !(y.is_finite() && (y > x || (y == x && k < j)))
+            })
+        })
+        .collect()
+}
+
+/// Sub-sample peak position by a parabola through the neighbours.
+fn refine(v: &[f32], j: usize) -> f64 {
+    if j == 0 || j + 1 >= v.len() {
+        return j as f64;
+    }
+    let (a, b, c) = (v[j - 1] as f64, v[j] as f64, v[j + 1] as f64);
+    let den = a - 2.0 * b + c;
+    if !(a.is_finite() && c.is_finite()) || den.abs() < 1e-12 {
+        return j as f64;
+    }
+    j as f64 + (0.5 * (a - c) / den).clamp(-0.5, 0.5)
+}
+
+/// Half width (entries) at half maximum around a peak.
+fn half_width(v: &[f32], j: usize) -> usize {
+    let h = 0.5 * v[j].abs();
+    let s = v[j].signum();
+    let mut lo = j;
+    while lo > 0 && (s * v[lo - 1]).is_finite() && s * v[lo - 1] > h {
+        lo -= 1;
+    }
+    let mut hi = j;
+    while hi + 1 < v.len() && (s * v[hi + 1]).is_finite() && s * v[hi + 1] > h {
+        hi += 1;
+    }
+    ((hi - lo) / 2).max(1)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Part lifting
+
+#[derive(Debug)]
+struct LiftTrack {
+    nodes: Vec<usize>,
+    /// Each node's level before the region rose.
+    base: Vec<f32>,
+    /// (layer, flag) per layer the region was up.
+    flags: Vec<Flag>,
+    active: bool,
+}
+
+struct LiftState {
+    masks: VecDeque<Vec<u8>>,
+    history: VecDeque<Vec<f32>>,
+    tracks: Vec<LiftTrack>,
+    owner: Vec<i32>,
+}
+
+// ---------------------------------------------------------------------------------------------
+// The detector
+
+/// The spread axis of a store's build (X when the manifest does not say).
+pub fn spread_axis(store: &Store) -> Axis {
+    serde_json::from_value::<Manifest>(store.header().manifest.clone())
+        .map(|m| m.spread.axis)
+        .unwrap_or(Axis::X)
+}
+
+/// Runs every detector over the store's layers, one layer at a time. `tick` is called after
+/// each layer with its number.
+pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Result<Detection, StoreError> {
+    let grid = store.header().grid;
+    let (nx, ny) = (grid.nx, grid.ny);
+    let sp = grid.spacing_mm;
+    let axis = spread_axis(store);
+    let lines = Lines { axis, nx, ny };
+    let node_area = sp * sp;
+    let bounds = grid.node_bounds_mm();
+    let layers: Vec<u32> = store.layers().to_vec();
+
+    let pocket_radius = ((params.pocket_background_mm / sp).round() as usize).max(3);
+    let level_radius = ((params.lift_level_mm / sp).round() as usize).max(2);
+    let line_half = ((params.line_background_mm / sp).round() as usize).max(3);
+    let min_pocket_nodes = (params.pocket_min_area_mm2 / node_area).ceil().max(1.0) as usize;
+    let min_lift_nodes = (params.lift_min_area_mm2 / node_area).ceil().max(1.0) as usize;
+
+    let mut profiles: Vec<Vec<f32>> = Vec::with_capacity(layers.len());
+    let mut noise = Vec::with_capacity(layers.len());
+    let mut flags: Vec<Flag> = Vec::new();
+    let mut lift = LiftState {
+        masks: VecDeque::new(),
+        history: VecDeque::new(),
+        tracks: Vec::new(),
+        owner: vec![-1; nx * ny],
+    };
+
+    for &layer in &layers {
+        let zu: Vec<f32> = store.read_map(Channel::Unfused, layer)?.data.iter().map(|v| v * 1000.0).collect();
+        let zf: Vec<f32> = store.read_map(Channel::Fused, layer)?.data.iter().map(|v| v * 1000.0).collect();
+        let geometry = store.read_geometry(layer)?.data;
+
+        // Lines: the profile along the spread and its narrow part.
+        let profile = lines.profile(&zu, &geometry);
+        let residual = detrend(&profile, line_half);
+        let line_sigma = robust_sigma(&residual, 1);
+
+        // Pockets: the unfused surface against its smoothed background, lines taken out.
+        let valid: Vec<bool> = zu.iter().map(|v| v.is_finite()).collect();
+        let level = smooth_level(&zu, &valid, nx, ny, 4, pocket_radius, 20);
+        let rel: Vec<f32> = (0..nx * ny)
+            .map(|k| {
+                let r = residual[lines.across_of(k)];
+                zu[k] - level[k] - if r.is_finite() { r } else { 0.0 }
+            })
+            .collect();
+        let pocket_sigma = robust_sigma(&rel, 7);
+        let low: Vec<bool> = rel.iter().map(|&v| v < -params.pocket_depth_um as f32).collect();
+        for comp in components(&low, nx, ny) {
+            if comp.len() < min_pocket_nodes {
+                continue;
+            }
+            let (mut i0, mut i1, mut j0, mut j1) = (usize::MAX, 0, usize::MAX, 0);
+            let (mut wx, mut wy, mut ws) = (0.0f64, 0.0f64, 0.0f64);
+            let mut deepest = 0.0f32;
+            for &k in &comp {
+                let (i, j) = (k % nx, k / nx);
+                i0 = i0.min(i);
+                i1 = i1.max(i);
+                j0 = j0.min(j);
+                j1 = j1.max(j);
+                let w = (-rel[k]) as f64;
+                wx += w * i as f64;
+                wy += w * j as f64;
+                ws += w;
+                deepest = deepest.min(rel[k]);
+            }
+            let (ex, ey) = ((i1 - i0 + 1) as f64 * sp, (j1 - j0 + 1) as f64 * sp);
+            let area = comp.len() as f64 * node_area;
+            let compact = ex.max(ey) / ex.min(ey) <= 6.0 && area / (ex * ey) >= 0.2 && ex.max(ey) <= 25.0;
+            if !compact {
+                continue;
+            }
+            flags.push(Flag {
+                kind: Kind::Pocket,
+                layer,
+                x_mm: grid.x_mm(0) + wx / ws * sp,
+                y_mm: grid.y_mm(0) + wy / ws * sp,
+                bbox_mm: [grid.x_mm(i0), grid.x_mm(i1), grid.y_mm(j0), grid.y_mm(j1)],
+                amplitude_um: deepest as f64,
+                area_mm2: area,
+                score: if pocket_sigma > 0.0 { -deepest as f64 / pocket_sigma } else { 0.0 },
+            });
+        }
+
+        // Lifting: densification against its local level in parts, against its own history.
+        lift.masks.push_back(geometry.clone());
+        let votes = lift.masks.len();
+        let part_ok: Vec<bool> = (0..nx * ny)
+            .map(|k| {
+                let yes = lift.masks.iter().filter(|m| m[k] != 0).count();
+                geometry[k] != 0 && 2 * yes > votes && zu[k].is_finite() && zf[k].is_finite()
+            })
+            .collect();
+        let dens: Vec<f32> = zu.iter().zip(&zf).map(|(u, f)| u - f).collect();
+        let dlevel = smooth_level(&dens, &part_ok, nx, ny, 3, level_radius, 12);
+        let elev: Vec<f32> = (0..nx * ny)
+            .map(|k| if part_ok[k] { dlevel[k] - dens[k] } else { f32::NAN })
+            .collect();
+        let s = smooth3(&elev, nx, ny);
+        let mut lift_sigma = None;
+        if lift.history.len() >= 2 {
+            let need = 2.min(lift.history.len());
+            let base: Vec<f32> = (0..nx * ny)
+                .into_par_iter()
+                .map(|k| {
+                    if !s[k].is_finite() {
+                        return f32::NAN;
+                    }
+                    let mut v: Vec<f32> = lift.history.iter().map(|h| h[k]).filter(|x| x.is_finite()).collect();
+                    if v.len() < need { f32::NAN } else { median(&mut v) }
+                })
+                .collect();
+            let change: Vec<f32> = s.iter().zip(&base).map(|(a, b)| a - b).collect();
+            let sigma = robust_sigma(&change, 3);
+            lift_sigma = Some(sigma);
+            let keep = params.lift_keep_um.max(4.0 * sigma) as f32;
+            let onset = params.lift_onset_um.max(5.0 * sigma) as f32;
+            // Regions already up: still up against the level they rose from?
+            for (t_idx, t) in lift.tracks.iter_mut().enumerate() {
+                if !t.active {
+                    continue;
+                }
+                let vals: Vec<(usize, f32)> =
+                    t.nodes.iter().zip(&t.base).map(|(&k, &b)| (k, s[k] - b)).filter(|(_, v)| v.is_finite()).collect();
+                let mut vs: Vec<f32> = vals.iter().map(|x| x.1).collect();
+                let up = vs.len() * 10 >= t.nodes.len() * 3 && median(&mut vs) > keep;
+                if !up {
+                    t.active = false;
+                    for &k in &t.nodes {
+                        lift.owner[k] = -2 - t_idx as i32;
+                    }
+                    continue;
+                }
+                t.flags.push(lift_flag(&grid, layer, &vals, keep, sigma));
+            }
+            // New regions rising.
+            let rising: Vec<bool> = change.iter().map(|&c| c.is_finite() && c > onset).collect();
+            for comp in components(&rising, nx, ny) {
+                if comp.len() < min_lift_nodes {
+                    continue;
+                }
+                let joined = comp
+                    .iter()
+                    .find_map(|&k| (lift.owner[k] >= 0).then_some(lift.owner[k] as usize));
+                match joined {
+                    Some(idx) => {
+                        let t = &mut lift.tracks[idx];
+                        for &k in &comp {
+                            if lift.owner[k] < 0 {
+                                lift.owner[k] = idx as i32;
+                                t.nodes.push(k);
+                                t.base.push(base[k]);
+                            }
+                        }
+                    }
+                    None => {
+                        // A place that rose and fell before may rise again: a new region.
+                        let idx = lift.tracks.len();
+                        let vals: Vec<(usize, f32)> = comp.iter().map(|&k| (k, change[k])).collect();
+                        for &k in &comp {
+                            lift.owner[k] = idx as i32;
+                        }
+                        lift.tracks.push(LiftTrack {
+                            base: comp.iter().map(|&k| base[k]).collect(),
+                            nodes: comp,
+                            flags: vec![lift_flag(&grid, layer, &vals, keep, sigma)],
+                            active: true,
+                        });
+                    }
+                }
+            }
+        }
+        lift.history.push_back(s);
+        while lift.history.len() > params.lift_history.max(2) {
+            lift.history.pop_front();
+        }
+        while lift.masks.len() > params.lift_history.max(2) + 1 {
+            lift.masks.pop_front();
+        }
+
+        noise.push(LayerNoise {
+            layer,
+            line_um: line_sigma,
+            pocket_um: pocket_sigma,
+            lift_um: lift_sigma,
+        });
+        profiles.push(residual);
+        tick(layer);
+    }
+
+    // Lifting: regions up for enough consecutive layers.
+    for t in &lift.tracks {
+        if t.flags.len() >= params.lift_min_layers as usize {
+            flags.extend(t.flags.iter().cloned());
+        }
+    }
+
+    // Lines over the whole build: the persistent level of each line is a running median over
+    // layers; what stands below it for a few layers is a gouge.
+    let n_across = lines.across_len();
+    let h = params.gouge_max_layers.max(2) as usize;
+    let nl = layers.len();
+    let persistent: Vec<Vec<f32>> = (0..nl)
+        .map(|l| {
+            (0..n_across)
+                .map(|a| {
+                    let mut v: Vec<f32> = profiles[l.saturating_sub(h)..(l + h + 1).min(nl)]
+                        .iter()
+                        .map(|p| p[a])
+                        .filter(|x| x.is_finite())
+                        .collect();
+                    median(&mut v)
+                })
+                .collect()
+        })
+        .collect();
+    let transient: Vec<Vec<f32>> = profiles
+        .iter()
+        .zip(&persistent)
+        .map(|(r, b)| r.iter().zip(b).map(|(x, y)| x - y).collect())
+        .collect();
+    let all_t: Vec<f32> = transient.iter().flatten().copied().collect();
+    let t_sigma = robust_sigma(&all_t, 1);
+    let gouge_thr = params.gouge_min_um.max(params.gouge_sigmas * t_sigma) as f32;
+    let reach = ((0.72 / sp).round() as usize).max(1);
+    let along = match axis {
+        Axis::X => [bounds[0], bounds[1]],
+        Axis::Y => [bounds[2], bounds[3]],
+    };
+    let across_mm = |a: f64| match axis {
+        Axis::X => grid.origin_mm[1] + a * sp,
+        Axis::Y => grid.origin_mm[0] + a * sp,
+    };
+    let line_flag = |kind: Kind, layer: u32, v: &[f32], a: usize, amp: f64, sigma: f64| {
+        let c = across_mm(refine(v, a));
+        let hw = half_width(v, a) as f64 * sp;
+        let mid = 0.5 * (along[0] + along[1]);
+        let (x_mm, y_mm, bbox_mm) = match axis {
+            Axis::X => (mid, c, [along[0], along[1], c - hw, c + hw]),
+            Axis::Y => (c, mid, [c - hw, c + hw, along[0], along[1]]),
+        };
+        Flag {
+            kind,
+            layer,
+            x_mm,
+            y_mm,
+            bbox_mm,
+            amplitude_um: amp,
+            area_mm2: (along[1] - along[0]) * 2.0 * hw,
+            score: if sigma > 0.0 { amp.abs() / sigma } else { 0.0 },
+        }
+    };
+    // Gouge candidates, then runs of consecutive layers at one place.
+    let mut candidates: Vec<(usize, f64, usize)> = Vec::new(); // (layer index, across mm, across index)
+    for (l, t) in transient.iter().enumerate() {
+        for a in peaks(t, -1.0, gouge_thr, reach) {
+            candidates.push((l, across_mm(refine(t, a)), a));
+        }
+    }
+    let mut runs: Vec<Vec<(usize, f64, usize)>> = Vec::new();
+    for c in candidates {
+        let open = runs.iter_mut().find(|r| {
+            r.last().is_some_and(|&(l, y, _)| l + 1 == c.0 && (y - c.1).abs() <= 1.0)
+        });
+        match open {
+            Some(r) => r.push(c),
+            None => runs.push(vec![c]),
+        }
+    }
+    let mut gouge_at: Vec<(usize, f64)> = Vec::new();
+    for r in &runs {
+        if r.len() < params.gouge_min_layers.max(1) as usize {
+            continue;
+        }
+        for &(l, _, a) in r {
+            let t = &transient[l];
+            flags.push(line_flag(Kind::Gouge, layers[l], t, a, t[a] as f64, t_sigma));
+            gouge_at.push((l, across_mm(a as f64)));
+        }
+    }
+    // Streaks: lines off their neighbours in this layer and persistently so.
+    for (l, r) in profiles.iter().enumerate() {
+        let sigma = noise[l].line_um;
+        let thr = params.streak_min_um.max(params.streak_sigmas * sigma) as f32;
+        for sign in [1.0f32, -1.0] {
+            for a in peaks(r, sign, thr, reach) {
+                let b = persistent[l][a];
+                if !(b.is_finite() && sign * b >= 0.5 * thr) {
+                    continue;
+                }
+                flags.push(line_flag(Kind::Streak, layers[l], r, a, r[a] as f64, sigma));
+            }
+        }
+    }
+
+    flags.sort_by(|a, b| {
+        (a.kind, a.layer)
+            .cmp(&(b.kind, b.layer))
+            .then(a.y_mm.total_cmp(&b.y_mm))
+            .then(a.x_mm.total_cmp(&b.x_mm))
+    });
+    let anomalies = group(&flags, axis, &lift.tracks, params);
+    Ok(Detection {
+        spread_axis: match axis {
+            Axis::X => "x".into(),
+            Axis::Y => "y".into(),
+        },
+        layers,
+        params: params.clone(),
+        noise,
+        flags,
+        anomalies,
+    })
+}
+
+fn lift_flag(grid: &Grid, layer: u32, vals: &[(usize, f32)], keep: f32, sigma: f64) -> Flag {
+    let nx = grid.nx;
+    let (mut best_k, mut best) = (vals.first().map_or(0, |v| v.0), f32::NEG_INFINITY);
+    let (mut i0, mut i1, mut j0, mut j1) = (usize::MAX, 0, usize::MAX, 0);
+    let mut count = 0usize;
+    for &(k, v) in vals {
+        if v > best {
+            best = v;
+            best_k = k;
+        }
+        if v > keep {
+            let (i, j) = (k % nx, k / nx);
+            i0 = i0.min(i);
+            i1 = i1.max(i);
+            j0 = j0.min(j);
+            j1 = j1.max(j);
+            count += 1;
+        }
+    }
+    let (bi, bj) = (best_k % nx, best_k / nx);
+    if count == 0 {
+        (i0, i1, j0, j1) = (bi, bi, bj, bj);
+    }
+    Flag {
+        kind: Kind::Lifting,
+        layer,
+        x_mm: grid.x_mm(bi),
+        y_mm: grid.y_mm(bj),
+        bbox_mm: [grid.x_mm(i0), grid.x_mm(i1), grid.y_mm(j0), grid.y_mm(j1)],
+        amplitude_um: best.max(0.0) as f64,
+        area_mm2: count as f64 * grid.spacing_mm * grid.spacing_mm,
+        score: if sigma > 0.0 { best.max(0.0) as f64 / sigma } else { 0.0 },
+    }
+}
+
+fn anomaly_of(kind: Kind, flags: &[&Flag]) -> Option<Anomaly> {
+    let strongest = flags.iter().max_by(|a, b| a.amplitude_um.abs().total_cmp(&b.amplitude_um.abs()))?;
+    let mut layers: Vec<u32> = flags.iter().map(|f| f.layer).collect();
+    layers.sort_unstable();
+    layers.dedup();
+    let bbox = flags.iter().fold([f64::MAX, f64::MIN, f64::MAX, f64::MIN], |b, f| {
+        [
+            b[0].min(f.bbox_mm[0]),
+            b[1].max(f.bbox_mm[1]),
+            b[2].min(f.bbox_mm[2]),
+            b[3].max(f.bbox_mm[3]),
+        ]
+    });
+    Some(Anomaly {
+        kind,
+        first_layer: *layers.first()?,
+        last_layer: *layers.last()?,
+        layers,
+        x_mm: strongest.x_mm,
+        y_mm: strongest.y_mm,
+        bbox_mm: bbox,
+        amplitude_um: strongest.amplitude_um,
+        score: flags.iter().map(|f| f.score).fold(0.0, f64::max),
+    })
+}
+
+/// Groups flags into anomalies: lines by place across layers, lifting by region, pockets
+/// one by one.
+fn group(flags: &[Flag], axis: Axis, tracks: &[LiftTrack], params: &DetectParams) -> Vec<Anomaly> {
+    let mut out = Vec::new();
+    let across = |f: &Flag| match axis {
+        Axis::X => f.y_mm,
+        Axis::Y => f.x_mm,
+    };
+    for kind in [Kind::Streak, Kind::Gouge] {
+        let mut fs: Vec<&Flag> = flags.iter().filter(|f| f.kind == kind).collect();
+        fs.sort_by(|a, b| across(a).total_cmp(&across(b)));
+        let mut cluster: Vec<&Flag> = Vec::new();
+        let mut centre = f64::NAN;
+        for f in fs {
+            let c = across(f);
+            if !cluster.is_empty() && (c - centre).abs() > 1.0 {
+                out.extend(anomaly_of(kind, &cluster));
+                cluster.clear();
+            }
+            cluster.push(f);
+            let n = cluster.len() as f64;
+            centre = if n == 1.0 { c } else { centre + (c - centre) / n };
+        }
+        out.extend(anomaly_of(kind, &cluster));
+    }
+    for t in tracks {
+        if t.flags.len() >= params.lift_min_layers as usize {
+            let refs: Vec<&Flag> = t.flags.iter().collect();
+            if let Some(mut a) = anomaly_of(Kind::Lifting, &refs) {
+                // Where it first rose is where it is.
+                if let Some(f) = t.flags.iter().max_by(|a, b| a.amplitude_um.total_cmp(&b.amplitude_um)) {
+                    a.x_mm = f.x_mm;
+                    a.y_mm = f.y_mm;
+                }
+                out.push(a);
+            }
+        }
+    }
+    for f in flags.iter().filter(|f| f.kind == Kind::Pocket) {
+        out.extend(anomaly_of(Kind::Pocket, &[f]));
+    }
+    out.sort_by(|a, b| (a.kind, a.first_layer).cmp(&(b.kind, b.first_layer)).then(a.y_mm.total_cmp(&b.y_mm)));
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranges_text() {
+        assert_eq!(layer_ranges(&[1, 2, 3, 4, 7, 9, 10]), "1-4, 7, 9-10");
+        assert_eq!(layer_ranges(&[5]), "5");
+        assert_eq!(layer_ranges(&[]), "");
+    }
+
+    #[test]
+    fn median_and_sigma() {
+        assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&mut [4.0, 1.0, 2.0, 3.0]), 2.5);
+        assert!(median(&mut []).is_nan());
+        let v: Vec<f32> = (0..1001).map(|k| if k % 2 == 0 { 1.0 } else { -1.0 }).collect();
+        assert!((robust_sigma(&v, 1) - 1.4826).abs() < 1e-6);
+    }
+
+    #[test]
+    fn detrend_keeps_lines_and_drops_curvature() {
+        // A broad parabola plus a narrow 10-unit ridge at 50.
+        let p: Vec<f32> = (0..120)
+            .map(|j| {
+                let x = j as f32 - 60.0;
+                let ridge = 10.0 * (-((j as f32 - 50.0) / 1.5).powi(2)).exp();
+                0.02 * x * x + ridge
+            })
+            .collect();
+        let r = detrend(&p, 10);
+        assert!((r[50] - 10.0).abs() < 1.0, "{}", r[50]);
+        for (j, v) in r.iter().enumerate() {
+            if !(44..=56).contains(&j) {
+                assert!(v.abs() < 0.6, "{j}: {v}");
+            }
+        }
+    }
+
+    #[test]
+    fn components_are_eight_connected() {
+        let m = [true, false, false, false, true, false, false, false, true, false, false, true];
+        let c = components(&m, 4, 3);
+        assert_eq!(c.len(), 2);
+    }
+
+    #[test]
+    fn smooth_level_of_a_constant_is_the_constant() {
+        let data = vec![5.0f32; 40 * 30];
+        let valid = vec![true; 40 * 30];
+        let l = smooth_level(&data, &valid, 40, 30, 4, 5, 3);
+        assert!(l.iter().all(|&v| (v - 5.0).abs() < 1e-6));
+    }
+}
