@@ -40,6 +40,7 @@ const FLAG_GEOMETRY: u32 = 4u;
 const STACK: u32 = 64u;
 const MAX_SAMPLES: u32 = 1048576u;
 const LUT_LEN: u32 = 1024u;
+const INTERVALS: u32 = 16u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> values: array<u32>;
@@ -99,50 +100,60 @@ fn camera_ray(px: u32, py: u32) -> Ray {
     return ray;
 }
 
-// x: entry (clamped to t), y: exit, z: 1 when a box was found. The stack lives in the
-// caller so it is not zeroed again on every call.
-fn next_box(r: Ray, t: f32, stack: ptr<function, array<u32, 64>>) -> vec3<f32> {
-    var best_a = 3.0e38;
-    var best_b = 0.0;
-    var found = false;
+// One traversal of the BVH: the earliest INTERVALS occupied intervals after t, sorted by
+// entry (clamped to t), in `list`; returns their count, plus INTERVALS + 1 when more lie
+// beyond them (collect again from the last exit). Boxes are disjoint, so the intervals in
+// order cover exactly the occupied space, front to back.
+fn collect(r: Ray, t: f32, list: ptr<function, array<vec2<f32>, 16>>) -> u32 {
+    var n = 0u;
+    var overflow = false;
+    var stack: array<u32, 64>;
     var sp = 1u;
-    (*stack)[0] = 0u;
+    stack[0] = 0u;
     while (sp > 0u) {
         sp = sp - 1u;
-        let n = nodes[(*stack)[sp]];
-        let ab = slab(r, n.min, n.max);
-        if (ab.y <= t || ab.x > ab.y || max(ab.x, t) >= best_a) {
+        let node = nodes[stack[sp]];
+        let ab = slab(r, node.min, node.max);
+        if (ab.y <= t || ab.x > ab.y) {
             continue;
         }
-        if (n.count > 0u) {
-            for (var k = n.first; k < n.first + n.count; k = k + 1u) {
+        if (n == INTERVALS && max(ab.x, t) >= (*list)[INTERVALS - 1u].x) {
+            overflow = true;
+            continue;
+        }
+        if (node.count > 0u) {
+            for (var k = node.first; k < node.first + node.count; k = k + 1u) {
                 let bx = boxes[k];
                 let pab = slab(r, bx.min, bx.max);
                 let pa = max(pab.x, t);
-                if (pab.y > t && pa <= pab.y && pa < best_a) {
-                    best_a = pa;
-                    best_b = pab.y;
-                    found = true;
+                if (pab.y <= t || pa > pab.y) {
+                    continue;
                 }
+                if (n == INTERVALS) {
+                    overflow = true;
+                    if (pa >= (*list)[INTERVALS - 1u].x) {
+                        continue;
+                    }
+                    n = n - 1u;
+                }
+                var i = n;
+                while (i > 0u && (*list)[i - 1u].x > pa) {
+                    (*list)[i] = (*list)[i - 1u];
+                    i = i - 1u;
+                }
+                (*list)[i] = vec2<f32>(pa, pab.y);
+                n = n + 1u;
             }
         } else if (sp + 2u <= STACK) {
-            let c0 = nodes[n.first];
-            let c1 = nodes[n.first + 1u];
-            let t0 = slab(r, c0.min, c0.max).x;
-            let t1 = slab(r, c1.min, c1.max).x;
-            if (t0 <= t1) {
-                (*stack)[sp] = n.first + 1u;
-                (*stack)[sp + 1u] = n.first;
-            } else {
-                (*stack)[sp] = n.first;
-                (*stack)[sp + 1u] = n.first + 1u;
-            }
+            stack[sp] = node.first;
+            stack[sp + 1u] = node.first + 1u;
             sp = sp + 2u;
         }
     }
-    var f = 0.0;
-    if (found) { f = 1.0; }
-    return vec3<f32>(best_a, best_b, f);
+    if (overflow) {
+        return n + INTERVALS + 1u;
+    }
+    return n;
 }
 
 fn lut_index(q: u32) -> u32 {
@@ -233,27 +244,33 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
         if (p.image.w > 0u) {
             var t = t_enter;
             var k_next = 0.0;
-            var stack: array<u32, 64>;
+            var list: array<vec2<f32>, 16>;
+            var done = false;
             loop {
-                let nb = next_box(r, t, &stack);
-                if (nb.z < 0.5) { break; }
-                let a = nb.x;
-                let b = min(nb.y, t_exit);
-                if (a >= t_exit) { break; }
-                var k = max(k_next, floor((a - t_enter) / step - jit));
-                loop {
-                    let tk = t_enter + (k + jit) * step;
-                    if (tk >= b || taken >= MAX_SAMPLES) { break; }
-                    if (tk >= t_enter) {
-                        sample(r, tk, &acc);
-                        taken = taken + 1u;
+                let got = collect(r, t, &list);
+                let more = got > INTERVALS;
+                var n = got;
+                if (more) { n = got - INTERVALS - 1u; }
+                for (var s = 0u; s < n; s = s + 1u) {
+                    let a = list[s].x;
+                    let b = min(list[s].y, t_exit);
+                    if (a >= t_exit) { done = true; break; }
+                    var k = max(k_next, floor((a - t_enter) / step - jit));
+                    loop {
+                        let tk = t_enter + (k + jit) * step;
+                        if (tk >= b || taken >= MAX_SAMPLES) { break; }
+                        if (tk >= t_enter) {
+                            sample(r, tk, &acc);
+                            taken = taken + 1u;
+                        }
+                        k = k + 1.0;
+                        if (composite && acc.t < stop) { break; }
                     }
-                    k = k + 1.0;
-                    if (composite && acc.t < stop) { break; }
+                    k_next = k;
+                    t = b;
+                    if ((composite && acc.t < stop) || b >= t_exit) { done = true; break; }
                 }
-                k_next = k;
-                if ((composite && acc.t < stop) || b >= t_exit) { break; }
-                t = b;
+                if (done || !more) { break; }
             }
         }
     } else {

@@ -6,7 +6,9 @@ use stereoct_ingest::pipeline::{self, IngestOptions};
 use stereoct_ingest::store::Store;
 use stereoct_ingest::synth::{self, SynthParams};
 
+use stereoct_engine::export::{self, ExportOptions, Format};
 use stereoct_engine::render::{Marcher, Preset, RenderSpec};
+use stereoct_ingest::store::Channel;
 
 use crate::{CmdResult, ingest_cmd, progress, render_cmd};
 
@@ -68,17 +70,55 @@ pub fn run(args: &DemoArgs) -> CmdResult {
         if preset == Preset::Enhanced || preset == Preset::Overlay || preset == Preset::Raw {
             spec.channel = "unfused".into();
         }
-        render_cmd::render_to(&store, &spec, &marcher, &renders.join(format!("{}.png", preset.name())), None)?;
+        render_cmd::render_to(
+            &store,
+            &spec,
+            &marcher,
+            &renders.join(format!("{}.png", preset.name())),
+            None,
+        )?;
     }
     let mut fused = Preset::Enhanced.spec();
     fused.channel = "fused".into();
-    render_cmd::render_to(&store, &fused, &marcher, &renders.join("enhanced-fused.png"), None)?;
+    render_cmd::render_to(
+        &store,
+        &fused,
+        &marcher,
+        &renders.join("enhanced-fused.png"),
+        None,
+    )?;
     println!(
         "render: {} presets with the {} in {:.1} s -> {}",
         Preset::ALL.len() + 1,
         marcher.describe(),
         t0.elapsed().as_secs_f64(),
         renders.display()
+    );
+
+    // A Drishti volume set (three channels and the geometry on one grid) and a .vti with
+    // every channel, for the reviewers' other tools.
+    let exports = args.out.join("exports");
+    std::fs::create_dir_all(&exports).map_err(|e| anyhow::anyhow!("{}: {e}", exports.display()))?;
+    let t0 = std::time::Instant::now();
+    let mut drishti = ExportOptions::new(Format::Drishti, exports.join("build.pvl.nc"));
+    drishti.channels = vec![
+        Channel::Unfused,
+        Channel::Fused,
+        Channel::Thickness,
+        Channel::Geometry,
+    ];
+    drishti.force = true;
+    drishti.clip = true;
+    let d = export::export(&store, &drishti)?;
+    let mut vti = ExportOptions::new(Format::Vti, exports.join("build.vti"));
+    vti.force = true;
+    let v = export::export(&store, &vti)?;
+    println!(
+        "export: {} Drishti files and a {} MB .vti in {:.1} s -> {}",
+        d.files.len(),
+        v.bytes / 1_000_000,
+        t0.elapsed().as_secs_f64(),
+        exports.display()
     );
     println!("next:   stereoct info {}", store_path.display());
     Ok(())

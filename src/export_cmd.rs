@@ -82,20 +82,21 @@ fn parse_channel(s: &str) -> Result<Channel, String> {
 }
 
 /// Export a store for Drishti, ParaView/VTK, NRRD readers (3D Slicer), Fiji or raw.
-///
-/// Voxels are the store's grid in x and y and one layer in z (e.g. 0.24 x 0.24 x 0.06 mm),
-/// x fastest; the origin is the grid origin and z = (first exported layer - 1) * layer
-/// spacing. Files are written under temporary names and renamed when complete.
 #[derive(clap::Args, Debug)]
 #[command(after_help = "\
+Volume: the store's grid in x and y and one layer in z (e.g. 0.24 x 0.24 x 0.06 mm), x \
+fastest, then y, then z; origin = the grid origin, z = (first exported layer - 1) x layer \
+spacing. Several channels (not vti) go to STEM-CHANNEL.EXT beside --out.
+
 Values: f32 keeps millimetres and NaN (no data). u8/u16 map [LO, HI] um linearly onto \
 1..255 / 1..65535 with 0 reserved for no data; the mapping is recorded in each format's \
 metadata (Drishti rawmap/pvlmap and description, NRRD key/values, ImageJ calibration, raw \
-sidecar). Default ranges: thickness -100,300; height -200,(60 x last layer + 200); others \
--200,200. Values outside the range are an error (exit 2) unless --clip clamps them. The \
-geometry channel is always 8-bit (0 powder, 255 part).
+sidecar). Default ranges (um): thickness -100,300; height -200,(layer spacing x last layer + \
+200); the others -200,200. Values outside the range are refused (exit 2, with their count) \
+unless --clip clamps them. The geometry channel is always 8-bit (0 powder, 255 part).
 
-Several channels (not vti) go to STEM-CHANNEL.EXT beside --out.")]
+Files are written under temporary names and renamed when all are complete: a failed export \
+leaves none. Bad arguments exit 2, failures while writing 1.")]
 pub struct ExportArgs {
     /// The store (written by `stereoct ingest`)
     store: PathBuf,

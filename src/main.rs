@@ -9,6 +9,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use stereoct_ingest::synth::{self, Preset, SurfaceFormat, SynthParams};
 
 mod demo;
+mod export_cmd;
 mod ingest_cmd;
 mod render_cmd;
 
@@ -35,7 +36,7 @@ enum Command {
     /// Render a store to PNG (GPU raymarcher with a CPU reference)
     Render(Box<render_cmd::RenderArgs>),
     /// Export a store for Drishti, ParaView/VTK, NRRD readers, Fiji or raw
-    Export(NotYet),
+    Export(export_cmd::ExportArgs),
     /// 2-D maps of one layer as PNG
     Maps(NotYet),
     /// Measurement uncertainty of the stereo set-up and of the metrics
@@ -175,7 +176,7 @@ fn main() -> ExitCode {
         Command::Ingest(a) => ingest_cmd::run_ingest(a),
         Command::Info(a) => ingest_cmd::run_info(a),
         Command::Render(a) => render_cmd::run_render(a),
-        Command::Export(_) => not_yet("export"),
+        Command::Export(a) => export_cmd::run_export(a),
         Command::Maps(_) => not_yet("maps"),
         Command::Uncertainty(_) => not_yet("uncertainty"),
     };

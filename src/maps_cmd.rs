@@ -192,10 +192,10 @@ mod tests {
         assert!(parse_range("5").is_err());
         assert!(parse_channels(&["bogus".into()]).is_err());
         assert!(parse_channels(&["geometry".into()]).is_err());
-        assert_eq!(parse_channels(&[]).unwrap().len(), 4);
+        assert_eq!(parse_channels(&[]).ok(), Some(DEFAULT_CHANNELS.to_vec()));
         assert_eq!(
-            parse_channels(&["height".into(), "height".into()]).unwrap(),
-            vec![Channel::Height]
+            parse_channels(&["height".into(), "height".into()]).ok(),
+            Some(vec![Channel::Height])
         );
         assert_eq!(describe_layers(&[1, 2, 3]), "1..3");
         assert_eq!(describe_layers(&[1, 3]), "1, 3");

@@ -46,7 +46,11 @@ fn parse_size(s: &str) -> Result<[u32; 2], String> {
     let (w, h) = s
         .split_once(['x', 'X'])
         .ok_or_else(|| format!("expected WxH, got {s:?}"))?;
-    let n = |t: &str| t.trim().parse::<u32>().map_err(|_| format!("expected WxH, got {s:?}"));
+    let n = |t: &str| {
+        t.trim()
+            .parse::<u32>()
+            .map_err(|_| format!("expected WxH, got {s:?}"))
+    };
     Ok([n(w)?, n(h)?])
 }
 
@@ -71,7 +75,9 @@ fn parse_box(s: &str) -> Result<[f64; 4], String> {
         .map_err(|_| format!("expected X0,X1,Y0,Y1 in mm, got {s:?}"))?;
     match v.as_slice() {
         [a, b, c, d] if a < b && c < d => Ok([*a, *b, *c, *d]),
-        _ => Err(format!("expected X0,X1,Y0,Y1 in mm with X0 < X1 and Y0 < Y1, got {s:?}")),
+        _ => Err(format!(
+            "expected X0,X1,Y0,Y1 in mm with X0 < X1 and Y0 < Y1, got {s:?}"
+        )),
     }
 }
 
@@ -158,13 +164,16 @@ fn usage(e: impl std::fmt::Display) -> Failure {
 fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
     let preset = match &a.preset {
         Some(p) => Some(Preset::parse(p).ok_or_else(|| {
-            usage(format!("unknown preset {p:?}; presets: raw, enhanced, geometry, overlay, thickness"))
+            usage(format!(
+                "unknown preset {p:?}; presets: raw, enhanced, geometry, overlay, thickness"
+            ))
         })?),
         None => None,
     };
     let mut spec = match &a.spec {
         Some(path) => {
-            let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
             let mut s = RenderSpec::from_toml(&text, path)?;
             if let Some(p) = preset {
                 // A preset flag replaces the file's look but keeps its channel and framing.
@@ -200,7 +209,9 @@ fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
     }
     if let Some(v) = a.elevation {
         if !(-90.0..=90.0).contains(&v) {
-            return Err(usage(format!("--elevation must be within -90..90, got {v}")));
+            return Err(usage(format!(
+                "--elevation must be within -90..90, got {v}"
+            )));
         }
         spec.camera.elevation_deg = v;
     }
@@ -223,15 +234,25 @@ fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
         if !(t.is_finite() && t >= 0.0) {
             return Err(usage(format!("--threshold-um must be >= 0, got {t}")));
         }
-        let center = spec.transfer.hidden_band_um.map_or(if spec.channel == "thickness" { 60.0 } else { 0.0 }, |b| b[0]);
+        let center = spec.transfer.hidden_band_um.map_or(
+            if spec.channel == "thickness" {
+                60.0
+            } else {
+                0.0
+            },
+            |b| b[0],
+        );
         spec.transfer.hidden_band_um = (t > 0.0).then_some([center, t]);
     }
     if let Some(r) = a.range_um {
         spec.transfer.range_um = r;
     }
     if let Some(c) = &a.colormap {
-        spec.transfer.colormap = Colormap::parse(c)
-            .ok_or_else(|| usage(format!("unknown colormap {c:?}; colormaps: coolwarm, viridis, grayscale, jet")))?;
+        spec.transfer.colormap = Colormap::parse(c).ok_or_else(|| {
+            usage(format!(
+                "unknown colormap {c:?}; colormaps: coolwarm, viridis, grayscale, jet"
+            ))
+        })?;
     }
     if let Some(g) = a.geometry {
         spec.geometry.overlay = matches!(g, OnOff::On);
@@ -272,7 +293,10 @@ fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
 pub fn frame_info(store: &Store, last_layer: u32) -> FrameInfo {
     let manifest: Option<Manifest> = serde_json::from_value(store.header().manifest.clone()).ok();
     FrameInfo {
-        build_name: manifest.as_ref().map(|m| m.name.clone()).unwrap_or_default(),
+        build_name: manifest
+            .as_ref()
+            .map(|m| m.name.clone())
+            .unwrap_or_default(),
         spread: manifest.map(|m| {
             let d = m.spread_dir(last_layer);
             (d.vector(), d.label().to_string())
@@ -288,8 +312,16 @@ fn render_err(e: render::RenderError) -> Failure {
 }
 
 /// Renders `spec` to `out` (or a turntable beside it); returns the files written.
-pub fn render_to(store: &Store, spec: &RenderSpec, marcher: &Marcher, out: &Path, turntable: Option<u32>) -> Result<Vec<PathBuf>, Failure> {
-    let last = spec.layers.map_or_else(|| store.layers().last().copied().unwrap_or(1), |l| l[1]);
+pub fn render_to(
+    store: &Store,
+    spec: &RenderSpec,
+    marcher: &Marcher,
+    out: &Path,
+    turntable: Option<u32>,
+) -> Result<Vec<PathBuf>, Failure> {
+    let last = spec
+        .layers
+        .map_or_else(|| store.layers().last().copied().unwrap_or(1), |l| l[1]);
     let info = frame_info(store, last);
     let mut written = Vec::new();
     match turntable {
@@ -329,10 +361,17 @@ pub fn run_render(a: &RenderArgs) -> CmdResult {
         let files: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
         println!(
             "{}",
-            serde_json::to_string_pretty(&json!({"files": files, "backend": marcher.describe(), "seconds": secs, "spec": spec}))?
+            serde_json::to_string_pretty(
+                &json!({"files": files, "backend": marcher.describe(), "seconds": secs, "spec": spec})
+            )?
         );
     } else {
-        println!("rendered {} frame(s) with the {} in {secs:.2} s -> {}", written.len(), marcher.describe(), out.display());
+        println!(
+            "rendered {} frame(s) with the {} in {secs:.2} s -> {}",
+            written.len(),
+            marcher.describe(),
+            out.display()
+        );
     }
     Ok(())
 }
@@ -340,7 +379,11 @@ pub fn run_render(a: &RenderArgs) -> CmdResult {
 /// A hidden band narrower than the metric uncertainty shows noise as if it were signal.
 pub fn warn_below_uncertainty(store: &Store, spec: &RenderSpec) {
     let cal = &store.header().calibration;
-    let key = if matches!(spec.channel.as_str(), "unfused" | "fused") { "z_error_um" } else { "metric_error_with_platform_um" };
+    let key = if matches!(spec.channel.as_str(), "unfused" | "fused") {
+        "z_error_um"
+    } else {
+        "metric_error_with_platform_um"
+    };
     if let (Some([_, half]), Some(u)) = (spec.transfer.hidden_band_um, cal[key].as_f64())
         && half < u
     {
@@ -370,7 +413,10 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
     } else {
         println!("gpu adapter: none");
     }
-    println!("{:<10} {:<10} {:>12} {:>12} {:>8}", "preset", "skipping", "gpu ms", "cpu ms", "boxes");
+    println!(
+        "{:<10} {:<10} {:>12} {:>12} {:>8}",
+        "preset", "skipping", "gpu ms", "cpu ms", "boxes"
+    );
     for preset in [Preset::Raw, Preset::Enhanced] {
         for skipping in [false, true] {
             let spec = RenderSpec {
@@ -402,7 +448,14 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
             };
             // The CPU reference is slow at full size: fewer frames keep the bench short.
             let c = time(&cpu, frames.min(3))?;
-            println!("{:<10} {:<10} {:>12} {:>12.1} {:>8}", preset.name(), if skipping { "bvh" } else { "brute" }, g, c, prepared.scene.boxes.len());
+            println!(
+                "{:<10} {:<10} {:>12} {:>12.1} {:>8}",
+                preset.name(),
+                if skipping { "bvh" } else { "brute" },
+                g,
+                c,
+                prepared.scene.boxes.len()
+            );
         }
     }
     Ok(())

@@ -21,7 +21,12 @@ pub struct UncertaintyArgs {
     #[arg(long, value_name = "MM", allow_hyphen_values = true)]
     baseline_mm: Option<f64>,
     /// Focal length f in pixels (from the calibration)
-    #[arg(long, value_name = "PX", allow_hyphen_values = true, conflicts_with = "focal_mm")]
+    #[arg(
+        long,
+        value_name = "PX",
+        allow_hyphen_values = true,
+        conflicts_with = "focal_mm"
+    )]
     focal_px: Option<f64>,
     /// Focal length of the lens, mm (needs the pixel size: f_px = f_mm / s_p)
     #[arg(long, value_name = "MM", allow_hyphen_values = true)]
@@ -265,8 +270,8 @@ pub fn run_uncertainty(a: &UncertaintyArgs) -> CmdResult {
     );
     match (focal_mm, pixel) {
         (Some((f, _)), Some((s, _))) => println!(
-            "  focal length f         {:>10} px  ({} mm at {} um pixels)",
-            trim(setup.focal_length_px),
+            "  focal length f         {:>10.1} px  ({} mm at {} um pixels)",
+            setup.focal_length_px,
             trim(f),
             trim(s)
         ),
@@ -286,23 +291,23 @@ pub fn run_uncertainty(a: &UncertaintyArgs) -> CmdResult {
         trim(setup.reprojection_error_px),
         tag(reprojection.1)
     );
-    println!(
-        "pointwise z error        +-{:.2} um",
-        u.z_error_um
-    );
-    println!(
-        "two-map metric (2x)      +-{:.2} um",
-        u.metric_error_um
-    );
+    println!("pointwise z error        +-{:.2} um", u.z_error_um);
+    println!("two-map metric (2x)      +-{:.2} um", u.metric_error_um);
     match (u.metric_error_with_platform_um, platform) {
         (Some(w), Some((p, s))) => println!(
             "with platform            +-{w:.2} um  (+{:.2} um: {} % of the {} um drop{})",
             u.platform_error_um.unwrap_or(0.0),
             trim(PLATFORM_ACCURACY_FRACTION * 100.0),
             trim(p),
-            tag(s)
+            if s == Source::Store {
+                ", from the store"
+            } else {
+                ""
+            }
         ),
-        _ => println!("with platform            (give --platform-drop-um for the 0.2 % platform term)"),
+        _ => println!(
+            "with platform            (give --platform-drop-um for the 0.2 % platform term)"
+        ),
     }
     println!(
         "sensitivity              {:.4} um per mm of working-distance error",

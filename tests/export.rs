@@ -1029,7 +1029,6 @@ fn a_store_with_a_gap_needs_a_layer_range() {
 // The CLI (needs `Command::Export` wired to `export_cmd::run_export` in src/main.rs)
 
 #[test]
-#[ignore = "needs `stereoct export` wired into src/main.rs"]
 fn cli_exit_codes_and_messages() {
     let fx = fixture();
     let store = fx.dir.path().join("s.zarr");

@@ -19,7 +19,8 @@ use common::run;
 fn sample() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("stereoct-render-sample-{}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("stereoct-render-sample-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let params = SynthParams {
             layers: 6,
@@ -66,15 +67,33 @@ fn golden_images_per_preset() {
         let got = frame(&store, &spec(preset, Backend::Cpu), &Marcher::Cpu);
         let path = golden_dir.join(format!("{}.png", preset.name()));
         if bless {
-            image::RgbaImage::from_raw(320, 240, got.clone()).unwrap().save(&path).unwrap();
+            image::RgbaImage::from_raw(320, 240, got.clone())
+                .unwrap()
+                .save(&path)
+                .unwrap();
         }
-        let want = image::open(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).to_rgba8().into_raw();
-        let r = compare::check(&want, &got, 320, 240, 2, 0.005, &failures().join(format!("golden-{}.png", preset.name())));
+        let want = image::open(&path)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+            .to_rgba8()
+            .into_raw();
+        let r = compare::check(
+            &want,
+            &got,
+            320,
+            240,
+            2,
+            0.005,
+            &failures().join(format!("golden-{}.png", preset.name())),
+        );
         assert!(r.is_ok(), "{}: {}", preset.name(), r.unwrap_err());
         // Not a blank frame: the volume covers a good part of it.
         let bg = &got[..4];
         let drawn = got.chunks_exact(4).filter(|p| p != &bg).count();
-        assert!(drawn > 320 * 240 / 10, "{}: only {drawn} pixels drawn", preset.name());
+        assert!(
+            drawn > 320 * 240 / 10,
+            "{}: only {drawn} pixels drawn",
+            preset.name()
+        );
     }
 }
 
@@ -97,8 +116,22 @@ fn gpu_matches_cpu_on_every_preset() {
         let g = frame(&store, &spec(preset, Backend::Gpu), &gpu);
         // f32 on both sides; exp() and fused multiply-adds differ in the last bits, which
         // moves a pixel by a level at most, on a handful of pixels.
-        let r = compare::check(&cpu, &g, 320, 240, 3, 0.002, &failures().join(format!("gpu-{}.png", preset.name())));
-        assert!(r.is_ok(), "{} on {}: {}", preset.name(), gpu.describe(), r.unwrap_err());
+        let r = compare::check(
+            &cpu,
+            &g,
+            320,
+            240,
+            3,
+            0.002,
+            &failures().join(format!("gpu-{}.png", preset.name())),
+        );
+        assert!(
+            r.is_ok(),
+            "{} on {}: {}",
+            preset.name(),
+            gpu.describe(),
+            r.unwrap_err()
+        );
     }
 }
 
@@ -108,27 +141,80 @@ fn render_command_writes_pngs_and_rejects_bad_requests() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("a.png");
     let o = out.to_str().unwrap();
-    let (c, text, e) = run(&["render", s, "--preset", "thickness", "--size", "200x150", "--backend", "cpu", "--out", o, "--json"]);
+    let (c, text, e) = run(&[
+        "render",
+        s,
+        "--preset",
+        "thickness",
+        "--size",
+        "200x150",
+        "--backend",
+        "cpu",
+        "--out",
+        o,
+        "--json",
+    ]);
     assert_eq!(c, 0, "{e}");
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
     assert_eq!(v["backend"], "cpu reference");
     let img = image::open(&out).unwrap();
     assert_eq!((img.width(), img.height()), (200, 150));
     // A hidden band narrower than the uncertainty (+-6 um here) is worth a warning.
-    let (c, _, e) = run(&["render", s, "--size", "64x48", "--backend", "cpu", "--threshold-um", "4", "--out", o]);
+    let (c, _, e) = run(&[
+        "render",
+        s,
+        "--size",
+        "64x48",
+        "--backend",
+        "cpu",
+        "--threshold-um",
+        "4",
+        "--out",
+        o,
+    ]);
     assert_eq!(c, 0, "{e}");
-    assert!(e.contains("narrower than the measurement uncertainty"), "{e}");
-    let (_, _, e) = run(&["render", s, "--size", "64x48", "--backend", "cpu", "--threshold-um", "30", "--out", o]);
+    assert!(
+        e.contains("narrower than the measurement uncertainty"),
+        "{e}"
+    );
+    let (_, _, e) = run(&[
+        "render",
+        s,
+        "--size",
+        "64x48",
+        "--backend",
+        "cpu",
+        "--threshold-um",
+        "30",
+        "--out",
+        o,
+    ]);
     assert!(!e.contains("narrower"), "{e}");
     // Turntable: N numbered frames.
-    let (c, _, e) = run(&["render", s, "--size", "64x48", "--backend", "cpu", "--turntable", "3", "--no-annotate", "--out", o]);
+    let (c, _, e) = run(&[
+        "render",
+        s,
+        "--size",
+        "64x48",
+        "--backend",
+        "cpu",
+        "--turntable",
+        "3",
+        "--no-annotate",
+        "--out",
+        o,
+    ]);
     assert_eq!(c, 0, "{e}");
     for k in 0..3 {
         assert!(dir.path().join(format!("a-{k:03}.png")).exists());
     }
     // A spec file with a typo names its line.
     let spec = dir.path().join("s.toml");
-    std::fs::write(&spec, "preset = \"enhanced\"\nsize = [64, 48]\n[transfer]\nopacty = 0.5\n").unwrap();
+    std::fs::write(
+        &spec,
+        "preset = \"enhanced\"\nsize = [64, 48]\n[transfer]\nopacty = 0.5\n",
+    )
+    .unwrap();
     let (c, _, e) = run(&["render", s, "--spec", spec.to_str().unwrap(), "--out", o]);
     assert_eq!(c, 1, "{e}");
     assert!(e.contains("s.toml") && e.contains("opacty"), "{e}");

@@ -86,47 +86,66 @@ fn camera_ray(p: &RayParams, px: u32, py: u32) -> Ray {
     }
 }
 
-/// The first occupied box the ray is inside of or enters at or after `t`: (entry clamped
-/// to `t`, exit). Boxes are disjoint, so taking them in this order walks the ray front to
-/// back through exactly the occupied intervals.
-fn next_box(r: &Ray, t: f32, nodes: &[GpuNode], boxes: &[GpuBox]) -> Option<(f32, f32)> {
-    let mut best_a = f32::INFINITY;
-    let mut best_b = 0.0f32;
+/// Occupied intervals gathered by one BVH traversal.
+pub const INTERVALS: usize = 16;
+
+/// One traversal of the BVH: the (up to) [`INTERVALS`] earliest occupied intervals of the
+/// ray after `t`, sorted by entry (clamped to `t`); `true` when more lie beyond them. Boxes
+/// are disjoint, so walking the intervals in order visits exactly the occupied space, front
+/// to back; after an overflow the caller collects again from the last exit.
+fn collect(
+    r: &Ray,
+    t: f32,
+    nodes: &[GpuNode],
+    boxes: &[GpuBox],
+    list: &mut [[f32; 2]; INTERVALS],
+) -> (usize, bool) {
+    let mut n = 0usize;
+    let mut overflow = false;
     let mut stack = [0u32; STACK];
     let mut sp = 1usize;
     while sp > 0 {
         sp -= 1;
-        let n = nodes[stack[sp] as usize];
-        let (a, b) = slab(r, n.min, n.max);
-        if b <= t || a > b || a.max(t) >= best_a {
+        let node = nodes[stack[sp] as usize];
+        let (a, b) = slab(r, node.min, node.max);
+        if b <= t || a > b {
             continue;
         }
-        if n.count > 0 {
-            for k in n.first..n.first + n.count {
+        if n == INTERVALS && a.max(t) >= list[INTERVALS - 1][0] {
+            overflow = true;
+            continue;
+        }
+        if node.count > 0 {
+            for k in node.first..node.first + node.count {
                 let bx = boxes[k as usize];
                 let (pa, pb) = slab(r, bx.min, bx.max);
                 let pa = pa.max(t);
-                if pb > t && pa <= pb && pa < best_a {
-                    best_a = pa;
-                    best_b = pb;
+                if pb <= t || pa > pb {
+                    continue;
                 }
+                if n == INTERVALS {
+                    overflow = true;
+                    if pa >= list[INTERVALS - 1][0] {
+                        continue;
+                    }
+                    n -= 1;
+                }
+                // insertion into the sorted list
+                let mut i = n;
+                while i > 0 && list[i - 1][0] > pa {
+                    list[i] = list[i - 1];
+                    i -= 1;
+                }
+                list[i] = [pa, pb];
+                n += 1;
             }
         } else if sp + 2 <= STACK {
-            // Nearer child on top of the stack.
-            let (c0, c1) = (nodes[n.first as usize], nodes[n.first as usize + 1]);
-            let t0 = slab(r, c0.min, c0.max).0;
-            let t1 = slab(r, c1.min, c1.max).0;
-            if t0 <= t1 {
-                stack[sp] = n.first + 1;
-                stack[sp + 1] = n.first;
-            } else {
-                stack[sp] = n.first;
-                stack[sp + 1] = n.first + 1;
-            }
+            stack[sp] = node.first;
+            stack[sp + 1] = node.first + 1;
             sp += 2;
         }
     }
-    (best_a < f32::INFINITY).then_some((best_a, best_b))
+    (n, overflow)
 }
 
 struct Acc {
@@ -184,9 +203,9 @@ fn sample(p: &RayParams, vol: &Packed, lut: &[[f32; 4]], r: &Ray, t: f32, acc: &
     let sigma = sigma_v + sigma_g;
     if sigma > 0.0 {
         let alpha = 1.0 - (-sigma * p.voxel[3]).exp();
-        for c in 0..3 {
+        for (c, rgb) in acc.rgb.iter_mut().enumerate() {
             let col = (col_v[c] * sigma_v + p.geometry[c] * sigma_g) / sigma;
-            acc.rgb[c] += acc.t * alpha * col;
+            *rgb += acc.t * alpha * col;
         }
         acc.t *= 1.0 - alpha;
     }
@@ -225,32 +244,39 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
         if p.image[3] > 0 {
             let mut t = t_enter;
             let mut k_next = 0.0f32;
-            while let Some((a, b)) = next_box(&r, t, &scene.nodes, &scene.boxes) {
-                let b = b.min(t_exit);
-                if a >= t_exit {
+            let mut list = [[0.0f32; 2]; INTERVALS];
+            'rays: loop {
+                let (n, more) = collect(&r, t, &scene.nodes, &scene.boxes, &mut list);
+                for &[a, b] in &list[..n] {
+                    let b = b.min(t_exit);
+                    if a >= t_exit {
+                        break 'rays;
+                    }
+                    // The same sample positions as the brute-force march, restricted to [a, b).
+                    let mut k = k_next.max(((a - t_enter) / step - jit).floor());
+                    loop {
+                        let tk = t_enter + (k + jit) * step;
+                        if tk >= b || taken >= MAX_SAMPLES {
+                            break;
+                        }
+                        if tk >= t_enter {
+                            sample(p, vol, &scene.lut, &r, tk, &mut acc);
+                            taken += 1;
+                        }
+                        k += 1.0;
+                        if composite && acc.t < stop {
+                            break;
+                        }
+                    }
+                    k_next = k;
+                    t = b;
+                    if (composite && acc.t < stop) || b >= t_exit {
+                        break 'rays;
+                    }
+                }
+                if !more {
                     break;
                 }
-                // The same sample positions as the brute-force march, restricted to [a, b).
-                let mut k = k_next.max(((a - t_enter) / step - jit).floor());
-                loop {
-                    let tk = t_enter + (k + jit) * step;
-                    if tk >= b || taken >= MAX_SAMPLES {
-                        break;
-                    }
-                    if tk >= t_enter {
-                        sample(p, vol, &scene.lut, &r, tk, &mut acc);
-                        taken += 1;
-                    }
-                    k += 1.0;
-                    if composite && acc.t < stop {
-                        break;
-                    }
-                }
-                k_next = k;
-                if (composite && acc.t < stop) || b >= t_exit {
-                    break;
-                }
-                t = b;
             }
         }
     } else {

@@ -385,6 +385,78 @@ fn smooth3(data: &[f32], nx: usize, ny: usize) -> Vec<f32> {
     out
 }
 
+/// Chessboard distance (nodes) of each `true` node to the nearest `false` one, capped at
+/// `cap`; 0 on `false` nodes. Two raster passes.
+fn edge_depth(mask: &[bool], nx: usize, ny: usize, cap: u8) -> Vec<u8> {
+    let mut d: Vec<u8> = mask.iter().map(|&m| if m { cap } else { 0 }).collect();
+    for j in 0..ny {
+        for i in 0..nx {
+            let k = j * nx + i;
+            if d[k] == 0 {
+                continue;
+            }
+            let mut m = d[k];
+            if i > 0 {
+                m = m.min(d[k - 1].saturating_add(1));
+            }
+            if j > 0 {
+                for ii in i.saturating_sub(1)..(i + 2).min(nx) {
+                    m = m.min(d[(j - 1) * nx + ii].saturating_add(1));
+                }
+            }
+            if i == 0 || j == 0 || i + 1 == nx {
+                m = m.min(1);
+            }
+            d[k] = m;
+        }
+    }
+    for j in (0..ny).rev() {
+        for i in (0..nx).rev() {
+            let k = j * nx + i;
+            if d[k] == 0 {
+                continue;
+            }
+            let mut m = d[k];
+            if i + 1 < nx {
+                m = m.min(d[k + 1].saturating_add(1));
+            }
+            if j + 1 < ny {
+                for ii in i.saturating_sub(1)..(i + 2).min(nx) {
+                    m = m.min(d[(j + 1) * nx + ii].saturating_add(1));
+                }
+            }
+            if j + 1 == ny {
+                m = m.min(1);
+            }
+            d[k] = m;
+        }
+    }
+    d
+}
+
+/// How many nodes of `mask` lie within `radius` (a square) of each node.
+fn box_count(mask: &[bool], nx: usize, ny: usize, radius: usize) -> Vec<usize> {
+    // Integral image with a zero row and column in front.
+    let w = nx + 1;
+    let mut sum = vec![0usize; w * (ny + 1)];
+    for j in 0..ny {
+        let mut row = 0usize;
+        for i in 0..nx {
+            row += usize::from(mask[j * nx + i]);
+            sum[(j + 1) * w + i + 1] = sum[j * w + i + 1] + row;
+        }
+    }
+    let mut out = vec![0usize; nx * ny];
+    for j in 0..ny {
+        let (j0, j1) = (j.saturating_sub(radius), (j + radius + 1).min(ny));
+        for i in 0..nx {
+            let (i0, i1) = (i.saturating_sub(radius), (i + radius + 1).min(nx));
+            out[j * nx + i] = sum[j1 * w + i1] + sum[j0 * w + i0] - sum[j0 * w + i1] - sum[j1 * w + i0];
+        }
+    }
+    out
+}
+
 /// 8-connected components of `mask`, as node lists.
 fn components(mask: &[bool], nx: usize, ny: usize) -> Vec<Vec<usize>> {
     let mut seen = vec![false; mask.len()];
@@ -455,15 +527,17 @@ impl Lines {
         }
     }
 
-    /// Median height of each line over its powder nodes (NaN with under a quarter valid).
-    fn profile(&self, z: &[f32], geometry: &[u8]) -> Vec<f32> {
+    /// Median height of each line (NaN with under a quarter of its nodes valid). Every node
+    /// counts, parts too: the blade spreads over both, and a powder-only median would shift
+    /// wherever a line starts or stops crossing a part.
+    fn profile(&self, z: &[f32]) -> Vec<f32> {
         let along = self.along_len();
         (0..self.across_len())
             .into_par_iter()
             .map(|a| {
                 let mut v: Vec<f32> = (0..along)
                     .map(|t| self.node(t, a))
-                    .filter(|&k| geometry[k] == 0 && z[k].is_finite())
+                    .filter(|&k| z[k].is_finite())
                     .map(|k| z[k])
                     .collect();
                 if v.len() * 4 < along {
@@ -581,6 +655,41 @@ fn refine(v: &[f32], j: usize) -> f64 {
     j as f64 + (0.5 * (a - c) / den).clamp(-0.5, 0.5)
 }
 
+/// How far each entry stands off both of its neighbourhoods: `v[j]` minus the median of
+/// `v[j-outer..=j-gap]`, and minus the median of `v[j+gap..=j+outer]`; where both have the
+/// same sign, the smaller in size, else 0. A line stands off both sides; the edge of a step
+/// (a row where the parts the line crosses change) stands off one side only.
+fn two_sided(v: &[f32], gap: usize, outer: usize) -> Vec<f32> {
+    let n = v.len();
+    (0..n)
+        .map(|j| {
+            let x = v[j];
+            if !x.is_finite() {
+                return f32::NAN;
+            }
+            let side = |lo: usize, hi: usize| {
+                let mut w: Vec<f32> = v[lo..hi].iter().copied().filter(|y| y.is_finite()).collect();
+                if w.len() < 2 { f32::NAN } else { median(&mut w) }
+            };
+            let left = if j >= gap { side(j.saturating_sub(outer), j + 1 - gap) } else { f32::NAN };
+            let right = if j + gap < n { side(j + gap, (j + outer + 1).min(n)) } else { f32::NAN };
+            let (a, b) = match (left.is_finite(), right.is_finite()) {
+                (true, true) => (x - left, x - right),
+                (true, false) => (x - left, x - left),
+                (false, true) => (x - right, x - right),
+                (false, false) => return f32::NAN,
+            };
+            if a.signum() != b.signum() {
+                0.0
+            } else if a.abs() < b.abs() {
+                a
+            } else {
+                b
+            }
+        })
+        .collect()
+}
+
 /// Half width (entries) at half maximum around a peak.
 fn half_width(v: &[f32], j: usize) -> usize {
     let h = 0.5 * v[j].abs();
@@ -599,8 +708,61 @@ fn half_width(v: &[f32], j: usize) -> usize {
 // ---------------------------------------------------------------------------------------------
 // Part lifting
 
+/// Largest [`Patch::change`] a lifted region tolerates.
+const MAX_GEOMETRY_CHANGE: f64 = 0.25;
+
+/// The part mask around a region as it was before the region rose.
 #[derive(Debug)]
+struct Patch {
+    i0: usize,
+    i1: usize,
+    j0: usize,
+    j1: usize,
+    mask: Vec<bool>,
+}
+
+impl Patch {
+    fn around(nodes: &[usize], mask: &[bool], nx: usize, ny: usize, margin: usize) -> Patch {
+        let (mut i0, mut i1, mut j0, mut j1) = (usize::MAX, 0, usize::MAX, 0);
+        for &k in nodes {
+            i0 = i0.min(k % nx);
+            i1 = i1.max(k % nx);
+            j0 = j0.min(k / nx);
+            j1 = j1.max(k / nx);
+        }
+        let (i0, j0) = (i0.saturating_sub(margin), j0.saturating_sub(margin));
+        let (i1, j1) = ((i1 + margin).min(nx - 1), (j1 + margin).min(ny - 1));
+        let mut m = Vec::with_capacity((i1 - i0 + 1) * (j1 - j0 + 1));
+        for j in j0..=j1 {
+            m.extend_from_slice(&mask[j * nx + i0..=j * nx + i1]);
+        }
+        Patch { i0, i1, j0, j1, mask: m }
+    }
+
+    /// Nodes whose class changed since, over the part-edge nodes now in the patch: near 0
+    /// for a part that stays put (its edge flickers by a node here and there), large where
+    /// parts move or change shape.
+    fn change(&self, now: &[bool], depth_now: &[u8], nx: usize) -> f64 {
+        let (mut changed, mut edge) = (0usize, 0usize);
+        let w = self.i1 - self.i0 + 1;
+        for j in self.j0..=self.j1 {
+            for i in self.i0..=self.i1 {
+                let k = j * nx + i;
+                if now[k] != self.mask[(j - self.j0) * w + i - self.i0] {
+                    changed += 1;
+                }
+                if depth_now[k] == 1 {
+                    edge += 1;
+                }
+            }
+        }
+        changed as f64 / edge.max(4) as f64
+    }
+}
+
 struct LiftTrack {
+    /// The part mask around it before it rose.
+    patch: Patch,
     nodes: Vec<usize>,
     /// Each node's level before the region rose.
     base: Vec<f32>,
@@ -611,6 +773,8 @@ struct LiftTrack {
 
 struct LiftState {
     masks: VecDeque<Vec<u8>>,
+    consensus: VecDeque<Vec<bool>>,
+    depths: VecDeque<Vec<u8>>,
     history: VecDeque<Vec<f32>>,
     tracks: Vec<LiftTrack>,
     owner: Vec<i32>,
@@ -642,6 +806,7 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
     let level_radius = ((params.lift_level_mm / sp).round() as usize).max(2);
     let line_half = ((params.line_background_mm / sp).round() as usize).max(3);
     let min_pocket_nodes = (params.pocket_min_area_mm2 / node_area).ceil().max(1.0) as usize;
+    let margin = ((1.0 / sp).round() as usize).max(2);
     let min_lift_nodes = (params.lift_min_area_mm2 / node_area).ceil().max(1.0) as usize;
 
     let mut profiles: Vec<Vec<f32>> = Vec::with_capacity(layers.len());
@@ -649,6 +814,8 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
     let mut flags: Vec<Flag> = Vec::new();
     let mut lift = LiftState {
         masks: VecDeque::new(),
+        consensus: VecDeque::new(),
+        depths: VecDeque::new(),
         history: VecDeque::new(),
         tracks: Vec::new(),
         owner: vec![-1; nx * ny],
@@ -660,7 +827,7 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         let geometry = store.read_geometry(layer)?.data;
 
         // Lines: the profile along the spread and its narrow part.
-        let profile = lines.profile(&zu, &geometry);
+        let profile = lines.profile(&zu);
         let residual = detrend(&profile, line_half);
         let line_sigma = robust_sigma(&residual, 1);
 
@@ -715,10 +882,38 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         // Lifting: densification against its local level in parts, against its own history.
         lift.masks.push_back(geometry.clone());
         let votes = lift.masks.len();
+        // Where parts move (a turbine's blades turn), a node's densification changes with its
+        // place in the part, not with lifting: such places are left out. Static edges only
+        // flicker by a node.
+        let moved = match lift.masks.front() {
+            Some(oldest) if votes >= 3 => {
+                let changed: Vec<bool> = oldest.iter().zip(&geometry).map(|(a, b)| (*a != 0) != (*b != 0)).collect();
+                let radius = ((1.0 / sp).round() as usize).max(2);
+                let side = 2 * radius + 1;
+                box_count(&changed, nx, ny, radius)
+                    .into_iter()
+                    .map(|c| c * 5 > side * side)
+                    .collect()
+            }
+            _ => vec![false; nx * ny],
+        };
+        let consensus: Vec<bool> = (0..nx * ny)
+            .map(|k| 2 * lift.masks.iter().filter(|m| m[k] != 0).count() > votes)
+            .collect();
+        // Densification falls towards a part's edge: a node whose edge came closer (a part
+        // beside it shrank or moved away) is no lifting either.
+        let depth = edge_depth(&consensus, nx, ny, 8);
+        let shallower: Vec<bool> = (0..nx * ny)
+            .map(|k| lift.depths.iter().any(|d| d[k] > depth[k].saturating_add(1)))
+            .collect();
         let part_ok: Vec<bool> = (0..nx * ny)
             .map(|k| {
-                let yes = lift.masks.iter().filter(|m| m[k] != 0).count();
-                geometry[k] != 0 && 2 * yes > votes && zu[k].is_finite() && zf[k].is_finite()
+                geometry[k] != 0
+                    && consensus[k]
+                    && !moved[k]
+                    && !shallower[k]
+                    && zu[k].is_finite()
+                    && zf[k].is_finite()
             })
             .collect();
         let dens: Vec<f32> = zu.iter().zip(&zf).map(|(u, f)| u - f).collect();
@@ -753,7 +948,9 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
                 let vals: Vec<(usize, f32)> =
                     t.nodes.iter().zip(&t.base).map(|(&k, &b)| (k, s[k] - b)).filter(|(_, v)| v.is_finite()).collect();
                 let mut vs: Vec<f32> = vals.iter().map(|x| x.1).collect();
-                let up = vs.len() * 10 >= t.nodes.len() * 3 && median(&mut vs) > keep;
+                let up = vs.len() * 10 >= t.nodes.len() * 3
+                    && median(&mut vs) > keep
+                    && t.patch.change(&consensus, &depth, nx) <= MAX_GEOMETRY_CHANGE;
                 if !up {
                     t.active = false;
                     for &k in &t.nodes {
@@ -784,6 +981,14 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
                         }
                     }
                     None => {
+                        // Rising because the parts around it moved is no lifting.
+                        let Some(before) = lift.consensus.front() else {
+                            continue;
+                        };
+                        let patch = Patch::around(&comp, before, nx, ny, margin);
+                        if patch.change(&consensus, &depth, nx) > MAX_GEOMETRY_CHANGE {
+                            continue;
+                        }
                         // A place that rose and fell before may rise again: a new region.
                         let idx = lift.tracks.len();
                         let vals: Vec<(usize, f32)> = comp.iter().map(|&k| (k, change[k])).collect();
@@ -791,6 +996,7 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
                             lift.owner[k] = idx as i32;
                         }
                         lift.tracks.push(LiftTrack {
+                            patch,
                             base: comp.iter().map(|&k| base[k]).collect(),
                             nodes: comp,
                             flags: vec![lift_flag(&grid, layer, &vals, keep, sigma)],
@@ -801,8 +1007,16 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
             }
         }
         lift.history.push_back(s);
+        lift.depths.push_back(depth);
+        lift.consensus.push_back(consensus);
+        while lift.consensus.len() > params.lift_history.max(2) {
+            lift.consensus.pop_front();
+        }
         while lift.history.len() > params.lift_history.max(2) {
             lift.history.pop_front();
+        }
+        while lift.depths.len() > params.lift_history.max(2) {
+            lift.depths.pop_front();
         }
         while lift.masks.len() > params.lift_history.max(2) + 1 {
             lift.masks.pop_front();
@@ -881,6 +1095,10 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         }
     };
     // Gouge candidates, then runs of consecutive layers at one place.
+    let gap = ((0.7 / sp).round() as usize).max(2);
+    let outer = gap + ((2.0 / sp).round() as usize).max(4);
+    let transient: Vec<Vec<f32>> = transient.iter().map(|t| two_sided(t, gap, outer)).collect();
+    let lined: Vec<Vec<f32>> = profiles.iter().map(|r| two_sided(r, gap, outer)).collect();
     let mut candidates: Vec<(usize, f64, usize)> = Vec::new(); // (layer index, across mm, across index)
     for (l, t) in transient.iter().enumerate() {
         for a in peaks(t, -1.0, gouge_thr, reach) {
@@ -909,7 +1127,7 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         }
     }
     // Streaks: lines off their neighbours in this layer and persistently so.
-    for (l, r) in profiles.iter().enumerate() {
+    for (l, r) in lined.iter().enumerate() {
         let sigma = noise[l].line_um;
         let thr = params.streak_min_um.max(params.streak_sigmas * sigma) as f32;
         for sign in [1.0f32, -1.0] {

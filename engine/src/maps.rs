@@ -18,9 +18,9 @@ use stereoct_ingest::{Grid, Manifest, Map2};
 use crate::annotate::{self, Canvas, Rect};
 use crate::colormap::Colormap;
 
-/// The two colours of the "no data" checker: dark grey and a muted magenta-grey, neither of
+/// The two colours of the "no data" checker: a dark and a muted magenta-grey, neither of
 /// which occurs in any of the colormaps.
-pub const NO_DATA_RGB: [[u8; 3]; 2] = [[88, 88, 88], [158, 112, 158]];
+pub const NO_DATA_RGB: [[u8; 3]; 2] = [[92, 84, 96], [158, 112, 158]];
 
 /// Checker cell of the no-data pattern, in pixels.
 const NO_DATA_CELL_PX: u32 = 4;
@@ -128,7 +128,10 @@ impl MapOptions {
         let title = if name.is_empty() {
             format!("{} \u{b7} layer {layer}", channel_label(channel))
         } else {
-            format!("{name} \u{b7} {} \u{b7} layer {layer}", channel_label(channel))
+            format!(
+                "{name} \u{b7} {} \u{b7} layer {layer}",
+                channel_label(channel)
+            )
         };
         MapOptions {
             title,
@@ -333,8 +336,18 @@ fn fill_triangle(c: &mut Canvas<'_>, p: [[f32; 2]; 3], rgba: [u8; 4]) {
     if area.abs() < 1e-6 || !p.iter().all(|q| q[0].is_finite() && q[1].is_finite()) {
         return;
     }
-    let x0 = p.iter().map(|q| q[0]).fold(f32::MAX, f32::min).floor().max(0.0) as u32;
-    let y0 = p.iter().map(|q| q[1]).fold(f32::MAX, f32::min).floor().max(0.0) as u32;
+    let x0 = p
+        .iter()
+        .map(|q| q[0])
+        .fold(f32::MAX, f32::min)
+        .floor()
+        .max(0.0) as u32;
+    let y0 = p
+        .iter()
+        .map(|q| q[1])
+        .fold(f32::MAX, f32::min)
+        .floor()
+        .max(0.0) as u32;
     let x1 = (p.iter().map(|q| q[0]).fold(f32::MIN, f32::max).ceil() as u32).min(c.width);
     let y1 = (p.iter().map(|q| q[1]).fold(f32::MIN, f32::max).ceil() as u32).min(c.height);
     for y in y0..y1 {
@@ -346,7 +359,11 @@ fn fill_triangle(c: &mut Canvas<'_>, p: [[f32; 2]; 3], rgba: [u8; 4]) {
                         x as f32 + (sx as f32 + 0.5) / 4.0,
                         y as f32 + (sy as f32 + 0.5) / 4.0,
                     ];
-                    let (a, b, cc) = (edge(p[0], p[1], q), edge(p[1], p[2], q), edge(p[2], p[0], q));
+                    let (a, b, cc) = (
+                        edge(p[0], p[1], q),
+                        edge(p[1], p[2], q),
+                        edge(p[2], p[0], q),
+                    );
                     let inside = if area > 0.0 {
                         a >= 0.0 && b >= 0.0 && cc >= 0.0
                     } else {
@@ -468,6 +485,15 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
         .max(unit_w);
     let right = (sz.bar_gap + right_col + sz.margin).ceil();
 
+    // Plot size: whole pixels per node when they fit, true aspect either way.
+    let avail_w = (req_w as f32 - left - right).max(40.0);
+    let max_plot_h = 1.25 * req_w as f32;
+    let fit = (avail_w / nx as f32).min(max_plot_h / ny as f32);
+    let ppn = if fit >= 1.0 { fit.floor() } else { fit };
+    let plot_w = ((nx as f32 * ppn).round() as u32).max(1);
+    let plot_h = ((ny as f32 * ppn).round() as u32).max(1);
+    let plot_fig_w = (left + plot_w as f32 + right).ceil();
+
     // Header: title, subtitle; the spread arrow at its right.
     let mut subtitle = opts.subtitle.trim().to_string();
     if opts.stats {
@@ -507,29 +533,54 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
         y += 0.2 * sz.sub_px;
         Some(b)
     };
+    // The spread indicator: "spread +X" and an arrow in a square box, top right; under the
+    // title block when the title would run into it.
     let arrow_len = 2.6 * sz.label_px;
-    let header_h = (y - sz.margin).max(if opts.spread.is_some() {
-        arrow_len
-    } else {
-        0.0
+    let spread = opts.spread.as_ref().and_then(|(d, name)| {
+        let len = (d[0] * d[0] + d[1] * d[1]).sqrt();
+        (len.is_finite() && len > 1e-9).then(|| {
+            let u = [(d[0] / len) as f32, -(d[1] / len) as f32]; // y up in the world
+            (u, format!("spread {}", name.replace('-', "\u{2212}")))
+        })
     });
+    let spread_w = spread.as_ref().map_or(0.0, |(_, t)| {
+        annotate::text_width(sz.label_px, t) + 2.0 * sz.gap + arrow_len
+    });
+    let title_w = if opts.title.trim().is_empty() {
+        0.0
+    } else {
+        annotate::text_width(sz.title_px, opts.title.trim())
+    };
+    let sub_w = annotate::text_width(sz.sub_px, &subtitle);
+    // Wide enough for the title and subtitle too.
+    let fig_w = plot_fig_w
+        .max((2.0 * sz.margin + title_w.max(sub_w)).ceil())
+        .min(16384.0);
+    let mut header_h = y - sz.margin;
+    let mut spread_top = sz.margin;
+    if spread.is_some() {
+        if sz.margin + title_w + 2.0 * sz.gap + spread_w > fig_w - sz.margin {
+            spread_top = y + sz.gap;
+            header_h += sz.gap + arrow_len;
+        } else {
+            header_h = header_h.max(arrow_len);
+        }
+    }
+    // Room for the out-of-range triangles at the ends of the colour bar.
+    let tri_h = (0.75 * sz.bar_w).round();
     // Above the plot: "Y (mm)" at the left, the colour-bar label at the right.
-    let top = (sz.margin + header_h + 0.6 * sz.label_px + ascent(sz.label_px) + sz.gap * 2.0)
-        .ceil();
-
-    // Plot size: whole pixels per node when they fit, true aspect either way.
-    let avail_w = (req_w as f32 - left - right).max(40.0);
-    let max_plot_h = 1.25 * req_w as f32;
-    let fit = (avail_w / nx as f32).min(max_plot_h / ny as f32);
-    let ppn = if fit >= 1.0 { fit.floor() } else { fit };
-    let plot_w = ((nx as f32 * ppn).round() as u32).max(1);
-    let plot_h = ((ny as f32 * ppn).round() as u32).max(1);
-
-    let bottom = (sz.tick_len + sz.gap + ascent(sz.tick_px) + 0.6 * sz.label_px
-        + ascent(sz.label_px)
-        + sz.margin)
-        .ceil();
-    let width = (left + plot_w as f32 + right).ceil() as u32;
+    let top =
+        (sz.margin + header_h + 0.6 * sz.label_px + ascent(sz.label_px) + tri_h + sz.gap * 3.0)
+            .ceil();
+    let axis_h =
+        sz.tick_len + sz.gap + ascent(sz.tick_px) + 0.6 * sz.label_px + ascent(sz.label_px);
+    let legend_h = if no_data_text.is_empty() {
+        0.0
+    } else {
+        2.0 + tri_h + 2.0 * sz.gap + (0.65 * sz.bar_w).round() + 0.3 * sz.tick_px
+    };
+    let bottom = (axis_h.max(legend_h) + sz.margin).ceil();
+    let width = fig_w as u32;
     let height = (top + plot_h as f32 + bottom).ceil() as u32;
     let mut rgba = vec![0u8; width as usize * height as usize * 4];
     for p in rgba.chunks_exact_mut(4) {
@@ -602,7 +653,6 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
 
     // Values beyond the range: a triangle at that end of the bar in the end colour.
     if let Some(sm) = summary {
-        let tri_h = 0.9 * sz.bar_w;
         let (cx, hw) = (0.5 * (colorbar.x0 + colorbar.x1), 0.5 * sz.bar_w);
         if sm.max > hi_um {
             let col = color_of(hi_um);
@@ -638,7 +688,7 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
             l,
         );
     }
-    let label_base = plot.y0 - 0.6 * sz.label_px - sz.gap;
+    let label_base = plot.y0 - 2.0 - tri_h - 2.0 * sz.gap;
     annotate::text(
         &mut c,
         colorbar.x0,
@@ -650,7 +700,7 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
 
     // No-data legend under the colour bar.
     if !no_data_text.is_empty() {
-        let ly0 = (plot.y1 + sz.tick_len + sz.gap + 0.5 * sz.bar_w).round();
+        let ly0 = (plot.y1 + 2.0 + tri_h + 2.0 * sz.gap).round();
         let ly1 = ly0 + (0.65 * sz.bar_w).round();
         for y in ly0 as u32..ly1 as u32 {
             for x in bx0..bx1 {
@@ -749,32 +799,27 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
     }
 
     // Spread direction, top right: the label, then the arrow in a square box.
-    if let Some((d, name)) = &opts.spread {
-        let len = (d[0] * d[0] + d[1] * d[1]).sqrt();
-        if len.is_finite() && len > 1e-9 {
-            let u = [(d[0] / len) as f32, -(d[1] / len) as f32]; // y up in the world
-            let box_r = width as f32 - sz.margin;
-            let cx = box_r - 0.5 * arrow_len;
-            let cy = sz.margin + 0.5 * arrow_len;
-            let half = 0.5 * arrow_len;
-            annotate::arrow(
-                &mut c,
-                [cx - u[0] * half, cy - u[1] * half],
-                [cx + u[0] * half, cy + u[1] * half],
-                sz.stroke * 1.2,
-                INK,
-            );
-            let text = format!("spread {name}");
-            let tw = annotate::text_width(sz.label_px, &text);
-            annotate::text(
-                &mut c,
-                box_r - arrow_len - sz.gap * 2.0 - tw,
-                cy + 0.5 * cap(sz.label_px),
-                sz.label_px,
-                INK,
-                &text,
-            );
-        }
+    if let Some((u, text)) = &spread {
+        let box_r = width as f32 - sz.margin;
+        let cx = box_r - 0.5 * arrow_len;
+        let cy = spread_top + 0.5 * arrow_len;
+        let half = 0.5 * arrow_len;
+        annotate::arrow(
+            &mut c,
+            [cx - u[0] * half, cy - u[1] * half],
+            [cx + u[0] * half, cy + u[1] * half],
+            sz.stroke * 1.2,
+            INK,
+        );
+        let tw = annotate::text_width(sz.label_px, text);
+        annotate::text(
+            &mut c,
+            box_r - arrow_len - sz.gap * 2.0 - tw,
+            cy + 0.5 * cap(sz.label_px),
+            sz.label_px,
+            INK,
+            text,
+        );
     }
 
     MapImage {
@@ -816,7 +861,10 @@ mod tests {
             mean: 90.0,
             nan_fraction: 0.0,
         }));
-        assert!(r[0] <= 3.0 && r[1] >= 187.0 && r[1] - r[0] <= 250.0, "{r:?}");
+        assert!(
+            r[0] <= 3.0 && r[1] >= 187.0 && r[1] - r[0] <= 250.0,
+            "{r:?}"
+        );
     }
 
     #[test]

@@ -463,7 +463,6 @@ struct MapFrame {
     y0: f32,
     /// Pixels per grid node.
     s: f32,
-    nx: usize,
     ny: usize,
     grid: Grid,
 }
@@ -479,6 +478,69 @@ impl MapFrame {
     }
 }
 
+/// How millimetres map to pixels on a drawn map (y up in mm, down in pixels).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MmToPx {
+    /// The pixel of `corner_mm` (the lower-left corner of the map's cells).
+    pub origin_px: [f32; 2],
+    pub corner_mm: [f64; 2],
+    pub px_per_mm: f32,
+    /// Markers stay inside `[x0, y0, x1, y1]`.
+    pub clip: [f32; 4],
+}
+
+impl MmToPx {
+    pub fn px(&self, x_mm: f64) -> f32 {
+        self.origin_px[0] + (x_mm - self.corner_mm[0]) as f32 * self.px_per_mm
+    }
+
+    pub fn py(&self, y_mm: f64) -> f32 {
+        self.origin_px[1] - (y_mm - self.corner_mm[1]) as f32 * self.px_per_mm
+    }
+}
+
+/// Draws markers: a haloed box around each (or a small square at a point) and its label on
+/// a white tab beside it.
+pub fn draw_markers(c: &mut Canvas<'_>, at: &MmToPx, markers: &[Marker]) {
+    let [mx0, my0, mx1, my1] = at.clip;
+    for m in markers {
+        let (x, y) = (at.px(m.x_mm), at.py(m.y_mm));
+        let halo = [255, 255, 255, 210];
+        let (bx0, by0, bx1, by1) = match m.bbox_mm {
+            Some([a, b, c0, d]) => {
+                let pad = 3.0;
+                (at.px(a) - pad, at.py(d) - pad, at.px(b) + pad, at.py(c0) + pad)
+            }
+            None => (x - 7.0, y - 7.0, x + 7.0, y + 7.0),
+        };
+        let (bx0, bx1) = (bx0.max(mx0 + 1.0), bx1.min(mx1 - 1.0));
+        let (by0, by1) = (by0.max(my0 + 1.0), by1.min(my1 - 1.0));
+        if bx1 <= bx0 || by1 <= by0 {
+            continue;
+        }
+        for (a, b) in [
+            ([bx0, by0], [bx1, by0]),
+            ([bx1, by0], [bx1, by1]),
+            ([bx1, by1], [bx0, by1]),
+            ([bx0, by1], [bx0, by0]),
+        ] {
+            annotate::line(c, a, b, 4.0, halo);
+            annotate::line(c, a, b, 2.0, m.color);
+        }
+        if !m.label.is_empty() {
+            let tw = annotate::text_width(12.0, &m.label);
+            let mut lx = bx1 + 6.0;
+            if lx + tw + 6.0 > mx1 {
+                lx = bx0 - tw - 8.0;
+            }
+            let lx = lx.max(mx0 + 4.0);
+            let ly = (by0 + 12.0).clamp(my0 + 16.0, my1 - 6.0);
+            annotate::fill_rect(c, lx - 4.0, ly - 13.0, lx + tw + 4.0, ly + 4.0, [255, 255, 255, 225]);
+            annotate::text(c, lx, ly, 12.0, m.color, &m.label);
+        }
+    }
+}
+
 /// Draws a map figure `width` pixels wide (the height follows the grid's aspect).
 pub fn map_image(fig: &MapFigure<'_>, width: u32) -> Image {
     let (nx, ny) = (fig.map.nx.max(1), fig.map.ny.max(1));
@@ -491,7 +553,6 @@ pub fn map_image(fig: &MapFigure<'_>, width: u32) -> Image {
         x0: left,
         y0: top,
         s,
-        nx,
         ny,
         grid: fig.grid,
     };
@@ -584,45 +645,16 @@ pub fn map_image(fig: &MapFigure<'_>, width: u32) -> Image {
         annotate::text(&mut c, lx, cy0 - 8.0, 12.0, TEXT, &fig.colorbar_label);
     }
 
-    // Markers.
-    for m in &fig.markers {
-        let (x, y) = (frame.px(m.x_mm), frame.py(m.y_mm));
-        let halo = [255, 255, 255, 200];
-        let (bx0, by0, bx1, by1) = match m.bbox_mm {
-            Some([a, b, c0, d]) => {
-                let pad = 0.5 * s + 2.0;
-                (
-                    frame.px(a) - pad,
-                    frame.py(d) - pad,
-                    frame.px(b) + pad,
-                    frame.py(c0) + pad,
-                )
-            }
-            None => (x - 7.0, y - 7.0, x + 7.0, y + 7.0),
-        };
-        let (bx0, bx1) = (bx0.max(mx0), bx1.min(mx1));
-        let (by0, by1) = (by0.max(my0), by1.min(my1));
-        for (a, b) in [
-            ([bx0, by0], [bx1, by0]),
-            ([bx1, by0], [bx1, by1]),
-            ([bx1, by1], [bx0, by1]),
-            ([bx0, by1], [bx0, by0]),
-        ] {
-            annotate::line(&mut c, a, b, 3.5, halo);
-            annotate::line(&mut c, a, b, 1.8, m.color);
-        }
-        if !m.label.is_empty() {
-            let tw = annotate::text_width(12.0, &m.label);
-            let mut lx = bx1 + 4.0;
-            if lx + tw + 6.0 > mx1 {
-                lx = bx0 - tw - 8.0;
-            }
-            let lx = lx.max(mx0 + 2.0);
-            let ly = (by0 + 12.0).clamp(my0 + 14.0, my1 - 4.0);
-            annotate::fill_rect(&mut c, lx - 3.0, ly - 12.0, lx + tw + 3.0, ly + 4.0, [255, 255, 255, 215]);
-            annotate::text(&mut c, lx, ly, 12.0, m.color, &m.label);
-        }
-    }
+    let place = MmToPx {
+        origin_px: [frame.x0, frame.y0 + map_h],
+        corner_mm: [
+            fig.grid.origin_mm[0] - 0.5 * fig.grid.spacing_mm,
+            fig.grid.origin_mm[1] - 0.5 * fig.grid.spacing_mm,
+        ],
+        px_per_mm: s / fig.grid.spacing_mm as f32,
+        clip: [mx0, my0, mx1, my1],
+    };
+    draw_markers(&mut c, &place, &fig.markers);
     img
 }
 

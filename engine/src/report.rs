@@ -1,0 +1,796 @@
+//! The build report: one self-contained HTML page (inline CSS, no network) with its images
+//! as PNG files beside it, referenced by relative paths.
+//!
+//! ```text
+//! DIR/index.html            the page
+//! DIR/renders/<preset>.png  the volume renders (raw, enhanced, geometry, overlay, thickness)
+//! DIR/plots/*.png           build height vs nominal, T / D / F per layer, deviation map
+//! DIR/maps/*.png            layer maps of the flagged layers, flags outlined; the overview
+//! DIR/stats.json, stats.csv per-layer statistics
+//! DIR/anomalies.json        flags and anomalies
+//! ```
+//!
+//! The page marks itself when every image has loaded (`data-images-ok="yes"` on `<body>`),
+//! so a headless browser can check it.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use stereoct_ingest::Manifest;
+use stereoct_ingest::store::{Channel, Store, StoreError};
+
+use crate::annotate::Canvas;
+use crate::detect::{self, DetectParams, Detection, Kind};
+use crate::maps::{self, MapError, MapOptions};
+use crate::plot::{self, Marker, MmToPx, PlotError};
+use crate::render::{self, FrameInfo, Marcher, Preset, RenderError, RenderSpec};
+use crate::stats::{self, BuildStats, Summary};
+
+/// Why the report could not be written. Every message names the file or store.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error(transparent)]
+    Plot(#[from] PlotError),
+    #[error(transparent)]
+    Map(#[from] MapError),
+    #[error("rendering the {preset} preset: {source}")]
+    Render {
+        preset: String,
+        #[source]
+        source: RenderError,
+    },
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: {msg}", path.display())]
+    Json { path: PathBuf, msg: String },
+}
+
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> ReportError + '_ {
+    move |source| ReportError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// What goes into the report.
+#[derive(Debug, Clone)]
+pub struct ReportOptions {
+    /// Output directory (created).
+    pub out: PathBuf,
+    /// Size of each volume render.
+    pub render_size: [u32; 2],
+    /// Presets rendered, in order.
+    pub presets: Vec<Preset>,
+    /// At most this many flagged layers get maps.
+    pub max_layer_maps: usize,
+    /// Width of the layer maps (pixels).
+    pub map_width: u32,
+    pub detect: DetectParams,
+}
+
+impl ReportOptions {
+    pub fn new(out: impl Into<PathBuf>) -> ReportOptions {
+        ReportOptions {
+            out: out.into(),
+            render_size: [960, 720],
+            presets: Preset::ALL.to_vec(),
+            max_layer_maps: 8,
+            map_width: 900,
+            detect: DetectParams::default(),
+        }
+    }
+}
+
+/// What [`write_report`] wrote.
+#[derive(Debug, Clone)]
+pub struct ReportSummary {
+    pub index: PathBuf,
+    /// Every image the page shows.
+    pub images: Vec<PathBuf>,
+    /// Other files written (JSON, CSV).
+    pub data_files: Vec<PathBuf>,
+    /// The renderer used, or `None` when renders were skipped.
+    pub backend: Option<String>,
+    pub stats: BuildStats,
+    pub detection: Detection,
+}
+
+/// Colour of each kind in maps and badges.
+pub fn kind_color(kind: Kind) -> [u8; 4] {
+    match kind {
+        Kind::Streak => [176, 110, 0, 255],
+        Kind::Gouge => [118, 54, 186, 255],
+        Kind::Lifting => [200, 30, 45, 255],
+        Kind::Pocket => [20, 100, 200, 255],
+    }
+}
+
+fn hex(c: [u8; 4]) -> String {
+    format!("#{:02x}{:02x}{:02x}", c[0], c[1], c[2])
+}
+
+/// HTML-escapes text.
+pub fn esc(s: &str) -> String {
+    let mut o = String::with_capacity(s.len());
+    for ch in s.chars() {
+        match ch {
+            '&' => o.push_str("&amp;"),
+            '<' => o.push_str("&lt;"),
+            '>' => o.push_str("&gt;"),
+            '"' => o.push_str("&quot;"),
+            '\'' => o.push_str("&#39;"),
+            c => o.push(c),
+        }
+    }
+    o
+}
+
+fn frame_info(manifest: Option<&Manifest>, last_layer: u32) -> FrameInfo {
+    FrameInfo {
+        build_name: manifest.map(|m| m.name.clone()).unwrap_or_default(),
+        spread: manifest.map(|m| {
+            let d = m.spread_dir(last_layer);
+            (d.vector(), d.label().to_string())
+        }),
+    }
+}
+
+fn rel(out: &Path, p: &Path) -> String {
+    p.strip_prefix(out)
+        .unwrap_or(p)
+        .components()
+        .map(|c| c.as_os_str().to_string_lossy().into_owned())
+        .collect::<Vec<_>>()
+        .join("/")
+}
+
+/// The layers whose maps the report shows: where a gouge, lifting or pocket first shows
+/// (and where lifting is strongest), else the last layer; at most `max`.
+pub fn layers_to_map(det: &Detection, max: usize) -> Vec<u32> {
+    let mut v: Vec<(f64, u32)> = Vec::new();
+    for a in &det.anomalies {
+        if a.kind == Kind::Streak {
+            continue;
+        }
+        v.push((a.score, a.first_layer));
+    }
+    v.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let mut layers: Vec<u32> = Vec::new();
+    for (_, l) in v {
+        if !layers.contains(&l) {
+            layers.push(l);
+        }
+        if layers.len() >= max {
+            break;
+        }
+    }
+    if layers.is_empty()
+        && let Some(&l) = det.layers.last()
+    {
+        layers.push(l);
+    }
+    layers.sort_unstable();
+    layers
+}
+
+fn flag_label(kind: Kind, amp: f64) -> String {
+    format!("{} {:+.0} \u{b5}m", kind.name(), amp)
+}
+
+/// Draws one layer's flags onto a map drawn by [`maps::render_map`]: boxes for gouges,
+/// lifting and pockets, ticks at both edges for streaks.
+fn draw_layer_flags(img: &mut maps::MapImage, store: &Store, det: &Detection, layer: u32) {
+    let grid = store.header().grid;
+    let plot_rect = img.plot;
+    let s = grid.spacing_mm;
+    let px_per_mm = plot_rect.width() / (grid.nx as f32 * s as f32);
+    let at = MmToPx {
+        origin_px: [plot_rect.x0, plot_rect.y1],
+        corner_mm: [grid.origin_mm[0] - 0.5 * s, grid.origin_mm[1] - 0.5 * s],
+        px_per_mm,
+        clip: [plot_rect.x0, plot_rect.y0, plot_rect.x1, plot_rect.y1],
+    };
+    let mut c = Canvas {
+        width: img.width,
+        height: img.height,
+        rgba: &mut img.rgba,
+    };
+    let mut markers = Vec::new();
+    for f in det.flags.iter().filter(|f| f.layer == layer) {
+        let color = kind_color(f.kind);
+        if f.kind == Kind::Streak || f.kind == Kind::Gouge {
+            // Ticks at the map's edges across from the line.
+            let horizontal = det.spread_axis == "x";
+            let len = 14.0;
+            let w = if f.kind == Kind::Gouge { 3.0 } else { 2.0 };
+            if horizontal {
+                let y = at.py(f.y_mm);
+                for (a, b) in [
+                    ([plot_rect.x0, y], [plot_rect.x0 + len, y]),
+                    ([plot_rect.x1 - len, y], [plot_rect.x1, y]),
+                ] {
+                    crate::annotate::line(&mut c, a, b, w + 2.0, [255, 255, 255, 220]);
+                    crate::annotate::line(&mut c, a, b, w, color);
+                }
+            } else {
+                let x = at.px(f.x_mm);
+                for (a, b) in [
+                    ([x, plot_rect.y0], [x, plot_rect.y0 + len]),
+                    ([x, plot_rect.y1 - len], [x, plot_rect.y1]),
+                ] {
+                    crate::annotate::line(&mut c, a, b, w + 2.0, [255, 255, 255, 220]);
+                    crate::annotate::line(&mut c, a, b, w, color);
+                }
+            }
+            if f.kind == Kind::Streak {
+                continue;
+            }
+        }
+        markers.push(Marker {
+            x_mm: f.x_mm,
+            y_mm: f.y_mm,
+            bbox_mm: Some(f.bbox_mm),
+            label: flag_label(f.kind, f.amplitude_um),
+            color,
+        });
+    }
+    plot::draw_markers(&mut c, &at, &markers);
+}
+
+fn write_text(path: &Path, text: &str) -> Result<(), ReportError> {
+    std::fs::write(path, text).map_err(io_err(path))
+}
+
+/// Writes the report for `store` into `opts.out`. With `marcher` `None` the volume renders
+/// are left out. `progress` is told what is being done.
+pub fn write_report(
+    store: &Store,
+    opts: &ReportOptions,
+    marcher: Option<&Marcher>,
+    progress: &dyn Fn(&str),
+) -> Result<ReportSummary, ReportError> {
+    let out = &opts.out;
+    for d in ["renders", "plots", "maps"] {
+        let p = out.join(d);
+        std::fs::create_dir_all(&p).map_err(io_err(&p))?;
+    }
+    let manifest = stats::manifest(store);
+    let last = store.layers().last().copied().unwrap_or(0);
+
+    progress("statistics");
+    let st = stats::compute(store, &|_| {})?;
+    progress("detection");
+    let det = detect::detect(store, &opts.detect, &|_| {})?;
+
+    let mut images: Vec<PathBuf> = Vec::new();
+    let mut data_files = Vec::new();
+    let json_path = out.join("stats.json");
+    write_text(
+        &json_path,
+        &serde_json::to_string_pretty(&st).map_err(|e| ReportError::Json {
+            path: json_path.clone(),
+            msg: e.to_string(),
+        })?,
+    )?;
+    data_files.push(json_path);
+    let csv_path = out.join("stats.csv");
+    write_text(&csv_path, &st.to_csv())?;
+    data_files.push(csv_path);
+    let anom_path = out.join("anomalies.json");
+    write_text(
+        &anom_path,
+        &serde_json::to_string_pretty(&det).map_err(|e| ReportError::Json {
+            path: anom_path.clone(),
+            msg: e.to_string(),
+        })?,
+    )?;
+    data_files.push(anom_path);
+
+    // Renders.
+    let mut renders: Vec<(Preset, PathBuf)> = Vec::new();
+    if let Some(m) = marcher
+        && !store.layers().is_empty()
+    {
+        let info = frame_info(manifest.as_ref(), last);
+        for &p in &opts.presets {
+            progress(&format!("render {}", p.name()));
+            let spec = RenderSpec {
+                size: opts.render_size,
+                ..p.spec()
+            };
+            let err = |source| ReportError::Render {
+                preset: p.name().into(),
+                source,
+            };
+            let frame = render::render_store(store, &spec, m, &info).map_err(err)?;
+            let path = out.join("renders").join(format!("{}.png", p.name()));
+            render::save_png(&frame, &path).map_err(err)?;
+            images.push(path.clone());
+            renders.push((p, path));
+        }
+    }
+
+    // Plots.
+    progress("plots");
+    let plot_paths = stats::write_plots(&st, &out.join("plots"))?;
+    images.extend(plot_paths.iter().cloned());
+
+    // The overview: the deviation map with every anomaly outlined.
+    let mut overview = None;
+    if let Some(mut fig) = stats::deviation_map_figure(&st) {
+        fig.title = "Anomalies over the build".into();
+        fig.subtitle = "outlined on the largest |T - nominal| per node; streak and gouge boxes span the lines".into();
+        fig.markers = det
+            .anomalies
+            .iter()
+            .filter(|a| a.kind != Kind::Streak)
+            .map(|a| Marker {
+                x_mm: a.x_mm,
+                y_mm: a.y_mm,
+                bbox_mm: Some(a.bbox_mm),
+                label: format!("{} {}", a.kind.name(), a.layer_text()),
+                color: kind_color(a.kind),
+            })
+            .collect();
+        let path = out.join("maps").join("overview.png");
+        plot::map_image(&fig, opts.map_width.max(600)).save_png(&path)?;
+        images.push(path.clone());
+        overview = Some(path);
+    }
+
+    // Layer maps of the flagged layers.
+    let mut layer_maps: Vec<(u32, Vec<(Channel, PathBuf)>)> = Vec::new();
+    for layer in layers_to_map(&det, opts.max_layer_maps) {
+        progress(&format!("maps of layer {layer}"));
+        let mut files = Vec::new();
+        for channel in [Channel::Unfused, Channel::Thickness] {
+            let map = store.read_map(channel, layer)?;
+            let mut mo = MapOptions::for_channel(channel, layer, manifest.as_ref());
+            mo.width = opts.map_width.clamp(320, 8192);
+            let kinds: Vec<&str> = Kind::ALL
+                .iter()
+                .filter(|k| det.flags.iter().any(|f| f.layer == layer && f.kind == **k))
+                .map(|k| k.name())
+                .collect();
+            mo.subtitle = if kinds.is_empty() {
+                "no flags".into()
+            } else {
+                format!("flags: {}", kinds.join(", "))
+            };
+            let mut img = maps::render_map(&map, &store.header().grid, &mo);
+            draw_layer_flags(&mut img, store, &det, layer);
+            let path = out.join("maps").join(format!("layer-{layer:04}-{}.png", channel.name()));
+            img.save_png(&path)?;
+            images.push(path.clone());
+            files.push((channel, path));
+        }
+        layer_maps.push((layer, files));
+    }
+
+    progress("page");
+    let html = page(
+        store,
+        manifest.as_ref(),
+        &st,
+        &det,
+        out,
+        &renders,
+        &plot_paths,
+        overview.as_deref(),
+        &layer_maps,
+        marcher.map(|m| m.describe()),
+    );
+    let index = out.join("index.html");
+    write_text(&index, &html)?;
+    Ok(ReportSummary {
+        index,
+        images,
+        data_files,
+        backend: marcher.map(|m| m.describe()),
+        stats: st,
+        detection: det,
+    })
+}
+
+const CSS: &str = r#"
+:root{--ink:#1f2328;--muted:#5b6570;--line:#d8dee4;--soft:#f6f8fa;--accent:#1f6feb;--head:#14213d}
+*{box-sizing:border-box}
+body{margin:0;font:15px/1.5 -apple-system,"Segoe UI",Roboto,"Helvetica Neue",Arial,"DejaVu Sans",sans-serif;color:var(--ink);background:#eef1f4}
+header{background:linear-gradient(120deg,#14213d,#1d3557);color:#fff;padding:28px 0 24px}
+.wrap{max-width:1240px;margin:0 auto;padding:0 28px}
+header h1{margin:0 0 4px;font-size:26px;font-weight:600;letter-spacing:.2px}
+header .sub{color:#c9d6ea;font-size:14px}
+nav{background:#fff;border-bottom:1px solid var(--line);position:sticky;top:0;z-index:2}
+nav a{display:inline-block;padding:10px 12px;color:var(--muted);text-decoration:none;font-size:13.5px}
+nav a:hover{color:var(--accent)}
+main{padding:22px 0 40px}
+section{background:#fff;border:1px solid var(--line);border-radius:10px;padding:20px 24px;margin:0 0 20px;box-shadow:0 1px 2px rgba(20,33,61,.04)}
+h2{font-size:19px;margin:0 0 12px;font-weight:600;color:var(--head)}
+h3{font-size:15px;margin:18px 0 8px;color:var(--head)}
+p.note{color:var(--muted);font-size:13.5px;margin:6px 0 12px}
+.cards{display:grid;grid-template-columns:repeat(auto-fit,minmax(170px,1fr));gap:12px;margin:0 0 20px}
+.card{background:#fff;border:1px solid var(--line);border-radius:10px;padding:12px 16px}
+.card .k{color:var(--muted);font-size:12px;text-transform:uppercase;letter-spacing:.6px}
+.card .v{font-size:21px;font-weight:600;margin-top:2px;white-space:nowrap}
+.card .v small{font-size:13px;color:var(--muted);font-weight:400}
+.cols{display:grid;grid-template-columns:1fr 1fr;gap:20px}
+table{border-collapse:collapse;width:100%;font-size:13.5px}
+th,td{padding:6px 10px;border-bottom:1px solid var(--line);text-align:left;vertical-align:top}
+th{background:var(--soft);font-weight:600;color:#3b4450;font-size:12.5px}
+td.n,th.n{text-align:right;font-variant-numeric:tabular-nums}
+table.kv th{width:42%;background:none;font-weight:500;color:var(--muted);font-size:13.5px}
+tbody tr:nth-child(even) td{background:#fbfcfd}
+.scroll{overflow-x:auto;max-height:560px;overflow-y:auto;border:1px solid var(--line);border-radius:8px}
+.scroll table th{position:sticky;top:0}
+.badge{display:inline-block;padding:1px 9px;border-radius:11px;color:#fff;font-size:12px;font-weight:600}
+.grid2{display:grid;grid-template-columns:1fr 1fr;gap:16px}
+figure{margin:0;background:var(--soft);border:1px solid var(--line);border-radius:8px;padding:8px}
+figure img{display:block;width:100%;height:auto;border-radius:4px;background:#fff}
+figcaption{font-size:13px;color:var(--muted);padding:6px 4px 2px}
+.wide{margin-top:14px}
+.muted{color:var(--muted)}
+footer{color:var(--muted);font-size:12.5px;padding:0 0 30px}
+code{background:var(--soft);padding:1px 5px;border-radius:4px;font-size:12.5px}
+@media (max-width:900px){.cols,.grid2{grid-template-columns:1fr}}
+"#;
+
+const SCRIPT: &str = r#"
+window.addEventListener('load', function () {
+  var imgs = Array.prototype.slice.call(document.images);
+  var bad = imgs.filter(function (i) { return !(i.complete && i.naturalWidth > 0); });
+  document.body.setAttribute('data-images', String(imgs.length));
+  document.body.setAttribute('data-images-broken', bad.map(function (i) { return i.getAttribute('src'); }).join(' '));
+  document.body.setAttribute('data-images-ok', bad.length === 0 ? 'yes' : 'no');
+});
+"#;
+
+fn num(v: Option<f64>, d: usize) -> String {
+    match v {
+        Some(v) if v.is_finite() => {
+            let s = format!("{v:.d$}");
+            match s.strip_prefix('-') {
+                Some(r) if r.chars().any(|c| c.is_ascii_digit() && c != '0') => format!("\u{2212}{r}"),
+                Some(r) => r.to_string(),
+                None => s,
+            }
+        }
+        _ => "\u{2013}".into(),
+    }
+}
+
+fn bracket(s: &Summary) -> String {
+    format!(
+        "{} <span class=\"muted\">[{}, {}]</span>",
+        num(s.mean, 1),
+        num(s.p1, 0),
+        num(s.p99, 0)
+    )
+}
+
+fn img(out: &Path, path: &Path, alt: &str) -> String {
+    format!(
+        "<img src=\"{}\" alt=\"{}\" loading=\"eager\">",
+        esc(&rel(out, path)),
+        esc(alt)
+    )
+}
+
+fn kv(rows: &[(&str, String)]) -> String {
+    let mut s = String::from("<table class=\"kv\"><tbody>");
+    for (k, v) in rows {
+        let _ = write!(s, "<tr><th>{}</th><td>{v}</td></tr>", esc(k));
+    }
+    s.push_str("</tbody></table>");
+    s
+}
+
+fn preset_caption(p: Preset) -> &'static str {
+    match p {
+        Preset::Raw => "Raw z-height volume (figure 4.7): grayscale, every value shown, -200..200 \u{b5}m.",
+        Preset::Enhanced => "Enhanced volume (figure 4.8): values within \u{b1}30 \u{b5}m hidden; low blue, high red.",
+        Preset::Geometry => "As-built geometry (figure 4.9): the registered part mask, powder removed.",
+        Preset::Overlay => "Enhanced volume over the as-built geometry (figure 4.10).",
+        Preset::Thickness => "Powder layer thickness volume (figure 4.12): 60 \u{b1} 30 \u{b5}m hidden.",
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn page(
+    store: &Store,
+    manifest: Option<&Manifest>,
+    st: &BuildStats,
+    det: &Detection,
+    out: &Path,
+    renders: &[(Preset, PathBuf)],
+    plots: &[PathBuf],
+    overview: Option<&Path>,
+    layer_maps: &[(u32, Vec<(Channel, PathBuf)>)],
+    backend: Option<String>,
+) -> String {
+    let h = store.header();
+    let grid = h.grid;
+    let cal = &h.calibration;
+    let layers = store.layers();
+    let (first, last) = (layers.first().copied().unwrap_or(0), layers.last().copied().unwrap_or(0));
+    let name = if st.name.is_empty() { "unnamed build".to_string() } else { st.name.clone() };
+    let material = manifest.map(|m| m.material.clone()).filter(|m| !m.is_empty()).unwrap_or_else(|| "\u{2013}".into());
+    let cal_num = |k: &str| cal.get(k).and_then(|v| v.as_f64());
+    let mut s = String::new();
+    let _ = write!(
+        s,
+        "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n<title>Stereo-CT report \u{b7} {}</title>\n<style>{CSS}</style>\n<script>{SCRIPT}</script>\n</head>\n<body data-images-ok=\"pending\">\n",
+        esc(&name)
+    );
+    let _ = write!(
+        s,
+        "<header><div class=\"wrap\"><h1>Stereo-CT build report</h1><div class=\"sub\">{} \u{b7} {} \u{b7} layers {first}\u{2013}{last} \u{b7} store <code style=\"background:rgba(255,255,255,.12);color:#fff\">{}</code></div></div></header>\n",
+        esc(&name),
+        esc(&material),
+        esc(&store.path().display().to_string())
+    );
+    s.push_str("<nav><div class=\"wrap\"><a href=\"#build\">Build</a><a href=\"#anomalies\">Anomalies</a><a href=\"#renders\">Volume renders</a><a href=\"#maps\">Flagged layers</a><a href=\"#plots\">Statistics plots</a><a href=\"#table\">Per-layer table</a></div></nav>\n<main><div class=\"wrap\">\n");
+
+    // Cards.
+    let drift_last = st.layers.last().and_then(|l| l.height_drift_um);
+    let count = |k: Kind| det.anomalies_of(k).count();
+    let t_out_mean = if st.layers.is_empty() {
+        None
+    } else {
+        Some(100.0 * st.layers.iter().map(|l| l.thickness_outside).sum::<f64>() / st.layers.len() as f64)
+    };
+    let _ = write!(
+        s,
+        "<div class=\"cards\">\
+<div class=\"card\"><div class=\"k\">Layers</div><div class=\"v\">{} <small>{first}\u{2013}{last}</small></div></div>\
+<div class=\"card\"><div class=\"k\">Grid</div><div class=\"v\">{} \u{d7} {} <small>nodes</small></div></div>\
+<div class=\"card\"><div class=\"k\">Build height drift</div><div class=\"v\">{} <small>\u{b5}m at layer {last}</small></div></div>\
+<div class=\"card\"><div class=\"k\">T outside \u{b1}{:.1} \u{b5}m</div><div class=\"v\">{} <small>% of nodes (mean)</small></div></div>\
+<div class=\"card\"><div class=\"k\">Anomalies</div><div class=\"v\">{} <small>{} streak \u{b7} {} gouge \u{b7} {} lifting \u{b7} {} pocket</small></div></div>\
+</div>\n",
+        layers.len(),
+        grid.nx,
+        grid.ny,
+        num(drift_last, 0),
+        st.tolerance_um,
+        num(t_out_mean, 1),
+        det.anomalies.len(),
+        count(Kind::Streak),
+        count(Kind::Gouge),
+        count(Kind::Lifting),
+        count(Kind::Pocket),
+    );
+
+    // Build and calibration.
+    let b = grid.node_bounds_mm();
+    let spread = manifest.map_or_else(
+        || "\u{2013}".into(),
+        |m| {
+            format!(
+                "along {} , first layer {}, {}",
+                match m.spread.axis {
+                    stereoct_ingest::manifest::Axis::X => "X",
+                    stereoct_ingest::manifest::Axis::Y => "Y",
+                },
+                m.spread_dir(m.first_layer).label(),
+                match m.spread.rule {
+                    stereoct_ingest::manifest::SpreadRule::Alternate => "alternating every layer",
+                    stereoct_ingest::manifest::SpreadRule::Constant => "constant",
+                }
+            )
+        },
+    );
+    let build_rows = vec![
+        ("Name", esc(&name)),
+        ("Material", esc(&material)),
+        ("Layers", format!("{} complete ({first}\u{2013}{last})", layers.len())),
+        ("Nominal layer thickness", format!("{:.1} \u{b5}m", st.nominal_layer_um)),
+        (
+            "Platform drop",
+            manifest.map_or_else(|| "\u{2013}".into(), |m| format!("{:.1} \u{b5}m per layer", m.platform_drop_um)),
+        ),
+        (
+            "Grid",
+            format!(
+                "{} \u{d7} {} nodes at {:.0} \u{b5}m; X {:.2}\u{2013}{:.2} mm, Y {:.2}\u{2013}{:.2} mm",
+                grid.nx,
+                grid.ny,
+                grid.spacing_mm * 1000.0,
+                b[0],
+                b[1],
+                b[2],
+                b[3]
+            ),
+        ),
+        (
+            "Voxel size",
+            format!(
+                "{:.0} \u{d7} {:.0} \u{d7} {:.0} \u{b5}m (x, y, z)",
+                grid.spacing_mm * 1000.0,
+                grid.spacing_mm * 1000.0,
+                h.layer_spacing_mm * 1000.0
+            ),
+        ),
+        ("Spread", esc(&spread)),
+    ];
+    let mm = |k: &str, unit: &str, d: usize| cal_num(k).map_or_else(|| "\u{2013}".into(), |v| format!("{} {unit}", num(Some(v), d)));
+    let cal_rows = vec![
+        ("Baseline B", mm("baseline_mm", "mm", 1)),
+        ("Focal length f", mm("focal_length_px", "px", 0)),
+        ("Working distance Z", mm("working_distance_mm", "mm", 1)),
+        ("Reprojection error \u{3b5}", mm("reprojection_error_px", "px", 3)),
+        ("Sub-pixel interpolation error", mm("interpolation_error_px", "px", 3)),
+        ("Pointwise Z error", cal_num("z_error_um").map_or_else(|| "\u{2013}".into(), |v| format!("\u{b1}{v:.1} \u{b5}m"))),
+        (
+            "Metric uncertainty (two maps)",
+            cal_num("metric_error_um").map_or_else(|| "\u{2013}".into(), |v| format!("\u{b1}{v:.1} \u{b5}m")),
+        ),
+        (
+            "With platform drop (\u{b1}0.2 %)",
+            cal_num("metric_error_with_platform_um").map_or_else(|| "\u{2013}".into(), |v| format!("\u{b1}{v:.1} \u{b5}m")),
+        ),
+        ("Tolerance used for T", format!("\u{b1}{:.1} \u{b5}m ({})", st.tolerance_um, esc(&st.tolerance_source))),
+    ];
+    let _ = write!(
+        s,
+        "<section id=\"build\"><div class=\"cols\"><div><h2>Build</h2>{}</div><div><h2>Calibration and uncertainty</h2>{}<p class=\"note\">Z error = Z\u{b2} (\u{394}D + \u{3b5}) / (B f); a metric built from two maps carries twice that (chapters 2 and 3).</p></div></div></section>\n",
+        kv(&build_rows),
+        kv(&cal_rows)
+    );
+
+    // Anomalies.
+    s.push_str("<section id=\"anomalies\"><h2>Anomalies</h2>");
+    let _ = write!(
+        s,
+        "<p class=\"note\">Flags found layer by layer with robust statistics (running and windowed medians, MAD noise). Spread along {}: streaks and gouges are lines along it, located by their position across. Height: signed, \u{b5}m against the reference (negative = below); score: |height| over the layer's robust noise.</p>",
+        det.spread_axis.to_uppercase()
+    );
+    if det.anomalies.is_empty() {
+        s.push_str("<p>No anomalies flagged.</p>");
+    } else {
+        s.push_str("<div class=\"scroll\"><table id=\"anomaly-table\"><thead><tr><th>Type</th><th>Layers</th><th class=\"n\">x (mm)</th><th class=\"n\">y (mm)</th><th>Extent (mm)</th><th class=\"n\">Height (\u{b5}m)</th><th class=\"n\">Score</th><th>What it is</th></tr></thead><tbody>");
+        for a in &det.anomalies {
+            let bb = a.bbox_mm;
+            let _ = write!(
+                s,
+                "<tr data-kind=\"{}\" data-first=\"{}\" data-last=\"{}\"><td><span class=\"badge\" style=\"background:{}\">{}</span></td><td>{}</td><td class=\"n\">{:.2}</td><td class=\"n\">{:.2}</td><td>X {:.1}\u{2013}{:.1}, Y {:.1}\u{2013}{:.1}</td><td class=\"n\">{}</td><td class=\"n\">{:.1}</td><td class=\"muted\">{}</td></tr>",
+                a.kind.name(),
+                a.first_layer,
+                a.last_layer,
+                hex(kind_color(a.kind)),
+                a.kind.name(),
+                esc(&a.layer_text()),
+                a.x_mm,
+                a.y_mm,
+                bb[0],
+                bb[1],
+                bb[2],
+                bb[3],
+                num(Some(a.amplitude_um), 1),
+                a.score,
+                esc(a.kind.describe())
+            );
+        }
+        s.push_str("</tbody></table></div>");
+    }
+    if let Some(p) = overview {
+        let _ = write!(
+            s,
+            "<figure class=\"wide\">{}<figcaption>Gouges, lifting and pockets outlined over the map of the largest powder-thickness deviation per node (light grey: never outside \u{b1}{:.1} \u{b5}m).</figcaption></figure>",
+            img(out, p, "anomaly overview"),
+            st.tolerance_um
+        );
+    }
+    s.push_str("</section>\n");
+
+    // Renders.
+    s.push_str("<section id=\"renders\"><h2>Volume renders</h2>");
+    if renders.is_empty() {
+        s.push_str("<p class=\"note\">Renders were not made for this report.</p>");
+    } else {
+        let (rw, rh) = png_size(renders);
+        let _ = write!(
+            s,
+            "<p class=\"note\">The presets of chapter 4 at {} \u{d7} {} px ({}).</p><div class=\"grid2\">",
+            rw,
+            rh,
+            esc(&backend.unwrap_or_default())
+        );
+        for (p, path) in renders {
+            let _ = write!(s, "<figure>{}<figcaption><b>{}</b> \u{2014} {}</figcaption></figure>", img(out, path, p.name()), p.name(), preset_caption(*p));
+        }
+        s.push_str("</div>");
+    }
+    s.push_str("</section>\n");
+
+    // Layer maps.
+    s.push_str("<section id=\"maps\"><h2>Flagged layers</h2><p class=\"note\">Unfused surface Z and powder layer thickness T of the layers where a gouge, lifting or a pocket appears. Boxes: flagged regions; ticks at the edges: streak rows (thin) and gouge rows (thick).</p>");
+    for (layer, files) in layer_maps {
+        let kinds: Vec<String> = det
+            .flags
+            .iter()
+            .filter(|f| f.layer == *layer && f.kind != Kind::Streak)
+            .map(|f| format!("{} at ({:.1}, {:.1}) mm, {} \u{b5}m", f.kind.name(), f.x_mm, f.y_mm, num(Some(f.amplitude_um), 0)))
+            .collect();
+        let _ = write!(s, "<h3 id=\"layer-{layer}\">Layer {layer}</h3><p class=\"note\">{}</p><div class=\"grid2\">", esc(&kinds.join("; ")));
+        for (ch, path) in files {
+            let _ = write!(s, "<figure>{}<figcaption>{}, layer {layer}</figcaption></figure>", img(out, path, &format!("layer {layer} {}", ch.name())), maps::channel_label(*ch));
+        }
+        s.push_str("</div>");
+    }
+    s.push_str("</section>\n");
+
+    // Plots.
+    s.push_str("<section id=\"plots\"><h2>Statistics plots</h2>");
+    let caption = |name: &str| match name {
+        "build_height.png" => "Incremental build height in parts against the nominal N \u{d7} layer thickness (figure 3.11), and its drift.",
+        "thickness.png" => "Powder layer thickness per layer: parts and powder, mean with 1st\u{2013}99th percentile whiskers.",
+        "densification.png" => "Material densification per layer, parts and powder.",
+        "fused_thickness.png" => "Fused layer thickness per layer, parts and powder.",
+        "thickness_deviation_map.png" => "Where the powder thickness deviates most: the largest |T \u{2212} nominal| per node over the build.",
+        _ => "",
+    };
+    for p in plots {
+        let file = p.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
+        let _ = write!(s, "<figure class=\"wide\">{}<figcaption>{}</figcaption></figure>", img(out, p, &file), caption(&file));
+    }
+    s.push_str("</section>\n");
+
+    // Table.
+    let _ = write!(
+        s,
+        "<section id=\"table\"><h2>Per-layer statistics</h2><p class=\"note\">\u{b5}m; T, D and F as mean [1st, 99th percentile]; H in parts; \u{201c}T out\u{201d}: share of nodes whose T is more than \u{b1}{:.1} \u{b5}m off the nominal {:.0} \u{b5}m. Also as <a href=\"stats.csv\">stats.csv</a> and <a href=\"stats.json\">stats.json</a>; flags in <a href=\"anomalies.json\">anomalies.json</a>.</p>",
+        st.tolerance_um, st.nominal_layer_um
+    );
+    s.push_str("<div class=\"scroll\"><table id=\"stats-table\"><thead><tr><th class=\"n\">Layer</th><th class=\"n\">H nominal</th><th class=\"n\">H parts</th><th class=\"n\">\u{b1} std</th><th class=\"n\">Drift</th><th>T parts</th><th>T powder</th><th>D parts</th><th class=\"n\">F parts</th><th class=\"n\">Parts %</th><th class=\"n\">T out %</th></tr></thead><tbody>");
+    for l in &st.layers {
+        let _ = write!(
+            s,
+            "<tr><td class=\"n\">{}</td><td class=\"n\">{:.0}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"n\">{}</td><td class=\"n\">{:.1}</td><td class=\"n\">{:.1}</td></tr>",
+            l.layer,
+            l.nominal_height_um,
+            num(l.height_part.mean, 1),
+            num(l.height_part.std, 1),
+            num(l.height_drift_um, 1),
+            bracket(&l.thickness.part),
+            bracket(&l.thickness.powder),
+            bracket(&l.densification.part),
+            num(l.fused_thickness.part.mean, 1),
+            100.0 * l.part_fraction,
+            100.0 * l.thickness_outside
+        );
+    }
+    s.push_str("</tbody></table></div></section>\n");
+
+    let p = &det.params;
+    let _ = write!(
+        s,
+        "<footer>Detection thresholds: streak \u{2265} max({:.0} \u{b5}m, {:.0}\u{3c3}); gouge \u{2265} max({:.0} \u{b5}m, {:.0}\u{3c3}) below the running median, {}\u{2013}{} layers; pocket \u{2264} \u{2212}{:.0} \u{b5}m over \u{2265} {:.1} mm\u{b2}; lifting rises \u{2265} {:.0} \u{b5}m and stays \u{2265} {:.0} \u{b5}m for \u{2265} {} layers. stereoct {}.</footer>\n",
+        p.streak_min_um,
+        p.streak_sigmas,
+        p.gouge_min_um,
+        p.gouge_sigmas,
+        p.gouge_min_layers,
+        p.gouge_max_layers,
+        p.pocket_depth_um,
+        p.pocket_min_area_mm2,
+        p.lift_onset_um,
+        p.lift_keep_um,
+        p.lift_min_layers,
+        env!("CARGO_PKG_VERSION")
+    );
+    s.push_str("</div></main>\n</body>\n</html>\n");
+    s
+}
+
+fn png_size(renders: &[(Preset, PathBuf)]) -> (usize, usize) {
+    renders
+        .first()
+        .and_then(|(_, p)| image::image_dimensions(p).ok())
+        .map_or((0, 0), |(w, h)| (w as usize, h as usize))
+}

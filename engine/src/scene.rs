@@ -14,7 +14,7 @@ use crate::volume::{NO_DATA, Packed};
 
 /// Bricks for empty-space skipping, in voxels (x, y, z): about 2 x 2 x 1 mm at the
 /// default 240 x 240 x 60 um voxels, so a brick is not a thin slab in world space.
-pub const BRICK: [usize; 3] = [8, 8, 16];
+pub const BRICK: [usize; 3] = [8, 8, 8];
 
 /// Flag bits of [`RayParams::dims`]`[3]`.
 pub const FLAG_SKIP: u32 = 1;
@@ -341,7 +341,11 @@ pub fn occupied_bvh(
     geometry: bool,
 ) -> (Vec<GpuNode>, Vec<GpuBox>) {
     let [nx, ny, nz] = packed.dims;
-    let (bx, by, bz) = (nx.div_ceil(BRICK[0]), ny.div_ceil(BRICK[1]), nz.div_ceil(BRICK[2]));
+    let (bx, by, bz) = (
+        nx.div_ceil(BRICK[0]),
+        ny.div_ceil(BRICK[1]),
+        nz.div_ceil(BRICK[2]),
+    );
     let visible_q: Vec<bool> = lut.iter().map(|e| e[3] > 0.0).collect();
     let mut visible = vec![false; bx * by * bz];
     for k in 0..nz {
@@ -362,7 +366,9 @@ pub fn occupied_bvh(
     // z): fewer, larger boxes mean fewer traversals per ray.
     let at = |i: usize, j: usize, k: usize| (k * by + j) * bx + i;
     let mut claimed = vec![false; visible.len()];
-    let free = |claimed: &[bool], i: usize, j: usize, k: usize| visible[at(i, j, k)] && !claimed[at(i, j, k)];
+    let free = |claimed: &[bool], i: usize, j: usize, k: usize| {
+        visible[at(i, j, k)] && !claimed[at(i, j, k)]
+    };
     let mut boxes = Vec::new();
     for k in 0..bz {
         for j in 0..by {
@@ -390,7 +396,11 @@ pub fn occupied_bvh(
                     }
                 }
                 let lo = [i * BRICK[0], j * BRICK[1], k * BRICK[2]];
-                let hi = [(i1 * BRICK[0]).min(nx), (j1 * BRICK[1]).min(ny), (k1 * BRICK[2]).min(nz)];
+                let hi = [
+                    (i1 * BRICK[0]).min(nx),
+                    (j1 * BRICK[1]).min(ny),
+                    (k1 * BRICK[2]).min(nz),
+                ];
                 let w = |c: usize, n: usize| bmin[c] + vox[c] * n as f32;
                 boxes.push(GpuBox {
                     min: [w(0, lo[0]), w(1, lo[1]), w(2, lo[2])],

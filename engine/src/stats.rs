@@ -196,7 +196,7 @@ pub fn compute(store: &Store, tick: &dyn Fn(u32)) -> Result<BuildStats, StoreErr
     for &layer in store.layers() {
         let geometry = store.read_geometry(layer)?;
         let n = layer.saturating_sub(header.first_layer) + 1;
-        let mut split = |channel: Channel| -> Result<(Split, Map2), StoreError> {
+        let split = |channel: Channel| -> Result<(Split, Map2), StoreError> {
             let map = store.read_map(channel, layer)?;
             let (mut part, mut powder) = (Vec::new(), Vec::new());
             for (&v, &g) in map.data.iter().zip(&geometry.data) {

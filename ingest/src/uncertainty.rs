@@ -596,7 +596,11 @@ fn noise_split(drops: &[DropSpec]) -> (f64, Vec<f64>) {
     let reference = repeat / std::f64::consts::SQRT_2;
     let per_drop = drops
         .iter()
-        .map(|d| (d.measured_std_um.powi(2) - reference.powi(2)).max(0.0).sqrt())
+        .map(|d| {
+            (d.measured_std_um.powi(2) - reference.powi(2))
+                .max(0.0)
+                .sqrt()
+        })
         .collect();
     (reference, per_drop)
 }

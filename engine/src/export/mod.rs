@@ -21,10 +21,10 @@
 //!   to the nearest end. The mapping is written into every format's own metadata.
 //! * The geometry mask is always written as 8-bit as stored: `0` powder, `255` part.
 //!
-//! Default `[lo, hi]` (um): thickness `[-100, 300]`, height `[-200, 60 B + 200]` (with `B` the
-//! last exported layer and 60 the store's layer spacing: the incremental build height grows by
-//! about one layer each layer), every other channel `[-200, 200]`. Each spans at least 400 um,
-//! about 1.6 um a level in 8 bits, the dissertation's mapping.
+//! Default `[lo, hi]` (um): thickness `[-100, 300]`, height `[-200, dz B + 200]` (with `B` the
+//! last exported layer and `dz` the store's layer spacing in um: the incremental build height
+//! grows by about one layer each layer), every other channel `[-200, 200]`. Each spans at
+//! least 400 um, about 1.6 um a level in 8 bits, the dissertation's mapping.
 //!
 //! # Writing
 //!
