@@ -11,7 +11,9 @@ use stereoct_ingest::synth::{self, Preset, SurfaceFormat, SynthParams};
 mod demo;
 mod export_cmd;
 mod ingest_cmd;
+mod maps_cmd;
 mod render_cmd;
+mod uncertainty_cmd;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -38,18 +40,11 @@ enum Command {
     /// Export a store for Drishti, ParaView/VTK, NRRD readers, Fiji or raw
     Export(export_cmd::ExportArgs),
     /// 2-D maps of one layer as PNG
-    Maps(NotYet),
+    Maps(maps_cmd::MapsArgs),
     /// Measurement uncertainty of the stereo set-up and of the metrics
-    Uncertainty(NotYet),
+    Uncertainty(uncertainty_cmd::UncertaintyArgs),
     /// The main job on the built-in sample: synthesise, ingest, render, export
     Demo(demo::DemoArgs),
-}
-
-/// Arguments of a command that is not available yet.
-#[derive(clap::Args, Debug)]
-struct NotYet {
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    rest: Vec<String>,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -177,8 +172,8 @@ fn main() -> ExitCode {
         Command::Info(a) => ingest_cmd::run_info(a),
         Command::Render(a) => render_cmd::run_render(a),
         Command::Export(a) => export_cmd::run_export(a),
-        Command::Maps(_) => not_yet("maps"),
-        Command::Uncertainty(_) => not_yet("uncertainty"),
+        Command::Maps(a) => maps_cmd::run_maps(a),
+        Command::Uncertainty(a) => uncertainty_cmd::run_uncertainty(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -199,10 +194,4 @@ fn main() -> ExitCode {
             ExitCode::from(2)
         }
     }
-}
-
-fn not_yet(cmd: &str) -> CmdResult {
-    Err(Failure::Usage(format!(
-        "`stereoct {cmd}` is not yet implemented in this version"
-    )))
 }

@@ -173,6 +173,8 @@ pub struct LayerNoise {
     /// Robust sigma of the part level's change against its history (`None` before there is
     /// history).
     pub lift_um: Option<f64>,
+    /// The same for the powder surface.
+    pub powder_rise_um: Option<f64>,
 }
 
 /// Everything the detector found.
@@ -761,8 +763,8 @@ impl Patch {
 }
 
 struct LiftTrack {
-    /// The part mask around it before it rose.
-    patch: Patch,
+    /// The part mask around it before it rose (part surface only).
+    patch: Option<Patch>,
     nodes: Vec<usize>,
     /// Each node's level before the region rose.
     base: Vec<f32>,
@@ -775,9 +777,155 @@ struct LiftState {
     masks: VecDeque<Vec<u8>>,
     consensus: VecDeque<Vec<bool>>,
     depths: VecDeque<Vec<u8>>,
+    /// The part surface (densification deficit) and the powder surface.
+    part: Riser,
+    powder: Riser,
+}
+
+/// The part geometry now and before, for telling lifting from parts that move.
+struct Geometry<'a> {
+    now: &'a [bool],
+    depth: &'a [u8],
+    before: Option<&'a [bool]>,
+}
+
+/// Thresholds of one layer's rise tracking.
+struct Rise {
+    onset_um: f64,
+    keep_um: f64,
+    min_nodes: usize,
+    margin: usize,
+    grid: Grid,
+}
+
+/// Regions of a surface map that rise against each node's own history and stay up.
+struct Riser {
     history: VecDeque<Vec<f32>>,
     tracks: Vec<LiftTrack>,
+    /// Per node: the active track it belongs to (>= 0), or none.
     owner: Vec<i32>,
+}
+
+impl Riser {
+    fn new(n: usize) -> Riser {
+        Riser {
+            history: VecDeque::new(),
+            tracks: Vec::new(),
+            owner: vec![-1; n],
+        }
+    }
+
+    fn push(&mut self, s: Vec<f32>, history: usize) {
+        self.history.push_back(s);
+        while self.history.len() > history.max(2) {
+            self.history.pop_front();
+        }
+    }
+
+    /// Follows the regions already up and starts new ones; returns the noise of the change
+    /// (`None` before there are two layers of history).
+    fn step(&mut self, layer: u32, s: &[f32], geo: Option<Geometry<'_>>, rise: &Rise) -> Option<f64> {
+        if self.history.len() < 2 {
+            return None;
+        }
+        let grid = rise.grid;
+        let (nx, ny) = (grid.nx, grid.ny);
+        let history = &self.history;
+        let base: Vec<f32> = (0..nx * ny)
+            .into_par_iter()
+            .map(|k| {
+                if !s[k].is_finite() {
+                    return f32::NAN;
+                }
+                // The upper quartile: a dip in the history (a pocket, a gouge) must not make
+                // the level it is measured against low.
+                let mut v: Vec<f32> = history.iter().map(|h| h[k]).filter(|x| x.is_finite()).collect();
+                if v.len() < 2 {
+                    return f32::NAN;
+                }
+                v.sort_unstable_by(f32::total_cmp);
+                crate::stats::percentile_sorted(&v, 75.0) as f32
+            })
+            .collect();
+        let change: Vec<f32> = s.iter().zip(&base).map(|(a, b)| a - b).collect();
+        let sigma = robust_sigma(&change, 3);
+        let keep = rise.keep_um.max(4.0 * sigma) as f32;
+        let onset = rise.onset_um.max(5.0 * sigma) as f32;
+        // Regions already up: still up against the level they rose from?
+        for (t_idx, t) in self.tracks.iter_mut().enumerate() {
+            if !t.active {
+                continue;
+            }
+            let vals: Vec<(usize, f32)> =
+                t.nodes.iter().zip(&t.base).map(|(&k, &b)| (k, s[k] - b)).filter(|(_, v)| v.is_finite()).collect();
+            let mut vs: Vec<f32> = vals.iter().map(|x| x.1).collect();
+            let same_parts = match (&t.patch, &geo) {
+                (Some(p), Some(g)) => p.change(g.now, g.depth, nx) <= MAX_GEOMETRY_CHANGE,
+                _ => true,
+            };
+            let up = vs.len() * 10 >= t.nodes.len() * 3 && median(&mut vs) > keep && same_parts;
+            if !up {
+                t.active = false;
+                for &k in &t.nodes {
+                    self.owner[k] = -2 - t_idx as i32;
+                }
+                continue;
+            }
+            t.flags.push(lift_flag(&grid, layer, &vals, keep, sigma));
+        }
+        // New regions rising.
+        let rising: Vec<bool> = change.iter().map(|&c| c.is_finite() && c > onset).collect();
+        for comp in components(&rising, nx, ny) {
+            if comp.len() < rise.min_nodes {
+                continue;
+            }
+            let joined = comp.iter().find_map(|&k| (self.owner[k] >= 0).then_some(self.owner[k] as usize));
+            if let Some(idx) = joined {
+                let t = &mut self.tracks[idx];
+                for &k in &comp {
+                    if self.owner[k] < 0 {
+                        self.owner[k] = idx as i32;
+                        t.nodes.push(k);
+                        t.base.push(base[k]);
+                    }
+                }
+                continue;
+            }
+            // Rising because the parts around it moved is no lifting.
+            let patch = match &geo {
+                Some(g) => {
+                    let Some(before) = g.before else {
+                        continue;
+                    };
+                    let p = Patch::around(&comp, before, nx, ny, rise.margin);
+                    if p.change(g.now, g.depth, nx) > MAX_GEOMETRY_CHANGE {
+                        continue;
+                    }
+                    Some(p)
+                }
+                None => None,
+            };
+            // A place that rose and fell before may rise again: a new region.
+            let idx = self.tracks.len();
+            let vals: Vec<(usize, f32)> = comp.iter().map(|&k| (k, change[k])).collect();
+            for &k in &comp {
+                self.owner[k] = idx as i32;
+            }
+            self.tracks.push(LiftTrack {
+                patch,
+                base: comp.iter().map(|&k| base[k]).collect(),
+                nodes: comp,
+                flags: vec![lift_flag(&grid, layer, &vals, keep, sigma)],
+                active: true,
+            });
+        }
+        Some(sigma)
+    }
+
+    /// The tracks up for at least `min_layers` layers.
+    fn confirmed(&self, min_layers: u32) -> impl Iterator<Item = &LiftTrack> {
+        self.tracks.iter().filter(move |t| t.flags.len() >= min_layers.max(1) as usize)
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -816,9 +964,15 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         masks: VecDeque::new(),
         consensus: VecDeque::new(),
         depths: VecDeque::new(),
-        history: VecDeque::new(),
-        tracks: Vec::new(),
-        owner: vec![-1; nx * ny],
+        part: Riser::new(nx * ny),
+        powder: Riser::new(nx * ny),
+    };
+    let rise = Rise {
+        onset_um: params.lift_onset_um,
+        keep_um: params.lift_keep_um,
+        min_nodes: min_lift_nodes,
+        margin,
+        grid,
     };
 
     for &layer in &layers {
@@ -922,98 +1076,25 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
             .map(|k| if part_ok[k] { dlevel[k] - dens[k] } else { f32::NAN })
             .collect();
         let s = smooth3(&elev, nx, ny);
-        let mut lift_sigma = None;
-        if lift.history.len() >= 2 {
-            let need = 2.min(lift.history.len());
-            let base: Vec<f32> = (0..nx * ny)
-                .into_par_iter()
-                .map(|k| {
-                    if !s[k].is_finite() {
-                        return f32::NAN;
-                    }
-                    let mut v: Vec<f32> = lift.history.iter().map(|h| h[k]).filter(|x| x.is_finite()).collect();
-                    if v.len() < need { f32::NAN } else { median(&mut v) }
-                })
-                .collect();
-            let change: Vec<f32> = s.iter().zip(&base).map(|(a, b)| a - b).collect();
-            let sigma = robust_sigma(&change, 3);
-            lift_sigma = Some(sigma);
-            let keep = params.lift_keep_um.max(4.0 * sigma) as f32;
-            let onset = params.lift_onset_um.max(5.0 * sigma) as f32;
-            // Regions already up: still up against the level they rose from?
-            for (t_idx, t) in lift.tracks.iter_mut().enumerate() {
-                if !t.active {
-                    continue;
-                }
-                let vals: Vec<(usize, f32)> =
-                    t.nodes.iter().zip(&t.base).map(|(&k, &b)| (k, s[k] - b)).filter(|(_, v)| v.is_finite()).collect();
-                let mut vs: Vec<f32> = vals.iter().map(|x| x.1).collect();
-                let up = vs.len() * 10 >= t.nodes.len() * 3
-                    && median(&mut vs) > keep
-                    && t.patch.change(&consensus, &depth, nx) <= MAX_GEOMETRY_CHANGE;
-                if !up {
-                    t.active = false;
-                    for &k in &t.nodes {
-                        lift.owner[k] = -2 - t_idx as i32;
-                    }
-                    continue;
-                }
-                t.flags.push(lift_flag(&grid, layer, &vals, keep, sigma));
-            }
-            // New regions rising.
-            let rising: Vec<bool> = change.iter().map(|&c| c.is_finite() && c > onset).collect();
-            for comp in components(&rising, nx, ny) {
-                if comp.len() < min_lift_nodes {
-                    continue;
-                }
-                let joined = comp
-                    .iter()
-                    .find_map(|&k| (lift.owner[k] >= 0).then_some(lift.owner[k] as usize));
-                match joined {
-                    Some(idx) => {
-                        let t = &mut lift.tracks[idx];
-                        for &k in &comp {
-                            if lift.owner[k] < 0 {
-                                lift.owner[k] = idx as i32;
-                                t.nodes.push(k);
-                                t.base.push(base[k]);
-                            }
-                        }
-                    }
-                    None => {
-                        // Rising because the parts around it moved is no lifting.
-                        let Some(before) = lift.consensus.front() else {
-                            continue;
-                        };
-                        let patch = Patch::around(&comp, before, nx, ny, margin);
-                        if patch.change(&consensus, &depth, nx) > MAX_GEOMETRY_CHANGE {
-                            continue;
-                        }
-                        // A place that rose and fell before may rise again: a new region.
-                        let idx = lift.tracks.len();
-                        let vals: Vec<(usize, f32)> = comp.iter().map(|&k| (k, change[k])).collect();
-                        for &k in &comp {
-                            lift.owner[k] = idx as i32;
-                        }
-                        lift.tracks.push(LiftTrack {
-                            patch,
-                            base: comp.iter().map(|&k| base[k]).collect(),
-                            nodes: comp,
-                            flags: vec![lift_flag(&grid, layer, &vals, keep, sigma)],
-                            active: true,
-                        });
-                    }
-                }
-            }
-        }
-        lift.history.push_back(s);
+        let lift_sigma = lift.part.step(
+            layer,
+            &s,
+            Some(Geometry {
+                now: &consensus,
+                depth: &depth,
+                before: lift.consensus.front().map(|v| v.as_slice()),
+            }),
+            &rise,
+        );
+        // The powder surface rising and staying up (over a lifted part, or a heap).
+        let up: Vec<f32> = smooth3(&rel, nx, ny);
+        let powder_sigma = lift.powder.step(layer, &up, None, &rise);
+        lift.powder.push(up, params.lift_history);
+        lift.part.push(s, params.lift_history);
         lift.depths.push_back(depth);
         lift.consensus.push_back(consensus);
         while lift.consensus.len() > params.lift_history.max(2) {
             lift.consensus.pop_front();
-        }
-        while lift.history.len() > params.lift_history.max(2) {
-            lift.history.pop_front();
         }
         while lift.depths.len() > params.lift_history.max(2) {
             lift.depths.pop_front();
@@ -1027,16 +1108,28 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
             line_um: line_sigma,
             pocket_um: pocket_sigma,
             lift_um: lift_sigma,
+            powder_rise_um: powder_sigma,
         });
         profiles.push(residual);
         tick(layer);
     }
 
-    // Lifting: regions up for enough consecutive layers.
-    for t in &lift.tracks {
-        if t.flags.len() >= params.lift_min_layers as usize {
-            flags.extend(t.flags.iter().cloned());
+    // Lifting: regions up for enough consecutive layers, on the part surface; on the powder
+    // surface where no part region already explains it.
+    let mut lifted: Vec<&LiftTrack> = lift.part.confirmed(params.lift_min_layers).collect();
+    let near = |a: &[f64; 4], b: &[f64; 4]| {
+        a[0] - 1.5 <= b[1] && b[0] - 1.5 <= a[1] && a[2] - 1.5 <= b[3] && b[2] - 1.5 <= a[3]
+    };
+    let part_boxes: Vec<[f64; 4]> = lifted.iter().filter_map(|t| track_bbox(t)).collect();
+    for t in lift.powder.confirmed(params.lift_min_layers) {
+        if let Some(b) = track_bbox(t)
+            && !part_boxes.iter().any(|p| near(p, &b))
+        {
+            lifted.push(t);
         }
+    }
+    for t in &lifted {
+        flags.extend(t.flags.iter().cloned());
     }
 
     // Lines over the whole build: the persistent level of each line is a running median over
@@ -1147,7 +1240,7 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
             .then(a.y_mm.total_cmp(&b.y_mm))
             .then(a.x_mm.total_cmp(&b.x_mm))
     });
-    let anomalies = group(&flags, axis, &lift.tracks, params);
+    let anomalies = group(&flags, axis, &lifted);
     Ok(Detection {
         spread_axis: match axis {
             Axis::X => "x".into(),
@@ -1159,6 +1252,19 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         flags,
         anomalies,
     })
+}
+
+/// The union of a track's flagged boxes.
+fn track_bbox(t: &LiftTrack) -> Option<[f64; 4]> {
+    let first = t.flags.first()?.bbox_mm;
+    Some(t.flags.iter().fold(first, |b, f| {
+        [
+            b[0].min(f.bbox_mm[0]),
+            b[1].max(f.bbox_mm[1]),
+            b[2].min(f.bbox_mm[2]),
+            b[3].max(f.bbox_mm[3]),
+        ]
+    }))
 }
 
 fn lift_flag(grid: &Grid, layer: u32, vals: &[(usize, f32)], keep: f32, sigma: f64) -> Flag {
@@ -1224,7 +1330,7 @@ fn anomaly_of(kind: Kind, flags: &[&Flag]) -> Option<Anomaly> {
 
 /// Groups flags into anomalies: lines by place across layers, lifting by region, pockets
 /// one by one.
-fn group(flags: &[Flag], axis: Axis, tracks: &[LiftTrack], params: &DetectParams) -> Vec<Anomaly> {
+fn group(flags: &[Flag], axis: Axis, tracks: &[&LiftTrack]) -> Vec<Anomaly> {
     let mut out = Vec::new();
     let across = |f: &Flag| match axis {
         Axis::X => f.y_mm,
@@ -1248,17 +1354,8 @@ fn group(flags: &[Flag], axis: Axis, tracks: &[LiftTrack], params: &DetectParams
         out.extend(anomaly_of(kind, &cluster));
     }
     for t in tracks {
-        if t.flags.len() >= params.lift_min_layers as usize {
-            let refs: Vec<&Flag> = t.flags.iter().collect();
-            if let Some(mut a) = anomaly_of(Kind::Lifting, &refs) {
-                // Where it first rose is where it is.
-                if let Some(f) = t.flags.iter().max_by(|a, b| a.amplitude_um.total_cmp(&b.amplitude_um)) {
-                    a.x_mm = f.x_mm;
-                    a.y_mm = f.y_mm;
-                }
-                out.push(a);
-            }
-        }
+        let refs: Vec<&Flag> = t.flags.iter().collect();
+        out.extend(anomaly_of(Kind::Lifting, &refs));
     }
     for f in flags.iter().filter(|f| f.kind == Kind::Pocket) {
         out.extend(anomaly_of(Kind::Pocket, &[f]));
