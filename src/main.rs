@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use stereoct_ingest::synth::{self, Preset, SurfaceFormat, SynthParams};
 
+mod bench_cmd;
 mod demo;
 mod export_cmd;
 mod ingest_cmd;
@@ -45,6 +46,8 @@ enum Command {
     Uncertainty(uncertainty_cmd::UncertaintyArgs),
     /// The main job on the built-in sample: synthesise, ingest, render, export
     Demo(demo::DemoArgs),
+    /// Timing table of the ingest path (parsing, resampling, whole ingest)
+    Bench(bench_cmd::BenchArgs),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -168,6 +171,7 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Synth(a) => run_synth(a),
         Command::Demo(a) => demo::run(a),
+        Command::Bench(a) => bench_cmd::run_bench(a),
         Command::Ingest(a) => ingest_cmd::run_ingest(a),
         Command::Info(a) => ingest_cmd::run_info(a),
         Command::Render(a) => render_cmd::run_render(a),

@@ -1132,32 +1132,38 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         flags.extend(t.flags.iter().cloned());
     }
 
-    // Lines over the whole build: the persistent level of each line is a running median over
-    // layers; what stands below it for a few layers is a gouge.
+    // Lines over the whole build. What stands below a line's running upper quartile over
+    // layers for a few layers is a gouge (a quartile, so a gouge may fill most of a short
+    // build's window); what stands off the neighbouring lines in the running median of the
+    // other layers is a streak.
     let n_across = lines.across_len();
     let h = params.gouge_max_layers.max(2) as usize;
     let nl = layers.len();
-    let persistent: Vec<Vec<f32>> = (0..nl)
+    let window = |l: usize| l.saturating_sub(h)..(l + h + 1).min(nl);
+    let upper: Vec<Vec<f32>> = (0..nl)
         .map(|l| {
             (0..n_across)
                 .map(|a| {
-                    let mut v: Vec<f32> = profiles[l.saturating_sub(h)..(l + h + 1).min(nl)]
-                        .iter()
-                        .map(|p| p[a])
-                        .filter(|x| x.is_finite())
-                        .collect();
-                    median(&mut v)
+                    let mut v: Vec<f32> = profiles[window(l)].iter().map(|p| p[a]).filter(|x| x.is_finite()).collect();
+                    if v.is_empty() {
+                        return f32::NAN;
+                    }
+                    v.sort_unstable_by(f32::total_cmp);
+                    crate::stats::percentile_sorted(&v, 75.0) as f32
                 })
                 .collect()
         })
         .collect();
+    let gap = ((0.7 / sp).round() as usize).max(2);
+    let outer = gap + ((2.0 / sp).round() as usize).max(4);
     let transient: Vec<Vec<f32>> = profiles
         .iter()
-        .zip(&persistent)
+        .zip(&upper)
         .map(|(r, b)| r.iter().zip(b).map(|(x, y)| x - y).collect())
         .collect();
     let all_t: Vec<f32> = transient.iter().flatten().copied().collect();
     let t_sigma = robust_sigma(&all_t, 1);
+    let transient: Vec<Vec<f32>> = transient.iter().map(|t| two_sided(t, gap, outer)).collect();
     let gouge_thr = params.gouge_min_um.max(params.gouge_sigmas * t_sigma) as f32;
     let reach = ((0.72 / sp).round() as usize).max(1);
     let along = match axis {
@@ -1188,10 +1194,6 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         }
     };
     // Gouge candidates, then runs of consecutive layers at one place.
-    let gap = ((0.7 / sp).round() as usize).max(2);
-    let outer = gap + ((2.0 / sp).round() as usize).max(4);
-    let transient: Vec<Vec<f32>> = transient.iter().map(|t| two_sided(t, gap, outer)).collect();
-    let lined: Vec<Vec<f32>> = profiles.iter().map(|r| two_sided(r, gap, outer)).collect();
     let mut candidates: Vec<(usize, f64, usize)> = Vec::new(); // (layer index, across mm, across index)
     for (l, t) in transient.iter().enumerate() {
         for a in peaks(t, -1.0, gouge_thr, reach) {
@@ -1208,7 +1210,8 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
             None => runs.push(vec![c]),
         }
     }
-    let mut gouge_at: Vec<(usize, f64)> = Vec::new();
+    // Lines of each layer a gouge covers, left out of the streaks' persistent level.
+    let mut gouged = vec![vec![false; n_across]; nl];
     for r in &runs {
         if r.len() < params.gouge_min_layers.max(1) as usize {
             continue;
@@ -1216,20 +1219,43 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         for &(l, _, a) in r {
             let t = &transient[l];
             flags.push(line_flag(Kind::Gouge, layers[l], t, a, t[a] as f64, t_sigma));
-            gouge_at.push((l, across_mm(a as f64)));
+            let hw = half_width(t, a) + reach;
+            for g in &mut gouged[l][a.saturating_sub(hw)..(a + hw + 1).min(n_across)] {
+                *g = true;
+            }
         }
     }
-    // Streaks: lines off their neighbours in this layer and persistently so.
-    for (l, r) in lined.iter().enumerate() {
+    let persistent: Vec<Vec<f32>> = (0..nl)
+        .map(|l| {
+            let level: Vec<f32> = (0..n_across)
+                .map(|a| {
+                    let mut v: Vec<f32> = window(l)
+                        .filter(|&m| !gouged[m][a])
+                        .map(|m| profiles[m][a])
+                        .filter(|x| x.is_finite())
+                        .collect();
+                    median(&mut v)
+                })
+                .collect();
+            two_sided(&level, gap, outer)
+        })
+        .collect();
+    // Streaks: lines off their neighbours persistently, and in this layer too (unless a
+    // gouge covers the line in this layer).
+    for (l, b) in persistent.iter().enumerate() {
         let sigma = noise[l].line_um;
         let thr = params.streak_min_um.max(params.streak_sigmas * sigma) as f32;
+        let now = two_sided(&profiles[l], gap, outer);
         for sign in [1.0f32, -1.0] {
-            for a in peaks(r, sign, thr, reach) {
-                let b = persistent[l][a];
-                if !(b.is_finite() && sign * b >= 0.5 * thr) {
+            for a in peaks(b, sign, thr, reach) {
+                let here = if gouged[l][a] {
+                    b[a]
+                } else if now[a].is_finite() && sign * now[a] >= 0.5 * thr {
+                    now[a]
+                } else {
                     continue;
-                }
-                flags.push(line_flag(Kind::Streak, layers[l], r, a, r[a] as f64, sigma));
+                };
+                flags.push(line_flag(Kind::Streak, layers[l], b, a, here as f64, sigma));
             }
         }
     }

@@ -475,3 +475,24 @@ fn shader_struct_offsets_match_rust() {
         &[("max", offset_of!(GpuBox, max))],
     );
 }
+
+#[test]
+fn clip_plane_cuts_away_its_side() {
+    // A slab 40 voxels wide, cut at x = 4.8 mm (half way): only x <= 4.8 mm remains.
+    let v = volume([40, 20, 6], |_, _, _| 0.05);
+    let mut s = spec(200, 100, top());
+    s.clip_plane = Some(([1.0, 0.0, 0.0], 4.8));
+    let (scene, packed) = scene(&v, &white(0.9), &s);
+    for (name, img) in both(&scene, &packed) {
+        let row = &img[50 * 200..51 * 200];
+        let lit: Vec<usize> = (0..200).filter(|&x| row[x][0] > 0.5).collect();
+        assert!(!lit.is_empty(), "{name}: nothing left");
+        let last = *lit.last().unwrap();
+        // The slab fills the middle 80 % of the row; the plane halves it.
+        assert!(last < 110 && last > 80, "{name}: kept up to x = {last}");
+        assert!(
+            ((last + 1)..200).all(|x| row[x][0] == 0.0),
+            "{name}: the cut half shows"
+        );
+    }
+}

@@ -1,0 +1,146 @@
+//! `stereoct bench`: timing tables for the ingest path (rendering has `render --bench`).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use stereoct_ingest::pipeline::{self, IngestOptions};
+use stereoct_ingest::resample::{self, Interp, ResampleParams};
+use stereoct_ingest::synth::{self, SurfaceFormat, SynthParams};
+use stereoct_ingest::vic3d::{self, ReadOptions};
+use stereoct_ingest::{Limits, Manifest};
+
+use crate::CmdResult;
+
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    /// Work directory for the synthetic inputs (a temporary one when absent)
+    #[arg(long)]
+    dir: Option<PathBuf>,
+    /// Repetitions per case (median reported)
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=1000))]
+    runs: u32,
+    /// Layers of the whole-ingest case
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    layers: u32,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Peak resident memory of this process so far (MB), where the OS tells it.
+pub fn peak_rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+pub fn run_bench(a: &BenchArgs) -> CmdResult {
+    let tmp = tempfile_dir(a.dir.clone())?;
+    let dir = tmp.join("csv");
+    let params = SynthParams {
+        layers: 2,
+        images: false,
+        ..SynthParams::default()
+    };
+    synth::synth(&dir, &params, &|| {})?;
+    let m = Manifest::load(&dir.join("build.toml"))?;
+    let grid = m.grid();
+    let csv = Manifest::layer_path(&dir, &m.files.fused, 2);
+    let bytes = std::fs::read(&csv).map_err(|e| anyhow::anyhow!("{}: {e}", csv.display()))?;
+    let opts = ReadOptions {
+        keep_mm: None,
+        need_pixels: false,
+    };
+    let cloud = vic3d::parse_csv(&csv, &bytes, &opts)?;
+    println!(
+        "one surface: {} points ({:.1} MB CSV) -> {} x {} grid, median of {} runs, {} threads",
+        cloud.xy.len(),
+        bytes.len() as f64 / 1e6,
+        grid.nx,
+        grid.ny,
+        a.runs,
+        rayon::current_num_threads()
+    );
+    println!("{:<28} {:>10}", "case", "ms");
+    let time = |f: &dyn Fn() -> anyhow::Result<()>| -> anyhow::Result<f64> {
+        let mut t = Vec::new();
+        for _ in 0..a.runs {
+            let t0 = Instant::now();
+            f()?;
+            t.push(t0.elapsed().as_secs_f64() * 1000.0);
+        }
+        Ok(median(t))
+    };
+    let parse_ms = time(&|| {
+        let b = std::fs::read(&csv)?;
+        vic3d::parse_csv(&csv, &b, &opts)?;
+        Ok(())
+    })?;
+    println!("{:<28} {:>10.1}", "read + parse CSV", parse_ms);
+    for (name, interp) in [
+        ("cubic", Interp::Cubic),
+        ("linear", Interp::Linear),
+        ("nearest", Interp::Nearest),
+    ] {
+        let p = ResampleParams {
+            interp,
+            ..ResampleParams::default()
+        };
+        let ms = time(&|| {
+            resample::resample(&cloud.xy, &cloud.z, &grid, &p)
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            Ok(())
+        })?;
+        println!("{:<28} {:>10.1}", format!("resample {name}"), ms);
+        if interp == Interp::Cubic {
+            println!(
+                "{:<28} {:>10.1}",
+                "parse + cubic (one surface)",
+                parse_ms + ms
+            );
+        }
+    }
+
+    // Whole ingest: gridded TIFF surfaces isolate the pipeline and store from resampling.
+    for (label, surfaces) in [("csv", SurfaceFormat::Csv), ("tiff", SurfaceFormat::Tiff)] {
+        let bdir = tmp.join(format!("build-{label}"));
+        let p = SynthParams {
+            layers: a.layers,
+            surfaces,
+            images: surfaces == SurfaceFormat::Csv,
+            ..SynthParams::default()
+        };
+        synth::synth(&bdir, &p, &|| {})?;
+        let mut o = IngestOptions::new(tmp.join(format!("{label}.zarr")));
+        o.force = true;
+        o.limits = Limits::default();
+        let t0 = Instant::now();
+        pipeline::ingest(&bdir, &o, &|| {})?;
+        let s = t0.elapsed().as_secs_f64();
+        println!(
+            "{:<28} {:>10.1}   ({:.2} layers/s, {} layers)",
+            format!("ingest, {label} surfaces"),
+            s * 1000.0 / a.layers as f64,
+            a.layers as f64 / s,
+            a.layers
+        );
+    }
+    if let Some(mb) = peak_rss_mb() {
+        println!("peak RSS {mb:.0} MB");
+    }
+    if a.dir.is_none() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    Ok(())
+}
+
+fn tempfile_dir(dir: Option<PathBuf>) -> anyhow::Result<PathBuf> {
+    let d = dir.unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("stereoct-bench-{}", std::process::id()))
+    });
+    std::fs::create_dir_all(&d).map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
+    Ok(d)
+}
