@@ -1,0 +1,107 @@
+//! `stereoct report`: a self-contained HTML report of a store (build summary, calibration
+//! and uncertainty, volume renders, flagged layers' maps, plots, statistics, anomalies).
+
+use std::path::PathBuf;
+
+use clap::ValueEnum;
+use serde_json::json;
+use stereoct_engine::render::{Backend, Marcher, RenderError};
+use stereoct_engine::report::{self, ReportOptions};
+use stereoct_ingest::store::Store;
+
+use crate::{CmdResult, Failure};
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum BackendArg {
+    Auto,
+    Gpu,
+    Cpu,
+}
+
+fn parse_size(s: &str) -> Result<[u32; 2], String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("expected WxH, got {s:?}"))?;
+    let n = |t: &str| t.trim().parse::<u32>().map_err(|_| format!("expected WxH, got {s:?}"));
+    let size = [n(w)?, n(h)?];
+    if size.iter().any(|v| !(16..=8192).contains(v)) {
+        return Err(format!("image size {s} must be 16-8192 a side"));
+    }
+    Ok(size)
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ReportArgs {
+    /// The store (written by `stereoct ingest`)
+    store: PathBuf,
+    /// Output directory: index.html with renders/, plots/, maps/ and the data beside it
+    #[arg(long)]
+    out: PathBuf,
+    /// Size of each volume render
+    #[arg(long, value_parser = parse_size, default_value = "960x720")]
+    size: [u32; 2],
+    /// Renderer for the volume renders
+    #[arg(long, value_enum, default_value_t = BackendArg::Auto)]
+    backend: BackendArg,
+    /// Leave the volume renders out
+    #[arg(long)]
+    no_renders: bool,
+    /// Most flagged layers that get maps
+    #[arg(long, default_value_t = 8)]
+    max_layer_maps: usize,
+    /// Width of the layer maps in pixels
+    #[arg(long, default_value_t = 900, value_parser = clap::value_parser!(u32).range(320..=8192))]
+    map_width: u32,
+    /// Print what was written, and the anomalies, as JSON
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run_report(a: &ReportArgs) -> CmdResult {
+    let store = Store::open(&a.store)?;
+    let marcher = if a.no_renders {
+        None
+    } else {
+        let backend = match a.backend {
+            BackendArg::Auto => Backend::Auto,
+            BackendArg::Gpu => Backend::Gpu,
+            BackendArg::Cpu => Backend::Cpu,
+        };
+        Some(Marcher::open(backend).map_err(|e| match e {
+            RenderError::Usage(m) => Failure::Usage(m),
+            other => Failure::Runtime(other.into()),
+        })?)
+    };
+    let opts = ReportOptions {
+        render_size: a.size,
+        max_layer_maps: a.max_layer_maps,
+        map_width: a.map_width,
+        ..ReportOptions::new(&a.out)
+    };
+    let bar = crate::progress(0, "report");
+    let summary = report::write_report(&store, &opts, marcher.as_ref(), &|what| bar.set_message(what.to_string()))?;
+    bar.finish_and_clear();
+    let det = &summary.detection;
+    if a.json {
+        let files: Vec<String> = summary.images.iter().map(|p| p.display().to_string()).collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json!({
+                "index": summary.index.display().to_string(),
+                "images": files,
+                "backend": summary.backend,
+                "anomalies": det.anomalies,
+            }))?
+        );
+    } else {
+        print!("{}", det.to_table());
+        println!(
+            "wrote {} ({} images, {} anomalies{})",
+            summary.index.display(),
+            summary.images.len(),
+            det.anomalies.len(),
+            summary.backend.as_ref().map_or_else(|| ", no renders".to_string(), |b| format!(", rendered with the {b}"))
+        );
+    }
+    Ok(())
+}
