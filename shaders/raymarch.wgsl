@@ -40,7 +40,7 @@ const FLAG_GEOMETRY: u32 = 4u;
 const STACK: u32 = 64u;
 const MAX_SAMPLES: u32 = 1048576u;
 const LUT_LEN: u32 = 1024u;
-const INTERVALS: u32 = 16u;
+const INTERVALS: u32 = 8u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> values: array<u32>;
@@ -104,7 +104,7 @@ fn camera_ray(px: u32, py: u32) -> Ray {
 // entry (clamped to t), in `list`; returns their count, plus INTERVALS + 1 when more lie
 // beyond them (collect again from the last exit). Boxes are disjoint, so the intervals in
 // order cover exactly the occupied space, front to back.
-fn collect(r: Ray, t: f32, list: ptr<function, array<vec2<f32>, 16>>) -> u32 {
+fn collect(r: Ray, t: f32, list: ptr<function, array<vec2<f32>, 8>>) -> u32 {
     var n = 0u;
     var overflow = false;
     var stack: array<u32, 64>;
@@ -244,7 +244,7 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
         if (p.image.w > 0u) {
             var t = t_enter;
             var k_next = 0.0;
-            var list: array<vec2<f32>, 16>;
+            var list: array<vec2<f32>, 8>;
             var done = false;
             loop {
                 let got = collect(r, t, &list);

@@ -22,7 +22,11 @@ fn parse_size(s: &str) -> Result<[u32; 2], String> {
     let (w, h) = s
         .split_once(['x', 'X'])
         .ok_or_else(|| format!("expected WxH, got {s:?}"))?;
-    let n = |t: &str| t.trim().parse::<u32>().map_err(|_| format!("expected WxH, got {s:?}"));
+    let n = |t: &str| {
+        t.trim()
+            .parse::<u32>()
+            .map_err(|_| format!("expected WxH, got {s:?}"))
+    };
     let size = [n(w)?, n(h)?];
     if size.iter().any(|v| !(16..=8192).contains(v)) {
         return Err(format!("image size {s} must be 16-8192 a side"));
@@ -79,11 +83,17 @@ pub fn run_report(a: &ReportArgs) -> CmdResult {
         ..ReportOptions::new(&a.out)
     };
     let bar = crate::progress(0, "report");
-    let summary = report::write_report(&store, &opts, marcher.as_ref(), &|what| bar.set_message(what.to_string()))?;
+    let summary = report::write_report(&store, &opts, marcher.as_ref(), &|what| {
+        bar.set_message(what.to_string())
+    })?;
     bar.finish_and_clear();
     let det = &summary.detection;
     if a.json {
-        let files: Vec<String> = summary.images.iter().map(|p| p.display().to_string()).collect();
+        let files: Vec<String> = summary
+            .images
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect();
         println!(
             "{}",
             serde_json::to_string_pretty(&json!({
@@ -100,7 +110,10 @@ pub fn run_report(a: &ReportArgs) -> CmdResult {
             summary.index.display(),
             summary.images.len(),
             det.anomalies.len(),
-            summary.backend.as_ref().map_or_else(|| ", no renders".to_string(), |b| format!(", rendered with the {b}"))
+            summary.backend.as_ref().map_or_else(
+                || ", no renders".to_string(),
+                |b| format!(", rendered with the {b}")
+            )
         );
     }
     Ok(())

@@ -45,7 +45,9 @@ pub fn run_stats(a: &StatsArgs) -> CmdResult {
         eprintln!(
             "wrote {} plots to {}",
             written.len(),
-            a.plots.as_ref().map_or_else(String::new, |d| d.display().to_string())
+            a.plots
+                .as_ref()
+                .map_or_else(String::new, |d| d.display().to_string())
         );
     }
     Ok(())

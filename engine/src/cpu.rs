@@ -87,7 +87,7 @@ fn camera_ray(p: &RayParams, px: u32, py: u32) -> Ray {
 }
 
 /// Occupied intervals gathered by one BVH traversal.
-pub const INTERVALS: usize = 16;
+pub const INTERVALS: usize = 8;
 
 /// One traversal of the BVH: the (up to) [`INTERVALS`] earliest occupied intervals of the
 /// ray after `t`, sorted by entry (clamped to `t`); `true` when more lie beyond them. Boxes

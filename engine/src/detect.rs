@@ -453,7 +453,8 @@ fn box_count(mask: &[bool], nx: usize, ny: usize, radius: usize) -> Vec<usize> {
         let (j0, j1) = (j.saturating_sub(radius), (j + radius + 1).min(ny));
         for i in 0..nx {
             let (i0, i1) = (i.saturating_sub(radius), (i + radius + 1).min(nx));
-            out[j * nx + i] = sum[j1 * w + i1] + sum[j0 * w + i0] - sum[j0 * w + i1] - sum[j1 * w + i0];
+            out[j * nx + i] =
+                sum[j1 * w + i1] + sum[j0 * w + i0] - sum[j0 * w + i1] - sum[j1 * w + i0];
         }
     }
     out
@@ -571,7 +572,10 @@ fn detrend(p: &[f32], half: usize) -> Vec<f32> {
     for _ in 0..2 {
         let res: Vec<f32> = p.iter().zip(&bg).map(|(a, b)| a - b).collect();
         let cut = (3.0 * robust_sigma(&res, 1)).max(1.0) as f32;
-        let keep: Vec<bool> = res.iter().map(|r| r.is_finite() && r.abs() <= cut).collect();
+        let keep: Vec<bool> = res
+            .iter()
+            .map(|r| r.is_finite() && r.abs() <= cut)
+            .collect();
         let next: Vec<f32> = (0..n)
             .map(|j| {
                 // Weighted least squares of a + b u + c u^2, u = k - j, tricube weights.
@@ -670,11 +674,27 @@ fn two_sided(v: &[f32], gap: usize, outer: usize) -> Vec<f32> {
                 return f32::NAN;
             }
             let side = |lo: usize, hi: usize| {
-                let mut w: Vec<f32> = v[lo..hi].iter().copied().filter(|y| y.is_finite()).collect();
-                if w.len() < 2 { f32::NAN } else { median(&mut w) }
+                let mut w: Vec<f32> = v[lo..hi]
+                    .iter()
+                    .copied()
+                    .filter(|y| y.is_finite())
+                    .collect();
+                if w.len() < 2 {
+                    f32::NAN
+                } else {
+                    median(&mut w)
+                }
             };
-            let left = if j >= gap { side(j.saturating_sub(outer), j + 1 - gap) } else { f32::NAN };
-            let right = if j + gap < n { side(j + gap, (j + outer + 1).min(n)) } else { f32::NAN };
+            let left = if j >= gap {
+                side(j.saturating_sub(outer), j + 1 - gap)
+            } else {
+                f32::NAN
+            };
+            let right = if j + gap < n {
+                side(j + gap, (j + outer + 1).min(n))
+            } else {
+                f32::NAN
+            };
             let (a, b) = match (left.is_finite(), right.is_finite()) {
                 (true, true) => (x - left, x - right),
                 (true, false) => (x - left, x - left),
@@ -738,7 +758,13 @@ impl Patch {
         for j in j0..=j1 {
             m.extend_from_slice(&mask[j * nx + i0..=j * nx + i1]);
         }
-        Patch { i0, i1, j0, j1, mask: m }
+        Patch {
+            i0,
+            i1,
+            j0,
+            j1,
+            mask: m,
+        }
     }
 
     /// Nodes whose class changed since, over the part-edge nodes now in the patch: near 0
@@ -824,7 +850,13 @@ impl Riser {
 
     /// Follows the regions already up and starts new ones; returns the noise of the change
     /// (`None` before there are two layers of history).
-    fn step(&mut self, layer: u32, s: &[f32], geo: Option<Geometry<'_>>, rise: &Rise) -> Option<f64> {
+    fn step(
+        &mut self,
+        layer: u32,
+        s: &[f32],
+        geo: Option<Geometry<'_>>,
+        rise: &Rise,
+    ) -> Option<f64> {
         if self.history.len() < 2 {
             return None;
         }
@@ -839,7 +871,11 @@ impl Riser {
                 }
                 // The upper quartile: a dip in the history (a pocket, a gouge) must not make
                 // the level it is measured against low.
-                let mut v: Vec<f32> = history.iter().map(|h| h[k]).filter(|x| x.is_finite()).collect();
+                let mut v: Vec<f32> = history
+                    .iter()
+                    .map(|h| h[k])
+                    .filter(|x| x.is_finite())
+                    .collect();
                 if v.len() < 2 {
                     return f32::NAN;
                 }
@@ -856,8 +892,13 @@ impl Riser {
             if !t.active {
                 continue;
             }
-            let vals: Vec<(usize, f32)> =
-                t.nodes.iter().zip(&t.base).map(|(&k, &b)| (k, s[k] - b)).filter(|(_, v)| v.is_finite()).collect();
+            let vals: Vec<(usize, f32)> = t
+                .nodes
+                .iter()
+                .zip(&t.base)
+                .map(|(&k, &b)| (k, s[k] - b))
+                .filter(|(_, v)| v.is_finite())
+                .collect();
             let mut vs: Vec<f32> = vals.iter().map(|x| x.1).collect();
             let same_parts = match (&t.patch, &geo) {
                 (Some(p), Some(g)) => p.change(g.now, g.depth, nx) <= MAX_GEOMETRY_CHANGE,
@@ -879,7 +920,9 @@ impl Riser {
             if comp.len() < rise.min_nodes {
                 continue;
             }
-            let joined = comp.iter().find_map(|&k| (self.owner[k] >= 0).then_some(self.owner[k] as usize));
+            let joined = comp
+                .iter()
+                .find_map(|&k| (self.owner[k] >= 0).then_some(self.owner[k] as usize));
             if let Some(idx) = joined {
                 let t = &mut self.tracks[idx];
                 for &k in &comp {
@@ -924,7 +967,9 @@ impl Riser {
 
     /// The tracks up for at least `min_layers` layers.
     fn confirmed(&self, min_layers: u32) -> impl Iterator<Item = &LiftTrack> {
-        self.tracks.iter().filter(move |t| t.flags.len() >= min_layers.max(1) as usize)
+        self.tracks
+            .iter()
+            .filter(move |t| t.flags.len() >= min_layers.max(1) as usize)
     }
 }
 
@@ -940,7 +985,11 @@ pub fn spread_axis(store: &Store) -> Axis {
 
 /// Runs every detector over the store's layers, one layer at a time. `tick` is called after
 /// each layer with its number.
-pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Result<Detection, StoreError> {
+pub fn detect(
+    store: &Store,
+    params: &DetectParams,
+    tick: &dyn Fn(u32),
+) -> Result<Detection, StoreError> {
     let grid = store.header().grid;
     let (nx, ny) = (grid.nx, grid.ny);
     let sp = grid.spacing_mm;
@@ -976,8 +1025,18 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
     };
 
     for &layer in &layers {
-        let zu: Vec<f32> = store.read_map(Channel::Unfused, layer)?.data.iter().map(|v| v * 1000.0).collect();
-        let zf: Vec<f32> = store.read_map(Channel::Fused, layer)?.data.iter().map(|v| v * 1000.0).collect();
+        let zu: Vec<f32> = store
+            .read_map(Channel::Unfused, layer)?
+            .data
+            .iter()
+            .map(|v| v * 1000.0)
+            .collect();
+        let zf: Vec<f32> = store
+            .read_map(Channel::Fused, layer)?
+            .data
+            .iter()
+            .map(|v| v * 1000.0)
+            .collect();
         let geometry = store.read_geometry(layer)?.data;
 
         // Lines: the profile along the spread and its narrow part.
@@ -995,7 +1054,10 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
             })
             .collect();
         let pocket_sigma = robust_sigma(&rel, 7);
-        let low: Vec<bool> = rel.iter().map(|&v| v < -params.pocket_depth_um as f32).collect();
+        let low: Vec<bool> = rel
+            .iter()
+            .map(|&v| v < -params.pocket_depth_um as f32)
+            .collect();
         for comp in components(&low, nx, ny) {
             if comp.len() < min_pocket_nodes {
                 continue;
@@ -1017,7 +1079,8 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
             }
             let (ex, ey) = ((i1 - i0 + 1) as f64 * sp, (j1 - j0 + 1) as f64 * sp);
             let area = comp.len() as f64 * node_area;
-            let compact = ex.max(ey) / ex.min(ey) <= 6.0 && area / (ex * ey) >= 0.2 && ex.max(ey) <= 25.0;
+            let compact =
+                ex.max(ey) / ex.min(ey) <= 6.0 && area / (ex * ey) >= 0.2 && ex.max(ey) <= 25.0;
             if !compact {
                 continue;
             }
@@ -1029,7 +1092,11 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
                 bbox_mm: [grid.x_mm(i0), grid.x_mm(i1), grid.y_mm(j0), grid.y_mm(j1)],
                 amplitude_um: deepest as f64,
                 area_mm2: area,
-                score: if pocket_sigma > 0.0 { -deepest as f64 / pocket_sigma } else { 0.0 },
+                score: if pocket_sigma > 0.0 {
+                    -deepest as f64 / pocket_sigma
+                } else {
+                    0.0
+                },
             });
         }
 
@@ -1041,7 +1108,11 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         // flicker by a node.
         let moved = match lift.masks.front() {
             Some(oldest) if votes >= 3 => {
-                let changed: Vec<bool> = oldest.iter().zip(&geometry).map(|(a, b)| (*a != 0) != (*b != 0)).collect();
+                let changed: Vec<bool> = oldest
+                    .iter()
+                    .zip(&geometry)
+                    .map(|(a, b)| (*a != 0) != (*b != 0))
+                    .collect();
                 let radius = ((1.0 / sp).round() as usize).max(2);
                 let side = 2 * radius + 1;
                 box_count(&changed, nx, ny, radius)
@@ -1058,7 +1129,11 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         // beside it shrank or moved away) is no lifting either.
         let depth = edge_depth(&consensus, nx, ny, 8);
         let shallower: Vec<bool> = (0..nx * ny)
-            .map(|k| lift.depths.iter().any(|d| d[k] > depth[k].saturating_add(1)))
+            .map(|k| {
+                lift.depths
+                    .iter()
+                    .any(|d| d[k] > depth[k].saturating_add(1))
+            })
             .collect();
         let part_ok: Vec<bool> = (0..nx * ny)
             .map(|k| {
@@ -1073,7 +1148,13 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         let dens: Vec<f32> = zu.iter().zip(&zf).map(|(u, f)| u - f).collect();
         let dlevel = smooth_level(&dens, &part_ok, nx, ny, 3, level_radius, 12);
         let elev: Vec<f32> = (0..nx * ny)
-            .map(|k| if part_ok[k] { dlevel[k] - dens[k] } else { f32::NAN })
+            .map(|k| {
+                if part_ok[k] {
+                    dlevel[k] - dens[k]
+                } else {
+                    f32::NAN
+                }
+            })
             .collect();
         let s = smooth3(&elev, nx, ny);
         let lift_sigma = lift.part.step(
@@ -1144,7 +1225,11 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         .map(|l| {
             (0..n_across)
                 .map(|a| {
-                    let mut v: Vec<f32> = profiles[window(l)].iter().map(|p| p[a]).filter(|x| x.is_finite()).collect();
+                    let mut v: Vec<f32> = profiles[window(l)]
+                        .iter()
+                        .map(|p| p[a])
+                        .filter(|x| x.is_finite())
+                        .collect();
                     if v.is_empty() {
                         return f32::NAN;
                     }
@@ -1203,7 +1288,8 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
     let mut runs: Vec<Vec<(usize, f64, usize)>> = Vec::new();
     for c in candidates {
         let open = runs.iter_mut().find(|r| {
-            r.last().is_some_and(|&(l, y, _)| l + 1 == c.0 && (y - c.1).abs() <= 1.0)
+            r.last()
+                .is_some_and(|&(l, y, _)| l + 1 == c.0 && (y - c.1).abs() <= 1.0)
         });
         match open {
             Some(r) => r.push(c),
@@ -1218,7 +1304,14 @@ pub fn detect(store: &Store, params: &DetectParams, tick: &dyn Fn(u32)) -> Resul
         }
         for &(l, _, a) in r {
             let t = &transient[l];
-            flags.push(line_flag(Kind::Gouge, layers[l], t, a, t[a] as f64, t_sigma));
+            flags.push(line_flag(
+                Kind::Gouge,
+                layers[l],
+                t,
+                a,
+                t[a] as f64,
+                t_sigma,
+            ));
             let hw = half_width(t, a) + reach;
             for g in &mut gouged[l][a.saturating_sub(hw)..(a + hw + 1).min(n_across)] {
                 *g = true;
@@ -1324,23 +1417,31 @@ fn lift_flag(grid: &Grid, layer: u32, vals: &[(usize, f32)], keep: f32, sigma: f
         bbox_mm: [grid.x_mm(i0), grid.x_mm(i1), grid.y_mm(j0), grid.y_mm(j1)],
         amplitude_um: best.max(0.0) as f64,
         area_mm2: count as f64 * grid.spacing_mm * grid.spacing_mm,
-        score: if sigma > 0.0 { best.max(0.0) as f64 / sigma } else { 0.0 },
+        score: if sigma > 0.0 {
+            best.max(0.0) as f64 / sigma
+        } else {
+            0.0
+        },
     }
 }
 
 fn anomaly_of(kind: Kind, flags: &[&Flag]) -> Option<Anomaly> {
-    let strongest = flags.iter().max_by(|a, b| a.amplitude_um.abs().total_cmp(&b.amplitude_um.abs()))?;
+    let strongest = flags
+        .iter()
+        .max_by(|a, b| a.amplitude_um.abs().total_cmp(&b.amplitude_um.abs()))?;
     let mut layers: Vec<u32> = flags.iter().map(|f| f.layer).collect();
     layers.sort_unstable();
     layers.dedup();
-    let bbox = flags.iter().fold([f64::MAX, f64::MIN, f64::MAX, f64::MIN], |b, f| {
-        [
-            b[0].min(f.bbox_mm[0]),
-            b[1].max(f.bbox_mm[1]),
-            b[2].min(f.bbox_mm[2]),
-            b[3].max(f.bbox_mm[3]),
-        ]
-    });
+    let bbox = flags
+        .iter()
+        .fold([f64::MAX, f64::MIN, f64::MAX, f64::MIN], |b, f| {
+            [
+                b[0].min(f.bbox_mm[0]),
+                b[1].max(f.bbox_mm[1]),
+                b[2].min(f.bbox_mm[2]),
+                b[3].max(f.bbox_mm[3]),
+            ]
+        });
     Some(Anomaly {
         kind,
         first_layer: *layers.first()?,
@@ -1375,7 +1476,11 @@ fn group(flags: &[Flag], axis: Axis, tracks: &[&LiftTrack]) -> Vec<Anomaly> {
             }
             cluster.push(f);
             let n = cluster.len() as f64;
-            centre = if n == 1.0 { c } else { centre + (c - centre) / n };
+            centre = if n == 1.0 {
+                c
+            } else {
+                centre + (c - centre) / n
+            };
         }
         out.extend(anomaly_of(kind, &cluster));
     }
@@ -1386,7 +1491,11 @@ fn group(flags: &[Flag], axis: Axis, tracks: &[&LiftTrack]) -> Vec<Anomaly> {
     for f in flags.iter().filter(|f| f.kind == Kind::Pocket) {
         out.extend(anomaly_of(Kind::Pocket, &[f]));
     }
-    out.sort_by(|a, b| (a.kind, a.first_layer).cmp(&(b.kind, b.first_layer)).then(a.y_mm.total_cmp(&b.y_mm)));
+    out.sort_by(|a, b| {
+        (a.kind, a.first_layer)
+            .cmp(&(b.kind, b.first_layer))
+            .then(a.y_mm.total_cmp(&b.y_mm))
+    });
     out
 }
 
@@ -1406,7 +1515,9 @@ mod tests {
         assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
         assert_eq!(median(&mut [4.0, 1.0, 2.0, 3.0]), 2.5);
         assert!(median(&mut []).is_nan());
-        let v: Vec<f32> = (0..1001).map(|k| if k % 2 == 0 { 1.0 } else { -1.0 }).collect();
+        let v: Vec<f32> = (0..1001)
+            .map(|k| if k % 2 == 0 { 1.0 } else { -1.0 })
+            .collect();
         assert!((robust_sigma(&v, 1) - 1.4826).abs() < 1e-6);
     }
 
@@ -1431,7 +1542,9 @@ mod tests {
 
     #[test]
     fn components_are_eight_connected() {
-        let m = [true, false, false, false, true, false, false, false, true, false, false, true];
+        let m = [
+            true, false, false, false, true, false, false, false, true, false, false, true,
+        ];
         let c = components(&m, 4, 3);
         assert_eq!(c.len(), 2);
     }

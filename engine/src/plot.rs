@@ -301,7 +301,14 @@ pub fn draw_chart(c: &mut Canvas<'_>, rect: [f32; 4], chart: &Chart) {
         annotate::text(c, x - 0.5 * w, py1 + 20.0, 12.0, MUTED, &s);
     }
     let w = annotate::text_width(13.0, &chart.x_label);
-    annotate::text(c, 0.5 * (px0 + px1) - 0.5 * w, py1 + 40.0, 13.0, MUTED, &chart.x_label);
+    annotate::text(
+        c,
+        0.5 * (px0 + px1) - 0.5 * w,
+        py1 + 40.0,
+        13.0,
+        MUTED,
+        &chart.x_label,
+    );
 
     // Bands, column by column so adjacent segments never blend twice.
     for b in &chart.bands {
@@ -389,7 +396,12 @@ pub fn draw_chart(c: &mut Canvas<'_>, rect: [f32; 4], chart: &Chart) {
         x -= 26.0;
         match kind {
             0 => {
-                let solid = [color[0], color[1], color[2], color[3].saturating_mul(2).max(70)];
+                let solid = [
+                    color[0],
+                    color[1],
+                    color[2],
+                    color[3].saturating_mul(2).max(70),
+                ];
                 annotate::fill_rect(c, x, y - 6.0, x + 20.0, y + 5.0, solid);
             }
             1 => annotate::line(c, [x, y], [x + 20.0, y], 2.0, color),
@@ -503,48 +515,95 @@ impl MmToPx {
 /// a white tab beside it.
 pub fn draw_markers(c: &mut Canvas<'_>, at: &MmToPx, markers: &[Marker]) {
     let [mx0, my0, mx1, my1] = at.clip;
+    let mut boxes = Vec::new();
     for m in markers {
         let (x, y) = (at.px(m.x_mm), at.py(m.y_mm));
-        let halo = [255, 255, 255, 210];
         let (bx0, by0, bx1, by1) = match m.bbox_mm {
             Some([a, b, c0, d]) => {
                 let pad = 3.0;
-                (at.px(a) - pad, at.py(d) - pad, at.px(b) + pad, at.py(c0) + pad)
+                (
+                    at.px(a) - pad,
+                    at.py(d) - pad,
+                    at.px(b) + pad,
+                    at.py(c0) + pad,
+                )
             }
             None => (x - 7.0, y - 7.0, x + 7.0, y + 7.0),
         };
         let (bx0, bx1) = (bx0.max(mx0 + 1.0), bx1.min(mx1 - 1.0));
         let (by0, by1) = (by0.max(my0 + 1.0), by1.min(my1 - 1.0));
-        if bx1 <= bx0 || by1 <= by0 {
+        boxes.push((bx1 > bx0 && by1 > by0).then_some([bx0, by0, bx1, by1]));
+    }
+    for (m, b) in markers.iter().zip(&boxes) {
+        let Some([bx0, by0, bx1, by1]) = *b else {
             continue;
-        }
+        };
         for (a, b) in [
             ([bx0, by0], [bx1, by0]),
             ([bx1, by0], [bx1, by1]),
             ([bx1, by1], [bx0, by1]),
             ([bx0, by1], [bx0, by0]),
         ] {
-            annotate::line(c, a, b, 4.0, halo);
+            annotate::line(c, a, b, 4.0, [255, 255, 255, 210]);
             annotate::line(c, a, b, 2.0, m.color);
         }
-        if !m.label.is_empty() {
-            let tw = annotate::text_width(12.0, &m.label);
-            let mut lx = bx1 + 6.0;
-            if lx + tw + 6.0 > mx1 {
-                lx = bx0 - tw - 8.0;
-            }
-            let lx = lx.max(mx0 + 4.0);
-            let ly = (by0 + 12.0).clamp(my0 + 16.0, my1 - 6.0);
-            annotate::fill_rect(c, lx - 4.0, ly - 13.0, lx + tw + 4.0, ly + 4.0, [255, 255, 255, 225]);
-            annotate::text(c, lx, ly, 12.0, m.color, &m.label);
+    }
+    // Labels on white tabs beside their boxes, placed where they cover no other label and,
+    // where possible, no other small box.
+    let small: Vec<[f32; 4]> = boxes
+        .iter()
+        .flatten()
+        .filter(|b| (b[2] - b[0]) < 0.5 * (mx1 - mx0))
+        .copied()
+        .collect();
+    let mut placed: Vec<[f32; 4]> = Vec::new();
+    let hits =
+        |r: &[f32; 4], o: &[f32; 4]| r[0] < o[2] && o[0] < r[2] && r[1] < o[3] && o[1] < r[3];
+    for (m, b) in markers.iter().zip(&boxes) {
+        let Some([bx0, by0, bx1, by1]) = *b else {
+            continue;
+        };
+        if m.label.is_empty() {
+            continue;
         }
+        let tw = annotate::text_width(12.0, &m.label);
+        let (w, h) = (tw + 8.0, 17.0);
+        let inside = |r: [f32; 4]| {
+            r[0] >= mx0 + 2.0 && r[2] <= mx1 - 2.0 && r[1] >= my0 + 2.0 && r[3] <= my1 - 2.0
+        };
+        let candidates = [
+            [bx1 + 4.0, by0, bx1 + 4.0 + w, by0 + h],
+            [bx0 - 4.0 - w, by0, bx0 - 4.0, by0 + h],
+            [bx0, by0 - 4.0 - h, bx0 + w, by0 - 4.0],
+            [bx0, by1 + 4.0, bx0 + w, by1 + 4.0 + h],
+            [bx1 + 4.0, by1 - h, bx1 + 4.0 + w, by1],
+            [bx0 - 4.0 - w, by1 - h, bx0 - 4.0, by1],
+        ];
+        let free = |r: &[f32; 4], strict: bool| {
+            inside(*r)
+                && !placed.iter().any(|p| hits(r, p))
+                && (!strict || !small.iter().any(|s| hits(r, s)))
+        };
+        let r = candidates
+            .iter()
+            .find(|r| free(r, true))
+            .or_else(|| candidates.iter().find(|r| free(r, false)))
+            .copied()
+            .unwrap_or_else(|| {
+                let x = (bx1 + 4.0).min(mx1 - 2.0 - w).max(mx0 + 2.0);
+                let y = by0.clamp(my0 + 2.0, my1 - 2.0 - h);
+                [x, y, x + w, y + h]
+            });
+        annotate::fill_rect(c, r[0], r[1], r[2], r[3], [255, 255, 255, 230]);
+        annotate::text(c, r[0] + 4.0, r[3] - 4.5, 12.0, m.color, &m.label);
+        placed.push(r);
     }
 }
 
 /// Draws a map figure `width` pixels wide (the height follows the grid's aspect).
 pub fn map_image(fig: &MapFigure<'_>, width: u32) -> Image {
     let (nx, ny) = (fig.map.nx.max(1), fig.map.ny.max(1));
-    let (left, right, top, bottom) = (70.0f32, 130.0f32, 68.0f32, 56.0f32);
+    let (left, right, top, bottom) = (70.0f32, 150.0f32, 84.0f32, 56.0f32);
     let s = ((width as f32 - left - right) / nx as f32).max(0.25);
     let map_h = s * ny as f32;
     let height = (top + map_h + bottom).ceil() as u32;
@@ -567,7 +626,12 @@ pub fn map_image(fig: &MapFigure<'_>, width: u32) -> Image {
         let j = ny - 1 - j_from_top.min(ny - 1);
         for px in ix0..ix1.min(width) {
             let i = ((((px as f32 + 0.5) - left) / s) as usize).min(nx - 1);
-            let v = fig.map.data.get(j * fig.map.nx + i).copied().unwrap_or(f32::NAN) as f64;
+            let v = fig
+                .map
+                .data
+                .get(j * fig.map.nx + i)
+                .copied()
+                .unwrap_or(f32::NAN) as f64;
             let rgba = if !v.is_finite() {
                 NO_DATA
             } else if fig.neutral_below.is_some_and(|t| v <= t) {
@@ -614,7 +678,14 @@ pub fn map_image(fig: &MapFigure<'_>, width: u32) -> Image {
     }
     let xl = "X (mm)";
     let w = annotate::text_width(13.0, xl);
-    annotate::text(&mut c, 0.5 * (mx0 + mx1) - 0.5 * w, my1 + 40.0, 13.0, MUTED, xl);
+    annotate::text(
+        &mut c,
+        0.5 * (mx0 + mx1) - 0.5 * w,
+        my1 + 40.0,
+        13.0,
+        MUTED,
+        xl,
+    );
     annotate::text(&mut c, 16.0, my0 - 6.0, 13.0, MUTED, "Y (mm)");
 
     // Colour bar.
@@ -638,10 +709,17 @@ pub fn map_image(fig: &MapFigure<'_>, width: u32) -> Image {
         for &t in &ct {
             let y = cy1 - ((t - lo) / span) as f32 * (cy1 - cy0);
             annotate::line(&mut c, [cx1, y], [cx1 + 4.0, y], 1.0, AXIS);
-            annotate::text(&mut c, cx1 + 7.0, y + 4.0, 12.0, MUTED, &tick_label(t, step_of(&ct)));
+            annotate::text(
+                &mut c,
+                cx1 + 7.0,
+                y + 4.0,
+                12.0,
+                MUTED,
+                &tick_label(t, step_of(&ct)),
+            );
         }
         let lw = annotate::text_width(12.0, &fig.colorbar_label);
-        let lx = (cx0 + 0.5 * (cx1 - cx0) - 0.5 * lw).min(width as f32 - lw - 6.0);
+        let lx = (width as f32 - lw - 10.0).min(cx0).max(mx1 + 4.0);
         annotate::text(&mut c, lx, cy0 - 8.0, 12.0, TEXT, &fig.colorbar_label);
     }
 
@@ -673,7 +751,11 @@ mod tests {
     fn chart_draws_deterministically() {
         let chart = Chart {
             title: "t".into(),
-            series: vec![Series::line("a", [0, 0, 255, 255], vec![(1.0, 1.0), (2.0, 3.0), (3.0, f64::NAN)])],
+            series: vec![Series::line(
+                "a",
+                [0, 0, 255, 255],
+                vec![(1.0, 1.0), (2.0, 3.0), (3.0, f64::NAN)],
+            )],
             integer_x: true,
             ..Chart::default()
         };
@@ -705,7 +787,7 @@ mod tests {
         };
         let img = map_image(&fig, 600);
         assert_eq!(img.width, 600);
-        // 400 px across 100 nodes -> 4 px a node, 200 px for 50 rows, plus margins.
-        assert_eq!(img.height, 68 + 200 + 56);
+        // 380 px across 100 nodes -> 3.8 px a node, 190 px for 50 rows, plus margins.
+        assert_eq!(img.height, 84 + 190 + 56);
     }
 }

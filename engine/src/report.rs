@@ -325,7 +325,9 @@ pub fn write_report(
     let mut overview = None;
     if let Some(mut fig) = stats::deviation_map_figure(&st) {
         fig.title = "Anomalies over the build".into();
-        fig.subtitle = "outlined on the largest |T - nominal| per node; streak and gouge boxes span the lines".into();
+        fig.subtitle =
+            "gouges, lifting and pockets outlined on the largest |T \u{2212} nominal| per node"
+                .into();
         fig.markers = det
             .anomalies
             .iter()
@@ -365,7 +367,9 @@ pub fn write_report(
             };
             let mut img = maps::render_map(&map, &store.header().grid, &mo);
             draw_layer_flags(&mut img, store, &det, layer);
-            let path = out.join("maps").join(format!("layer-{layer:04}-{}.png", channel.name()));
+            let path = out
+                .join("maps")
+                .join(format!("layer-{layer:04}-{}.png", channel.name()));
             img.save_png(&path)?;
             images.push(path.clone());
             files.push((channel, path));
@@ -416,9 +420,10 @@ h3{font-size:15px;margin:18px 0 8px;color:var(--head)}
 p.note{color:var(--muted);font-size:13.5px;margin:6px 0 12px}
 .cards{display:grid;grid-template-columns:repeat(auto-fit,minmax(170px,1fr));gap:12px;margin:0 0 20px}
 .card{background:#fff;border:1px solid var(--line);border-radius:10px;padding:12px 16px}
-.card .k{color:var(--muted);font-size:12px;text-transform:uppercase;letter-spacing:.6px}
-.card .v{font-size:21px;font-weight:600;margin-top:2px;white-space:nowrap}
-.card .v small{font-size:13px;color:var(--muted);font-weight:400}
+.card .k{color:var(--muted);font-size:12.5px;letter-spacing:.2px}
+.card .v{font-size:22px;font-weight:600;margin-top:2px}
+.card .v small{font-size:12.5px;color:var(--muted);font-weight:400}
+.card .d{font-size:12.5px;color:var(--muted);margin-top:2px}
 .cols{display:grid;grid-template-columns:1fr 1fr;gap:20px}
 table{border-collapse:collapse;width:100%;font-size:13.5px}
 th,td{padding:6px 10px;border-bottom:1px solid var(--line);text-align:left;vertical-align:top}
@@ -455,7 +460,9 @@ fn num(v: Option<f64>, d: usize) -> String {
         Some(v) if v.is_finite() => {
             let s = format!("{v:.d$}");
             match s.strip_prefix('-') {
-                Some(r) if r.chars().any(|c| c.is_ascii_digit() && c != '0') => format!("\u{2212}{r}"),
+                Some(r) if r.chars().any(|c| c.is_ascii_digit() && c != '0') => {
+                    format!("\u{2212}{r}")
+                }
                 Some(r) => r.to_string(),
                 None => s,
             }
@@ -492,11 +499,19 @@ fn kv(rows: &[(&str, String)]) -> String {
 
 fn preset_caption(p: Preset) -> &'static str {
     match p {
-        Preset::Raw => "Raw z-height volume (figure 4.7): grayscale, every value shown, -200..200 \u{b5}m.",
-        Preset::Enhanced => "Enhanced volume (figure 4.8): values within \u{b1}30 \u{b5}m hidden; low blue, high red.",
-        Preset::Geometry => "As-built geometry (figure 4.9): the registered part mask, powder removed.",
+        Preset::Raw => {
+            "Raw z-height volume (figure 4.7): grayscale, every value shown, -200..200 \u{b5}m."
+        }
+        Preset::Enhanced => {
+            "Enhanced volume (figure 4.8): values within \u{b1}30 \u{b5}m hidden; low blue, high red."
+        }
+        Preset::Geometry => {
+            "As-built geometry (figure 4.9): the registered part mask, powder removed."
+        }
         Preset::Overlay => "Enhanced volume over the as-built geometry (figure 4.10).",
-        Preset::Thickness => "Powder layer thickness volume (figure 4.12): 60 \u{b1} 30 \u{b5}m hidden.",
+        Preset::Thickness => {
+            "Powder layer thickness volume (figure 4.12): 60 \u{b1} 30 \u{b5}m hidden."
+        }
     }
 }
 
@@ -517,9 +532,19 @@ fn page(
     let grid = h.grid;
     let cal = &h.calibration;
     let layers = store.layers();
-    let (first, last) = (layers.first().copied().unwrap_or(0), layers.last().copied().unwrap_or(0));
-    let name = if st.name.is_empty() { "unnamed build".to_string() } else { st.name.clone() };
-    let material = manifest.map(|m| m.material.clone()).filter(|m| !m.is_empty()).unwrap_or_else(|| "\u{2013}".into());
+    let (first, last) = (
+        layers.first().copied().unwrap_or(0),
+        layers.last().copied().unwrap_or(0),
+    );
+    let name = if st.name.is_empty() {
+        "unnamed build".to_string()
+    } else {
+        st.name.clone()
+    };
+    let material = manifest
+        .map(|m| m.material.clone())
+        .filter(|m| !m.is_empty())
+        .unwrap_or_else(|| "\u{2013}".into());
     let cal_num = |k: &str| cal.get(k).and_then(|v| v.as_f64());
     let mut s = String::new();
     let _ = write!(
@@ -539,26 +564,38 @@ fn page(
     // Cards.
     let drift_last = st.layers.last().and_then(|l| l.height_drift_um);
     let count = |k: Kind| det.anomalies_of(k).count();
-    let t_out_mean = if st.layers.is_empty() {
-        None
-    } else {
-        Some(100.0 * st.layers.iter().map(|l| l.thickness_outside).sum::<f64>() / st.layers.len() as f64)
+    let mean_of = |f: &dyn Fn(&stats::LayerSummary) -> f64| {
+        (!st.layers.is_empty())
+            .then(|| 100.0 * st.layers.iter().map(f).sum::<f64>() / st.layers.len() as f64)
+    };
+    let t_out_powder = mean_of(&|l| l.thickness_outside_powder);
+    let t_out_all = mean_of(&|l| l.thickness_outside);
+    let drift_rate = match (st.layers.first(), st.layers.last()) {
+        (Some(a), Some(b)) if b.n > a.n => match (a.height_drift_um, b.height_drift_um) {
+            (Some(x), Some(y)) => Some((y - x) / (b.n - a.n) as f64),
+            _ => None,
+        },
+        _ => None,
     };
     let _ = write!(
         s,
         "<div class=\"cards\">\
-<div class=\"card\"><div class=\"k\">Layers</div><div class=\"v\">{} <small>{first}\u{2013}{last}</small></div></div>\
-<div class=\"card\"><div class=\"k\">Grid</div><div class=\"v\">{} \u{d7} {} <small>nodes</small></div></div>\
-<div class=\"card\"><div class=\"k\">Build height drift</div><div class=\"v\">{} <small>\u{b5}m at layer {last}</small></div></div>\
-<div class=\"card\"><div class=\"k\">T outside \u{b1}{:.1} \u{b5}m</div><div class=\"v\">{} <small>% of nodes (mean)</small></div></div>\
-<div class=\"card\"><div class=\"k\">Anomalies</div><div class=\"v\">{} <small>{} streak \u{b7} {} gouge \u{b7} {} lifting \u{b7} {} pocket</small></div></div>\
+<div class=\"card\"><div class=\"k\">Layers</div><div class=\"v\">{}</div><div class=\"d\">layers {first}\u{2013}{last}, {:.0} \u{b5}m nominal</div></div>\
+<div class=\"card\"><div class=\"k\">Grid</div><div class=\"v\">{} \u{d7} {}</div><div class=\"d\">nodes at {:.0} \u{b5}m</div></div>\
+<div class=\"card\"><div class=\"k\">Build height drift</div><div class=\"v\">{} <small>\u{b5}m</small></div><div class=\"d\">at layer {last}; {} \u{b5}m a layer since layer {first}</div></div>\
+<div class=\"card\"><div class=\"k\">Powder T outside \u{b1}{:.1} \u{b5}m</div><div class=\"v\">{} <small>%</small></div><div class=\"d\">of powder nodes, mean over layers ({} % with parts)</div></div>\
+<div class=\"card\"><div class=\"k\">Anomalies</div><div class=\"v\">{}</div><div class=\"d\">{} streak \u{b7} {} gouge \u{b7} {} lifting \u{b7} {} pocket</div></div>\
 </div>\n",
         layers.len(),
+        st.nominal_layer_um,
         grid.nx,
         grid.ny,
+        grid.spacing_mm * 1000.0,
         num(drift_last, 0),
+        num(drift_rate, 1),
         st.tolerance_um,
-        num(t_out_mean, 1),
+        num(t_out_powder, 1),
+        num(t_out_all, 1),
         det.anomalies.len(),
         count(Kind::Streak),
         count(Kind::Gouge),
@@ -572,7 +609,7 @@ fn page(
         || "\u{2013}".into(),
         |m| {
             format!(
-                "along {} , first layer {}, {}",
+                "along {}, first layer {}, {}",
                 match m.spread.axis {
                     stereoct_ingest::manifest::Axis::X => "X",
                     stereoct_ingest::manifest::Axis::Y => "Y",
@@ -588,11 +625,20 @@ fn page(
     let build_rows = vec![
         ("Name", esc(&name)),
         ("Material", esc(&material)),
-        ("Layers", format!("{} complete ({first}\u{2013}{last})", layers.len())),
-        ("Nominal layer thickness", format!("{:.1} \u{b5}m", st.nominal_layer_um)),
+        (
+            "Layers",
+            format!("{} complete ({first}\u{2013}{last})", layers.len()),
+        ),
+        (
+            "Nominal layer thickness",
+            format!("{:.1} \u{b5}m", st.nominal_layer_um),
+        ),
         (
             "Platform drop",
-            manifest.map_or_else(|| "\u{2013}".into(), |m| format!("{:.1} \u{b5}m per layer", m.platform_drop_um)),
+            manifest.map_or_else(
+                || "\u{2013}".into(),
+                |m| format!("{:.1} \u{b5}m per layer", m.platform_drop_um),
+            ),
         ),
         (
             "Grid",
@@ -618,23 +664,47 @@ fn page(
         ),
         ("Spread", esc(&spread)),
     ];
-    let mm = |k: &str, unit: &str, d: usize| cal_num(k).map_or_else(|| "\u{2013}".into(), |v| format!("{} {unit}", num(Some(v), d)));
+    let mm = |k: &str, unit: &str, d: usize| {
+        cal_num(k).map_or_else(
+            || "\u{2013}".into(),
+            |v| format!("{} {unit}", num(Some(v), d)),
+        )
+    };
     let cal_rows = vec![
         ("Baseline B", mm("baseline_mm", "mm", 1)),
         ("Focal length f", mm("focal_length_px", "px", 0)),
         ("Working distance Z", mm("working_distance_mm", "mm", 1)),
-        ("Reprojection error \u{3b5}", mm("reprojection_error_px", "px", 3)),
-        ("Sub-pixel interpolation error", mm("interpolation_error_px", "px", 3)),
-        ("Pointwise Z error", cal_num("z_error_um").map_or_else(|| "\u{2013}".into(), |v| format!("\u{b1}{v:.1} \u{b5}m"))),
+        (
+            "Reprojection error \u{3b5}",
+            mm("reprojection_error_px", "px", 3),
+        ),
+        (
+            "Sub-pixel interpolation error",
+            mm("interpolation_error_px", "px", 3),
+        ),
+        (
+            "Pointwise Z error",
+            cal_num("z_error_um")
+                .map_or_else(|| "\u{2013}".into(), |v| format!("\u{b1}{v:.1} \u{b5}m")),
+        ),
         (
             "Metric uncertainty (two maps)",
-            cal_num("metric_error_um").map_or_else(|| "\u{2013}".into(), |v| format!("\u{b1}{v:.1} \u{b5}m")),
+            cal_num("metric_error_um")
+                .map_or_else(|| "\u{2013}".into(), |v| format!("\u{b1}{v:.1} \u{b5}m")),
         ),
         (
             "With platform drop (\u{b1}0.2 %)",
-            cal_num("metric_error_with_platform_um").map_or_else(|| "\u{2013}".into(), |v| format!("\u{b1}{v:.1} \u{b5}m")),
+            cal_num("metric_error_with_platform_um")
+                .map_or_else(|| "\u{2013}".into(), |v| format!("\u{b1}{v:.1} \u{b5}m")),
         ),
-        ("Tolerance used for T", format!("\u{b1}{:.1} \u{b5}m ({})", st.tolerance_um, esc(&st.tolerance_source))),
+        (
+            "Tolerance used for T",
+            format!(
+                "\u{b1}{:.1} \u{b5}m ({})",
+                st.tolerance_um,
+                esc(&st.tolerance_source)
+            ),
+        ),
     ];
     let _ = write!(
         s,
@@ -664,7 +734,15 @@ fn page(
                 a.last_layer,
                 hex(kind_color(a.kind)),
                 a.kind.name(),
-                esc(&a.layer_text()),
+                if layer_maps.iter().any(|(l, _)| *l == a.first_layer) {
+                    format!(
+                        "<a href=\"#layer-{}\">{}</a>",
+                        a.first_layer,
+                        esc(&a.layer_text())
+                    )
+                } else {
+                    esc(&a.layer_text())
+                },
                 a.x_mm,
                 a.y_mm,
                 bb[0],
@@ -702,7 +780,13 @@ fn page(
             esc(&backend.unwrap_or_default())
         );
         for (p, path) in renders {
-            let _ = write!(s, "<figure>{}<figcaption><b>{}</b> \u{2014} {}</figcaption></figure>", img(out, path, p.name()), p.name(), preset_caption(*p));
+            let _ = write!(
+                s,
+                "<figure>{}<figcaption><b>{}</b> \u{2014} {}</figcaption></figure>",
+                img(out, path, p.name()),
+                p.name(),
+                preset_caption(*p)
+            );
         }
         s.push_str("</div>");
     }
@@ -715,11 +799,28 @@ fn page(
             .flags
             .iter()
             .filter(|f| f.layer == *layer && f.kind != Kind::Streak)
-            .map(|f| format!("{} at ({:.1}, {:.1}) mm, {} \u{b5}m", f.kind.name(), f.x_mm, f.y_mm, num(Some(f.amplitude_um), 0)))
+            .map(|f| {
+                format!(
+                    "{} at ({:.1}, {:.1}) mm, {} \u{b5}m",
+                    f.kind.name(),
+                    f.x_mm,
+                    f.y_mm,
+                    num(Some(f.amplitude_um), 0)
+                )
+            })
             .collect();
-        let _ = write!(s, "<h3 id=\"layer-{layer}\">Layer {layer}</h3><p class=\"note\">{}</p><div class=\"grid2\">", esc(&kinds.join("; ")));
+        let _ = write!(
+            s,
+            "<h3 id=\"layer-{layer}\">Layer {layer}</h3><p class=\"note\">{}</p><div class=\"grid2\">",
+            esc(&kinds.join("; "))
+        );
         for (ch, path) in files {
-            let _ = write!(s, "<figure>{}<figcaption>{}, layer {layer}</figcaption></figure>", img(out, path, &format!("layer {layer} {}", ch.name())), maps::channel_label(*ch));
+            let _ = write!(
+                s,
+                "<figure>{}<figcaption>{}, layer {layer}</figcaption></figure>",
+                img(out, path, &format!("layer {layer} {}", ch.name())),
+                maps::channel_label(*ch)
+            );
         }
         s.push_str("</div>");
     }
@@ -728,16 +829,30 @@ fn page(
     // Plots.
     s.push_str("<section id=\"plots\"><h2>Statistics plots</h2>");
     let caption = |name: &str| match name {
-        "build_height.png" => "Incremental build height in parts against the nominal N \u{d7} layer thickness (figure 3.11), and its drift.",
-        "thickness.png" => "Powder layer thickness per layer: parts and powder, mean with 1st\u{2013}99th percentile whiskers.",
+        "build_height.png" => {
+            "Incremental build height in parts against the nominal N \u{d7} layer thickness (figure 3.11), and its drift."
+        }
+        "thickness.png" => {
+            "Powder layer thickness per layer: parts and powder, mean with 1st\u{2013}99th percentile whiskers."
+        }
         "densification.png" => "Material densification per layer, parts and powder.",
         "fused_thickness.png" => "Fused layer thickness per layer, parts and powder.",
-        "thickness_deviation_map.png" => "Where the powder thickness deviates most: the largest |T \u{2212} nominal| per node over the build.",
+        "thickness_deviation_map.png" => {
+            "Where the powder thickness deviates most: the largest |T \u{2212} nominal| per node over the build."
+        }
         _ => "",
     };
     for p in plots {
-        let file = p.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
-        let _ = write!(s, "<figure class=\"wide\">{}<figcaption>{}</figcaption></figure>", img(out, p, &file), caption(&file));
+        let file = p
+            .file_name()
+            .map(|f| f.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let _ = write!(
+            s,
+            "<figure class=\"wide\">{}<figcaption>{}</figcaption></figure>",
+            img(out, p, &file),
+            caption(&file)
+        );
     }
     s.push_str("</section>\n");
 
@@ -770,7 +885,7 @@ fn page(
     let p = &det.params;
     let _ = write!(
         s,
-        "<footer>Detection thresholds: streak \u{2265} max({:.0} \u{b5}m, {:.0}\u{3c3}); gouge \u{2265} max({:.0} \u{b5}m, {:.0}\u{3c3}) below the running median, {}\u{2013}{} layers; pocket \u{2264} \u{2212}{:.0} \u{b5}m over \u{2265} {:.1} mm\u{b2}; lifting rises \u{2265} {:.0} \u{b5}m and stays \u{2265} {:.0} \u{b5}m for \u{2265} {} layers. stereoct {}.</footer>\n",
+        "<footer>Detection thresholds: streak \u{2265} max({:.0} \u{b5}m, {:.0}\u{3c3}); gouge \u{2265} max({:.0} \u{b5}m, {:.0}\u{3c3}) below the line\u{2019}s running upper quartile over layers, {}\u{2013}{} layers; pocket \u{2264} \u{2212}{:.0} \u{b5}m over \u{2265} {:.1} mm\u{b2}; lifting: the part (or powder) surface rises \u{2265} {:.0} \u{b5}m against its own history and stays \u{2265} {:.0} \u{b5}m up for \u{2265} {} consecutive layers (thresholds grow with the layer\u{2019}s noise). stereoct {}.</footer>\n",
         p.streak_min_um,
         p.streak_sigmas,
         p.gouge_min_um,

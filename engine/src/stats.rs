@@ -136,7 +136,11 @@ pub fn nominal_layer_um(store: &Store) -> f64 {
 /// manifest's calibration, else 12 um (Table 3.1's +-12.0 um).
 pub fn tolerance_um(store: &Store) -> (f64, String) {
     let cal = &store.header().calibration;
-    let num = |k: &str| cal.get(k).and_then(|v| v.as_f64()).filter(|v| v.is_finite() && *v > 0.0);
+    let num = |k: &str| {
+        cal.get(k)
+            .and_then(|v| v.as_f64())
+            .filter(|v| v.is_finite() && *v > 0.0)
+    };
     if let Some(v) = num("metric_error_um") {
         return (v, "calibration metric_error_um".into());
     }
@@ -220,8 +224,14 @@ pub fn compute(store: &Store, tick: &dyn Fn(u32)) -> Result<BuildStats, StoreErr
         let (densification, _) = split(Channel::Densification)?;
         let (fused_thickness, _) = split(Channel::FusedThickness)?;
         let (height, _) = split(Channel::Height)?;
-        let mut part = Counter { outside: 0, total: 0 };
-        let mut powder = Counter { outside: 0, total: 0 };
+        let mut part = Counter {
+            outside: 0,
+            total: 0,
+        };
+        let mut powder = Counter {
+            outside: 0,
+            total: 0,
+        };
         for (k, (&t, &g)) in t_map.data.iter().zip(&geometry.data).enumerate() {
             if !t.is_finite() {
                 continue;
@@ -291,7 +301,11 @@ impl BuildStats {
         let _ = writeln!(
             s,
             "{}: nominal layer {:.1} um, tolerance +-{:.1} um ({})",
-            if self.name.is_empty() { "build" } else { &self.name },
+            if self.name.is_empty() {
+                "build"
+            } else {
+                &self.name
+            },
             self.nominal_layer_um,
             self.tolerance_um,
             self.tolerance_source
@@ -315,9 +329,7 @@ impl BuildStats {
             "F part",
             "T out %"
         );
-        let bracket = |m: &Summary| {
-            format!("{} [{}, {}]", f1(m.mean), f0(m.p1), f0(m.p99))
-        };
+        let bracket = |m: &Summary| format!("{} [{}, {}]", f1(m.mean), f0(m.p1), f0(m.p99));
         for l in &self.layers {
             let _ = writeln!(
                 s,
@@ -445,19 +457,19 @@ pub fn build_height_chart(stats: &BuildStats) -> Vec<Chart> {
     let top = Chart {
         title: "Incremental build height in parts vs nominal".into(),
         subtitle: format!(
-            "mean H over part nodes, band +-1 std; nominal N x {:.0} µm",
+            "mean H over part nodes, band \u{b1}1 std; nominal N \u{d7} {:.0} µm",
             stats.nominal_layer_um
         ),
         x_label: "layer".into(),
         y_label: "build height H (µm)".into(),
         integer_x: true,
         bands: vec![plot::Band {
-            label: "+-1 std".into(),
+            label: "\u{b1}1 std".into(),
             color: [31, 119, 180, 60],
             points: band,
         }],
         series: vec![
-            Series::line("nominal N x layer", GREY, nominal).dashed(),
+            Series::line("nominal N \u{d7} layer", GREY, nominal).dashed(),
             Series::line("measured mean H", BLUE, mean).with_markers(),
         ],
         ..Chart::default()
@@ -465,12 +477,12 @@ pub fn build_height_chart(stats: &BuildStats) -> Vec<Chart> {
     let tol = stats.tolerance_um;
     let bottom = Chart {
         title: "Build height drift".into(),
-        subtitle: format!("mean H - nominal; shaded: +-{tol:.1} µm metric uncertainty"),
+        subtitle: format!("mean H \u{2212} nominal; shaded: \u{b1}{tol:.1} µm metric uncertainty"),
         x_label: "layer".into(),
         y_label: "drift (µm)".into(),
         integer_x: true,
         bands: vec![plot::Band {
-            label: format!("+-{tol:.1} µm"),
+            label: format!("\u{b1}{tol:.1} µm"),
             color: [120, 120, 120, 45],
             points: x.iter().map(|&x| (x, -tol, tol)).collect(),
         }],
@@ -530,7 +542,7 @@ pub fn metric_chart(
             _ => (0.0, 1.0),
         };
         chart.bands.push(plot::Band {
-            label: format!("nominal {n:.0} +-{tol:.1} µm"),
+            label: format!("nominal {n:.0} \u{b1} {tol:.1} µm"),
             color: [120, 120, 120, 45],
             points: vec![(x0, n - tol, n + tol), (x1, n - tol, n + tol)],
         });
@@ -555,16 +567,16 @@ pub fn deviation_map_figure(stats: &BuildStats) -> Option<MapFigure<'_>> {
     Some(MapFigure {
         title: "Largest powder-thickness deviation per node".into(),
         subtitle: format!(
-            "max over layers {a}-{b} of |T - {:.0} µm|; nodes within +-{:.1} µm never left tolerance",
+            "max over layers {a}\u{2013}{b} of |T \u{2212} {:.0} µm|; the tolerance is \u{b1}{:.1} µm",
             stats.nominal_layer_um, stats.tolerance_um
         ),
         map,
         grid: stats.grid,
         colormap: Colormap::Viridis,
         range: [0.0, hi],
-        colorbar_label: "max |T - nominal| (µm)".into(),
+        colorbar_label: "max |T \u{2212} nominal| (µm)".into(),
         markers: Vec::new(),
-        neutral_below: Some(stats.tolerance_um),
+        neutral_below: None,
     })
 }
 
@@ -578,7 +590,10 @@ pub fn write_plots(stats: &BuildStats, dir: &Path) -> Result<Vec<PathBuf>, PlotE
         out.push(path);
         Ok(())
     };
-    save(PLOT_FILES[0], plot::charts_image(&build_height_chart(stats), 1000, 760))?;
+    save(
+        PLOT_FILES[0],
+        plot::charts_image(&build_height_chart(stats), 1000, 760),
+    )?;
     let nom = stats.nominal_layer_um;
     save(
         PLOT_FILES[1],
