@@ -8,6 +8,7 @@ use stereoct_ingest::synth::{self, SynthParams};
 
 use stereoct_engine::export::{self, ExportOptions, Format};
 use stereoct_engine::render::{Marcher, Preset, RenderSpec};
+use stereoct_engine::report::{self, ReportOptions};
 use stereoct_ingest::store::Channel;
 
 use crate::{CmdResult, ingest_cmd, progress, render_cmd};
@@ -119,6 +120,23 @@ pub fn run(args: &DemoArgs) -> CmdResult {
         v.bytes / 1_000_000,
         t0.elapsed().as_secs_f64(),
         exports.display()
+    );
+
+    // The reviewer's report: summary, uncertainty, renders, maps, plots, anomalies.
+    let t0 = std::time::Instant::now();
+    let report = report::write_report(
+        &store,
+        &ReportOptions::new(args.out.join("report")),
+        Some(&marcher),
+        &|_| {},
+    )
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    println!(
+        "report: {} anomalies, {} images in {:.1} s -> {}",
+        report.detection.anomalies.len(),
+        report.images.len(),
+        t0.elapsed().as_secs_f64(),
+        report.index.display()
     );
     println!("next:   stereoct info {}", store_path.display());
     Ok(())

@@ -14,6 +14,8 @@ mod export_cmd;
 mod ingest_cmd;
 mod maps_cmd;
 mod render_cmd;
+mod report_cmd;
+mod stats_cmd;
 mod uncertainty_cmd;
 
 #[derive(Parser, Debug)]
@@ -44,7 +46,11 @@ enum Command {
     Maps(maps_cmd::MapsArgs),
     /// Measurement uncertainty of the stereo set-up and of the metrics
     Uncertainty(uncertainty_cmd::UncertaintyArgs),
-    /// The main job on the built-in sample: synthesise, ingest, render, export
+    /// Per-layer statistics of T, D, F and H (table, --json, --csv) and their plots
+    Stats(stats_cmd::StatsArgs),
+    /// A self-contained HTML report: summary, uncertainty, renders, maps, plots, anomalies
+    Report(report_cmd::ReportArgs),
+    /// The main job on the built-in sample: synthesise, ingest, render, export, report
     Demo(demo::DemoArgs),
     /// Timing table of the ingest path (parsing, resampling, whole ingest)
     Bench(bench_cmd::BenchArgs),
@@ -170,6 +176,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Synth(a) => run_synth(a),
+        Command::Stats(a) => stats_cmd::run_stats(a),
+        Command::Report(a) => report_cmd::run_report(a),
         Command::Demo(a) => demo::run(a),
         Command::Bench(a) => bench_cmd::run_bench(a),
         Command::Ingest(a) => ingest_cmd::run_ingest(a),

@@ -30,7 +30,8 @@ struct Built {
 }
 
 fn make(name: &str, layers: u32, seed: u64, preset: Preset, surfaces: SurfaceFormat) -> Built {
-    let dir = std::env::temp_dir().join(format!("stereoct-report-{name}-{}", std::process::id()));
+    // Under the target directory, replaced on every run: disk use stays bounded.
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("report-{name}"));
     let _ = std::fs::remove_dir_all(&dir);
     let params = SynthParams {
         layers,
@@ -245,6 +246,18 @@ fn noise(a: u64, b: u64) -> f64 {
 /// measurement noise on every surface, a 20 x 12 mm part densifying by 90 um; the part
 /// grows by `f_um` a layer, the platform drops 60 um.
 fn clean_store(path: &Path, layers: u32, f_um: f64) -> Grid {
+    let manifest = serde_json::json!({"name": "clean", "layer_thickness_um": 60.0});
+    store_with(path, layers, f_um, manifest, &|_, _, _| 0.0)
+}
+
+/// [`clean_store`] with `extra(layer, i, j)` um added to both surfaces and this manifest.
+fn store_with(
+    path: &Path,
+    layers: u32,
+    f_um: f64,
+    manifest: Value,
+    extra: &dyn Fn(u32, usize, usize) -> f64,
+) -> Grid {
     let grid = Grid {
         origin_mm: [0.0, 0.0],
         spacing_mm: 0.24,
@@ -255,7 +268,7 @@ fn clean_store(path: &Path, layers: u32, f_um: f64) -> Grid {
         grid,
         layer_spacing_mm: 0.06,
         first_layer: 1,
-        manifest: serde_json::json!({"name": "clean", "layer_thickness_um": 60.0}),
+        manifest,
         calibration: serde_json::json!({"z_error_um": 6.0, "metric_error_um": 12.0}),
     };
     let mut store = Store::create(path, header, true).unwrap();
@@ -279,11 +292,11 @@ fn clean_store(path: &Path, layers: u32, f_um: f64) -> Grid {
                 let k = (j * grid.nx + i) as u64;
                 let cell = ((i / 4) as u64) * 1000 + (j / 4) as u64;
                 let texture = 10.0 * (2.0 * hash(layer as u64 * 7 + 1, cell) - 1.0);
-                let u = texture + 2.5 * noise(layer as u64 * 11 + 2, k);
+                let u = texture + 2.5 * noise(layer as u64 * 11 + 2, k) + extra(layer, i, j);
                 zu.set(i, j, (u / 1000.0) as f32);
                 let fz = if part(i, j) {
                     mask.data[j * grid.nx + i] = 255;
-                    part_top_um + 2.5 * noise(layer as u64 * 13 + 3, k)
+                    part_top_um + 2.5 * noise(layer as u64 * 13 + 3, k) + extra(layer, i, j)
                 } else {
                     u
                 };
@@ -331,6 +344,64 @@ fn nothing_planted_nothing_flagged() {
         "{:?}",
         d.noise
     );
+}
+
+#[test]
+fn streaks_run_along_the_spread_axis_of_the_manifest() {
+    // Spread along Y: a blade scratch is a column of constant X. A 12 um ridge at x = 120
+    // nodes (28.8 mm), growing, and a 50 um groove at x = 40 (9.6 mm) in layers 4-6 only.
+    let params = SynthParams::default();
+    let mut manifest = serde_json::to_value(synth::manifest_for(&params)).unwrap();
+    manifest["spread"]["axis"] = serde_json::json!("y");
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("y.zarr");
+    let extra = |layer: u32, i: usize, _j: usize| {
+        let ridge = (8.0 + layer as f64) * (-((i as f64 - 120.0) / 1.5).powi(2)).exp();
+        let gouge = if (4..=6).contains(&layer) {
+            -50.0 * (-((i as f64 - 40.0) / 1.4).powi(2)).exp()
+        } else {
+            0.0
+        };
+        ridge + gouge
+    };
+    store_with(&path, 10, 60.0, manifest, &extra);
+    let store = Store::open(&path).unwrap();
+    let d = detect::detect(&store, &DetectParams::default(), &|_| {}).unwrap();
+    assert_eq!(d.spread_axis, "y");
+    let near_x = |fl: &Flag, x: f64| (fl.x_mm - x).abs() <= 0.5;
+    assert_eq!(
+        layers_of(&d, Kind::Streak, |fl| near_x(fl, 28.8)),
+        (1..=10).collect::<Vec<_>>()
+    );
+    assert_eq!(
+        layers_of(&d, Kind::Gouge, |fl| near_x(fl, 9.6)),
+        vec![4, 5, 6]
+    );
+    for fl in &d.flags {
+        assert!(
+            (fl.kind == Kind::Streak && near_x(fl, 28.8))
+                || (fl.kind == Kind::Gouge && near_x(fl, 9.6)),
+            "unexpected flag {fl:?}"
+        );
+        // Lines along Y span the grid's Y extent.
+        assert!(fl.bbox_mm[2] <= 0.01 && fl.bbox_mm[3] >= 35.0, "{fl:?}");
+    }
+}
+
+#[test]
+fn an_empty_store_gives_an_empty_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("empty.zarr");
+    clean_store(&path, 0, 60.0);
+    let store = Store::open(&path).unwrap();
+    let opts = ReportOptions::new(dir.path().join("report"));
+    let s = report::write_report(&store, &opts, Some(&Marcher::Cpu), &|_| {}).unwrap();
+    assert!(s.detection.anomalies.is_empty() && s.stats.layers.is_empty());
+    let html = std::fs::read_to_string(&s.index).unwrap();
+    assert!(html.contains("No anomalies flagged"));
+    for src in img_sources(&html) {
+        image::open(dir.path().join("report").join(&src)).unwrap();
+    }
 }
 
 #[test]

@@ -547,14 +547,14 @@ fn page(
         .unwrap_or_else(|| "\u{2013}".into());
     let cal_num = |k: &str| cal.get(k).and_then(|v| v.as_f64());
     let mut s = String::new();
-    let _ = write!(
+    let _ = writeln!(
         s,
-        "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n<title>Stereo-CT report \u{b7} {}</title>\n<style>{CSS}</style>\n<script>{SCRIPT}</script>\n</head>\n<body data-images-ok=\"pending\">\n",
+        "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n<title>Stereo-CT report \u{b7} {}</title>\n<style>{CSS}</style>\n<script>{SCRIPT}</script>\n</head>\n<body data-images-ok=\"pending\">",
         esc(&name)
     );
-    let _ = write!(
+    let _ = writeln!(
         s,
-        "<header><div class=\"wrap\"><h1>Stereo-CT build report</h1><div class=\"sub\">{} \u{b7} {} \u{b7} layers {first}\u{2013}{last} \u{b7} store <code style=\"background:rgba(255,255,255,.12);color:#fff\">{}</code></div></div></header>\n",
+        "<header><div class=\"wrap\"><h1>Stereo-CT build report</h1><div class=\"sub\">{} \u{b7} {} \u{b7} layers {first}\u{2013}{last} \u{b7} store <code style=\"background:rgba(255,255,255,.12);color:#fff\">{}</code></div></div></header>",
         esc(&name),
         esc(&material),
         esc(&store.path().display().to_string())
@@ -577,7 +577,7 @@ fn page(
         },
         _ => None,
     };
-    let _ = write!(
+    let _ = writeln!(
         s,
         "<div class=\"cards\">\
 <div class=\"card\"><div class=\"k\">Layers</div><div class=\"v\">{}</div><div class=\"d\">layers {first}\u{2013}{last}, {:.0} \u{b5}m nominal</div></div>\
@@ -585,7 +585,7 @@ fn page(
 <div class=\"card\"><div class=\"k\">Build height drift</div><div class=\"v\">{} <small>\u{b5}m</small></div><div class=\"d\">at layer {last}; {} \u{b5}m a layer since layer {first}</div></div>\
 <div class=\"card\"><div class=\"k\">Powder T outside \u{b1}{:.1} \u{b5}m</div><div class=\"v\">{} <small>%</small></div><div class=\"d\">of powder nodes, mean over layers ({} % with parts)</div></div>\
 <div class=\"card\"><div class=\"k\">Anomalies</div><div class=\"v\">{}</div><div class=\"d\">{} streak \u{b7} {} gouge \u{b7} {} lifting \u{b7} {} pocket</div></div>\
-</div>\n",
+</div>",
         layers.len(),
         st.nominal_layer_um,
         grid.nx,
@@ -706,9 +706,9 @@ fn page(
             ),
         ),
     ];
-    let _ = write!(
+    let _ = writeln!(
         s,
-        "<section id=\"build\"><div class=\"cols\"><div><h2>Build</h2>{}</div><div><h2>Calibration and uncertainty</h2>{}<p class=\"note\">Z error = Z\u{b2} (\u{394}D + \u{3b5}) / (B f); a metric built from two maps carries twice that (chapters 2 and 3).</p></div></div></section>\n",
+        "<section id=\"build\"><div class=\"cols\"><div><h2>Build</h2>{}</div><div><h2>Calibration and uncertainty</h2>{}<p class=\"note\">Z error = Z\u{b2} (\u{394}D + \u{3b5}) / (B f); a metric built from two maps carries twice that (chapters 2 and 3).</p></div></div></section>",
         kv(&build_rows),
         kv(&cal_rows)
     );
@@ -759,8 +759,9 @@ fn page(
     if let Some(p) = overview {
         let _ = write!(
             s,
-            "<figure class=\"wide\">{}<figcaption>Gouges, lifting and pockets outlined over the map of the largest powder-thickness deviation per node (light grey: never outside \u{b1}{:.1} \u{b5}m).</figcaption></figure>",
+            "<figure class=\"wide\">{}<figcaption>Gouges, lifting and pockets outlined over the map of the largest powder-thickness deviation per node over the build (|T \u{2212} {:.0} \u{b5}m|; the metric uncertainty is \u{b1}{:.1} \u{b5}m). Streaks are marked on the layer maps below.</figcaption></figure>",
             img(out, p, "anomaly overview"),
+            st.nominal_layer_um,
             st.tolerance_um
         );
     }
@@ -883,9 +884,9 @@ fn page(
     s.push_str("</tbody></table></div></section>\n");
 
     let p = &det.params;
-    let _ = write!(
+    let _ = writeln!(
         s,
-        "<footer>Detection thresholds: streak \u{2265} max({:.0} \u{b5}m, {:.0}\u{3c3}); gouge \u{2265} max({:.0} \u{b5}m, {:.0}\u{3c3}) below the line\u{2019}s running upper quartile over layers, {}\u{2013}{} layers; pocket \u{2264} \u{2212}{:.0} \u{b5}m over \u{2265} {:.1} mm\u{b2}; lifting: the part (or powder) surface rises \u{2265} {:.0} \u{b5}m against its own history and stays \u{2265} {:.0} \u{b5}m up for \u{2265} {} consecutive layers (thresholds grow with the layer\u{2019}s noise). stereoct {}.</footer>\n",
+        "<footer>Detection thresholds: streak \u{2265} max({:.0} \u{b5}m, {:.0}\u{3c3}); gouge \u{2265} max({:.0} \u{b5}m, {:.0}\u{3c3}) below the line\u{2019}s running upper quartile over layers, {}\u{2013}{} layers; pocket \u{2264} \u{2212}{:.0} \u{b5}m over \u{2265} {:.1} mm\u{b2}; lifting: the part (or powder) surface rises \u{2265} {:.0} \u{b5}m against its own history and stays \u{2265} {:.0} \u{b5}m up for \u{2265} {} consecutive layers (thresholds grow with the layer\u{2019}s noise). stereoct {}.</footer>",
         p.streak_min_um,
         p.streak_sigmas,
         p.gouge_min_um,
