@@ -23,10 +23,20 @@ enum OnOff {
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
-enum BackendArg {
+pub enum BackendArg {
     Auto,
     Gpu,
     Cpu,
+}
+
+impl BackendArg {
+    pub fn backend(self) -> Backend {
+        match self {
+            BackendArg::Auto => Backend::Auto,
+            BackendArg::Gpu => Backend::Gpu,
+            BackendArg::Cpu => Backend::Cpu,
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -42,7 +52,7 @@ enum ProjectionArg {
     Perspective,
 }
 
-fn parse_size(s: &str) -> Result<[u32; 2], String> {
+pub fn parse_size(s: &str) -> Result<[u32; 2], String> {
     let (w, h) = s
         .split_once(['x', 'X'])
         .ok_or_else(|| format!("expected WxH, got {s:?}"))?;
@@ -258,11 +268,7 @@ fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
         spec.geometry.overlay = matches!(g, OnOff::On);
     }
     if let Some(b) = a.backend {
-        spec.backend = match b {
-            BackendArg::Auto => Backend::Auto,
-            BackendArg::Gpu => Backend::Gpu,
-            BackendArg::Cpu => Backend::Cpu,
-        };
+        spec.backend = b.backend();
     }
     if let Some(m) = a.mode {
         spec.transfer.mode = match m {

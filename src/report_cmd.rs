@@ -3,36 +3,13 @@
 
 use std::path::PathBuf;
 
-use clap::ValueEnum;
 use serde_json::json;
-use stereoct_engine::render::{Backend, Marcher, RenderError};
+use stereoct_engine::render::{Marcher, RenderError};
 use stereoct_engine::report::{self, ReportOptions};
 use stereoct_ingest::store::Store;
 
+use crate::render_cmd::{BackendArg, parse_size};
 use crate::{CmdResult, Failure};
-
-#[derive(Clone, Copy, Debug, ValueEnum)]
-enum BackendArg {
-    Auto,
-    Gpu,
-    Cpu,
-}
-
-fn parse_size(s: &str) -> Result<[u32; 2], String> {
-    let (w, h) = s
-        .split_once(['x', 'X'])
-        .ok_or_else(|| format!("expected WxH, got {s:?}"))?;
-    let n = |t: &str| {
-        t.trim()
-            .parse::<u32>()
-            .map_err(|_| format!("expected WxH, got {s:?}"))
-    };
-    let size = [n(w)?, n(h)?];
-    if size.iter().any(|v| !(16..=8192).contains(v)) {
-        return Err(format!("image size {s} must be 16-8192 a side"));
-    }
-    Ok(size)
-}
 
 #[derive(clap::Args, Debug)]
 pub struct ReportArgs {
@@ -66,11 +43,7 @@ pub fn run_report(a: &ReportArgs) -> CmdResult {
     let marcher = if a.no_renders {
         None
     } else {
-        let backend = match a.backend {
-            BackendArg::Auto => Backend::Auto,
-            BackendArg::Gpu => Backend::Gpu,
-            BackendArg::Cpu => Backend::Cpu,
-        };
+        let backend = a.backend.backend();
         Some(Marcher::open(backend).map_err(|e| match e {
             RenderError::Usage(m) => Failure::Usage(m),
             other => Failure::Runtime(other.into()),
