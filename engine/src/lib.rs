@@ -12,6 +12,7 @@ pub mod export;
 pub mod gpu;
 pub mod maps;
 pub mod plot;
+pub mod png;
 pub mod render;
 pub mod report;
 pub mod scene;

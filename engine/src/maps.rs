@@ -194,21 +194,7 @@ impl MapImage {
             path: path.to_path_buf(),
             msg,
         };
-        let img = self
-            .to_image()
-            .ok_or_else(|| err("image buffer has the wrong size".into()))?;
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
-        }
-        let tmp = path.with_extension("png.partial");
-        if let Err(e) = img.save_with_format(&tmp, image::ImageFormat::Png) {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(err(e.to_string()));
-        }
-        std::fs::rename(&tmp, path).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            err(e.to_string())
-        })
+        crate::png::write_rgba(path, self.width, self.height, &self.rgba).map_err(err)
     }
 }
 

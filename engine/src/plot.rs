@@ -78,15 +78,7 @@ impl Image {
             path: path.to_path_buf(),
             msg,
         };
-        let img = image::RgbaImage::from_raw(self.width, self.height, self.rgba.clone())
-            .ok_or_else(|| enc("image buffer has the wrong size".into()))?;
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|e| PlotError::io(dir, e))?;
-        }
-        let tmp = path.with_extension("png.partial");
-        img.save_with_format(&tmp, image::ImageFormat::Png)
-            .map_err(|e| enc(e.to_string()))?;
-        std::fs::rename(&tmp, path).map_err(|e| PlotError::io(path, e))
+        crate::png::write_rgba(path, self.width, self.height, &self.rgba).map_err(enc)
     }
 }
 

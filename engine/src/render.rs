@@ -609,13 +609,5 @@ pub fn save_png(frame: &Frame, path: &Path) -> Result<(), RenderError> {
         path: path.display().to_string(),
         msg,
     };
-    let img = image::RgbaImage::from_raw(frame.width, frame.height, frame.rgba.clone())
-        .ok_or_else(|| out_err("frame buffer has the wrong size".into()))?;
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| out_err(e.to_string()))?;
-    }
-    let tmp = path.with_extension("png.partial");
-    img.save_with_format(&tmp, image::ImageFormat::Png)
-        .map_err(|e| out_err(e.to_string()))?;
-    std::fs::rename(&tmp, path).map_err(|e| out_err(e.to_string()))
+    crate::png::write_rgba(path, frame.width, frame.height, &frame.rgba).map_err(out_err)
 }
