@@ -514,10 +514,13 @@ pub fn ingest(
     };
     let layers: Vec<u32> = (first..=last).collect();
     for batch in layers.chunks(opts.batch.max(1)) {
-        let read: Vec<Resampled> = batch
+        // Collect every result before looking at errors: rayon's short-circuiting collect
+        // reports whichever failure finishes first, and the error must not depend on timing.
+        let read: Vec<Result<Resampled>> = batch
             .par_iter()
             .map(|&layer| read_layer(&m, build_dir, layer, &params, &opts.limits))
-            .collect::<Result<_>>()?;
+            .collect();
+        let read: Vec<Resampled> = read.into_iter().collect::<Result<_>>()?;
         for r in read {
             let met = metrics::compute(&r.unfused, &r.fused, &below, drop_mm, r.thickness.as_ref());
             let data = LayerData {

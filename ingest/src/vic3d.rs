@@ -311,6 +311,10 @@ pub fn parse_csv(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<PointC
             }
             Ok(rows)
         })
+        // Gather all chunks first so the error reported is the first bad line, not whichever
+        // chunk failed first.
+        .collect::<Vec<Result<_>>>()
+        .into_iter()
         .collect::<Result<_>>()?;
     let rows: Vec<Row> = parsed.into_iter().flatten().collect();
     if rows.is_empty() {
@@ -452,6 +456,24 @@ mod tests {
             err(&text)
                 .starts_with("s.csv:5:9: column \"Y\": expected a number, found an empty cell")
         );
+    }
+
+    #[test]
+    fn first_bad_line_wins_across_parallel_chunks() {
+        // Bad rows far apart land in different parse chunks; the earlier one must be reported
+        // every time, whichever chunk finishes first.
+        let mut text = String::from("X,Y,Z,sigma\n");
+        for i in 0..60_000 {
+            let z = match i {
+                20_000 => "bad".to_string(),
+                50_000 => "worse".to_string(),
+                _ => format!("{}", i as f64 * 1e-6),
+            };
+            text.push_str(&format!("{},{},{z},0.01\n", i % 300, i / 300));
+        }
+        for _ in 0..8 {
+            assert!(err(&text).starts_with("s.csv:20002:"), "{}", err(&text));
+        }
     }
 
     #[test]
