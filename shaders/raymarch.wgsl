@@ -1,6 +1,15 @@
 // Front-to-back emission-absorption ray marching through a quantised build volume, with
-// empty-space skipping over a BVH of occupied boxes. Mirrors engine/src/cpu.rs line by line;
-// change both together.
+// empty-space skipping on a grid of occupied bricks (3-D DDA) or over a BVH of occupied
+// boxes. Mirrors engine/src/cpu.rs line by line; change both together.
+
+// Pipeline constants, set from the frame's flags (engine/src/gpu.rs). Software adapters run
+// both sides of a branch under a lane mask, so features a frame does not use are compiled
+// out rather than branched around.
+override MODE: u32 = 0u;        // 0 composite, 1 MIP, 2 MinIP
+override SKIP: u32 = 0u;        // 0 brute force, 1 BVH, 2 brick grid
+override GEOMETRY: bool = false;
+override CLIP: bool = false;
+override JITTER: bool = false;
 
 // Keep in sync with RayParams in engine/src/scene.rs.
 struct Params {
@@ -17,6 +26,7 @@ struct Params {
     background: vec4<f32>,
     geometry: vec4<f32>,
     misc: vec4<f32>,
+    grid: vec4<u32>,
 }
 
 // Keep in sync with GpuNode / GpuBox in engine/src/scene.rs.
@@ -34,10 +44,8 @@ struct Box3 {
     pad1: u32,
 }
 
-const FLAG_SKIP: u32 = 1u;
-const FLAG_JITTER: u32 = 2u;
-const FLAG_GEOMETRY: u32 = 4u;
 const STACK: u32 = 64u;
+const BRICK: vec3<u32> = vec3<u32>(4u, 4u, 4u);
 const MAX_SAMPLES: u32 = 1048576u;
 const LUT_LEN: u32 = 1024u;
 const INTERVALS: u32 = 8u;
@@ -49,6 +57,7 @@ const INTERVALS: u32 = 8u;
 @group(0) @binding(4) var<storage, read> nodes: array<Node>;
 @group(0) @binding(5) var<storage, read> boxes: array<Box3>;
 @group(0) @binding(6) var<storage, read_write> out_rgb: array<vec4<f32>>;
+@group(0) @binding(7) var<storage, read> cells: array<u32>;
 
 fn pcg(v: u32) -> u32 {
     let state = v * 747796405u + 2891336453u;
@@ -64,6 +73,10 @@ struct Ray {
     o: vec3<f32>,
     d: vec3<f32>,
     inv: vec3<f32>,
+    // Origin and direction in voxel units from the box corner: a sample's voxel is
+    // floor(ov + dv * t), with no division per sample.
+    ov: vec3<f32>,
+    dv: vec3<f32>,
 }
 
 fn safe_inv(d: f32) -> f32 {
@@ -97,6 +110,8 @@ fn camera_ray(px: u32, py: u32) -> Ray {
         ray.d = p.cam_forward.xyz;
     }
     ray.inv = vec3<f32>(safe_inv(ray.d.x), safe_inv(ray.d.y), safe_inv(ray.d.z));
+    ray.ov = (ray.o - p.box_min.xyz) / p.voxel.xyz;
+    ray.dv = ray.d / p.voxel.xyz;
     return ray;
 }
 
@@ -156,6 +171,11 @@ fn collect(r: Ray, t: f32, list: ptr<function, array<vec2<f32>, 8>>) -> u32 {
     return n;
 }
 
+fn occupied(c: vec3<u32>) -> bool {
+    let i = (c.z * p.grid.y + c.y) * p.grid.x + c.x;
+    return ((cells[i >> 5u] >> (i & 31u)) & 1u) != 0u;
+}
+
 fn lut_index(q: u32) -> u32 {
     return ((q - 1u) * (LUT_LEN - 1u) + 32767u) / 65534u;
 }
@@ -175,15 +195,16 @@ struct Acc {
     found: bool,
 }
 
-fn sample(r: Ray, t: f32, acc: ptr<function, Acc>) {
-    let pos = r.o + r.d * t;
-    let cn = p.clip.xyz;
-    if (any(cn != vec3<f32>(0.0)) && dot(cn, pos) > p.clip.w) {
+// The voxel a sample at t reads (clamped into the volume).
+fn voxel(r: Ray, t: f32) -> vec3<u32> {
+    let hi = vec3<f32>(f32(p.dims.x - 1u), f32(p.dims.y - 1u), f32(p.dims.z - 1u));
+    return vec3<u32>(min(max(floor(r.ov + r.dv * t), vec3<f32>(0.0)), hi));
+}
+
+fn sample(r: Ray, t: f32, ijk: vec3<u32>, acc: ptr<function, Acc>) {
+    if (CLIP && dot(p.clip.xyz, r.o + r.d * t) > p.clip.w) {
         return;
     }
-    let f = floor((pos - p.box_min.xyz) / p.voxel.xyz);
-    let hi = vec3<f32>(f32(p.dims.x - 1u), f32(p.dims.y - 1u), f32(p.dims.z - 1u));
-    let ijk = vec3<u32>(min(max(f, vec3<f32>(0.0)), hi));
     let idx = (ijk.z * p.dims.y + ijk.y) * p.dims.x + ijk.x;
     let q = value_at(idx);
     var sigma_v = 0.0;
@@ -193,11 +214,10 @@ fn sample(r: Ray, t: f32, acc: ptr<function, Acc>) {
         sigma_v = e.w;
         col_v = e.xyz;
     }
-    let mode = p.image.z;
-    if (mode != 0u) {
+    if (MODE != 0u) {
         if (sigma_v > 0.0) {
             var better = q < (*acc).best;
-            if (mode == 1u) { better = q > (*acc).best; }
+            if (MODE == 1u) { better = q > (*acc).best; }
             if (!(*acc).found || better) {
                 (*acc).best = q;
                 (*acc).found = true;
@@ -206,7 +226,7 @@ fn sample(r: Ray, t: f32, acc: ptr<function, Acc>) {
         return;
     }
     var sigma_g = 0.0;
-    if ((p.dims.w & FLAG_GEOMETRY) != 0u && geometry_at(idx) != 0u) {
+    if (GEOMETRY && geometry_at(idx) != 0u) {
         sigma_g = p.geometry.w;
     }
     let sigma = sigma_v + sigma_g;
@@ -229,7 +249,7 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
     }
     let step = p.voxel.w;
     var jit = 0.5;
-    if ((p.dims.w & FLAG_JITTER) != 0u) {
+    if (JITTER) {
         jit = jitter(px, py);
     }
     var acc: Acc;
@@ -238,9 +258,34 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
     acc.best = 0u;
     acc.found = false;
     let stop = p.misc.x;
-    let composite = p.image.z == 0u;
+    let composite = MODE == 0u;
     var taken = 0u;
-    if ((p.dims.w & FLAG_SKIP) != 0u) {
+    if (SKIP == 2u) {
+        // Samples stay on the brute-force grid t_enter + (k + jit) * step. One whose voxel
+        // lies in a clear brick is skipped along with the rest of the ray's path through
+        // that brick (which, up to rounding at its faces, reads only that brick's voxels).
+        let idv = p.voxel.xyz * r.inv;
+        var k = 0.0;
+        var steps = 0u;
+        loop {
+            let tk = t_enter + (k + jit) * step;
+            if (tk >= t_exit || steps >= MAX_SAMPLES) { break; }
+            steps = steps + 1u;
+            let ijk = voxel(r, tk);
+            let b = ijk / BRICK;
+            if (occupied(b)) {
+                sample(r, tk, ijk, &acc);
+                k = k + 1.0;
+                if (composite && acc.t < stop) { break; }
+            } else {
+                let lo = vec3<f32>(b * BRICK);
+                let far = select(lo, lo + vec3<f32>(BRICK), r.dv >= vec3<f32>(0.0));
+                let te = (far - r.ov) * idv;
+                let t_out = min(min(te.x, te.y), te.z);
+                k = max(k + 1.0, ceil((t_out - t_enter) / step - jit));
+            }
+        }
+    } else if (SKIP == 1u) {
         if (p.image.w > 0u) {
             var t = t_enter;
             var k_next = 0.0;
@@ -260,7 +305,7 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
                         let tk = t_enter + (k + jit) * step;
                         if (tk >= b || taken >= MAX_SAMPLES) { break; }
                         if (tk >= t_enter) {
-                            sample(r, tk, &acc);
+                            sample(r, tk, voxel(r, tk), &acc);
                             taken = taken + 1u;
                         }
                         k = k + 1.0;
@@ -278,7 +323,7 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
         loop {
             let tk = t_enter + (k + jit) * step;
             if (tk >= t_exit || taken >= MAX_SAMPLES) { break; }
-            sample(r, tk, &acc);
+            sample(r, tk, voxel(r, tk), &acc);
             taken = taken + 1u;
             k = k + 1.0;
             if (composite && acc.t < stop) { break; }

@@ -8,7 +8,7 @@ use clap::ValueEnum;
 use serde_json::json;
 use stereoct_engine::colormap::Colormap;
 use stereoct_engine::render::{self, Backend, FrameInfo, Marcher, Preset, RenderSpec};
-use stereoct_engine::scene::Projection;
+use stereoct_engine::scene::{Projection, Skipping};
 use stereoct_engine::tf::Mode;
 use stereoct_ingest::Manifest;
 use stereoct_ingest::store::Store;
@@ -420,11 +420,11 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
         println!("gpu adapter: none");
     }
     println!(
-        "{:<10} {:<10} {:>12} {:>12} {:>8}",
-        "preset", "skipping", "gpu ms", "cpu ms", "boxes"
+        "{:<10} {:<10} {:>12} {:>12}  skip structure",
+        "preset", "skipping", "gpu ms", "cpu ms"
     );
     for preset in [Preset::Raw, Preset::Enhanced] {
-        for skipping in [false, true] {
+        for skipping in [Skipping::Off, Skipping::Bvh, Skipping::Grid] {
             let spec = RenderSpec {
                 skipping,
                 annotate: false,
@@ -454,13 +454,27 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
             };
             // The CPU reference is slow at full size: fewer frames keep the bench short.
             let c = time(&cpu, frames.min(3))?;
+            let sc = &prepared.scene;
+            let structure = match skipping {
+                Skipping::Off => "-".to_string(),
+                Skipping::Bvh => format!("{} boxes", sc.boxes.len()),
+                Skipping::Grid if sc.cells.is_empty() => "dense: marched brute force".into(),
+                Skipping::Grid => {
+                    let [bx, by, bz, _] = sc.params.grid;
+                    let on: u32 = sc.cells.iter().map(|w| w.count_ones()).sum();
+                    format!("{on} of {} bricks", bx * by * bz)
+                }
+            };
             println!(
-                "{:<10} {:<10} {:>12} {:>12.1} {:>8}",
+                "{:<10} {:<10} {:>12} {:>12.1}  {structure}",
                 preset.name(),
-                if skipping { "bvh" } else { "brute" },
+                if skipping == Skipping::Off {
+                    "brute"
+                } else {
+                    skipping.name()
+                },
                 g,
                 c,
-                prepared.scene.boxes.len()
             );
         }
     }

@@ -4,7 +4,9 @@
 
 use rayon::prelude::*;
 
-use crate::scene::{FLAG_GEOMETRY, FLAG_JITTER, FLAG_SKIP, GpuBox, GpuNode, RayParams, Scene};
+use crate::scene::{
+    BRICK, FLAG_GEOMETRY, FLAG_GRID, FLAG_JITTER, FLAG_SKIP, GpuBox, GpuNode, RayParams, Scene,
+};
 use crate::tf::lut_index;
 use crate::volume::Packed;
 
@@ -30,6 +32,10 @@ struct Ray {
     o: [f32; 3],
     d: [f32; 3],
     inv: [f32; 3],
+    /// Origin and direction in voxel units from the box corner: a sample's voxel is
+    /// floor(ov + dv * t), with no division per sample.
+    ov: [f32; 3],
+    dv: [f32; 3],
 }
 
 fn safe_inv(d: f32) -> f32 {
@@ -79,10 +85,17 @@ fn camera_ray(p: &RayParams, px: u32, py: u32) -> Ray {
         ];
         (o, [f[0], f[1], f[2]])
     };
+    let (b, v) = (p.box_min, p.voxel);
     Ray {
         o,
         d,
         inv: [safe_inv(d[0]), safe_inv(d[1]), safe_inv(d[2])],
+        ov: [
+            (o[0] - b[0]) / v[0],
+            (o[1] - b[1]) / v[1],
+            (o[2] - b[2]) / v[2],
+        ],
+        dv: [d[0] / v[0], d[1] / v[1], d[2] / v[2]],
     }
 }
 
@@ -155,21 +168,41 @@ struct Acc {
     found: bool,
 }
 
+/// The voxel a sample at `t` reads (clamped into the volume).
 #[inline]
-fn sample(p: &RayParams, vol: &Packed, lut: &[[f32; 4]], r: &Ray, t: f32, acc: &mut Acc) {
-    let pos = [
-        r.o[0] + r.d[0] * t,
-        r.o[1] + r.d[1] * t,
-        r.o[2] + r.d[2] * t,
-    ];
+fn voxel(p: &RayParams, r: &Ray, t: f32) -> [usize; 3] {
+    std::array::from_fn(|c| {
+        let f = (r.ov[c] + r.dv[c] * t).floor();
+        (f.max(0.0) as usize).min(p.dims[c] as usize - 1)
+    })
+}
+
+#[inline]
+fn occupied(p: &RayParams, cells: &[u32], b: [usize; 3]) -> bool {
+    let i = (b[2] * p.grid[1] as usize + b[1]) * p.grid[0] as usize + b[0];
+    (cells[i >> 5] >> (i & 31)) & 1 != 0
+}
+
+#[inline]
+fn sample(
+    p: &RayParams,
+    vol: &Packed,
+    lut: &[[f32; 4]],
+    r: &Ray,
+    t: f32,
+    ijk: [usize; 3],
+    acc: &mut Acc,
+) {
     let cn = [p.clip[0], p.clip[1], p.clip[2]];
-    if cn != [0.0; 3] && cn[0] * pos[0] + cn[1] * pos[1] + cn[2] * pos[2] > p.clip[3] {
-        return;
-    }
-    let mut ijk = [0usize; 3];
-    for c in 0..3 {
-        let f = ((pos[c] - p.box_min[c]) / p.voxel[c]).floor();
-        ijk[c] = (f.max(0.0) as usize).min(p.dims[c] as usize - 1);
+    if cn != [0.0; 3] {
+        let pos = [
+            r.o[0] + r.d[0] * t,
+            r.o[1] + r.d[1] * t,
+            r.o[2] + r.d[2] * t,
+        ];
+        if cn[0] * pos[0] + cn[1] * pos[1] + cn[2] * pos[2] > p.clip[3] {
+            return;
+        }
     }
     let idx = (ijk[2] * p.dims[1] as usize + ijk[1]) * p.dims[0] as usize + ijk[0];
     let q = vol.value(idx);
@@ -240,7 +273,46 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
     let stop = p.misc[0];
     let composite = p.image[2] == 0;
     let mut taken = 0u32;
-    if p.dims[3] & FLAG_SKIP != 0 {
+    if p.dims[3] & FLAG_GRID != 0 {
+        // Samples stay on the brute-force grid t_enter + (k + jit) * step. One whose voxel
+        // lies in a clear brick is skipped along with the rest of the ray's path through
+        // that brick (which, up to rounding at its faces, reads only that brick's voxels).
+        let idv = [
+            p.voxel[0] * r.inv[0],
+            p.voxel[1] * r.inv[1],
+            p.voxel[2] * r.inv[2],
+        ];
+        let mut k = 0.0f32;
+        let mut steps = 0u32;
+        loop {
+            let tk = t_enter + (k + jit) * step;
+            if tk >= t_exit || steps >= MAX_SAMPLES {
+                break;
+            }
+            steps += 1;
+            let ijk = voxel(p, &r, tk);
+            let b = [ijk[0] / BRICK[0], ijk[1] / BRICK[1], ijk[2] / BRICK[2]];
+            if occupied(p, &scene.cells, b) {
+                sample(p, vol, &scene.lut, &r, tk, ijk, &mut acc);
+                k += 1.0;
+                if composite && acc.t < stop {
+                    break;
+                }
+            } else {
+                let mut t_out = f32::INFINITY;
+                for c in 0..3 {
+                    let lo = (b[c] * BRICK[c]) as f32;
+                    let far = if r.dv[c] >= 0.0 {
+                        lo + BRICK[c] as f32
+                    } else {
+                        lo
+                    };
+                    t_out = t_out.min((far - r.ov[c]) * idv[c]);
+                }
+                k = (k + 1.0).max(((t_out - t_enter) / step - jit).ceil());
+            }
+        }
+    } else if p.dims[3] & FLAG_SKIP != 0 {
         if p.image[3] > 0 {
             let mut t = t_enter;
             let mut k_next = 0.0f32;
@@ -260,7 +332,7 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
                             break;
                         }
                         if tk >= t_enter {
-                            sample(p, vol, &scene.lut, &r, tk, &mut acc);
+                            sample(p, vol, &scene.lut, &r, tk, voxel(p, &r, tk), &mut acc);
                             taken += 1;
                         }
                         k += 1.0;
@@ -286,7 +358,7 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
             if tk >= t_exit || taken >= MAX_SAMPLES {
                 break;
             }
-            sample(p, vol, &scene.lut, &r, tk, &mut acc);
+            sample(p, vol, &scene.lut, &r, tk, voxel(p, &r, tk), &mut acc);
             taken += 1;
             k += 1.0;
             if composite && acc.t < stop {

@@ -1,11 +1,13 @@
 //! The wgpu offscreen raymarcher: one compute pass of `shaders/raymarch.wgsl` into a
 //! storage buffer, read back to the CPU.
 
+use std::collections::HashMap;
+use std::sync::Mutex;
 use std::time::Duration;
 
 use wgpu::util::DeviceExt;
 
-use crate::scene::Scene;
+use crate::scene::{FLAG_GEOMETRY, FLAG_GRID, FLAG_JITTER, FLAG_SKIP, Scene};
 use crate::volume::Packed;
 
 pub const RAYMARCH_WGSL: &str = include_str!("../../shaders/raymarch.wgsl");
@@ -26,11 +28,60 @@ pub enum GpuError {
     Frame(String),
 }
 
-/// A device and the compiled raymarch pipeline, reusable across frames.
+/// The pipeline constants of one frame (see the `override`s in the shader).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+struct Variant {
+    mode: u32,
+    skip: u32,
+    geometry: bool,
+    clip: bool,
+    jitter: bool,
+}
+
+impl Variant {
+    fn of(scene: &Scene) -> Variant {
+        let p = &scene.params;
+        let flags = p.dims[3];
+        Variant {
+            mode: p.image[2],
+            skip: if flags & FLAG_GRID != 0 {
+                2
+            } else if flags & FLAG_SKIP != 0 {
+                1
+            } else {
+                0
+            },
+            geometry: flags & FLAG_GEOMETRY != 0,
+            clip: p.clip[..3] != [0.0; 3],
+            jitter: flags & FLAG_JITTER != 0,
+        }
+    }
+}
+
+/// The volume's buffers, kept while frames of the same [`Packed`] follow.
+struct Resident {
+    id: u64,
+    values: wgpu::Buffer,
+    geometry: wgpu::Buffer,
+}
+
+/// The output and readback buffers, kept while the frame size stays.
+struct Target {
+    bytes: u64,
+    out: wgpu::Buffer,
+    readback: wgpu::Buffer,
+}
+
+/// A device and the compiled raymarch pipelines, reusable across frames: a volume is
+/// uploaded once for all the frames rendered from it (turntables, benchmarks).
 pub struct GpuContext {
     device: wgpu::Device,
     queue: wgpu::Queue,
-    pipeline: wgpu::ComputePipeline,
+    module: wgpu::ShaderModule,
+    pipeline_layout: wgpu::PipelineLayout,
+    pipelines: Mutex<HashMap<Variant, wgpu::ComputePipeline>>,
+    resident: Mutex<Option<Resident>>,
+    target: Mutex<Option<Target>>,
     layout: wgpu::BindGroupLayout,
     pub adapter_name: String,
     pub backend: String,
@@ -103,7 +154,7 @@ impl GpuContext {
         let required_limits = wgpu::Limits {
             max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
             max_buffer_size: limits.max_buffer_size,
-            max_storage_buffers_per_shader_stage: 6,
+            max_storage_buffers_per_shader_stage: 7,
             ..wgpu::Limits::downlevel_defaults()
         };
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
@@ -138,6 +189,7 @@ impl GpuContext {
                 storage_entry(4, true),
                 storage_entry(5, true),
                 storage_entry(6, false),
+                storage_entry(7, true),
             ],
         });
         let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -145,18 +197,14 @@ impl GpuContext {
             bind_group_layouts: &[Some(&layout)],
             immediate_size: 0,
         });
-        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some("raymarch"),
-            layout: Some(&pl),
-            module: &module,
-            entry_point: Some("main"),
-            compilation_options: Default::default(),
-            cache: None,
-        });
         Ok(GpuContext {
             device,
             queue,
-            pipeline,
+            module,
+            pipeline_layout: pl,
+            pipelines: Mutex::new(HashMap::new()),
+            resident: Mutex::new(None),
+            target: Mutex::new(None),
             layout,
             adapter_name: info.name.clone(),
             backend: format!("{:?}", info.backend),
@@ -164,12 +212,43 @@ impl GpuContext {
         })
     }
 
+    /// The pipeline for a frame's constants, compiled on first use.
+    fn pipeline(&self, v: Variant) -> wgpu::ComputePipeline {
+        let mut cache = self.pipelines.lock().unwrap_or_else(|e| e.into_inner());
+        cache
+            .entry(v)
+            .or_insert_with(|| {
+                let flag = |b: bool| if b { 1.0 } else { 0.0 };
+                let constants = [
+                    ("MODE", v.mode as f64),
+                    ("SKIP", v.skip as f64),
+                    ("GEOMETRY", flag(v.geometry)),
+                    ("CLIP", flag(v.clip)),
+                    ("JITTER", flag(v.jitter)),
+                ];
+                self.device
+                    .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                        label: Some("raymarch"),
+                        layout: Some(&self.pipeline_layout),
+                        module: &self.module,
+                        entry_point: Some("main"),
+                        compilation_options: wgpu::PipelineCompilationOptions {
+                            constants: &constants,
+                            ..Default::default()
+                        },
+                        cache: None,
+                    })
+            })
+            .clone()
+    }
+
     /// Renders one frame; RGB floats row-major, top row first (as [`crate::cpu::render`]).
     pub fn render(&self, scene: &Scene, vol: &Packed) -> Result<Vec<[f32; 3]>, GpuError> {
         let [w, h, ..] = scene.params.image;
         let n_px = (w as u64) * (h as u64);
         let out_bytes = n_px * 16;
-        let needed = (vol.values.len() as u64 * 4).max(out_bytes);
+        let (value_words, geometry_words) = vol.words();
+        let needed = (value_words.len() as u64 * 4).max(out_bytes);
         if needed > self.max_buffer {
             return Err(GpuError::TooLarge {
                 needed,
@@ -193,32 +272,63 @@ impl GpuContext {
             bytemuck::bytes_of(&scene.params),
             wgpu::BufferUsages::UNIFORM,
         );
-        let values = init("values", bytemuck::cast_slice(&vol.values), storage);
-        let geometry = init("geometry", bytemuck::cast_slice(&vol.geometry), storage);
+        let mut resident = self.resident.lock().unwrap_or_else(|e| e.into_inner());
+        if resident.as_ref().is_none_or(|r| r.id != vol.id()) {
+            // Drop the old volume first: two large volumes need not fit at once.
+            *resident = None;
+            *resident = Some(Resident {
+                id: vol.id(),
+                values: init("values", bytemuck::cast_slice(value_words), storage),
+                geometry: init("geometry", bytemuck::cast_slice(geometry_words), storage),
+            });
+        }
+        let Some(res) = resident.as_ref() else {
+            return Err(GpuError::Frame("volume upload failed".into()));
+        };
         let lut = init("lut", bytemuck::cast_slice(&scene.lut), storage);
         let nodes = init("nodes", bytemuck::cast_slice(&scene.nodes), storage);
         let boxes = init("boxes", bytemuck::cast_slice(&scene.boxes), storage);
-        let out = d.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("out"),
-            size: out_bytes,
-            usage: storage | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
-        });
-        let readback = d.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("readback"),
-            size: out_bytes,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let entries: Vec<wgpu::BindGroupEntry> =
-            [&params, &values, &geometry, &lut, &nodes, &boxes, &out]
-                .iter()
-                .enumerate()
-                .map(|(k, b)| wgpu::BindGroupEntry {
-                    binding: k as u32,
-                    resource: b.as_entire_binding(),
-                })
-                .collect();
+        let cells = init("cells", bytemuck::cast_slice(&scene.cells), storage);
+        let mut target = self.target.lock().unwrap_or_else(|e| e.into_inner());
+        if target.as_ref().is_none_or(|t| t.bytes != out_bytes) {
+            *target = None;
+            *target = Some(Target {
+                bytes: out_bytes,
+                out: d.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("out"),
+                    size: out_bytes,
+                    usage: storage | wgpu::BufferUsages::COPY_SRC,
+                    mapped_at_creation: false,
+                }),
+                readback: d.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("readback"),
+                    size: out_bytes,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                }),
+            });
+        }
+        let Some(Target { out, readback, .. }) = target.as_ref() else {
+            return Err(GpuError::Frame("output buffers failed".into()));
+        };
+        let pipeline = self.pipeline(Variant::of(scene));
+        let entries: Vec<wgpu::BindGroupEntry> = [
+            &params,
+            &res.values,
+            &res.geometry,
+            &lut,
+            &nodes,
+            &boxes,
+            out,
+            &cells,
+        ]
+        .iter()
+        .enumerate()
+        .map(|(k, b)| wgpu::BindGroupEntry {
+            binding: k as u32,
+            resource: b.as_entire_binding(),
+        })
+        .collect();
         let bind = d.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("raymarch"),
             layout: &self.layout,
@@ -232,11 +342,11 @@ impl GpuContext {
                 label: Some("raymarch"),
                 timestamp_writes: None,
             });
-            pass.set_pipeline(&self.pipeline);
+            pass.set_pipeline(&pipeline);
             pass.set_bind_group(0, &bind, &[]);
             pass.dispatch_workgroups(w.div_ceil(8), h.div_ceil(8), 1);
         }
-        enc.copy_buffer_to_buffer(&out, 0, &readback, 0, out_bytes);
+        enc.copy_buffer_to_buffer(out, 0, readback, 0, out_bytes);
         self.queue.submit([enc.finish()]);
         let slice = readback.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();

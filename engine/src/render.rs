@@ -10,7 +10,7 @@ use crate::annotate::{self, Annotation, Canvas, ColorBar};
 use crate::colormap::Colormap;
 use crate::cpu;
 use crate::gpu::{GpuContext, GpuError};
-use crate::scene::{CameraSpec, Scene, SceneSpec};
+use crate::scene::{CameraSpec, Scene, SceneSpec, Skipping};
 use crate::tf::{Mode, TransferSpec, lut_index};
 use crate::volume::{Packed, Quantizer, Volume};
 
@@ -187,8 +187,8 @@ pub struct RenderSpec {
     pub background: [f32; 3],
     /// Sampling step as a fraction of the shortest voxel side (at most 0.5).
     pub step_fraction: f64,
-    /// Empty-space skipping over the BVH of occupied bricks.
-    pub skipping: bool,
+    /// Empty-space skipping: "grid" (default), "bvh" or "off" (true/false also read).
+    pub skipping: Skipping,
     /// Per-pixel jitter of the first sample, against wood-grain artefacts.
     pub jitter: bool,
     /// Draw title, colour bar, scale bar, axis triad and spread direction.
@@ -214,7 +214,7 @@ impl Default for RenderSpec {
             geometry: GeometrySpec::default(),
             background: [0.97, 0.97, 0.98],
             step_fraction: 0.5,
-            skipping: true,
+            skipping: Skipping::Grid,
             jitter: true,
             annotate: true,
             title: None,

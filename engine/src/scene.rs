@@ -1,7 +1,7 @@
 //! Everything one frame of ray marching needs, in the exact layout the shader reads:
-//! camera, volume box, quantised volume, transfer-function table and the BVH over the
-//! bricks the transfer function can make visible. Built once on the CPU and handed to
-//! either backend.
+//! camera, volume box, quantised volume, transfer-function table and the structure that
+//! skips the space the transfer function hides (a grid of occupied bricks, or a BVH over
+//! merged bricks). Built once on the CPU and handed to either backend.
 
 use bytemuck::{Pod, Zeroable};
 use glam::Vec3;
@@ -12,14 +12,71 @@ use serde::{Deserialize, Serialize};
 use crate::tf::{LUT_LEN, Mode, lut_index};
 use crate::volume::{NO_DATA, Packed};
 
-/// Bricks for empty-space skipping, in voxels (x, y, z): about 2 x 2 x 1 mm at the
-/// default 240 x 240 x 60 um voxels, so a brick is not a thin slab in world space.
-pub const BRICK: [usize; 3] = [8, 8, 8];
+/// Bricks of the skipping grid, in voxels (x, y, z); keep in sync with `BRICK` in the
+/// shader. 0.96 x 0.96 x 0.24 mm at 240 x 240 x 60 um voxels: on the sample build small
+/// bricks clip the march to the visible voxels more tightly than they cost in extra jumps
+/// (enhanced preset on lavapipe: 8^3 bricks ~145 ms a frame, 4^3 ~105 ms).
+pub const BRICK: [usize; 3] = [4, 4, 4];
+/// Bricks merged into the BVH's boxes: about 2 x 2 x 0.5 mm.
+pub const BVH_BRICK: [usize; 3] = [8, 8, 8];
+/// Above this fraction of occupied bricks the grid skips too little to pay for its checks,
+/// and the scene marches brute force.
+pub const DENSE_GRID: f64 = 0.9;
 
 /// Flag bits of [`RayParams::dims`]`[3]`.
 pub const FLAG_SKIP: u32 = 1;
 pub const FLAG_JITTER: u32 = 2;
 pub const FLAG_GEOMETRY: u32 = 4;
+pub const FLAG_GRID: u32 = 8;
+
+/// How a ray skips the space the transfer function hides.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Skipping {
+    /// Brute force: every sample from entry to exit.
+    Off,
+    /// Walk the grid of occupied bricks (3-D DDA) and sample only inside them: no stack and
+    /// little branching, which suits SIMD software adapters such as lavapipe.
+    #[default]
+    Grid,
+    /// Traverse a BVH over merged occupied boxes (fewer, larger boxes; stack-based).
+    Bvh,
+}
+
+impl Skipping {
+    pub fn name(self) -> &'static str {
+        match self {
+            Skipping::Off => "off",
+            Skipping::Grid => "grid",
+            Skipping::Bvh => "bvh",
+        }
+    }
+}
+
+// `skipping = true/false` (older specs) or a name.
+impl<'de> Deserialize<'de> for Skipping {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Skipping, D::Error> {
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = Skipping;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("\"grid\", \"bvh\", \"off\" or a boolean")
+            }
+            fn visit_bool<E: serde::de::Error>(self, v: bool) -> Result<Skipping, E> {
+                Ok(if v { Skipping::Grid } else { Skipping::Off })
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Skipping, E> {
+                match v {
+                    "grid" => Ok(Skipping::Grid),
+                    "bvh" => Ok(Skipping::Bvh),
+                    "off" => Ok(Skipping::Off),
+                    _ => Err(E::invalid_value(serde::de::Unexpected::Str(v), &self)),
+                }
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
 
 /// Uniform block of `shaders/raymarch.wgsl` (keep in sync with `struct Params` there).
 #[repr(C)]
@@ -50,6 +107,8 @@ pub struct RayParams {
     pub geometry: [f32; 4],
     /// x: transmittance below which a ray stops; y: the LUT length; z, w unused.
     pub misc: [f32; 4],
+    /// Brick grid of [`Scene::cells`]: bricks along x, y, z; w unused.
+    pub grid: [u32; 4],
 }
 
 /// A BVH node as the shader reads it (keep in sync with `struct Node`): `count == 0` is an
@@ -149,6 +208,10 @@ pub struct Scene {
     pub lut: Vec<[f32; 4]>,
     pub nodes: Vec<GpuNode>,
     pub boxes: Vec<GpuBox>,
+    /// One bit per [`BRICK`] (x fastest), set where the brick holds a voxel the transfer
+    /// function (or the geometry overlay) can make visible. Empty unless the scene skips on
+    /// the grid.
+    pub cells: Vec<u32>,
     pub framing: Framing,
 }
 
@@ -162,7 +225,7 @@ pub struct SceneSpec {
     pub mode: Mode,
     /// Sampling step as a fraction of the shortest world voxel side (<= 0.5).
     pub step_fraction: f64,
-    pub skipping: bool,
+    pub skipping: Skipping,
     pub jitter: bool,
     /// Geometry overlay colour and extinction per mm (None = off).
     pub geometry: Option<([f32; 3], f64)>,
@@ -286,8 +349,10 @@ impl Scene {
         };
 
         let mut flags = 0;
-        if s.skipping {
-            flags |= FLAG_SKIP;
+        match s.skipping {
+            Skipping::Off => {}
+            Skipping::Bvh => flags |= FLAG_SKIP,
+            Skipping::Grid => flags |= FLAG_GRID,
         }
         if s.jitter {
             flags |= FLAG_JITTER;
@@ -301,11 +366,28 @@ impl Scene {
             Some((n, d)) => [n[0] as f32, n[1] as f32, (n[2] / k) as f32, d as f32],
             None => [0.0; 4],
         };
-        let (nodes, boxes) = if s.skipping {
+        let (nodes, boxes) = if s.skipping == Skipping::Bvh {
             occupied_bvh(packed, &lut, bmin, vox, s.geometry.is_some())
         } else {
             (Vec::new(), Vec::new())
         };
+        let grid = [
+            nx.div_ceil(BRICK[0]) as u32,
+            ny.div_ceil(BRICK[1]) as u32,
+            nz.div_ceil(BRICK[2]) as u32,
+            0,
+        ];
+        let mut cells = if s.skipping == Skipping::Grid {
+            occupied_cells(packed, &lut, s.geometry.is_some())
+        } else {
+            Vec::new()
+        };
+        let total = (grid[0] * grid[1] * grid[2]) as f64;
+        let on: u32 = cells.iter().map(|w| w.count_ones()).sum();
+        if !cells.is_empty() && on as f64 > DENSE_GRID * total {
+            flags &= !FLAG_GRID;
+            cells.clear();
+        }
         let params = RayParams {
             cam_origin: [origin.x, origin.y, origin.z, persp],
             cam_right: [right.x, right.y, right.z, half_w],
@@ -320,15 +402,51 @@ impl Scene {
             background: [s.background[0], s.background[1], s.background[2], 1.0],
             geometry: [geo_rgb[0], geo_rgb[1], geo_rgb[2], geo_sigma as f32],
             misc: [0.002, LUT_LEN as f32, 0.0, 0.0],
+            grid,
         };
         Scene {
             params,
             lut,
             nodes,
             boxes,
+            cells,
             framing,
         }
     }
+}
+
+/// Whether each voxel can be visible under the transfer function (or the geometry overlay).
+fn visible_voxels(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> impl Fn(usize) -> bool {
+    let visible_q: Vec<bool> = lut.iter().map(|e| e[3] > 0.0).collect();
+    move |idx| {
+        let q = packed.value(idx);
+        (q != NO_DATA && visible_q[lut_index(q)]) || (geometry && packed.geometry(idx) != 0)
+    }
+}
+
+/// The occupancy bits of [`Scene::cells`].
+pub fn occupied_cells(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> Vec<u32> {
+    let [nx, ny, nz] = packed.dims;
+    let (bx, by, bz) = (
+        nx.div_ceil(BRICK[0]),
+        ny.div_ceil(BRICK[1]),
+        nz.div_ceil(BRICK[2]),
+    );
+    let vis = visible_voxels(packed, lut, geometry);
+    let mut bits = vec![0u32; (bx * by * bz).div_ceil(32)];
+    for k in 0..nz {
+        for j in 0..ny {
+            let row = (k * ny + j) * nx;
+            let cell_row = ((k / BRICK[2]) * by + j / BRICK[1]) * bx;
+            for i in 0..nx {
+                if vis(row + i) {
+                    let c = cell_row + i / BRICK[0];
+                    bits[c >> 5] |= 1 << (c & 31);
+                }
+            }
+        }
+    }
+    bits
 }
 
 /// Bricks the transfer function can make visible, merged into runs along x, and a BVH over
@@ -342,22 +460,19 @@ pub fn occupied_bvh(
 ) -> (Vec<GpuNode>, Vec<GpuBox>) {
     let [nx, ny, nz] = packed.dims;
     let (bx, by, bz) = (
-        nx.div_ceil(BRICK[0]),
-        ny.div_ceil(BRICK[1]),
-        nz.div_ceil(BRICK[2]),
+        nx.div_ceil(BVH_BRICK[0]),
+        ny.div_ceil(BVH_BRICK[1]),
+        nz.div_ceil(BVH_BRICK[2]),
     );
-    let visible_q: Vec<bool> = lut.iter().map(|e| e[3] > 0.0).collect();
+    let vis = visible_voxels(packed, lut, geometry);
     let mut visible = vec![false; bx * by * bz];
     for k in 0..nz {
         for j in 0..ny {
             let row = (k * ny + j) * nx;
             for i in 0..nx {
-                let idx = row + i;
-                let q = packed.value(idx);
-                let vis = (q != NO_DATA && visible_q[lut_index(q)])
-                    || (geometry && packed.geometry(idx) != 0);
-                if vis {
-                    visible[((k / BRICK[2]) * by + j / BRICK[1]) * bx + i / BRICK[0]] = true;
+                if vis(row + i) {
+                    visible[((k / BVH_BRICK[2]) * by + j / BVH_BRICK[1]) * bx + i / BVH_BRICK[0]] =
+                        true;
                 }
             }
         }
@@ -395,11 +510,11 @@ pub fn occupied_bvh(
                         }
                     }
                 }
-                let lo = [i * BRICK[0], j * BRICK[1], k * BRICK[2]];
+                let lo = [i * BVH_BRICK[0], j * BVH_BRICK[1], k * BVH_BRICK[2]];
                 let hi = [
-                    (i1 * BRICK[0]).min(nx),
-                    (j1 * BRICK[1]).min(ny),
-                    (k1 * BRICK[2]).min(nz),
+                    (i1 * BVH_BRICK[0]).min(nx),
+                    (j1 * BVH_BRICK[1]).min(ny),
+                    (k1 * BVH_BRICK[2]).min(nz),
                 ];
                 let w = |c: usize, n: usize| bmin[c] + vox[c] * n as f32;
                 boxes.push(GpuBox {
@@ -445,7 +560,8 @@ mod tests {
 
     #[test]
     fn layouts_match_the_shader() {
-        assert_eq!(std::mem::size_of::<RayParams>(), 13 * 16);
+        assert_eq!(std::mem::size_of::<RayParams>(), 14 * 16);
+        assert_eq!(std::mem::offset_of!(RayParams, grid), 13 * 16);
         assert_eq!(std::mem::size_of::<GpuNode>(), 32);
         assert_eq!(std::mem::offset_of!(GpuNode, max), 16);
         assert_eq!(std::mem::offset_of!(GpuNode, first), 28);

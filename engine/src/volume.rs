@@ -1,6 +1,7 @@
 //! The volume a render marches through: one channel of the store (or a volume built in
 //! memory), quantised linearly to 16 bits with the mapping kept, plus the geometry mask.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use stereoct_ingest::store::{Channel, Store, StoreError};
 
 /// Stored integer reserved for "no data" (NaN): fully transparent in every transfer function.
@@ -139,13 +140,15 @@ impl Volume {
 }
 
 /// The quantised volume as the raymarchers read it (GPU buffers and CPU alike): u16 values
-/// packed two to a u32 (low half first), geometry packed four to a u32.
-#[derive(Debug, Clone, PartialEq)]
+/// packed two to a u32 (low half first), geometry packed four to a u32. Immutable once
+/// built: its `id` lets a GPU context keep the uploaded copy across frames.
+#[derive(Debug, Clone)]
 pub struct Packed {
     pub dims: [usize; 3],
-    pub values: Vec<u32>,
-    pub geometry: Vec<u32>,
+    values: Vec<u32>,
+    geometry: Vec<u32>,
     pub quant: Quantizer,
+    id: u64,
 }
 
 impl Packed {
@@ -162,12 +165,24 @@ impl Packed {
                 geometry[k >> 2] |= bit << ((k & 3) * 8);
             }
         }
+        static NEXT_ID: AtomicU64 = AtomicU64::new(1);
         Packed {
             dims: v.dims,
             values,
             geometry,
             quant,
+            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
         }
+    }
+
+    /// The packed value and geometry words, as uploaded to the GPU.
+    pub fn words(&self) -> (&[u32], &[u32]) {
+        (&self.values, &self.geometry)
+    }
+
+    /// Unique per built volume (clones share it: their contents are equal).
+    pub fn id(&self) -> u64 {
+        self.id
     }
 
     #[inline]

@@ -5,7 +5,7 @@
 
 use stereoct_engine::cpu;
 use stereoct_engine::gpu::GpuContext;
-use stereoct_engine::scene::{CameraSpec, Projection, Scene, SceneSpec};
+use stereoct_engine::scene::{CameraSpec, FLAG_GRID, Projection, Scene, SceneSpec, Skipping};
 use stereoct_engine::tf::{Mode, TfPoint, TransferSpec, sigma_from_opacity};
 use stereoct_engine::volume::{Packed, Quantizer, Volume};
 
@@ -56,7 +56,7 @@ fn spec(w: u32, h: u32, camera: CameraSpec) -> SceneSpec {
         z_exaggeration: 1.0,
         mode: Mode::Composite,
         step_fraction: 0.5,
-        skipping: true,
+        skipping: Skipping::Grid,
         jitter: true,
         geometry: None,
         background: [0.0; 3],
@@ -286,35 +286,73 @@ fn skipping_matches_brute_force() {
         },
     ] {
         let mut s = spec(160, 120, camera);
-        let (with, packed) = scene(&v, &tf, &s);
-        s.skipping = false;
-        let (without, _) = scene(&v, &tf, &s);
-        assert!(!with.nodes.is_empty() && with.boxes.len() < 80 * 60 * 30 / 512);
-        let (a, b) = (cpu::render(&with, &packed), cpu::render(&without, &packed));
-        let worst = a
-            .iter()
-            .zip(&b)
-            .flat_map(|(x, y)| (0..3).map(move |c| (x[c] - y[c]).abs()))
-            .fold(0.0f32, f32::max);
-        assert!(
-            worst < 1e-5,
-            "{camera:?}: skipping differs from brute force by {worst}"
-        );
-        assert!(a.iter().any(|c| c[0] > 0.3), "nothing drawn");
-        if let Some(g) = gpu() {
-            let ga = g.render(&with, &packed).unwrap();
-            let gb = g.render(&without, &packed).unwrap();
-            let worst = ga
+        s.skipping = Skipping::Off;
+        let (without, packed) = scene(&v, &tf, &s);
+        let b = cpu::render(&without, &packed);
+        let gb = gpu().map(|g| g.render(&without, &packed).unwrap());
+        for skipping in [Skipping::Bvh, Skipping::Grid] {
+            s.skipping = skipping;
+            let (with, _) = scene(&v, &tf, &s);
+            match skipping {
+                Skipping::Bvh => {
+                    assert!(!with.nodes.is_empty() && with.boxes.len() < 80 * 60 * 30 / 512)
+                }
+                _ => {
+                    // The two blobs and the bricks they touch, not the hidden background.
+                    let on: u32 = with.cells.iter().map(|w| w.count_ones()).sum();
+                    let total: u32 = with.params.grid[..3].iter().product();
+                    assert!(with.params.dims[3] & FLAG_GRID != 0);
+                    assert!(on > 20 && on * 10 < total, "{on} of {total} bricks");
+                }
+            }
+            let a = cpu::render(&with, &packed);
+            let worst = a
                 .iter()
-                .zip(&gb)
+                .zip(&b)
                 .flat_map(|(x, y)| (0..3).map(move |c| (x[c] - y[c]).abs()))
                 .fold(0.0f32, f32::max);
             assert!(
-                worst < 1e-4,
-                "gpu {camera:?}: skipping differs from brute force by {worst}"
+                worst < 1e-5,
+                "{camera:?}: {skipping:?} differs from brute force by {worst}"
             );
+            assert!(a.iter().any(|c| c[0] > 0.3), "nothing drawn");
+            if let (Some(g), Some(gb)) = (gpu(), &gb) {
+                let ga = g.render(&with, &packed).unwrap();
+                let worst = ga
+                    .iter()
+                    .zip(gb)
+                    .flat_map(|(x, y)| (0..3).map(move |c| (x[c] - y[c]).abs()))
+                    .fold(0.0f32, f32::max);
+                assert!(
+                    worst < 1e-4,
+                    "gpu {camera:?}: {skipping:?} differs from brute force by {worst}"
+                );
+            }
         }
     }
+}
+
+#[test]
+fn dense_volumes_march_brute_force() {
+    // Everything visible: the grid would check every sample for nothing.
+    let v = volume([40, 30, 12], |i, _, _| 0.05 + i as f32 * 1e-3);
+    let tf = TransferSpec {
+        hidden_band_um: Some([0.0, 30.0]),
+        ..TransferSpec::default()
+    };
+    let (dense, _) = scene(&v, &tf, &spec(64, 48, top()));
+    assert_eq!(dense.params.dims[3] & FLAG_GRID, 0);
+    assert!(dense.cells.is_empty());
+    // Half hidden: the grid stays.
+    let v = volume([40, 30, 12], |i, _, _| if i < 20 { 0.0 } else { 0.05 });
+    let (sparse, _) = scene(&v, &tf, &spec(64, 48, top()));
+    assert_ne!(sparse.params.dims[3] & FLAG_GRID, 0);
+    let on: u32 = sparse.cells.iter().map(|w| w.count_ones()).sum();
+    assert_eq!(
+        on,
+        5 * 8 * 3,
+        "bricks of x >= 20 (4^3 bricks of a 40 x 30 x 12 grid)"
+    );
 }
 
 #[test]
