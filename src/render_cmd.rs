@@ -338,14 +338,13 @@ pub fn render_to(
         }
         Some(n) => {
             let stem = out.with_extension("");
-            for k in 0..n {
-                let mut s = spec.clone();
-                s.camera.azimuth_deg += 360.0 * k as f64 / n as f64;
-                let frame = render::render_store(store, &s, marcher, &info).map_err(render_err)?;
+            render::render_turntable(store, spec, marcher, &info, n, |k, frame| {
                 let path = PathBuf::from(format!("{}-{k:03}.png", stem.display()));
-                render::save_png(&frame, &path).map_err(render_err)?;
+                render::save_png(&frame, &path)?;
                 written.push(path);
-            }
+                Ok(())
+            })
+            .map_err(render_err)?;
         }
     }
     Ok(written)

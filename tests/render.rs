@@ -205,8 +205,32 @@ fn render_command_writes_pngs_and_rejects_bad_requests() {
         o,
     ]);
     assert_eq!(c, 0, "{e}");
-    for k in 0..3 {
-        assert!(dir.path().join(format!("a-{k:03}.png")).exists());
+    let frames: Vec<Vec<u8>> = (0..3)
+        .map(|k| std::fs::read(dir.path().join(format!("a-{k:03}.png"))).unwrap())
+        .collect();
+    // The camera turns between frames; frame 0 is the plain render at the start azimuth,
+    // a third of a turn on is the plain render there.
+    assert!(frames[0] != frames[1] && frames[1] != frames[2]);
+    let single = dir.path().join("single.png");
+    for (k, azimuth) in [(0, "-60"), (1, "60")] {
+        let (c, _, e) = run(&[
+            "render",
+            s,
+            "--size",
+            "64x48",
+            "--backend",
+            "cpu",
+            "--azimuth",
+            azimuth,
+            "--no-annotate",
+            "--out",
+            single.to_str().unwrap(),
+        ]);
+        assert_eq!(c, 0, "{e}");
+        assert!(
+            std::fs::read(&single).unwrap() == frames[k],
+            "turntable frame {k}"
+        );
     }
     // A spec file with a typo names its line.
     let spec = dir.path().join("s.toml");

@@ -540,15 +540,45 @@ pub fn render_store(
     info: &FrameInfo,
 ) -> Result<Frame, RenderError> {
     let (volume, prepared) = load(store, spec)?;
-    let rgb = marcher.march(&prepared)?;
+    finish(marcher, &volume, spec, &prepared, info)
+}
+
+fn finish(
+    marcher: &Marcher,
+    volume: &Volume,
+    spec: &RenderSpec,
+    prepared: &Prepared,
+    info: &FrameInfo,
+) -> Result<Frame, RenderError> {
+    let rgb = marcher.march(prepared)?;
     let mut frame = Frame {
         width: spec.size[0],
         height: spec.size[1],
         rgba: to_rgba8(&rgb),
         backend: marcher.describe(),
     };
-    annotate_frame(&mut frame, &volume, spec, &prepared, info);
+    annotate_frame(&mut frame, volume, spec, prepared, info);
     Ok(frame)
+}
+
+/// Renders `n` frames of `spec` around the build (azimuth + 360 k / n), loading the volume
+/// once, and hands each to `each` as it is done.
+pub fn render_turntable(
+    store: &Store,
+    spec: &RenderSpec,
+    marcher: &Marcher,
+    info: &FrameInfo,
+    n: u32,
+    mut each: impl FnMut(u32, Frame) -> Result<(), RenderError>,
+) -> Result<(), RenderError> {
+    let (volume, mut prepared) = load(store, spec)?;
+    for k in 0..n {
+        let mut s = spec.clone();
+        s.camera.azimuth_deg += 360.0 * k as f64 / n.max(1) as f64;
+        prepared.scene.set_camera(&camera_of(&s)?);
+        each(k, finish(marcher, &volume, &s, &prepared, info)?)?;
+    }
+    Ok(())
 }
 
 /// Loads the spec's volume from the store and prepares its scene.

@@ -239,6 +239,22 @@ fn v3(a: Vec3) -> [f32; 4] {
 }
 
 impl Scene {
+    /// Points the scene's camera elsewhere, keeping the volume, transfer function and
+    /// skipping structure (turntables).
+    pub fn set_camera(&mut self, camera: &CameraSpec) {
+        let p = &mut self.params;
+        let corner = |b: [f32; 4]| Vec3::new(b[0], b[1], b[2]);
+        let (rows, framing) = camera_frame(
+            corner(p.box_min),
+            corner(p.box_max),
+            p.image[0],
+            p.image[1],
+            camera,
+        );
+        [p.cam_origin, p.cam_right, p.cam_up, p.cam_forward] = rows;
+        self.framing = framing;
+    }
+
     pub fn build(
         packed: &Packed,
         box_min_mm: [f64; 3],
@@ -261,92 +277,7 @@ impl Scene {
         let bmax = bmin + vox * Vec3::new(nx as f32, ny as f32, nz as f32);
         let step = (vox.min_element() as f64 * s.step_fraction.clamp(0.01, 0.5)) as f32;
 
-        // Camera basis.
-        let (az, el) = (
-            s.camera.azimuth_deg.to_radians(),
-            s.camera.elevation_deg.to_radians(),
-        );
-        let to_eye = Vec3::new(
-            (el.cos() * az.cos()) as f32,
-            (el.cos() * az.sin()) as f32,
-            el.sin() as f32,
-        );
-        let forward = -to_eye;
-        let mut right = forward.cross(Vec3::Z);
-        if right.length_squared() < 1e-8 {
-            // Looking straight down: keep +Y up on screen by taking right from the azimuth.
-            right = Vec3::new(-(az.sin() as f32), az.cos() as f32, 0.0);
-        }
-        let right = right.normalize_or_zero();
-        let up = right.cross(forward).normalize_or_zero();
-        let center = 0.5 * (bmin + bmax);
-        let corners: Vec<Vec3> = (0..8)
-            .map(|c| {
-                Vec3::new(
-                    if c & 1 == 0 { bmin.x } else { bmax.x },
-                    if c & 2 == 0 { bmin.y } else { bmax.y },
-                    if c & 4 == 0 { bmin.z } else { bmax.z },
-                )
-            })
-            .collect();
-        let (w, h) = (s.width.max(1) as f64, s.height.max(1) as f64);
-        let aspect = w / h;
-        let zoom = s.camera.zoom.max(1e-3);
-        let radius = corners
-            .iter()
-            .map(|c| (*c - center).length())
-            .fold(0.0f32, f32::max)
-            .max(1e-3);
-        let (origin, half_w, half_h, persp, mm_per_px);
-        match s.camera.projection {
-            Projection::Orthographic => {
-                let ext_r = corners
-                    .iter()
-                    .map(|c| (*c - center).dot(right).abs())
-                    .fold(0.0f32, f32::max) as f64;
-                let ext_u = corners
-                    .iter()
-                    .map(|c| (*c - center).dot(up).abs())
-                    .fold(0.0f32, f32::max) as f64;
-                // half sizes so that the extents fill FILL_W x FILL_H of the image
-                let hh = (ext_u / FILL_H).max(ext_r / FILL_W / aspect).max(1e-3) / zoom;
-                let hw = hh * aspect;
-                half_w = hw as f32;
-                half_h = hh as f32;
-                mm_per_px = 2.0 * hh / h;
-                // Shift the view so the centre lands at CENTER_AT.
-                let du = (0.5 - CENTER_AT[0]) * 2.0 * hw;
-                let dv = (CENTER_AT[1] - 0.5) * 2.0 * hh;
-                let view_center = center + right * du as f32 + up * dv as f32;
-                origin = view_center - forward * (2.0 * radius + 1.0);
-                persp = 0.0;
-            }
-            Projection::Perspective => {
-                let tan_half = (s.camera.fov_deg.clamp(5.0, 120.0).to_radians() / 2.0).tan();
-                let fit = (radius as f64 / FILL_H).max(radius as f64 / FILL_W / aspect);
-                let dist = fit / tan_half / zoom + radius as f64;
-                half_h = tan_half as f32;
-                half_w = (tan_half * aspect) as f32;
-                mm_per_px = 2.0 * (dist - 0.0) * tan_half / h;
-                let du = (0.5 - CENTER_AT[0]) * 2.0 * tan_half * aspect * dist;
-                let dv = (CENTER_AT[1] - 0.5) * 2.0 * tan_half * dist;
-                origin = center - forward * dist as f32 + right * du as f32 + up * dv as f32;
-                persp = 1.0;
-            }
-        }
-        let screen = |d: Vec3| {
-            let v = [d.dot(right), -d.dot(up)];
-            let n = (v[0] * v[0] + v[1] * v[1]).sqrt();
-            if n < 1e-4 {
-                [0.0, 0.0]
-            } else {
-                [v[0] / n, v[1] / n]
-            }
-        };
-        let framing = Framing {
-            mm_per_px,
-            axes: [screen(Vec3::X), screen(Vec3::Y), screen(Vec3::Z)],
-        };
+        let (camera, framing) = camera_frame(bmin, bmax, s.width, s.height, &s.camera);
 
         let mut flags = 0;
         match s.skipping {
@@ -389,10 +320,10 @@ impl Scene {
             cells.clear();
         }
         let params = RayParams {
-            cam_origin: [origin.x, origin.y, origin.z, persp],
-            cam_right: [right.x, right.y, right.z, half_w],
-            cam_up: [up.x, up.y, up.z, half_h],
-            cam_forward: v3(forward),
+            cam_origin: camera[0],
+            cam_right: camera[1],
+            cam_up: camera[2],
+            cam_forward: camera[3],
             box_min: v3(bmin),
             box_max: v3(bmax),
             voxel: [vox.x, vox.y, vox.z, step],
@@ -413,6 +344,112 @@ impl Scene {
             framing,
         }
     }
+}
+
+/// The camera rows of [`RayParams`] (origin, right, up, forward) and the framing that puts
+/// the box `bmin..bmax` in a `width x height` image.
+fn camera_frame(
+    bmin: Vec3,
+    bmax: Vec3,
+    width: u32,
+    height: u32,
+    camera: &CameraSpec,
+) -> ([[f32; 4]; 4], Framing) {
+    // Camera basis.
+    let (az, el) = (
+        camera.azimuth_deg.to_radians(),
+        camera.elevation_deg.to_radians(),
+    );
+    let to_eye = Vec3::new(
+        (el.cos() * az.cos()) as f32,
+        (el.cos() * az.sin()) as f32,
+        el.sin() as f32,
+    );
+    let forward = -to_eye;
+    let mut right = forward.cross(Vec3::Z);
+    if right.length_squared() < 1e-8 {
+        // Looking straight down: keep +Y up on screen by taking right from the azimuth.
+        right = Vec3::new(-(az.sin() as f32), az.cos() as f32, 0.0);
+    }
+    let right = right.normalize_or_zero();
+    let up = right.cross(forward).normalize_or_zero();
+    let center = 0.5 * (bmin + bmax);
+    let corners: Vec<Vec3> = (0..8)
+        .map(|c| {
+            Vec3::new(
+                if c & 1 == 0 { bmin.x } else { bmax.x },
+                if c & 2 == 0 { bmin.y } else { bmax.y },
+                if c & 4 == 0 { bmin.z } else { bmax.z },
+            )
+        })
+        .collect();
+    let (w, h) = (width.max(1) as f64, height.max(1) as f64);
+    let aspect = w / h;
+    let zoom = camera.zoom.max(1e-3);
+    let radius = corners
+        .iter()
+        .map(|c| (*c - center).length())
+        .fold(0.0f32, f32::max)
+        .max(1e-3);
+    let (origin, half_w, half_h, persp, mm_per_px);
+    match camera.projection {
+        Projection::Orthographic => {
+            let ext_r = corners
+                .iter()
+                .map(|c| (*c - center).dot(right).abs())
+                .fold(0.0f32, f32::max) as f64;
+            let ext_u = corners
+                .iter()
+                .map(|c| (*c - center).dot(up).abs())
+                .fold(0.0f32, f32::max) as f64;
+            // half sizes so that the extents fill FILL_W x FILL_H of the image
+            let hh = (ext_u / FILL_H).max(ext_r / FILL_W / aspect).max(1e-3) / zoom;
+            let hw = hh * aspect;
+            half_w = hw as f32;
+            half_h = hh as f32;
+            mm_per_px = 2.0 * hh / h;
+            // Shift the view so the centre lands at CENTER_AT.
+            let du = (0.5 - CENTER_AT[0]) * 2.0 * hw;
+            let dv = (CENTER_AT[1] - 0.5) * 2.0 * hh;
+            let view_center = center + right * du as f32 + up * dv as f32;
+            origin = view_center - forward * (2.0 * radius + 1.0);
+            persp = 0.0;
+        }
+        Projection::Perspective => {
+            let tan_half = (camera.fov_deg.clamp(5.0, 120.0).to_radians() / 2.0).tan();
+            let fit = (radius as f64 / FILL_H).max(radius as f64 / FILL_W / aspect);
+            let dist = fit / tan_half / zoom + radius as f64;
+            half_h = tan_half as f32;
+            half_w = (tan_half * aspect) as f32;
+            mm_per_px = 2.0 * (dist - 0.0) * tan_half / h;
+            let du = (0.5 - CENTER_AT[0]) * 2.0 * tan_half * aspect * dist;
+            let dv = (CENTER_AT[1] - 0.5) * 2.0 * tan_half * dist;
+            origin = center - forward * dist as f32 + right * du as f32 + up * dv as f32;
+            persp = 1.0;
+        }
+    }
+    let screen = |d: Vec3| {
+        let v = [d.dot(right), -d.dot(up)];
+        let n = (v[0] * v[0] + v[1] * v[1]).sqrt();
+        if n < 1e-4 {
+            [0.0, 0.0]
+        } else {
+            [v[0] / n, v[1] / n]
+        }
+    };
+    let framing = Framing {
+        mm_per_px,
+        axes: [screen(Vec3::X), screen(Vec3::Y), screen(Vec3::Z)],
+    };
+    (
+        [
+            [origin.x, origin.y, origin.z, persp],
+            [right.x, right.y, right.z, half_w],
+            [up.x, up.y, up.z, half_h],
+            v3(forward),
+        ],
+        framing,
+    )
 }
 
 /// Whether each voxel can be visible under the transfer function (or the geometry overlay).
