@@ -241,7 +241,15 @@ fn render_command_writes_pngs_and_rejects_bad_requests() {
     .unwrap();
     let (c, _, e) = run(&["render", s, "--spec", spec.to_str().unwrap(), "--out", o]);
     assert_eq!(c, 1, "{e}");
-    assert!(e.contains("s.toml") && e.contains("opacty"), "{e}");
+    assert!(e.contains("s.toml:4:1: unknown field `opacty`"), "{e}");
+    // A bad value names its line and column in the user's file.
+    std::fs::write(&spec, "preset = \"raw\"\n\nskipping = \"fast\"\n").unwrap();
+    let (c, _, e) = run(&["render", s, "--spec", spec.to_str().unwrap(), "--out", o]);
+    assert_eq!(c, 1, "{e}");
+    assert!(
+        e.contains("s.toml:3:12: invalid value: string \"fast\""),
+        "{e}"
+    );
     for (args, code, needle) in [
         (vec!["--channel", "nope"], 2, "unknown channel"),
         (vec!["--preset", "fancy"], 2, "unknown preset"),

@@ -258,13 +258,20 @@ impl RenderSpec {
             path: path.display().to_string(),
             msg,
         };
-        let pos = |e: &toml::de::Error| {
-            e.span()
+        // path:line:col: message, the position in the user's own text.
+        let toml_err = |e: toml::de::Error| RenderError::Spec {
+            path: e
+                .span()
                 .map(|s| stereoct_ingest::manifest::line_col(text, s.start))
-                .map_or(String::new(), |(l, c)| format!("{l}:{c}: "))
+                .map_or(path.display().to_string(), |(l, c)| {
+                    format!("{}:{l}:{c}", path.display())
+                }),
+            msg: e.message().to_string(),
         };
-        let table: toml::Table =
-            toml::from_str(text).map_err(|e| err(format!("{}{}", pos(&e), e.message())))?;
+        let table: toml::Table = toml::from_str(text).map_err(toml_err)?;
+        // Check every key and value against the user's text first, so an error points at
+        // its line and column there (the merge below re-serialises the keys).
+        toml::from_str::<RenderSpec>(text).map_err(toml_err)?;
         let preset = match table.get("preset") {
             Some(toml::Value::String(s)) => Some(Preset::parse(s).ok_or_else(|| {
                 err(format!(
