@@ -3,7 +3,9 @@
 //! # Layout
 //!
 //! ```text
-//! STORE.zarr/zarr.json                root group; attributes["stereoct"]: header, layers, records
+//! STORE.zarr/zarr.json                root group; attributes["stereoct"]: header, layers
+//! STORE.zarr/records/<layer>/zarr.json  one group per layer; attributes["stereoct"]: its
+//!                                     provenance and statistics
 //! STORE.zarr/<channel>/zarr.json      one NGFF 0.5 image per channel: attributes["ome"]
 //! STORE.zarr/<channel>/0/zarr.json    that image's only level: a (nz, ny, nx) array
 //! STORE.zarr/<channel>/0/c/<z>/<j>/<i>  gzip chunks of shape (1, min(ny, 512), min(nx, 512))
@@ -27,8 +29,10 @@
 //! # Write order
 //!
 //! [`Store::write_layer`] writes the layer's chunks for every channel first (each chunk file
-//! is fsynced by the filesystem store) and only then replaces the root `zarr.json` (temp file,
-//! fsync, rename) with the layer added to `layers`. A reader, or a writer that was killed,
+//! is fsynced by the filesystem store), then its record, and only then replaces the root
+//! `zarr.json` (temp file, fsync, rename) with the layer added to `layers`. Records live in
+//! their own files so that appending a layer rewrites a root of a few bytes per layer rather
+//! than every record so far. A reader, or a writer that was killed,
 //! therefore only ever sees complete layers listed. The arrays grow along z before their
 //! chunks are written; their `zarr.json` files are replaced the same atomic way.
 //!
@@ -49,8 +53,9 @@ use zarrs::filesystem::FilesystemStore;
 
 use crate::grid::{Grid, Map2, Mask2};
 
-/// The `format_version` this build writes and reads.
-pub const FORMAT_VERSION: u32 = 1;
+/// The `format_version` this build writes; it also reads version 1, which kept the records
+/// in the root (converted when such a store is next written).
+pub const FORMAT_VERSION: u32 = 2;
 
 /// Largest chunk edge in y and x: one layer of the 425 x 316 sample grid is one chunk.
 const MAX_CHUNK_EDGE: usize = 512;
@@ -234,7 +239,7 @@ pub enum StoreError {
     NotAStore { path: PathBuf, reason: String },
     /// The store was written in a format version this build cannot read.
     #[error(
-        "{}: unsupported stereoct store format_version {found} (this build reads {FORMAT_VERSION})",
+        "{}: unsupported stereoct store format_version {found} (this build reads 1 and {FORMAT_VERSION})",
         path.display()
     )]
     UnsupportedVersion { path: PathBuf, found: Value },
@@ -271,8 +276,9 @@ struct StereoctAttrs {
     calibration: Value,
     conventions: Value,
     layers: Vec<u32>,
-    /// Integer keys serialise as JSON strings ("12") and iterate in numeric order.
-    layer_records: BTreeMap<u32, LayerRecord>,
+    /// Format 1 only: the records, keyed by layer ("12").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    layer_records: Option<BTreeMap<u32, LayerRecord>>,
 }
 
 /// An open build-volume store.
@@ -282,6 +288,8 @@ pub struct Store {
     /// Complete layers, ascending.
     layers: Vec<u32>,
     records: BTreeMap<u32, LayerRecord>,
+    /// False for a format-1 store until its records are written out as files.
+    records_on_disk: bool,
     /// One array per channel, in [`Channel::ALL`] order.
     arrays: Vec<Array<FilesystemStore>>,
 }
@@ -350,13 +358,15 @@ impl Store {
             arrays.push(array);
         }
 
-        let store = Store {
+        let mut store = Store {
             path: path.to_path_buf(),
             header,
             layers: Vec::new(),
             records: BTreeMap::new(),
+            records_on_disk: true,
             arrays,
         };
+        write_group_json(path, &path.join(RECORDS), records_group_attrs())?;
         // The root metadata goes last: a store whose creation was cut short fails `open`.
         store.write_root()?;
         Ok(store)
@@ -388,7 +398,7 @@ impl Store {
             .and_then(|a| a.get("stereoct"))
             .ok_or_else(|| not_a_store("no \"stereoct\" attributes".to_string()))?;
         let found = attrs.get("format_version").cloned().unwrap_or(Value::Null);
-        if found != json!(FORMAT_VERSION) {
+        if found != json!(FORMAT_VERSION) && found != json!(1) {
             return Err(StoreError::UnsupportedVersion {
                 path: path.to_path_buf(),
                 found,
@@ -434,14 +444,19 @@ impl Store {
                     "layer {layer} is listed but lies beyond an array's z extent"
                 )));
             }
-            if !attrs.layer_records.contains_key(&layer) {
+        }
+        let records_on_disk = attrs.layer_records.is_none();
+        let mut records = attrs.layer_records.unwrap_or_default();
+        records.retain(|layer, _| layers.binary_search(layer).is_ok());
+        for &layer in &layers {
+            if records_on_disk {
+                records.insert(layer, read_record(path, layer)?);
+            } else if !records.contains_key(&layer) {
                 return Err(not_a_store(format!(
                     "layer {layer} is listed without a record"
                 )));
             }
         }
-        let mut records = attrs.layer_records;
-        records.retain(|layer, _| layers.binary_search(layer).is_ok());
 
         let header = StoreHeader {
             grid: attrs.grid,
@@ -456,6 +471,7 @@ impl Store {
             header,
             layers,
             records,
+            records_on_disk,
             arrays,
         })
     }
@@ -494,11 +510,22 @@ impl Store {
             provenance,
             stats: layer_stats(data),
         };
+        self.write_record(data.layer, &record)?;
         if let Err(i) = self.layers.binary_search(&data.layer) {
             self.layers.insert(i, data.layer);
         }
         self.records.insert(data.layer, record);
         self.write_root()
+    }
+
+    fn write_record(&self, layer: u32, record: &LayerRecord) -> Result<(), StoreError> {
+        let value = serde_json::to_value(record)
+            .map_err(|e| zarr_err(&self.path, format!("serialising layer {layer}: {e}")))?;
+        write_group_json(
+            &self.path,
+            &record_dir(&self.path, layer),
+            json!({ "stereoct": value }),
+        )
     }
 
     /// A float channel of a stored layer. [`Channel::Geometry`] is also accepted: its bytes
@@ -642,8 +669,16 @@ impl Store {
             .map_err(|e| zarr_err(&self.path, format!("channel {channel}, z {z}: {e}")))
     }
 
-    /// Replaces the root `zarr.json` atomically with the current layers and records.
-    fn write_root(&self) -> Result<(), StoreError> {
+    /// Replaces the root `zarr.json` atomically with the current layers.
+    fn write_root(&mut self) -> Result<(), StoreError> {
+        if !self.records_on_disk {
+            // A format-1 store: its records move out of the root before the root drops them.
+            write_group_json(&self.path, &self.path.join(RECORDS), records_group_attrs())?;
+            for (&layer, record) in &self.records {
+                self.write_record(layer, record)?;
+            }
+            self.records_on_disk = true;
+        }
         let h = &self.header;
         let attrs = StereoctAttrs {
             format_version: FORMAT_VERSION,
@@ -655,7 +690,7 @@ impl Store {
             calibration: h.calibration.clone(),
             conventions: conventions(),
             layers: self.layers.clone(),
-            layer_records: self.records.clone(),
+            layer_records: None,
         };
         let attrs = serde_json::to_value(&attrs)
             .map_err(|e| zarr_err(&self.path, format!("serialising attributes: {e}")))?;
@@ -844,6 +879,40 @@ fn remove_existing(path: &Path) -> Result<(), StoreError> {
 }
 
 /// Writes a Zarr v3 group `zarr.json` in `dir`.
+/// The group holding one child group per layer record.
+const RECORDS: &str = "records";
+
+fn record_dir(store: &Path, layer: u32) -> PathBuf {
+    store.join(RECORDS).join(layer.to_string())
+}
+
+fn records_group_attrs() -> Value {
+    json!({ "stereoct": { "about": "one child group per layer, named by its number: provenance and statistics in attributes[\"stereoct\"]" } })
+}
+
+fn read_record(store: &Path, layer: u32) -> Result<LayerRecord, StoreError> {
+    let file = record_dir(store, layer).join("zarr.json");
+    let bad = |reason: String| StoreError::NotAStore {
+        path: store.to_path_buf(),
+        reason,
+    };
+    let bytes = match fs::read(&file) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(bad(format!("layer {layer} is listed without a record")));
+        }
+        Err(e) => return Err(io_err(&file)(e)),
+    };
+    let doc: Value = serde_json::from_slice(&bytes)
+        .map_err(|e| bad(format!("{}: not JSON: {e}", file.display())))?;
+    let record = doc
+        .get("attributes")
+        .and_then(|a| a.get("stereoct"))
+        .ok_or_else(|| bad(format!("{}: no \"stereoct\" attributes", file.display())))?;
+    serde_json::from_value(record.clone())
+        .map_err(|e| bad(format!("{}: layer {layer} record: {e}", file.display())))
+}
+
 fn write_group_json(store: &Path, dir: &Path, attributes: Value) -> Result<(), StoreError> {
     let doc = json!({"zarr_format": 3, "node_type": "group", "attributes": attributes});
     write_json_atomic(store, &dir.join("zarr.json"), &doc)
@@ -1184,6 +1253,71 @@ mod tests {
         assert!(matches!(err, StoreError::UnsupportedVersion { .. }));
         let msg = err.to_string();
         assert!(msg.contains("v.zarr") && msg.contains("99"), "{msg}");
+    }
+
+    #[test]
+    fn records_live_beside_the_root_and_format_1_converts() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("r.zarr");
+        let grid = small_grid();
+        let mut store = Store::create(&path, header(grid, 1), false).expect("create");
+        for layer in 1..=3 {
+            store
+                .write_layer(&sample(grid, layer), json!({ "layer": layer }))
+                .expect("write");
+        }
+        let root = path.join("zarr.json");
+        let read = |p: &Path| -> Value {
+            serde_json::from_slice(&fs::read(p).expect("read")).expect("json")
+        };
+        let doc = read(&root);
+        let attrs = &doc["attributes"]["stereoct"];
+        assert_eq!(attrs["format_version"], json!(2));
+        assert!(attrs.get("layer_records").is_none());
+        let rec = read(&path.join("records/2/zarr.json"));
+        assert_eq!(
+            rec["attributes"]["stereoct"]["provenance"],
+            json!({ "layer": 2 })
+        );
+        // A missing record is named.
+        let moved = path.join("records/2.bak");
+        fs::rename(path.join("records/2"), &moved).expect("mv");
+        let err = Store::open(&path).expect_err("no record");
+        assert!(
+            err.to_string()
+                .contains("layer 2 is listed without a record"),
+            "{err}"
+        );
+        fs::rename(&moved, path.join("records/2")).expect("mv back");
+        // Rewrite as format 1 (records in the root, no records group): it opens, and the
+        // next write moves the records out.
+        let mut v1 = doc.clone();
+        let mut records = serde_json::Map::new();
+        for layer in 1..=3 {
+            let r = read(&path.join(format!("records/{layer}/zarr.json")));
+            records.insert(layer.to_string(), r["attributes"]["stereoct"].clone());
+        }
+        v1["attributes"]["stereoct"]["format_version"] = json!(1);
+        v1["attributes"]["stereoct"]["layer_records"] = Value::Object(records);
+        fs::write(&root, serde_json::to_vec(&v1).expect("ser")).expect("write");
+        fs::remove_dir_all(path.join("records")).expect("rm");
+        let mut old = Store::open(&path).expect("open format 1");
+        assert_eq!(
+            old.record(3).expect("record").provenance,
+            json!({ "layer": 3 })
+        );
+        old.write_layer(&sample(grid, 4), json!({ "layer": 4 }))
+            .expect("append");
+        let doc = read(&root);
+        assert_eq!(doc["attributes"]["stereoct"]["format_version"], json!(2));
+        assert!(doc["attributes"]["stereoct"].get("layer_records").is_none());
+        let back = Store::open(&path).expect("reopen");
+        for layer in 1..=4 {
+            assert_eq!(
+                back.record(layer).expect("record").provenance,
+                json!({ "layer": layer })
+            );
+        }
     }
 
     #[test]

@@ -80,14 +80,16 @@ def expected(channel: str) -> np.ndarray:
 
 def test_root_attributes(root):
     attrs = root.attrs["stereoct"]
-    assert attrs["format_version"] == 1
+    assert attrs["format_version"] == 2
     assert attrs["first_layer"] == 1
     assert attrs["layers"] == [1, 2, 3]
     assert attrs["layer_spacing_mm"] == pytest.approx(LAYER_SPACING)
     assert attrs["grid"]["nx"] == NX and attrs["grid"]["ny"] == NY
     assert attrs["grid"]["origin_mm"] == [ORIGIN_X, ORIGIN_Y]
-    assert set(attrs["layer_records"]) == {"1", "2", "3"}
-    stats = attrs["layer_records"]["1"]["stats"]
+    assert "layer_records" not in attrs
+    records = root["records"]
+    assert sorted(name for name, _ in records.groups()) == ["1", "2", "3"]
+    stats = records["1"].attrs["stereoct"]["stats"]
     # Layer 1 height is all NaN: JSON carries null, not NaN.
     assert stats["height"]["mean"] is None
     assert stats["height"]["nan_fraction"] == 1.0
