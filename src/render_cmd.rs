@@ -451,8 +451,7 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
                 Some(g) => format!("{:.1}", time(g, frames)?),
                 None => "-".into(),
             };
-            // The CPU reference is slow at full size: fewer frames keep the bench short.
-            let c = time(&cpu, frames.min(3))?;
+            let c = time(&cpu, frames)?;
             let sc = &prepared.scene;
             let structure = match skipping {
                 Skipping::Off => "-".to_string(),
