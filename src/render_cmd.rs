@@ -459,8 +459,7 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
                 Skipping::Grid if sc.cells.is_empty() => "dense: marched brute force".into(),
                 Skipping::Grid => {
                     let [bx, by, bz, _] = sc.params.grid;
-                    let on: u32 = sc.cells.iter().map(|w| w.count_ones()).sum();
-                    format!("{on} of {} bricks", bx * by * bz)
+                    format!("{} of {} bricks", sc.occupied_bricks(), bx * by * bz)
                 }
             };
             println!(

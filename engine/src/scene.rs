@@ -238,7 +238,17 @@ fn v3(a: Vec3) -> [f32; 4] {
     [a.x, a.y, a.z, 0.0]
 }
 
+/// Set bits of an occupancy bitset.
+fn count_bits(words: &[u32]) -> u32 {
+    words.iter().map(|w| w.count_ones()).sum()
+}
+
 impl Scene {
+    /// Bricks of the skipping grid marked occupied (0 when the scene does not skip on it).
+    pub fn occupied_bricks(&self) -> u32 {
+        count_bits(&self.cells)
+    }
+
     /// Points the scene's camera elsewhere, keeping the volume, transfer function and
     /// skipping structure (turntables).
     pub fn set_camera(&mut self, camera: &CameraSpec) {
@@ -314,8 +324,7 @@ impl Scene {
             Vec::new()
         };
         let total = (grid[0] * grid[1] * grid[2]) as f64;
-        let on: u32 = cells.iter().map(|w| w.count_ones()).sum();
-        if !cells.is_empty() && on as f64 > DENSE_GRID * total {
+        if !cells.is_empty() && count_bits(&cells) as f64 > DENSE_GRID * total {
             flags &= !FLAG_GRID;
             cells.clear();
         }

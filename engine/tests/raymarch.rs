@@ -299,7 +299,7 @@ fn skipping_matches_brute_force() {
                 }
                 _ => {
                     // The two blobs and the bricks they touch, not the hidden background.
-                    let on: u32 = with.cells.iter().map(|w| w.count_ones()).sum();
+                    let on = with.occupied_bricks();
                     let total: u32 = with.params.grid[..3].iter().product();
                     assert!(with.params.dims[3] & FLAG_GRID != 0);
                     assert!(on > 20 && on * 10 < total, "{on} of {total} bricks");
@@ -347,7 +347,7 @@ fn dense_volumes_march_brute_force() {
     let v = volume([40, 30, 12], |i, _, _| if i < 20 { 0.0 } else { 0.05 });
     let (sparse, _) = scene(&v, &tf, &spec(64, 48, top()));
     assert_ne!(sparse.params.dims[3] & FLAG_GRID, 0);
-    let on: u32 = sparse.cells.iter().map(|w| w.count_ones()).sum();
+    let on = sparse.occupied_bricks();
     assert_eq!(
         on,
         5 * 8 * 3,
