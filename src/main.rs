@@ -17,6 +17,7 @@ mod render_cmd;
 mod report_cmd;
 mod stats_cmd;
 mod uncertainty_cmd;
+mod verify_cmd;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -54,6 +55,8 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Timing table of the ingest path (parsing, resampling, whole ingest)
     Bench(bench_cmd::BenchArgs),
+    /// Check every chunk and record of a store against its layer list
+    Verify(verify_cmd::VerifyArgs),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -186,6 +189,7 @@ fn main() -> ExitCode {
         Command::Export(a) => export_cmd::run_export(a),
         Command::Maps(a) => maps_cmd::run_maps(a),
         Command::Uncertainty(a) => uncertainty_cmd::run_uncertainty(a),
+        Command::Verify(a) => verify_cmd::run_verify(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

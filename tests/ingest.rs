@@ -258,6 +258,21 @@ fn interrupted_ingest_lists_only_complete_layers() {
     let out = dir.path().join("s.zarr");
     let mut opts = IngestOptions::new(&out);
     opts.batch = 1;
+    // A new store is all or nothing: nothing at the path, nothing left beside it.
+    let e = ingest(&b, &opts, &|| {}).unwrap_err().to_string();
+    assert!(e.contains("0003-fused.csv:2:5"), "{e}");
+    assert!(!out.exists());
+    let left: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("partial"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+    // Appending stops at the bad layer with the good ones listed.
+    opts.layers = Some((1, 2));
+    ingest(&b, &opts, &|| {}).unwrap();
+    opts.layers = Some((3, 3));
+    opts.append = true;
     let e = ingest(&b, &opts, &|| {}).unwrap_err().to_string();
     assert!(e.contains("0003-fused.csv:2:5"), "{e}");
     let store = Store::open(&out).unwrap();

@@ -15,7 +15,9 @@ use crate::error::{IngestError, Limits, Result};
 use crate::manifest::Manifest;
 use crate::metrics::{self, Below};
 use crate::resample::{self, Interp, ResampleParams};
-use crate::store::{Channel, LayerData, Store, StoreError, StoreHeader};
+use crate::store::{
+    self, Channel, LayerData, Presence, Rewrite, Store, StoreError, StoreHeader, WriteLock,
+};
 use crate::tiffio;
 use crate::vic3d::{self, ReadOptions};
 use crate::{Grid, Map2, Mask2};
@@ -61,6 +63,8 @@ pub struct IngestSummary {
     pub layers_written: Vec<u32>,
     /// Layers above the written ones whose metrics were recomputed (re-ingest in the middle).
     pub layers_recomputed: Vec<u32>,
+    /// The run finished a rewrite that an earlier, interrupted run had started.
+    pub resumed: bool,
     pub points_read: usize,
     pub points_uncorrelated: usize,
     pub points_outside_region: usize,
@@ -373,13 +377,8 @@ fn store_err(e: StoreError) -> IngestError {
     IngestError::Store(e)
 }
 
-/// Ingests `build_dir` (which holds `build.toml`) into the store `opts.out`.
-/// `tick` is called once a layer.
-pub fn ingest(
-    build_dir: &Path,
-    opts: &IngestOptions,
-    tick: &(dyn Fn() + Sync),
-) -> Result<IngestSummary> {
+/// The build's manifest, and the inclusive layer range to ingest, checked against it.
+fn plan(build_dir: &Path, opts: &IngestOptions) -> Result<(Manifest, u32, u32)> {
     let manifest_path = build_dir.join("build.toml");
     if !manifest_path.exists() {
         return Err(IngestError::format(
@@ -418,70 +417,239 @@ pub fn ingest(
             msg: format!("a {} x {} grid", grid.nx, grid.ny),
         });
     }
-    // Every file must be there before anything is written.
+    Ok((m, first, last))
+}
+
+/// Every file of layers `first..=last` must be there before anything is written.
+fn check_inputs(m: &Manifest, build_dir: &Path, first: u32, last: u32) -> Result<()> {
     for layer in first..=last {
-        for (path, role) in required_files(&m, build_dir, layer) {
+        for (path, role) in required_files(m, build_dir, layer) {
             if !path.is_file() {
                 return Err(IngestError::MissingFile { path, layer, role });
             }
         }
     }
-    let platform = match &m.files.platform {
-        Some(p) => tiffio::read_f32_map(&build_dir.join(p), &grid, &opts.limits)?,
-        None => Map2::filled(grid.nx, grid.ny, 0.0),
-    };
+    Ok(())
+}
 
-    let manifest_json = serde_json::to_value(&m).unwrap_or(Value::Null);
+/// The store header a build's manifest describes.
+fn store_header(m: &Manifest) -> StoreHeader {
+    let manifest_json = serde_json::to_value(m).unwrap_or(Value::Null);
     let mut calibration = serde_json::to_value(&m.calibration).unwrap_or(Value::Null);
     let z_error_um = m.calibration.z_error_um();
     calibration["z_error_um"] = json!(z_error_um);
     calibration["metric_error_um"] = json!(2.0 * z_error_um);
     calibration["metric_error_with_platform_um"] =
         json!(2.0 * z_error_um + 0.002 * m.platform_drop_um);
-    let header = StoreHeader {
-        grid,
+    StoreHeader {
+        grid: m.grid(),
         layer_spacing_mm: m.layer_spacing_mm(),
         first_layer: m.first_layer,
         manifest: manifest_json,
         calibration,
-    };
-    let exists = opts.out.exists();
-    let mut store = if exists && opts.append {
-        let s = Store::open(&opts.out).map_err(store_err)?;
-        let h = s.header();
-        if h.grid != grid || h.first_layer != m.first_layer {
+    }
+}
+
+/// The store to write, under `lock`: the existing one for `--append`, otherwise a new one
+/// staged beside the path (moved into place by [`Store::commit`] when the ingest is done,
+/// so a failed or killed ingest leaves whatever was there before). Returns it with the
+/// `overwrite` flag its commit needs.
+fn open_target(m: &Manifest, opts: &IngestOptions, lock: WriteLock) -> Result<(Store, bool)> {
+    let out = &opts.out;
+    let overwrite = match store::presence(out) {
+        Presence::Store if opts.append => {
+            let s = Store::open_writer(out, lock).map_err(store_err)?;
+            check_same_grid(&s, m, out)?;
+            return Ok((s, false));
+        }
+        Presence::Store if opts.force => true,
+        Presence::Store => {
             return Err(IngestError::format(
-                &opts.out,
-                format!(
-                    "the store's grid ({} x {} at {} mm from {:?}, first layer {}) differs from the build's ({} x {} at {} mm from {:?}, first layer {})",
-                    h.grid.nx,
-                    h.grid.ny,
-                    h.grid.spacing_mm,
-                    h.grid.origin_mm,
-                    h.first_layer,
-                    grid.nx,
-                    grid.ny,
-                    grid.spacing_mm,
-                    grid.origin_mm,
-                    m.first_layer
-                ),
+                out,
+                "already exists; use --append to add layers to it or --force to replace it",
             ));
         }
-        s
-    } else if exists && !opts.force {
-        return Err(IngestError::format(
-            &opts.out,
-            "already exists; use --append to add layers to it or --force to replace it",
-        ));
-    } else {
-        Store::create(&opts.out, header, opts.force).map_err(store_err)?
+        Presence::Foreign => {
+            return Err(IngestError::format(
+                out,
+                "exists and is not a stereoct store (a file, or a directory of other files); refusing to replace it",
+            ));
+        }
+        Presence::Unfinished => {
+            eprintln!(
+                "note: {} is an unfinished store creation (no zarr.json); replacing it",
+                out.display()
+            );
+            true
+        }
+        Presence::Empty => true,
+        Presence::Absent => false,
     };
-    if first > m.first_layer && !store.layers().contains(&(first - 1)) {
-        return Err(IngestError::Usage(format!(
-            "layer {first} needs layer {} in the store (thickness and height build on the layer below); ingest from layer {} or --append to a store that has it",
-            first - 1,
+    let s = Store::create_staged(out, store_header(m), lock).map_err(store_err)?;
+    Ok((s, overwrite))
+}
+
+fn check_same_grid(s: &Store, m: &Manifest, out: &Path) -> Result<()> {
+    let (h, grid) = (s.header(), m.grid());
+    if h.grid == grid && h.first_layer == m.first_layer {
+        return Ok(());
+    }
+    Err(IngestError::format(
+        out,
+        format!(
+            "the store's grid ({} x {} at {} mm from {:?}, first layer {}) differs from the build's ({} x {} at {} mm from {:?}, first layer {})",
+            h.grid.nx,
+            h.grid.ny,
+            h.grid.spacing_mm,
+            h.grid.origin_mm,
+            h.first_layer,
+            grid.nx,
+            grid.ny,
+            grid.spacing_mm,
+            grid.origin_mm,
             m.first_layer
+        ),
+    ))
+}
+
+/// The listed layers from `from` upward, contiguous, below `stop`: the layers whose
+/// metrics build on a replaced layer. Past a gap, layers wait for their own re-ingest.
+fn contiguous_from(store: &Store, from: u32, stop: u32) -> Vec<u32> {
+    store
+        .layers()
+        .iter()
+        .copied()
+        .filter(|&l| l >= from && l < stop)
+        .zip(from..)
+        .take_while(|(l, expect)| l == expect)
+        .map(|(l, _)| l)
+        .collect()
+}
+
+/// The fused surface and height a layer builds on.
+fn below_of(store: &Store, m: &Manifest, platform: &Map2, layer: u32) -> Result<Below> {
+    if layer == m.first_layer {
+        let grid = m.grid();
+        return Ok(Below {
+            fused: platform.clone(),
+            height: Map2::filled(grid.nx, grid.ny, 0.0),
+        });
+    }
+    Ok(Below {
+        fused: store
+            .read_map(Channel::Fused, layer - 1)
+            .map_err(store_err)?,
+        height: store
+            .read_map(Channel::Height, layer - 1)
+            .map_err(store_err)?,
+    })
+}
+
+/// What one ingest run writes, in order: layers recomputed from stored surfaces before the
+/// range (resuming an interrupted recompute), the range itself, then the listed layers
+/// above it whose metrics build on it.
+struct Work {
+    first: u32,
+    last: u32,
+    before: Vec<u32>,
+    above: Vec<u32>,
+    /// The range includes layers of an interrupted re-ingest.
+    resumed: bool,
+}
+
+fn plan_work(store: &Store, m: &Manifest, first: u32, last: u32) -> Result<Work> {
+    let (mut first, mut last, mut resumed) = (first, last, false);
+    let mut recompute_from = None;
+    if let Some(r) = store.rewrite() {
+        resumed = true;
+        if let (Some(&a), Some(&b)) = (r.from_inputs.first(), r.from_inputs.last()) {
+            first = first.min(a);
+            last = last.max(b);
+        }
+        recompute_from = r.layers.first().copied();
+        eprintln!(
+            "note: resuming the interrupted rewrite of {} ({})",
+            r.describe(),
+            r.command
+        );
+    }
+    if last > m.last_layer {
+        return Err(IngestError::Usage(format!(
+            "the store's interrupted re-ingest covers layers up to {last}, beyond the build's last layer {}",
+            m.last_layer
         )));
+    }
+    let before = match recompute_from {
+        Some(from) if from < first => contiguous_from(store, from, first),
+        _ => Vec::new(),
+    };
+    let above = contiguous_from(store, last + 1, u32::MAX);
+    Ok(Work {
+        first,
+        last,
+        before,
+        above,
+        resumed,
+    })
+}
+
+/// Ingests `build_dir` (which holds `build.toml`) into the store `opts.out`.
+/// `tick` is called once a layer.
+pub fn ingest(
+    build_dir: &Path,
+    opts: &IngestOptions,
+    tick: &(dyn Fn() + Sync),
+) -> Result<IngestSummary> {
+    let (m, first, last) = plan(build_dir, opts)?;
+    let grid = m.grid();
+    let lock = store::lock::acquire(&opts.out, "ingest").map_err(store_err)?;
+    if let Some(stale) = &lock.took_over {
+        eprintln!(
+            "note: {}: took over a stale lock of {stale}, whose writer is gone",
+            opts.out.display()
+        );
+    }
+    let (mut store, overwrite) = open_target(&m, opts, lock)?;
+    let work = plan_work(&store, &m, first, last)?;
+    let (first, last) = (work.first, work.last);
+    check_inputs(&m, build_dir, first, last)?;
+    let platform = match &m.files.platform {
+        Some(p) => tiffio::read_f32_map(&build_dir.join(p), &grid, &opts.limits)?,
+        None => Map2::filled(grid.nx, grid.ny, 0.0),
+    };
+    let start = work.before.first().copied().unwrap_or(first);
+    if start > m.first_layer && !store.layers().contains(&(start - 1)) {
+        let hint = if opts.append {
+            format!("ingest layer {} first", start - 1)
+        } else {
+            format!(
+                "ingest from layer {}, or --append to a store that has it",
+                m.first_layer
+            )
+        };
+        return Err(IngestError::Usage(format!(
+            "layer {start} needs layer {} in the store (thickness and height build on the layer below); {hint}",
+            start - 1
+        )));
+    }
+
+    let replaced: Vec<u32> = store
+        .layers()
+        .iter()
+        .copied()
+        .filter(|l| (first..=last).contains(l))
+        .collect();
+    let mut rewritten: Vec<u32> = work.before.clone();
+    rewritten.extend(&replaced);
+    rewritten.extend(&work.above);
+    if !rewritten.is_empty() {
+        store
+            .begin_rewrite(Rewrite {
+                layers: rewritten,
+                from_inputs: replaced,
+                command: format!("ingest --layers {first}..{last}"),
+            })
+            .map_err(store_err)?;
     }
 
     let params = ResampleParams {
@@ -489,29 +657,17 @@ pub fn ingest(
         max_edge_mm: opts.max_gap_mm.unwrap_or(4.0 * grid.spacing_mm),
     };
     let drop_mm = m.platform_drop_um / 1000.0;
-    let mut below = if first == m.first_layer {
-        Below {
-            fused: platform.clone(),
-            height: Map2::filled(grid.nx, grid.ny, 0.0),
-        }
-    } else {
-        Below {
-            fused: store
-                .read_map(Channel::Fused, first - 1)
-                .map_err(store_err)?,
-            height: store
-                .read_map(Channel::Height, first - 1)
-                .map_err(store_err)?,
-        }
-    };
     let mut summary = IngestSummary {
         store: opts.out.clone(),
         layers_written: Vec::new(),
         layers_recomputed: Vec::new(),
+        resumed: work.resumed,
         points_read: 0,
         points_uncorrelated: 0,
         points_outside_region: 0,
     };
+    let mut below = below_of(&store, &m, &platform, start)?;
+    recompute(&mut store, &work.before, drop_mm, &mut below, &mut summary)?;
     let layers: Vec<u32> = (first..=last).collect();
     for batch in layers.chunks(opts.batch.max(1)) {
         // Collect every result before looking at errors: rayon's short-circuiting collect
@@ -545,53 +701,43 @@ pub fn ingest(
             tick();
         }
     }
-    // Layers above a re-ingested range were computed against the old surfaces: recompute
-    // their metrics from the stored surfaces so the store stays consistent.
-    let above: Vec<u32> = store
-        .layers()
-        .iter()
-        .copied()
-        .filter(|&l| l > last)
-        .collect();
-    // Only the contiguous run above: past a gap, layers wait for their own re-ingest.
-    for (layer, expect) in above.into_iter().zip(last + 1..) {
-        if layer != expect {
-            break;
-        }
-        let unfused = store.read_map(Channel::Unfused, layer).map_err(store_err)?;
-        let fused = store.read_map(Channel::Fused, layer).map_err(store_err)?;
-        let geometry = store.read_geometry(layer).map_err(store_err)?;
+    recompute(&mut store, &work.above, drop_mm, &mut below, &mut summary)?;
+    store.end_rewrite().map_err(store_err)?;
+    store.commit(overwrite).map_err(store_err)?;
+    Ok(summary)
+}
+
+/// Recomputes the metrics of stored `layers` (ascending, contiguous, the first one on
+/// `below`) from their stored surfaces, after a layer they build on was replaced.
+fn recompute(
+    store: &mut Store,
+    layers: &[u32],
+    drop_mm: f64,
+    below: &mut Below,
+    summary: &mut IngestSummary,
+) -> Result<()> {
+    for &layer in layers {
+        let stored = store.read_layer(layer).map_err(store_err)?;
         let provenance = store
             .record(layer)
             .map(|r| r.provenance.clone())
             .unwrap_or(Value::Null);
         let measured = provenance["thickness_measured"].as_bool() == Some(true);
-        let stored_t = if measured {
-            Some(
-                store
-                    .read_map(Channel::Thickness, layer)
-                    .map_err(store_err)?,
-            )
-        } else {
-            None
-        };
-        let met = metrics::compute(&unfused, &fused, &below, drop_mm, stored_t.as_ref());
+        let stored_t = measured.then_some(&stored.thickness);
+        let met = metrics::compute(&stored.unfused, &stored.fused, below, drop_mm, stored_t);
         let data = LayerData {
-            layer,
-            unfused,
-            fused,
             thickness: met.thickness,
             densification: met.densification,
             fused_thickness: met.fused_thickness,
             height: met.height,
-            geometry,
+            ..stored
         };
         store.write_layer(&data, provenance).map_err(store_err)?;
         summary.layers_recomputed.push(layer);
-        below = Below {
+        *below = Below {
             fused: data.fused,
             height: data.height,
         };
     }
-    Ok(summary)
+    Ok(())
 }

@@ -80,7 +80,7 @@ def expected(channel: str) -> np.ndarray:
 
 def test_root_attributes(root):
     attrs = root.attrs["stereoct"]
-    assert attrs["format_version"] == 2
+    assert attrs["format_version"] == 3
     assert attrs["first_layer"] == 1
     assert attrs["layers"] == [1, 2, 3]
     assert attrs["layer_spacing_mm"] == pytest.approx(LAYER_SPACING)
@@ -133,10 +133,29 @@ def test_values_at_known_indices(root):
     assert geometry[2, 14, 21] == 255 and geometry[2, 15, 21] == 0
 
 
-def test_missing_chunks_read_as_fill(store_path, root):
-    # A chunk that is all fill value is not written; readers must supply NaN.
-    assert not (store_path / "height/0/c/0/0/0").exists()
+def test_every_chunk_is_written_and_checksummed(store_path, root):
+    # Chunks of fill values are written too, so an absent chunk always means a lost file.
+    assert (store_path / "height/0/c/0/0/0").is_file()
     assert np.isnan(root["height/0"][0]).all()
+    for channel in ALL_CHANNELS:
+        meta = json.loads((store_path / channel / "0" / "zarr.json").read_text())
+        names = [c["name"] for c in meta["codecs"]]
+        assert names[-1] == "crc32c", names
+
+
+def test_zarr_python_refuses_a_flipped_bit(store_path, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy.zarr"
+    shutil.copytree(store_path, copy)
+    chunk = copy / "unfused/0/c/1/0/0"
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0x04
+    chunk.write_bytes(bytes(data))
+    arr = zarr.open_group(copy, mode="r")["unfused/0"]
+    np.testing.assert_array_equal(arr[0], expected("unfused")[0])
+    with pytest.raises(Exception):
+        arr[1]
 
 
 @pytest.mark.parametrize("channel", ALL_CHANNELS)

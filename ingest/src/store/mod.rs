@@ -1,0 +1,1500 @@
+//! The OME-Zarr (NGFF 0.5, Zarr v3) build-volume store.
+//!
+//! # Layout
+//!
+//! ```text
+//! STORE.zarr/zarr.json                root group; attributes["stereoct"]: header, layers
+//! STORE.zarr/records/<layer>/zarr.json  one group per layer; attributes["stereoct"]: its
+//!                                     provenance, statistics and content checksums
+//! STORE.zarr/<channel>/zarr.json      one NGFF 0.5 image per channel: attributes["ome"]
+//! STORE.zarr/<channel>/0/zarr.json    that image's only level: a (nz, ny, nx) array
+//! STORE.zarr/<channel>/0/c/<z>/<j>/<i>  chunks of shape (1, min(ny, 512), min(nx, 512)),
+//!                                     gzip then a crc32c checksum
+//! .STORE.zarr.lock                    beside the store: the one writer's lock
+//! ```
+//!
+//! Channels: `unfused`, `fused`, `thickness`, `densification`, `fused_thickness`, `height`
+//! (float32 millimetres, fill NaN = no data) and `geometry` (uint8, fill 0 = powder).
+//!
+//! Each channel is its own image group because an NGFF `multiscales` entry describes one
+//! image and ome-zarr-py (0.21) reads only `multiscales[0]` of a group: seven entries in the
+//! root would show one channel. The root carries no `ome` key; open `STORE.zarr/<channel>`
+//! with an OME-Zarr reader, or `STORE.zarr/<channel>/0` as a plain Zarr array.
+//!
+//! # Coordinates
+//!
+//! Axes `z, y, x` in millimetres, scale `[layer_spacing_mm, spacing_mm, spacing_mm]`.
+//! Slice `k` holds layer `first_layer + k`; the z translation is
+//! `(first_layer - 1) * layer_spacing_mm`, so a slice sits at the nominal height of the
+//! bottom of its layer (layer 1 at z = 0). The y and x translations are the grid origin.
+//!
+//! # Durability
+//!
+//! - One writer: every write holds the lock beside the store ([`lock`]).
+//! - Every file is replaced atomically (temporary name, fsync, rename; [`fsio`]), so a
+//!   reader sees a chunk, record or root either old or new, never torn.
+//! - [`Store::write_layer`] writes the layer's chunks first, then its record (which holds a
+//!   crc32c of each channel's content), then the root listing it: a killed writer leaves
+//!   only complete layers listed. A reader checks every layer it reads against its record; a
+//!   layer caught between its new chunks and its new record is read again once the record
+//!   lands, so a reader sees the old layer or the new one, never a mix.
+//! - Replacing listed layers (a re-ingest, and the recompute of the layers above it) is
+//!   announced in the root first ([`Rewrite`]) and cleared when done, so an interrupted
+//!   replacement is reported by every reader and resumed by the next ingest.
+//! - A new store (and a replacement of a whole store) is built beside its path and moved
+//!   into place complete ([`Store::create_staged`], [`Store::commit`]).
+//! - Every chunk carries Zarr's `crc32c` codec: a flipped bit is an error, not a value. A
+//!   listed layer's missing chunk is an error naming the file, never "no data".
+
+mod fsio;
+pub mod lock;
+pub mod verify;
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+use zarrs::array::codec::{Crc32cCodec, GzipCodec};
+use zarrs::array::{Array, ArrayBuilder, CodecOptions, Element, data_type};
+use zarrs::config::global_config;
+
+use crate::grid::{Grid, Map2, Mask2};
+use fsio::AtomicFsStore;
+pub use lock::{LockHolder, WriteLock};
+
+/// The `format_version` this build writes for new stores. It also reads and appends to
+/// versions 1 (records in the root, converted to 2 when next written) and 2 (no crc32c
+/// codec on the chunks; its layers written by this build carry content checksums).
+pub const FORMAT_VERSION: u32 = 3;
+
+/// Largest chunk edge in y and x: one layer of the 425 x 316 sample grid is one chunk.
+const MAX_CHUNK_EDGE: usize = 512;
+
+/// Moderate gzip: most of the size gain of level 9 at a fraction of its time.
+const GZIP_LEVEL: u32 = 5;
+
+/// How long a reader waits for a live writer to finish the layer it caught mid-rewrite.
+const READ_RETRY: Duration = Duration::from_secs(20);
+
+/// One quantity stored per layer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Channel {
+    Unfused,
+    Fused,
+    Thickness,
+    Densification,
+    FusedThickness,
+    Height,
+    Geometry,
+}
+
+impl Channel {
+    /// Every channel, in storage order.
+    pub const ALL: [Channel; 7] = [
+        Channel::Unfused,
+        Channel::Fused,
+        Channel::Thickness,
+        Channel::Densification,
+        Channel::FusedThickness,
+        Channel::Height,
+        Channel::Geometry,
+    ];
+
+    /// The float32 (millimetre) channels.
+    pub const FLOAT: [Channel; 6] = [
+        Channel::Unfused,
+        Channel::Fused,
+        Channel::Thickness,
+        Channel::Densification,
+        Channel::FusedThickness,
+        Channel::Height,
+    ];
+
+    /// The name used for the channel's group in the store and in JSON.
+    pub fn name(self) -> &'static str {
+        match self {
+            Channel::Unfused => "unfused",
+            Channel::Fused => "fused",
+            Channel::Thickness => "thickness",
+            Channel::Densification => "densification",
+            Channel::FusedThickness => "fused_thickness",
+            Channel::Height => "height",
+            Channel::Geometry => "geometry",
+        }
+    }
+
+    /// The channel called `s` (as [`Channel::name`] spells it).
+    pub fn parse(s: &str) -> Option<Channel> {
+        Channel::ALL.into_iter().find(|c| c.name() == s)
+    }
+
+    fn index(self) -> usize {
+        self as usize
+    }
+}
+
+impl std::fmt::Display for Channel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Everything stored for one layer, all on the store's grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LayerData {
+    pub layer: u32,
+    pub unfused: Map2,
+    pub fused: Map2,
+    pub thickness: Map2,
+    pub densification: Map2,
+    pub fused_thickness: Map2,
+    pub height: Map2,
+    pub geometry: Mask2,
+}
+
+impl LayerData {
+    /// The map of a float channel; `None` for [`Channel::Geometry`].
+    pub fn map(&self, channel: Channel) -> Option<&Map2> {
+        match channel {
+            Channel::Unfused => Some(&self.unfused),
+            Channel::Fused => Some(&self.fused),
+            Channel::Thickness => Some(&self.thickness),
+            Channel::Densification => Some(&self.densification),
+            Channel::FusedThickness => Some(&self.fused_thickness),
+            Channel::Height => Some(&self.height),
+            Channel::Geometry => None,
+        }
+    }
+}
+
+/// What a store knows before any layer arrives.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoreHeader {
+    pub grid: Grid,
+    /// Nominal z step between slices (the layer thickness), mm.
+    pub layer_spacing_mm: f64,
+    /// The layer number stored at z index 0.
+    pub first_layer: u32,
+    /// The build manifest, stored as given.
+    pub manifest: Value,
+    /// The stereo calibration, stored as given.
+    pub calibration: Value,
+}
+
+/// Summary of one float channel of one layer. Min, max and mean ignore NaN and are `None`
+/// when every value is NaN (JSON has no NaN).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ChannelStats {
+    pub min: Option<f64>,
+    pub max: Option<f64>,
+    pub mean: Option<f64>,
+    /// Fraction of grid nodes with no data.
+    pub nan_fraction: f64,
+}
+
+/// Per-layer summary kept in the store's metadata, so a viewer can plot trends without
+/// reading chunks. Part means use nodes with geometry != 0, powder means geometry == 0.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LayerStats {
+    pub unfused: ChannelStats,
+    pub fused: ChannelStats,
+    pub thickness: ChannelStats,
+    pub densification: ChannelStats,
+    pub fused_thickness: ChannelStats,
+    pub height: ChannelStats,
+    /// Fraction of grid nodes that are part (geometry != 0).
+    pub part_fraction: f64,
+    pub thickness_mean_part: Option<f64>,
+    pub thickness_mean_powder: Option<f64>,
+    pub densification_mean_part: Option<f64>,
+    pub densification_mean_powder: Option<f64>,
+}
+
+impl LayerStats {
+    /// The stats of a float channel; `None` for [`Channel::Geometry`].
+    pub fn channel(&self, channel: Channel) -> Option<&ChannelStats> {
+        match channel {
+            Channel::Unfused => Some(&self.unfused),
+            Channel::Fused => Some(&self.fused),
+            Channel::Thickness => Some(&self.thickness),
+            Channel::Densification => Some(&self.densification),
+            Channel::FusedThickness => Some(&self.fused_thickness),
+            Channel::Height => Some(&self.height),
+            Channel::Geometry => None,
+        }
+    }
+}
+
+/// What the store keeps about one completed layer besides its chunks.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LayerRecord {
+    /// Where the layer's data came from, stored as the writer gave it.
+    pub provenance: Value,
+    pub stats: LayerStats,
+    /// crc32c (8 hex digits) of each channel's stored values for this layer (little-endian,
+    /// row-major on the grid): readers check what they read against it. Absent in layers
+    /// written before format 3.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checksums: Option<BTreeMap<Channel, String>>,
+}
+
+/// A replacement of listed layers in progress, recorded in the root before it starts and
+/// removed when it ends.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Rewrite {
+    /// Every layer whose stored content the replacement rewrites, ascending.
+    pub layers: Vec<u32>,
+    /// Of those, the layers read again from the build's files; the others are recomputed
+    /// from their stored surfaces.
+    pub from_inputs: Vec<u32>,
+    /// The command that started it.
+    pub command: String,
+}
+
+impl Rewrite {
+    /// "layers 4..10" or "layer 4".
+    pub fn describe(&self) -> String {
+        describe_layers(&self.layers)
+    }
+}
+
+/// "layer 4", "layers 4..10", or "layers 4, 6, 9" for a non-contiguous list.
+pub fn describe_layers(layers: &[u32]) -> String {
+    match layers {
+        [] => "no layers".to_string(),
+        [one] => format!("layer {one}"),
+        [a, .., b] if (b - a) as usize + 1 == layers.len() => format!("layers {a}..{b}"),
+        _ => {
+            let list: Vec<String> = layers.iter().map(u32::to_string).collect();
+            format!("layers {}", list.join(", "))
+        }
+    }
+}
+
+/// Why a store operation failed. Every message names the store path, and the file where
+/// one file is at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// A file-system operation failed.
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The Zarr library refused an operation or could not decode what it read.
+    #[error("{}: zarr: {message}", path.display())]
+    Zarr { path: PathBuf, message: String },
+    /// The path holds no stereoct store, or its metadata is malformed.
+    #[error("{}: not a stereoct store: {reason}", path.display())]
+    NotAStore { path: PathBuf, reason: String },
+    /// A store whose creation was cut short: it has partial files but no root.
+    #[error(
+        "{}: an unfinished store creation (partial files, no zarr.json); run `stereoct ingest` without --append to replace it",
+        path.display()
+    )]
+    Unfinished { path: PathBuf },
+    /// The store was written in a format version this build cannot read.
+    #[error(
+        "{}: unsupported stereoct store format_version {found} (this build reads 1 to {FORMAT_VERSION})",
+        path.display()
+    )]
+    UnsupportedVersion { path: PathBuf, found: Value },
+    /// The layer was never completely written to the store.
+    #[error("{}: layer {layer} is not in the store", path.display())]
+    LayerNotInStore { path: PathBuf, layer: u32 },
+    /// The layer number lies below the store's first layer, so it has no z index.
+    #[error("{}: layer {layer} is below the store's first layer {first_layer}", path.display())]
+    LayerOutOfRange {
+        path: PathBuf,
+        layer: u32,
+        first_layer: u32,
+    },
+    /// A listed layer's chunk file is not there.
+    #[error("{}: layer {layer}, channel {channel}: chunk file {} is missing", path.display(), file.display())]
+    MissingChunk {
+        path: PathBuf,
+        layer: u32,
+        channel: Channel,
+        file: PathBuf,
+    },
+    /// A chunk file could not be decoded (a failed crc32c check among others).
+    #[error("{}: layer {layer}, channel {channel}: chunk file {} is damaged: {message}", path.display(), file.display())]
+    DamagedChunk {
+        path: PathBuf,
+        layer: u32,
+        channel: Channel,
+        file: PathBuf,
+        message: String,
+    },
+    /// What a layer's chunks hold is not what its record says they hold.
+    #[error(
+        "{}: layer {layer}, channel {channel}: the chunks do not match the layer's record ({detail})",
+        path.display()
+    )]
+    ChecksumMismatch {
+        path: PathBuf,
+        layer: u32,
+        channel: Channel,
+        /// The checksums and the likely cause.
+        detail: String,
+    },
+    /// Data or arrays do not match the store's grid.
+    #[error("{}: shape mismatch: {what}", path.display())]
+    ShapeMismatch { path: PathBuf, what: String },
+    /// The header cannot describe a store (empty grid, non-positive spacing).
+    #[error("{}: invalid store header: {reason}", path.display())]
+    InvalidHeader { path: PathBuf, reason: String },
+    /// The path already exists and overwriting was not asked for.
+    #[error("{} already exists (overwrite it to replace it)", path.display())]
+    Exists { path: PathBuf },
+    /// Another process is writing the store.
+    #[error("{}: the store is being written by {holder}; one writer per store", path.display())]
+    Locked { path: PathBuf, holder: String },
+}
+
+/// The `stereoct` attributes of the root group, as stored.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct StereoctAttrs {
+    format_version: u32,
+    writer: String,
+    grid: Grid,
+    layer_spacing_mm: f64,
+    first_layer: u32,
+    manifest: Value,
+    calibration: Value,
+    conventions: Value,
+    layers: Vec<u32>,
+    /// A replacement of listed layers that has not finished.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    rewrite: Option<Rewrite>,
+    /// Format 1 only: the records, keyed by layer ("12").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    layer_records: Option<BTreeMap<u32, LayerRecord>>,
+}
+
+/// What lies at a store path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Presence {
+    Absent,
+    /// A directory with a root `zarr.json` (a store, or at least a Zarr group).
+    Store,
+    /// A directory with only what an interrupted creation leaves: channel folders, records,
+    /// temporary files, but no root `zarr.json`.
+    Unfinished,
+    /// An empty directory.
+    Empty,
+    /// Anything else (a file, a directory of other things): never replaced.
+    Foreign,
+}
+
+/// What is at `path`, without opening it as a store.
+pub fn presence(path: &Path) -> Presence {
+    let Ok(meta) = fs::symlink_metadata(path) else {
+        return Presence::Absent;
+    };
+    if !meta.is_dir() {
+        return Presence::Foreign;
+    }
+    if path.join("zarr.json").is_file() {
+        return Presence::Store;
+    }
+    let Ok(entries) = fs::read_dir(path) else {
+        return Presence::Foreign;
+    };
+    let names: Vec<String> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    if names.is_empty() {
+        return Presence::Empty;
+    }
+    let partial = |n: &String| {
+        n == RECORDS
+            || Channel::parse(n).is_some()
+            || n.starts_with(fsio::TMP_PREFIX)
+            || n.starts_with(".zarr.json.tmp")
+    };
+    if names.iter().all(partial) {
+        Presence::Unfinished
+    } else {
+        Presence::Foreign
+    }
+}
+
+/// An open build-volume store.
+pub struct Store {
+    /// Where readers find the store (for a staged store: where it will be moved).
+    path: PathBuf,
+    /// Where its files are now: `path`, or the staging directory beside it.
+    root: PathBuf,
+    header: StoreHeader,
+    format_version: u32,
+    /// Complete layers, ascending.
+    layers: Vec<u32>,
+    records: BTreeMap<u32, LayerRecord>,
+    rewrite: Option<Rewrite>,
+    /// False for a format-1 store until its records are written out as files.
+    records_on_disk: bool,
+    storage: Arc<AtomicFsStore>,
+    /// One array per channel, in [`Channel::ALL`] order.
+    arrays: Vec<Array<AtomicFsStore>>,
+    /// Held by a store opened for writing; taken on the first write otherwise.
+    lock: Option<WriteLock>,
+}
+
+impl std::fmt::Debug for Store {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Store")
+            .field("path", &self.path)
+            .field("header", &self.header)
+            .field("layers", &self.layers)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Drop for Store {
+    /// A staged store that was never committed (its ingest failed) leaves nothing behind.
+    fn drop(&mut self) {
+        if self.root != self.path {
+            let _ = fs::remove_dir_all(&self.root);
+        }
+    }
+}
+
+/// The values of one channel of one layer, as stored.
+enum Slice {
+    F32(Vec<f32>),
+    U8(Vec<u8>),
+}
+
+impl Slice {
+    fn crc(&self) -> String {
+        match self {
+            Slice::F32(v) => crc_f32(v),
+            Slice::U8(v) => crc_u8(v),
+        }
+    }
+}
+
+impl Store {
+    /// Creates an empty store at `path` atomically: built beside it, then moved into place
+    /// (replacing an existing store only if `overwrite`, see [`Store::commit`]).
+    pub fn create(path: &Path, header: StoreHeader, overwrite: bool) -> Result<Store, StoreError> {
+        let lock = lock::acquire(path, "create")?;
+        let mut store = Store::create_staged(path, header, lock)?;
+        store.commit(overwrite)?;
+        Ok(store)
+    }
+
+    /// Creates an empty store in a staging directory beside `path` (`.NAME.partial-PID`),
+    /// to be filled and then moved into place by [`Store::commit`]. Readers of `path` see
+    /// nothing of it until then. `lock` must be the lock of `path`.
+    pub fn create_staged(
+        path: &Path,
+        header: StoreHeader,
+        lock: WriteLock,
+    ) -> Result<Store, StoreError> {
+        validate_header(path, &header)?;
+        remove_stale_siblings(path)?;
+        let root = staging_dir(path);
+        fs::create_dir_all(&root).map_err(io_err(&root))?;
+        let storage = Arc::new(AtomicFsStore::new(&root).map_err(|e| zarr_err(path, e))?);
+        let grid = header.grid;
+        let chunk = vec![
+            1,
+            grid.ny.min(MAX_CHUNK_EDGE) as u64,
+            grid.nx.min(MAX_CHUNK_EDGE) as u64,
+        ];
+        let shape = vec![0, grid.ny as u64, grid.nx as u64];
+        let mut arrays = Vec::with_capacity(Channel::ALL.len());
+        for channel in Channel::ALL {
+            let mut builder = if channel == Channel::Geometry {
+                ArrayBuilder::new(shape.clone(), chunk.clone(), data_type::uint8(), 0u8)
+            } else {
+                ArrayBuilder::new(shape.clone(), chunk.clone(), data_type::float32(), f32::NAN)
+            };
+            let gzip = GzipCodec::new(GZIP_LEVEL).map_err(|e| zarr_err(path, e.to_string()))?;
+            builder
+                .bytes_to_bytes_codecs(vec![Arc::new(gzip), Arc::new(Crc32cCodec::new())])
+                .dimension_names(Some(["z", "y", "x"]));
+            let array = builder
+                .build(storage.clone(), &array_node_path(channel))
+                .map_err(|e| zarr_err(path, e.to_string()))?;
+            write_group_json(
+                &root,
+                &root.join(channel.name()),
+                ome_image_attrs(channel, &header),
+            )?;
+            write_array_json(&root, &array)?;
+            arrays.push(array);
+        }
+        let mut store = Store {
+            path: path.to_path_buf(),
+            root,
+            header,
+            format_version: FORMAT_VERSION,
+            layers: Vec::new(),
+            records: BTreeMap::new(),
+            rewrite: None,
+            records_on_disk: true,
+            storage,
+            arrays,
+            lock: Some(lock),
+        };
+        write_group_json(
+            &store.root,
+            &store.root.join(RECORDS),
+            records_group_attrs(),
+        )?;
+        store.write_root()?;
+        Ok(store)
+    }
+
+    /// Moves a staged store into place. An existing store (or an empty directory, or what
+    /// an interrupted creation left) at the path is replaced only if `overwrite`, by an
+    /// atomic exchange where the platform has one; anything else there is never touched.
+    /// A no-op for a store that is not staged.
+    pub fn commit(&mut self, overwrite: bool) -> Result<(), StoreError> {
+        if self.root == self.path {
+            return Ok(());
+        }
+        let staged = self.root.clone();
+        let path = self.path.clone();
+        let discard = |e: StoreError| {
+            let _ = fs::remove_dir_all(&staged);
+            e
+        };
+        match presence(&path) {
+            Presence::Absent => {
+                fs::rename(&staged, &path).map_err(|e| discard(io_err(&path)(e)))?;
+            }
+            Presence::Foreign => {
+                return Err(discard(StoreError::NotAStore {
+                    path,
+                    reason: "refusing to overwrite: not a directory, or a non-empty directory without zarr.json".into(),
+                }));
+            }
+            _ if !overwrite => return Err(discard(StoreError::Exists { path })),
+            _ => {
+                fsio::exchange(&staged, &path).map_err(|e| discard(io_err(&path)(e)))?;
+                // `staged` now holds the old store; a crash here leaves it for the next
+                // writer to remove.
+                fs::remove_dir_all(&staged).map_err(io_err(&staged))?;
+            }
+        }
+        fsio::sync_dir(&lock::parent_dir(&path)).map_err(io_err(&path))?;
+        self.root = path.clone();
+        self.storage = Arc::new(AtomicFsStore::new(&path).map_err(|e| zarr_err(&path, e))?);
+        for (array, channel) in self.arrays.iter_mut().zip(Channel::ALL) {
+            *array = Array::open(self.storage.clone(), &array_node_path(channel))
+                .map_err(|e| zarr_err(&path, e.to_string()))?;
+        }
+        Ok(())
+    }
+
+    /// Opens an existing store for reading, checking its format version, its channel
+    /// groups and array shapes, and that every listed layer has a record.
+    pub fn open(path: &Path) -> Result<Store, StoreError> {
+        let not_a_store = |reason: String| StoreError::NotAStore {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let root_json = path.join("zarr.json");
+        let bytes = match fs::read(&root_json) {
+            Ok(bytes) => bytes,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                if presence(path) == Presence::Unfinished {
+                    return Err(StoreError::Unfinished {
+                        path: path.to_path_buf(),
+                    });
+                }
+                return Err(not_a_store("no zarr.json".to_string()));
+            }
+            Err(e) => return Err(io_err(&root_json)(e)),
+        };
+        let root: Value = serde_json::from_slice(&bytes)
+            .map_err(|e| not_a_store(format!("zarr.json is not JSON: {e}")))?;
+        check_group(&root).map_err(|r| not_a_store(format!("zarr.json {r}")))?;
+        let attrs = root
+            .get("attributes")
+            .and_then(|a| a.get("stereoct"))
+            .ok_or_else(|| not_a_store("no \"stereoct\" attributes".to_string()))?;
+        let found = attrs.get("format_version").cloned().unwrap_or(Value::Null);
+        let format_version = found
+            .as_u64()
+            .filter(|v| (1..=u64::from(FORMAT_VERSION)).contains(v))
+            .ok_or_else(|| StoreError::UnsupportedVersion {
+                path: path.to_path_buf(),
+                found: found.clone(),
+            })? as u32;
+        let attrs: StereoctAttrs = serde_json::from_value(attrs.clone())
+            .map_err(|e| not_a_store(format!("\"stereoct\" attributes: {e}")))?;
+
+        let storage = Arc::new(AtomicFsStore::new(path).map_err(|e| zarr_err(path, e))?);
+        let mut arrays = Vec::with_capacity(Channel::ALL.len());
+        for channel in Channel::ALL {
+            check_channel_group(path, channel).map_err(&not_a_store)?;
+            let array = Array::open(storage.clone(), &array_node_path(channel))
+                .map_err(|e| not_a_store(format!("channel {channel}: {e}")))?;
+            let shape = array.shape();
+            if shape.len() != 3
+                || shape[1] != attrs.grid.ny as u64
+                || shape[2] != attrs.grid.nx as u64
+            {
+                return Err(StoreError::ShapeMismatch {
+                    path: path.to_path_buf(),
+                    what: format!(
+                        "channel {channel} has shape {shape:?}, grid is ny = {}, nx = {}",
+                        attrs.grid.ny, attrs.grid.nx
+                    ),
+                });
+            }
+            arrays.push(array);
+        }
+
+        let mut layers = attrs.layers;
+        layers.sort_unstable();
+        layers.dedup();
+        for &layer in &layers {
+            let z = u64::from(layer.checked_sub(attrs.first_layer).ok_or_else(|| {
+                not_a_store(format!(
+                    "layer {layer} is below first_layer {}",
+                    attrs.first_layer
+                ))
+            })?);
+            if arrays.iter().any(|a| a.shape()[0] <= z) {
+                return Err(not_a_store(format!(
+                    "layer {layer} is listed but lies beyond an array's z extent"
+                )));
+            }
+        }
+        let records_on_disk = attrs.layer_records.is_none();
+        let mut records = attrs.layer_records.unwrap_or_default();
+        records.retain(|layer, _| layers.binary_search(layer).is_ok());
+        for &layer in &layers {
+            if records_on_disk {
+                records.insert(layer, read_record(path, layer)?);
+            } else if !records.contains_key(&layer) {
+                return Err(not_a_store(format!(
+                    "layer {layer} is listed without a record"
+                )));
+            }
+        }
+
+        let header = StoreHeader {
+            grid: attrs.grid,
+            layer_spacing_mm: attrs.layer_spacing_mm,
+            first_layer: attrs.first_layer,
+            manifest: attrs.manifest,
+            calibration: attrs.calibration,
+        };
+        validate_header(path, &header)?;
+        Ok(Store {
+            path: path.to_path_buf(),
+            root: path.to_path_buf(),
+            header,
+            format_version,
+            layers,
+            records,
+            rewrite: attrs.rewrite,
+            records_on_disk,
+            storage,
+            arrays,
+            lock: None,
+        })
+    }
+
+    /// Opens an existing store for writing under `lock` (the lock of `path`), removing what
+    /// killed writers left beside it.
+    pub fn open_writer(path: &Path, lock: WriteLock) -> Result<Store, StoreError> {
+        remove_stale_siblings(path)?;
+        let mut store = Store::open(path)?;
+        store.lock = Some(lock);
+        Ok(store)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn header(&self) -> &StoreHeader {
+        &self.header
+    }
+
+    /// The format version of the store as it is on disk.
+    pub fn format_version(&self) -> u32 {
+        self.format_version
+    }
+
+    /// The completely written layers, ascending.
+    pub fn layers(&self) -> &[u32] {
+        &self.layers
+    }
+
+    pub fn record(&self, layer: u32) -> Option<&LayerRecord> {
+        self.records.get(&layer)
+    }
+
+    /// A replacement of listed layers that was started and has not ended: in progress if
+    /// [`lock::live_writer`] names a writer, interrupted otherwise.
+    pub fn rewrite(&self) -> Option<&Rewrite> {
+        self.rewrite.as_ref()
+    }
+
+    /// The warning a reader should show for this store, if any: an interrupted (or running)
+    /// replacement means listed layers may hold stale metrics.
+    pub fn reader_warning(&self) -> Option<String> {
+        let r = self.rewrite.as_ref()?;
+        Some(match lock::live_writer(&self.path) {
+            Some(holder) => format!(
+                "{}: {} being rewritten by {holder} ({}); their metrics may change",
+                self.path.display(),
+                r.describe(),
+                r.command
+            ),
+            None => format!(
+                "{}: an interrupted rewrite of {} ({}): their metrics may be stale; the next `stereoct ingest --append` resumes it",
+                self.path.display(),
+                r.describe(),
+                r.command
+            ),
+        })
+    }
+
+    /// Records in the root that `rewrite` is about to replace listed layers.
+    pub fn begin_rewrite(&mut self, rewrite: Rewrite) -> Result<(), StoreError> {
+        self.rewrite = Some(rewrite);
+        self.write_root()
+    }
+
+    /// Clears the mark of [`Store::begin_rewrite`].
+    pub fn end_rewrite(&mut self) -> Result<(), StoreError> {
+        if self.rewrite.take().is_some() {
+            self.write_root()?;
+        }
+        Ok(())
+    }
+
+    /// Writes (or replaces) one layer: chunks for every channel first, then its record, then
+    /// the root listing it. Writing the same data and provenance again leaves every file
+    /// byte-identical.
+    pub fn write_layer(&mut self, data: &LayerData, provenance: Value) -> Result<(), StoreError> {
+        self.check_layer_data(data)?;
+        self.z_of(data.layer)?;
+        self.ensure_lock()?;
+        let checksums = Channel::ALL
+            .iter()
+            .map(|&c| {
+                let crc = data
+                    .map(c)
+                    .map_or_else(|| crc_u8(&data.geometry.data), |m| crc_f32(&m.data));
+                (c, crc)
+            })
+            .collect();
+        self.write_layer_chunks(data)?;
+        let record = LayerRecord {
+            provenance,
+            stats: layer_stats(data),
+            checksums: Some(checksums),
+        };
+        self.write_record(data.layer, &record)?;
+        if let Err(i) = self.layers.binary_search(&data.layer) {
+            self.layers.insert(i, data.layer);
+        }
+        self.records.insert(data.layer, record);
+        self.write_root()
+    }
+
+    fn ensure_lock(&mut self) -> Result<(), StoreError> {
+        if self.lock.is_none() {
+            self.lock = Some(lock::acquire(&self.path, "write")?);
+        }
+        Ok(())
+    }
+
+    fn write_record(&self, layer: u32, record: &LayerRecord) -> Result<(), StoreError> {
+        let value = serde_json::to_value(record)
+            .map_err(|e| zarr_err(&self.path, format!("serialising layer {layer}: {e}")))?;
+        write_group_json(
+            &self.root,
+            &record_dir(&self.root, layer),
+            json!({ "stereoct": value }),
+        )
+    }
+
+    /// A float channel of a stored layer. [`Channel::Geometry`] is also accepted: its bytes
+    /// come back converted to f32 (0.0 = powder), which suits exporters that treat every
+    /// channel as float.
+    pub fn read_map(&self, channel: Channel, layer: u32) -> Result<Map2, StoreError> {
+        let mut slices = self.read_checked(layer, &[channel])?;
+        let grid = self.header.grid;
+        let data = match slices.pop() {
+            Some(Slice::F32(v)) => v,
+            Some(Slice::U8(v)) => v.into_iter().map(f32::from).collect(),
+            None => Vec::new(),
+        };
+        Ok(Map2 {
+            nx: grid.nx,
+            ny: grid.ny,
+            data,
+        })
+    }
+
+    /// The geometry mask of a stored layer.
+    pub fn read_geometry(&self, layer: u32) -> Result<Mask2, StoreError> {
+        let grid = self.header.grid;
+        let data = match self.read_checked(layer, &[Channel::Geometry])?.pop() {
+            Some(Slice::U8(v)) => v,
+            _ => Vec::new(),
+        };
+        Ok(Mask2 {
+            nx: grid.nx,
+            ny: grid.ny,
+            data,
+        })
+    }
+
+    /// Every channel of a stored layer, all of one version of it.
+    pub fn read_layer(&self, layer: u32) -> Result<LayerData, StoreError> {
+        let grid = self.header.grid;
+        let mut slices = self.read_checked(layer, &Channel::ALL)?.into_iter();
+        let mut map = || match slices.next() {
+            Some(Slice::F32(data)) => Map2 {
+                nx: grid.nx,
+                ny: grid.ny,
+                data,
+            },
+            _ => Map2::nan(&grid),
+        };
+        let (unfused, fused, thickness) = (map(), map(), map());
+        let (densification, fused_thickness, height) = (map(), map(), map());
+        let geometry = match slices.next() {
+            Some(Slice::U8(data)) => Mask2 {
+                nx: grid.nx,
+                ny: grid.ny,
+                data,
+            },
+            _ => Mask2 {
+                nx: grid.nx,
+                ny: grid.ny,
+                data: vec![0; grid.len()],
+            },
+        };
+        Ok(LayerData {
+            layer,
+            unfused,
+            fused,
+            thickness,
+            densification,
+            fused_thickness,
+            height,
+            geometry,
+        })
+    }
+
+    /// Reads `channels` of a listed layer and checks them against the layer's record. A
+    /// mismatch while a writer runs means the layer was caught between its new chunks and
+    /// its new record (or was replaced since this store was opened): the record is read
+    /// again from disk and the chunks with it, until they agree or [`READ_RETRY`] passes.
+    fn read_checked(&self, layer: u32, channels: &[Channel]) -> Result<Vec<Slice>, StoreError> {
+        let z = self.listed_z(layer)?;
+        let mut expected = self.records.get(&layer).and_then(|r| r.checksums.clone());
+        let deadline = Instant::now() + READ_RETRY;
+        loop {
+            let slices: Vec<Slice> = channels
+                .iter()
+                .map(|&c| self.read_slice(c, layer, z))
+                .collect::<Result<_, _>>()?;
+            let Some(sums) = &expected else {
+                return Ok(slices);
+            };
+            let bad = channels.iter().zip(&slices).find_map(|(&c, s)| {
+                let want = sums.get(&c)?;
+                let got = s.crc();
+                (&got != want).then(|| (c, got, want.clone()))
+            });
+            let Some((channel, found, want)) = bad else {
+                return Ok(slices);
+            };
+            let fresh = read_record(&self.root, layer)?.checksums;
+            if fresh != expected {
+                expected = fresh;
+                continue;
+            }
+            let writer = lock::live_writer(&self.path);
+            if writer.is_none() || Instant::now() > deadline {
+                let why = match writer {
+                    Some(h) => format!("{h} has been rewriting it for too long"),
+                    None => "damaged, or partly rewritten by an interrupted writer (run `stereoct verify`; re-ingesting the layer repairs it)".to_string(),
+                };
+                return Err(StoreError::ChecksumMismatch {
+                    path: self.path.clone(),
+                    layer,
+                    channel,
+                    detail: format!("crc32c {found}, recorded {want}: {why}"),
+                });
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// One channel of one layer, chunk by chunk; a missing chunk is an error, never fill.
+    fn read_slice(&self, channel: Channel, layer: u32, z: u64) -> Result<Slice, StoreError> {
+        let array = &self.arrays[channel.index()];
+        let grid = self.header.grid;
+        let file_of = |indices: &[u64]| self.storage.file_of(&array.chunk_key(indices));
+        let chunk_err = |indices: &[u64], message: String| StoreError::DamagedChunk {
+            path: self.path.clone(),
+            layer,
+            channel,
+            file: file_of(indices),
+            message,
+        };
+        macro_rules! assemble {
+            ($t:ty, $fill:expr, $variant:ident) => {{
+                let mut out: Vec<$t> = vec![$fill; grid.len()];
+                for_each_chunk(array, z, grid, |indices, rect| {
+                    let chunk: Option<Vec<$t>> = array
+                        .retrieve_chunk_if_exists::<Vec<$t>>(indices)
+                        .map_err(|e| chunk_err(indices, e.to_string()))?;
+                    match chunk {
+                        Some(chunk) => rect.copy_into(&chunk, &mut out, grid.nx),
+                        // Before format 3 a chunk of fill values was not written.
+                        None if self.format_version < 3 => {}
+                        None => {
+                            return Err(StoreError::MissingChunk {
+                                path: self.path.clone(),
+                                layer,
+                                channel,
+                                file: file_of(indices),
+                            });
+                        }
+                    }
+                    Ok(())
+                })?;
+                Slice::$variant(out)
+            }};
+        }
+        Ok(if channel == Channel::Geometry {
+            assemble!(u8, 0u8, U8)
+        } else {
+            assemble!(f32, f32::NAN, F32)
+        })
+    }
+
+    /// Grows the arrays to hold `data.layer` and writes its chunks for every channel,
+    /// without touching the record or the root. Crate-visible so tests can stage an
+    /// interrupted write.
+    pub(crate) fn write_layer_chunks(&mut self, data: &LayerData) -> Result<(), StoreError> {
+        self.check_layer_data(data)?;
+        self.ensure_lock()?;
+        let z = self.z_of(data.layer)?;
+        let path = self.path.clone();
+        let grid = self.header.grid;
+        for array in &mut self.arrays {
+            if array.shape()[0] <= z {
+                array
+                    .set_shape(vec![z + 1, grid.ny as u64, grid.nx as u64])
+                    .map_err(|e| zarr_err(&path, e.to_string()))?;
+                write_array_json(&self.root, array)?;
+            }
+        }
+        // One thread per channel, not a rayon task: every chunk is fsynced, so the time
+        // goes to waiting on the disk, and seven overlapping syncs beat two.
+        let arrays = &self.arrays;
+        let results: Vec<Result<(), StoreError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = Channel::ALL
+                .iter()
+                .map(|&channel| {
+                    let path = &path;
+                    scope.spawn(move || {
+                        let array = &arrays[channel.index()];
+                        let result = match data.map(channel) {
+                            Some(map) => store_slice(array, z, &map.data, grid, f32::NAN),
+                            None => store_slice(array, z, &data.geometry.data, grid, 0u8),
+                        };
+                        result.map_err(|e| {
+                            zarr_err(
+                                path,
+                                format!("channel {channel}, layer {}: {e}", data.layer),
+                            )
+                        })
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join().unwrap_or_else(|_| {
+                        Err(zarr_err(
+                            &path,
+                            "a chunk-writing thread panicked".to_string(),
+                        ))
+                    })
+                })
+                .collect()
+        });
+        results.into_iter().collect()
+    }
+
+    fn check_layer_data(&self, data: &LayerData) -> Result<(), StoreError> {
+        let grid = self.header.grid;
+        let mut dims: Vec<(&str, usize, usize, usize)> = Channel::FLOAT
+            .iter()
+            .filter_map(|&c| data.map(c).map(|m| (c.name(), m.nx, m.ny, m.data.len())))
+            .collect();
+        let g = &data.geometry;
+        dims.push((Channel::Geometry.name(), g.nx, g.ny, g.data.len()));
+        for (name, nx, ny, len) in dims {
+            if nx != grid.nx || ny != grid.ny || len != grid.len() {
+                return Err(StoreError::ShapeMismatch {
+                    path: self.path.clone(),
+                    what: format!(
+                        "layer {} {name} is {nx} x {ny} with {len} values, grid is {} x {}",
+                        data.layer, grid.nx, grid.ny
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    fn z_of(&self, layer: u32) -> Result<u64, StoreError> {
+        layer
+            .checked_sub(self.header.first_layer)
+            .map(u64::from)
+            .ok_or_else(|| StoreError::LayerOutOfRange {
+                path: self.path.clone(),
+                layer,
+                first_layer: self.header.first_layer,
+            })
+    }
+
+    fn listed_z(&self, layer: u32) -> Result<u64, StoreError> {
+        if self.layers.binary_search(&layer).is_err() {
+            return Err(StoreError::LayerNotInStore {
+                path: self.path.clone(),
+                layer,
+            });
+        }
+        self.z_of(layer)
+    }
+
+    /// Replaces the root `zarr.json` atomically with the current layers.
+    fn write_root(&mut self) -> Result<(), StoreError> {
+        self.ensure_lock()?;
+        if !self.records_on_disk {
+            // A format-1 store: its records move out of the root before the root drops them.
+            write_group_json(&self.root, &self.root.join(RECORDS), records_group_attrs())?;
+            for (&layer, record) in &self.records {
+                self.write_record(layer, record)?;
+            }
+            self.records_on_disk = true;
+            self.format_version = 2;
+        }
+        let h = &self.header;
+        let attrs = StereoctAttrs {
+            format_version: self.format_version,
+            writer: format!("stereoct {}", env!("CARGO_PKG_VERSION")),
+            grid: h.grid,
+            layer_spacing_mm: h.layer_spacing_mm,
+            first_layer: h.first_layer,
+            manifest: h.manifest.clone(),
+            calibration: h.calibration.clone(),
+            conventions: conventions(),
+            layers: self.layers.clone(),
+            rewrite: self.rewrite.clone(),
+            layer_records: None,
+        };
+        let attrs = serde_json::to_value(&attrs)
+            .map_err(|e| zarr_err(&self.path, format!("serialising attributes: {e}")))?;
+        write_group_json(&self.root, &self.root, json!({ "stereoct": attrs }))
+    }
+}
+
+/// Summary statistics of one layer (see [`LayerStats`]).
+pub fn layer_stats(data: &LayerData) -> LayerStats {
+    let geometry = &data.geometry.data;
+    let part_count = geometry.iter().filter(|&&g| g != 0).count();
+    let part_fraction = if geometry.is_empty() {
+        0.0
+    } else {
+        part_count as f64 / geometry.len() as f64
+    };
+    LayerStats {
+        unfused: channel_stats(&data.unfused.data),
+        fused: channel_stats(&data.fused.data),
+        thickness: channel_stats(&data.thickness.data),
+        densification: channel_stats(&data.densification.data),
+        fused_thickness: channel_stats(&data.fused_thickness.data),
+        height: channel_stats(&data.height.data),
+        part_fraction,
+        thickness_mean_part: masked_mean(&data.thickness.data, geometry, true),
+        thickness_mean_powder: masked_mean(&data.thickness.data, geometry, false),
+        densification_mean_part: masked_mean(&data.densification.data, geometry, true),
+        densification_mean_powder: masked_mean(&data.densification.data, geometry, false),
+    }
+}
+
+fn channel_stats(values: &[f32]) -> ChannelStats {
+    let mut count = 0usize;
+    let mut sum = 0.0f64;
+    let mut min = f32::INFINITY;
+    let mut max = f32::NEG_INFINITY;
+    for &v in values.iter().filter(|v| !v.is_nan()) {
+        count += 1;
+        sum += f64::from(v);
+        min = min.min(v);
+        max = max.max(v);
+    }
+    let nan_fraction = if values.is_empty() {
+        0.0
+    } else {
+        (values.len() - count) as f64 / values.len() as f64
+    };
+    let some = |v: f64| (count > 0).then_some(v);
+    ChannelStats {
+        min: some(f64::from(min)),
+        max: some(f64::from(max)),
+        mean: some(sum / count.max(1) as f64),
+        nan_fraction,
+    }
+}
+
+fn masked_mean(values: &[f32], geometry: &[u8], part: bool) -> Option<f64> {
+    let (count, sum) = values
+        .iter()
+        .zip(geometry)
+        .filter(|&(v, &g)| !v.is_nan() && (g != 0) == part)
+        .fold((0usize, 0.0f64), |(n, s), (&v, _)| {
+            (n + 1, s + f64::from(v))
+        });
+    (count > 0).then(|| sum / count as f64)
+}
+
+/// How values are to be read; stored so that the store explains itself.
+fn conventions() -> Value {
+    json!({
+        "units": "mm",
+        "nan": "no data",
+        "axes": "z, y, x (x fastest); z index = layer - first_layer",
+        "z_translation": "(first_layer - 1) * layer_spacing_mm: a slice sits at the bottom of its layer",
+        "geometry": {"0": "powder", "nonzero": "part"},
+        "channels": {
+            "unfused": "Z of the powder surface after spreading layer N",
+            "fused": "Z of the surface after fusing layer N",
+            "thickness": "powder layer thickness T_N = Z_unfused,N - Z_fused,N-1 + dZ_platform",
+            "densification": "D_N = Z_unfused,N - Z_fused,N",
+            "fused_thickness": "F_N = T_N - D_N",
+            "height": "incremental build height H_N = sum of F_i, i = 1..N",
+            "geometry": "as-built geometry mask from the left-camera fused image"
+        }
+    })
+}
+
+/// The `ome` attributes of a channel's image group: one multiscales with one level.
+fn ome_image_attrs(channel: Channel, header: &StoreHeader) -> Value {
+    let g = &header.grid;
+    let dz = header.layer_spacing_mm;
+    let z0 = (f64::from(header.first_layer) - 1.0) * dz;
+    let axis = |name: &str| json!({"name": name, "type": "space", "unit": "millimeter"});
+    json!({
+        "ome": {
+            "version": "0.5",
+            "multiscales": [{
+                "name": channel.name(),
+                "axes": [axis("z"), axis("y"), axis("x")],
+                "datasets": [{
+                    "path": "0",
+                    "coordinateTransformations": [
+                        {"type": "scale", "scale": [dz, g.spacing_mm, g.spacing_mm]},
+                        {"type": "translation", "translation": [z0, g.origin_mm[1], g.origin_mm[0]]}
+                    ]
+                }]
+            }]
+        }
+    })
+}
+
+fn validate_header(path: &Path, header: &StoreHeader) -> Result<(), StoreError> {
+    let invalid = |reason: String| StoreError::InvalidHeader {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let g = &header.grid;
+    if g.is_empty() {
+        return Err(invalid(format!("grid is {} x {}", g.nx, g.ny)));
+    }
+    if !(g.spacing_mm.is_finite() && g.spacing_mm > 0.0) {
+        return Err(invalid(format!("grid spacing {} mm", g.spacing_mm)));
+    }
+    if !(g.origin_mm[0].is_finite() && g.origin_mm[1].is_finite()) {
+        return Err(invalid(format!("grid origin {:?} mm", g.origin_mm)));
+    }
+    if !(header.layer_spacing_mm.is_finite() && header.layer_spacing_mm > 0.0) {
+        return Err(invalid(format!(
+            "layer spacing {} mm",
+            header.layer_spacing_mm
+        )));
+    }
+    Ok(())
+}
+
+fn array_node_path(channel: Channel) -> String {
+    format!("/{}/0", channel.name())
+}
+
+/// Where one chunk of a layer sits on the grid.
+struct ChunkRect {
+    x0: usize,
+    y0: usize,
+    /// The part of the chunk inside the grid.
+    w: usize,
+    h: usize,
+    /// The chunk's own shape (edge chunks are padded with the fill value).
+    cx: usize,
+    cy: usize,
+}
+
+impl ChunkRect {
+    fn copy_into<T: Copy>(&self, chunk: &[T], out: &mut [T], nx: usize) {
+        for r in 0..self.h {
+            let dst = (self.y0 + r) * nx + self.x0;
+            out[dst..dst + self.w].copy_from_slice(&chunk[r * self.cx..r * self.cx + self.w]);
+        }
+    }
+
+    fn copy_from<T: Copy>(&self, values: &[T], chunk: &mut [T], nx: usize) {
+        for r in 0..self.h {
+            let src = (self.y0 + r) * nx + self.x0;
+            chunk[r * self.cx..r * self.cx + self.w].copy_from_slice(&values[src..src + self.w]);
+        }
+    }
+}
+
+/// Calls `f` with the indices, rectangle and full size of every chunk of slice `z`.
+fn for_each_chunk(
+    array: &Array<AtomicFsStore>,
+    z: u64,
+    grid: Grid,
+    mut f: impl FnMut(&[u64], &ChunkRect) -> Result<(), StoreError>,
+) -> Result<(), StoreError> {
+    let grid_shape = array.chunk_grid_shape();
+    for cj in 0..grid_shape[1] {
+        for ci in 0..grid_shape[2] {
+            let indices = [z, cj, ci];
+            let shape = array
+                .chunk_shape_usize(&indices)
+                .map_err(|e| zarr_err(Path::new(array.path().as_str()), e.to_string()))?;
+            let (cy, cx) = (shape[1], shape[2]);
+            let (y0, x0) = (cj as usize * cy, ci as usize * cx);
+            let rect = ChunkRect {
+                x0,
+                y0,
+                w: cx.min(grid.nx.saturating_sub(x0)),
+                h: cy.min(grid.ny.saturating_sub(y0)),
+                cx,
+                cy,
+            };
+            f(&indices, &rect)?;
+        }
+    }
+    Ok(())
+}
+
+/// Writes one layer of a channel as whole chunks, padding edge chunks with the fill value,
+/// so no chunk is read back and the bytes depend on the input only.
+fn store_slice<T: Element + Copy>(
+    array: &Array<AtomicFsStore>,
+    z: u64,
+    values: &[T],
+    grid: Grid,
+    fill: T,
+) -> Result<(), StoreError> {
+    for_each_chunk(array, z, grid, |indices, rect| {
+        let mut chunk = vec![fill; rect.cx * rect.cy];
+        rect.copy_from(values, &mut chunk, grid.nx);
+        // Chunks of fill values too: an absent chunk then always means a lost file.
+        let options = CodecOptions::default().with_store_empty_chunks(true);
+        array
+            .store_chunk_opt(indices, chunk, &options)
+            .map_err(|e| zarr_err(Path::new(array.path().as_str()), e.to_string()))
+    })
+}
+
+fn crc_f32(values: &[f32]) -> String {
+    let crc = values
+        .iter()
+        .fold(0, |c, x| crc32c::crc32c_append(c, &x.to_le_bytes()));
+    format!("{crc:08x}")
+}
+
+fn crc_u8(values: &[u8]) -> String {
+    format!("{:08x}", crc32c::crc32c(values))
+}
+
+/// Checks that a parsed `zarr.json` is a Zarr v3 group.
+fn check_group(doc: &Value) -> Result<(), String> {
+    if doc.get("zarr_format") != Some(&json!(3)) || doc.get("node_type") != Some(&json!("group")) {
+        return Err("is not a Zarr v3 group".to_string());
+    }
+    Ok(())
+}
+
+/// Validates a channel's image group: a Zarr v3 group whose NGFF `multiscales` names
+/// level `0`, as this store writes it.
+fn check_channel_group(store: &Path, channel: Channel) -> Result<(), String> {
+    let file = store.join(channel.name()).join("zarr.json");
+    let bad = |why: String| format!("{}: {why}", file.display());
+    let bytes = fs::read(&file).map_err(|e| bad(e.to_string()))?;
+    let doc: Value = serde_json::from_slice(&bytes).map_err(|e| bad(format!("not JSON: {e}")))?;
+    check_group(&doc).map_err(&bad)?;
+    let level = &doc["attributes"]["ome"]["multiscales"][0]["datasets"][0]["path"];
+    if level != &json!("0") {
+        return Err(bad(
+            "no OME-Zarr multiscales with level \"0\" in attributes[\"ome\"]".to_string(),
+        ));
+    }
+    Ok(())
+}
+
+/// The staging directory in which this process builds a store for `path`.
+fn staging_dir(path: &Path) -> PathBuf {
+    sibling(path, &format!("partial-{}", std::process::id()))
+}
+
+/// `.NAME.SUFFIX` beside `path`.
+fn sibling(path: &Path, suffix: &str) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "store".to_string());
+    lock::parent_dir(path).join(format!(".{name}.{suffix}"))
+}
+
+/// Staging directories of killed writers beside `path`.
+pub(crate) fn stale_siblings(path: &Path) -> Vec<PathBuf> {
+    let prefix = sibling(path, "partial-");
+    let prefix = prefix.file_name().map(|n| n.to_string_lossy().into_owned());
+    let Some(prefix) = prefix else {
+        return Vec::new();
+    };
+    let mine = staging_dir(path);
+    let mut found: Vec<PathBuf> = fs::read_dir(lock::parent_dir(path))
+        .into_iter()
+        .flatten()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|e| e.path())
+        .filter(|p| *p != mine)
+        .collect();
+    found.sort();
+    found
+}
+
+/// Removes the staging directories killed writers left beside `path`, and the temporary
+/// files they left inside it. Only called by a writer holding the lock, so none of them can
+/// belong to a live writer.
+fn remove_stale_siblings(path: &Path) -> Result<(), StoreError> {
+    for dir in stale_siblings(path) {
+        eprintln!(
+            "note: removing {}, left by an interrupted write of {}",
+            dir.display(),
+            path.display()
+        );
+        fs::remove_dir_all(&dir).map_err(io_err(&dir))?;
+    }
+    for file in verify::temp_files(path) {
+        fs::remove_file(&file).map_err(io_err(&file))?;
+    }
+    Ok(())
+}
+
+/// The group holding one child group per layer record.
+const RECORDS: &str = "records";
+
+fn record_dir(store: &Path, layer: u32) -> PathBuf {
+    store.join(RECORDS).join(layer.to_string())
+}
+
+fn records_group_attrs() -> Value {
+    json!({ "stereoct": { "about": "one child group per layer, named by its number: provenance, statistics and checksums in attributes[\"stereoct\"]" } })
+}
+
+fn read_record(store: &Path, layer: u32) -> Result<LayerRecord, StoreError> {
+    let file = record_dir(store, layer).join("zarr.json");
+    let bad = |reason: String| StoreError::NotAStore {
+        path: store.to_path_buf(),
+        reason,
+    };
+    let bytes = match fs::read(&file) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(bad(format!("layer {layer} is listed without a record")));
+        }
+        Err(e) => return Err(io_err(&file)(e)),
+    };
+    let doc: Value = serde_json::from_slice(&bytes)
+        .map_err(|e| bad(format!("{}: not JSON: {e}", file.display())))?;
+    let record = doc
+        .get("attributes")
+        .and_then(|a| a.get("stereoct"))
+        .ok_or_else(|| bad(format!("{}: no \"stereoct\" attributes", file.display())))?;
+    serde_json::from_value(record.clone())
+        .map_err(|e| bad(format!("{}: layer {layer} record: {e}", file.display())))
+}
+
+/// Writes a Zarr v3 group `zarr.json` in `dir`.
+fn write_group_json(store: &Path, dir: &Path, attributes: Value) -> Result<(), StoreError> {
+    let doc = json!({"zarr_format": 3, "node_type": "group", "attributes": attributes});
+    write_json_atomic(store, &dir.join("zarr.json"), &doc)
+}
+
+/// Writes an array's `zarr.json`. Done here rather than by zarrs so that it is atomic and
+/// carries no zarrs version stamp (which would change the bytes across upgrades).
+fn write_array_json(store: &Path, array: &Array<AtomicFsStore>) -> Result<(), StoreError> {
+    let options = global_config()
+        .array_metadata_options()
+        .with_include_zarrs_metadata(false);
+    let mut doc = serde_json::to_value(array.metadata_opt(&options))
+        .map_err(|e| zarr_err(store, format!("serialising array metadata: {e}")))?;
+    // zarrs writes a codec without configuration as {"name": ..} when it builds the array
+    // and as a bare name after reading it back; one form keeps the bytes stable.
+    if let Some(codecs) = doc.get_mut("codecs").and_then(Value::as_array_mut) {
+        for codec in codecs.iter_mut().filter(|c| c.is_string()) {
+            *codec = json!({ "name": codec.take() });
+        }
+    }
+    let key = array.path().as_str().trim_start_matches('/');
+    write_json_atomic(store, &store.join(key).join("zarr.json"), &doc)
+}
+
+fn write_json_atomic(store: &Path, target: &Path, doc: &Value) -> Result<(), StoreError> {
+    let mut bytes = serde_json::to_vec_pretty(doc)
+        .map_err(|e| zarr_err(store, format!("serialising {}: {e}", target.display())))?;
+    bytes.push(b'\n');
+    fsio::write_atomic(target, &bytes).map_err(io_err(target))
+}
+
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> StoreError + '_ {
+    move |source| StoreError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+fn zarr_err(path: &Path, message: String) -> StoreError {
+    StoreError::Zarr {
+        path: path.to_path_buf(),
+        message,
+    }
+}
+
+#[cfg(test)]
+mod tests;
