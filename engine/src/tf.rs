@@ -176,6 +176,7 @@ pub fn lut_index(q: u16) -> usize {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::render::Preset;
 
     #[test]
     fn hidden_band_hides_only_the_band() {
@@ -191,6 +192,86 @@ mod tests {
         let q = Quantizer::HEIGHTS;
         assert_eq!(lut[lut_index(q.quantize(0.029))][3], 0.0);
         assert!(lut[lut_index(q.quantize(0.0315))][3] > 0.0);
+    }
+
+    /// Hidden or not, through the LUT, of the stored integer `q`.
+    fn lut_hides(lut: &[[f32; 4]], q: u16) -> bool {
+        lut[lut_index(q)][3] == 0.0
+    }
+
+    #[test]
+    fn hidden_band_edges_are_inclusive() {
+        for (preset, c) in [(Preset::Enhanced, 0.0), (Preset::Thickness, 60.0)] {
+            let tf = preset.spec().transfer;
+            assert_eq!(tf.hidden_band_um, Some([c, 30.0]), "{preset:?}");
+            for edge in [c - 30.0, c + 30.0] {
+                assert_eq!(tf.eval(edge).1, 0.0, "{preset:?}: {edge} um is in the band");
+            }
+            for outside in [c - 30.01, c + 30.01] {
+                assert!(tf.eval(outside).1 > 0.0, "{preset:?}: {outside} um shows");
+            }
+        }
+    }
+
+    /// The LUT entries and stored integers either side of each band edge. Entry `e` stands
+    /// for `lo + (hi - lo) e / 1023`; an entry is hidden when that value is in the band, so a
+    /// band edge falls half way between two entries (0.39 um apart) and a stored value is
+    /// shown the way its nearest entry is.
+    #[test]
+    fn hidden_band_edges_at_the_lut_entries() {
+        // (preset, quantiser, [first hidden entry, last hidden entry],
+        //  [first hidden q, last hidden q], their values in um)
+        let cases = [
+            // -30.303 | -29.912 ... 29.912 | 30.303 um
+            (
+                Preset::Enhanced,
+                Quantizer::HEIGHTS,
+                [435, 588],
+                [27836u16, 37700u16],
+                [-30.1035, 30.1035],
+            ),
+            // 29.814 | 30.205 ... 89.638 | 90.029 um
+            (
+                Preset::Thickness,
+                Quantizer {
+                    lo_mm: -0.1,
+                    hi_mm: 0.3,
+                },
+                [333, 485],
+                [21302, 31102],
+                [30.0150, 89.8312],
+            ),
+        ];
+        for (preset, quant, [e0, e1], [q0, q1], [v0, v1]) in cases {
+            let spec = preset.spec();
+            let [lo, hi] = spec.quant_range_um.unwrap_or([-200.0, 200.0]);
+            assert_eq!((lo / 1000.0, hi / 1000.0), (quant.lo_mm, quant.hi_mm));
+            let lut = spec.transfer.lut(&quant);
+            let hidden: Vec<usize> = (0..LUT_LEN).filter(|&e| lut[e][3] == 0.0).collect();
+            assert_eq!(
+                (hidden[0], hidden[hidden.len() - 1], hidden.len()),
+                (e0, e1, e1 - e0 + 1),
+                "{preset:?}: hidden entries"
+            );
+            assert!(lut[e0 - 1][3] > 0.0 && lut[e1 + 1][3] > 0.0);
+            // Stored integers: the last visible, first hidden, last hidden, first visible.
+            assert!(!lut_hides(&lut, q0 - 1), "{preset:?}: q {}", q0 - 1);
+            assert!(lut_hides(&lut, q0), "{preset:?}: q {q0}");
+            assert!(lut_hides(&lut, q1), "{preset:?}: q {q1}");
+            assert!(!lut_hides(&lut, q1 + 1), "{preset:?}: q {}", q1 + 1);
+            for (q, v) in [(q0, v0), (q1, v1)] {
+                assert!(
+                    (quant.value_mm(q) * 1000.0 - v).abs() < 1e-3,
+                    "{preset:?}: q {q}"
+                );
+            }
+            // Values just inside the band quantise to hidden integers.
+            let c = spec.transfer.hidden_band_um.map_or(0.0, |b| b[0]);
+            for v_um in [c - 29.75, c + 29.75] {
+                let q = quant.quantize((v_um / 1000.0) as f32);
+                assert!(lut_hides(&lut, q), "{preset:?}: {v_um} um (q {q})");
+            }
+        }
     }
 
     #[test]
