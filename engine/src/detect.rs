@@ -1502,6 +1502,84 @@ fn group(flags: &[Flag], axis: Axis, tracks: &[&LiftTrack]) -> Vec<Anomaly> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use serde_json::json;
+    use stereoct_ingest::store::{LayerData, StoreHeader};
+    use stereoct_ingest::{Map2, Mask2};
+
+    const NX: usize = 100;
+    const NY: usize = 80;
+
+    /// A powder-only store (no parts, spread along x: a line is a grid row) whose unfused
+    /// surface is `z_um(layer, i, j)`; the fused surface sits 30 um below it.
+    fn store_of(
+        dir: &std::path::Path,
+        layers: u32,
+        z_um: impl Fn(u32, usize, usize) -> f32,
+    ) -> Store {
+        let grid = Grid {
+            origin_mm: [0.0, 0.0],
+            spacing_mm: 0.24,
+            nx: NX,
+            ny: NY,
+        };
+        let header = StoreHeader {
+            grid,
+            layer_spacing_mm: 0.06,
+            first_layer: 1,
+            manifest: json!({}),
+            calibration: json!({}),
+        };
+        let mut store = Store::create(&dir.join("s.zarr"), header, false).unwrap();
+        for layer in 1..=layers {
+            let mut unfused = Map2::nan(&grid);
+            for j in 0..NY {
+                for i in 0..NX {
+                    unfused.set(i, j, z_um(layer, i, j) / 1000.0);
+                }
+            }
+            let nan = Map2::nan(&grid);
+            let data = LayerData {
+                layer,
+                fused: unfused.zip_with(&unfused, |u, _| u - 0.03),
+                unfused,
+                thickness: nan.clone(),
+                densification: nan.clone(),
+                fused_thickness: nan.clone(),
+                height: nan,
+                geometry: Mask2 {
+                    nx: NX,
+                    ny: NY,
+                    data: vec![0; NX * NY],
+                },
+            };
+            store.write_layer(&data, json!(null)).unwrap();
+        }
+        store
+    }
+
+    /// Deterministic noise in [-1, 1) for a (layer, line) pair.
+    fn noise(layer: u32, j: usize) -> f32 {
+        let mut h = (layer as u64) << 32 | j as u64;
+        h = (h ^ (h >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        h = (h ^ (h >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        h ^= h >> 31;
+        (h >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+    }
+
+    /// The rows (grid j) flagged as `kind` in some layer.
+    fn rows_flagged(d: &Detection, kind: Kind) -> Vec<usize> {
+        let mut v: Vec<usize> = d
+            .flags_of(kind)
+            .map(|f| (f.y_mm / 0.24).round() as usize)
+            .collect();
+        v.sort_unstable();
+        v.dedup();
+        v
+    }
+
+    fn run(store: &Store, params: &DetectParams) -> Detection {
+        detect(store, params, &|_| {}).unwrap()
+    }
 
     #[test]
     fn ranges_text() {
@@ -1554,5 +1632,149 @@ mod tests {
         let valid = vec![true; 40 * 30];
         let l = smooth_level(&data, &valid, 40, 30, 4, 5, 3);
         assert!(l.iter().all(|&v| (v - 5.0).abs() < 1e-6));
+    }
+
+    // Noise-free stores: every noise level is 0, so each threshold is its floor in um
+    // (streak 4, gouge 15, pocket 40 um over 1 mm^2). Planted 11-15 % either side of it.
+
+    #[test]
+    fn streaks_just_above_the_threshold_are_found_and_just_below_are_not() {
+        let dir = tempfile::tempdir().unwrap();
+        let lines = [(15, 4.5f32), (30, -4.5), (45, 3.5), (60, -3.5)];
+        let store = store_of(dir.path(), 3, |_, _, j| {
+            lines.iter().find(|l| l.0 == j).map_or(0.0, |l| l.1)
+        });
+        let d = run(&store, &DetectParams::default());
+        assert_eq!(rows_flagged(&d, Kind::Streak), [15, 30]);
+        assert_eq!(d.layers_flagged(Kind::Streak), [1, 2, 3]);
+        for f in d.flags_of(Kind::Streak) {
+            let want = if f.y_mm < 5.0 { 4.5 } else { -4.5 };
+            assert!((f.amplitude_um - want).abs() < 0.01, "{f:?}");
+        }
+    }
+
+    #[test]
+    fn gouges_just_above_the_threshold_are_found_and_just_below_are_not() {
+        // Layers 5-7 of 11, 17 um deep at row 20 and 13 um deep at row 55.
+        let dir = tempfile::tempdir().unwrap();
+        let store = store_of(dir.path(), 11, |layer, _, j| match (layer, j) {
+            (5..=7, 20) => -17.0,
+            (5..=7, 55) => -13.0,
+            _ => 0.0,
+        });
+        let d = run(&store, &DetectParams::default());
+        assert_eq!(rows_flagged(&d, Kind::Gouge), [20]);
+        assert_eq!(d.layers_flagged(Kind::Gouge), [5, 6, 7]);
+        assert!(d.flags_of(Kind::Streak).next().is_none());
+    }
+
+    #[test]
+    fn pockets_just_past_the_depth_and_area_are_found_and_just_short_are_not() {
+        // (i0, j0, width, height, depth um): 45 and 35 um deep over 6 x 6 nodes (2.1 mm^2);
+        // 60 um deep over 4 x 5 nodes (1.15 mm^2) and 4 x 4 nodes (0.92 mm^2).
+        let pockets = [
+            (20, 20, 6, 6, 45.0f32),
+            (60, 20, 6, 6, 35.0),
+            (20, 55, 4, 5, 60.0),
+            (60, 55, 4, 4, 60.0),
+        ];
+        let dir = tempfile::tempdir().unwrap();
+        let store = store_of(dir.path(), 1, |_, i, j| {
+            pockets
+                .iter()
+                .find(|p| (p.0..p.0 + p.2).contains(&i) && (p.1..p.1 + p.3).contains(&j))
+                .map_or(0.0, |p| -p.4)
+        });
+        let d = run(&store, &DetectParams::default());
+        let mut found: Vec<(usize, usize, f64, f64)> = d
+            .flags_of(Kind::Pocket)
+            .map(|f| {
+                (
+                    (f.bbox_mm[0] / 0.24).round() as usize,
+                    (f.bbox_mm[2] / 0.24).round() as usize,
+                    f.amplitude_um,
+                    f.area_mm2,
+                )
+            })
+            .collect();
+        found.sort_by_key(|f| (f.1, f.0));
+        assert_eq!(found.len(), 2, "{found:?}");
+        assert_eq!((found[0].0, found[0].1), (20, 20));
+        assert!((found[0].2 + 45.0).abs() < 0.01 && (found[0].3 - 36.0 * 0.0576).abs() < 1e-6);
+        assert_eq!((found[1].0, found[1].1), (20, 55));
+        assert!((found[1].3 - 20.0 * 0.0576).abs() < 1e-6, "{found:?}");
+    }
+
+    #[test]
+    fn streaks_against_noise_sit_either_side_of_six_sigmas() {
+        // Every line carries its own offset (+-3 um, the same in each layer), which puts the
+        // line noise near 2 um and the threshold near 12 um, well over its 4 um floor.
+        // Rows 20 and 50 (noise-free themselves) stand 14.6 and 11.2 um proud: 6.8 and 5.2
+        // sigmas once their neighbours are taken off.
+        let dir = tempfile::tempdir().unwrap();
+        let store = store_of(dir.path(), 3, |_, _, j| match j {
+            20 => 14.6,
+            50 => 11.2,
+            _ => 3.0 * noise(0, j),
+        });
+        let d = run(&store, &DetectParams::default());
+        assert_eq!(rows_flagged(&d, Kind::Streak), [20]);
+        let sigma = d.noise[0].line_um;
+        assert!(
+            6.0 * sigma > 1.5 * 4.0,
+            "noise {sigma} um leaves the floor in charge"
+        );
+        for f in d.flags_of(Kind::Streak) {
+            assert!((6.6..7.2).contains(&f.score), "{} sigmas: {f:?}", f.score);
+        }
+        // Row 50 is found with a lower bar (4 sigmas): it stands just short of 6.
+        let lower = DetectParams {
+            streak_sigmas: 4.0,
+            ..DetectParams::default()
+        };
+        let d = run(&store, &lower);
+        assert_eq!(rows_flagged(&d, Kind::Streak), [20, 50]);
+        for f in d.flags_of(Kind::Streak).filter(|f| f.y_mm > 10.0) {
+            assert!((4.9..5.5).contains(&f.score), "{} sigmas: {f:?}", f.score);
+        }
+    }
+
+    #[test]
+    fn gouges_against_noise_sit_either_side_of_six_sigmas() {
+        // Every line carries fresh noise (+-12 um) in every layer, which puts the noise of
+        // the lines' departures from their running level near 6 um and the threshold near
+        // 35 um, well over its 15 um floor. Rows 20 and 55 (noise-free themselves) sink
+        // 44.5 and 34 um in layers 5-7 of 11: 6.4-7.2 and 4.8-5.6 sigmas once their
+        // neighbours are taken off (which move with the noise from layer to layer).
+        let dir = tempfile::tempdir().unwrap();
+        let store = store_of(dir.path(), 11, |layer, _, j| match (layer, j) {
+            (5..=7, 20) => -44.5,
+            (5..=7, 55) => -34.0,
+            (_, 20 | 55) => 0.0,
+            _ => 12.0 * noise(layer, j),
+        });
+        let d = run(&store, &DetectParams::default());
+        assert_eq!(rows_flagged(&d, Kind::Gouge), [20]);
+        assert_eq!(d.layers_flagged(Kind::Gouge), [5, 6, 7]);
+        for f in d.flags_of(Kind::Gouge) {
+            let sigma = -f.amplitude_um / f.score;
+            assert!(
+                4.0 * sigma > 15.0,
+                "noise {sigma} um leaves the floor in charge"
+            );
+            assert!((6.2..7.4).contains(&f.score), "{} sigmas: {f:?}", f.score);
+        }
+        // Row 55 is found with a lower bar (4 sigmas): it lies just short of 6.
+        let lower = DetectParams {
+            gouge_sigmas: 4.0,
+            ..DetectParams::default()
+        };
+        let d = run(&store, &lower);
+        assert_eq!(rows_flagged(&d, Kind::Gouge), [20, 55]);
+        let row55: Vec<&Flag> = d.flags_of(Kind::Gouge).filter(|f| f.y_mm > 10.0).collect();
+        assert_eq!(row55.iter().map(|f| f.layer).collect::<Vec<_>>(), [5, 6, 7]);
+        for f in row55 {
+            assert!((4.6..5.8).contains(&f.score), "{} sigmas: {f:?}", f.score);
+        }
     }
 }
