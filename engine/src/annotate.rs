@@ -1527,6 +1527,66 @@ mod tests {
         text(&mut c, 0.0, 5.0, f32::INFINITY, [255; 4], "x");
     }
 
+    /// What an annotated image must show: the title in the foreground colour; the colour bar's
+    /// rows running through `a`'s colours in order from bottom to top, hidden ones (alpha 0)
+    /// as the grey checker; a scale bar `mm` long in the bottom left.
+    fn assert_annotated(buf: &[u8], w: u32, h: u32, a: &Annotation, mm: f64) {
+        let name = format!("{w}x{h}");
+        let fg = style(w, h, a.dark_background).fg;
+        let lay = layout(w, h, a);
+        let title = lay.title.unwrap();
+        let ink = (title.y0.max(0.0) as u32..title.y1.ceil() as u32)
+            .flat_map(|y| (title.x0.max(0.0) as u32..title.x1.ceil() as u32).map(move |x| (x, y)))
+            .filter(|&(x, y)| {
+                let p = pixel(buf, w, x, y);
+                (0..3).all(|c| p[c].abs_diff(fg[c]) <= 40)
+            })
+            .count();
+        assert!(ink > 150, "{name}: {ink} title pixels in the text colour");
+
+        // Colour bar, one column, bottom to top: a run per colour, the hidden ones as grey.
+        let strip = lay.colorbar_strip.unwrap();
+        let to_rgba = |c: [f32; 4]| [to_u8(c[0]), to_u8(c[1]), to_u8(c[2]), 255];
+        let mut seen: Vec<Option<[u8; 4]>> = Vec::new();
+        for y in (strip.y0 as u32..strip.y1 as u32).rev() {
+            let p = pixel(buf, w, strip.x0 as u32 + 1, y);
+            let token = (p != [110, 110, 110, 255] && p != [170, 170, 170, 255]).then_some(p);
+            if seen.last() != Some(&token) {
+                seen.push(token);
+            }
+        }
+        let mut want: Vec<Option<[u8; 4]>> = Vec::new();
+        for c in &a.colorbar.as_ref().unwrap().colors {
+            let token = (c[3] > 0.0).then(|| to_rgba(*c));
+            if want.last() != Some(&token) {
+                want.push(token);
+            }
+        }
+        assert_eq!(seen, want, "{name}: colour bar rows, bottom to top");
+        // The scale bar: the longest run of foreground pixels in a row of the bottom left.
+        let run = (h * 4 / 5..h)
+            .map(|y| {
+                let (mut best, mut cur) = (0u32, 0u32);
+                for x in 0..w / 2 {
+                    cur = if pixel(buf, w, x, y) == fg {
+                        cur + 1
+                    } else {
+                        0
+                    };
+                    best = best.max(cur);
+                }
+                best
+            })
+            .max()
+            .unwrap();
+        let px = mm / a.scale_bar_mm_per_px.unwrap();
+        assert!(
+            (run as f64 - px).abs() <= 1.0,
+            "{name}: scale bar {run} px, {mm} mm is {px} px"
+        );
+        assert_eq!(plan(w, h, a).scale.unwrap().label.s, format_length_mm(mm));
+    }
+
     #[test]
     fn annotate_example_png() {
         let (w, h) = (1024u32, 768u32);
@@ -1548,7 +1608,7 @@ mod tests {
             }
         }
         let mut a = sample_annotation();
-        // Hide the +-30 um band, as the enhanced volumes do.
+        // Hide the +-30 um band, as the enhanced volumes do (entries 27-36 of 64).
         if let Some(cb) = a.colorbar.as_mut() {
             let n = cb.colors.len();
             for (i, c) in cb.colors.iter_mut().enumerate() {
@@ -1557,31 +1617,36 @@ mod tests {
                     c[3] = 0.0;
                 }
             }
+            let hidden: Vec<usize> = (0..n).filter(|&i| cb.colors[i][3] == 0.0).collect();
+            assert_eq!(hidden, (27..=36).collect::<Vec<_>>());
         }
-        annotate(
-            &mut Canvas {
-                width: w,
-                height: h,
-                rgba: &mut buf,
-            },
-            &a,
-        );
-        let path = std::env::temp_dir().join("annotate_example.png");
-        image::save_buffer(&path, &buf, w, h, image::ExtendedColorType::Rgba8).unwrap();
-        // Also a light-background, small variant.
+        let draw = |w: u32, h: u32, buf: &mut Vec<u8>, a: &Annotation, file: &str, mm: f64| {
+            annotate(
+                &mut Canvas {
+                    width: w,
+                    height: h,
+                    rgba: buf,
+                },
+                a,
+            );
+            let path = std::env::temp_dir().join(file);
+            image::save_buffer(&path, buf, w, h, image::ExtendedColorType::Rgba8).unwrap();
+            assert_annotated(buf, w, h, a, mm);
+        };
+        // 0.1 mm per pixel: 20 mm is 200 px.
+        draw(w, h, &mut buf, &a, "annotate_example.png", 20.0);
+        // Also a light-background, small variant: 10 mm, 100 px.
         let (w2, h2) = (640u32, 480u32);
         let mut buf2 = canvas_bytes(w2, h2, 236);
         a.dark_background = false;
-        annotate(
-            &mut Canvas {
-                width: w2,
-                height: h2,
-                rgba: &mut buf2,
-            },
+        draw(
+            w2,
+            h2,
+            &mut buf2,
             &a,
+            "annotate_example_640_light.png",
+            10.0,
         );
-        let path2 = std::env::temp_dir().join("annotate_example_640_light.png");
-        image::save_buffer(&path2, &buf2, w2, h2, image::ExtendedColorType::Rgba8).unwrap();
         // Full HD, oblique view: foreshortened triad, diagonal spread, thickness band hidden.
         let (w3, h3) = (1920u32, 1080u32);
         let mut buf3 = canvas_bytes(w3, h3, 12);
@@ -1594,15 +1659,7 @@ mod tests {
             cb.hi_um = 150.0;
             cb.label = "powder layer thickness (\u{b5}m)".into();
         }
-        annotate(
-            &mut Canvas {
-                width: w3,
-                height: h3,
-                rgba: &mut buf3,
-            },
-            &a,
-        );
-        let path3 = std::env::temp_dir().join("annotate_example_1920.png");
-        image::save_buffer(&path3, &buf3, w3, h3, image::ExtendedColorType::Rgba8).unwrap();
+        // 20 mm at 0.0531 mm per pixel: 376.6 px.
+        draw(w3, h3, &mut buf3, &a, "annotate_example_1920.png", 20.0);
     }
 }
