@@ -1,0 +1,138 @@
+//! The store's arrays read straight from their files (zarr.json and gzip chunks), not
+//! through `Store`: slice z holds layer `first_layer + z`, whatever order layers arrive in.
+
+#![allow(clippy::unwrap_used)]
+
+use std::io::Read;
+use std::path::Path;
+
+use serde_json::{Value, json};
+use stereoct_ingest::store::{Channel, LayerData, Store, StoreHeader};
+use stereoct_ingest::{Grid, Map2, Mask2};
+
+const FIRST: u32 = 5;
+
+fn grid() -> Grid {
+    Grid {
+        origin_mm: [1.0, 2.0],
+        spacing_mm: 0.24,
+        nx: 13,
+        ny: 7,
+    }
+}
+
+/// A value no other (channel, layer, node) has.
+fn value(c: usize, layer: u32, i: usize, j: usize) -> f32 {
+    c as f32 + 0.01 * layer as f32 + 0.0001 * (j * 13 + i) as f32
+}
+
+fn layer_data(layer: u32) -> LayerData {
+    let g = grid();
+    let map = |c: usize| Map2 {
+        nx: g.nx,
+        ny: g.ny,
+        data: (0..g.len())
+            .map(|k| value(c, layer, k % g.nx, k / g.nx))
+            .collect(),
+    };
+    LayerData {
+        layer,
+        unfused: map(0),
+        fused: map(1),
+        thickness: map(2),
+        densification: map(3),
+        fused_thickness: map(4),
+        height: map(5),
+        geometry: Mask2 {
+            nx: g.nx,
+            ny: g.ny,
+            data: (0..g.len())
+                .map(|k| (layer as usize * 10 + k % 3) as u8)
+                .collect(),
+        },
+    }
+}
+
+fn json_at(path: &Path) -> Value {
+    serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
+}
+
+/// The decompressed bytes of chunk (z, 0, 0) of a channel's array.
+fn chunk(store: &Path, channel: Channel, z: u64) -> Vec<u8> {
+    let path = store.join(format!("{}/0/c/{z}/0/0", channel.name()));
+    let file = std::fs::File::open(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut bytes = Vec::new();
+    flate2::read::GzDecoder::new(file)
+        .read_to_end(&mut bytes)
+        .unwrap();
+    bytes
+}
+
+#[test]
+fn slice_zero_holds_the_first_layer() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("s.zarr");
+    let g = grid();
+    let header = StoreHeader {
+        grid: g,
+        layer_spacing_mm: 0.06,
+        first_layer: FIRST,
+        manifest: json!({}),
+        calibration: json!({}),
+    };
+    let mut store = Store::create(&path, header, false).unwrap();
+    for layer in [FIRST + 1, FIRST, FIRST + 2] {
+        store.write_layer(&layer_data(layer), json!(layer)).unwrap();
+    }
+    drop(store);
+
+    let root = json_at(&path.join("zarr.json"));
+    assert_eq!(root["attributes"]["stereoct"]["first_layer"], json!(FIRST));
+    assert_eq!(
+        root["attributes"]["stereoct"]["layers"],
+        json!([FIRST, FIRST + 1, FIRST + 2])
+    );
+    for (c, channel) in Channel::ALL.into_iter().enumerate() {
+        let meta = json_at(&path.join(format!("{}/0/zarr.json", channel.name())));
+        assert_eq!(meta["shape"], json!([3, g.ny, g.nx]), "{channel}");
+        assert_eq!(
+            meta["chunk_grid"]["configuration"]["chunk_shape"],
+            json!([1, g.ny, g.nx]),
+            "{channel}"
+        );
+        // What the raw decoding below assumes: little-endian elements, then gzip.
+        let codecs = &meta["codecs"];
+        assert_eq!(codecs[0]["name"], "bytes", "{channel}");
+        assert_eq!(codecs[1]["name"], "gzip", "{channel}");
+        if channel != Channel::Geometry {
+            assert_eq!(codecs[0]["configuration"]["endian"], "little", "{channel}");
+        }
+        // The image's z translation puts slice 0 at the bottom of the first layer.
+        let image = json_at(&path.join(format!("{}/zarr.json", channel.name())));
+        let t = &image["attributes"]["ome"]["multiscales"][0]["datasets"][0]["coordinateTransformations"]
+            [1]["translation"];
+        assert!((t[0].as_f64().unwrap() - f64::from(FIRST - 1) * 0.06).abs() < 1e-12);
+
+        for z in 0..3u64 {
+            let layer = FIRST + z as u32;
+            let bytes = chunk(&path, channel, z);
+            let want = layer_data(layer);
+            if channel == Channel::Geometry {
+                assert_eq!(bytes, want.geometry.data, "{channel} slice {z}");
+            } else {
+                let got: Vec<f32> = bytes
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect();
+                let expect: Vec<f32> = (0..g.len())
+                    .map(|k| value(c, layer, k % g.nx, k / g.nx))
+                    .collect();
+                assert_eq!(got, expect, "{channel} slice {z} is not layer {layer}");
+            }
+        }
+        assert!(
+            !path.join(format!("{}/0/c/3", channel.name())).exists(),
+            "{channel}: a slice past the last layer"
+        );
+    }
+}
