@@ -94,7 +94,6 @@ fn slice_zero_holds_the_first_layer() {
     );
     for (c, channel) in Channel::ALL.into_iter().enumerate() {
         let meta = json_at(&path.join(format!("{}/0/zarr.json", channel.name())));
-        assert_eq!(meta["shape"], json!([3, g.ny, g.nx]), "{channel}");
         assert_eq!(
             meta["chunk_grid"]["configuration"]["chunk_shape"],
             json!([1, g.ny, g.nx]),
@@ -134,5 +133,6 @@ fn slice_zero_holds_the_first_layer() {
             !path.join(format!("{}/0/c/3", channel.name())).exists(),
             "{channel}: a slice past the last layer"
         );
+        assert_eq!(meta["shape"], json!([3, g.ny, g.nx]), "{channel}");
     }
 }
