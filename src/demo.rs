@@ -3,7 +3,6 @@
 use std::path::PathBuf;
 
 use stereoct_ingest::pipeline::{self, IngestOptions};
-use stereoct_ingest::store::Store;
 use stereoct_ingest::synth::{self, SynthParams};
 
 use stereoct_engine::export::{self, ExportOptions, Format};
@@ -54,7 +53,7 @@ pub fn run(args: &DemoArgs) -> CmdResult {
         store_path.display()
     );
 
-    let store = Store::open(&store_path)?;
+    let store = crate::open_store(&store_path)?;
     let info = ingest_cmd::info_json(&store);
     let info_path = args.out.join("info.json");
     std::fs::write(&info_path, serde_json::to_string_pretty(&info)?)

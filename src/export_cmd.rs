@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use clap::ValueEnum;
 use serde_json::json;
 use stereoct_engine::export::{self, Dtype, ExportOptions, Format, ValueMapping};
-use stereoct_ingest::store::{Channel, Store};
+use stereoct_ingest::store::Channel;
 
 use crate::ingest_cmd::LayerRange;
 use crate::{CmdResult, Failure, progress};
@@ -173,7 +173,7 @@ fn mapping_text(m: &ValueMapping) -> String {
 }
 
 pub fn run_export(a: &ExportArgs) -> CmdResult {
-    let store = Store::open(&a.store)?;
+    let store = crate::open_store(&a.store)?;
     let opts = a.options();
     let bar = progress(0, "export");
     let result = export::export_with_progress(&store, &opts, &|done, total| {

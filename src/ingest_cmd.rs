@@ -183,6 +183,8 @@ pub fn info_json(store: &Store) -> Value {
         .map_or(0, |&l| (l - h.first_layer + 1) as usize);
     json!({
         "store": store.path().display().to_string(),
+        "format_version": store.format_version(),
+        "rewrite": store.rewrite(),
         "name": h.manifest["name"],
         "layers": layers,
         "layer_range": [layers.first(), layers.last()],
@@ -197,7 +199,7 @@ pub fn info_json(store: &Store) -> Value {
 }
 
 pub fn run_info(a: &InfoArgs) -> CmdResult {
-    let store = Store::open(&a.store)?;
+    let store = crate::open_store(&a.store)?;
     let v = info_json(&store);
     if a.json {
         println!("{}", serde_json::to_string_pretty(&v)?);

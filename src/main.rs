@@ -6,6 +6,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
+use stereoct_ingest::store::{Store, StoreError};
 use stereoct_ingest::synth::{self, Preset, SurfaceFormat, SynthParams};
 
 mod bench_cmd;
@@ -153,6 +154,16 @@ impl<E: Into<anyhow::Error>> From<E> for Failure {
 }
 
 pub type CmdResult = Result<(), Failure>;
+
+/// Opens a store for reading, warning on stderr when listed layers are being (or were
+/// interruptedly) rewritten, so no reader presents possibly stale metrics silently.
+pub fn open_store(path: &std::path::Path) -> Result<Store, StoreError> {
+    let store = Store::open(path)?;
+    if let Some(w) = store.reader_warning() {
+        eprintln!("warning: {w}");
+    }
+    Ok(store)
+}
 
 pub fn run_synth(args: &SynthArgs) -> CmdResult {
     let params = args.params();

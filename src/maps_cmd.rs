@@ -6,7 +6,7 @@ use serde_json::json;
 use stereoct_engine::colormap::Colormap;
 use stereoct_engine::maps::{self, MapOptions};
 use stereoct_ingest::Manifest;
-use stereoct_ingest::store::{Channel, Store};
+use stereoct_ingest::store::Channel;
 
 use crate::{CmdResult, Failure};
 
@@ -118,7 +118,7 @@ pub fn run_maps(a: &MapsArgs) -> CmdResult {
         })?),
         None => None,
     };
-    let store = Store::open(&a.store)?;
+    let store = crate::open_store(&a.store)?;
     if !store.layers().contains(&a.layer) {
         return Err(usage(format!(
             "layer {} is not in {} (it has {})",

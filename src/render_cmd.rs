@@ -352,7 +352,7 @@ pub fn render_to(
 
 pub fn run_render(a: &RenderArgs) -> CmdResult {
     let spec = build_spec(a)?;
-    let store = Store::open(&a.store)?;
+    let store = crate::open_store(&a.store)?;
     if a.bench {
         return bench(&store, &spec, a.frames.max(1));
     }

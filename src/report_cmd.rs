@@ -6,7 +6,6 @@ use std::path::PathBuf;
 use serde_json::json;
 use stereoct_engine::render::{Marcher, RenderError};
 use stereoct_engine::report::{self, ReportOptions};
-use stereoct_ingest::store::Store;
 
 use crate::render_cmd::{BackendArg, parse_size};
 use crate::{CmdResult, Failure};
@@ -39,7 +38,7 @@ pub struct ReportArgs {
 }
 
 pub fn run_report(a: &ReportArgs) -> CmdResult {
-    let store = Store::open(&a.store)?;
+    let store = crate::open_store(&a.store)?;
     let marcher = if a.no_renders {
         None
     } else {

@@ -4,7 +4,6 @@
 use std::path::PathBuf;
 
 use stereoct_engine::stats;
-use stereoct_ingest::store::Store;
 
 use crate::CmdResult;
 
@@ -25,7 +24,7 @@ pub struct StatsArgs {
 }
 
 pub fn run_stats(a: &StatsArgs) -> CmdResult {
-    let store = Store::open(&a.store)?;
+    let store = crate::open_store(&a.store)?;
     let bar = crate::progress(store.layers().len() as u64, "stats");
     let st = stats::compute(&store, &|_| bar.inc(1))?;
     bar.finish_and_clear();

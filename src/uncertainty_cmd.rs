@@ -4,7 +4,6 @@
 use std::path::PathBuf;
 
 use serde_json::{Value, json};
-use stereoct_ingest::store::Store;
 use stereoct_ingest::uncertainty::{
     DEFAULT_INTERPOLATION_ERROR_PX, PLATFORM_ACCURACY_FRACTION, StereoSetup, Uncertainty,
     focal_length_px,
@@ -123,7 +122,7 @@ fn store_key(flag: &str) -> &'static str {
 pub fn run_uncertainty(a: &UncertaintyArgs) -> CmdResult {
     let st = match &a.store {
         Some(path) => {
-            let store = Store::open(path)?;
+            let store = crate::open_store(path)?;
             let h = store.header();
             StoreInputs {
                 calibration: h.calibration.clone(),

@@ -239,6 +239,13 @@ fn kill_minus_9_anywhere_loses_nothing() {
             assert!(b == old_bytes || b == new_bytes, "unreported mixed store");
         } else {
             assert!(report.contains("interrupted rewrite"), "{report}");
+            // Every reader says so too.
+            let (code, _, err) = run(&["info", store.to_str().unwrap()]);
+            assert_eq!(code, 0, "{err}");
+            assert!(
+                err.contains("warning") && err.contains("interrupted rewrite"),
+                "{err}"
+            );
         }
     };
     crash_each(
