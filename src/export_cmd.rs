@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use clap::ValueEnum;
 use serde_json::json;
-use stereoct_engine::export::{self, Dtype, ExportOptions, Format, ValueMapping};
+use stereoct_engine::export::{self, Dtype, ExportOptions, Format, RangeFrom, ValueMapping};
 use stereoct_ingest::store::{Channel, Store};
 
 use crate::ingest_cmd::LayerRange;
@@ -60,25 +60,35 @@ pub struct RangeUm(pub f64, pub f64);
 impl std::str::FromStr for RangeUm {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        let bad = || format!("expected LO,HI in micrometres (e.g. -200,200), got {s:?}");
+        let bad = || format!("expected LO,HI in micrometres (e.g. -200,200), got \"{s}\"");
         let (a, b) = s.split_once(',').ok_or_else(bad)?;
         let lo: f64 = a.trim().parse().map_err(|_| bad())?;
         let hi: f64 = b.trim().parse().map_err(|_| bad())?;
         if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-            return Err(format!("--range-um needs finite LO < HI, got {s:?}"));
+            return Err(format!("--range-um needs finite LO < HI, got \"{s}\""));
         }
         Ok(RangeUm(lo, hi))
     }
 }
 
-fn parse_channel(s: &str) -> Result<Channel, String> {
-    Channel::parse(s).ok_or_else(|| {
-        let valid: Vec<&str> = Channel::ALL.iter().map(|c| c.name()).collect();
-        format!(
-            "unknown channel {s:?}; valid channels: {}",
-            valid.join(", ")
-        )
-    })
+/// One `--channel` value: a channel, or `all` of them.
+#[derive(Clone, Debug)]
+struct ChannelSel(Vec<Channel>);
+
+fn parse_channel(s: &str) -> Result<ChannelSel, String> {
+    if s == "all" {
+        return Ok(ChannelSel(Channel::ALL.to_vec()));
+    }
+    match Channel::parse(s) {
+        Some(c) => Ok(ChannelSel(vec![c])),
+        None => {
+            let valid: Vec<&str> = Channel::ALL.iter().map(|c| c.name()).collect();
+            Err(format!(
+                "unknown channel \"{s}\"; valid channels: {}, or all",
+                valid.join(", ")
+            ))
+        }
+    }
 }
 
 /// Export a store for Drishti, ParaView/VTK, NRRD readers (3D Slicer), Fiji or raw.
@@ -86,17 +96,25 @@ fn parse_channel(s: &str) -> Result<Channel, String> {
 #[command(after_help = "\
 Volume: the store's grid in x and y and one layer in z (e.g. 0.24 x 0.24 x 0.06 mm), x \
 fastest, then y, then z; origin = the grid origin, z = (first exported layer - 1) x layer \
-spacing. Several channels (not vti) go to STEM-CHANNEL.EXT beside --out.
+spacing.
+
+File names: --out is the file when the export is one file (one channel, or vti). With \
+several channels drishti, nrrd, tiff and raw write one file per channel, STEM-CHANNEL.EXT \
+beside --out (build.pvl.nc -> build-fused.pvl.nc, build-geometry.pvl.nc, ...).
 
 Values: f32 keeps millimetres and NaN (no data). u8/u16 map [LO, HI] um linearly onto \
 1..255 / 1..65535 with 0 reserved for no data; the mapping is recorded in each format's \
 metadata (Drishti rawmap/pvlmap and description, NRRD key/values, ImageJ calibration, raw \
-sidecar). Default ranges (um): thickness -100,300; height -200,(layer spacing x last layer + \
-200); the others -200,200. Values outside the range are refused (exit 2, with their count) \
-unless --clip clamps them. The geometry channel is always 8-bit (0 powder, 255 part).
+sidecar) and printed. Without --range-um [LO, HI] is the data's own span over the exported \
+layers (from the store's statistics), rounded outward to a multiple of 10 um, so nothing is \
+cut. A --range-um that cuts data is refused (exit 2, with the count) unless --clip clamps \
+it; the summary says how many voxels were clamped. The geometry channel is always 8-bit (0 \
+powder, 255 part).
 
-Files are written under temporary names and renamed when all are complete: a failed export \
-leaves none. Bad arguments exit 2, failures while writing 1.")]
+Files are written under temporary names (.NAME.partial-PID) and renamed when all are \
+complete: a failed export leaves none, and temporary files an interrupted export left are \
+removed by the next export of the same name. Bad arguments exit 2, failures while writing \
+1.")]
 pub struct ExportArgs {
     /// The store (written by `stereoct ingest`)
     store: PathBuf,
@@ -109,9 +127,9 @@ pub struct ExportArgs {
     out: PathBuf,
     /// Channel to export; repeat or comma-separate [default: every channel (the six float
     /// channels and geometry) for vti, thickness otherwise] [possible values: unfused, fused,
-    /// thickness, densification, fused_thickness, height, geometry]
+    /// thickness, densification, fused_thickness, height, geometry, all]
     #[arg(long = "channel", value_name = "CHANNEL", value_delimiter = ',', value_parser = parse_channel)]
-    channels: Vec<Channel>,
+    channels: Vec<ChannelSel>,
     /// Only these layers, e.g. 1..20 (inclusive) [default: all; every layer of the range
     /// must be in the store]
     #[arg(long)]
@@ -120,11 +138,11 @@ pub struct ExportArgs {
     /// always f32, drishti never]
     #[arg(long, value_enum)]
     dtype: Option<DtypeArg>,
-    /// Range LO,HI in micrometres mapped onto u8/u16 (e.g. -200,200) [default: per channel,
-    /// see below]
+    /// Range LO,HI in micrometres mapped onto u8/u16 (e.g. -200,200) [default: the data's
+    /// span, see below]
     #[arg(long, value_name = "LO,HI", allow_hyphen_values = true)]
     range_um: Option<RangeUm>,
-    /// Clamp values outside the u8/u16 range instead of refusing the export
+    /// Clamp values outside --range-um instead of refusing the export
     #[arg(long)]
     clip: bool,
     /// Replace existing output files
@@ -142,7 +160,7 @@ impl ExportArgs {
     /// The library options these arguments ask for.
     pub fn options(&self) -> ExportOptions {
         let mut o = ExportOptions::new(self.format.into(), &self.out);
-        o.channels = self.channels.clone();
+        o.channels = self.channels.iter().flat_map(|c| c.0.clone()).collect();
         o.layers = self.layers.map(|r| (r.0, r.1));
         o.dtype = self.dtype.map(Dtype::from);
         o.range_um = self.range_um.map(|r| (r.0, r.1));
@@ -153,7 +171,12 @@ impl ExportArgs {
     }
 }
 
-fn mapping_text(m: &ValueMapping) -> String {
+fn mapping_text(m: &ValueMapping, from: Option<RangeFrom>) -> String {
+    let from = match from {
+        Some(RangeFrom::Data) => " (the data's span)",
+        Some(RangeFrom::ChannelDefault) => " (the channel's default)",
+        Some(RangeFrom::Given) | None => "",
+    };
     match *m {
         ValueMapping::Identity => "mm, NaN = no data".to_string(),
         ValueMapping::Mask => "0 powder, 255 part".to_string(),
@@ -165,7 +188,7 @@ fn mapping_text(m: &ValueMapping) -> String {
             no_data,
             ..
         } => format!(
-            "{stored_min}..{stored_max} = {:.1}..{:.1} um, {no_data} = no data",
+            "{stored_min}..{stored_max} = {:.1}..{:.1} um{from}, {no_data} = no data",
             lo_mm * 1000.0,
             hi_mm * 1000.0
         ),
@@ -190,6 +213,12 @@ pub fn run_export(a: &ExportArgs) -> CmdResult {
             Failure::Runtime(e.into())
         }
     })?;
+    for p in &summary.stale_removed {
+        eprintln!(
+            "note: removed {}, left by an interrupted export",
+            p.display()
+        );
+    }
     if a.json {
         let mut v = serde_json::to_value(&summary)?;
         v["mb_per_s"] = json!(summary.voxel_bytes as f64 / 1e6 / summary.seconds.max(1e-9));
@@ -207,12 +236,19 @@ pub fn run_export(a: &ExportArgs) -> CmdResult {
         summary.voxel_bytes as f64 / 1e6 / summary.seconds.max(1e-9),
     );
     for v in &summary.volumes {
-        let mut notes = vec![format!("{} ({})", v.dtype, mapping_text(&v.mapping))];
+        let mut notes = vec![format!(
+            "{} ({})",
+            v.dtype,
+            mapping_text(&v.mapping, v.range_from)
+        )];
         if v.no_data_voxels > 0 {
             notes.push(format!("{} no-data voxels", v.no_data_voxels));
         }
         if v.clipped_voxels > 0 {
-            notes.push(format!("{} clipped", v.clipped_voxels));
+            notes.push(format!(
+                "{} voxels clipped to the range ends",
+                v.clipped_voxels
+            ));
         }
         println!(
             "  {:<16} {}  {}",

@@ -64,6 +64,15 @@ fn expected_volume(ch: Channel, layers: std::ops::RangeInclusive<u32>) -> Vec<f3
 }
 
 fn build_store(path: &Path, layers: &[u32]) -> Store {
+    build_store_of(path, layers, expected)
+}
+
+/// A store of layers `layers` holding `value(channel, layer, x, y)`.
+fn build_store_of(
+    path: &Path,
+    layers: &[u32],
+    value: impl Fn(Channel, u32, usize, usize) -> f32 + Copy,
+) -> Store {
     let grid = Grid {
         origin_mm: ORIGIN,
         spacing_mm: 0.24,
@@ -83,7 +92,7 @@ fn build_store(path: &Path, layers: &[u32]) -> Store {
             nx: NX,
             ny: NY,
             data: (0..NY)
-                .flat_map(|y| (0..NX).map(move |x| expected(ch, layer, x, y)))
+                .flat_map(|y| (0..NX).map(move |x| value(ch, layer, x, y)))
                 .collect(),
         };
         let data = LayerData {
@@ -182,6 +191,18 @@ fn assert_same_f32(got: &[f32], want: &[f32], what: &str) {
             assert_eq!(g.to_bits(), w.to_bits(), "{what}[{k}]: {g} != {w}");
         }
     }
+}
+
+/// The span of `values` (mm, NaN skipped) rounded outward to whole 10 um, in um: the range
+/// an integer export maps when none is given.
+fn span_um(values: &[f32]) -> (f64, f64) {
+    let data = values.iter().filter(|v| !v.is_nan()).map(|&v| f64::from(v));
+    let lo = data.clone().fold(f64::INFINITY, f64::min);
+    let hi = data.fold(f64::NEG_INFINITY, f64::max);
+    (
+        (lo * 1000.0 / 10.0).floor() * 10.0,
+        (hi * 1000.0 / 10.0).ceil() * 10.0,
+    )
 }
 
 /// Integers decoded with `lo + (p - 1) * step` within half a step; 0 exactly for no data.
@@ -292,7 +313,7 @@ fn drishti_channels_follow_the_reader_rules_on_one_grid() {
         let (text, data) = check_drishti(&fx.out(&format!("vol-{ch}.pvl.nc")), 1, 4);
         grids.push(tag(&text, "gridsize").to_string());
         assert_eq!(tag(&text, "voxeltype"), "float");
-        let (lo, hi) = export::default_range_um(ch, LAST, 0.06);
+        let (lo, hi) = span_um(&expected_volume(ch, FIRST..=LAST));
         assert_eq!(numbers(tag(&text, "rawmap")), [lo / 1000.0, hi / 1000.0]);
         assert_eq!(numbers(tag(&text, "pvlmap")), [1.0, 255.0]);
         let desc = tag(&text, "description");
@@ -624,7 +645,8 @@ fn nrrd_detached_u16_records_its_mapping() {
     assert!(comments.iter().any(|c| c.starts_with("value mapping:")));
     let get = |k: &str| kv.iter().find(|(key, _)| key == k).unwrap().1.clone();
     assert_eq!(get("stereoct_no_data"), "0");
-    assert_eq!(get("stereoct_range_mm"), "-0.2 0.2");
+    // Densification spans 100..106 um: mapped as 100..110 um.
+    assert_eq!(get("stereoct_range_mm"), "0.1 0.11");
     assert_eq!(get("stereoct_stored_range"), "1 65535");
     let stored: Vec<u32> = u16s(&fs::read(fx.out("d-densification.raw")).unwrap())
         .into_iter()
@@ -633,8 +655,8 @@ fn nrrd_detached_u16_records_its_mapping() {
     assert_quantised(
         &stored,
         &expected_volume(Channel::Densification, FIRST..=LAST),
-        -0.2,
-        0.4 / 65534.0,
+        0.1,
+        0.01 / 65534.0,
         65535,
     );
     let (gfields, _, _, _) = read_nrrd(&fs::read(fx.out("d-geometry.nhdr")).unwrap());
@@ -729,10 +751,13 @@ fn tiff_u8_carries_an_imagej_calibration() {
             .unwrap()
     };
     assert_eq!(key("cf"), 0.0);
-    let step = 0.4 / 254.0;
+    let want = expected_volume(Channel::Unfused, FIRST..=LAST);
+    let (lo, hi) = span_um(&want);
+    let (lo, hi) = (lo / 1000.0, hi / 1000.0);
+    let step = (hi - lo) / 254.0;
     assert!((key("c1") - step).abs() < 1e-12);
     assert!(
-        (key("c0") - (-0.2 - step)).abs() < 1e-12,
+        (key("c0") - (lo - step)).abs() < 1e-12,
         "value = c0 + c1 * p"
     );
     assert!(desc.contains("vunit=mm\n") && desc.contains("stereoct_no_data=0\n"));
@@ -747,13 +772,7 @@ fn tiff_u8_carries_an_imagej_calibration() {
         }
         d.next_image().unwrap();
     }
-    assert_quantised(
-        &stored,
-        &expected_volume(Channel::Unfused, FIRST..=LAST),
-        -0.2,
-        step,
-        255,
-    );
+    assert_quantised(&stored, &want, lo, step, 255);
 }
 
 // ---------------------------------------------------------------------------------------
@@ -819,7 +838,11 @@ fn raw_u8_several_channels_and_their_mapping() {
     );
     let lo = m["lo_mm"].as_f64().unwrap();
     let step = m["step_mm"].as_f64().unwrap();
-    assert_eq!((lo, m["hi_mm"].as_f64().unwrap()), (-0.1, 0.3));
+    let (want_lo, want_hi) = span_um(&expected_volume(Channel::Thickness, FIRST..=LAST));
+    assert_eq!(
+        (lo, m["hi_mm"].as_f64().unwrap()),
+        (want_lo / 1000.0, want_hi / 1000.0)
+    );
     let stored: Vec<u32> = fs::read(fx.out("m-thickness"))
         .unwrap()
         .into_iter()
@@ -1025,6 +1048,131 @@ fn a_store_with_a_gap_needs_a_layer_range() {
     assert_eq!(s.layers, [3, 4]);
 }
 
+/// Heights beyond +-200 um (as the synthetic build's fused surface has): -353 to 262 um.
+fn tall(ch: Channel, layer: u32, x: usize, y: usize) -> f32 {
+    match ch {
+        Channel::Fused | Channel::Unfused => {
+            let t = (x + NX * y) as f64 / (NX * NY - 1) as f64;
+            (-0.3531 + 0.6152 * t + 0.001 * f64::from(layer - FIRST)) as f32
+        }
+        _ => expected(ch, layer, x, y),
+    }
+}
+
+#[test]
+fn integer_exports_map_the_data_span_without_clipping() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = build_store_of(&dir.path().join("t.zarr"), &[3, 4, 5, 6], tall);
+    // The README's Drishti example: four channels, no range, no --clip.
+    let s = export::export(
+        &store,
+        &with(opts(Format::Drishti, &dir.path().join("b.pvl.nc")), |o| {
+            o.channels = vec![
+                Channel::Unfused,
+                Channel::Fused,
+                Channel::Thickness,
+                Channel::Geometry,
+            ];
+        }),
+    )
+    .unwrap();
+    let want_fused: Vec<f32> = (FIRST..=LAST)
+        .flat_map(|l| {
+            (0..NY).flat_map(move |y| (0..NX).map(move |x| tall(Channel::Fused, l, x, y)))
+        })
+        .collect();
+    // -353.1 .. 265.1 um (the last layer is 3 um higher), rounded outward to 10 um.
+    assert_eq!(span_um(&want_fused), (-360.0, 270.0));
+    let fused = &s.volumes[1];
+    assert_eq!(fused.channel, Channel::Fused);
+    assert_eq!(fused.range_from, Some(export::RangeFrom::Data));
+    assert_eq!(fused.clipped_voxels, 0);
+    let ValueMapping::Linear {
+        lo_mm,
+        hi_mm,
+        step_mm,
+        ..
+    } = fused.mapping
+    else {
+        panic!("{:?}", fused.mapping);
+    };
+    assert_eq!((lo_mm, hi_mm), (-0.36, 0.27));
+    let (text, data) = check_drishti(&dir.path().join("b-fused.pvl.nc"), 1, 4);
+    assert_eq!(numbers(tag(&text, "rawmap")), [-0.36, 0.27]);
+    let stored: Vec<u32> = data.iter().map(|&b| u32::from(b)).collect();
+    assert_quantised(&stored, &want_fused, lo_mm, step_mm, 255);
+    // The lowest and highest values reach the ends of the stored range, less the rounding.
+    assert_eq!(
+        *stored.iter().min().unwrap(),
+        1 + ((-0.3531 + 0.36) / step_mm).round() as u32
+    );
+    assert!(stored.iter().max().unwrap() < &255);
+    assert_eq!(s.volumes[3].range_from, None, "the mask has no range");
+
+    // A range given that cuts the data is still refused, and clipped only when asked.
+    let cut = with(opts(Format::Raw, &dir.path().join("c.raw")), |o| {
+        o.channels = vec![Channel::Fused];
+        o.dtype = Some(Dtype::U8);
+        o.range_um = Some((-200.0, 200.0));
+    });
+    let outside = want_fused.iter().filter(|&&v| !(-0.2..=0.2).contains(&v)).count() as u64;
+    assert!(outside > 0);
+    let err = export::export(&store, &cut).unwrap_err();
+    assert!(
+        matches!(err, ExportError::RangeCutsData { outside: n, range_from: export::RangeFrom::Given, .. } if n == outside),
+        "{err}"
+    );
+    assert!(err.to_string().contains("as given"), "{err}");
+    let s = export::export(&store, &with(cut, |o| o.clip = true)).unwrap();
+    assert_eq!(s.volumes[0].clipped_voxels, outside);
+}
+
+#[test]
+fn stale_partial_files_of_the_same_name_are_removed() {
+    let fx = fixture();
+    let out = fx.out("p.pvl.nc");
+    // No process has this id (Linux ids stay below 2^22); ours (the test's) is running.
+    let dead = fx.out(".p.pvl.nc.partial-4000000000");
+    let dead_data = fx.out(".p.pvl.nc.001.partial-4000000001");
+    let alive = fx.out(&format!(".p.pvl.nc.partial-{}", std::process::id()));
+    let other = fx.out(".q.pvl.nc.partial-4000000000");
+    let odd = fx.out(".p.pvl.nc.partial-x");
+    for p in [&dead, &dead_data, &alive, &other, &odd] {
+        fs::write(p, b"left over").unwrap();
+    }
+    let o = out.to_str().unwrap();
+    let store = fx.dir.path().join("s.zarr");
+    let (code, _, stderr) = common::run(&[
+        "export",
+        store.to_str().unwrap(),
+        "--format",
+        "drishti",
+        "--out",
+        o,
+    ]);
+    assert_eq!(code, 0, "{stderr}");
+    assert!(!dead.exists() && !dead_data.exists());
+    assert!(alive.exists() && other.exists() && odd.exists());
+    for p in [&dead, &dead_data] {
+        let name = p.file_name().unwrap().to_str().unwrap();
+        assert!(
+            stderr.contains(&format!("removed {}", p.display())) && stderr.contains(name),
+            "{stderr}"
+        );
+    }
+    // The library reports them too. Run in this process, a file named with our own id is
+    // stale as well: nothing of ours is written yet, so an earlier process with the same id
+    // left it.
+    fs::write(&dead, b"again").unwrap();
+    let s = fx.export(&with(opts(Format::Drishti, &out), |o| o.force = true));
+    let mut removed = s.stale_removed.clone();
+    removed.sort();
+    let mut want = vec![alive.clone(), dead.clone()];
+    want.sort();
+    assert_eq!(removed, want);
+    assert!(!dead.exists() && !alive.exists() && other.exists());
+}
+
 // ---------------------------------------------------------------------------------------
 // The CLI (needs `Command::Export` wired to `export_cmd::run_export` in src/main.rs)
 
@@ -1104,6 +1252,80 @@ fn cli_exit_codes_and_messages() {
         "--clip",
     ]);
     assert_eq!(code, 0, "{stderr}");
+    let clipped = expected_volume(Channel::Thickness, FIRST..=LAST)
+        .iter()
+        .filter(|v| !v.is_nan() && (**v < -0.01 || **v > 0.05))
+        .count();
+    assert!(clipped > 0);
+    assert!(
+        stdout_of(&[
+            "export",
+            store,
+            "--format",
+            "raw",
+            "--out",
+            cut.to_str().unwrap(),
+            "--dtype",
+            "u8",
+            "--range-um",
+            "-10,50",
+            "--clip",
+            "--force",
+        ])
+        .contains(&format!("{clipped} voxels clipped to the range ends")),
+        "the summary counts the clamped voxels"
+    );
+    // Without --range-um the data's span is mapped, and printed as such.
+    let span = stdout_of(&[
+        "export",
+        store,
+        "--format",
+        "raw",
+        "--out",
+        cut.to_str().unwrap(),
+        "--dtype",
+        "u8",
+        "--force",
+    ]);
+    let (lo, hi) = span_um(&expected_volume(Channel::Thickness, FIRST..=LAST));
+    assert!(
+        span.contains(&format!("1..255 = {lo:.1}..{hi:.1} um (the data's span)")),
+        "{span}"
+    );
+    assert!(!span.contains("clipped"), "{span}");
+    // --channel all: every channel.
+    let v: Value = serde_json::from_str(&stdout_of(&[
+        "export",
+        store,
+        "--format",
+        "vti",
+        "--out",
+        fx.out("all.vti").to_str().unwrap(),
+        "--channel",
+        "all",
+        "--json",
+    ]))
+    .unwrap();
+    let names: Vec<&str> = v["volumes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["channel"].as_str().unwrap())
+        .collect();
+    let all: Vec<&str> = Channel::ALL.iter().map(|c| c.name()).collect();
+    assert_eq!(names, all);
+    let (code, _, stderr) = common::run(&[
+        "export",
+        store,
+        "--format",
+        "drishti",
+        "--out",
+        out,
+        "--channel",
+        "all",
+    ]);
+    assert_eq!(code, 2, "{stderr}");
+    assert!(stderr.contains("at most 4 volumes"), "{stderr}");
     for bad in [
         vec!["--layers", "5..4"],
         vec!["--layers", "1..9"],
@@ -1126,6 +1348,13 @@ fn cli_exit_codes_and_messages() {
     ]);
     assert_eq!(code, 1);
     assert!(stderr.contains("missing.zarr"), "{stderr}");
+}
+
+/// The CLI's stdout; it must succeed.
+fn stdout_of(args: &[&str]) -> String {
+    let (code, stdout, stderr) = common::run(args);
+    assert_eq!(code, 0, "{args:?}: {stderr}");
+    stdout
 }
 
 // ---------------------------------------------------------------------------------------

@@ -92,6 +92,14 @@ def assert_same_float(got: np.ndarray, want: np.ndarray):
     np.testing.assert_array_equal(got, want)
 
 
+def span_mm(values: np.ndarray) -> tuple[float, float]:
+    """The data's span rounded outward to 10 um, in mm: what u8/u16 exports map by default."""
+    v = values[~np.isnan(values)].astype(np.float64)
+    lo = math.floor(float(v.min()) * 1000.0 / 10.0) * 10.0
+    hi = math.ceil(float(v.max()) * 1000.0 / 10.0) * 10.0
+    return lo / 1000.0, hi / 1000.0
+
+
 def assert_within_half_step(stored: np.ndarray, want: np.ndarray, lo: float, hi: float, top: int):
     """Integer p in 1..top means lo + (p - 1) * step; 0 means no data."""
     step = (hi - lo) / (top - 1)
@@ -241,11 +249,12 @@ def test_tiff_u8_has_an_imagej_calibration(binary, store, root, tmp_path):
         ij = tif.imagej_metadata
         data = tif.asarray()
     assert data.dtype == np.uint8
-    step = 0.4 / 254
+    lo, hi = span_mm(volume(root, "unfused"))
+    step = (hi - lo) / 254
     assert ij["cf"] == 0 and ij["vunit"] == "mm"
     assert ij["c1"] == pytest.approx(step)
-    assert ij["c0"] == pytest.approx(-0.2 - step)
-    assert_within_half_step(data, volume(root, "unfused"), -0.2, 0.2, 255)
+    assert ij["c0"] == pytest.approx(lo - step)
+    assert_within_half_step(data, volume(root, "unfused"), lo, hi, 255)
 
 
 # ---------------------------------------------------------------------------------------
@@ -321,7 +330,7 @@ def test_drishti_default_u8_passes_the_reader_checks(binary, store, root, meta, 
     assert f["voxeltype"] == "float" and f["pvlvoxeltype"] == "unsigned char"
     assert int(f["slabsize"]) >= meta["nz"], "one slab file"
     assert pvlmap == [1, 255]
-    assert rawmap == pytest.approx([-0.1, 0.3])
+    assert rawmap == pytest.approx(span_mm(volume(root, "thickness")))
     assert "0 = no data" in f["description"]
     assert_within_half_step(data, volume(root, "thickness"), rawmap[0], rawmap[-1], 255)
 

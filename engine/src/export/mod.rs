@@ -21,10 +21,12 @@
 //!   to the nearest end. The mapping is written into every format's own metadata.
 //! * The geometry mask is always written as 8-bit as stored: `0` powder, `255` part.
 //!
-//! Default `[lo, hi]` (um): thickness `[-100, 300]`, height `[-200, dz B + 200]` (with `B` the
-//! last exported layer and `dz` the store's layer spacing in um: the incremental build height
-//! grows by about one layer each layer), every other channel `[-200, 200]`. Each spans at
-//! least 400 um, about 1.6 um a level in 8 bits, the dissertation's mapping.
+//! Default `[lo, hi]`: the span of the exported layers' data, from the store's per-layer
+//! statistics, rounded outward to whole multiples of [`RANGE_ROUND_UM`] (so nothing is cut
+//! and the numbers in the headers are round). Only a channel without statistics falls back
+//! to a fixed range (um): thickness `[-100, 300]`, height `[-200, dz B + 200]` (with `B` the
+//! last exported layer and `dz` the layer spacing in um), every other channel `[-200, 200]`.
+//! A range given explicitly that cuts data is refused unless clipping was asked for.
 //!
 //! # Writing
 //!
@@ -33,13 +35,21 @@
 //! is written under a temporary name (`.NAME.partial-PID`) in its destination directory,
 //! fsynced, and renamed into place only when every file of the export is complete: data files
 //! first, headers last. A failed export removes its temporary files and leaves no file that
-//! looks complete; an existing output is replaced only with `force`.
+//! looks complete; an existing output is replaced only with `force`. Temporary files that an
+//! interrupted export left behind (their process is gone) are removed by the next export of
+//! the same name, which lists them in [`ExportSummary::stale_removed`].
+//!
+//! # File names
+//!
+//! `out` names the file when the export is one file (one channel, or vti with any number).
+//! With several channels in a per-channel format (drishti, nrrd, tiff, raw) each channel goes
+//! to `STEM-CHANNEL.EXT` beside `out`, e.g. `build.pvl.nc` -> `build-fused.pvl.nc`.
 
 mod drishti;
 mod imagej;
 mod nrrd;
 mod raw;
-mod stage;
+pub(crate) mod stage;
 mod vti;
 
 use std::path::{Path, PathBuf};
@@ -154,7 +164,7 @@ impl Dtype {
 pub struct ExportOptions {
     pub format: Format,
     /// The output file. With several channels (not vti) each goes to `STEM-CHANNEL.EXT`
-    /// beside it.
+    /// beside it (see the module documentation).
     pub out: PathBuf,
     /// Channels in order; empty means [`Format::default_channels`]. Repeats are dropped.
     pub channels: Vec<Channel>,
@@ -163,7 +173,7 @@ pub struct ExportOptions {
     /// `None` means [`Format::default_dtype`].
     pub dtype: Option<Dtype>,
     /// `[lo, hi]` in micrometres mapped onto the integer range (u8/u16 only); `None` means
-    /// the channel's default (see the module documentation).
+    /// the data's own span (see the module documentation).
     pub range_um: Option<(f64, f64)>,
     /// Clamp values outside the range instead of refusing the export.
     pub clip: bool,
@@ -231,6 +241,29 @@ impl ValueMapping {
     }
 }
 
+/// Where the `[lo, hi]` of an integer mapping came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RangeFrom {
+    /// Given by the caller (`--range-um`).
+    Given,
+    /// The exported layers' data span from the store's statistics, rounded outward.
+    Data,
+    /// The channel's fixed range: the store has no statistics of it.
+    ChannelDefault,
+}
+
+impl RangeFrom {
+    /// A few words for messages.
+    pub fn describe(self) -> &'static str {
+        match self {
+            RangeFrom::Given => "as given",
+            RangeFrom::Data => "the data's span, rounded outward",
+            RangeFrom::ChannelDefault => "the channel's default: the store has no statistics",
+        }
+    }
+}
+
 /// One exported channel.
 #[derive(Debug, Clone, Serialize)]
 pub struct VolumeSummary {
@@ -240,6 +273,8 @@ pub struct VolumeSummary {
     /// `float32`, `uint8` or `uint16`.
     pub dtype: &'static str,
     pub mapping: ValueMapping,
+    /// Where an integer mapping's range came from (`None` for float32 and the mask).
+    pub range_from: Option<RangeFrom>,
     /// Voxels without data (NaN; stored as 0 in integer types).
     pub no_data_voxels: u64,
     /// Voxels clamped to the range ends (only with clipping).
@@ -267,6 +302,9 @@ pub struct ExportSummary {
     /// Uncompressed voxel bytes over all volumes.
     pub voxel_bytes: u64,
     pub seconds: f64,
+    /// Temporary files of interrupted exports of the same names (their process is gone),
+    /// removed before writing.
+    pub stale_removed: Vec<PathBuf>,
 }
 
 /// Why an export failed. Every message names a file: the output, or the store.
@@ -284,7 +322,7 @@ pub enum ExportError {
         span = span_text(*.data_min_um, *.data_max_um),
         lo = num(*.lo_um),
         hi = num(*.hi_um),
-        origin = if *.default_range { "the channel's default" } else { "as given" },
+        origin = .range_from.describe(),
     )]
     RangeCutsData {
         path: PathBuf,
@@ -295,7 +333,7 @@ pub enum ExportError {
         total: u64,
         lo_um: f64,
         hi_um: f64,
-        default_range: bool,
+        range_from: RangeFrom,
         data_min_um: Option<f64>,
         data_max_um: Option<f64>,
     },
@@ -359,8 +397,20 @@ fn span_text(lo: Option<f64>, hi: Option<f64>) -> String {
     }
 }
 
-/// The default `[lo, hi]` in micrometres of a float channel's integer mapping when `last` is
-/// the last exported layer (see the module documentation).
+/// Ranges taken from the data are rounded outward to whole multiples of this (um).
+pub const RANGE_ROUND_UM: f64 = 10.0;
+
+/// `[min, max]` mm rounded outward to whole multiples of [`RANGE_ROUND_UM`], in um; at least
+/// one multiple wide, so a constant channel still gets a range.
+pub fn rounded_span_um(min_mm: f64, max_mm: f64) -> (f64, f64) {
+    let lo = (min_mm * 1000.0 / RANGE_ROUND_UM).floor() * RANGE_ROUND_UM;
+    let hi = (max_mm * 1000.0 / RANGE_ROUND_UM).ceil() * RANGE_ROUND_UM;
+    (lo, if hi > lo { hi } else { lo + RANGE_ROUND_UM })
+}
+
+/// The fixed `[lo, hi]` in micrometres of a float channel's integer mapping when the store
+/// has no statistics of it and `last` is the last exported layer (see the module
+/// documentation).
 pub fn default_range_um(channel: Channel, last: u32, layer_spacing_mm: f64) -> (f64, f64) {
     match channel {
         Channel::Thickness => (-100.0, 300.0),
@@ -476,20 +526,25 @@ pub fn export_with_progress(
     let files = plan_files(format, out, &channels, opts.gzip).map_err(&usage)?;
     let mut vols: Vec<Volume> = Vec::with_capacity(channels.len());
     for (&channel, (file, extra)) in channels.iter().zip(files) {
-        let (enc, range_um, default_range) = if channel == Channel::Geometry {
-            (Encoding::Mask, None, false)
+        let data_range_mm = ctx.data_range_mm(channel);
+        let (enc, range) = if channel == Channel::Geometry {
+            (Encoding::Mask, None)
         } else {
             match dtype {
-                Dtype::F32 => (Encoding::F32, None, false),
+                Dtype::F32 => (Encoding::F32, None),
                 Dtype::U8 | Dtype::U16 => {
-                    let (lo, hi) = opts
-                        .range_um
-                        .unwrap_or_else(|| default_range_um(channel, last, dz));
+                    let ((lo, hi), from) = match (opts.range_um, data_range_mm) {
+                        (Some(r), _) => (r, RangeFrom::Given),
+                        (None, Some((a, b))) => (rounded_span_um(a, b), RangeFrom::Data),
+                        (None, None) => (
+                            default_range_um(channel, last, dz),
+                            RangeFrom::ChannelDefault,
+                        ),
+                    };
                     let max = if dtype == Dtype::U8 { 255 } else { 65535 };
                     (
                         Encoding::quant(lo / 1000.0, hi / 1000.0, max),
-                        Some((lo, hi)),
-                        opts.range_um.is_none(),
+                        Some(((lo, hi), from)),
                     )
                 }
             }
@@ -499,9 +554,9 @@ pub fn export_with_progress(
             enc,
             file,
             extra,
-            range_um,
-            default_range,
-            data_range_mm: ctx.data_range_mm(channel),
+            range_um: range.map(|r| r.0),
+            range_from: range.map_or(RangeFrom::Given, |r| r.1),
+            data_range_mm,
             counts: Counts::default(),
         });
     }
@@ -522,6 +577,10 @@ pub fn export_with_progress(
         }
     }
 
+    let stale_removed = stage::remove_stale(
+        vols.iter()
+            .flat_map(|v| std::iter::once(v.file.as_path()).chain(v.extra.as_deref())),
+    );
     let mut stage = Staging::default();
     match format {
         Format::Drishti => drishti::write(&ctx, &mut vols, &mut stage)?,
@@ -558,6 +617,7 @@ pub fn export_with_progress(
                 file: v.file.clone(),
                 dtype: v.enc.type_name(),
                 mapping: v.enc.mapping(),
+                range_from: v.range_um.map(|_| v.range_from),
                 no_data_voxels: v.counts.no_data,
                 clipped_voxels: v.counts.outside,
             })
@@ -566,6 +626,7 @@ pub fn export_with_progress(
         bytes,
         voxel_bytes,
         seconds: t0.elapsed().as_secs_f64(),
+        stale_removed,
     })
 }
 
@@ -849,7 +910,7 @@ pub(crate) struct Volume {
     pub extra: Option<PathBuf>,
     /// `[lo, hi]` um of an integer mapping.
     pub range_um: Option<(f64, f64)>,
-    pub default_range: bool,
+    pub range_from: RangeFrom,
     /// Min and max over the exported layers (from the store's layer records).
     pub data_range_mm: Option<(f64, f64)>,
     pub counts: Counts,
@@ -1036,7 +1097,7 @@ impl Ctx<'_> {
             total: (self.nx * self.ny * self.nz) as u64,
             lo_um,
             hi_um,
-            default_range: vol.default_range,
+            range_from: vol.range_from,
             data_min_um: vol.data_range_mm.map(|r| r.0 * 1000.0),
             data_max_um: vol.data_range_mm.map(|r| r.1 * 1000.0),
         }

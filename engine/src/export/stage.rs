@@ -24,16 +24,79 @@ pub(crate) struct Staging {
 }
 
 /// `DIR/.NAME.partial-PID`: hidden, and named so nobody takes it for a finished file.
-fn temp_path(dest: &Path) -> PathBuf {
-    let name = dest
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = format!(".{name}.partial-{}", std::process::id());
+pub(crate) fn temp_path(dest: &Path) -> PathBuf {
+    let tmp = format!("{}{}", partial_prefix(dest), std::process::id());
     match dest.parent() {
         Some(dir) => dir.join(tmp),
         None => PathBuf::from(tmp),
     }
+}
+
+/// `.NAME.partial-`, what every temporary name of `dest` starts with.
+fn partial_prefix(dest: &Path) -> String {
+    let name = dest
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    format!(".{name}.partial-")
+}
+
+/// Whether process `pid` may still be writing its temporary files. Only Linux's `/proc`
+/// answers "no" for certain; anywhere else every process counts as running. Our own id
+/// counts as gone: this runs before we create anything, so such a file is a previous
+/// process's that had the same id.
+fn may_be_running(pid: u32) -> bool {
+    if pid == std::process::id() {
+        return false;
+    }
+    let proc = Path::new("/proc");
+    !(cfg!(target_os = "linux") && proc.join("self").exists())
+        || proc.join(pid.to_string()).exists()
+}
+
+/// Removes the temporary files (or directories) of `dests` that interrupted runs left: those
+/// named `.NAME.partial-PID` whose process is gone. Returns what was removed; what cannot be
+/// removed stays, since it does not stop this run.
+pub(crate) fn remove_stale<'a>(dests: impl IntoIterator<Item = &'a Path>) -> Vec<PathBuf> {
+    let mut removed = Vec::new();
+    let mut seen: Vec<&Path> = Vec::new();
+    for dest in dests {
+        if seen.contains(&dest) {
+            continue;
+        }
+        seen.push(dest);
+        let prefix = partial_prefix(dest);
+        let dir = match dest.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        let Ok(entries) = fs::read_dir(dir) else {
+            continue;
+        };
+        for entry in entries.flatten() {
+            let name = entry.file_name();
+            let Some(pid) = name
+                .to_str()
+                .and_then(|n| n.strip_prefix(&prefix))
+                .and_then(|p| p.parse::<u32>().ok())
+            else {
+                continue;
+            };
+            if may_be_running(pid) {
+                continue;
+            }
+            let path = entry.path();
+            let gone = match fs::symlink_metadata(&path) {
+                Ok(m) if m.is_dir() => fs::remove_dir_all(&path),
+                Ok(_) => fs::remove_file(&path),
+                Err(e) => Err(e),
+            };
+            if gone.is_ok() {
+                removed.push(path);
+            }
+        }
+    }
+    removed
 }
 
 impl Staging {
