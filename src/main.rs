@@ -15,6 +15,8 @@ mod ingest_cmd;
 mod maps_cmd;
 mod render_cmd;
 mod report_cmd;
+#[cfg(unix)]
+mod runtime_dir;
 mod stats_cmd;
 mod uncertainty_cmd;
 
@@ -172,8 +174,25 @@ pub fn run_synth(args: &SynthArgs) -> CmdResult {
     Ok(())
 }
 
+impl Command {
+    /// Whether the command may open a GPU adapter.
+    fn may_use_gpu(&self) -> bool {
+        matches!(
+            self,
+            Command::Render(_) | Command::Report(_) | Command::Demo(_)
+        )
+    }
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Before any thread exists (see runtime_dir::ensure); removed when main returns.
+    #[cfg(unix)]
+    let _runtime_dir = cli
+        .command
+        .may_use_gpu()
+        .then(runtime_dir::ensure)
+        .flatten();
     let result = match &cli.command {
         Command::Synth(a) => run_synth(a),
         Command::Stats(a) => stats_cmd::run_stats(a),
