@@ -23,11 +23,11 @@ fn parse_range(s: &str) -> Result<[f64; 2], String> {
         .split(',')
         .map(|t| t.trim().parse::<f64>())
         .collect::<Result<_, _>>()
-        .map_err(|_| format!("expected LO,HI in um, got {s:?}"))?;
+        .map_err(|_| format!("expected LO,HI in um, got \"{s}\""))?;
     match v.as_slice() {
         [a, b] if a.is_finite() && b.is_finite() && a < b => Ok([*a, *b]),
-        [_, _] => Err(format!("LO must be below HI in {s:?}")),
-        _ => Err(format!("expected LO,HI in um, got {s:?}")),
+        [_, _] => Err(format!("LO must be below HI in \"{s}\"")),
+        _ => Err(format!("expected LO,HI in um, got \"{s}\"")),
     }
 }
 
@@ -86,7 +86,7 @@ fn parse_channels(names: &[String]) -> Result<Vec<Channel>, Failure> {
             }
             None => {
                 return Err(usage(format!(
-                    "unknown channel {n:?}; channels: unfused, fused, thickness, densification, fused_thickness, height"
+                    "unknown channel \"{n}\"; channels: unfused, fused, thickness, densification, fused_thickness, height"
                 )));
             }
         }
@@ -113,7 +113,7 @@ pub fn run_maps(a: &MapsArgs) -> CmdResult {
     let colormap = match &a.colormap {
         Some(c) => Some(Colormap::parse(c).ok_or_else(|| {
             usage(format!(
-                "unknown colormap {c:?}; colormaps: coolwarm, viridis, grayscale, jet"
+                "unknown colormap \"{c}\"; colormaps: coolwarm, viridis, grayscale, jet"
             ))
         })?),
         None => None,

@@ -8,7 +8,7 @@ use clap::ValueEnum;
 use serde_json::json;
 use stereoct_engine::colormap::Colormap;
 use stereoct_engine::render::{self, Backend, FrameInfo, Marcher, Preset, RenderSpec};
-use stereoct_engine::scene::{Projection, Skipping};
+use stereoct_engine::scene::{CameraSpec, Projection, Skipping};
 use stereoct_engine::tf::Mode;
 use stereoct_ingest::Manifest;
 use stereoct_ingest::store::Store;
@@ -55,11 +55,11 @@ enum ProjectionArg {
 pub fn parse_size(s: &str) -> Result<[u32; 2], String> {
     let (w, h) = s
         .split_once(['x', 'X'])
-        .ok_or_else(|| format!("expected WxH, got {s:?}"))?;
+        .ok_or_else(|| format!("expected WxH, got \"{s}\""))?;
     let n = |t: &str| {
         t.trim()
             .parse::<u32>()
-            .map_err(|_| format!("expected WxH, got {s:?}"))
+            .map_err(|_| format!("expected WxH, got \"{s}\""))
     };
     Ok([n(w)?, n(h)?])
 }
@@ -69,11 +69,11 @@ fn parse_pair(s: &str) -> Result<[f64; 2], String> {
         .split(',')
         .map(|t| t.trim().parse::<f64>())
         .collect::<Result<_, _>>()
-        .map_err(|_| format!("expected LO,HI, got {s:?}"))?;
+        .map_err(|_| format!("expected LO,HI, got \"{s}\""))?;
     match v.as_slice() {
         [a, b] if a < b => Ok([*a, *b]),
-        [_, _] => Err(format!("LO must be below HI in {s:?}")),
-        _ => Err(format!("expected LO,HI, got {s:?}")),
+        [_, _] => Err(format!("LO must be below HI in \"{s}\"")),
+        _ => Err(format!("expected LO,HI, got \"{s}\"")),
     }
 }
 
@@ -82,11 +82,11 @@ fn parse_box(s: &str) -> Result<[f64; 4], String> {
         .split(',')
         .map(|t| t.trim().parse::<f64>())
         .collect::<Result<_, _>>()
-        .map_err(|_| format!("expected X0,X1,Y0,Y1 in mm, got {s:?}"))?;
+        .map_err(|_| format!("expected X0,X1,Y0,Y1 in mm, got \"{s}\""))?;
     match v.as_slice() {
         [a, b, c, d] if a < b && c < d => Ok([*a, *b, *c, *d]),
         _ => Err(format!(
-            "expected X0,X1,Y0,Y1 in mm with X0 < X1 and Y0 < Y1, got {s:?}"
+            "expected X0,X1,Y0,Y1 in mm with X0 < X1 and Y0 < Y1, got \"{s}\""
         )),
     }
 }
@@ -125,7 +125,7 @@ pub struct RenderArgs {
     #[arg(long)]
     layers: Option<LayerRange>,
     /// Half width of the hidden band around its centre (um); 0 shows everything
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     threshold_um: Option<f64>,
     /// Values at the ends of the colormap, LO,HI in um
     #[arg(long, value_parser = parse_pair, allow_hyphen_values = true)]
@@ -158,8 +158,8 @@ pub struct RenderArgs {
     /// Time frames instead of writing them: raw and enhanced, skipping on/off, GPU and CPU
     #[arg(long)]
     bench: bool,
-    /// Frames per benchmark case (median reported)
-    #[arg(long, default_value_t = 10)]
+    /// Frames per benchmark case (min, median and max reported)
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..=10_000))]
     frames: u32,
     /// Print what was written as JSON
     #[arg(long)]
@@ -175,7 +175,7 @@ fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
     let preset = match &a.preset {
         Some(p) => Some(Preset::parse(p).ok_or_else(|| {
             usage(format!(
-                "unknown preset {p:?}; presets: raw, enhanced, geometry, overlay, thickness"
+                "unknown preset \"{p}\"; presets: raw, enhanced, geometry, overlay, thickness"
             ))
         })?),
         None => None,
@@ -213,22 +213,19 @@ fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
         spec.view = Some(v.clone());
     }
     spec.camera = render::camera_of(&spec)?;
-    spec.view = None;
     if let Some(v) = a.azimuth {
         spec.camera.azimuth_deg = v;
     }
     if let Some(v) = a.elevation {
-        if !(-90.0..=90.0).contains(&v) {
-            return Err(usage(format!(
-                "--elevation must be within -90..90, got {v}"
-            )));
-        }
         spec.camera.elevation_deg = v;
     }
+    // The view stays named only while the camera still looks from it.
+    spec.view = spec.view.take().filter(|v| {
+        CameraSpec::view(v).is_some_and(|n| {
+            (n.azimuth_deg, n.elevation_deg) == (spec.camera.azimuth_deg, spec.camera.elevation_deg)
+        })
+    });
     if let Some(z) = a.zoom {
-        if !(z.is_finite() && z > 0.0) {
-            return Err(usage(format!("--zoom must be positive, got {z}")));
-        }
         spec.camera.zoom = z;
     }
     if let Some(p) = a.projection {
@@ -241,9 +238,6 @@ fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
         spec.layers = Some([r.0, r.1]);
     }
     if let Some(t) = a.threshold_um {
-        if !(t.is_finite() && t >= 0.0) {
-            return Err(usage(format!("--threshold-um must be >= 0, got {t}")));
-        }
         let center = spec.transfer.hidden_band_um.map_or(
             if spec.channel == "thickness" {
                 60.0
@@ -252,7 +246,7 @@ fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
             },
             |b| b[0],
         );
-        spec.transfer.hidden_band_um = (t > 0.0).then_some([center, t]);
+        spec.transfer.hidden_band_um = (t != 0.0).then_some([center, t]);
     }
     if let Some(r) = a.range_um {
         spec.transfer.range_um = r;
@@ -260,7 +254,7 @@ fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
     if let Some(c) = &a.colormap {
         spec.transfer.colormap = Colormap::parse(c).ok_or_else(|| {
             usage(format!(
-                "unknown colormap {c:?}; colormaps: coolwarm, viridis, grayscale, jet"
+                "unknown colormap \"{c}\"; colormaps: coolwarm, viridis, grayscale, jet"
             ))
         })?;
     }
@@ -278,9 +272,6 @@ fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
         };
     }
     if let Some(k) = a.z_exaggeration {
-        if !(k.is_finite() && k > 0.0) {
-            return Err(usage(format!("--z-exaggeration must be positive, got {k}")));
-        }
         spec.z_exaggeration = k;
     }
     if let Some(c) = a.crop_mm {
@@ -292,6 +283,7 @@ fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
     if a.no_annotate {
         spec.annotate = false;
     }
+    spec.validate()?;
     Ok(spec)
 }
 
@@ -354,7 +346,7 @@ pub fn run_render(a: &RenderArgs) -> CmdResult {
     let spec = build_spec(a)?;
     let store = Store::open(&a.store)?;
     if a.bench {
-        return bench(&store, &spec, a.frames.max(1));
+        return bench(&store, &spec, a.frames);
     }
     warn_below_uncertainty(&store, &spec);
     let marcher = Marcher::open(spec.backend).map_err(render_err)?;
@@ -399,81 +391,145 @@ pub fn warn_below_uncertainty(store: &Store, spec: &RenderSpec) {
     }
 }
 
-fn median_ms(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+/// Min, median and max of a case's frame times (ms).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Spread {
+    min: f64,
+    median: f64,
+    max: f64,
+}
+
+impl Spread {
+    fn of(samples: &[f64]) -> Option<Spread> {
+        let mut v = samples.to_vec();
+        v.sort_by(f64::total_cmp);
+        Some(Spread {
+            min: *v.first()?,
+            median: v[v.len() / 2],
+            max: *v.last()?,
+        })
+    }
+
+    fn text(s: Option<Spread>) -> String {
+        s.map_or("-".into(), |s| {
+            format!("{:.1} / {:.1} / {:.1}", s.min, s.median, s.max)
+        })
+    }
+}
+
+/// Runs `time(case)` `reps` times for each of `cases` cases, round-robin (every case once,
+/// then every case again, ...), so a slow spell of the machine spreads over all cases
+/// instead of landing on one. Returns each case's samples.
+fn round_robin<E>(
+    cases: usize,
+    reps: u32,
+    mut time: impl FnMut(usize) -> Result<f64, E>,
+) -> Result<Vec<Vec<f64>>, E> {
+    let mut samples = vec![Vec::with_capacity(reps as usize); cases];
+    for _ in 0..reps {
+        for (case, s) in samples.iter_mut().enumerate() {
+            s.push(time(case)?);
+        }
+    }
+    Ok(samples)
+}
+
+/// One row of the benchmark: a preset and a skipping structure on one volume.
+struct BenchCase {
+    preset: Preset,
+    skipping: Skipping,
+    scene: stereoct_engine::scene::Scene,
 }
 
 fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
     let gpu = Marcher::open(Backend::Gpu).ok();
     let cpu = Marcher::Cpu;
-    println!(
-        "render benchmark: {} x {} px, {} layers, median of {frames} frames (ms/frame)",
-        base.size[0],
-        base.size[1],
-        store.layers().len()
-    );
-    if let Some(g) = &gpu {
-        println!("gpu adapter: {}", g.describe());
-    } else {
-        println!("gpu adapter: none");
-    }
-    println!(
-        "{:<10} {:<10} {:>12} {:>12}  skip structure",
-        "preset", "skipping", "gpu ms", "cpu ms"
-    );
+    let spec_of = |preset: Preset, skipping: Skipping| RenderSpec {
+        skipping,
+        annotate: false,
+        ..RenderSpec {
+            channel: base.channel.clone(),
+            size: base.size,
+            camera: base.camera,
+            layers: base.layers,
+            crop_mm: base.crop_mm,
+            z_exaggeration: base.z_exaggeration,
+            ..preset.spec()
+        }
+    };
+    // One volume, uploaded once: the cases differ only in their scenes.
+    let (volume, first) =
+        render::load(store, &spec_of(Preset::Raw, Skipping::Off)).map_err(render_err)?;
+    let mut cases = Vec::new();
     for preset in [Preset::Raw, Preset::Enhanced] {
         for skipping in [Skipping::Off, Skipping::Bvh, Skipping::Grid] {
-            let spec = RenderSpec {
+            let spec = spec_of(preset, skipping);
+            let camera = render::camera_of(&spec).map_err(render_err)?;
+            let scene = render::scene_for(&volume, &first.packed, first.quant, &spec, camera);
+            cases.push(BenchCase {
+                preset,
                 skipping,
-                annotate: false,
-                ..RenderSpec {
-                    channel: base.channel.clone(),
-                    size: base.size,
-                    camera: base.camera,
-                    layers: base.layers,
-                    z_exaggeration: base.z_exaggeration,
-                    ..preset.spec()
-                }
-            };
-            let (_, prepared) = render::load(store, &spec).map_err(render_err)?;
-            let time = |m: &Marcher, n: u32| -> Result<f64, Failure> {
-                m.march(&prepared).map_err(render_err)?; // warm-up (pipeline, caches)
-                let mut t = Vec::new();
-                for _ in 0..n {
-                    let t0 = Instant::now();
-                    m.march(&prepared).map_err(render_err)?;
-                    t.push(t0.elapsed().as_secs_f64() * 1000.0);
-                }
-                Ok(median_ms(t))
-            };
-            let g = match &gpu {
-                Some(g) => format!("{:.1}", time(g, frames)?),
-                None => "-".into(),
-            };
-            let c = time(&cpu, frames)?;
-            let sc = &prepared.scene;
-            let structure = match skipping {
-                Skipping::Off => "-".to_string(),
-                Skipping::Bvh => format!("{} boxes", sc.boxes.len()),
-                Skipping::Grid if sc.cells.is_empty() => "dense: marched brute force".into(),
-                Skipping::Grid => {
-                    let [bx, by, bz, _] = sc.params.grid;
-                    format!("{} of {} bricks", sc.occupied_bricks(), bx * by * bz)
-                }
-            };
-            println!(
-                "{:<10} {:<10} {:>12} {:>12.1}  {structure}",
-                preset.name(),
-                if skipping == Skipping::Off {
-                    "brute"
-                } else {
-                    skipping.name()
-                },
-                g,
-                c,
-            );
+                scene,
+            });
         }
+    }
+    let mut marchers: Vec<&Marcher> = gpu.iter().collect();
+    marchers.push(&cpu);
+    // Each (case, backend) pair is one column of the round-robin.
+    let pairs: Vec<(usize, &Marcher)> = (0..cases.len())
+        .flat_map(|c| marchers.iter().map(move |&m| (c, m)))
+        .collect();
+    let time = |k: usize| -> Result<f64, Failure> {
+        let (c, m) = pairs[k];
+        let t0 = Instant::now();
+        m.march_scene(&cases[c].scene, &first.packed)
+            .map_err(render_err)?;
+        Ok(t0.elapsed().as_secs_f64() * 1000.0)
+    };
+    // Warm-up: pipelines, caches and the upload, once for every pair.
+    round_robin(pairs.len(), 1, &time)?;
+    let samples = round_robin(pairs.len(), frames, &time)?;
+    let spread = |c: usize, m: &Marcher| {
+        pairs
+            .iter()
+            .position(|&(pc, pm)| pc == c && std::ptr::eq(pm, m))
+            .and_then(|k| Spread::of(&samples[k]))
+    };
+
+    println!(
+        "render benchmark: {} x {} px, {} layers, {frames} frames a case, cases interleaved; ms/frame as min / median / max",
+        base.size[0], base.size[1], volume.dims[2]
+    );
+    match &gpu {
+        Some(g) => println!("gpu adapter: {}", g.describe()),
+        None => println!("gpu adapter: none"),
+    }
+    println!(
+        "{:<10} {:<10} {:>24} {:>24}  skip structure",
+        "preset", "skipping", "gpu ms", "cpu ms"
+    );
+    for (c, case) in cases.iter().enumerate() {
+        let sc = &case.scene;
+        let structure = match case.skipping {
+            Skipping::Off => "-".to_string(),
+            Skipping::Bvh => format!("{} boxes", sc.boxes.len()),
+            Skipping::Grid if sc.cells.is_empty() => "dense: marched brute force".into(),
+            Skipping::Grid => {
+                let [bx, by, bz, _] = sc.params.grid;
+                format!("{} of {} bricks", sc.occupied_bricks(), bx * by * bz)
+            }
+        };
+        println!(
+            "{:<10} {:<10} {:>24} {:>24}  {structure}",
+            case.preset.name(),
+            if case.skipping == Skipping::Off {
+                "brute"
+            } else {
+                case.skipping.name()
+            },
+            Spread::text(gpu.as_ref().and_then(|g| spread(c, g))),
+            Spread::text(spread(c, &cpu)),
+        );
     }
     Ok(())
 }
@@ -490,5 +546,29 @@ mod tests {
         assert!(parse_pair("30,-30").is_err());
         assert_eq!(parse_box("0,10,5,6").unwrap(), [0.0, 10.0, 5.0, 6.0]);
         assert!(parse_box("0,10,5").is_err());
+    }
+
+    #[test]
+    fn benchmark_cases_run_round_robin() {
+        let mut order = Vec::new();
+        let samples = round_robin(3, 2, |c| {
+            order.push(c);
+            Ok::<f64, ()>((10 * c + order.len()) as f64)
+        })
+        .unwrap();
+        // Every case once before any case runs again.
+        assert_eq!(order, [0, 1, 2, 0, 1, 2]);
+        assert_eq!(
+            samples,
+            [vec![1.0, 4.0], vec![12.0, 15.0], vec![23.0, 26.0]]
+        );
+    }
+
+    #[test]
+    fn spread_is_min_median_max() {
+        let s = Spread::of(&[5.0, 1.0, 9.0, 3.0, 7.0]).unwrap();
+        assert_eq!((s.min, s.median, s.max), (1.0, 5.0, 9.0));
+        assert_eq!(Spread::of(&[]), None);
+        assert_eq!(Spread::text(Some(s)), "1.0 / 5.0 / 9.0");
     }
 }

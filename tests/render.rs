@@ -1,5 +1,7 @@
 //! Renders of the synthetic sample: golden images per preset (CPU reference), GPU against
-//! CPU on every preset, and the render command's errors.
+//! CPU on every preset, and the render command's errors. Tests named `gpu_*` need an adapter:
+//! they are ignored unless asked for (`STEREOCT_REQUIRE_GPU=1 bash tests/run.sh`), and then
+//! fail without one.
 
 #![allow(clippy::unwrap_used)]
 
@@ -97,19 +99,14 @@ fn golden_images_per_preset() {
     }
 }
 
+fn require_gpu() -> Marcher {
+    Marcher::open(Backend::Gpu).unwrap_or_else(|e| panic!("a GPU test needs an adapter: {e}"))
+}
+
 #[test]
+#[ignore = "needs a GPU adapter: STEREOCT_REQUIRE_GPU=1 bash tests/run.sh runs it"]
 fn gpu_matches_cpu_on_every_preset() {
-    let gpu = match Marcher::open(Backend::Gpu) {
-        Ok(m) => m,
-        Err(e) => {
-            assert!(
-                !std::env::var("STEREOCT_REQUIRE_GPU").is_ok_and(|v| v == "1"),
-                "STEREOCT_REQUIRE_GPU=1 but {e}"
-            );
-            eprintln!("no GPU adapter, skipping: {e}");
-            return;
-        }
-    };
+    let gpu = require_gpu();
     let store = Store::open(sample()).unwrap();
     for preset in Preset::ALL {
         let cpu = frame(&store, &spec(preset, Backend::Cpu), &Marcher::Cpu);
@@ -283,4 +280,169 @@ fn sample_specs_parse() {
         }
     }
     assert!(n >= 3, "{n} sample specs");
+}
+
+#[test]
+fn render_refuses_non_finite_and_absurd_numbers() {
+    let s = sample().to_str().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x.png");
+    let o = out.to_str().unwrap();
+    for (flag, value) in [
+        ("--azimuth", "nan"),
+        ("--azimuth", "inf"),
+        ("--elevation", "nan"),
+        ("--elevation", "-inf"),
+        ("--elevation", "90.5"),
+        ("--zoom", "nan"),
+        ("--zoom", "0"),
+        ("--zoom", "1e30"),
+        ("--z-exaggeration", "1e30"),
+        ("--z-exaggeration", "nan"),
+        ("--threshold-um", "nan"),
+        ("--threshold-um", "-5"),
+    ] {
+        let (c, _, e) = run(&[
+            "render",
+            s,
+            "--backend",
+            "cpu",
+            "--size",
+            "64x48",
+            flag,
+            value,
+            "--out",
+            o,
+        ]);
+        assert_eq!(c, 2, "{flag} {value}: {e}");
+        assert!(e.contains(flag), "{flag} {value}: {e}");
+        assert!(!out.exists(), "{flag} {value} wrote an image");
+    }
+    // The same check holds for spec files (TOML reads nan and inf).
+    let spec = dir.path().join("s.toml");
+    std::fs::write(&spec, "size = [64, 48]\n[camera]\nazimuth_deg = nan\n").unwrap();
+    let (c, _, e) = run(&["render", s, "--spec", spec.to_str().unwrap(), "--out", o]);
+    assert_eq!(c, 2, "{e}");
+    assert!(e.contains("camera.azimuth_deg"), "{e}");
+    // A benchmark of no frames.
+    let (c, _, e) = run(&["render", s, "--bench", "--frames", "0"]);
+    assert_eq!(c, 2, "{e}");
+    assert!(e.contains("--frames"), "{e}");
+    // A crop beside the grid names the grid's extent (a 6-layer sample: 425 x 316 nodes).
+    let (c, _, e) = run(&[
+        "render",
+        s,
+        "--backend",
+        "cpu",
+        "--size",
+        "64x48",
+        "--crop-mm",
+        "500,600,500,600",
+        "--out",
+        o,
+    ]);
+    assert_eq!(c, 2, "{e}");
+    assert!(
+        e.contains("x 500..600, y 500..600 mm holds no grid node")
+            && e.contains("the grid spans x"),
+        "{e}"
+    );
+    assert!(!e.contains("Some(") && !e.contains("[500.0"), "{e}");
+    assert!(!out.exists());
+}
+
+#[test]
+fn render_json_names_the_view_the_camera_looks_from() {
+    let s = sample().to_str().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let o = dir.path().join("v.png");
+    let o = o.to_str().unwrap();
+    let view_of = |extra: &[&str]| -> serde_json::Value {
+        let mut args = vec![
+            "render",
+            s,
+            "--backend",
+            "cpu",
+            "--size",
+            "64x48",
+            "--json",
+            "--out",
+            o,
+        ];
+        args.extend(extra);
+        let (c, text, e) = run(&args);
+        assert_eq!(c, 0, "{e}");
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v["spec"].clone()
+    };
+    let spec = view_of(&["--view", "front"]);
+    assert_eq!(spec["view"], "front");
+    assert_eq!(spec["camera"]["elevation_deg"], 0.0);
+    // Turned away from it, the camera is no longer that view.
+    let spec = view_of(&["--view", "front", "--azimuth", "10"]);
+    assert_eq!(spec["view"], serde_json::Value::Null);
+    assert_eq!(spec["camera"]["azimuth_deg"], 10.0);
+}
+
+#[test]
+fn render_bench_interleaves_cases_and_reports_their_spread() {
+    let s = sample().to_str().unwrap();
+    let (c, text, e) = run(&[
+        "render", s, "--bench", "--frames", "3", "--size", "48x32", "--layers", "1..2",
+    ]);
+    assert_eq!(c, 0, "{e}");
+    assert!(
+        text.contains("3 frames a case, cases interleaved; ms/frame as min / median / max"),
+        "{text}"
+    );
+    let rows: Vec<&str> = text
+        .lines()
+        .filter(|l| l.starts_with("raw ") || l.starts_with("enhanced "))
+        .collect();
+    assert_eq!(rows.len(), 6, "{text}");
+    for r in rows {
+        // The CPU column: three numbers, in order.
+        let cells: Vec<&str> = r.split("  ").filter(|c| c.contains(" / ")).collect();
+        let cpu = cells.last().unwrap_or_else(|| panic!("no spread in {r:?}"));
+        let v: Vec<f64> = cpu
+            .split(" / ")
+            .map(|x| x.trim().parse().unwrap())
+            .collect();
+        assert!(v.len() == 3 && v[0] <= v[1] && v[1] <= v[2], "{r}");
+    }
+}
+
+/// Mesa (through libwayland) complains on stderr when XDG_RUNTIME_DIR is unset or unusable;
+/// the binary points it at a private directory before it opens the GPU.
+#[test]
+#[ignore = "needs a GPU adapter: STEREOCT_REQUIRE_GPU=1 bash tests/run.sh runs it"]
+fn gpu_render_without_xdg_runtime_dir_is_quiet() {
+    let s = sample().to_str().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let o = dir.path().join("g.png");
+    let public = dir.path().join("public");
+    std::fs::create_dir(&public).unwrap();
+    let args = [
+        "render",
+        s,
+        "--backend",
+        "gpu",
+        "--size",
+        "64x48",
+        "--out",
+        o.to_str().unwrap(),
+    ];
+    for xdg in [None, Some(public.as_path())] {
+        let mut cmd = common::bin();
+        cmd.args(args);
+        match xdg {
+            None => cmd.env_remove("XDG_RUNTIME_DIR"),
+            // Mode 0755 by default: not a private runtime directory.
+            Some(p) => cmd.env("XDG_RUNTIME_DIR", p),
+        };
+        let out = cmd.output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{xdg:?}: {stderr}");
+        assert!(!stderr.contains("XDG_RUNTIME_DIR"), "{xdg:?}: {stderr}");
+    }
 }

@@ -141,7 +141,7 @@ impl GpuContext {
         .ok_or_else(|| {
             let seen: Vec<String> = adapters
                 .iter()
-                .map(|a| format!("{} ({:?})", a.get_info().name, a.get_info().backend))
+                .map(|a| format!("{} ({})", a.get_info().name, a.get_info().backend))
                 .collect();
             GpuError::NoAdapter(if seen.is_empty() {
                 "none found (install a Vulkan driver, e.g. Debian's mesa-vulkan-drivers)".into()
@@ -207,7 +207,7 @@ impl GpuContext {
             target: Mutex::new(None),
             layout,
             adapter_name: info.name.clone(),
-            backend: format!("{:?}", info.backend),
+            backend: info.backend.to_string(),
             max_buffer: (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size),
         })
     }

@@ -275,7 +275,7 @@ impl RenderSpec {
         let preset = match table.get("preset") {
             Some(toml::Value::String(s)) => Some(Preset::parse(s).ok_or_else(|| {
                 err(format!(
-                    "unknown preset {s:?}; presets: raw, enhanced, geometry, overlay, thickness"
+                    "unknown preset \"{s}\"; presets: raw, enhanced, geometry, overlay, thickness"
                 ))
             })?),
             Some(_) => return Err(err("preset must be a string".into())),
@@ -288,15 +288,141 @@ impl RenderSpec {
         toml::from_str::<RenderSpec>(&text2).map_err(|e| err(e.message().to_string()))
     }
 
+    /// Refuses every value that cannot give a meaningful image: non-finite numbers, and
+    /// sizes, angles and factors outside the ranges below. This is the one place render
+    /// numbers are checked, whether they come from flags, a spec file or code; messages
+    /// name the spec key and the flag that sets it.
+    pub fn validate(&self) -> Result<(), RenderError> {
+        let [w, h] = self.size;
+        if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
+            return Err(RenderError::Usage(format!(
+                "image size {w} x {h} (size, --size) must be 16-8192 a side"
+            )));
+        }
+        let c = &self.camera;
+        let t = &self.transfer;
+        let g = &self.geometry;
+        in_range(
+            "camera.azimuth_deg (--azimuth)",
+            c.azimuth_deg,
+            -3600.0,
+            3600.0,
+        )?;
+        in_range(
+            "camera.elevation_deg (--elevation)",
+            c.elevation_deg,
+            -90.0,
+            90.0,
+        )?;
+        in_range("camera.zoom (--zoom)", c.zoom, ZOOM_RANGE[0], ZOOM_RANGE[1])?;
+        in_range("camera.fov_deg", c.fov_deg, 1.0, 170.0)?;
+        in_range(
+            "z_exaggeration (--z-exaggeration)",
+            self.z_exaggeration,
+            Z_EXAGGERATION_RANGE[0],
+            Z_EXAGGERATION_RANGE[1],
+        )?;
+        in_range("step_fraction", self.step_fraction, 0.01, 0.5)?;
+        increasing("transfer.range_um (--range-um)", &t.range_um)?;
+        if let Some(q) = &self.quant_range_um {
+            increasing("quant_range_um", q)?;
+        }
+        if let Some([center, half]) = t.hidden_band_um {
+            in_range("transfer.hidden_band_um centre", center, -1e6, 1e6)?;
+            in_range(
+                "transfer.hidden_band_um half width (--threshold-um)",
+                half,
+                0.0,
+                1e6,
+            )?;
+        }
+        in_range("transfer.opacity", t.opacity, 0.0, 1.0)?;
+        in_range("transfer.opacity_ref_mm", t.opacity_ref_mm, 1e-3, 1e3)?;
+        for p in t.points.iter().flatten() {
+            in_range("transfer.points value_um", p.value_um, -1e6, 1e6)?;
+            in_range("transfer.points opacity", p.opacity, 0.0, 1.0)?;
+            for &v in &p.color {
+                in_range("transfer.points color", f64::from(v), 0.0, 1.0)?;
+            }
+        }
+        for &[v, f] in t.opacity_curve.iter().flatten() {
+            in_range("transfer.opacity_curve value_um", v, -1e6, 1e6)?;
+            in_range("transfer.opacity_curve factor", f, 0.0, 1e3)?;
+        }
+        in_range("geometry.opacity", g.opacity, 0.0, 1.0)?;
+        for &v in g.color.iter().chain(&self.background) {
+            in_range("geometry.color and background", f64::from(v), 0.0, 1.0)?;
+        }
+        if let Some([x0, x1, y0, y1]) = self.crop_mm {
+            increasing("crop_mm x (--crop-mm)", &[x0, x1])?;
+            increasing("crop_mm y (--crop-mm)", &[y0, y1])?;
+        }
+        if let Some(cp) = &self.clip_plane {
+            for &v in &cp.normal {
+                in_range("clip_plane.normal", v, -1e6, 1e6)?;
+            }
+            if cp.normal.iter().all(|&v| v == 0.0) {
+                return Err(RenderError::Usage(
+                    "clip_plane.normal must not be zero".into(),
+                ));
+            }
+            in_range("clip_plane.offset_mm", cp.offset_mm, -1e6, 1e6)?;
+        }
+        if let Some([a, b]) = self.layers
+            && a > b
+        {
+            return Err(RenderError::Usage(format!("empty layer range {a}..{b}")));
+        }
+        Ok(())
+    }
+
+    /// Whether the frame shows the geometry overlay and nothing of the channel's values
+    /// (the `geometry` preset): the transfer function is fully transparent.
+    pub fn shows_only_geometry(&self) -> bool {
+        let t = &self.transfer;
+        let clear = match &t.points {
+            Some(points) => points.iter().all(|p| p.opacity == 0.0),
+            None => t.opacity == 0.0,
+        };
+        self.geometry.overlay && clear
+    }
+
     pub fn channel(&self) -> Result<Channel, RenderError> {
         match Channel::parse(&self.channel) {
             Some(c) if c != Channel::Geometry => Ok(c),
             _ => Err(RenderError::Usage(format!(
-                "unknown channel {:?}; channels: unfused, fused, thickness, densification, fused_thickness, height",
+                "unknown channel \"{}\"; channels: unfused, fused, thickness, densification, fused_thickness, height",
                 self.channel
             ))),
         }
     }
+}
+
+/// Zoom factors a render accepts: beyond them the build is a speck or one voxel fills the
+/// frame.
+pub const ZOOM_RANGE: [f64; 2] = [0.01, 100.0];
+/// Vertical exaggerations a render accepts.
+pub const Z_EXAGGERATION_RANGE: [f64; 2] = [0.01, 100.0];
+
+/// `what` must be a finite number within `[lo, hi]`.
+fn in_range(what: &str, v: f64, lo: f64, hi: f64) -> Result<(), RenderError> {
+    if v.is_finite() && (lo..=hi).contains(&v) {
+        return Ok(());
+    }
+    Err(RenderError::Usage(format!(
+        "{what} must be a finite number within {lo}..{hi}, got {v}"
+    )))
+}
+
+/// `[lo, hi]` must be finite with `lo < hi`.
+fn increasing(what: &str, r: &[f64; 2]) -> Result<(), RenderError> {
+    let [lo, hi] = *r;
+    if lo.is_finite() && hi.is_finite() && lo < hi {
+        return Ok(());
+    }
+    Err(RenderError::Usage(format!(
+        "{what} must be finite with LO < HI, got {lo},{hi}"
+    )))
 }
 
 /// One rendered frame.
@@ -330,7 +456,19 @@ pub struct Prepared {
 
 /// Builds the scene for `volume` under `spec` (the spec's layers/crop are already applied).
 pub fn prepare(volume: &Volume, spec: &RenderSpec, camera: CameraSpec) -> Prepared {
-    let quant = match spec.quant_range_um {
+    let quant = quantizer(volume, spec);
+    let packed = Packed::new(volume, quant);
+    let scene = scene_for(volume, &packed, quant, spec, camera);
+    Prepared {
+        scene,
+        packed,
+        quant,
+    }
+}
+
+/// How `spec` quantises `volume`'s values to 16 bits.
+pub fn quantizer(volume: &Volume, spec: &RenderSpec) -> Quantizer {
+    match spec.quant_range_um {
         Some([lo, hi]) if hi > lo => Quantizer {
             lo_mm: lo / 1000.0,
             hi_mm: hi / 1000.0,
@@ -343,13 +481,22 @@ pub fn prepare(volume: &Volume, spec: &RenderSpec, camera: CameraSpec) -> Prepar
             }
         }
         _ => Quantizer::HEIGHTS,
-    };
-    let packed = Packed::new(volume, quant);
+    }
+}
+
+/// The scene of `spec` over an already packed volume (several scenes can share one upload).
+pub fn scene_for(
+    volume: &Volume,
+    packed: &Packed,
+    quant: Quantizer,
+    spec: &RenderSpec,
+    camera: CameraSpec,
+) -> Scene {
     let lut = spec.transfer.lut(&quant);
     let geo_sigma =
         crate::tf::sigma_from_opacity(spec.geometry.opacity, spec.transfer.opacity_ref_mm);
-    let scene = Scene::build(
-        &packed,
+    Scene::build(
+        packed,
         volume.box_min_mm,
         volume.voxel_mm,
         lut,
@@ -367,12 +514,7 @@ pub fn prepare(volume: &Volume, spec: &RenderSpec, camera: CameraSpec) -> Prepar
             background: spec.background,
             clip_plane: spec.clip_plane.map(|c| (c.normal, c.offset_mm)),
         },
-    );
-    Prepared {
-        scene,
-        packed,
-        quant,
-    }
+    )
 }
 
 /// The camera the spec asks for (named view, then its azimuth/elevation/zoom).
@@ -380,7 +522,9 @@ pub fn camera_of(spec: &RenderSpec) -> Result<CameraSpec, RenderError> {
     let mut cam = spec.camera;
     if let Some(v) = &spec.view {
         let named = CameraSpec::view(v).ok_or_else(|| {
-            RenderError::Usage(format!("unknown view {v:?}; views: iso, top, front, side"))
+            RenderError::Usage(format!(
+                "unknown view \"{v}\"; views: iso, top, front, side"
+            ))
         })?;
         cam.azimuth_deg = named.azimuth_deg;
         cam.elevation_deg = named.elevation_deg;
@@ -421,9 +565,18 @@ impl Marcher {
     }
 
     pub fn march(&self, p: &Prepared) -> Result<Vec<[f32; 3]>, RenderError> {
+        self.march_scene(&p.scene, &p.packed)
+    }
+
+    /// Marches `scene` over `packed` (built for it, or for a scene of the same volume).
+    pub fn march_scene(
+        &self,
+        scene: &Scene,
+        packed: &Packed,
+    ) -> Result<Vec<[f32; 3]>, RenderError> {
         match self {
-            Marcher::Gpu(g) => Ok(g.render(&p.scene, &p.packed)?),
-            Marcher::Cpu => Ok(cpu::render(&p.scene, &p.packed)),
+            Marcher::Gpu(g) => Ok(g.render(scene, packed)?),
+            Marcher::Cpu => Ok(cpu::render(scene, packed)),
         }
     }
 }
@@ -448,6 +601,48 @@ pub struct FrameInfo {
     pub spread: Option<([f64; 2], String)>,
 }
 
+/// The title and subtitle of a frame of `volume` under `spec`.
+pub fn frame_titles(volume: &Volume, spec: &RenderSpec, info: &FrameInfo) -> (String, String) {
+    let tf = &spec.transfer;
+    let mask_only = spec.shows_only_geometry();
+    let last = volume.first_layer + volume.dims[2] as u32 - 1;
+    let mode = match tf.mode {
+        Mode::Composite => "",
+        Mode::Mip => " · MIP",
+        Mode::Minip => " · MinIP",
+    };
+    // What the frame shows: the mask alone says nothing about the channel's values.
+    let shown = if mask_only {
+        "as-built geometry (registered mask)"
+    } else {
+        channel_label(&volume.channel)
+    };
+    let title = spec.title.clone().unwrap_or_else(|| {
+        let preset = spec
+            .preset
+            .map_or("custom".to_string(), |p| p.name().to_string());
+        if info.build_name.is_empty() {
+            format!("{shown} · {preset}")
+        } else {
+            format!("{} · {shown} · {preset}", info.build_name)
+        }
+    });
+    let hidden = match tf.hidden_band_um {
+        Some([c, w]) if !mask_only => format!(" · hidden {c:.0} +- {w:.0} um"),
+        _ => String::new(),
+    };
+    let subtitle = format!(
+        "layers {}-{} · z x{} · {:.0} x {:.0} x {:.0} um voxels{hidden}{mode}",
+        volume.first_layer,
+        last,
+        spec.z_exaggeration,
+        volume.voxel_mm[0] * 1000.0,
+        volume.voxel_mm[1] * 1000.0,
+        volume.voxel_mm[2] * 1000.0,
+    );
+    (title, subtitle)
+}
+
 /// Draws the annotations of `spec` onto a marched frame.
 pub fn annotate_frame(
     frame: &mut Frame,
@@ -461,7 +656,8 @@ pub fn annotate_frame(
     }
     let quant = prepared.quant;
     let tf = &spec.transfer;
-    let colorbar = (spec.preset != Some(Preset::Geometry)).then(|| {
+    let mask_only = spec.shows_only_geometry();
+    let colorbar = (!mask_only).then(|| {
         let [lo, hi] = tf.range_um;
         let colors = (0..256)
             .map(|k| {
@@ -479,38 +675,7 @@ pub fn annotate_frame(
             label: format!("{} (um)", channel_label(&volume.channel)),
         }
     });
-    let last = volume.first_layer + volume.dims[2] as u32 - 1;
-    let mode = match tf.mode {
-        Mode::Composite => "",
-        Mode::Mip => " · MIP",
-        Mode::Minip => " · MinIP",
-    };
-    let title = spec.title.clone().unwrap_or_else(|| {
-        let preset = spec
-            .preset
-            .map_or("custom".to_string(), |p| p.name().to_string());
-        if info.build_name.is_empty() {
-            format!("{} · {preset}", channel_label(&volume.channel))
-        } else {
-            format!(
-                "{} · {} · {preset}",
-                info.build_name,
-                channel_label(&volume.channel)
-            )
-        }
-    });
-    let hidden = tf.hidden_band_um.map_or(String::new(), |[c, w]| {
-        format!(" · hidden {c:.0} +- {w:.0} um")
-    });
-    let subtitle = format!(
-        "layers {}-{} · z x{} · {:.0} x {:.0} x {:.0} um voxels{hidden}{mode}",
-        volume.first_layer,
-        last,
-        spec.z_exaggeration,
-        volume.voxel_mm[0] * 1000.0,
-        volume.voxel_mm[1] * 1000.0,
-        volume.voxel_mm[2] * 1000.0,
-    );
+    let (title, subtitle) = frame_titles(volume, spec, info);
     let axes = prepared.scene.framing.axes;
     let spread = info.spread.as_ref().and_then(|(d, label)| {
         let s = [
@@ -579,10 +744,14 @@ pub fn render_turntable(
     mut each: impl FnMut(u32, Frame) -> Result<(), RenderError>,
 ) -> Result<(), RenderError> {
     let (volume, mut prepared) = load(store, spec)?;
+    // The named view is resolved once: each frame turns the camera it gives.
+    let start = camera_of(spec)?;
     for k in 0..n {
         let mut s = spec.clone();
+        s.view = None;
+        s.camera = start;
         s.camera.azimuth_deg += 360.0 * k as f64 / n.max(1) as f64;
-        prepared.scene.set_camera(&camera_of(&s)?);
+        prepared.scene.set_camera(&s.camera);
         each(k, finish(marcher, &volume, &s, &prepared, info)?)?;
     }
     Ok(())
@@ -591,15 +760,7 @@ pub fn render_turntable(
 /// Loads the spec's volume from the store and prepares its scene.
 pub fn load(store: &Store, spec: &RenderSpec) -> Result<(Volume, Prepared), RenderError> {
     let channel = spec.channel()?;
-    let [w, h] = spec.size;
-    if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
-        return Err(RenderError::Usage(format!(
-            "image size {w} x {h} must be 16-8192 a side"
-        )));
-    }
-    if !(spec.z_exaggeration.is_finite() && spec.z_exaggeration > 0.0) {
-        return Err(RenderError::Usage("z exaggeration must be positive".into()));
-    }
+    spec.validate()?;
     let layers = store.layers();
     let (first, last) = match (layers.first(), layers.last()) {
         (Some(&a), Some(&b)) => (a, b),
@@ -614,9 +775,6 @@ pub fn load(store: &Store, spec: &RenderSpec) -> Result<(Volume, Prepared), Rend
         Some([a, b]) => (a, b),
         None => (first, last),
     };
-    if a > b {
-        return Err(RenderError::Usage(format!("empty layer range {a}..{b}")));
-    }
     if let Some(missing) = (a..=b).find(|l| !layers.contains(l)) {
         return Err(RenderError::Usage(format!(
             "layer {missing} is not in the store (it has {first}..{last}{})",
@@ -629,10 +787,18 @@ pub fn load(store: &Store, spec: &RenderSpec) -> Result<(Volume, Prepared), Rend
     }
     let with_geometry = spec.geometry.overlay;
     let volume = Volume::from_store(store, channel, (a, b), spec.crop_mm, with_geometry)?;
-    if volume.dims[0] == 0 || volume.dims[1] == 0 {
+    if let (Some([x0, x1, y0, y1]), true) =
+        (spec.crop_mm, volume.dims[0] == 0 || volume.dims[1] == 0)
+    {
+        let g = store.header().grid;
+        let end = |o: f64, n: usize| o + n as f64 * g.spacing_mm;
         return Err(RenderError::Usage(format!(
-            "crop {:?} mm leaves no voxels",
-            spec.crop_mm
+            "--crop-mm x {x0}..{x1}, y {y0}..{y1} mm holds no grid node: the grid spans x \
+             {:.2}..{:.2} mm, y {:.2}..{:.2} mm",
+            g.origin_mm[0],
+            end(g.origin_mm[0], g.nx),
+            g.origin_mm[1],
+            end(g.origin_mm[1], g.ny),
         )));
     }
     let camera = camera_of(spec)?;
@@ -647,4 +813,96 @@ pub fn save_png(frame: &Frame, path: &Path) -> Result<(), RenderError> {
         msg,
     };
     crate::png::write_rgba(path, frame.width, frame.height, &frame.rgba).map_err(out_err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn usage_of(spec: &RenderSpec) -> String {
+        match spec.validate() {
+            Err(RenderError::Usage(m)) => m,
+            other => panic!("expected a usage error, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn non_finite_and_absurd_numbers_are_refused() {
+        let ok = Preset::Enhanced.spec();
+        ok.validate().unwrap();
+        let with = |f: &dyn Fn(&mut RenderSpec)| {
+            let mut s = ok.clone();
+            f(&mut s);
+            s
+        };
+        for (spec, needle) in [
+            (with(&|s| s.camera.azimuth_deg = f64::NAN), "--azimuth"),
+            (with(&|s| s.camera.azimuth_deg = f64::INFINITY), "--azimuth"),
+            (with(&|s| s.camera.elevation_deg = f64::NAN), "--elevation"),
+            (with(&|s| s.camera.elevation_deg = 90.001), "--elevation"),
+            (with(&|s| s.camera.zoom = f64::NAN), "--zoom"),
+            (with(&|s| s.camera.zoom = 0.0), "--zoom"),
+            (with(&|s| s.camera.zoom = 100.01), "--zoom"),
+            (with(&|s| s.z_exaggeration = 1e30), "--z-exaggeration"),
+            (with(&|s| s.z_exaggeration = f64::NAN), "--z-exaggeration"),
+            (with(&|s| s.z_exaggeration = 0.0), "--z-exaggeration"),
+            (
+                with(&|s| s.transfer.range_um = [0.0, f64::NAN]),
+                "--range-um",
+            ),
+            (
+                with(&|s| s.transfer.hidden_band_um = Some([0.0, -1.0])),
+                "--threshold-um",
+            ),
+            (
+                with(&|s| s.crop_mm = Some([0.0, f64::INFINITY, 0.0, 1.0])),
+                "--crop-mm",
+            ),
+            (with(&|s| s.size = [0, 0]), "16-8192"),
+            (with(&|s| s.step_fraction = 0.0), "step_fraction"),
+        ] {
+            let m = usage_of(&spec);
+            assert!(m.contains(needle), "{needle}: {m}");
+        }
+        // The ends of each range are fine.
+        for spec in [
+            with(&|s| s.camera.elevation_deg = 90.0),
+            with(&|s| s.camera.elevation_deg = -90.0),
+            with(&|s| s.camera.zoom = 100.0),
+            with(&|s| s.z_exaggeration = 100.0),
+            with(&|s| s.camera.azimuth_deg = -3600.0),
+        ] {
+            spec.validate().unwrap();
+        }
+    }
+
+    #[test]
+    fn the_geometry_preset_is_titled_by_what_it_shows() {
+        let volume = Volume {
+            dims: [4, 3, 12],
+            voxel_mm: [0.24, 0.24, 0.06],
+            box_min_mm: [0.0; 3],
+            values: vec![0.0; 4 * 3 * 12],
+            geometry: vec![0; 4 * 3 * 12],
+            first_layer: 1,
+            channel: "fused".into(),
+        };
+        let info = FrameInfo {
+            build_name: "b".into(),
+            spread: None,
+        };
+        let spec = Preset::Geometry.spec();
+        assert!(spec.shows_only_geometry());
+        let (title, sub) = frame_titles(&volume, &spec, &info);
+        assert_eq!(title, "b · as-built geometry (registered mask) · geometry");
+        assert!(!title.contains("fused surface"), "{title}");
+        assert!(!sub.contains("hidden"), "{sub}");
+        assert!(sub.starts_with("layers 1-12 · "), "{sub}");
+        // The overlay shows the channel's values over the mask: named by the channel.
+        let spec = Preset::Overlay.spec();
+        assert!(!spec.shows_only_geometry());
+        let (title, sub) = frame_titles(&volume, &spec, &info);
+        assert_eq!(title, "b · fused surface Z · overlay");
+        assert!(sub.contains("hidden 0 +- 30 um"), "{sub}");
+    }
 }
