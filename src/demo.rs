@@ -109,7 +109,6 @@ pub fn run(args: &DemoArgs) -> CmdResult {
         Channel::Geometry,
     ];
     drishti.force = true;
-    drishti.clip = true;
     let d = export::export(&store, &drishti)?;
     let mut vti = ExportOptions::new(Format::Vti, exports.join("build.vti"));
     vti.force = true;
@@ -126,7 +125,11 @@ pub fn run(args: &DemoArgs) -> CmdResult {
     let t0 = std::time::Instant::now();
     let report = report::write_report(
         &store,
-        &ReportOptions::new(args.out.join("report")),
+        &ReportOptions {
+            // The demo owns its output folder, so a rerun replaces its own report.
+            force: true,
+            ..ReportOptions::new(args.out.join("report"))
+        },
         Some(&marcher),
         &|_| {},
     )

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use serde_json::json;
 use stereoct_engine::render::{Marcher, RenderError};
-use stereoct_engine::report::{self, ReportOptions};
+use stereoct_engine::report::{self, ReportError, ReportOptions};
 use stereoct_ingest::store::Store;
 
 use crate::render_cmd::{BackendArg, parse_size};
@@ -15,9 +15,14 @@ use crate::{CmdResult, Failure};
 pub struct ReportArgs {
     /// The store (written by `stereoct ingest`)
     store: PathBuf,
-    /// Output directory: index.html with renders/, plots/, maps/ and the data beside it
+    /// Output directory: index.html with renders/, plots/, maps/ and the data beside it.
+    /// Written beside it under a temporary name and renamed into place when complete
     #[arg(long)]
     out: PathBuf,
+    /// Replace an existing output directory (the old one is removed once the new one is
+    /// in place)
+    #[arg(long)]
+    force: bool,
     /// Size of each volume render
     #[arg(long, value_parser = parse_size, default_value = "960x720")]
     size: [u32; 2],
@@ -39,6 +44,15 @@ pub struct ReportArgs {
 }
 
 pub fn run_report(a: &ReportArgs) -> CmdResult {
+    let opts = ReportOptions {
+        render_size: a.size,
+        max_layer_maps: a.max_layer_maps,
+        map_width: a.map_width,
+        force: a.force,
+        ..ReportOptions::new(&a.out)
+    };
+    // Bad arguments are refused before the store is even opened (exit 2).
+    opts.validate().map_err(report_err)?;
     let store = Store::open(&a.store)?;
     let marcher = if a.no_renders {
         None
@@ -49,17 +63,18 @@ pub fn run_report(a: &ReportArgs) -> CmdResult {
             other => Failure::Runtime(other.into()),
         })?)
     };
-    let opts = ReportOptions {
-        render_size: a.size,
-        max_layer_maps: a.max_layer_maps,
-        map_width: a.map_width,
-        ..ReportOptions::new(&a.out)
-    };
     let bar = crate::progress(0, "report");
     let summary = report::write_report(&store, &opts, marcher.as_ref(), &|what| {
         bar.set_message(what.to_string())
-    })?;
+    });
     bar.finish_and_clear();
+    let summary = summary.map_err(report_err)?;
+    for p in &summary.stale_removed {
+        eprintln!(
+            "note: removed {}, left by an interrupted report",
+            p.display()
+        );
+    }
     let det = &summary.detection;
     if a.json {
         let files: Vec<String> = summary
@@ -90,4 +105,11 @@ pub fn run_report(a: &ReportArgs) -> CmdResult {
         );
     }
     Ok(())
+}
+
+fn report_err(e: ReportError) -> Failure {
+    match e {
+        ReportError::Usage(m) => Failure::Usage(m),
+        other => Failure::Runtime(other.into()),
+    }
 }

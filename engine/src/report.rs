@@ -12,6 +12,11 @@
 //!
 //! The page marks itself when every image has loaded (`data-images-ok="yes"` on `<body>`),
 //! so a headless browser can check it.
+//!
+//! The report is written into a temporary sibling directory (`.DIR.partial-PID`) and renamed
+//! into place when complete, so `DIR` is never a mix of two reports: an existing `DIR` is
+//! refused unless `force`, which moves the old one aside, renames the new one in and then
+//! deletes the old one. Temporary directories that interrupted runs left are removed.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -21,6 +26,7 @@ use stereoct_ingest::store::{Channel, Store, StoreError};
 
 use crate::annotate::Canvas;
 use crate::detect::{self, DetectParams, Detection, Kind};
+use crate::export::stage;
 use crate::maps::{self, MapError, MapOptions};
 use crate::plot::{self, Marker, MmToPx, PlotError};
 use crate::render::{self, FrameInfo, Marcher, Preset, RenderError, RenderSpec};
@@ -49,6 +55,12 @@ pub enum ReportError {
     },
     #[error("{}: {msg}", path.display())]
     Json { path: PathBuf, msg: String },
+    /// The options cannot give a report (a bad render size, ...).
+    #[error("{0}")]
+    Usage(String),
+    /// The output exists and replacing it was not asked for.
+    #[error("{} already exists (pass --force to replace it)", path.display())]
+    Exists { path: PathBuf },
 }
 
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> ReportError + '_ {
@@ -72,6 +84,8 @@ pub struct ReportOptions {
     /// Width of the layer maps (pixels).
     pub map_width: u32,
     pub detect: DetectParams,
+    /// Replace an existing output directory.
+    pub force: bool,
 }
 
 impl ReportOptions {
@@ -83,7 +97,39 @@ impl ReportOptions {
             max_layer_maps: 8,
             map_width: 900,
             detect: DetectParams::default(),
+            force: false,
         }
+    }
+
+    /// The render spec of `preset` in this report.
+    fn render_spec(&self, preset: Preset) -> RenderSpec {
+        RenderSpec {
+            size: self.render_size,
+            ..preset.spec()
+        }
+    }
+
+    /// Refuses options that cannot give a report (bad sizes), before anything is read,
+    /// computed or written.
+    pub fn validate(&self) -> Result<(), ReportError> {
+        if self.out.file_name().is_none() {
+            return Err(ReportError::Usage(format!(
+                "the output must name a directory, got \"{}\"",
+                self.out.display()
+            )));
+        }
+        if !(320..=8192).contains(&self.map_width) {
+            return Err(ReportError::Usage(format!(
+                "map width {} must be 320-8192 pixels",
+                self.map_width
+            )));
+        }
+        for &p in &self.presets {
+            self.render_spec(p)
+                .validate()
+                .map_err(|e| ReportError::Usage(e.to_string()))?;
+        }
+        Ok(())
     }
 }
 
@@ -99,6 +145,8 @@ pub struct ReportSummary {
     pub backend: Option<String>,
     pub stats: BuildStats,
     pub detection: Detection,
+    /// Temporary directories of interrupted reports of the same name, removed first.
+    pub stale_removed: Vec<PathBuf>,
 }
 
 /// Colour of each kind in maps and badges.
@@ -247,15 +295,87 @@ fn write_text(path: &Path, text: &str) -> Result<(), ReportError> {
     std::fs::write(path, text).map_err(io_err(path))
 }
 
-/// Writes the report for `store` into `opts.out`. With `marcher` `None` the volume renders
-/// are left out. `progress` is told what is being done.
+/// Writes the report for `store` into `opts.out` (see the module documentation on how it
+/// is put in place). With `marcher` `None` the volume renders are left out. `progress` is
+/// told what is being done.
 pub fn write_report(
     store: &Store,
     opts: &ReportOptions,
     marcher: Option<&Marcher>,
     progress: &dyn Fn(&str),
 ) -> Result<ReportSummary, ReportError> {
+    opts.validate()?;
     let out = &opts.out;
+    let exists = std::fs::symlink_metadata(out).is_ok();
+    if exists && !opts.force {
+        return Err(ReportError::Exists { path: out.clone() });
+    }
+    let aside = aside_path(out);
+    let stale_removed = stage::remove_stale([out.as_path(), aside.as_path()]);
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(io_err(parent))?;
+    }
+    let staging = stage::temp_path(out);
+    let written = write_into(store, opts, &staging, marcher, progress)
+        .and_then(|summary| put_in_place(&staging, out, exists, &aside).map(|()| summary));
+    let mut summary = match written {
+        Ok(s) => s,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&staging);
+            return Err(e);
+        }
+    };
+    let moved = |p: &mut PathBuf| {
+        if let Ok(r) = p.strip_prefix(&staging) {
+            *p = out.join(r);
+        }
+    };
+    moved(&mut summary.index);
+    summary.images.iter_mut().for_each(moved);
+    summary.data_files.iter_mut().for_each(moved);
+    summary.stale_removed = stale_removed;
+    Ok(summary)
+}
+
+/// Where an existing report waits while the new one is renamed in: `.DIR.old.partial-PID`.
+fn aside_path(out: &Path) -> PathBuf {
+    let mut name = out.file_name().unwrap_or_default().to_os_string();
+    name.push(".old");
+    stage::temp_path(&out.with_file_name(name))
+}
+
+/// Renames the finished `staging` to `out`; an existing `out` (`replace`) is moved to
+/// `aside` first and deleted after, or moved back if the rename fails.
+fn put_in_place(
+    staging: &Path,
+    out: &Path,
+    replace: bool,
+    aside: &Path,
+) -> Result<(), ReportError> {
+    if !replace {
+        return std::fs::rename(staging, out).map_err(io_err(out));
+    }
+    std::fs::rename(out, aside).map_err(io_err(out))?;
+    if let Err(e) = std::fs::rename(staging, out) {
+        let _ = std::fs::rename(aside, out);
+        return Err(io_err(out)(e));
+    }
+    let old = std::fs::symlink_metadata(aside);
+    let removed = match old {
+        Ok(m) if m.is_dir() => std::fs::remove_dir_all(aside),
+        _ => std::fs::remove_file(aside),
+    };
+    removed.map_err(io_err(aside))
+}
+
+/// Writes every file of the report into the directory `out`.
+fn write_into(
+    store: &Store,
+    opts: &ReportOptions,
+    out: &Path,
+    marcher: Option<&Marcher>,
+    progress: &dyn Fn(&str),
+) -> Result<ReportSummary, ReportError> {
     for d in ["renders", "plots", "maps"] {
         let p = out.join(d);
         std::fs::create_dir_all(&p).map_err(io_err(&p))?;
@@ -300,10 +420,7 @@ pub fn write_report(
         let info = frame_info(manifest.as_ref(), last);
         for &p in &opts.presets {
             progress(&format!("render {}", p.name()));
-            let spec = RenderSpec {
-                size: opts.render_size,
-                ..p.spec()
-            };
+            let spec = opts.render_spec(p);
             let err = |source| ReportError::Render {
                 preset: p.name().into(),
                 source,
@@ -399,6 +516,7 @@ pub fn write_report(
         backend: marcher.map(|m| m.describe()),
         stats: st,
         detection: det,
+        stale_removed: Vec::new(),
     })
 }
 
