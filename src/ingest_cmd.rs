@@ -27,7 +27,7 @@ impl std::str::FromStr for LayerRange {
         let num = |t: &str| {
             t.trim()
                 .parse::<u32>()
-                .map_err(|_| format!("expected a layer range A..B, got {s:?}"))
+                .map_err(|_| format!("expected a layer range A..B, got \"{s}\""))
         };
         let r = match s.split_once("..") {
             Some((a, b)) => LayerRange(num(a)?, num(b.trim_start_matches('='))?),
@@ -37,7 +37,10 @@ impl std::str::FromStr for LayerRange {
             }
         };
         if r.0 > r.1 {
-            return Err(format!("empty layer range {s:?}: {} is after {}", r.0, r.1));
+            return Err(format!(
+                "empty layer range \"{s}\": {} is after {}",
+                r.0, r.1
+            ));
         }
         Ok(r)
     }
@@ -228,7 +231,10 @@ pub fn run_info(a: &InfoArgs) -> CmdResult {
         c["z_error_um"].as_f64().unwrap_or(f64::NAN),
         c["metric_error_um"].as_f64().unwrap_or(f64::NAN)
     );
-    println!("\nchannel            min um     max um   no data");
+    println!(
+        "\n{:<16} {:>8} {:>10} {:>9}",
+        "channel", "min um", "max um", "no data"
+    );
     for ch in v["channels"].as_array().into_iter().flatten() {
         let um = |k: &str| {
             ch[k]
@@ -243,12 +249,27 @@ pub fn run_info(a: &InfoArgs) -> CmdResult {
             ch["nan_fraction"].as_f64().unwrap_or(1.0) * 100.0
         );
     }
-    println!("\nlayer   parts   T part   T powder   D part   D powder   (means, um)");
+    // Widths fit the largest layer number, so the columns line up at any build height.
+    let layer_w = v["per_layer"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|r| r["layer"].as_u64())
+        .map(|l| l.to_string().len())
+        .max()
+        .unwrap_or(0)
+        .max("layer".len());
+    println!(
+        "\n{:>layer_w$} {:>7} {:>8} {:>10} {:>8} {:>10}   (means, um)",
+        "layer", "parts", "T part", "T powder", "D part", "D powder"
+    );
     for r in v["per_layer"].as_array().into_iter().flatten() {
         let f = |x: &Value| x.as_f64().map_or("-".to_string(), |v| format!("{v:.1}"));
         println!(
-            "{:>5} {:>6.1}% {:>8} {:>10} {:>8} {:>10}",
-            r["layer"],
+            "{:>layer_w$} {:>6.1}% {:>8} {:>10} {:>8} {:>10}",
+            r["layer"]
+                .as_u64()
+                .map_or("-".to_string(), |l| l.to_string()),
             r["part_fraction"].as_f64().unwrap_or(0.0) * 100.0,
             f(&r["thickness_mean_um"]["part"]),
             f(&r["thickness_mean_um"]["powder"]),

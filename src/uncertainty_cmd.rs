@@ -57,6 +57,8 @@ enum Source {
     Flag,
     Store,
     Default,
+    /// Computed from other inputs (the focal length in pixels from mm and the pixel size).
+    Derived,
 }
 
 impl Source {
@@ -65,6 +67,7 @@ impl Source {
             Source::Flag => "flag",
             Source::Store => "store",
             Source::Default => "default",
+            Source::Derived => "derived",
         }
     }
 }
@@ -175,7 +178,7 @@ pub fn run_uncertainty(a: &UncertaintyArgs) -> CmdResult {
     }
     let focal_px = match (focal_px_in, focal_mm, pixel) {
         (Some(f), _, _) => Some(f),
-        (None, Some((f, _)), Some((s, _))) => Some((focal_length_px(f, s), Source::Flag)),
+        (None, Some((f, _)), Some((s, _))) => Some((focal_length_px(f, s), Source::Derived)),
         (None, Some(_), None) => {
             missing.push("--pixel-um (needed with --focal-mm)");
             None
@@ -223,14 +226,8 @@ pub fn run_uncertainty(a: &UncertaintyArgs) -> CmdResult {
             "interpolation_error_px": setup.interpolation_error_px,
             "platform_drop_um": platform.map(|p| p.0),
         });
-        if let Some((f, _)) = focal_mm {
-            inputs["focal_length_mm"] = json!(f);
-        }
-        if let Some((s, _)) = pixel {
-            inputs["pixel_size_um"] = json!(s);
-        }
         let src = |i: Input| i.map(|(_, s)| s.name());
-        let sources = json!({
+        let mut sources = json!({
             "working_distance_mm": src(Some(distance)),
             "baseline_mm": src(Some(baseline)),
             "focal_length_px": src(Some(focal_px)),
@@ -238,6 +235,13 @@ pub fn run_uncertainty(a: &UncertaintyArgs) -> CmdResult {
             "interpolation_error_px": src(Some(interp)),
             "platform_drop_um": src(platform),
         });
+        // Every input listed gets its source.
+        for (key, input) in [("focal_length_mm", focal_mm), ("pixel_size_um", pixel)] {
+            if let Some((v, from)) = input {
+                inputs[key] = json!(v);
+                sources[key] = json!(from.name());
+            }
+        }
         let out = json!({
             "z_error_um": u.z_error_um,
             "metric_error_um": u.metric_error_um,
@@ -253,7 +257,7 @@ pub fn run_uncertainty(a: &UncertaintyArgs) -> CmdResult {
     }
 
     let tag = |s: Source| match s {
-        Source::Flag => "",
+        Source::Flag | Source::Derived => "",
         Source::Store => "  (store)",
         Source::Default => "  (default)",
     };
@@ -269,11 +273,16 @@ pub fn run_uncertainty(a: &UncertaintyArgs) -> CmdResult {
         tag(baseline.1)
     );
     match (focal_mm, pixel) {
-        (Some((f, _)), Some((s, _))) => println!(
-            "  focal length f         {:>10.1} px  ({} mm at {} um pixels)",
+        (Some((f, _)), Some((s, from))) => println!(
+            "  focal length f         {:>10.1} px  ({} mm at {} um pixels{})",
             setup.focal_length_px,
             trim(f),
-            trim(s)
+            trim(s),
+            if from == Source::Store {
+                ", pixel size from the store"
+            } else {
+                ""
+            }
         ),
         _ => println!(
             "  focal length f         {:>10} px{}",

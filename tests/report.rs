@@ -621,18 +621,13 @@ fn chromium() -> Option<PathBuf> {
     None
 }
 
+/// Runs only when asked for (`STEREOCT_REQUIRE_CHROMIUM=1 bash tests/run.sh`, i.e. `cargo
+/// test -- --ignored chromium`), and then fails without a browser.
 #[test]
+#[ignore = "needs chromium: STEREOCT_REQUIRE_CHROMIUM=1 bash tests/run.sh runs it"]
 fn report_loads_every_image_in_headless_chromium() {
-    let Some(browser) = chromium() else {
-        assert!(
-            std::env::var("STEREOCT_REQUIRE_CHROMIUM").as_deref() != Ok("1"),
-            "STEREOCT_REQUIRE_CHROMIUM=1 but no chromium on PATH (apt-get install -y chromium)"
-        );
-        eprintln!(
-            "skipped: no chromium on PATH (STEREOCT_REQUIRE_CHROMIUM=1 makes this a failure)"
-        );
-        return;
-    };
+    let browser = chromium()
+        .expect("no chromium on PATH (apt-get install -y chromium): this test needs a browser");
     let dir = report_dir();
     let index = dir.join("index.html").canonicalize().unwrap();
     let url = format!("file://{}", index.display());
@@ -765,4 +760,161 @@ fn report_command_writes_the_page() {
     ]);
     assert_eq!(code, 1);
     assert!(err.contains("/nonexistent/x.zarr"), "{err}");
+}
+
+// ---------------------------------------------------------------------------------------------
+// The report, info and uncertainty commands
+
+/// Names in `dir` that start with `prefix`, sorted.
+fn names_starting(dir: &Path, prefix: &str) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(prefix))
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn report_replaces_a_directory_only_with_force_and_whole() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("s.zarr");
+    clean_store(&store, 3, 60.0);
+    let out = dir.path().join("rep");
+    let (s, o) = (store.to_str().unwrap(), out.to_str().unwrap());
+    let report = |extra: &[&str]| {
+        let mut args = vec![
+            "report",
+            s,
+            "--out",
+            o,
+            "--no-renders",
+            "--max-layer-maps",
+            "0",
+        ];
+        args.extend(extra);
+        run(&args)
+    };
+    // An existing directory is refused, untouched.
+    std::fs::create_dir(&out).unwrap();
+    std::fs::write(out.join("keep.txt"), b"mine").unwrap();
+    let (c, _, e) = report(&[]);
+    assert_eq!(c, 1, "{e}");
+    assert!(e.contains("rep") && e.contains("--force"), "{e}");
+    assert_eq!(names_starting(&out, ""), ["keep.txt"]);
+    // A stale temporary directory of an interrupted run is removed, with a note.
+    let stale = dir.path().join(".rep.partial-4000000000");
+    std::fs::create_dir_all(stale.join("plots")).unwrap();
+    // --force replaces the whole directory: nothing of the old one stays.
+    let (c, _, e) = report(&["--force"]);
+    assert_eq!(c, 0, "{e}");
+    assert!(out.join("index.html").is_file() && !out.join("keep.txt").exists());
+    assert!(e.contains(&format!("removed {}", stale.display())), "{e}");
+    assert_eq!(names_starting(dir.path(), ".rep"), Vec::<String>::new());
+    let before = common::all_bytes(&out);
+    // A run that fails midway leaves the previous report as it was, and no temporary files.
+    let chunk = store.join("thickness/0/c/1/0/0");
+    assert!(chunk.is_file(), "{}", chunk.display());
+    std::fs::write(&chunk, b"not gzip").unwrap();
+    let (c, _, e) = report(&["--force"]);
+    assert_eq!(c, 1, "{e}");
+    assert!(e.contains("s.zarr"), "{e}");
+    assert!(common::all_bytes(&out) == before, "the old report changed");
+    assert_eq!(names_starting(dir.path(), ".rep"), Vec::<String>::new());
+}
+
+#[test]
+fn report_refuses_bad_sizes_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("rep");
+    // The store does not even exist: the size is checked first, and nothing is written.
+    let missing = dir.path().join("missing.zarr");
+    for size in ["0x0", "8193x100", "15x15"] {
+        let (c, _, e) = run(&[
+            "report",
+            missing.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--size",
+            size,
+        ]);
+        assert_eq!(c, 2, "{size}: {e}");
+        assert!(e.contains("16-8192"), "{size}: {e}");
+        assert!(!out.exists());
+    }
+    let (c, _, e) = run(&[
+        "report",
+        missing.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--size",
+        "16x16",
+    ]);
+    assert_eq!(
+        c, 1,
+        "16x16 is a valid size; the missing store is the error: {e}"
+    );
+    assert!(e.contains("missing.zarr"), "{e}");
+}
+
+#[test]
+fn info_columns_line_up_past_layer_nine() {
+    let b = extrusion12();
+    let (c, text, e) = run(&["info", b.store.to_str().unwrap()]);
+    assert_eq!(c, 0, "{e}");
+    let lines: Vec<&str> = text.lines().collect();
+    let head = lines.iter().position(|l| l.contains("T powder")).unwrap();
+    let rows: Vec<&str> = lines[head + 1..]
+        .iter()
+        .take_while(|l| !l.trim().is_empty())
+        .copied()
+        .collect();
+    assert_eq!(rows.len(), 12, "{text}");
+    assert!(rows[0].trim_start().starts_with("1 ") && rows[11].trim_start().starts_with("12 "));
+    // Every column ends where its heading ends: the numbers are right-aligned under it.
+    let ends = |l: &str| -> Vec<usize> {
+        let b = l.as_bytes();
+        (0..b.len())
+            .filter(|&k| b[k] != b' ' && (k + 1 == b.len() || b[k + 1] == b' '))
+            .map(|k| k + 1)
+            .collect()
+    };
+    let header = lines[head].split("   (").next().unwrap();
+    // Headings of two words ("T part") end once; take each heading's last word.
+    let want: Vec<usize> = ends(header)
+        .into_iter()
+        .filter(|&k| !matches!(&header[..k], h if h.ends_with(" T") || h.ends_with(" D")))
+        .collect();
+    assert_eq!(want.len(), 6, "{header}");
+    for r in &rows {
+        assert_eq!(ends(r), want, "row {r:?} under {header:?}");
+    }
+}
+
+#[test]
+fn uncertainty_json_gives_the_source_of_every_input() {
+    let b = extrusion12();
+    let (c, text, e) = run(&[
+        "uncertainty",
+        "--store",
+        b.store.to_str().unwrap(),
+        "--focal-mm",
+        "35",
+        "--json",
+    ]);
+    assert_eq!(c, 0, "{e}");
+    let v: Value = serde_json::from_str(&text).unwrap();
+    let inputs = v["inputs"].as_object().unwrap();
+    let sources = v["sources"].as_object().unwrap();
+    for (k, value) in inputs {
+        if !value.is_null() {
+            assert!(sources.contains_key(k), "{k} has no source: {text}");
+        }
+    }
+    assert!(inputs.contains_key("pixel_size_um"), "{text}");
+    assert_eq!(sources["pixel_size_um"], "store");
+    assert_eq!(sources["focal_length_mm"], "flag");
+    assert_eq!(sources["focal_length_px"], "derived");
+    assert_eq!(sources["baseline_mm"], "store");
 }
