@@ -1,7 +1,12 @@
 #!/usr/bin/env bash
 # Runs every test: the Rust suites, then Python readers (zarr-python, ome-zarr-py, scipy)
-# against stores the CLI writes. Needs only the Rust toolchain and python3; Python packages
-# go into .venv. STEREOCT_REQUIRE_GPU=1 turns "no GPU adapter" into a failure.
+# against stores the CLI writes. Needs the Rust toolchain, python3 and network access the
+# first time (crates.io for the build, PyPI for .venv); see README.md for the disk it takes.
+#
+# Tests that need hardware or a browser are #[ignore]d and listed at the end as skipped.
+# STEREOCT_REQUIRE_GPU=1 runs the GPU tests (named *gpu*) and STEREOCT_REQUIRE_CHROMIUM=1
+# the headless-browser test (named *chromium*); asked for, they fail without an adapter or a
+# browser instead of being skipped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -11,10 +16,20 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check -r tests/python/requirements.txt
 
-cargo test --workspace --release
-
+log=$(mktemp)
 work=$(mktemp -d)
-trap 'rm -rf "$work"' EXIT
+trap 'rm -rf "$work" "$log"' EXIT
+
+cargo test --workspace --release 2>&1 | tee "$log"
+# The opted-in ignored tests, by name; --tests leaves out doc tests.
+opted=()
+[ "${STEREOCT_REQUIRE_GPU:-}" = 1 ] && opted+=(gpu)
+[ "${STEREOCT_REQUIRE_CHROMIUM:-}" = 1 ] && opted+=(chromium)
+for filter in "${opted[@]}"; do
+  echo "== ignored tests matching '$filter' (asked for)"
+  cargo test --workspace --release --tests -- --ignored "$filter" 2>&1 | tee -a "$log"
+done
+
 cargo run --release -q -p stereoct-ingest --example write_sample_store -- "$work/sample.zarr"
 bin=target/release/stereoct
 export STEREOCT_BIN="$PWD/$bin"
@@ -25,3 +40,17 @@ STEREOCT_TEST_STORE="$work/sample.zarr" \
 STEREOCT_TEST_BUILD="$work/build" \
 STEREOCT_TEST_BUILD_STORE="$work/build.zarr" \
   .venv/bin/python -m pytest -q tests/python
+
+# What did not run, and why: "test NAME ... ignored, REASON" lines of the first pass, less
+# those an opted-in pass ran ("test NAME ... ok").
+skipped=$(
+  awk '/^test .* \.\.\. ignored/ { name = $2; sub(/^.*\.\.\. ignored(, )?/, ""); why[name] = ($0 == "" ? "no reason given" : $0) }
+       /^test .* \.\.\. ok$/ { delete why[$2] }
+       END { for (n in why) print why[n] }' "$log" | sort | uniq -c
+)
+if [ -n "$skipped" ]; then
+  echo "skipped tests (count, reason):"
+  echo "$skipped"
+else
+  echo "skipped tests: none"
+fi

@@ -1,5 +1,7 @@
-//! Analytic properties of the ray march, on the CPU reference and (where an adapter exists)
-//! the GPU, and GPU-vs-CPU agreement. `STEREOCT_REQUIRE_GPU=1` makes a missing adapter fail.
+//! Analytic properties of the ray march, on the CPU reference and the GPU, and GPU-vs-CPU
+//! agreement. Each property is two tests, `NAME::cpu` and `NAME::gpu`; the GPU ones are
+//! ignored (and listed as such) unless asked for, as `STEREOCT_REQUIRE_GPU=1 bash
+//! tests/run.sh` does (`cargo test -- --ignored gpu`); then a missing adapter fails them.
 
 #![allow(clippy::unwrap_used)]
 
@@ -73,34 +75,68 @@ fn scene(v: &Volume, tf: &TransferSpec, s: &SceneSpec) -> (Scene, Packed) {
     )
 }
 
-fn gpu() -> Option<GpuContext> {
-    match GpuContext::new() {
-        Ok(g) => Some(g),
-        Err(e) => {
-            if std::env::var("STEREOCT_REQUIRE_GPU").is_ok_and(|v| v == "1") {
-                panic!("STEREOCT_REQUIRE_GPU=1 but {e}");
-            }
-            eprintln!("skipping the GPU half: {e}");
-            None
+/// The marcher a test runs on.
+enum Marcher {
+    Cpu,
+    Gpu(Box<GpuContext>),
+}
+
+impl Marcher {
+    /// The GPU; a test that asked for it fails without an adapter.
+    fn gpu() -> Marcher {
+        Marcher::Gpu(Box::new(
+            GpuContext::new().unwrap_or_else(|e| panic!("a GPU test needs an adapter: {e}")),
+        ))
+    }
+
+    fn name(&self) -> &'static str {
+        match self {
+            Marcher::Cpu => "cpu",
+            Marcher::Gpu(_) => "gpu",
+        }
+    }
+
+    fn render(&self, scene: &Scene, packed: &Packed) -> Vec<[f32; 3]> {
+        match self {
+            Marcher::Cpu => cpu::render(scene, packed),
+            Marcher::Gpu(g) => g.render(scene, packed).unwrap(),
         }
     }
 }
 
-/// Both backends' images of a scene (the GPU's when an adapter exists).
-fn both(scene: &Scene, packed: &Packed) -> Vec<(&'static str, Vec<[f32; 3]>)> {
-    let mut v = vec![("cpu", cpu::render(scene, packed))];
-    if let Some(g) = gpu() {
-        v.push(("gpu", g.render(scene, packed).unwrap()));
-    }
-    v
+/// `NAME::cpu` and `NAME::gpu` running `check` on each marcher; the GPU one only on request.
+macro_rules! on_both_marchers {
+    ($($name:ident),* $(,)?) => {$(
+        mod $name {
+            #[test]
+            fn cpu() {
+                super::$name(&super::Marcher::Cpu);
+            }
+
+            #[test]
+            #[ignore = "needs a GPU adapter: STEREOCT_REQUIRE_GPU=1 bash tests/run.sh runs it"]
+            fn gpu() {
+                super::$name(&super::Marcher::gpu());
+            }
+        }
+    )*};
 }
+
+on_both_marchers!(
+    uniform_slab_transmits_exp_minus_sigma_l,
+    one_bright_voxel_lands_on_the_predicted_pixel,
+    block_of_10_by_10_by_40_voxels_is_square_from_the_front,
+    nan_voxels_and_the_hidden_band_are_invisible,
+    skipping_matches_brute_force,
+    mip_and_minip_pick_the_extremes,
+    clip_plane_cuts_away_its_side,
+);
 
 fn top() -> CameraSpec {
     CameraSpec::view("top").unwrap()
 }
 
-#[test]
-fn uniform_slab_transmits_exp_minus_sigma_l() {
+fn uniform_slab_transmits_exp_minus_sigma_l(m: &Marcher) {
     let opacity = 0.3;
     let v = volume([20, 20, 10], |_, _, _| 0.05);
     let tf = white(opacity);
@@ -108,13 +144,12 @@ fn uniform_slab_transmits_exp_minus_sigma_l() {
     let sigma = sigma_from_opacity(opacity, 0.24);
     let l = 10.0 * 0.06;
     let want = 1.0 - (-sigma * l).exp();
-    for (name, img) in both(&scene, &packed) {
-        let c = img[24 * 64 + 28][0] as f64;
-        assert!(
-            (c - want).abs() < 2e-4,
-            "{name}: {c} vs 1 - exp(-sigma L) = {want}"
-        );
-    }
+    let (name, img) = (m.name(), m.render(&scene, &packed));
+    let c = img[24 * 64 + 28][0] as f64;
+    assert!(
+        (c - want).abs() < 2e-4,
+        "{name}: {c} vs 1 - exp(-sigma L) = {want}"
+    );
     // A slab twice as thick transmits the square.
     let v2 = volume([20, 20, 20], |_, _, _| 0.05);
     let (scene2, packed2) = self::scene(&v2, &tf, &spec(64, 48, top()));
@@ -122,8 +157,7 @@ fn uniform_slab_transmits_exp_minus_sigma_l() {
     assert!((c2 - (1.0 - (-sigma * 2.0 * l).exp())).abs() < 2e-4, "{c2}");
 }
 
-#[test]
-fn one_bright_voxel_lands_on_the_predicted_pixel() {
+fn one_bright_voxel_lands_on_the_predicted_pixel(m: &Marcher) {
     let (ti, tj, tk) = (30usize, 10usize, 2usize);
     let v = volume([50, 40, 5], |i, j, k| {
         if (i, j, k) == (ti, tj, tk) {
@@ -155,33 +189,31 @@ fn one_bright_voxel_lands_on_the_predicted_pixel() {
     let vv = (rel[0] * p.cam_up[0] + rel[1] * p.cam_up[1] + rel[2] * p.cam_up[2]) / p.cam_up[3];
     let px = (u + 1.0) / 2.0 * w as f32;
     let py = (1.0 - vv) / 2.0 * h as f32;
-    for (name, img) in both(&scene, &packed) {
-        let lit: Vec<(f32, f32)> = (0..img.len())
-            .filter(|&k| img[k][0] > 0.5)
-            .map(|k| ((k % w as usize) as f32 + 0.5, (k / w as usize) as f32 + 0.5))
-            .collect();
-        // 0.24 mm at this framing is a few pixels across: a small square, nothing else.
-        assert!(
-            (4..400).contains(&lit.len()),
-            "{name}: {} lit pixels",
-            lit.len()
-        );
-        let n = lit.len() as f32;
-        let cx = lit.iter().map(|p| p.0).sum::<f32>() / n;
-        let cy = lit.iter().map(|p| p.1).sum::<f32>() / n;
-        assert!(
-            (cx - px).abs() <= 1.0 && (cy - py).abs() <= 1.0,
-            "{name}: drawn at ({cx}, {cy}), predicted ({px}, {py})"
-        );
-        assert!(
-            img.iter().map(|c| c[0]).fold(0.0, f32::max) > 0.9,
-            "{name}: the voxel is too faint"
-        );
-    }
+    let (name, img) = (m.name(), m.render(&scene, &packed));
+    let lit: Vec<(f32, f32)> = (0..img.len())
+        .filter(|&k| img[k][0] > 0.5)
+        .map(|k| ((k % w as usize) as f32 + 0.5, (k / w as usize) as f32 + 0.5))
+        .collect();
+    // 0.24 mm at this framing is a few pixels across: a small square, nothing else.
+    assert!(
+        (4..400).contains(&lit.len()),
+        "{name}: {} lit pixels",
+        lit.len()
+    );
+    let n = lit.len() as f32;
+    let cx = lit.iter().map(|p| p.0).sum::<f32>() / n;
+    let cy = lit.iter().map(|p| p.1).sum::<f32>() / n;
+    assert!(
+        (cx - px).abs() <= 1.0 && (cy - py).abs() <= 1.0,
+        "{name}: drawn at ({cx}, {cy}), predicted ({px}, {py})"
+    );
+    assert!(
+        img.iter().map(|c| c[0]).fold(0.0, f32::max) > 0.9,
+        "{name}: the voxel is too faint"
+    );
 }
 
-#[test]
-fn block_of_10_by_10_by_40_voxels_is_square_from_the_front() {
+fn block_of_10_by_10_by_40_voxels_is_square_from_the_front(m: &Marcher) {
     let v = volume([30, 30, 60], |i, j, k| {
         if (10..20).contains(&i) && (10..20).contains(&j) && (10..50).contains(&k) {
             0.05
@@ -194,39 +226,36 @@ fn block_of_10_by_10_by_40_voxels_is_square_from_the_front() {
         ..CameraSpec::view("front").unwrap()
     };
     let (scene, packed) = scene(&v, &white(0.99), &spec(400, 400, front));
-    for (name, img) in both(&scene, &packed) {
-        let lit: Vec<(usize, usize)> = (0..400 * 400)
-            .filter(|&k| img[k][0] > 0.5)
-            .map(|k| (k % 400, k / 400))
-            .collect();
-        let (x0, x1) = (
-            lit.iter().map(|p| p.0).min().unwrap(),
-            lit.iter().map(|p| p.0).max().unwrap(),
-        );
-        let (y0, y1) = (
-            lit.iter().map(|p| p.1).min().unwrap(),
-            lit.iter().map(|p| p.1).max().unwrap(),
-        );
-        let (bw, bh) = ((x1 - x0 + 1) as i64, (y1 - y0 + 1) as i64);
-        assert!(bw > 40, "{name}: block only {bw} px wide");
-        assert!((bw - bh).abs() <= 2, "{name}: {bw} x {bh} px, not square");
-    }
+    let (name, img) = (m.name(), m.render(&scene, &packed));
+    let lit: Vec<(usize, usize)> = (0..400 * 400)
+        .filter(|&k| img[k][0] > 0.5)
+        .map(|k| (k % 400, k / 400))
+        .collect();
+    let (x0, x1) = (
+        lit.iter().map(|p| p.0).min().unwrap(),
+        lit.iter().map(|p| p.0).max().unwrap(),
+    );
+    let (y0, y1) = (
+        lit.iter().map(|p| p.1).min().unwrap(),
+        lit.iter().map(|p| p.1).max().unwrap(),
+    );
+    let (bw, bh) = ((x1 - x0 + 1) as i64, (y1 - y0 + 1) as i64);
+    assert!(bw > 40, "{name}: block only {bw} px wide");
+    assert!((bw - bh).abs() <= 2, "{name}: {bw} x {bh} px, not square");
 }
 
-#[test]
-fn nan_voxels_and_the_hidden_band_are_invisible() {
+fn nan_voxels_and_the_hidden_band_are_invisible(m: &Marcher) {
     let v = volume([20, 20, 6], |_, _, _| f32::NAN);
     let (scene, packed) = scene(&v, &white(0.9), &spec(64, 48, CameraSpec::default()));
     assert!(
         scene.nodes.is_empty(),
         "an all-NaN volume has no occupied bricks"
     );
-    for (name, img) in both(&scene, &packed) {
-        assert!(
-            img.iter().all(|c| *c == [0.0; 3]),
-            "{name}: NaN drew something"
-        );
-    }
+    let (name, img) = (m.name(), m.render(&scene, &packed));
+    assert!(
+        img.iter().all(|c| *c == [0.0; 3]),
+        "{name}: NaN drew something"
+    );
     // Left half 29 um (inside +-30 um), right half 31 um: only the right half shows.
     let v = volume([40, 20, 6], |i, _, _| if i < 20 { 0.029 } else { 0.031 });
     let tf = TransferSpec {
@@ -234,24 +263,22 @@ fn nan_voxels_and_the_hidden_band_are_invisible() {
         ..white(0.9)
     };
     let (scene, packed) = self::scene(&v, &tf, &spec(200, 100, top()));
-    for (name, img) in both(&scene, &packed) {
-        let row = &img[50 * 200..51 * 200];
-        let lit: Vec<usize> = (0..200).filter(|&x| row[x][0] > 0.5).collect();
-        assert!(!lit.is_empty(), "{name}: the visible half is missing");
-        let mid = lit[0];
-        assert!(
-            (90..=110).contains(&mid),
-            "{name}: visible from x = {mid}, expected the middle"
-        );
-        assert!(
-            (0..mid).all(|x| row[x][0] == 0.0),
-            "{name}: the hidden half shows"
-        );
-    }
+    let (name, img) = (m.name(), m.render(&scene, &packed));
+    let row = &img[50 * 200..51 * 200];
+    let lit: Vec<usize> = (0..200).filter(|&x| row[x][0] > 0.5).collect();
+    assert!(!lit.is_empty(), "{name}: the visible half is missing");
+    let mid = lit[0];
+    assert!(
+        (90..=110).contains(&mid),
+        "{name}: visible from x = {mid}, expected the middle"
+    );
+    assert!(
+        (0..mid).all(|x| row[x][0] == 0.0),
+        "{name}: the hidden half shows"
+    );
 }
 
-#[test]
-fn skipping_matches_brute_force() {
+fn skipping_matches_brute_force(m: &Marcher) {
     // Sparse blobs in a hidden background: what skipping is for.
     let v = volume([80, 60, 30], |i, j, k| {
         let blob = |ci: f32, cj: f32, ck: f32, r: f32| {
@@ -288,8 +315,9 @@ fn skipping_matches_brute_force() {
         let mut s = spec(160, 120, camera);
         s.skipping = Skipping::Off;
         let (without, packed) = scene(&v, &tf, &s);
-        let b = cpu::render(&without, &packed);
-        let gb = gpu().map(|g| g.render(&without, &packed).unwrap());
+        let b = m.render(&without, &packed);
+        // f32 on both; the GPU's fused multiply-adds move the last bits.
+        let tolerance = if m.name() == "gpu" { 1e-4 } else { 1e-5 };
         for skipping in [Skipping::Bvh, Skipping::Grid] {
             s.skipping = skipping;
             let (with, _) = scene(&v, &tf, &s);
@@ -305,29 +333,18 @@ fn skipping_matches_brute_force() {
                     assert!(on > 20 && on * 10 < total, "{on} of {total} bricks");
                 }
             }
-            let a = cpu::render(&with, &packed);
+            let a = m.render(&with, &packed);
             let worst = a
                 .iter()
                 .zip(&b)
                 .flat_map(|(x, y)| (0..3).map(move |c| (x[c] - y[c]).abs()))
                 .fold(0.0f32, f32::max);
             assert!(
-                worst < 1e-5,
-                "{camera:?}: {skipping:?} differs from brute force by {worst}"
+                worst < tolerance,
+                "{}: {camera:?}: {skipping:?} differs from brute force by {worst}",
+                m.name()
             );
             assert!(a.iter().any(|c| c[0] > 0.3), "nothing drawn");
-            if let (Some(g), Some(gb)) = (gpu(), &gb) {
-                let ga = g.render(&with, &packed).unwrap();
-                let worst = ga
-                    .iter()
-                    .zip(gb)
-                    .flat_map(|(x, y)| (0..3).map(move |c| (x[c] - y[c]).abs()))
-                    .fold(0.0f32, f32::max);
-                assert!(
-                    worst < 1e-4,
-                    "gpu {camera:?}: {skipping:?} differs from brute force by {worst}"
-                );
-            }
         }
     }
 }
@@ -355,8 +372,7 @@ fn dense_volumes_march_brute_force() {
     );
 }
 
-#[test]
-fn mip_and_minip_pick_the_extremes() {
+fn mip_and_minip_pick_the_extremes(m: &Marcher) {
     let vals = [0.05f32, 0.15, 0.1, -0.12];
     let v = volume([10, 10, 4], |_, _, k| vals[k]);
     let tf = TransferSpec {
@@ -367,27 +383,26 @@ fn mip_and_minip_pick_the_extremes() {
     s.mode = Mode::Mip;
     let (scene, packed) = scene(&v, &tf, &s);
     let gray = |mm: f64| ((mm + 0.2) / 0.4) as f32;
-    for (name, img) in both(&scene, &packed) {
-        assert!(
-            (img[20 * 40 + 20][0] - gray(0.15)).abs() < 2e-3,
-            "{name}: MIP {:?}",
-            img[20 * 40 + 20]
-        );
-    }
+    let (name, img) = (m.name(), m.render(&scene, &packed));
+    assert!(
+        (img[20 * 40 + 20][0] - gray(0.15)).abs() < 2e-3,
+        "{name}: MIP {:?}",
+        img[20 * 40 + 20]
+    );
     s.mode = Mode::Minip;
     let (scene, packed) = self::scene(&v, &tf, &s);
-    for (name, img) in both(&scene, &packed) {
-        assert!(
-            (img[20 * 40 + 20][0] - gray(-0.12)).abs() < 2e-3,
-            "{name}: MinIP {:?}",
-            img[20 * 40 + 20]
-        );
-    }
+    let (name, img) = (m.name(), m.render(&scene, &packed));
+    assert!(
+        (img[20 * 40 + 20][0] - gray(-0.12)).abs() < 2e-3,
+        "{name}: MinIP {:?}",
+        img[20 * 40 + 20]
+    );
 }
 
 #[test]
+#[ignore = "needs a GPU adapter: STEREOCT_REQUIRE_GPU=1 bash tests/run.sh runs it"]
 fn gpu_matches_the_cpu_reference() {
-    let Some(g) = gpu() else { return };
+    let g = Marcher::gpu();
     let v = volume([120, 90, 40], |i, j, k| {
         let x = i as f32 * 0.24;
         let y = j as f32 * 0.24;
@@ -406,10 +421,7 @@ fn gpu_matches_the_cpu_reference() {
     let mut s = spec(256, 192, CameraSpec::default());
     s.background = [0.97, 0.97, 0.98];
     let (scene, packed) = scene(&v, &tf, &s);
-    let (c, gp) = (
-        cpu::render(&scene, &packed),
-        g.render(&scene, &packed).unwrap(),
-    );
+    let (c, gp) = (cpu::render(&scene, &packed), g.render(&scene, &packed));
     let to8 = |img: &[[f32; 3]]| stereoct_engine_rgba(img);
     let dir = std::env::temp_dir().join("stereoct-test-failures");
     let r = stereoct_engine::compare::check(
@@ -514,23 +526,21 @@ fn shader_struct_offsets_match_rust() {
     );
 }
 
-#[test]
-fn clip_plane_cuts_away_its_side() {
+fn clip_plane_cuts_away_its_side(m: &Marcher) {
     // A slab 40 voxels wide, cut at x = 4.8 mm (half way): only x <= 4.8 mm remains.
     let v = volume([40, 20, 6], |_, _, _| 0.05);
     let mut s = spec(200, 100, top());
     s.clip_plane = Some(([1.0, 0.0, 0.0], 4.8));
     let (scene, packed) = scene(&v, &white(0.9), &s);
-    for (name, img) in both(&scene, &packed) {
-        let row = &img[50 * 200..51 * 200];
-        let lit: Vec<usize> = (0..200).filter(|&x| row[x][0] > 0.5).collect();
-        assert!(!lit.is_empty(), "{name}: nothing left");
-        let last = *lit.last().unwrap();
-        // The slab fills the middle 80 % of the row; the plane halves it.
-        assert!(last < 110 && last > 80, "{name}: kept up to x = {last}");
-        assert!(
-            ((last + 1)..200).all(|x| row[x][0] == 0.0),
-            "{name}: the cut half shows"
-        );
-    }
+    let (name, img) = (m.name(), m.render(&scene, &packed));
+    let row = &img[50 * 200..51 * 200];
+    let lit: Vec<usize> = (0..200).filter(|&x| row[x][0] > 0.5).collect();
+    assert!(!lit.is_empty(), "{name}: nothing left");
+    let last = *lit.last().unwrap();
+    // The slab fills the middle 80 % of the row; the plane halves it.
+    assert!(last < 110 && last > 80, "{name}: kept up to x = {last}");
+    assert!(
+        ((last + 1)..200).all(|x| row[x][0] == 0.0),
+        "{name}: the cut half shows"
+    );
 }
