@@ -130,6 +130,7 @@ on_both_marchers!(
     skipping_matches_brute_force,
     mip_and_minip_pick_the_extremes,
     clip_plane_cuts_away_its_side,
+    slab_transmission_does_not_depend_on_the_step,
 );
 
 fn top() -> CameraSpec {
@@ -545,14 +546,12 @@ fn clip_plane_cuts_away_its_side(m: &Marcher) {
     );
 }
 
-#[test]
-fn slab_transmission_does_not_depend_on_the_step() {
+fn slab_transmission_does_not_depend_on_the_step(m: &Marcher) {
     // Opacity is per 0.24 mm of ray whatever the sampling step: a uniform slab of thickness
     // L transmits exp(-sigma L) at every step fraction and layer spacing. Jitter is off so
     // that L / step samples fall inside the slab exactly.
     let opacity = 0.3;
     let sigma = sigma_from_opacity(opacity, 0.24);
-    let g = gpu();
     for (dz, nz) in [(0.06, 10usize), (0.04, 12)] {
         let mut v = volume([20, 20, nz], |_, _, _| 0.05);
         v.voxel_mm[2] = dz;
@@ -565,17 +564,12 @@ fn slab_transmission_does_not_depend_on_the_step() {
             let (scene, packed) = scene(&v, &white(opacity), &s);
             let step = scene.params.voxel[3] as f64;
             assert!((step - dz * fraction).abs() < 1e-7, "step {step} mm");
-            let mut images = vec![("cpu", cpu::render(&scene, &packed))];
-            if let Some(g) = &g {
-                images.push(("gpu", g.render(&scene, &packed).unwrap()));
-            }
-            for (name, img) in images {
-                let c = img[24 * 64 + 28][0] as f64;
-                assert!(
-                    (c - want).abs() < 2e-4,
-                    "{name}: {dz} mm layers, step {fraction} voxel: {c} vs 1 - exp(-sigma L) = {want}"
-                );
-            }
+            let (name, img) = (m.name(), m.render(&scene, &packed));
+            let c = img[24 * 64 + 28][0] as f64;
+            assert!(
+                (c - want).abs() < 2e-4,
+                "{name}: {dz} mm layers, step {fraction} voxel: {c} vs 1 - exp(-sigma L) = {want}"
+            );
         }
     }
 }
