@@ -255,6 +255,13 @@ impl Manifest {
                 self.region.x_mm, self.region.y_mm, self.grid_spacing_um, g.nx, g.ny
             ));
         }
+        // The node count must be a number before any limit can be compared with it.
+        if g.nx.checked_mul(g.ny).is_none() {
+            return bad(format!(
+                "region {:?} x {:?} mm at {:?} um gives more grid nodes than can be counted",
+                self.region.x_mm, self.region.y_mm, self.grid_spacing_um
+            ));
+        }
         let c = &self.calibration;
         for (key, v) in [
             ("calibration.baseline_mm", c.baseline_mm),

@@ -2,7 +2,7 @@
 //! masks and camera images.
 
 use std::fs::File;
-use std::io::{BufReader, BufWriter, Write};
+use std::io::{BufRead, BufReader, BufWriter, Cursor, Read, Seek, Write};
 use std::path::Path;
 
 use tiff::ColorType;
@@ -26,14 +26,22 @@ fn tiff_err(path: &Path, e: tiff::TiffError) -> IngestError {
             IngestError::format(path, "not a readable TIFF: the file is truncated")
         }
         tiff::TiffError::IoError(source) => IngestError::io(path, source),
+        tiff::TiffError::LimitsExceeded => IngestError::Limits {
+            path: path.to_path_buf(),
+            msg: "TIFF asks for more memory than allowed to decode it".into(),
+        },
         other => IngestError::format(path, format!("not a readable TIFF: {other}")),
     }
 }
 
-fn open_decoder(path: &Path, limits: &Limits) -> Result<(Decoder<BufReader<File>>, usize, usize)> {
-    let file = File::open(path).map_err(|e| IngestError::io(path, e))?;
-    let mut dec = Decoder::new(BufReader::new(file)).map_err(|e| tiff_err(path, e))?;
-    let (w, h) = dec.dimensions().map_err(|e| tiff_err(path, e))?;
+fn open(path: &Path) -> Result<BufReader<File>> {
+    File::open(path)
+        .map(BufReader::new)
+        .map_err(|e| IngestError::io(path, e))
+}
+
+/// Refuses a raster whose claimed size is over `limits`, before anything is allocated for it.
+fn check_size(path: &Path, w: u32, h: u32, limits: &Limits) -> Result<(usize, usize)> {
     let (w, h) = (w as usize, h as usize);
     if w > limits.max_side || h > limits.max_side || w.saturating_mul(h) > limits.max_samples {
         return Err(IngestError::Limits {
@@ -41,12 +49,23 @@ fn open_decoder(path: &Path, limits: &Limits) -> Result<(Decoder<BufReader<File>
             msg: format!("image of {w} x {h} samples is larger than allowed"),
         });
     }
+    Ok((w, h))
+}
+
+fn open_decoder<R: Read + Seek>(
+    path: &Path,
+    reader: R,
+    limits: &Limits,
+) -> Result<(Decoder<R>, usize, usize)> {
+    let mut dec = Decoder::new(reader).map_err(|e| tiff_err(path, e))?;
+    let (w, h) = dec.dimensions().map_err(|e| tiff_err(path, e))?;
+    let (w, h) = check_size(path, w, h, limits)?;
     let mut tl = tiff::decoder::Limits::default();
     tl.decoding_buffer_size = limits.max_samples.saturating_mul(4);
     Ok((dec.with_limits(tl), w, h))
 }
 
-fn band_check(path: &Path, dec: &mut Decoder<BufReader<File>>, want: &str) -> Result<u8> {
+fn band_check<R: Read + Seek>(path: &Path, dec: &mut Decoder<R>, want: &str) -> Result<u8> {
     match dec.colortype().map_err(|e| tiff_err(path, e))? {
         ColorType::Gray(bits) => Ok(bits),
         other => Err(IngestError::format(
@@ -71,7 +90,21 @@ fn describe_bands(c: ColorType) -> &'static str {
 
 /// Reads a float32 height map that must match `grid` exactly.
 pub fn read_f32_map(path: &Path, grid: &Grid, limits: &Limits) -> Result<Map2> {
-    let (mut dec, w, h) = open_decoder(path, limits)?;
+    decode_f32_map(path, open(path)?, grid, limits)
+}
+
+/// [`read_f32_map`] on bytes already in memory (`path` only names them in errors).
+pub fn parse_f32_map(path: &Path, bytes: &[u8], grid: &Grid, limits: &Limits) -> Result<Map2> {
+    decode_f32_map(path, Cursor::new(bytes), grid, limits)
+}
+
+fn decode_f32_map<R: Read + Seek>(
+    path: &Path,
+    reader: R,
+    grid: &Grid,
+    limits: &Limits,
+) -> Result<Map2> {
+    let (mut dec, w, h) = open_decoder(path, reader, limits)?;
     if (w, h) != (grid.nx, grid.ny) {
         return Err(IngestError::format(
             path,
@@ -112,14 +145,24 @@ fn sample_kind(r: &DecodingResult) -> &'static str {
 
 /// Reads an 8-bit grayscale TIFF or PNG of any size (within `limits`).
 pub fn read_gray8(path: &Path, limits: &Limits) -> Result<Gray8> {
+    decode_gray8(path, open(path)?, limits)
+}
+
+/// [`read_gray8`] on bytes already in memory; `path` names them in errors and its extension
+/// says whether they are a PNG or a TIFF, as for a file.
+pub fn parse_gray8(path: &Path, bytes: &[u8], limits: &Limits) -> Result<Gray8> {
+    decode_gray8(path, Cursor::new(bytes), limits)
+}
+
+fn decode_gray8<R: BufRead + Seek>(path: &Path, reader: R, limits: &Limits) -> Result<Gray8> {
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
         .map(str::to_ascii_lowercase);
     if ext.as_deref() == Some("png") {
-        return read_png_gray8(path, limits);
+        return decode_png_gray8(path, reader, limits);
     }
-    let (mut dec, w, h) = open_decoder(path, limits)?;
+    let (mut dec, w, h) = open_decoder(path, reader, limits)?;
     band_check(path, &mut dec, "8-bit gray")?;
     match dec.read_image().map_err(|e| tiff_err(path, e))? {
         DecodingResult::U8(data) if data.len() == w * h => Ok(Gray8 {
@@ -137,24 +180,25 @@ pub fn read_gray8(path: &Path, limits: &Limits) -> Result<Gray8> {
     }
 }
 
-fn read_png_gray8(path: &Path, limits: &Limits) -> Result<Gray8> {
-    let reader = image::ImageReader::open(path)
-        .map_err(|e| IngestError::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| IngestError::io(path, e))?;
-    let (w, h) = reader
-        .into_dimensions()
-        .map_err(|e| IngestError::format(path, format!("not a readable PNG: {e}")))?;
-    let (w, h) = (w as usize, h as usize);
-    if w > limits.max_side || h > limits.max_side || w.saturating_mul(h) > limits.max_samples {
-        return Err(IngestError::Limits {
+fn decode_png_gray8<R: BufRead + Seek>(path: &Path, reader: R, limits: &Limits) -> Result<Gray8> {
+    let png_err = |e: image::ImageError| match e {
+        image::ImageError::Limits(e) => IngestError::Limits {
             path: path.to_path_buf(),
-            msg: format!("image of {w} x {h} samples is larger than allowed"),
-        });
-    }
-    let img = image::open(path)
-        .map_err(|e| IngestError::format(path, format!("not a readable PNG: {e}")))?;
-    match img {
+            msg: format!("PNG: {e}"),
+        },
+        e => IngestError::format(path, format!("not a readable PNG: {e}")),
+    };
+    let mut reader = image::ImageReader::with_format(reader, image::ImageFormat::Png);
+    // The crate's memory cap stays; the sides are ours, checked as it reads the header.
+    let side = u32::try_from(limits.max_side).unwrap_or(u32::MAX);
+    let mut il = image::Limits::default();
+    il.max_image_width = Some(side);
+    il.max_image_height = Some(side);
+    reader.limits(il);
+    let dec = reader.into_decoder().map_err(png_err)?;
+    let (w, h) = image::ImageDecoder::dimensions(&dec);
+    let (w, h) = check_size(path, w, h, limits)?;
+    match image::DynamicImage::from_decoder(dec).map_err(png_err)? {
         image::DynamicImage::ImageLuma8(g) => Ok(Gray8 {
             width: w,
             height: h,
@@ -169,7 +213,15 @@ fn read_png_gray8(path: &Path, limits: &Limits) -> Result<Gray8> {
 
 /// Reads a geometry mask that must match `grid` (non-zero = part).
 pub fn read_mask(path: &Path, grid: &Grid, limits: &Limits) -> Result<Mask2> {
-    let g = read_gray8(path, limits)?;
+    on_grid(path, read_gray8(path, limits)?, grid)
+}
+
+/// [`read_mask`] on bytes already in memory (see [`parse_gray8`]).
+pub fn parse_mask(path: &Path, bytes: &[u8], grid: &Grid, limits: &Limits) -> Result<Mask2> {
+    on_grid(path, parse_gray8(path, bytes, limits)?, grid)
+}
+
+fn on_grid(path: &Path, g: Gray8, grid: &Grid) -> Result<Mask2> {
     if (g.width, g.height) != (grid.nx, grid.ny) {
         return Err(IngestError::format(
             path,
@@ -296,6 +348,51 @@ mod tests {
             ..Limits::default()
         };
         let e = read_gray8(&p, &tight).unwrap_err();
+        assert!(matches!(e, IngestError::Limits { .. }), "{e}");
+    }
+
+    #[test]
+    fn bytes_read_as_their_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.tif");
+        let mut m = Map2::filled(3, 2, 0.5);
+        m.set(1, 1, f32::NAN);
+        write_f32_map(&p, &m).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        let back = parse_f32_map(&p, &bytes, &grid(3, 2), &Limits::default()).unwrap();
+        assert_eq!((back.get(0, 1), back.get(2, 0)), (0.5, 0.5));
+        assert!(back.get(1, 1).is_nan());
+        let e = parse_f32_map(
+            &p,
+            &bytes[..bytes.len() - 4],
+            &grid(3, 2),
+            &Limits::default(),
+        );
+        assert!(
+            e.unwrap_err()
+                .to_string()
+                .contains("m.tif: not a readable TIFF")
+        );
+
+        let png = dir.path().join("mask.png");
+        image::GrayImage::from_raw(3, 2, vec![9, 0, 1, 2, 3, 4])
+            .unwrap()
+            .save(&png)
+            .unwrap();
+        let bytes = std::fs::read(&png).unwrap();
+        let mask = parse_mask(&png, &bytes, &grid(3, 2), &Limits::default()).unwrap();
+        assert_eq!(mask.data, vec![9, 0, 1, 2, 3, 4]);
+        // The extension names the format, as for a file: these bytes are no TIFF.
+        let e = parse_gray8(Path::new("mask.tif"), &bytes, &Limits::default()).unwrap_err();
+        assert!(
+            e.to_string().contains("mask.tif: not a readable TIFF"),
+            "{e}"
+        );
+        let narrow = Limits {
+            max_side: 2,
+            ..Limits::default()
+        };
+        let e = parse_gray8(&png, &bytes, &narrow).unwrap_err();
         assert!(matches!(e, IngestError::Limits { .. }), "{e}");
     }
 

@@ -93,14 +93,17 @@ fn parse_header(path: &Path, header: &str) -> Result<Columns> {
                     format!(" (found \"{n}\": names are case-sensitive, x/y are pixels, X/Y/Z mm)")
                 })
                 .unwrap_or_default();
+            // A header can have a million columns: list the first few, not all.
+            const LISTED: usize = 20;
+            let mut listed = names[..names.len().min(LISTED)].join(", ");
+            if names.len() > LISTED {
+                listed += &format!(", ... ({} columns in all)", names.len());
+            }
             text_err(
                 path,
                 1,
                 1,
-                format!(
-                    "missing required column \"{name}\"{hint}; the header has: {}",
-                    names.join(", ")
-                ),
+                format!("missing required column \"{name}\"{hint}; the header has: {listed}"),
             )
         })
     };
@@ -291,7 +294,11 @@ pub fn parse_csv(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<PointC
     while start < body.len() {
         let mut end = (start + chunk_target).min(body.len());
         if end < body.len() {
-            end = body[end..].find('\n').map_or(body.len(), |p| end + p + 1);
+            // Search bytes: `end` may fall inside a multi-byte character, a '\n' never does.
+            end = body.as_bytes()[end..]
+                .iter()
+                .position(|&b| b == b'\n')
+                .map_or(body.len(), |p| end + p + 1);
         }
         let chunk = &body[start..end];
         chunks.push((line_no, chunk));
