@@ -202,7 +202,8 @@ fn kill_minus_9_anywhere_loses_nothing() {
         &remove,
         &["ingest", &old, "--out", "STORE"],
         &absent_or_whole,
-        &["ingest", &old, "--out", "STORE"],
+        // --force: the killed run may have finished.
+        &["ingest", &old, "--out", "STORE", "--force"],
         &fx.ref_old,
     );
 

@@ -2,7 +2,7 @@
 //!
 //! The lock is `flock` on `.NAME.lock` in the store's parent directory (beside, not inside,
 //! so that it also covers creating a store and swapping in a replacement). The file holds the
-//! holder's pid, host, command and start time while it is held and is emptied on release;
+//! holder's pid, host, command and start time while it is held and is removed on release;
 //! the operating system drops the lock when its holder dies, so a lock file that still names
 //! a holder but is not locked was left by a killed writer (a stale lock), which the next
 //! writer takes over and reports.
@@ -42,6 +42,8 @@ pub struct WriteLock {
     path: PathBuf,
     /// The holder of a stale lock that this one took over, for the caller to report.
     pub took_over: Option<LockHolder>,
+    /// False for a lock on a file that a releasing holder already removed from the path.
+    owns_path: bool,
 }
 
 impl WriteLock {
@@ -52,9 +54,11 @@ impl WriteLock {
 
 impl Drop for WriteLock {
     fn drop(&mut self) {
-        // An empty file marks a clean release; the flock itself goes with the descriptor.
-        let _ = self.file.set_len(0);
-        let _ = self.file.sync_all();
+        // Removed while still locked: a clean release leaves no file, so a file that names
+        // a holder is always a killed writer's. The flock goes with the descriptor.
+        if self.owns_path && fs::remove_file(&self.path).is_err() {
+            let _ = self.file.set_len(0);
+        }
     }
 }
 
@@ -77,6 +81,36 @@ pub(crate) fn parent_dir(store: &Path) -> PathBuf {
 
 /// Takes the write lock of `store` for `command`, or fails at once naming the holder.
 pub fn acquire(store: &Path, command: &str) -> Result<WriteLock, StoreError> {
+    // A releasing holder removes the file: a lock taken on a file that is no longer at the
+    // path locks nothing, so it is taken again on the file that is.
+    for _ in 0..16 {
+        let mut lock = acquire_once(store, command)?;
+        if same_file(&lock.file, &lock.path) {
+            return Ok(lock);
+        }
+        lock.owns_path = false;
+    }
+    Err(StoreError::Locked {
+        path: store.to_path_buf(),
+        holder: "writers that keep replacing the lock file".to_string(),
+    })
+}
+
+#[cfg(unix)]
+fn same_file(file: &File, path: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    match (file.metadata(), fs::metadata(path)) {
+        (Ok(a), Ok(b)) => a.dev() == b.dev() && a.ino() == b.ino(),
+        _ => false,
+    }
+}
+
+#[cfg(not(unix))]
+fn same_file(_file: &File, path: &Path) -> bool {
+    path.exists()
+}
+
+fn acquire_once(store: &Path, command: &str) -> Result<WriteLock, StoreError> {
     let path = lock_path(store);
     let io = |source| StoreError::Io {
         path: path.clone(),
@@ -120,6 +154,7 @@ pub fn acquire(store: &Path, command: &str) -> Result<WriteLock, StoreError> {
         file,
         path,
         took_over,
+        owns_path: true,
     })
 }
 
@@ -185,6 +220,10 @@ mod tests {
         );
         drop(first);
         assert!(live_writer(&store).is_none());
+        assert!(
+            !lock_path(&store).exists(),
+            "a clean release leaves no file"
+        );
         let again = acquire(&store, "watch").expect("after release");
         assert!(again.took_over.is_none(), "a clean release is not stale");
     }

@@ -635,7 +635,7 @@ fn staged_stores_appear_complete_or_not_at_all() {
         .collect();
     let mut names = names;
     names.sort();
-    assert_eq!(names, vec![".new.zarr.lock", "new.zarr"]);
+    assert_eq!(names, vec!["new.zarr"]);
 }
 
 #[test]
