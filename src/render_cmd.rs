@@ -505,7 +505,7 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
         None => println!("gpu adapter: none"),
     }
     println!(
-        "{:<10} {:<10} {:>24} {:>24}  skip structure",
+        "{:<10} {:<10} {:>26} {:>26}  skip structure",
         "preset", "skipping", "gpu ms", "cpu ms"
     );
     for (c, case) in cases.iter().enumerate() {
@@ -520,7 +520,7 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
             }
         };
         println!(
-            "{:<10} {:<10} {:>24} {:>24}  {structure}",
+            "{:<10} {:<10} {:>26} {:>26}  {structure}",
             case.preset.name(),
             if case.skipping == Skipping::Off {
                 "brute"

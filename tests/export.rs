@@ -1115,7 +1115,10 @@ fn integer_exports_map_the_data_span_without_clipping() {
         o.dtype = Some(Dtype::U8);
         o.range_um = Some((-200.0, 200.0));
     });
-    let outside = want_fused.iter().filter(|&&v| !(-0.2..=0.2).contains(&v)).count() as u64;
+    let outside = want_fused
+        .iter()
+        .filter(|&&v| !(-0.2..=0.2).contains(&v))
+        .count() as u64;
     assert!(outside > 0);
     let err = export::export(&store, &cut).unwrap_err();
     assert!(
