@@ -19,6 +19,12 @@ fi
 log=$(mktemp)
 work=$(mktemp -d)
 trap 'rm -rf "$work" "$log"' EXIT
+# The GPU test binaries open Mesa themselves; without a runtime directory it complains on
+# every adapter it opens (the stereoct binary sets one up on its own).
+if [ -z "${XDG_RUNTIME_DIR:-}" ]; then
+  export XDG_RUNTIME_DIR="$work/runtime"
+  mkdir -m 700 "$XDG_RUNTIME_DIR"
+fi
 
 cargo test --workspace --release 2>&1 | tee "$log"
 # The opted-in ignored tests, by name; --tests leaves out doc tests.
