@@ -8,6 +8,7 @@ pub mod error;
 pub mod grid;
 pub mod manifest;
 pub mod metrics;
+mod outliers;
 pub mod pipeline;
 pub mod resample;
 pub mod store;

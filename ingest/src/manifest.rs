@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::Grid;
 use crate::error::{IngestError, Result};
+use crate::vic3d::{PointRules, ZRange};
 
 /// The manifest format this version reads and writes.
 pub const MANIFEST_VERSION: u32 = 1;
@@ -156,9 +157,9 @@ impl SpreadDir {
 }
 
 /// File-name patterns relative to the build directory. `{layer}` is the layer number,
-/// `{layer:04}` the same zero-padded to 4 digits. A `.csv` surface is a Vic-3D point cloud,
-/// a `.tif`/`.tiff` one a float32 height map already on the grid.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// `{layer:04}` the same zero-padded to 4 digits. A `.tif`/`.tiff` surface is a float32
+/// height map already on the grid, anything else a point-cloud export (Vic-3D, DICe, ARAMIS).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Files {
     pub unfused: String,
@@ -179,14 +180,86 @@ pub struct Files {
     /// The platform surface Z_fused,0 on the grid (float32 TIFF, mm); zeros when absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub platform: Option<String>,
+    /// Which exporter wrote the point clouds; `auto` tells them apart by their header.
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub format: PointFormat,
+    /// Whether to add a series export's displacements to its reference coordinates.
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub coordinates: Coordinates,
+    /// What a non-finite or implausible coordinate on a correlated point does.
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub outliers: OutlierPolicy,
+    /// Plausible surface heights `[lo, hi]` in mm; when absent, the median height plus or
+    /// minus half the region's larger side.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plausible_z_mm: Option<[f64; 2]>,
+    /// Whether isolated spikes (a point or a small group far off its neighbours) are dropped.
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub spikes: SpikePolicy,
+}
+
+fn is_default<T: Default + PartialEq>(v: &T) -> bool {
+    *v == T::default()
+}
+
+/// The exporter of a point-cloud file.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PointFormat {
+    /// Recognised by the header's column names.
+    #[default]
+    Auto,
+    /// Correlated Solutions Vic-3D CSV (`X`, `Y`, `Z`, `sigma`, `x`, `y`, optional units).
+    Vic3d,
+    /// Sandia DICe `DICe_solution_*.txt` (`MODEL_COORDINATES_X`, ..., `SIGMA`).
+    Dice,
+    /// GOM/ZEISS ARAMIS point export (`x_undef [mm]`, ...; invalid points NaN).
+    Aramis,
+}
+
+/// Which coordinates of a point-cloud export become the surface.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Coordinates {
+    /// The coordinate columns as written: the surface itself for a single stereo pair, the
+    /// reference shape for a series correlated against a reference image.
+    #[default]
+    AsExported,
+    /// Coordinates plus displacements (Vic-3D `U`, `V`, `W`; DICe `MODEL_DISPLACEMENT_*`).
+    Deformed,
+}
+
+/// What an absurd value on a correlated point does.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OutlierPolicy {
+    /// Fail with the file, line and column.
+    #[default]
+    Error,
+    /// Drop the point and count it in the layer's record.
+    Drop,
+}
+
+/// Whether the spike filter runs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SpikePolicy {
+    #[default]
+    Drop,
+    Keep,
 }
 
 impl Manifest {
     /// Reads and checks `path`; errors name the file, line and column, and an unknown key
     /// gets the nearest valid one suggested.
+    ///
+    /// Per-layer files that exist must lie inside the directory that holds `path`, also
+    /// through symbolic links.
     pub fn load(path: &Path) -> Result<Manifest> {
         let text = std::fs::read_to_string(path).map_err(|e| IngestError::io(path, e))?;
-        Manifest::parse(&text, path)
+        let m = Manifest::parse(&text, path)?;
+        m.check_links(path)?;
+        Ok(m)
     }
 
     pub fn parse(text: &str, path: &Path) -> Result<Manifest> {
@@ -277,6 +350,59 @@ impl Manifest {
                 return bad(format!("files.{key} = {pattern:?}: {msg}"));
             }
         }
+        if let Some([lo, hi]) = self.files.plausible_z_mm
+            && !(lo.is_finite() && hi.is_finite() && lo < hi && lo.abs().max(hi.abs()) <= 1e6)
+        {
+            return bad(format!(
+                "files.plausible_z_mm must be [lo, hi] in mm with lo < hi, both within +-1e6, got [{}, {}]",
+                crate::vic3d::num(lo),
+                crate::vic3d::num(hi)
+            ));
+        }
+        Ok(())
+    }
+
+    /// Refuses a file that a symbolic link (of the file or of a directory on its path) takes
+    /// out of the build directory; files not there yet are checked by the next load.
+    fn check_links(&self, manifest_path: &Path) -> Result<()> {
+        let dir = match manifest_path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        let root = dir.canonicalize().map_err(|e| IngestError::io(dir, e))?;
+        let mut dirs_seen = std::collections::HashSet::new();
+        for (key, pattern) in self.patterns() {
+            let layers = if pattern.contains('{') {
+                self.layers()
+            } else {
+                self.first_layer..=self.first_layer
+            };
+            for layer in layers {
+                let rel = expand_pattern(pattern, layer);
+                let path = dir.join(&rel);
+                let parent = path.parent().map(Path::to_path_buf).unwrap_or_default();
+                let check_parent = dirs_seen.insert(parent.clone());
+                let is_link = std::fs::symlink_metadata(&path).is_ok_and(|m| m.is_symlink());
+                for p in [check_parent.then_some(&parent), is_link.then_some(&path)]
+                    .into_iter()
+                    .flatten()
+                {
+                    // A path that does not resolve (not there yet) has nothing to check.
+                    if let Ok(real) = p.canonicalize()
+                        && !real.starts_with(&root)
+                    {
+                        return Err(IngestError::format(
+                            manifest_path,
+                            format!(
+                                "files.{key} = {pattern:?}: {rel} leads out of the build directory (to {}) through a symbolic link; put the files inside {}",
+                                real.display(),
+                                root.display()
+                            ),
+                        ));
+                    }
+                }
+            }
+        }
         Ok(())
     }
 
@@ -294,6 +420,22 @@ impl Manifest {
             }
         }
         v
+    }
+
+    /// How this build's point clouds are read: the `[files]` keys, and by default plausible
+    /// heights of the median plus or minus half the region's larger side.
+    pub fn point_rules(&self) -> PointRules {
+        let [x0, x1] = self.region.x_mm;
+        let [y0, y1] = self.region.y_mm;
+        PointRules {
+            format: self.files.format,
+            coordinates: self.files.coordinates,
+            outliers: self.files.outliers,
+            z_range: match self.files.plausible_z_mm {
+                Some(r) => ZRange::Within(r),
+                None => ZRange::AboutMedian(0.5 * (x1 - x0).max(y1 - y0)),
+            },
+        }
     }
 
     pub fn grid(&self) -> Grid {
@@ -368,6 +510,18 @@ pub fn expand_pattern(pattern: &str, layer: u32) -> String {
 fn check_pattern(pattern: &str) -> std::result::Result<(), String> {
     if pattern.trim().is_empty() {
         return Err("empty file pattern".into());
+    }
+    // Patterns name files of this build only: nothing above or beside its directory.
+    let b = pattern.as_bytes();
+    if pattern.starts_with(['/', '\\'])
+        || (b.len() >= 2 && b[0].is_ascii_alphabetic() && b[1] == b':')
+    {
+        return Err(
+            "an absolute path; patterns are relative to the directory that holds build.toml".into(),
+        );
+    }
+    if pattern.split(['/', '\\']).any(|c| c == "..") {
+        return Err("'..' leaves the build directory; patterns are relative to the directory that holds build.toml".into());
     }
     let mut rest = pattern;
     while let Some(start) = rest.find('{') {

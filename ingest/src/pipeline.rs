@@ -12,15 +12,16 @@ use serde_json::{Value, json};
 use sha2::{Digest, Sha256};
 
 use crate::error::{IngestError, Limits, Result};
-use crate::manifest::Manifest;
+use crate::manifest::{Manifest, OutlierPolicy, SpikePolicy};
 use crate::metrics::{self, Below};
+use crate::outliers;
 use crate::resample::{self, Interp, ResampleParams};
 use crate::store::{
     self, Channel, LayerData, Presence, Rewrite, Store, StoreError, StoreHeader, WriteLock,
 };
 use crate::tiffio;
-use crate::vic3d::{self, ReadOptions};
-use crate::{Grid, Map2, Mask2};
+use crate::vic3d::{self, PointRules, ReadOptions, ZRange};
+use crate::{Map2, Mask2};
 
 /// How to ingest.
 #[derive(Debug, Clone)]
@@ -105,10 +106,12 @@ fn read_bytes(path: &Path, limits: &Limits) -> Result<Vec<u8>> {
     std::fs::read(path).map_err(|e| IngestError::io(path, e))
 }
 
-fn is_csv(path: &Path) -> bool {
-    path.extension()
+/// A `.tif`/`.tiff` surface is a height map on the grid; anything else a point-cloud export.
+fn is_point_cloud(path: &Path) -> bool {
+    !path
+        .extension()
         .and_then(|e| e.to_str())
-        .is_some_and(|e| e.eq_ignore_ascii_case("csv"))
+        .is_some_and(|e| e.eq_ignore_ascii_case("tif") || e.eq_ignore_ascii_case("tiff"))
 }
 
 /// A surface, read as a point cloud and resampled, or as a gridded map. With `image`, the
@@ -124,17 +127,20 @@ struct Surface {
 fn read_surface(
     path: &Path,
     build_dir: &Path,
-    grid: &Grid,
+    m: &Manifest,
     image: Option<&tiffio::Gray8>,
     image_path: Option<&Path>,
     params: &ResampleParams,
     limits: &Limits,
 ) -> Result<Surface> {
+    let grid = m.grid();
+    let rules = m.point_rules();
     let bytes = read_bytes(path, limits)?;
     let mut record = file_record(path, build_dir, &bytes);
-    if !is_csv(path) {
+    if !is_point_cloud(path) {
         drop(bytes);
-        let map = tiffio::read_f32_map(path, grid, limits)?;
+        let mut map = tiffio::read_f32_map(path, &grid, limits)?;
+        record["outliers_dropped"] = json!(check_map(path, &mut map, &rules)?);
         return Ok(Surface {
             map,
             intensity: None,
@@ -149,13 +155,22 @@ fn read_surface(
         keep_mm: Some([x0 - pad, x1 + pad, y0 - pad, y1 + pad]),
         need_pixels: image.is_some(),
     };
-    let cloud = vic3d::parse_csv(path, &bytes, &opts)?;
+    let mut cloud = vic3d::parse_points(path, &bytes, &opts, &rules)?;
     drop(bytes);
+    let spikes_dropped = match m.files.spikes {
+        SpikePolicy::Drop => {
+            let spikes = outliers::spikes(&cloud.xy, &cloud.z);
+            cloud.drop_points(&spikes);
+            spikes.iter().filter(|&&d| d).count()
+        }
+        SpikePolicy::Keep => 0,
+    };
     let resample_err = |e: resample::ResampleError| IngestError::format(path, e.to_string());
     let counts = [cloud.rows, cloud.uncorrelated, cloud.outside];
     record["points"] = json!({
-        "rows": cloud.rows, "uncorrelated": cloud.uncorrelated, "outside_region": cloud.outside,
-        "used": cloud.xy.len(),
+        "format": cloud.format, "rows": cloud.rows, "uncorrelated": cloud.uncorrelated,
+        "outside_region": cloud.outside, "outliers_dropped": cloud.outliers,
+        "spikes_dropped": spikes_dropped, "used": cloud.xy.len(),
     });
     match (image, cloud.pixel.as_ref()) {
         (Some(img), Some(px)) => {
@@ -170,8 +185,8 @@ fn read_surface(
                         path,
                         format!(
                             "control point pixel ({}, {}) lies outside the {} x {} image {}",
-                            p[0],
-                            p[1],
+                            vic3d::num(p[0]),
+                            vic3d::num(p[1]),
                             img.width,
                             img.height,
                             ipath.display()
@@ -181,10 +196,10 @@ fn read_surface(
                 intensity.push(img.data[v as usize * img.width + u as usize] as f64);
             }
             let mut maps =
-                resample::resample_many(&cloud.xy, &[&cloud.z, &intensity], grid, params)
+                resample::resample_many(&cloud.xy, &[&cloud.z, &intensity], &grid, params)
                     .map_err(resample_err)?;
             let intensity = maps.pop();
-            let map = maps.pop().unwrap_or_else(|| Map2::nan(grid));
+            let map = maps.pop().unwrap_or_else(|| Map2::nan(&grid));
             Ok(Surface {
                 map,
                 intensity,
@@ -193,12 +208,53 @@ fn read_surface(
             })
         }
         _ => Ok(Surface {
-            map: resample::resample(&cloud.xy, &cloud.z, grid, params).map_err(resample_err)?,
+            map: resample::resample(&cloud.xy, &cloud.z, &grid, params).map_err(resample_err)?,
             intensity: None,
             record,
             counts,
         }),
     }
+}
+
+/// A height map's infinite and implausible values: an error, or "no data" and counted
+/// (`files.outliers`). NaN is "no data" already.
+fn check_map(path: &Path, map: &mut Map2, rules: &PointRules) -> Result<usize> {
+    let [lo, hi] = match rules.z_range {
+        ZRange::Within(r) => r,
+        ZRange::AboutMedian(half) => {
+            let mut finite: Vec<f64> = map
+                .data
+                .iter()
+                .filter(|v| v.is_finite())
+                .map(|&v| v as f64)
+                .collect();
+            let m = vic3d::median(&mut finite);
+            [m - half, m + half]
+        }
+    };
+    let mut dropped = 0;
+    for (k, v) in map.data.iter_mut().enumerate() {
+        if v.is_nan() || (*v as f64 >= lo && *v as f64 <= hi) {
+            continue;
+        }
+        if rules.outliers == OutlierPolicy::Drop {
+            *v = f32::NAN;
+            dropped += 1;
+            continue;
+        }
+        return Err(IngestError::format(
+            path,
+            format!(
+                "value {} mm at pixel ({}, {}) is outside the plausible heights [{}, {}] mm; set files.plausible_z_mm, or files.outliers = \"drop\" to drop such values",
+                vic3d::num(*v as f64),
+                k % map.nx,
+                k / map.nx,
+                vic3d::num(lo),
+                vic3d::num(hi)
+            ),
+        ));
+    }
+    Ok(dropped)
 }
 
 /// Otsu's threshold on the finite values (0-255) of a registered image.
@@ -253,7 +309,7 @@ fn read_layer(
     };
     let image = match &image_path {
         Some(p) => {
-            if !is_csv(&fused_path) {
+            if !is_point_cloud(&fused_path) {
                 return Err(IngestError::format(
                     &fused_path,
                     "files.image needs the fused surface as a point cloud (its control points register the image); give files.mask instead",
@@ -264,12 +320,12 @@ fn read_layer(
         None => None,
     };
     let (unfused, fused) = rayon::join(
-        || read_surface(&unfused_path, build_dir, &grid, None, None, params, limits),
+        || read_surface(&unfused_path, build_dir, m, None, None, params, limits),
         || {
             read_surface(
                 &fused_path,
                 build_dir,
-                &grid,
+                m,
                 image.as_ref(),
                 image_path.as_deref(),
                 params,

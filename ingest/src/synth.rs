@@ -900,6 +900,7 @@ pub fn manifest_for(params: &SynthParams) -> Manifest {
             mask: (!images).then(|| "truth/{layer:04}-mask.tif".to_string()),
             thickness: None,
             platform: None,
+            ..Files::default()
         },
     }
 }

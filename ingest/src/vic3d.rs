@@ -1,15 +1,26 @@
-//! Vic-3D point-cloud CSV exports.
+//! Point-cloud exports of stereo DIC: Vic-3D CSV, DICe solution files, ARAMIS point tables.
 //!
-//! One header row of (usually double-quoted) names, then one row per DIC control point.
-//! Columns are found by name after stripping quotes and spaces, and case matters: `x`, `y`
-//! are the control point's pixel in the left image, `X`, `Y`, `Z` its world position in mm,
-//! `sigma` the correlation confidence (negative = not correlated). Other columns are ignored.
-//! Comma, semicolon or tab separated; CRLF line ends and a UTF-8 byte-order mark are accepted.
+//! A header row of (often double-quoted) names, then one row per DIC control point. The
+//! header is found by its names, so lines before it (an object name, DICe's `***` preamble,
+//! ARAMIS's `#` comments) are skipped. Columns are found by name, case kept, with an optional
+//! unit in brackets (`"X [mm]"`); lengths in m, cm, um or in are converted to mm and any other
+//! unit of a coordinate is refused. Separators: comma, semicolon, tab or spaces; with a
+//! separator other than a comma, decimal commas (`1,234`) are read too. UTF-8 with or without
+//! a byte-order mark (other 8-bit text is read as Latin-1), LF, CRLF or CR line ends.
+//!
+//! | format | coordinates (mm) | displacements | confidence | left-image pixel |
+//! | --- | --- | --- | --- | --- |
+//! | Vic-3D | `X`, `Y`, `Z` | `U`, `V`, `W` | `sigma` (< 0: not correlated) | `x`, `y` |
+//! | DICe | `MODEL_COORDINATES_X/Y/Z` | `MODEL_DISPLACEMENT_X/Y/Z` | `SIGMA` (-1: failed) | `COORDINATE_X/Y` |
+//! | ARAMIS | `x_undef`, `y_undef`, `z_undef` | none | NaN coordinates: invalid | none |
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::path::Path;
 
 use rayon::prelude::*;
+
+pub use crate::manifest::{Coordinates, OutlierPolicy, PointFormat};
 
 use crate::error::{IngestError, Limits, Result};
 
@@ -20,14 +31,37 @@ pub struct PointCloud {
     pub xy: Vec<[f64; 2]>,
     /// World Z (mm).
     pub z: Vec<f64>,
+    /// Correlation confidence of each point; NaN when the export has none (ARAMIS).
+    pub sigma: Vec<f64>,
     /// Left-image pixel (x, y) of each point, when the file has those columns.
     pub pixel: Option<Vec<[f64; 2]>>,
     /// Data rows in the file.
     pub rows: usize,
-    /// Rows dropped because sigma was negative, NaN or infinite.
+    /// Rows dropped as not correlated (sigma negative, NaN or infinite; ARAMIS: NaN).
     pub uncorrelated: usize,
     /// Rows dropped because they lie outside the region of interest.
     pub outside: usize,
+    /// Correlated rows dropped for a non-finite or implausible coordinate
+    /// ([`OutlierPolicy::Drop`]).
+    pub outliers: usize,
+    /// The format the file was read as (never [`PointFormat::Auto`]).
+    pub format: PointFormat,
+}
+
+impl PointCloud {
+    /// Removes the points whose `drop` is true.
+    pub fn drop_points(&mut self, drop: &[bool]) {
+        fn filter<T>(v: &mut Vec<T>, drop: &[bool]) {
+            let mut d = drop.iter();
+            v.retain(|_| !d.next().copied().unwrap_or(false));
+        }
+        filter(&mut self.xy, drop);
+        filter(&mut self.z, drop);
+        filter(&mut self.sigma, drop);
+        if let Some(p) = self.pixel.as_mut() {
+            filter(p, drop);
+        }
+    }
 }
 
 /// What to keep while reading.
@@ -35,18 +69,131 @@ pub struct PointCloud {
 pub struct ReadOptions {
     /// Keep points with X in [x0, x1] and Y in [y0, y1] (mm); `None` keeps all.
     pub keep_mm: Option<[f64; 4]>,
-    /// Fail when the file has no `x`, `y` pixel columns.
+    /// Fail when the file has no pixel columns.
     pub need_pixels: bool,
 }
 
-struct Columns {
-    x_mm: usize,
-    y_mm: usize,
-    z_mm: usize,
-    sigma: Option<usize>,
-    pixel: Option<(usize, usize)>,
-    count: usize,
-    delimiter: u8,
+/// How to read a file: which exporter, which coordinates, what counts as absurd.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointRules {
+    pub format: PointFormat,
+    pub coordinates: Coordinates,
+    pub outliers: OutlierPolicy,
+    pub z_range: ZRange,
+}
+
+/// Heights a surface point may plausibly have.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ZRange {
+    /// `[lo, hi]` in mm.
+    Within([f64; 2]),
+    /// The median height of the correlated points in the region, plus or minus this (mm).
+    AboutMedian(f64),
+}
+
+impl Default for PointRules {
+    fn default() -> Self {
+        PointRules {
+            format: PointFormat::Auto,
+            coordinates: Coordinates::AsExported,
+            outliers: OutlierPolicy::Error,
+            z_range: ZRange::AboutMedian(50.0),
+        }
+    }
+}
+
+/// The column names of one exporter.
+struct Spec {
+    format: PointFormat,
+    /// The manifest's name for it.
+    key: &'static str,
+    label: &'static str,
+    xyz: [&'static str; 3],
+    displacement: Option<[&'static str; 3]>,
+    sigma: Option<&'static str>,
+    pixel: Option<[&'static str; 2]>,
+    /// Invalid points are written with NaN coordinates rather than flagged by a confidence.
+    nan_is_invalid: bool,
+}
+
+const SPECS: [Spec; 3] = [
+    Spec {
+        format: PointFormat::Vic3d,
+        key: "vic3d",
+        label: "Vic-3D",
+        xyz: ["X", "Y", "Z"],
+        displacement: Some(["U", "V", "W"]),
+        sigma: Some("sigma"),
+        pixel: Some(["x", "y"]),
+        nan_is_invalid: false,
+    },
+    Spec {
+        format: PointFormat::Dice,
+        key: "dice",
+        label: "DICe",
+        xyz: [
+            "MODEL_COORDINATES_X",
+            "MODEL_COORDINATES_Y",
+            "MODEL_COORDINATES_Z",
+        ],
+        displacement: Some([
+            "MODEL_DISPLACEMENT_X",
+            "MODEL_DISPLACEMENT_Y",
+            "MODEL_DISPLACEMENT_Z",
+        ]),
+        sigma: Some("SIGMA"),
+        pixel: Some(["COORDINATE_X", "COORDINATE_Y"]),
+        nan_is_invalid: false,
+    },
+    Spec {
+        format: PointFormat::Aramis,
+        key: "aramis",
+        label: "ARAMIS",
+        xyz: ["x_undef", "y_undef", "z_undef"],
+        displacement: None,
+        sigma: None,
+        pixel: None,
+        nan_is_invalid: true,
+    },
+];
+
+/// Lines searched for the header row.
+const HEADER_SEARCH_LINES: usize = 200;
+/// Characters of the file's own text an error message may quote.
+const QUOTE_CHARS: usize = 48;
+
+/// A number as `%g` prints it: six significant digits, an exponent outside 1e-4..1e6.
+pub(crate) fn num(v: f64) -> String {
+    if !v.is_finite() || v == 0.0 {
+        return format!("{v}");
+    }
+    let sci = format!("{v:.5e}");
+    let (mantissa, exp) = sci.split_once('e').unwrap_or((&sci, "0"));
+    let exp: i32 = exp.parse().unwrap_or(0);
+    let trim = |s: &str| {
+        if s.contains('.') {
+            s.trim_end_matches('0').trim_end_matches('.').to_string()
+        } else {
+            s.to_string()
+        }
+    };
+    if (-4..6).contains(&exp) {
+        let decimals = (5 - exp).max(0) as usize;
+        trim(&format!("{v:.decimals$}"))
+    } else {
+        format!("{}e{exp}", trim(mantissa))
+    }
+}
+
+/// The first `QUOTE_CHARS` characters of `s`, with an ellipsis when there was more.
+fn excerpt(s: &str) -> String {
+    let mut chars = s.chars();
+    let head: String = chars.by_ref().take(QUOTE_CHARS).collect();
+    if chars.next().is_some() {
+        format!("{head}…")
+    } else {
+        head
+    }
 }
 
 fn text_err(path: &Path, line: usize, column: usize, msg: impl Into<String>) -> IngestError {
@@ -58,189 +205,583 @@ fn text_err(path: &Path, line: usize, column: usize, msg: impl Into<String>) -> 
     }
 }
 
-fn clean_name(raw: &str) -> String {
-    raw.chars()
-        .filter(|c| *c != '"' && !c.is_whitespace())
-        .collect()
+/// How fields are separated.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Delim {
+    Char(char),
+    /// Runs of spaces or tabs (DICe's default).
+    Space,
 }
 
-fn parse_header(path: &Path, header: &str) -> Result<Columns> {
-    let delimiter = [b',', b';', b'\t']
-        .into_iter()
-        .max_by_key(|d| header.bytes().filter(|b| b == d).count())
-        .unwrap_or(b',');
-    let names: Vec<String> = header.split(delimiter as char).map(clean_name).collect();
-    let mut index: HashMap<&str, usize> = HashMap::new();
-    for (k, name) in names.iter().enumerate() {
-        if name.is_empty() {
-            continue;
-        }
-        if index.insert(name.as_str(), k).is_some() {
-            return Err(text_err(
-                path,
-                1,
-                column_of(header, delimiter, k),
-                format!("column \"{name}\" appears twice in the header"),
-            ));
+impl Delim {
+    fn detect(header: &str) -> Delim {
+        [',', ';', '\t']
+            .into_iter()
+            .map(|d| (header.matches(d).count(), d))
+            .filter(|&(n, _)| n > 0)
+            .max_by_key(|&(n, _)| n)
+            .map_or(Delim::Space, |(_, d)| Delim::Char(d))
+    }
+
+    fn split<'a>(self, line: &'a str, out: &mut Vec<&'a str>) {
+        out.clear();
+        match self {
+            Delim::Char(c) => out.extend(line.split(c)),
+            Delim::Space => out.extend(line.split_whitespace()),
         }
     }
-    let need = |name: &str| -> Result<usize> {
-        index.get(name).copied().ok_or_else(|| {
-            let hint = names
-                .iter()
-                .find(|n| n.eq_ignore_ascii_case(name))
-                .map(|n| {
-                    format!(" (found \"{n}\": names are case-sensitive, x/y are pixels, X/Y/Z mm)")
-                })
-                .unwrap_or_default();
-            // A header can have a million columns: list the first few, not all.
-            const LISTED: usize = 20;
-            let mut listed = names[..names.len().min(LISTED)].join(", ");
-            if names.len() > LISTED {
-                listed += &format!(", ... ({} columns in all)", names.len());
+
+    /// Byte offset where field `k` of `line` starts (the line's end past the last field).
+    fn field_start(self, line: &str, k: usize) -> usize {
+        let mut seen = 0;
+        match self {
+            Delim::Char(c) => {
+                if k == 0 {
+                    return 0;
+                }
+                for (pos, ch) in line.char_indices() {
+                    if ch == c {
+                        seen += 1;
+                        if seen == k {
+                            return pos + ch.len_utf8();
+                        }
+                    }
+                }
             }
-            text_err(
-                path,
-                1,
-                1,
-                format!("missing required column \"{name}\"{hint}; the header has: {listed}"),
-            )
-        })
-    };
-    let x_mm = need("X")?;
-    let y_mm = need("Y")?;
-    let z_mm = need("Z")?;
-    let pixel = match (index.get("x"), index.get("y")) {
-        (Some(&a), Some(&b)) => Some((a, b)),
-        _ => None,
-    };
-    Ok(Columns {
-        x_mm,
-        y_mm,
-        z_mm,
-        sigma: index.get("sigma").copied(),
-        pixel,
-        count: names.len(),
-        delimiter,
-    })
+            Delim::Space => {
+                let mut in_field = false;
+                for (pos, ch) in line.char_indices() {
+                    if ch.is_whitespace() {
+                        in_field = false;
+                    } else if !in_field {
+                        if seen == k {
+                            return pos;
+                        }
+                        seen += 1;
+                        in_field = true;
+                    }
+                }
+            }
+        }
+        line.len()
+    }
 }
 
 /// 1-based character column where field `k` of `line` starts.
-fn column_of(line: &str, delimiter: u8, k: usize) -> usize {
-    if k == 0 {
-        return 1;
-    }
-    let mut seen = 0;
-    for (pos, b) in line.bytes().enumerate() {
-        if b == delimiter {
-            seen += 1;
-            if seen == k {
-                return line[..=pos].chars().count() + 1;
+fn column_of(line: &str, delim: Delim, k: usize) -> usize {
+    line[..delim.field_start(line, k)].chars().count() + 1
+}
+
+/// A header name split into its name and its bracketed unit: `"X [mm]"` -> (`X`, `mm`).
+fn split_name(raw: &str) -> (&str, Option<&str>) {
+    let t = raw.trim().trim_matches('"').trim();
+    for (open, close) in [('[', ']'), ('(', ')')] {
+        if let Some(inner) = t.strip_suffix(close)
+            && let Some(at) = inner.rfind(open)
+        {
+            let name = inner[..at].trim().trim_matches('"').trim();
+            if !name.is_empty() {
+                return (name, Some(inner[at + 1..].trim()));
             }
         }
     }
-    line.chars().count() + 1
+    (t, None)
+}
+
+/// A coordinate column: its index, and the factor and divisor that take it to mm (a divisor
+/// for micrometres, so `62.5` um is exactly 0.0625 mm).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Coord {
+    index: usize,
+    mul: f64,
+    div: f64,
+}
+
+impl Coord {
+    fn new(index: usize, unit: Option<&str>) -> Option<Coord> {
+        let (mul, div) = match unit.map(str::to_lowercase).as_deref() {
+            None | Some("mm") => (1.0, 1.0),
+            Some("cm") => (10.0, 1.0),
+            Some("m") => (1000.0, 1.0),
+            Some("um" | "µm" | "μm" | "micron" | "microns") => (1.0, 1000.0),
+            Some("in" | "inch") => (25.4, 1.0),
+            Some(_) => return None,
+        };
+        Some(Coord { index, mul, div })
+    }
+
+    fn mm(&self, v: f64) -> f64 {
+        v * self.mul / self.div
+    }
+}
+
+struct Columns {
+    spec: &'static Spec,
+    delim: Delim,
+    decimal_comma: bool,
+    /// Header names as written (units included), for messages.
+    names: Vec<String>,
+    xyz: [Coord; 3],
+    displacement: Option<[Coord; 3]>,
+    sigma: Option<usize>,
+    pixel: Option<(usize, usize)>,
+}
+
+/// One header candidate: a line's names under its own separator.
+struct Candidate<'a> {
+    line_no: usize,
+    line: &'a str,
+    /// Bytes of `line` before the names (an ARAMIS `#`).
+    skip: usize,
+    delim: Delim,
+    names: Vec<&'a str>,
+}
+
+impl<'a> Candidate<'a> {
+    fn new(line_no: usize, line: &'a str) -> Option<Candidate<'a>> {
+        let body = line.trim_start_matches('\u{feff}');
+        let lead = body.trim_start();
+        if lead.is_empty() || lead.starts_with("***") {
+            return None;
+        }
+        let names_text = lead.strip_prefix('#').unwrap_or(lead);
+        let delim = Delim::detect(names_text);
+        let mut names = Vec::new();
+        delim.split(names_text, &mut names);
+        Some(Candidate {
+            line_no,
+            line,
+            skip: line.len() - names_text.len(),
+            delim,
+            names,
+        })
+    }
+
+    fn find(&self, name: &str) -> Vec<usize> {
+        (0..self.names.len())
+            .filter(|&k| split_name(self.names[k]).0 == name)
+            .collect()
+    }
+
+    fn matches(&self, spec: &Spec) -> usize {
+        spec.xyz.iter().filter(|n| !self.find(n).is_empty()).count()
+    }
+
+    fn column(&self, k: usize) -> usize {
+        let before = self.line[..self.skip].trim_start_matches('\u{feff}');
+        before.chars().count() + column_of(&self.line[self.skip..], self.delim, k)
+    }
+
+    fn shown_names(&self) -> String {
+        let names: Vec<&str> = self.names.iter().map(|n| split_name(n).0).collect();
+        excerpt(&names.join(", "))
+    }
+}
+
+fn specs_for(format: PointFormat) -> &'static [Spec] {
+    match SPECS.iter().position(|s| s.format == format) {
+        Some(k) => &SPECS[k..=k],
+        None => &SPECS,
+    }
+}
+
+/// Finds the header row among the first lines and maps its columns; also returns the byte
+/// offset where the data rows start.
+fn find_header(path: &Path, text: &str, rules: &PointRules) -> Result<(Columns, usize)> {
+    let specs = specs_for(rules.format);
+    // The line that came closest, for the message when none matches.
+    let mut best: Option<(usize, Candidate, &'static Spec)> = None;
+    let mut offset = 0;
+    let mut first_line: Option<&str> = None;
+    for (k, raw) in text
+        .split_inclusive('\n')
+        .take(HEADER_SEARCH_LINES)
+        .enumerate()
+    {
+        let line = raw.trim_end_matches(['\n', '\r']);
+        offset += raw.len();
+        let shown = line.trim_start_matches('\u{feff}');
+        if first_line.is_none() && !shown.trim().is_empty() {
+            first_line = Some(shown);
+        }
+        let Some(cand) = Candidate::new(k + 1, line) else {
+            continue;
+        };
+        let mut top: Option<(usize, &'static Spec)> = None;
+        for spec in specs {
+            let n = cand.matches(spec);
+            if n == spec.xyz.len() {
+                return Ok((columns(path, &cand, spec, rules)?, offset));
+            }
+            if top.is_none_or(|(t, _)| n > t) {
+                top = Some((n, spec));
+            }
+        }
+        if let Some((n, spec)) = top
+            && n > best.as_ref().map_or(0, |b| b.0)
+        {
+            best = Some((n, cand, spec));
+        }
+    }
+    if let Some((_, cand, spec)) = best {
+        let missing = spec
+            .xyz
+            .iter()
+            .find(|n| cand.find(n).is_empty())
+            .copied()
+            .unwrap_or_default();
+        let hint = cand
+            .names
+            .iter()
+            .map(|n| split_name(n).0)
+            .find(|n| n.eq_ignore_ascii_case(missing))
+            .map(|n| {
+                let pixels = match spec.pixel {
+                    Some([px, py]) => format!(", {px}/{py} are pixels"),
+                    None => String::new(),
+                };
+                format!(
+                    " (found \"{}\": names are case-sensitive{pixels})",
+                    excerpt(n)
+                )
+            })
+            .unwrap_or_default();
+        return Err(text_err(
+            path,
+            cand.line_no,
+            1,
+            format!(
+                "missing required column \"{missing}\" of a {} export{hint}; the header has: {}",
+                spec.label,
+                cand.shown_names()
+            ),
+        ));
+    }
+    let expected: Vec<String> = specs
+        .iter()
+        .map(|s| format!("{} ({})", s.label, s.xyz.join(", ")))
+        .collect();
+    let forced = if rules.format == PointFormat::Auto {
+        String::new()
+    } else {
+        format!(" as files.format = \"{}\" says", specs[0].key)
+    };
+    Err(text_err(
+        path,
+        1,
+        1,
+        format!(
+            "no header row in the first {HEADER_SEARCH_LINES} lines: expected the columns of a {} export{forced}; the file starts \"{}\"",
+            expected.join(" or "),
+            excerpt(first_line.unwrap_or_default())
+        ),
+    ))
+}
+
+/// Maps the columns `spec` needs in the header `cand`.
+fn columns(
+    path: &Path,
+    cand: &Candidate,
+    spec: &'static Spec,
+    rules: &PointRules,
+) -> Result<Columns> {
+    let err = |k: usize, msg: String| text_err(path, cand.line_no, cand.column(k), msg);
+    let one = |name: &str| -> Result<Option<usize>> {
+        match cand.find(name).as_slice() {
+            [] => Ok(None),
+            [k] => Ok(Some(*k)),
+            [_, k, ..] => Err(err(
+                *k,
+                format!("column \"{name}\" appears twice in the header"),
+            )),
+        }
+    };
+    let coord = |name: &str| -> Result<Option<Coord>> {
+        let Some(k) = one(name)? else {
+            return Ok(None);
+        };
+        let unit = split_name(cand.names[k]).1;
+        Coord::new(k, unit).map(Some).ok_or_else(|| {
+            err(
+                k,
+                format!(
+                    "column \"{name}\" is in \"{}\", not a length unit this reader converts to mm (mm, cm, m, um, in)",
+                    excerpt(unit.unwrap_or_default())
+                ),
+            )
+        })
+    };
+    let mut xyz = [Coord {
+        index: 0,
+        mul: 1.0,
+        div: 1.0,
+    }; 3];
+    for (c, name) in xyz.iter_mut().zip(spec.xyz) {
+        // find_header only calls this when all three are present
+        *c = coord(name)?.ok_or_else(|| err(0, format!("missing column \"{name}\"")))?;
+    }
+    let displacement = match (rules.coordinates, spec.displacement) {
+        (Coordinates::AsExported, _) => None,
+        (Coordinates::Deformed, None) => {
+            return Err(err(
+                0,
+                format!(
+                    "files.coordinates = \"deformed\" needs displacement columns, and {} point exports have none; export the deformed stage's coordinates instead",
+                    spec.label
+                ),
+            ));
+        }
+        (Coordinates::Deformed, Some(names)) => {
+            let mut d = xyz;
+            let mut missing = Vec::new();
+            for (c, name) in d.iter_mut().zip(names) {
+                match coord(name)? {
+                    Some(found) => *c = found,
+                    None => missing.push(format!("\"{name}\"")),
+                }
+            }
+            if !missing.is_empty() {
+                return Err(err(
+                    0,
+                    format!(
+                        "files.coordinates = \"deformed\" adds the displacements {} to {}, but the header has no {}; the header has: {}",
+                        names.join(", "),
+                        spec.xyz.join(", "),
+                        missing.join(", "),
+                        cand.shown_names()
+                    ),
+                ));
+            }
+            Some(d)
+        }
+    };
+    let sigma = match spec.sigma {
+        Some(name) => one(name)?,
+        None => None,
+    };
+    let pixel = match spec.pixel {
+        Some([px, py]) => match (one(px)?, one(py)?) {
+            (Some(a), Some(b)) => Some((a, b)),
+            _ => None,
+        },
+        None => None,
+    };
+    Ok(Columns {
+        spec,
+        delim: cand.delim,
+        decimal_comma: cand.delim != Delim::Char(','),
+        names: cand
+            .names
+            .iter()
+            .map(|n| n.trim().trim_matches('"').trim().to_string())
+            .collect(),
+        xyz,
+        displacement,
+        sigma,
+        pixel,
+    })
+}
+
+/// Parses a number; with `decimal_comma`, `1,25` reads as 1.25.
+fn parse_number(t: &str, decimal_comma: bool) -> Option<f64> {
+    if let Ok(v) = t.parse::<f64>() {
+        return Some(v);
+    }
+    if decimal_comma && t.contains(',') {
+        return t.replace(',', ".").parse().ok();
+    }
+    None
+}
+
+/// What the checks made of a row.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum State {
+    Correlated,
+    /// Flagged by the export as not correlated.
+    Invalid,
+    /// A correlated point with a non-finite coordinate: axis 0..3, and whether the fault is
+    /// in the displacement column.
+    NonFinite {
+        axis: usize,
+        displacement: bool,
+    },
 }
 
 /// One parsed data row.
-#[derive(Clone, Copy)]
+#[derive(Debug, Clone, Copy)]
 struct Row {
     line: usize,
     x: f64,
     y: f64,
     z: f64,
+    sigma: f64,
     px: f64,
     py: f64,
-    correlated: bool,
+    state: State,
 }
 
-fn parse_field(
-    path: &Path,
-    line_no: usize,
-    line: &str,
-    cols: &Columns,
-    k: usize,
-    name: &str,
-    field: &str,
-) -> Result<f64> {
-    let t = field.trim().trim_matches('"').trim();
-    // Rust's parser takes "NaN", "inf", "infinity" in any case, as exports write them.
-    t.parse::<f64>().map_err(|_| {
-        let shown = if t.is_empty() {
-            "an empty cell".to_string()
-        } else {
-            format!("\"{t}\"")
-        };
-        text_err(
-            path,
-            line_no,
-            column_of(line, cols.delimiter, k),
-            format!("column \"{name}\": expected a number, found {shown}"),
-        )
-    })
+struct RowParser<'a> {
+    path: &'a Path,
+    cols: &'a Columns,
+    /// The header's field count: a row with fewer is cut short.
+    count: usize,
 }
 
-fn parse_row(path: &Path, line_no: usize, line: &str, cols: &Columns) -> Result<Row> {
-    let fields: Vec<&str> = line.split(cols.delimiter as char).collect();
-    if fields.len() < cols.count {
-        return Err(text_err(
-            path,
-            line_no,
-            line.chars().count() + 1,
-            format!(
-                "row has {} fields, the header has {}",
-                fields.len(),
-                cols.count
-            ),
-        ));
+impl RowParser<'_> {
+    fn field(&self, line_no: usize, line: &str, fields: &[&str], k: usize) -> Result<f64> {
+        let t = fields[k].trim().trim_matches('"').trim();
+        // Rust's parser takes "NaN", "inf", "infinity" in any case, as exports write them.
+        parse_number(t, self.cols.decimal_comma).ok_or_else(|| {
+            let shown = if t.is_empty() {
+                "an empty cell".to_string()
+            } else {
+                format!("\"{}\"", excerpt(t))
+            };
+            text_err(
+                self.path,
+                line_no,
+                column_of(line, self.cols.delim, k),
+                format!(
+                    "column \"{}\": expected a number, found {shown}",
+                    excerpt(&self.cols.names[k])
+                ),
+            )
+        })
     }
-    let get = |k: usize, name: &str| parse_field(path, line_no, line, cols, k, name, fields[k]);
-    let sigma = match cols.sigma {
-        Some(k) => get(k, "sigma")?,
-        None => 0.0,
-    };
-    let correlated = sigma.is_finite() && sigma >= 0.0;
-    let (x, y, z) = (
-        get(cols.x_mm, "X")?,
-        get(cols.y_mm, "Y")?,
-        get(cols.z_mm, "Z")?,
-    );
-    if correlated {
-        for (v, name, k) in [
-            (x, "X", cols.x_mm),
-            (y, "Y", cols.y_mm),
-            (z, "Z", cols.z_mm),
-        ] {
-            if !v.is_finite() {
-                return Err(text_err(
-                    path,
-                    line_no,
-                    column_of(line, cols.delimiter, k),
-                    format!(
-                        "column \"{name}\" is {v} on a point whose sigma ({sigma}) says it correlated"
-                    ),
-                ));
+
+    fn row<'a>(&self, line_no: usize, line: &'a str, fields: &mut Vec<&'a str>) -> Result<Row> {
+        let cols = self.cols;
+        cols.delim.split(line, fields);
+        if fields.len() < self.count {
+            return Err(text_err(
+                self.path,
+                line_no,
+                line.chars().count() + 1,
+                format!(
+                    "row has {} fields, the header has {}",
+                    fields.len(),
+                    self.count
+                ),
+            ));
+        }
+        let get = |k: usize| self.field(line_no, line, fields, k);
+        let sigma = match cols.sigma {
+            Some(k) => get(k)?,
+            None => f64::NAN,
+        };
+        let mut p = [0.0; 3];
+        for (v, c) in p.iter_mut().zip(cols.xyz) {
+            *v = c.mm(get(c.index)?);
+        }
+        let flagged = cols.sigma.is_some() && !(sigma.is_finite() && sigma >= 0.0);
+        let invalid = cols.spec.nan_is_invalid && p.iter().any(|v| v.is_nan());
+        let mut state = if flagged || invalid {
+            State::Invalid
+        } else {
+            State::Correlated
+        };
+        if let Some(axis) = p.iter().position(|v| !v.is_finite())
+            && state == State::Correlated
+        {
+            state = State::NonFinite {
+                axis,
+                displacement: false,
+            };
+        }
+        if let Some(d) = cols.displacement {
+            for (axis, c) in d.iter().enumerate() {
+                let u = c.mm(get(c.index)?);
+                p[axis] += u;
+                if state == State::Correlated && !p[axis].is_finite() {
+                    state = State::NonFinite {
+                        axis,
+                        displacement: !u.is_finite(),
+                    };
+                }
             }
         }
+        let (px, py) = match cols.pixel {
+            Some((a, b)) => (get(a)?, get(b)?),
+            None => (f64::NAN, f64::NAN),
+        };
+        Ok(Row {
+            line: line_no,
+            x: p[0],
+            y: p[1],
+            z: p[2],
+            sigma,
+            px,
+            py,
+            state,
+        })
     }
-    let (px, py) = match cols.pixel {
-        Some((a, b)) => (get(a, "x")?, get(b, "y")?),
-        None => (f64::NAN, f64::NAN),
-    };
-    Ok(Row {
-        line: line_no,
-        x,
-        y,
-        z,
-        px,
-        py,
-        correlated,
-    })
 }
 
-/// Reads and checks one Vic-3D CSV. Errors name the file, and the line and column for
-/// anything wrong in the text.
+/// UTF-8 (or Latin-1) text with LF line ends, or why the bytes are not a text export.
+fn decode<'a>(path: &Path, bytes: &'a [u8]) -> Result<Cow<'a, str>> {
+    let head = &bytes[..bytes.len().min(512)];
+    let utf16 = head.starts_with(&[0xff, 0xfe]) || head.starts_with(&[0xfe, 0xff]) || {
+        // ASCII text in UTF-16 without a byte-order mark: every other byte NUL.
+        let nul_at = |parity: usize| {
+            head.iter()
+                .skip(parity)
+                .step_by(2)
+                .filter(|&&b| b == 0)
+                .count()
+        };
+        head.len() >= 4 && (nul_at(0) * 4 >= head.len() || nul_at(1) * 4 >= head.len())
+    };
+    if utf16 {
+        return Err(IngestError::format(
+            path,
+            "UTF-16 is not supported, save as UTF-8",
+        ));
+    }
+    if head.contains(&0) {
+        return Err(IngestError::format(
+            path,
+            "binary data (NUL bytes), not a text export",
+        ));
+    }
+    let text = match std::str::from_utf8(bytes) {
+        Ok(s) => Cow::Borrowed(s),
+        // Exports from Windows installs write their units (µm) in Latin-1.
+        Err(_) => Cow::Owned(bytes.iter().map(|&b| b as char).collect()),
+    };
+    // Old Mac line ends: CR only.
+    if text.contains('\r') && !text.contains('\n') {
+        return Ok(Cow::Owned(text.replace('\r', "\n")));
+    }
+    Ok(text)
+}
+
+/// The text of 1-based line `line_no`, without its line end.
+fn nth_line(text: &str, line_no: usize) -> &str {
+    text.split('\n')
+        .nth(line_no.saturating_sub(1))
+        .unwrap_or_default()
+        .trim_end_matches('\r')
+}
+
+/// Reads and checks one point-cloud export with the default rules (format by header,
+/// coordinates as exported, absurd values an error).
 pub fn read_csv(path: &Path, opts: &ReadOptions, limits: &Limits) -> Result<PointCloud> {
+    read_points(path, opts, &PointRules::default(), limits)
+}
+
+/// [`read_csv`] on bytes already in memory (`path` only names them in errors).
+pub fn parse_csv(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<PointCloud> {
+    parse_points(path, bytes, opts, &PointRules::default())
+}
+
+/// Reads and checks one point-cloud export. Errors name the file, and the line and column
+/// for anything wrong in the text.
+pub fn read_points(
+    path: &Path,
+    opts: &ReadOptions,
+    rules: &PointRules,
+    limits: &Limits,
+) -> Result<PointCloud> {
     let meta = std::fs::metadata(path).map_err(|e| IngestError::io(path, e))?;
     if meta.len() > limits.max_text_bytes {
         return Err(IngestError::Limits {
@@ -253,44 +794,60 @@ pub fn read_csv(path: &Path, opts: &ReadOptions, limits: &Limits) -> Result<Poin
         });
     }
     let bytes = std::fs::read(path).map_err(|e| IngestError::io(path, e))?;
-    parse_csv(path, &bytes, opts)
+    parse_points(path, &bytes, opts, rules)
 }
 
-/// [`read_csv`] on bytes already in memory (`path` only names them in errors).
-pub fn parse_csv(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<PointCloud> {
-    let text = std::str::from_utf8(bytes).map_err(|e| {
-        let (line, column) = crate::manifest::line_col(
-            &String::from_utf8_lossy(&bytes[..e.valid_up_to()]),
-            e.valid_up_to(),
-        );
-        text_err(path, line, column, "not UTF-8 text")
-    })?;
-    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
-    if text.trim().is_empty() {
+/// [`read_points`] on bytes already in memory (`path` only names them in errors).
+pub fn parse_points(
+    path: &Path,
+    bytes: &[u8],
+    opts: &ReadOptions,
+    rules: &PointRules,
+) -> Result<PointCloud> {
+    let text = decode(path, bytes)?;
+    let text: &str = &text;
+    if text.trim().trim_start_matches('\u{feff}').trim().is_empty() {
         return Err(IngestError::format(
             path,
             "empty file: expected a header row and data rows",
         ));
     }
-    let header_end = text.find('\n').unwrap_or(text.len());
-    let header = text[..header_end].trim_end_matches('\r');
-    let cols = parse_header(path, header)?;
+    let (cols, body_start) = find_header(path, text, rules)?;
     if opts.need_pixels && cols.pixel.is_none() {
-        return Err(text_err(
+        let msg = match cols.spec.pixel {
+            Some([px, py]) => format!(
+                "missing pixel columns \"{px}\" and \"{py}\" (needed to register the camera image)"
+            ),
+            None => format!(
+                "{} point exports carry no image pixel columns, needed to register the camera image; give files.mask instead",
+                cols.spec.label
+            ),
+        };
+        return Err(text_err(path, 1, 1, msg));
+    }
+    let header_line = text[..body_start].matches('\n').count();
+    let rows = parse_body(
+        path,
+        &text[body_start.min(text.len())..],
+        header_line + 1,
+        &cols,
+    )?;
+    if rows.is_empty() {
+        return Err(IngestError::format(
             path,
-            1,
-            1,
-            "missing pixel columns \"x\" and \"y\" (needed to register the camera image)",
+            "header only: the file has no data rows",
         ));
     }
-    let body = &text[(header_end + 1).min(text.len())..];
+    collect(path, text, &rows, &cols, opts, rules)
+}
 
-    // Split the body into chunks on line boundaries and parse them in parallel; each chunk
-    // knows its first line number so errors point at the right place.
+/// Parses the data rows in parallel chunks; each chunk knows its first line number so errors
+/// point at the right place.
+fn parse_body(path: &Path, body: &str, first_line: usize, cols: &Columns) -> Result<Vec<Row>> {
     let chunk_target = (body.len() / (4 * rayon::current_num_threads().max(1))).max(1 << 16);
     let mut chunks: Vec<(usize, &str)> = Vec::new();
     let mut start = 0;
-    let mut line_no = 2;
+    let mut line_no = first_line;
     while start < body.len() {
         let mut end = (start + chunk_target).min(body.len());
         if end < body.len() {
@@ -305,16 +862,24 @@ pub fn parse_csv(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<PointC
         line_no += chunk.bytes().filter(|&b| b == b'\n').count();
         start = end;
     }
+    let parser = RowParser {
+        path,
+        cols,
+        count: cols.names.len(),
+    };
     let parsed: Vec<Vec<Row>> = chunks
         .par_iter()
         .map(|&(first, chunk)| {
             let mut rows = Vec::with_capacity(chunk.len() / 40);
+            let mut fields = Vec::with_capacity(parser.count);
             for (k, line) in chunk.split('\n').enumerate() {
                 let line = line.trim_end_matches('\r');
-                if line.trim().is_empty() {
+                let lead = line.trim_start();
+                // blank lines, and comments in the formats that write them
+                if lead.is_empty() || lead.starts_with('#') || lead.starts_with("***") {
                     continue;
                 }
-                rows.push(parse_row(path, first + k, line, &cols)?);
+                rows.push(parser.row(first + k, line, &mut fields)?);
             }
             Ok(rows)
         })
@@ -323,26 +888,114 @@ pub fn parse_csv(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<PointC
         .collect::<Vec<Result<_>>>()
         .into_iter()
         .collect::<Result<_>>()?;
-    let rows: Vec<Row> = parsed.into_iter().flatten().collect();
-    if rows.is_empty() {
-        return Err(IngestError::format(
-            path,
-            "header only: the file has no data rows",
-        ));
-    }
+    Ok(parsed.into_iter().flatten().collect())
+}
 
+/// The median of `v` (which it reorders); NaN when empty.
+pub(crate) fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mid = v.len() / 2;
+    *v.select_nth_unstable_by(mid, f64::total_cmp).1
+}
+
+/// The error for a correlated row with a non-finite coordinate, naming the column at fault.
+fn non_finite(
+    path: &Path,
+    text: &str,
+    cols: &Columns,
+    r: &Row,
+    axis: usize,
+    displacement: bool,
+) -> IngestError {
+    let c = match (displacement, cols.displacement) {
+        (true, Some(d)) => d[axis],
+        _ => cols.xyz[axis],
+    };
+    let line = nth_line(text, r.line);
+    let mut fields = Vec::new();
+    cols.delim.split(line, &mut fields);
+    let value = fields
+        .get(c.index)
+        .and_then(|f| parse_number(f.trim().trim_matches('"').trim(), cols.decimal_comma))
+        .unwrap_or(f64::NAN);
+    let why = if cols.sigma.is_some() {
+        format!(
+            "on a point whose sigma ({}) says it correlated",
+            num(r.sigma)
+        )
+    } else {
+        "on a valid point".to_string()
+    };
+    let converted = if value.is_finite() {
+        " (not finite in mm, with any displacement added)"
+    } else {
+        ""
+    };
+    text_err(
+        path,
+        r.line,
+        column_of(line, cols.delim, c.index),
+        format!(
+            "column \"{}\" is {} {why}{converted}",
+            excerpt(&cols.names[c.index]),
+            num(value)
+        ),
+    )
+}
+
+/// The plausible heights `[lo, hi]` for these rows, and where they come from.
+fn z_bounds(range: ZRange, rows: &[&Row]) -> (f64, f64, String) {
+    match range {
+        ZRange::Within([lo, hi]) => (
+            lo,
+            hi,
+            format!("files.plausible_z_mm = [{}, {}]", num(lo), num(hi)),
+        ),
+        ZRange::AboutMedian(half) => {
+            let mut z: Vec<f64> = rows.iter().map(|r| r.z).collect();
+            let m = median(&mut z);
+            (
+                m - half,
+                m + half,
+                format!("the median height {} mm +- {} mm", num(m), num(half)),
+            )
+        }
+    }
+}
+
+/// Applies the checks that need every row: duplicates, the region, plausible heights.
+fn collect(
+    path: &Path,
+    text: &str,
+    rows: &[Row],
+    cols: &Columns,
+    opts: &ReadOptions,
+    rules: &PointRules,
+) -> Result<PointCloud> {
     let mut cloud = PointCloud {
         rows: rows.len(),
-        pixel: cols.pixel.map(|_| Vec::with_capacity(rows.len())),
+        format: cols.spec.format,
         ..PointCloud::default()
     };
-    cloud.xy.reserve(rows.len());
-    cloud.z.reserve(rows.len());
+    let field_col = |line: usize, k: usize| column_of(nth_line(text, line), cols.delim, k);
+    let mut kept: Vec<&Row> = Vec::with_capacity(rows.len());
     let mut first_line: HashMap<(u64, u64), usize> = HashMap::with_capacity(rows.len());
-    for r in &rows {
-        if !r.correlated {
-            cloud.uncorrelated += 1;
-            continue;
+    for r in rows {
+        match r.state {
+            State::Invalid => {
+                cloud.uncorrelated += 1;
+                continue;
+            }
+            State::NonFinite { axis, displacement } => {
+                if rules.outliers == OutlierPolicy::Drop {
+                    cloud.outliers += 1;
+                    continue;
+                }
+                return Err(non_finite(path, text, cols, r, axis, displacement));
+            }
+            State::Correlated => {}
         }
         if let Some(prev) = first_line.insert((r.x.to_bits(), r.y.to_bits()), r.line) {
             return Err(text_err(
@@ -351,7 +1004,8 @@ pub fn parse_csv(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<PointC
                 1,
                 format!(
                     "duplicate point: X = {}, Y = {} was already given on line {prev}",
-                    r.x, r.y
+                    num(r.x),
+                    num(r.y)
                 ),
             ));
         }
@@ -361,18 +1015,50 @@ pub fn parse_csv(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<PointC
             cloud.outside += 1;
             continue;
         }
+        kept.push(r);
+    }
+    let (lo, hi, about) = z_bounds(rules.z_range, &kept);
+    cloud.xy.reserve(kept.len());
+    cloud.z.reserve(kept.len());
+    cloud.sigma.reserve(kept.len());
+    let mut pixel = cols.pixel.map(|_| Vec::with_capacity(kept.len()));
+    for r in kept {
+        if !(r.z >= lo && r.z <= hi) {
+            if rules.outliers == OutlierPolicy::Drop {
+                cloud.outliers += 1;
+                continue;
+            }
+            return Err(text_err(
+                path,
+                r.line,
+                field_col(r.line, cols.xyz[2].index),
+                format!(
+                    "Z = {} mm is outside the plausible heights [{}, {}] mm ({about}); not a surface point: fix the export, set files.plausible_z_mm, or files.outliers = \"drop\" to drop such points",
+                    num(r.z),
+                    num(lo),
+                    num(hi)
+                ),
+            ));
+        }
         cloud.xy.push([r.x, r.y]);
         cloud.z.push(r.z);
-        if let Some(p) = cloud.pixel.as_mut() {
+        cloud.sigma.push(r.sigma);
+        if let Some(p) = pixel.as_mut() {
             p.push([r.px, r.py]);
         }
     }
+    cloud.pixel = pixel;
     if cloud.uncorrelated == cloud.rows {
         return Err(IngestError::format(
             path,
             format!(
-                "no correlated points: all {} rows have sigma < 0 (or NaN)",
-                cloud.rows
+                "no correlated points: all {} rows are flagged as not correlated ({})",
+                cloud.rows,
+                if cols.spec.nan_is_invalid {
+                    "NaN coordinates"
+                } else {
+                    "sigma < 0 or NaN"
+                }
             ),
         ));
     }
@@ -380,9 +1066,10 @@ pub fn parse_csv(path: &Path, bytes: &[u8], opts: &ReadOptions) -> Result<PointC
         return Err(IngestError::format(
             path,
             format!(
-                "only {} correlated points inside the region of interest ({} outside it); check the manifest's region",
+                "only {} correlated points inside the region of interest ({} outside it, {} dropped as outliers); check the manifest's region",
                 cloud.xy.len(),
-                cloud.outside
+                cloud.outside,
+                cloud.outliers
             ),
         ));
     }
@@ -411,6 +1098,56 @@ mod tests {
                         0.02,32,1.5,0.01,2.75,30\n\
                         0.03,27,1.75,-1,0,35\n\
                         0.04,32,1.75,0.02,2.75,35\n";
+
+    #[test]
+    fn numbers_print_like_percent_g() {
+        for (v, want) in [
+            (1e308, "1e308"),
+            (-4.42238e-05, "-4.42238e-5"),
+            (0.01, "0.01"),
+            (2.5, "2.5"),
+            (-0.0001, "-0.0001"),
+            (0.00001, "1e-5"),
+            (123456.7, "123457"),
+            (999999.7, "1e6"),
+            (1234567.0, "1.23457e6"),
+            (0.0, "0"),
+            (f64::NAN, "NaN"),
+            (f64::NEG_INFINITY, "-inf"),
+        ] {
+            assert_eq!(num(v), want, "{v:e}");
+        }
+    }
+
+    #[test]
+    fn header_names_units_and_separators() {
+        assert_eq!(split_name(" \"X [mm]\""), ("X", Some("mm")));
+        assert_eq!(split_name("\"sigma [pixel]\" "), ("sigma", Some("pixel")));
+        assert_eq!(split_name(" x_undef [mm]"), ("x_undef", Some("mm")));
+        assert_eq!(split_name("Z (um)"), ("Z", Some("um")));
+        assert_eq!(split_name("[mm]"), ("[mm]", None));
+        assert_eq!(split_name("\"Z\""), ("Z", None));
+        assert_eq!(Delim::detect(" \"X\",  \"Y\",  \"Z\""), Delim::Char(','));
+        assert_eq!(Delim::detect("\"X\";\"Y\";\"Z\""), Delim::Char(';'));
+        assert_eq!(Delim::detect("X\tY\tZ"), Delim::Char('\t'));
+        assert_eq!(Delim::detect("SUBSET_ID COORDINATE_X"), Delim::Space);
+        assert_eq!(Delim::Space.field_start("  a  bb c", 1), 5);
+        assert_eq!(Delim::Space.field_start("  a  bb c", 3), 9);
+        assert_eq!(Delim::Char(';').field_start("a;b;c", 2), 4);
+        assert_eq!(column_of("é,b", Delim::Char(','), 1), 3);
+    }
+
+    #[test]
+    fn text_decoding() {
+        let p = Path::new("t.csv");
+        assert_eq!(decode(p, b"a\rb\r").unwrap(), "a\nb\n");
+        assert_eq!(decode(p, b"a\r\nb").unwrap(), "a\r\nb");
+        assert_eq!(decode(p, b"Z [\xb5m]").unwrap(), "Z [\u{b5}m]");
+        let e = decode(p, b"II*\0\x08\0\0\0\x10\0\x01\x02\x03\x04\x05\x06\x07\x08")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e, "t.csv: binary data (NUL bytes), not a text export");
+    }
 
     #[test]
     fn columns_by_name_and_sigma_drops() {
