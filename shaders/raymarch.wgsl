@@ -1,8 +1,8 @@
 // Front-to-back emission-absorption ray marching through a quantised build volume, with
 // empty-space skipping on a grid of occupied bricks (3-D DDA) or over a BVH of occupied
-// boxes. Mirrors engine/src/cpu.rs line by line; change both together.
+// boxes. Mirrors engine/src/render/cpu.rs line by line; change both together.
 
-// Pipeline constants, set from the frame's flags (engine/src/gpu.rs). Software adapters run
+// Pipeline constants, set from the frame's flags (engine/src/render/gpu.rs). Software adapters run
 // both sides of a branch under a lane mask, so features a frame does not use are compiled
 // out rather than branched around.
 override MODE: u32 = 0u;        // 0 composite, 1 MIP, 2 MinIP
@@ -11,7 +11,7 @@ override GEOMETRY: bool = false;
 override CLIP: bool = false;
 override JITTER: bool = false;
 
-// Keep in sync with RayParams in engine/src/scene.rs.
+// Keep in sync with RayParams in engine/src/render/scene.rs.
 struct Params {
     cam_origin: vec4<f32>,
     cam_right: vec4<f32>,
@@ -29,7 +29,7 @@ struct Params {
     grid: vec4<u32>,
 }
 
-// Keep in sync with GpuNode / GpuBox in engine/src/scene.rs.
+// Keep in sync with GpuNode / GpuBox in engine/src/render/scene.rs.
 struct Node {
     min: vec3<f32>,
     count: u32,

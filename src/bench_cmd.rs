@@ -3,10 +3,10 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use stereoct_ingest::formats::vic3d::{self, ReadOptions};
 use stereoct_ingest::pipeline::{self, IngestOptions};
-use stereoct_ingest::resample::{self, Interp, ResampleParams};
+use stereoct_ingest::surface::resample::{self, Interp, ResampleParams};
 use stereoct_ingest::synth::{self, SurfaceFormat, SynthParams};
-use stereoct_ingest::vic3d::{self, ReadOptions};
 use stereoct_ingest::{Limits, Manifest};
 
 use crate::CmdResult;

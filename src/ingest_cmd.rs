@@ -5,8 +5,8 @@ use std::path::PathBuf;
 use clap::ValueEnum;
 use serde_json::{Value, json};
 use stereoct_ingest::pipeline::{self, IngestOptions};
-use stereoct_ingest::resample::Interp;
 use stereoct_ingest::store::{Channel, Store};
+use stereoct_ingest::surface::resample::Interp;
 
 use crate::{CmdResult, Failure, progress};
 

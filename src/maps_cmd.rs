@@ -3,8 +3,8 @@
 use std::path::PathBuf;
 
 use serde_json::json;
-use stereoct_engine::colormap::Colormap;
-use stereoct_engine::maps::{self, MapOptions};
+use stereoct_engine::figures::colormap::Colormap;
+use stereoct_engine::figures::maps::{self, MapOptions};
 use stereoct_ingest::Manifest;
 use stereoct_ingest::store::Channel;
 

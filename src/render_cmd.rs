@@ -6,10 +6,10 @@ use std::time::Instant;
 
 use clap::ValueEnum;
 use serde_json::json;
-use stereoct_engine::colormap::Colormap;
+use stereoct_engine::figures::colormap::Colormap;
+use stereoct_engine::render::scene::{CameraSpec, Projection, Skipping};
+use stereoct_engine::render::tf::Mode;
 use stereoct_engine::render::{self, Backend, FrameInfo, Marcher, Preset, RenderSpec};
-use stereoct_engine::scene::{CameraSpec, Projection, Skipping};
-use stereoct_engine::tf::Mode;
 use stereoct_ingest::Manifest;
 use stereoct_ingest::store::Store;
 
@@ -438,7 +438,7 @@ fn round_robin<E>(
 struct BenchCase {
     preset: Preset,
     skipping: Skipping,
-    scene: stereoct_engine::scene::Scene,
+    scene: stereoct_engine::render::scene::Scene,
 }
 
 fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use stereoct_engine::stats;
+use stereoct_engine::analysis::stats;
 
 use crate::CmdResult;
 

@@ -8,13 +8,13 @@
 use std::path::{Path, PathBuf};
 
 use serde_json::Value;
+use stereoct_ingest::formats::tiffio;
+use stereoct_ingest::formats::vic3d::{
+    self, Coordinates, OutlierPolicy, PointCloud, PointFormat, PointRules, ReadOptions, ZRange,
+};
 use stereoct_ingest::pipeline::{IngestOptions, ingest};
 use stereoct_ingest::store::{Channel, Store};
 use stereoct_ingest::synth::{self, SynthParams};
-use stereoct_ingest::tiffio;
-use stereoct_ingest::vic3d::{
-    self, Coordinates, OutlierPolicy, PointCloud, PointFormat, PointRules, ReadOptions, ZRange,
-};
 use stereoct_ingest::{Limits, Manifest, Map2};
 
 mod common;

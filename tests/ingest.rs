@@ -5,10 +5,10 @@
 
 use std::path::Path;
 
+use stereoct_ingest::formats::tiffio;
 use stereoct_ingest::pipeline::{IngestOptions, ingest};
 use stereoct_ingest::store::{Channel, Store};
 use stereoct_ingest::synth::{self, SurfaceFormat, SynthParams};
-use stereoct_ingest::tiffio;
 use stereoct_ingest::{Limits, Manifest, Map2};
 
 mod common;

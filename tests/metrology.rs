@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use serde_json::{Value, json};
-use stereoct_engine::colormap::Colormap;
-use stereoct_engine::maps::{self, MapOptions};
+use stereoct_engine::figures::colormap::Colormap;
+use stereoct_engine::figures::maps::{self, MapOptions};
 use stereoct_ingest::store::{Channel, LayerData, Store, StoreHeader};
 use stereoct_ingest::uncertainty::{
     self, ConvolutionParams, FIGURE_2_8_DROPS, PlatformDropParams, StereoSetup, Uncertainty,

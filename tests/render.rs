@@ -8,7 +8,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use stereoct_engine::compare;
+use stereoct_engine::figures::compare;
 use stereoct_engine::render::{self, Backend, FrameInfo, Marcher, Preset, RenderSpec};
 use stereoct_ingest::pipeline::{IngestOptions, ingest};
 use stereoct_ingest::store::Store;

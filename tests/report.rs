@@ -10,13 +10,13 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 use serde_json::Value;
-use stereoct_engine::detect::{self, DetectParams, Detection, Flag, Kind};
+use stereoct_engine::analysis::detect::{self, DetectParams, Detection, Flag, Kind};
+use stereoct_engine::analysis::stats;
 use stereoct_engine::render::Marcher;
 use stereoct_engine::report::{self, ReportOptions};
-use stereoct_engine::stats;
-use stereoct_ingest::metrics::{self, Below};
 use stereoct_ingest::pipeline::{IngestOptions, ingest};
 use stereoct_ingest::store::{LayerData, Store, StoreHeader};
+use stereoct_ingest::surface::metrics::{self, Below};
 use stereoct_ingest::synth::{self, Preset, SurfaceFormat, SynthParams};
 use stereoct_ingest::{Grid, Map2, Mask2};
 

@@ -8,9 +8,9 @@ use std::path::Path;
 mod common;
 use common::all_bytes;
 
+use stereoct_ingest::formats::tiffio;
+use stereoct_ingest::formats::vic3d::{self, ReadOptions};
 use stereoct_ingest::synth::{self, SynthParams};
-use stereoct_ingest::tiffio;
-use stereoct_ingest::vic3d::{self, ReadOptions};
 use stereoct_ingest::{Grid, Limits, Manifest, Map2};
 
 const LAYERS: u32 = 8;

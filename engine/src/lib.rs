@@ -1,21 +1,17 @@
-//! stereoct-engine: build volumes -> images and files.
+//! stereoct-engine: the store -> images, numbers and files for reviewers.
 //!
-//! Transfer functions and colormaps, the wgpu offscreen raymarcher with its CPU reference,
-//! annotations, and exports for the tools reviewers already use.
+//! - [`render`]: transfer functions, scenes, the wgpu raymarcher and its CPU reference (the
+//!   oracle every GPU test compares against), turned into annotated images.
+//! - [`figures`]: colormaps, drawing primitives, annotations, layer maps and plots.
+//! - [`analysis`]: per-layer statistics and the anomaly detectors.
+//! - [`report`]: the self-contained HTML build report (uses all of the above).
+//! - [`export`]: Drishti, VTK, NRRD, ImageJ TIFF and raw writers.
+//!
+//! It reads builds only through `stereoct_ingest::store` and never writes a store. The GPU
+//! dependency (wgpu) lives here and nowhere else; analysis, figures and exports do not use it.
 
-pub mod annotate;
-pub mod colormap;
-pub mod compare;
-pub mod cpu;
-pub mod detect;
+pub mod analysis;
 pub mod export;
-pub mod gpu;
-pub mod maps;
-pub mod plot;
-pub mod png;
+pub mod figures;
 pub mod render;
 pub mod report;
-pub mod scene;
-pub mod stats;
-pub mod tf;
-pub mod volume;

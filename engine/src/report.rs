@@ -24,13 +24,13 @@ use std::path::{Path, PathBuf};
 use stereoct_ingest::Manifest;
 use stereoct_ingest::store::{Channel, Store, StoreError};
 
-use crate::annotate::Canvas;
-use crate::detect::{self, DetectParams, Detection, Kind};
+use crate::analysis::detect::{self, DetectParams, Detection, Kind};
+use crate::analysis::stats::{self, BuildStats, Summary};
 use crate::export::stage;
-use crate::maps::{self, MapError, MapOptions};
-use crate::plot::{self, Marker, MmToPx, PlotError};
+use crate::figures::annotate::Canvas;
+use crate::figures::maps::{self, MapError, MapOptions};
+use crate::figures::plot::{self, Marker, MmToPx, PlotError};
 use crate::render::{self, FrameInfo, Marcher, Preset, RenderError, RenderSpec};
-use crate::stats::{self, BuildStats, Summary};
 
 /// Why the report could not be written. Every message names the file or store.
 #[derive(Debug, thiserror::Error)]
@@ -263,8 +263,8 @@ fn draw_layer_flags(img: &mut maps::MapImage, store: &Store, det: &Detection, la
                     ([plot_rect.x0, y], [plot_rect.x0 + len, y]),
                     ([plot_rect.x1 - len, y], [plot_rect.x1, y]),
                 ] {
-                    crate::annotate::line(&mut c, a, b, w + 2.0, [255, 255, 255, 220]);
-                    crate::annotate::line(&mut c, a, b, w, color);
+                    crate::figures::annotate::line(&mut c, a, b, w + 2.0, [255, 255, 255, 220]);
+                    crate::figures::annotate::line(&mut c, a, b, w, color);
                 }
             } else {
                 let x = at.px(f.x_mm);
@@ -272,8 +272,8 @@ fn draw_layer_flags(img: &mut maps::MapImage, store: &Store, det: &Detection, la
                     ([x, plot_rect.y0], [x, plot_rect.y0 + len]),
                     ([x, plot_rect.y1 - len], [x, plot_rect.y1]),
                 ] {
-                    crate::annotate::line(&mut c, a, b, w + 2.0, [255, 255, 255, 220]);
-                    crate::annotate::line(&mut c, a, b, w, color);
+                    crate::figures::annotate::line(&mut c, a, b, w + 2.0, [255, 255, 255, 220]);
+                    crate::figures::annotate::line(&mut c, a, b, w, color);
                 }
             }
             if f.kind == Kind::Streak {

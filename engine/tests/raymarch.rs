@@ -5,11 +5,13 @@
 
 #![allow(clippy::unwrap_used)]
 
-use stereoct_engine::cpu;
-use stereoct_engine::gpu::GpuContext;
-use stereoct_engine::scene::{CameraSpec, FLAG_GRID, Projection, Scene, SceneSpec, Skipping};
-use stereoct_engine::tf::{Mode, TfPoint, TransferSpec, sigma_from_opacity};
-use stereoct_engine::volume::{Packed, Quantizer, Volume};
+use stereoct_engine::render::cpu;
+use stereoct_engine::render::gpu::GpuContext;
+use stereoct_engine::render::scene::{
+    CameraSpec, FLAG_GRID, Projection, Scene, SceneSpec, Skipping,
+};
+use stereoct_engine::render::tf::{Mode, TfPoint, TransferSpec, sigma_from_opacity};
+use stereoct_engine::render::volume::{Packed, Quantizer, Volume};
 
 fn volume(dims: [usize; 3], f: impl Fn(usize, usize, usize) -> f32) -> Volume {
     let mut values = Vec::with_capacity(dims[0] * dims[1] * dims[2]);
@@ -377,7 +379,7 @@ fn mip_and_minip_pick_the_extremes(m: &Marcher) {
     let vals = [0.05f32, 0.15, 0.1, -0.12];
     let v = volume([10, 10, 4], |_, _, k| vals[k]);
     let tf = TransferSpec {
-        colormap: stereoct_engine::colormap::Colormap::Grayscale,
+        colormap: stereoct_engine::figures::colormap::Colormap::Grayscale,
         ..TransferSpec::default()
     };
     let mut s = spec(40, 40, top());
@@ -425,7 +427,7 @@ fn gpu_matches_the_cpu_reference() {
     let (c, gp) = (cpu::render(&scene, &packed), g.render(&scene, &packed));
     let to8 = |img: &[[f32; 3]]| stereoct_engine_rgba(img);
     let dir = std::env::temp_dir().join("stereoct-test-failures");
-    let r = stereoct_engine::compare::check(
+    let r = stereoct_engine::figures::compare::check(
         &to8(&c),
         &to8(&gp),
         256,
@@ -463,14 +465,14 @@ fn shaders_validate_with_naga() {
     }
     assert!(checked >= 1, "no shaders found");
     assert_eq!(
-        stereoct_engine::gpu::RAYMARCH_WGSL,
+        stereoct_engine::render::gpu::RAYMARCH_WGSL,
         include_str!("../../shaders/raymarch.wgsl")
     );
 }
 
 #[test]
 fn shader_struct_offsets_match_rust() {
-    let src = stereoct_engine::gpu::RAYMARCH_WGSL;
+    let src = stereoct_engine::render::gpu::RAYMARCH_WGSL;
     let module = naga::front::wgsl::parse_str(src).unwrap();
     let mut layouter = naga::proc::Layouter::default();
     layouter.update(module.to_ctx()).unwrap();
@@ -498,7 +500,7 @@ fn shader_struct_offsets_match_rust() {
         }
     };
     use std::mem::{offset_of, size_of};
-    use stereoct_engine::scene::{GpuBox, GpuNode, RayParams};
+    use stereoct_engine::render::scene::{GpuBox, GpuNode, RayParams};
     check(
         "Params",
         size_of::<RayParams>(),

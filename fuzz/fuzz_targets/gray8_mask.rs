@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use libfuzzer_sys::fuzz_target;
-use stereoct_ingest::{Grid, Limits, tiffio};
+use stereoct_ingest::{Grid, Limits, formats::tiffio};
 
 fuzz_target!(|data: &[u8]| {
     // The readers pick the decoder by extension; follow the bytes so mutations of either kind

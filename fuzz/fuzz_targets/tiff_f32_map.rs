@@ -5,7 +5,7 @@ use std::io::Cursor;
 use std::path::Path;
 
 use libfuzzer_sys::fuzz_target;
-use stereoct_ingest::{Grid, Limits, tiffio};
+use stereoct_ingest::{Grid, Limits, formats::tiffio};
 
 fuzz_target!(|data: &[u8]| {
     // The reader refuses a map that is not on the grid before decoding it, so take the grid

@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use libfuzzer_sys::fuzz_target;
-use stereoct_ingest::vic3d::{ReadOptions, parse_csv};
+use stereoct_ingest::formats::vic3d::{ReadOptions, parse_csv};
 
 fuzz_target!(|data: &[u8]| {
     // A region crop as the pipeline asks for it, so the crop branch is exercised too.

@@ -1,22 +1,24 @@
-//! stereoct-ingest: files -> build volumes.
+//! stereoct-ingest: the files a build produces -> the build-volume store.
 //!
-//! Reads the per-layer stereo measurements a build produces (Vic-3D point clouds or gridded
-//! height maps, plus registered geometry), resamples them onto one regular grid, computes the
-//! build variance metrics and writes the OME-Zarr build-volume store. No GPU code lives here.
+//! - [`manifest`]: the build description (`build.toml`): grid, files, calibration.
+//! - [`formats`]: readers of point clouds (Vic-3D, DICe, ARAMIS), height maps and images.
+//! - [`surface`]: the grid, resampling scattered points onto it, the build variance metrics.
+//! - [`pipeline`]: one ingest run, input files to stored layers.
+//! - [`store`]: the OME-Zarr store: one writer, crash-safe appends, checked chunks.
+//! - [`synth`]: synthetic builds with their truth; [`uncertainty`]: the z uncertainty budget.
+//!
+//! No GPU code and no rendering live here, so the stereo front end and tools that only
+//! read or write stores do not pay for them.
 
 pub mod error;
-pub mod grid;
+pub mod formats;
 pub mod manifest;
-pub mod metrics;
-mod outliers;
 pub mod pipeline;
-pub mod resample;
 pub mod store;
+pub mod surface;
 pub mod synth;
-pub mod tiffio;
 pub mod uncertainty;
-pub mod vic3d;
 
 pub use error::{IngestError, Limits, Result};
-pub use grid::{Grid, Map2, Mask2};
 pub use manifest::Manifest;
+pub use surface::grid::{Grid, Map2, Mask2};

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::Grid;
 use crate::error::{IngestError, Result};
-use crate::vic3d::{PointRules, ZRange};
+use crate::formats::vic3d::{PointRules, ZRange};
 
 /// The manifest format this version reads and writes.
 pub const MANIFEST_VERSION: u32 = 1;
@@ -355,8 +355,8 @@ impl Manifest {
         {
             return bad(format!(
                 "files.plausible_z_mm must be [lo, hi] in mm with lo < hi, both within +-1e6, got [{}, {}]",
-                crate::vic3d::num(lo),
-                crate::vic3d::num(hi)
+                crate::formats::vic3d::num(lo),
+                crate::formats::vic3d::num(hi)
             ));
         }
         Ok(())

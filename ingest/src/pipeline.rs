@@ -12,15 +12,15 @@ use serde_json::{Value, json};
 use sha2::{Digest, Sha256};
 
 use crate::error::{IngestError, Limits, Result};
+use crate::formats::outliers;
+use crate::formats::tiffio;
+use crate::formats::vic3d::{self, PointRules, ReadOptions, ZRange};
 use crate::manifest::{Manifest, OutlierPolicy, SpikePolicy};
-use crate::metrics::{self, Below};
-use crate::outliers;
-use crate::resample::{self, Interp, ResampleParams};
 use crate::store::{
     self, Channel, LayerData, Presence, Rewrite, Store, StoreError, StoreHeader, WriteLock,
 };
-use crate::tiffio;
-use crate::vic3d::{self, PointRules, ReadOptions, ZRange};
+use crate::surface::metrics::{self, Below};
+use crate::surface::resample::{self, Interp, ResampleParams};
 use crate::{Map2, Mask2};
 
 /// How to ingest.

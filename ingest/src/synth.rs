@@ -15,10 +15,10 @@ use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::error::{IngestError, Result};
+use crate::formats::tiffio;
 use crate::manifest::{
     Axis, Calibration, Files, MANIFEST_VERSION, Manifest, Region, Sign, Spread, SpreadRule,
 };
-use crate::tiffio;
 use crate::{Grid, Map2};
 
 /// Camera pixel pitch on the platform (mm): 48 um/px with 35 mm lenses at ~600 mm.

@@ -28,8 +28,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::grid::Map2;
 use crate::manifest::Calibration;
+use crate::surface::grid::Map2;
 
 /// The sub-pixel interpolation error the dissertation assumes: 1/16 px, quoted as 0.063 px.
 pub const DEFAULT_INTERPOLATION_ERROR_PX: f64 = 0.063;

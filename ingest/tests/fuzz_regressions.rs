@@ -7,8 +7,8 @@
 
 use std::path::{Path, PathBuf};
 
-use stereoct_ingest::vic3d::{self, PointCloud, ReadOptions};
-use stereoct_ingest::{Grid, IngestError, Limits, Manifest, tiffio};
+use stereoct_ingest::formats::vic3d::{self, PointCloud, ReadOptions};
+use stereoct_ingest::{Grid, IngestError, Limits, Manifest, formats::tiffio};
 
 /// What a reader gave back, kept for the outcome checks.
 #[derive(Debug)]

@@ -6,7 +6,7 @@
 use stereoct_ingest::pipeline::{IngestOptions, ingest, otsu_threshold};
 use stereoct_ingest::store::Store;
 use stereoct_ingest::synth::{self, SynthParams};
-use stereoct_ingest::{Limits, tiffio};
+use stereoct_ingest::{Limits, formats::tiffio};
 
 /// Grey values with `count` pixels at each `level`, and a few NaN (no data) mixed in.
 fn pixels(levels: &[(u8, usize)]) -> Vec<f32> {

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Reference timing and accuracy of scipy's cubic griddata for ingest/src/resample.rs.
+"""Reference timing and accuracy of scipy's cubic griddata for ingest/src/surface/resample.rs.
 
 Two ways to get the points:
 

@@ -62,7 +62,7 @@ use zarrs::array::codec::{Crc32cCodec, GzipCodec};
 use zarrs::array::{Array, ArrayBuilder, CodecOptions, Element, data_type};
 use zarrs::config::global_config;
 
-use crate::grid::{Grid, Map2, Mask2};
+use crate::surface::grid::{Grid, Map2, Mask2};
 use fsio::AtomicFsStore;
 pub use lock::{LockHolder, WriteLock};
 

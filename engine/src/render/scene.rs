@@ -9,8 +9,8 @@ use obvhs::aabb::Aabb;
 use obvhs::{BvhBuildParams, bvh2::builder::build_bvh2};
 use serde::{Deserialize, Serialize};
 
-use crate::tf::{LUT_LEN, Mode, lut_index};
-use crate::volume::{NO_DATA, Packed};
+use crate::render::tf::{LUT_LEN, Mode, lut_index};
+use crate::render::volume::{NO_DATA, Packed};
 
 /// Bricks of the skipping grid, in voxels (x, y, z); keep in sync with `BRICK` in the
 /// shader. 0.96 x 0.96 x 0.24 mm at 240 x 240 x 60 um voxels: on the sample build small

@@ -1,18 +1,23 @@
 //! A render, end to end: the spec (presets, a TOML file, overrides) -> the volume from the
 //! store -> the scene -> GPU or CPU march -> annotated RGBA image.
 
+pub mod cpu;
+pub mod gpu;
+pub mod scene;
+pub mod tf;
+pub mod volume;
+
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 use stereoct_ingest::store::{Channel, Store, StoreError};
 
-use crate::annotate::{self, Annotation, Canvas, ColorBar};
-use crate::colormap::Colormap;
-use crate::cpu;
-use crate::gpu::{GpuContext, GpuError};
-use crate::scene::{CameraSpec, Scene, SceneSpec, Skipping};
-use crate::tf::{Mode, TransferSpec, lut_index};
-use crate::volume::{Packed, Quantizer, Volume};
+use self::gpu::{GpuContext, GpuError};
+use self::scene::{CameraSpec, Scene, SceneSpec, Skipping};
+use self::tf::{Mode, TransferSpec, lut_index};
+use self::volume::{Packed, Quantizer, Volume};
+use crate::figures::annotate::{self, Annotation, Canvas, ColorBar};
+use crate::figures::colormap::Colormap;
 
 /// The figures of chapter 4 as starting points.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -494,7 +499,7 @@ pub fn scene_for(
 ) -> Scene {
     let lut = spec.transfer.lut(&quant);
     let geo_sigma =
-        crate::tf::sigma_from_opacity(spec.geometry.opacity, spec.transfer.opacity_ref_mm);
+        crate::render::tf::sigma_from_opacity(spec.geometry.opacity, spec.transfer.opacity_ref_mm);
     Scene::build(
         packed,
         volume.box_min_mm,
@@ -690,7 +695,8 @@ pub fn annotate_frame(
         title,
         subtitle,
         colorbar,
-        scale_bar_mm_per_px: (spec.camera.projection == crate::scene::Projection::Orthographic)
+        scale_bar_mm_per_px: (spec.camera.projection
+            == crate::render::scene::Projection::Orthographic)
             .then_some(prepared.scene.framing.mm_per_px),
         triad: Some(axes),
         spread,
@@ -812,7 +818,7 @@ pub fn save_png(frame: &Frame, path: &Path) -> Result<(), RenderError> {
         path: path.display().to_string(),
         msg,
     };
-    crate::png::write_rgba(path, frame.width, frame.height, &frame.rgba).map_err(out_err)
+    crate::figures::png::write_rgba(path, frame.width, frame.height, &frame.rgba).map_err(out_err)
 }
 
 #[cfg(test)]

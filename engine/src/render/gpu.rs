@@ -7,10 +7,10 @@ use std::time::Duration;
 
 use wgpu::util::DeviceExt;
 
-use crate::scene::{FLAG_GEOMETRY, FLAG_GRID, FLAG_JITTER, FLAG_SKIP, Scene};
-use crate::volume::Packed;
+use crate::render::scene::{FLAG_GEOMETRY, FLAG_GRID, FLAG_JITTER, FLAG_SKIP, Scene};
+use crate::render::volume::Packed;
 
-pub const RAYMARCH_WGSL: &str = include_str!("../../shaders/raymarch.wgsl");
+pub const RAYMARCH_WGSL: &str = include_str!("../../../shaders/raymarch.wgsl");
 
 #[derive(Debug, thiserror::Error)]
 pub enum GpuError {
@@ -242,7 +242,7 @@ impl GpuContext {
             .clone()
     }
 
-    /// Renders one frame; RGB floats row-major, top row first (as [`crate::cpu::render`]).
+    /// Renders one frame; RGB floats row-major, top row first (as [`crate::render::cpu::render`]).
     pub fn render(&self, scene: &Scene, vol: &Packed) -> Result<Vec<[f32; 3]>, GpuError> {
         let [w, h, ..] = scene.params.image;
         let n_px = (w as u64) * (h as u64);

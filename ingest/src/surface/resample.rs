@@ -30,7 +30,7 @@ use delaunator::{EMPTY, Point, triangulate};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::grid::{Grid, Map2};
+use crate::surface::grid::{Grid, Map2};
 
 /// Nominal pitch of the Vic-3D control points (the correlation step size), mm.
 const CONTROL_PITCH_MM: f64 = 0.240;

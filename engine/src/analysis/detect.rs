@@ -880,7 +880,7 @@ impl Riser {
                     return f32::NAN;
                 }
                 v.sort_unstable_by(f32::total_cmp);
-                crate::stats::percentile_sorted(&v, 75.0) as f32
+                crate::analysis::stats::percentile_sorted(&v, 75.0) as f32
             })
             .collect();
         let change: Vec<f32> = s.iter().zip(&base).map(|(a, b)| a - b).collect();
@@ -1234,7 +1234,7 @@ pub fn detect(
                         return f32::NAN;
                     }
                     v.sort_unstable_by(f32::total_cmp);
-                    crate::stats::percentile_sorted(&v, 75.0) as f32
+                    crate::analysis::stats::percentile_sorted(&v, 75.0) as f32
                 })
                 .collect()
         })

@@ -18,8 +18,8 @@ use serde::{Deserialize, Serialize};
 use stereoct_ingest::store::{Channel, Store, StoreError};
 use stereoct_ingest::{Grid, Manifest, Map2};
 
-use crate::colormap::Colormap;
-use crate::plot::{self, Chart, MapFigure, PlotError, Series, Whiskers};
+use crate::figures::colormap::Colormap;
+use crate::figures::plot::{self, Chart, MapFigure, PlotError, Series, Whiskers};
 
 /// Mean, standard deviation and 1st / 99th percentile of one set of values (um). `None`
 /// where the set is empty (JSON has no NaN).

@@ -15,8 +15,8 @@ use std::path::Path;
 use stereoct_ingest::store::Channel;
 use stereoct_ingest::{Grid, Manifest, Map2};
 
-use crate::annotate::{self, Canvas, Rect};
-use crate::colormap::Colormap;
+use crate::figures::annotate::{self, Canvas, Rect};
+use crate::figures::colormap::Colormap;
 
 /// The two colours of the "no data" checker: a dark and a muted magenta-grey, neither of
 /// which occurs in any of the colormaps.
@@ -194,7 +194,7 @@ impl MapImage {
             path: path.to_path_buf(),
             msg,
         };
-        crate::png::write_rgba(path, self.width, self.height, &self.rgba).map_err(err)
+        crate::figures::png::write_rgba(path, self.width, self.height, &self.rgba).map_err(err)
     }
 }
 

@@ -4,11 +4,11 @@
 
 use rayon::prelude::*;
 
-use crate::scene::{
+use crate::render::scene::{
     BRICK, FLAG_GEOMETRY, FLAG_GRID, FLAG_JITTER, FLAG_SKIP, GpuBox, GpuNode, RayParams, Scene,
 };
-use crate::tf::lut_index;
-use crate::volume::Packed;
+use crate::render::tf::lut_index;
+use crate::render::volume::Packed;
 
 const STACK: usize = 64;
 /// A ray never takes more samples than this (a guard, far above any real volume).

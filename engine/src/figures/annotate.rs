@@ -12,7 +12,7 @@
 use ab_glyph::{Font, FontRef, GlyphId, PxScale, ScaleFont, point};
 
 /// DejaVu Sans 2.37.
-static FONT_BYTES: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+static FONT_BYTES: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
 
 /// Capital height of DejaVu Sans as a fraction of the em (1493 / 2048 font units).
 const CAP_HEIGHT_EM: f32 = 1493.0 / 2048.0;
@@ -1120,7 +1120,7 @@ mod tests {
         let colors = (0..64)
             .map(|i| {
                 let t = i as f32 / 63.0;
-                let c = crate::colormap::Colormap::CoolWarm.sample(t);
+                let c = crate::figures::colormap::Colormap::CoolWarm.sample(t);
                 [c[0], c[1], c[2], 1.0]
             })
             .collect();
@@ -1598,7 +1598,7 @@ mod tests {
                 let (dx, dy) = (x as f32 - 512.0, y as f32 - 400.0);
                 let r = (dx * dx + dy * dy).sqrt() / 300.0;
                 let t = (1.0 - r).clamp(0.0, 1.0);
-                let c = crate::colormap::Colormap::CoolWarm
+                let c = crate::figures::colormap::Colormap::CoolWarm
                     .sample(0.5 + 0.5 * (dx / 300.0).clamp(-1.0, 1.0));
                 let bg = 18.0 + 10.0 * (y as f32 / h as f32);
                 for ch in 0..3 {

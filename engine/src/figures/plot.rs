@@ -1,5 +1,5 @@
 //! Small deterministic charts and 2-D map figures drawn with the annotation primitives
-//! ([`crate::annotate`]): line series, shaded bands, whisker plots, and colour-mapped grid
+//! ([`crate::figures::annotate`]): line series, shaded bands, whisker plots, and colour-mapped grid
 //! maps with markers. Enough for the statistics plots and the report, without a plotting
 //! dependency.
 //!
@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 
 use stereoct_ingest::{Grid, Map2};
 
-use crate::annotate::{self, Canvas};
-use crate::colormap::Colormap;
+use crate::figures::annotate::{self, Canvas};
+use crate::figures::colormap::Colormap;
 
 /// Why a figure could not be written. Every message names the file.
 #[derive(Debug, thiserror::Error)]
@@ -78,7 +78,7 @@ impl Image {
             path: path.to_path_buf(),
             msg,
         };
-        crate::png::write_rgba(path, self.width, self.height, &self.rgba).map_err(enc)
+        crate::figures::png::write_rgba(path, self.width, self.height, &self.rgba).map_err(enc)
     }
 }
 

@@ -3,8 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::colormap::Colormap;
-use crate::volume::Quantizer;
+use crate::figures::colormap::Colormap;
+use crate::render::volume::Quantizer;
 
 /// Entries of the lookup table spanning the quantiser's range (0.39 um apart over the
 /// default 400 um).

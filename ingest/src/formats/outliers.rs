@@ -144,7 +144,7 @@ impl<'a> Neighbours<'a> {
                 (best.is_finite() && best > 0.0).then(|| best.sqrt())
             })
             .collect();
-        let spacing = crate::vic3d::median(&mut nearest);
+        let spacing = crate::formats::vic3d::median(&mut nearest);
         if !(spacing.is_finite() && spacing > 0.0) {
             return None;
         }
@@ -200,7 +200,7 @@ impl<'a> Neighbours<'a> {
         self.pairs(self.b.nx * self.b.ny / 4096, |i, k| {
             dz.push((z[i] - z[k]).abs())
         });
-        let sigma = 1.4826 * crate::vic3d::median(&mut dz);
+        let sigma = 1.4826 * crate::formats::vic3d::median(&mut dz);
         if sigma.is_finite() {
             (JUMP_SIGMAS * sigma).max(MIN_JUMP_MM)
         } else {
@@ -543,9 +543,9 @@ mod tests {
         let (spike_ms, spike_cpu) = time(20, &|| {
             assert!(spikes(&xy, &z).iter().all(|d| !d));
         });
-        let params = crate::resample::ResampleParams::default();
+        let params = crate::surface::resample::ResampleParams::default();
         let (resample_ms, resample_cpu) = time(5, &|| {
-            crate::resample::resample(&xy, &z, &grid, &params).unwrap();
+            crate::surface::resample::resample(&xy, &z, &grid, &params).unwrap();
         });
         println!(
             "{} points: spike filter {spike_ms:.1} ms ({spike_cpu:.1} ms CPU), cubic resampling {resample_ms:.1} ms ({resample_cpu:.1} ms CPU)",
