@@ -403,7 +403,8 @@ fn read_layer(
     })
 }
 
-fn required_files(m: &Manifest, build_dir: &Path, layer: u32) -> Vec<(PathBuf, &'static str)> {
+/// The files layer `layer` is read from, with what each one is.
+pub fn required_files(m: &Manifest, build_dir: &Path, layer: u32) -> Vec<(PathBuf, &'static str)> {
     let f = &m.files;
     let mut v = vec![
         (
@@ -436,13 +437,7 @@ fn store_err(e: StoreError) -> IngestError {
 /// The build's manifest, and the inclusive layer range to ingest, checked against it.
 fn plan(build_dir: &Path, opts: &IngestOptions) -> Result<(Manifest, u32, u32)> {
     let manifest_path = build_dir.join("build.toml");
-    if !manifest_path.exists() {
-        return Err(IngestError::format(
-            &manifest_path,
-            "no build manifest here (a build directory holds build.toml; see README)",
-        ));
-    }
-    let m = Manifest::load(&manifest_path)?;
+    let m = load_manifest(build_dir)?;
     let grid = m.grid();
     let (first, last) = opts.layers.unwrap_or((m.first_layer, m.last_layer));
     if first > last {
@@ -657,56 +652,70 @@ pub fn ingest(
     tick: &(dyn Fn() + Sync),
 ) -> Result<IngestSummary> {
     let (m, first, last) = plan(build_dir, opts)?;
-    let grid = m.grid();
-    let lock = store::lock::acquire(&opts.out, "ingest").map_err(store_err)?;
+    let lock = take_lock(&opts.out, "ingest")?;
+    let (mut store, overwrite) = open_target(&m, opts, lock)?;
+    let summary = ingest_into(&mut store, &m, build_dir, (first, last), opts, tick)?;
+    store.commit(overwrite).map_err(store_err)?;
+    Ok(summary)
+}
+
+/// The build's manifest, with the path it was read from.
+pub fn load_manifest(build_dir: &Path) -> Result<Manifest> {
+    let manifest_path = build_dir.join("build.toml");
+    if !manifest_path.exists() {
+        return Err(IngestError::format(
+            &manifest_path,
+            "no build manifest here (a build directory holds build.toml; see README)",
+        ));
+    }
+    Manifest::load(&manifest_path)
+}
+
+/// The writer lock of `store`, noting a stale one taken over.
+pub fn take_lock(store: &Path, command: &str) -> Result<WriteLock> {
+    let lock = store::lock::acquire(store, command).map_err(store_err)?;
     if let Some(stale) = &lock.took_over {
         eprintln!(
             "note: {}: took over a stale lock of {stale}, whose writer is gone",
-            opts.out.display()
+            store.display()
         );
     }
-    let (mut store, overwrite) = open_target(&m, opts, lock)?;
-    let work = plan_work(&store, &m, first, last)?;
+    Ok(lock)
+}
+
+/// Opens the store at `path` for appending under `lock`, or creates an empty one for the
+/// build `m` (moved into place at once) when there is none. What a killed creation left is
+/// replaced; anything that is not a store is refused.
+pub fn open_or_create(path: &Path, m: &Manifest, lock: WriteLock) -> Result<Store> {
+    let mut opts = IngestOptions::new(path);
+    opts.append = true;
+    let (mut store, overwrite) = open_target(m, &opts, lock)?;
+    store.commit(overwrite).map_err(store_err)?;
+    Ok(store)
+}
+
+/// Ingests layers `range` (inclusive) of the build `m` in `build_dir` into `store`, which
+/// the caller holds open for writing: replaced layers are marked for rewrite first, the
+/// layers above them are recomputed after, and an interrupted rewrite is resumed.
+pub fn ingest_into(
+    store: &mut Store,
+    m: &Manifest,
+    build_dir: &Path,
+    range: (u32, u32),
+    opts: &IngestOptions,
+    tick: &(dyn Fn() + Sync),
+) -> Result<IngestSummary> {
+    let grid = m.grid();
+    let work = plan_work(store, m, range.0, range.1)?;
     let (first, last) = (work.first, work.last);
-    check_inputs(&m, build_dir, first, last)?;
+    check_inputs(m, build_dir, first, last)?;
     let platform = match &m.files.platform {
         Some(p) => tiffio::read_f32_map(&build_dir.join(p), &grid, &opts.limits)?,
         None => Map2::filled(grid.nx, grid.ny, 0.0),
     };
     let start = work.before.first().copied().unwrap_or(first);
-    if start > m.first_layer && !store.layers().contains(&(start - 1)) {
-        let hint = if opts.append {
-            format!("ingest layer {} first", start - 1)
-        } else {
-            format!(
-                "ingest from layer {}, or --append to a store that has it",
-                m.first_layer
-            )
-        };
-        return Err(IngestError::Usage(format!(
-            "layer {start} needs layer {} in the store (thickness and height build on the layer below); {hint}",
-            start - 1
-        )));
-    }
-
-    let replaced: Vec<u32> = store
-        .layers()
-        .iter()
-        .copied()
-        .filter(|l| (first..=last).contains(l))
-        .collect();
-    let mut rewritten: Vec<u32> = work.before.clone();
-    rewritten.extend(&replaced);
-    rewritten.extend(&work.above);
-    if !rewritten.is_empty() {
-        store
-            .begin_rewrite(Rewrite {
-                layers: rewritten,
-                from_inputs: replaced,
-                command: format!("ingest --layers {first}..{last}"),
-            })
-            .map_err(store_err)?;
-    }
+    check_below(store, m, start, opts.append)?;
+    begin_rewrite(store, &work)?;
 
     let params = ResampleParams {
         interp: opts.interp,
@@ -714,7 +723,7 @@ pub fn ingest(
     };
     let drop_mm = m.platform_drop_um / 1000.0;
     let mut summary = IngestSummary {
-        store: opts.out.clone(),
+        store: store.path().to_path_buf(),
         layers_written: Vec::new(),
         layers_recomputed: Vec::new(),
         resumed: work.resumed,
@@ -722,45 +731,99 @@ pub fn ingest(
         points_uncorrelated: 0,
         points_outside_region: 0,
     };
-    let mut below = below_of(&store, &m, &platform, start)?;
-    recompute(&mut store, &work.before, drop_mm, &mut below, &mut summary)?;
+    let mut below = below_of(store, m, &platform, start)?;
+    recompute(store, &work.before, drop_mm, &mut below, &mut summary)?;
     let layers: Vec<u32> = (first..=last).collect();
     for batch in layers.chunks(opts.batch.max(1)) {
         // Collect every result before looking at errors: rayon's short-circuiting collect
         // reports whichever failure finishes first, and the error must not depend on timing.
         let read: Vec<Result<Resampled>> = batch
             .par_iter()
-            .map(|&layer| read_layer(&m, build_dir, layer, &params, &opts.limits))
+            .map(|&layer| read_layer(m, build_dir, layer, &params, &opts.limits))
             .collect();
         let read: Vec<Resampled> = read.into_iter().collect::<Result<_>>()?;
         for r in read {
-            let met = metrics::compute(&r.unfused, &r.fused, &below, drop_mm, r.thickness.as_ref());
-            let data = LayerData {
-                layer: r.layer,
-                unfused: r.unfused,
-                fused: r.fused,
-                thickness: met.thickness,
-                densification: met.densification,
-                fused_thickness: met.fused_thickness,
-                height: met.height,
-                geometry: r.geometry,
-            };
-            store.write_layer(&data, r.provenance).map_err(store_err)?;
-            summary.layers_written.push(r.layer);
-            summary.points_read += r.counts[0];
-            summary.points_uncorrelated += r.counts[1];
-            summary.points_outside_region += r.counts[2];
-            below = Below {
-                fused: data.fused,
-                height: data.height,
-            };
+            below = write_measured(store, r, &below, drop_mm, &mut summary)?;
             tick();
         }
     }
-    recompute(&mut store, &work.above, drop_mm, &mut below, &mut summary)?;
+    recompute(store, &work.above, drop_mm, &mut below, &mut summary)?;
     store.end_rewrite().map_err(store_err)?;
-    store.commit(overwrite).map_err(store_err)?;
     Ok(summary)
+}
+
+/// A layer's metrics need the layer below in the store (or written first in this run).
+fn check_below(store: &Store, m: &Manifest, start: u32, append: bool) -> Result<()> {
+    if start == m.first_layer || store.layers().contains(&(start - 1)) {
+        return Ok(());
+    }
+    let hint = if append {
+        format!("ingest layer {} first", start - 1)
+    } else {
+        format!(
+            "ingest from layer {}, or --append to a store that has it",
+            m.first_layer
+        )
+    };
+    Err(IngestError::Usage(format!(
+        "layer {start} needs layer {} in the store (thickness and height build on the layer below); {hint}",
+        start - 1
+    )))
+}
+
+/// Marks the layers `work` replaces or recomputes in the store's root before any is
+/// written, so an interrupted run is reported and resumed.
+fn begin_rewrite(store: &mut Store, work: &Work) -> Result<()> {
+    let replaced: Vec<u32> = store
+        .layers()
+        .iter()
+        .copied()
+        .filter(|l| (work.first..=work.last).contains(l))
+        .collect();
+    let mut rewritten: Vec<u32> = work.before.clone();
+    rewritten.extend(&replaced);
+    rewritten.extend(&work.above);
+    if rewritten.is_empty() {
+        return Ok(());
+    }
+    store
+        .begin_rewrite(Rewrite {
+            layers: rewritten,
+            from_inputs: replaced,
+            command: format!("ingest --layers {}..{}", work.first, work.last),
+        })
+        .map_err(store_err)
+}
+
+/// Computes the metrics of a layer read from its inputs on `below`, and writes it.
+/// Returns what the next layer builds on.
+fn write_measured(
+    store: &mut Store,
+    r: Resampled,
+    below: &Below,
+    drop_mm: f64,
+    summary: &mut IngestSummary,
+) -> Result<Below> {
+    let met = metrics::compute(&r.unfused, &r.fused, below, drop_mm, r.thickness.as_ref());
+    let data = LayerData {
+        layer: r.layer,
+        unfused: r.unfused,
+        fused: r.fused,
+        thickness: met.thickness,
+        densification: met.densification,
+        fused_thickness: met.fused_thickness,
+        height: met.height,
+        geometry: r.geometry,
+    };
+    store.write_layer(&data, r.provenance).map_err(store_err)?;
+    summary.layers_written.push(r.layer);
+    summary.points_read += r.counts[0];
+    summary.points_uncorrelated += r.counts[1];
+    summary.points_outside_region += r.counts[2];
+    Ok(Below {
+        fused: data.fused,
+        height: data.height,
+    })
 }
 
 /// Recomputes the metrics of stored `layers` (ascending, contiguous, the first one on

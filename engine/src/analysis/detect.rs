@@ -990,61 +990,136 @@ pub fn detect(
     params: &DetectParams,
     tick: &dyn Fn(u32),
 ) -> Result<Detection, StoreError> {
-    let grid = store.header().grid;
-    let (nx, ny) = (grid.nx, grid.ny);
-    let sp = grid.spacing_mm;
-    let axis = spread_axis(store);
-    let lines = Lines { axis, nx, ny };
-    let node_area = sp * sp;
-    let bounds = grid.node_bounds_mm();
-    let layers: Vec<u32> = store.layers().to_vec();
+    let mut detector = Detector::new(store.header().grid, spread_axis(store), params);
+    for &layer in store.layers() {
+        detector.push_stored(store, layer)?;
+        tick(layer);
+    }
+    Ok(detector.detection())
+}
 
-    let pocket_radius = ((params.pocket_background_mm / sp).round() as usize).max(3);
-    let level_radius = ((params.lift_level_mm / sp).round() as usize).max(2);
-    let line_half = ((params.line_background_mm / sp).round() as usize).max(3);
-    let min_pocket_nodes = (params.pocket_min_area_mm2 / node_area).ceil().max(1.0) as usize;
-    let margin = ((1.0 / sp).round() as usize).max(2);
-    let min_lift_nodes = (params.lift_min_area_mm2 / node_area).ceil().max(1.0) as usize;
+/// Sizes in grid nodes the thresholds in mm come to.
+#[derive(Debug, Clone, Copy)]
+struct Sizes {
+    pocket_radius: usize,
+    level_radius: usize,
+    line_half: usize,
+    min_pocket_nodes: usize,
+}
 
-    let mut profiles: Vec<Vec<f32>> = Vec::with_capacity(layers.len());
-    let mut noise = Vec::with_capacity(layers.len());
-    let mut flags: Vec<Flag> = Vec::new();
-    let mut lift = LiftState {
-        masks: VecDeque::new(),
-        consensus: VecDeque::new(),
-        depths: VecDeque::new(),
-        part: Riser::new(nx * ny),
-        powder: Riser::new(nx * ny),
-    };
-    let rise = Rise {
-        onset_um: params.lift_onset_um,
-        keep_um: params.lift_keep_um,
-        min_nodes: min_lift_nodes,
-        margin,
-        grid,
-    };
+/// The detectors as a build grows, a layer at a time (what `watch` keeps between layers).
+///
+/// Carried from layer to layer: each layer's line profile (one value per line across the
+/// spread), its noise levels and its flags; the lifting state of the last
+/// `params.lift_history` layers (masks, part consensus, edge depths, surface history) and
+/// the regions being tracked. A layer's maps are read once and dropped, so the work of
+/// [`Detector::push`] does not grow with the layers before it; [`Detector::detection`]
+/// runs the line detectors over the carried profiles, a few numbers per line and layer.
+pub struct Detector {
+    params: DetectParams,
+    grid: Grid,
+    axis: Axis,
+    lines: Lines,
+    sizes: Sizes,
+    rise: Rise,
+    layers: Vec<u32>,
+    profiles: Vec<Vec<f32>>,
+    noise: Vec<LayerNoise>,
+    /// Pocket flags; lifting and line flags are made by [`Detector::detection`].
+    flags: Vec<Flag>,
+    lift: LiftState,
+}
 
-    for &layer in &layers {
-        let zu: Vec<f32> = store
-            .read_map(Channel::Unfused, layer)?
-            .data
-            .iter()
-            .map(|v| v * 1000.0)
-            .collect();
-        let zf: Vec<f32> = store
-            .read_map(Channel::Fused, layer)?
-            .data
-            .iter()
-            .map(|v| v * 1000.0)
-            .collect();
+impl Detector {
+    pub fn new(grid: Grid, axis: Axis, params: &DetectParams) -> Detector {
+        let (nx, ny) = (grid.nx, grid.ny);
+        let sp = grid.spacing_mm;
+        let node_area = sp * sp;
+        let nodes = |mm: f64, min: usize| ((mm / sp).round() as usize).max(min);
+        let area_nodes = |mm2: f64| (mm2 / node_area).ceil().max(1.0) as usize;
+        Detector {
+            params: params.clone(),
+            grid,
+            axis,
+            lines: Lines { axis, nx, ny },
+            sizes: Sizes {
+                pocket_radius: nodes(params.pocket_background_mm, 3),
+                level_radius: nodes(params.lift_level_mm, 2),
+                line_half: nodes(params.line_background_mm, 3),
+                min_pocket_nodes: area_nodes(params.pocket_min_area_mm2),
+            },
+            rise: Rise {
+                onset_um: params.lift_onset_um,
+                keep_um: params.lift_keep_um,
+                min_nodes: area_nodes(params.lift_min_area_mm2),
+                margin: nodes(1.0, 2),
+                grid,
+            },
+            layers: Vec::new(),
+            profiles: Vec::new(),
+            noise: Vec::new(),
+            flags: Vec::new(),
+            lift: LiftState {
+                masks: VecDeque::new(),
+                consensus: VecDeque::new(),
+                depths: VecDeque::new(),
+                part: Riser::new(nx * ny),
+                powder: Riser::new(nx * ny),
+            },
+        }
+    }
+
+    /// The layers pushed so far.
+    pub fn layers(&self) -> &[u32] {
+        &self.layers
+    }
+
+    /// [`Detector::push`] with the layer's surfaces and geometry read from `store`.
+    pub fn push_stored(&mut self, store: &Store, layer: u32) -> Result<(), StoreError> {
+        let um = |c: Channel| -> Result<Vec<f32>, StoreError> {
+            Ok(store
+                .read_map(c, layer)?
+                .data
+                .iter()
+                .map(|v| v * 1000.0)
+                .collect())
+        };
+        let (zu, zf) = (um(Channel::Unfused)?, um(Channel::Fused)?);
         let geometry = store.read_geometry(layer)?.data;
+        self.push(layer, &zu, &zf, geometry);
+        Ok(())
+    }
 
+    /// Adds the next layer: its unfused and fused surfaces (um) and its geometry mask, on
+    /// the detector's grid. Layers come in ascending order.
+    pub fn push(&mut self, layer: u32, zu: &[f32], zf: &[f32], geometry: Vec<u8>) {
         // Lines: the profile along the spread and its narrow part.
-        let profile = lines.profile(&zu);
-        let residual = detrend(&profile, line_half);
+        let profile = self.lines.profile(zu);
+        let residual = detrend(&profile, self.sizes.line_half);
         let line_sigma = robust_sigma(&residual, 1);
+        let (rel, pocket_sigma) = self.pockets(layer, zu, &residual);
+        let (lift_sigma, powder_sigma) = self.lifting(layer, zu, zf, &rel, geometry);
+        self.noise.push(LayerNoise {
+            layer,
+            line_um: line_sigma,
+            pocket_um: pocket_sigma,
+            lift_um: lift_sigma,
+            powder_rise_um: powder_sigma,
+        });
+        self.profiles.push(residual);
+        self.layers.push(layer);
+    }
 
-        // Pockets: the unfused surface against its smoothed background, lines taken out.
+    /// Flags the low-powder pockets of one layer; returns the unfused surface against its
+    /// background (lines taken out) and its noise.
+    fn pockets(&mut self, layer: u32, zu: &[f32], residual: &[f32]) -> (Vec<f32>, f64) {
+        let (grid, lines, params) = (self.grid, self.lines, &self.params);
+        let (nx, ny) = (grid.nx, grid.ny);
+        let sp = grid.spacing_mm;
+        let node_area = sp * sp;
+        let (pocket_radius, min_pocket_nodes) =
+            (self.sizes.pocket_radius, self.sizes.min_pocket_nodes);
+        let flags = &mut self.flags;
         let valid: Vec<bool> = zu.iter().map(|v| v.is_finite()).collect();
         let level = smooth_level(&zu, &valid, nx, ny, 4, pocket_radius, 20);
         let rel: Vec<f32> = (0..nx * ny)
@@ -1100,6 +1175,24 @@ pub fn detect(
             });
         }
 
+        (rel, pocket_sigma)
+    }
+
+    /// Follows part lifting on the part surface and rises of the powder surface; returns
+    /// the noise of each (`None` before there is history).
+    fn lifting(
+        &mut self,
+        layer: u32,
+        zu: &[f32],
+        zf: &[f32],
+        rel: &[f32],
+        geometry: Vec<u8>,
+    ) -> (Option<f64>, Option<f64>) {
+        let (grid, params, rise) = (self.grid, &self.params, &self.rise);
+        let (nx, ny) = (grid.nx, grid.ny);
+        let sp = grid.spacing_mm;
+        let level_radius = self.sizes.level_radius;
+        let lift = &mut self.lift;
         // Lifting: densification against its local level in parts, against its own history.
         lift.masks.push_back(geometry.clone());
         let votes = lift.masks.len();
@@ -1145,7 +1238,7 @@ pub fn detect(
                     && zf[k].is_finite()
             })
             .collect();
-        let dens: Vec<f32> = zu.iter().zip(&zf).map(|(u, f)| u - f).collect();
+        let dens: Vec<f32> = zu.iter().zip(zf).map(|(u, f)| u - f).collect();
         let dlevel = smooth_level(&dens, &part_ok, nx, ny, 3, level_radius, 12);
         let elev: Vec<f32> = (0..nx * ny)
             .map(|k| {
@@ -1184,193 +1277,206 @@ pub fn detect(
             lift.masks.pop_front();
         }
 
-        noise.push(LayerNoise {
-            layer,
-            line_um: line_sigma,
-            pocket_um: pocket_sigma,
-            lift_um: lift_sigma,
-            powder_rise_um: powder_sigma,
-        });
-        profiles.push(residual);
-        tick(layer);
+        (lift_sigma, powder_sigma)
     }
 
-    // Lifting: regions up for enough consecutive layers, on the part surface; on the powder
-    // surface where no part region already explains it.
-    let mut lifted: Vec<&LiftTrack> = lift.part.confirmed(params.lift_min_layers).collect();
-    let near = |a: &[f64; 4], b: &[f64; 4]| {
-        a[0] - 1.5 <= b[1] && b[0] - 1.5 <= a[1] && a[2] - 1.5 <= b[3] && b[2] - 1.5 <= a[3]
-    };
-    let part_boxes: Vec<[f64; 4]> = lifted.iter().filter_map(|t| track_bbox(t)).collect();
-    for t in lift.powder.confirmed(params.lift_min_layers) {
-        if let Some(b) = track_bbox(t)
-            && !part_boxes.iter().any(|p| near(p, &b))
-        {
-            lifted.push(t);
+    /// Everything found in the layers pushed so far.
+    pub fn detection(&self) -> Detection {
+        let mut flags = self.flags.clone();
+        let lifted = self.lifted();
+        for t in &lifted {
+            flags.extend(t.flags.iter().cloned());
+        }
+        flags.extend(self.line_flags());
+        flags.sort_by(|a, b| {
+            (a.kind, a.layer)
+                .cmp(&(b.kind, b.layer))
+                .then(a.y_mm.total_cmp(&b.y_mm))
+                .then(a.x_mm.total_cmp(&b.x_mm))
+        });
+        let anomalies = group(&flags, self.axis, &lifted);
+        Detection {
+            spread_axis: match self.axis {
+                Axis::X => "x".into(),
+                Axis::Y => "y".into(),
+            },
+            layers: self.layers.clone(),
+            params: self.params.clone(),
+            noise: self.noise.clone(),
+            flags,
+            anomalies,
         }
     }
-    for t in &lifted {
-        flags.extend(t.flags.iter().cloned());
-    }
 
-    // Lines over the whole build. What stands below a line's running upper quartile over
-    // layers for a few layers is a gouge (a quartile, so a gouge may fill most of a short
-    // build's window); what stands off the neighbouring lines in the running median of the
-    // other layers is a streak.
-    let n_across = lines.across_len();
-    let h = params.gouge_max_layers.max(2) as usize;
-    let nl = layers.len();
-    let window = |l: usize| l.saturating_sub(h)..(l + h + 1).min(nl);
-    let upper: Vec<Vec<f32>> = (0..nl)
-        .map(|l| {
-            (0..n_across)
-                .map(|a| {
-                    let mut v: Vec<f32> = profiles[window(l)]
-                        .iter()
-                        .map(|p| p[a])
-                        .filter(|x| x.is_finite())
-                        .collect();
-                    if v.is_empty() {
-                        return f32::NAN;
-                    }
-                    v.sort_unstable_by(f32::total_cmp);
-                    crate::analysis::stats::percentile_sorted(&v, 75.0) as f32
-                })
-                .collect()
-        })
-        .collect();
-    let gap = ((0.7 / sp).round() as usize).max(2);
-    let outer = gap + ((2.0 / sp).round() as usize).max(4);
-    let transient: Vec<Vec<f32>> = profiles
-        .iter()
-        .zip(&upper)
-        .map(|(r, b)| r.iter().zip(b).map(|(x, y)| x - y).collect())
-        .collect();
-    let all_t: Vec<f32> = transient.iter().flatten().copied().collect();
-    let t_sigma = robust_sigma(&all_t, 1);
-    let transient: Vec<Vec<f32>> = transient.iter().map(|t| two_sided(t, gap, outer)).collect();
-    let gouge_thr = params.gouge_min_um.max(params.gouge_sigmas * t_sigma) as f32;
-    let reach = ((0.72 / sp).round() as usize).max(1);
-    let along = match axis {
-        Axis::X => [bounds[0], bounds[1]],
-        Axis::Y => [bounds[2], bounds[3]],
-    };
-    let across_mm = |a: f64| match axis {
-        Axis::X => grid.origin_mm[1] + a * sp,
-        Axis::Y => grid.origin_mm[0] + a * sp,
-    };
-    let line_flag = |kind: Kind, layer: u32, v: &[f32], a: usize, amp: f64, sigma: f64| {
-        let c = across_mm(refine(v, a));
-        let hw = half_width(v, a) as f64 * sp;
-        let mid = 0.5 * (along[0] + along[1]);
-        let (x_mm, y_mm, bbox_mm) = match axis {
-            Axis::X => (mid, c, [along[0], along[1], c - hw, c + hw]),
-            Axis::Y => (c, mid, [c - hw, c + hw, along[0], along[1]]),
+    /// Lifting: regions up for enough consecutive layers, on the part surface; on the
+    /// powder surface where no part region already explains it.
+    fn lifted(&self) -> Vec<&LiftTrack> {
+        let (lift, params) = (&self.lift, &self.params);
+        let mut lifted: Vec<&LiftTrack> = lift.part.confirmed(params.lift_min_layers).collect();
+        let near = |a: &[f64; 4], b: &[f64; 4]| {
+            a[0] - 1.5 <= b[1] && b[0] - 1.5 <= a[1] && a[2] - 1.5 <= b[3] && b[2] - 1.5 <= a[3]
         };
-        Flag {
-            kind,
-            layer,
-            x_mm,
-            y_mm,
-            bbox_mm,
-            amplitude_um: amp,
-            area_mm2: (along[1] - along[0]) * 2.0 * hw,
-            score: if sigma > 0.0 { amp.abs() / sigma } else { 0.0 },
-        }
-    };
-    // Gouge candidates, then runs of consecutive layers at one place.
-    let mut candidates: Vec<(usize, f64, usize)> = Vec::new(); // (layer index, across mm, across index)
-    for (l, t) in transient.iter().enumerate() {
-        for a in peaks(t, -1.0, gouge_thr, reach) {
-            candidates.push((l, across_mm(refine(t, a)), a));
-        }
-    }
-    let mut runs: Vec<Vec<(usize, f64, usize)>> = Vec::new();
-    for c in candidates {
-        let open = runs.iter_mut().find(|r| {
-            r.last()
-                .is_some_and(|&(l, y, _)| l + 1 == c.0 && (y - c.1).abs() <= 1.0)
-        });
-        match open {
-            Some(r) => r.push(c),
-            None => runs.push(vec![c]),
-        }
-    }
-    // Lines of each layer a gouge covers, left out of the streaks' persistent level.
-    let mut gouged = vec![vec![false; n_across]; nl];
-    for r in &runs {
-        if r.len() < params.gouge_min_layers.max(1) as usize {
-            continue;
-        }
-        for &(l, _, a) in r {
-            let t = &transient[l];
-            flags.push(line_flag(
-                Kind::Gouge,
-                layers[l],
-                t,
-                a,
-                t[a] as f64,
-                t_sigma,
-            ));
-            let hw = half_width(t, a) + reach;
-            for g in &mut gouged[l][a.saturating_sub(hw)..(a + hw + 1).min(n_across)] {
-                *g = true;
+        let part_boxes: Vec<[f64; 4]> = lifted.iter().filter_map(|t| track_bbox(t)).collect();
+        for t in lift.powder.confirmed(params.lift_min_layers) {
+            if let Some(b) = track_bbox(t)
+                && !part_boxes.iter().any(|p| near(p, &b))
+            {
+                lifted.push(t);
             }
         }
-    }
-    let persistent: Vec<Vec<f32>> = (0..nl)
-        .map(|l| {
-            let level: Vec<f32> = (0..n_across)
-                .map(|a| {
-                    let mut v: Vec<f32> = window(l)
-                        .filter(|&m| !gouged[m][a])
-                        .map(|m| profiles[m][a])
-                        .filter(|x| x.is_finite())
-                        .collect();
-                    median(&mut v)
-                })
-                .collect();
-            two_sided(&level, gap, outer)
-        })
-        .collect();
-    // Streaks: lines off their neighbours persistently, and in this layer too (unless a
-    // gouge covers the line in this layer).
-    for (l, b) in persistent.iter().enumerate() {
-        let sigma = noise[l].line_um;
-        let thr = params.streak_min_um.max(params.streak_sigmas * sigma) as f32;
-        let now = two_sided(&profiles[l], gap, outer);
-        for sign in [1.0f32, -1.0] {
-            for a in peaks(b, sign, thr, reach) {
-                let here = if gouged[l][a] {
-                    b[a]
-                } else if now[a].is_finite() && sign * now[a] >= 0.5 * thr {
-                    now[a]
-                } else {
-                    continue;
-                };
-                flags.push(line_flag(Kind::Streak, layers[l], b, a, here as f64, sigma));
-            }
-        }
+
+        lifted
     }
 
-    flags.sort_by(|a, b| {
-        (a.kind, a.layer)
-            .cmp(&(b.kind, b.layer))
-            .then(a.y_mm.total_cmp(&b.y_mm))
-            .then(a.x_mm.total_cmp(&b.x_mm))
-    });
-    let anomalies = group(&flags, axis, &lifted);
-    Ok(Detection {
-        spread_axis: match axis {
-            Axis::X => "x".into(),
-            Axis::Y => "y".into(),
-        },
-        layers,
-        params: params.clone(),
-        noise,
-        flags,
-        anomalies,
-    })
+    /// Streaks and gouges over the carried line profiles.
+    fn line_flags(&self) -> Vec<Flag> {
+        let (grid, axis, lines, params) = (self.grid, self.axis, self.lines, &self.params);
+        let (layers, profiles, noise) = (&self.layers, &self.profiles, &self.noise);
+        let sp = grid.spacing_mm;
+        let bounds = grid.node_bounds_mm();
+        let mut flags = Vec::new();
+        // Lines over the whole build. What stands below a line's running upper quartile over
+        // layers for a few layers is a gouge (a quartile, so a gouge may fill most of a short
+        // build's window); what stands off the neighbouring lines in the running median of the
+        // other layers is a streak.
+        let n_across = lines.across_len();
+        let h = params.gouge_max_layers.max(2) as usize;
+        let nl = layers.len();
+        let window = |l: usize| l.saturating_sub(h)..(l + h + 1).min(nl);
+        let upper: Vec<Vec<f32>> = (0..nl)
+            .map(|l| {
+                (0..n_across)
+                    .map(|a| {
+                        let mut v: Vec<f32> = profiles[window(l)]
+                            .iter()
+                            .map(|p| p[a])
+                            .filter(|x| x.is_finite())
+                            .collect();
+                        if v.is_empty() {
+                            return f32::NAN;
+                        }
+                        v.sort_unstable_by(f32::total_cmp);
+                        crate::analysis::stats::percentile_sorted(&v, 75.0) as f32
+                    })
+                    .collect()
+            })
+            .collect();
+        let gap = ((0.7 / sp).round() as usize).max(2);
+        let outer = gap + ((2.0 / sp).round() as usize).max(4);
+        let transient: Vec<Vec<f32>> = profiles
+            .iter()
+            .zip(&upper)
+            .map(|(r, b)| r.iter().zip(b).map(|(x, y)| x - y).collect())
+            .collect();
+        let all_t: Vec<f32> = transient.iter().flatten().copied().collect();
+        let t_sigma = robust_sigma(&all_t, 1);
+        let transient: Vec<Vec<f32>> = transient.iter().map(|t| two_sided(t, gap, outer)).collect();
+        let gouge_thr = params.gouge_min_um.max(params.gouge_sigmas * t_sigma) as f32;
+        let reach = ((0.72 / sp).round() as usize).max(1);
+        let along = match axis {
+            Axis::X => [bounds[0], bounds[1]],
+            Axis::Y => [bounds[2], bounds[3]],
+        };
+        let across_mm = |a: f64| match axis {
+            Axis::X => grid.origin_mm[1] + a * sp,
+            Axis::Y => grid.origin_mm[0] + a * sp,
+        };
+        let line_flag = |kind: Kind, layer: u32, v: &[f32], a: usize, amp: f64, sigma: f64| {
+            let c = across_mm(refine(v, a));
+            let hw = half_width(v, a) as f64 * sp;
+            let mid = 0.5 * (along[0] + along[1]);
+            let (x_mm, y_mm, bbox_mm) = match axis {
+                Axis::X => (mid, c, [along[0], along[1], c - hw, c + hw]),
+                Axis::Y => (c, mid, [c - hw, c + hw, along[0], along[1]]),
+            };
+            Flag {
+                kind,
+                layer,
+                x_mm,
+                y_mm,
+                bbox_mm,
+                amplitude_um: amp,
+                area_mm2: (along[1] - along[0]) * 2.0 * hw,
+                score: if sigma > 0.0 { amp.abs() / sigma } else { 0.0 },
+            }
+        };
+        // Gouge candidates, then runs of consecutive layers at one place.
+        let mut candidates: Vec<(usize, f64, usize)> = Vec::new(); // (layer index, across mm, across index)
+        for (l, t) in transient.iter().enumerate() {
+            for a in peaks(t, -1.0, gouge_thr, reach) {
+                candidates.push((l, across_mm(refine(t, a)), a));
+            }
+        }
+        let mut runs: Vec<Vec<(usize, f64, usize)>> = Vec::new();
+        for c in candidates {
+            let open = runs.iter_mut().find(|r| {
+                r.last()
+                    .is_some_and(|&(l, y, _)| l + 1 == c.0 && (y - c.1).abs() <= 1.0)
+            });
+            match open {
+                Some(r) => r.push(c),
+                None => runs.push(vec![c]),
+            }
+        }
+        // Lines of each layer a gouge covers, left out of the streaks' persistent level.
+        let mut gouged = vec![vec![false; n_across]; nl];
+        for r in &runs {
+            if r.len() < params.gouge_min_layers.max(1) as usize {
+                continue;
+            }
+            for &(l, _, a) in r {
+                let t = &transient[l];
+                flags.push(line_flag(
+                    Kind::Gouge,
+                    layers[l],
+                    t,
+                    a,
+                    t[a] as f64,
+                    t_sigma,
+                ));
+                let hw = half_width(t, a) + reach;
+                for g in &mut gouged[l][a.saturating_sub(hw)..(a + hw + 1).min(n_across)] {
+                    *g = true;
+                }
+            }
+        }
+        let persistent: Vec<Vec<f32>> = (0..nl)
+            .map(|l| {
+                let level: Vec<f32> = (0..n_across)
+                    .map(|a| {
+                        let mut v: Vec<f32> = window(l)
+                            .filter(|&m| !gouged[m][a])
+                            .map(|m| profiles[m][a])
+                            .filter(|x| x.is_finite())
+                            .collect();
+                        median(&mut v)
+                    })
+                    .collect();
+                two_sided(&level, gap, outer)
+            })
+            .collect();
+        // Streaks: lines off their neighbours persistently, and in this layer too (unless a
+        // gouge covers the line in this layer).
+        for (l, b) in persistent.iter().enumerate() {
+            let sigma = noise[l].line_um;
+            let thr = params.streak_min_um.max(params.streak_sigmas * sigma) as f32;
+            let now = two_sided(&profiles[l], gap, outer);
+            for sign in [1.0f32, -1.0] {
+                for a in peaks(b, sign, thr, reach) {
+                    let here = if gouged[l][a] {
+                        b[a]
+                    } else if now[a].is_finite() && sign * now[a] >= 0.5 * thr {
+                        now[a]
+                    } else {
+                        continue;
+                    };
+                    flags.push(line_flag(Kind::Streak, layers[l], b, a, here as f64, sigma));
+                }
+            }
+        }
+
+        flags
+    }
 }
 
 /// The union of a track's flagged boxes.
