@@ -1121,7 +1121,7 @@ impl Detector {
             (self.sizes.pocket_radius, self.sizes.min_pocket_nodes);
         let flags = &mut self.flags;
         let valid: Vec<bool> = zu.iter().map(|v| v.is_finite()).collect();
-        let level = smooth_level(&zu, &valid, nx, ny, 4, pocket_radius, 20);
+        let level = smooth_level(zu, &valid, nx, ny, 4, pocket_radius, 20);
         let rel: Vec<f32> = (0..nx * ny)
             .map(|k| {
                 let r = residual[lines.across_of(k)];
@@ -1258,11 +1258,11 @@ impl Detector {
                 depth: &depth,
                 before: lift.consensus.front().map(|v| v.as_slice()),
             }),
-            &rise,
+            rise,
         );
         // The powder surface rising and staying up (over a lifted part, or a heap).
-        let up: Vec<f32> = smooth3(&rel, nx, ny);
-        let powder_sigma = lift.powder.step(layer, &up, None, &rise);
+        let up: Vec<f32> = smooth3(rel, nx, ny);
+        let powder_sigma = lift.powder.step(layer, &up, None, rise);
         lift.powder.push(up, params.lift_history);
         lift.part.push(s, params.lift_history);
         lift.depths.push_back(depth);
