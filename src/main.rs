@@ -21,6 +21,7 @@ mod runtime_dir;
 mod stats_cmd;
 mod uncertainty_cmd;
 mod verify_cmd;
+mod watch;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -60,6 +61,9 @@ enum Command {
     Bench(bench_cmd::BenchArgs),
     /// Check every chunk and record of a store against its layer list
     Verify(verify_cmd::VerifyArgs),
+    /// Follow a running build: take each layer when its files are complete, analyse it,
+    /// refresh renders and report, and print events as JSON lines
+    Watch(watch::WatchArgs),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -100,6 +104,12 @@ pub struct SynthArgs {
     /// Print the summary as JSON
     #[arg(long)]
     json: bool,
+    /// Write the build layer by layer, each file in pieces, like a running machine
+    #[arg(long)]
+    stream: bool,
+    /// Seconds between layers with --stream
+    #[arg(long, default_value_t = 1.0, requires = "stream")]
+    interval: f64,
 }
 
 impl SynthArgs {
@@ -169,6 +179,9 @@ pub fn open_store(path: &std::path::Path) -> Result<Store, StoreError> {
 
 pub fn run_synth(args: &SynthArgs) -> CmdResult {
     let params = args.params();
+    if args.stream {
+        return watch::stream::run_cmd(&args.out, &params, args.interval);
+    }
     let bar = progress(params.layers as u64, "synth");
     let summary = synth::synth(&args.out, &params, &|| bar.inc(1))?;
     bar.finish_and_clear();
@@ -193,7 +206,7 @@ impl Command {
     fn may_use_gpu(&self) -> bool {
         matches!(
             self,
-            Command::Render(_) | Command::Report(_) | Command::Demo(_)
+            Command::Render(_) | Command::Report(_) | Command::Demo(_) | Command::Watch(_)
         )
     }
 }
@@ -220,6 +233,7 @@ fn main() -> ExitCode {
         Command::Maps(a) => maps_cmd::run_maps(a),
         Command::Uncertainty(a) => uncertainty_cmd::run_uncertainty(a),
         Command::Verify(a) => verify_cmd::run_verify(a),
+        Command::Watch(a) => watch::run_watch(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -53,6 +53,18 @@ impl IngestError {
         }
     }
 
+    /// The input file the error is about (`None` for store and usage errors).
+    pub fn input_path(&self) -> Option<&std::path::Path> {
+        match self {
+            IngestError::Io { path, .. }
+            | IngestError::Text { path, .. }
+            | IngestError::Format { path, .. }
+            | IngestError::Limits { path, .. }
+            | IngestError::MissingFile { path, .. } => Some(path),
+            IngestError::Store(_) | IngestError::Usage(_) => None,
+        }
+    }
+
     /// Whether the fault is in how the command was called rather than in the data.
     pub fn is_usage(&self) -> bool {
         matches!(self, IngestError::Usage(_))

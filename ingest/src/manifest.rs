@@ -196,6 +196,10 @@ pub struct Files {
     /// Whether isolated spikes (a point or a small group far off its neighbours) are dropped.
     #[serde(default, skip_serializing_if = "is_default")]
     pub spikes: SpikePolicy,
+    /// A marker file the machine writes when a layer's files are complete (`watch` then
+    /// takes the layer at once instead of waiting for its files to settle).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ready: Option<String>,
 }
 
 fn is_default<T: Default + PartialEq>(v: &T) -> bool {

@@ -196,77 +196,8 @@ pub fn compute(store: &Store, tick: &dyn Fn(u32)) -> Result<BuildStats, StoreErr
     let (tol, tol_source) = tolerance_um(store);
     let mut max_dev = Map2::nan(&grid);
     let mut layers = Vec::with_capacity(store.layers().len());
-    let um = |v: f32| v * 1000.0;
     for &layer in store.layers() {
-        let geometry = store.read_geometry(layer)?;
-        let n = layer.saturating_sub(header.first_layer) + 1;
-        let split = |channel: Channel| -> Result<(Split, Map2), StoreError> {
-            let map = store.read_map(channel, layer)?;
-            let (mut part, mut powder) = (Vec::new(), Vec::new());
-            for (&v, &g) in map.data.iter().zip(&geometry.data) {
-                if v.is_finite() {
-                    if g != 0 {
-                        part.push(um(v));
-                    } else {
-                        powder.push(um(v));
-                    }
-                }
-            }
-            Ok((
-                Split {
-                    part: Summary::of(&mut part),
-                    powder: Summary::of(&mut powder),
-                },
-                map,
-            ))
-        };
-        let (thickness, t_map) = split(Channel::Thickness)?;
-        let (densification, _) = split(Channel::Densification)?;
-        let (fused_thickness, _) = split(Channel::FusedThickness)?;
-        let (height, _) = split(Channel::Height)?;
-        let mut part = Counter {
-            outside: 0,
-            total: 0,
-        };
-        let mut powder = Counter {
-            outside: 0,
-            total: 0,
-        };
-        for (k, (&t, &g)) in t_map.data.iter().zip(&geometry.data).enumerate() {
-            if !t.is_finite() {
-                continue;
-            }
-            let dev = (um(t) as f64 - nominal).abs();
-            let c = if g != 0 { &mut part } else { &mut powder };
-            c.total += 1;
-            if dev > tol {
-                c.outside += 1;
-            }
-            let m = &mut max_dev.data[k];
-            if m.is_nan() || dev as f32 > *m {
-                *m = dev as f32;
-            }
-        }
-        let all = Counter {
-            outside: part.outside + powder.outside,
-            total: part.total + powder.total,
-        };
-        let parts = geometry.data.iter().filter(|&&g| g != 0).count();
-        let nominal_height_um = n as f64 * nominal;
-        layers.push(LayerSummary {
-            layer,
-            n,
-            part_fraction: parts as f64 / grid.len().max(1) as f64,
-            thickness,
-            densification,
-            fused_thickness,
-            height_part: height.part,
-            nominal_height_um,
-            height_drift_um: height.part.mean.map(|m| m - nominal_height_um),
-            thickness_outside: all.fraction(),
-            thickness_outside_part: part.fraction(),
-            thickness_outside_powder: powder.fraction(),
-        });
+        layers.push(summarise_layer(store, layer, nominal, tol, &mut max_dev)?);
         tick(layer);
     }
     Ok(BuildStats {
@@ -279,6 +210,96 @@ pub fn compute(store: &Store, tick: &dyn Fn(u32)) -> Result<BuildStats, StoreErr
         tolerance_source: tol_source,
         layers,
         max_deviation: Some(max_dev),
+    })
+}
+
+/// The statistics of one stored layer, on their own (what `watch` reports per layer).
+pub fn layer_summary(store: &Store, layer: u32) -> Result<LayerSummary, StoreError> {
+    let mut max_dev = Map2::nan(&store.header().grid);
+    let (tol, _) = tolerance_um(store);
+    summarise_layer(store, layer, nominal_layer_um(store), tol, &mut max_dev)
+}
+
+/// One layer's statistics against `nominal` um and tolerance `tol` um; raises `max_dev`
+/// (per node, the largest |T - nominal| so far) where the layer's deviation is larger.
+fn summarise_layer(
+    store: &Store,
+    layer: u32,
+    nominal: f64,
+    tol: f64,
+    max_dev: &mut Map2,
+) -> Result<LayerSummary, StoreError> {
+    let header = store.header();
+    let grid = header.grid;
+    let um = |v: f32| v * 1000.0;
+    let geometry = store.read_geometry(layer)?;
+    let n = layer.saturating_sub(header.first_layer) + 1;
+    let split = |channel: Channel| -> Result<(Split, Map2), StoreError> {
+        let map = store.read_map(channel, layer)?;
+        let (mut part, mut powder) = (Vec::new(), Vec::new());
+        for (&v, &g) in map.data.iter().zip(&geometry.data) {
+            if v.is_finite() {
+                if g != 0 {
+                    part.push(um(v));
+                } else {
+                    powder.push(um(v));
+                }
+            }
+        }
+        Ok((
+            Split {
+                part: Summary::of(&mut part),
+                powder: Summary::of(&mut powder),
+            },
+            map,
+        ))
+    };
+    let (thickness, t_map) = split(Channel::Thickness)?;
+    let (densification, _) = split(Channel::Densification)?;
+    let (fused_thickness, _) = split(Channel::FusedThickness)?;
+    let (height, _) = split(Channel::Height)?;
+    let mut part = Counter {
+        outside: 0,
+        total: 0,
+    };
+    let mut powder = Counter {
+        outside: 0,
+        total: 0,
+    };
+    for (k, (&t, &g)) in t_map.data.iter().zip(&geometry.data).enumerate() {
+        if !t.is_finite() {
+            continue;
+        }
+        let dev = (um(t) as f64 - nominal).abs();
+        let c = if g != 0 { &mut part } else { &mut powder };
+        c.total += 1;
+        if dev > tol {
+            c.outside += 1;
+        }
+        let m = &mut max_dev.data[k];
+        if m.is_nan() || dev as f32 > *m {
+            *m = dev as f32;
+        }
+    }
+    let all = Counter {
+        outside: part.outside + powder.outside,
+        total: part.total + powder.total,
+    };
+    let parts = geometry.data.iter().filter(|&&g| g != 0).count();
+    let nominal_height_um = n as f64 * nominal;
+    Ok(LayerSummary {
+        layer,
+        n,
+        part_fraction: parts as f64 / grid.len().max(1) as f64,
+        thickness,
+        densification,
+        fused_thickness,
+        height_part: height.part,
+        nominal_height_um,
+        height_drift_um: height.part.mean.map(|m| m - nominal_height_um),
+        thickness_outside: all.fraction(),
+        thickness_outside_part: part.fraction(),
+        thickness_outside_powder: powder.fraction(),
     })
 }
 

@@ -1419,7 +1419,9 @@ fn remove_stale_siblings(path: &Path) -> Result<(), StoreError> {
 /// The group holding one child group per layer record.
 const RECORDS: &str = "records";
 
-fn record_dir(store: &Path, layer: u32) -> PathBuf {
+/// Where the record of `layer` lives in the store at `store` (a group whose `zarr.json` is
+/// rewritten each time the layer is).
+pub fn record_dir(store: &Path, layer: u32) -> PathBuf {
     store.join(RECORDS).join(layer.to_string())
 }
 
