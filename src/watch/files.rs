@@ -37,6 +37,16 @@ pub struct Complete {
     pub written: SystemTime,
 }
 
+/// Where a layer's files stand.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FileState {
+    /// Some file is not there yet.
+    Missing,
+    /// All there, but written too recently (or the ready marker is not there yet).
+    Settling,
+    Complete(Complete),
+}
+
 /// Follows the files of a build's layers.
 pub struct LayerFiles {
     build_dir: PathBuf,
@@ -76,10 +86,10 @@ impl LayerFiles {
     /// Whether layer `layer` is complete now: every file there and, unless its ready marker
     /// exists, unchanged for the settle time. Call it on every scan: it remembers when each
     /// signature was first seen.
-    pub fn complete(&mut self, layer: u32, now: Instant) -> Option<Complete> {
+    pub fn state(&mut self, layer: u32, now: Instant) -> FileState {
         let Some(signature) = self.signature(layer) else {
             self.seen.remove(&layer);
-            return None;
+            return FileState::Missing;
         };
         let written = signature
             .iter()
@@ -100,7 +110,11 @@ impl LayerFiles {
         } else {
             now.duration_since(since) >= self.settle
         };
-        settled.then_some(Complete { signature, written })
+        if settled {
+            FileState::Complete(Complete { signature, written })
+        } else {
+            FileState::Settling
+        }
     }
 }
 

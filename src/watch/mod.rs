@@ -27,7 +27,7 @@ use stereoct_ingest::{IngestError, Manifest};
 
 use crate::render_cmd::BackendArg;
 use crate::{CmdResult, Failure};
-use files::{Complete, LayerFiles, Signature};
+use files::{Complete, FileState, LayerFiles, Signature};
 use outputs::emit;
 
 #[derive(clap::Args, Debug)]
@@ -100,6 +100,8 @@ struct Watch<'a> {
 enum Step {
     /// A layer was taken (or failed): scan again at once.
     Worked,
+    /// The next layer's files are there but still being written.
+    Settling,
     /// Nothing to do until files change.
     Idle,
     /// Every layer of the build is in the store and unchanged.
@@ -137,6 +139,10 @@ pub fn run_watch(a: &WatchArgs) -> CmdResult {
     while !stop.load(Ordering::Relaxed) {
         match w.step()? {
             Step::Worked => idle_said = false,
+            Step::Settling => {
+                let _ = wake.recv_timeout(poll);
+                while wake.try_recv().is_ok() {}
+            }
             Step::Finished => break,
             Step::Idle if a.once => break,
             Step::Idle => {
@@ -313,9 +319,13 @@ impl<'a> Watch<'a> {
             return Ok(Step::Finished);
         };
         let now = Instant::now();
-        let Some(complete) = self.files.complete(layer, now) else {
-            self.say_waiting(layer, now);
-            return Ok(Step::Idle);
+        let complete = match self.files.state(layer, now) {
+            FileState::Complete(c) => c,
+            FileState::Settling => return Ok(Step::Settling),
+            FileState::Missing => {
+                self.say_waiting(layer, now);
+                return Ok(Step::Idle);
+            }
         };
         if self.failed.get(&layer) == Some(&complete.signature) {
             self.say_waiting(layer, now);
@@ -331,7 +341,7 @@ impl<'a> Watch<'a> {
         if above > self.manifest.last_layer
             || self.taken.contains_key(&above)
             || self.waiting.get(&above) == Some(&blocker)
-            || self.files.complete(above, now).is_none()
+            || !matches!(self.files.state(above, now), FileState::Complete(_))
         {
             return;
         }
