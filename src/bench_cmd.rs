@@ -22,6 +22,12 @@ pub struct BenchArgs {
     /// Layers of the whole-ingest case
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     layers: u32,
+    /// Instead: the latency of `watch` on a build streamed at --interval (uses --layers)
+    #[arg(long)]
+    watch: bool,
+    /// Seconds between layers of the streamed build for --watch
+    #[arg(long, default_value_t = 5.0, requires = "watch")]
+    interval: f64,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -39,6 +45,19 @@ pub fn peak_rss_mb() -> Option<f64> {
 
 pub fn run_bench(a: &BenchArgs) -> CmdResult {
     let tmp = tempfile_dir(a.dir.clone())?;
+    if a.watch {
+        if !(a.interval.is_finite() && (0.0..=3600.0).contains(&a.interval)) {
+            return Err(crate::Failure::Usage(format!(
+                "--interval must be between 0 and 3600 seconds, got {}",
+                a.interval
+            )));
+        }
+        crate::watch::bench::run(&tmp, a.layers, a.interval)?;
+        if a.dir.is_none() {
+            let _ = std::fs::remove_dir_all(&tmp);
+        }
+        return Ok(());
+    }
     let dir = tmp.join("csv");
     let params = SynthParams {
         layers: 2,

@@ -6,6 +6,7 @@
 //! complete; append it with the crash-safe ingest, analyse it, refresh the outputs, report
 //! events. Layers are taken in order: a layer's metrics build on the one below.
 
+pub mod bench;
 mod files;
 mod outputs;
 pub mod stream;
