@@ -15,7 +15,12 @@ fn cases(dir: &Path) -> Vec<(String, Vec<String>)> {
         ("store + statistics + detectors".to_string(), vec![]),
         (
             "... + maps and 2 volume renders (CPU)".to_string(),
-            vec!["--renders".into(), renders, "--backend".into(), "cpu".into()],
+            vec![
+                "--renders".into(),
+                renders,
+                "--backend".into(),
+                "cpu".into(),
+            ],
         ),
     ]
 }
@@ -44,7 +49,12 @@ pub fn run(dir: &Path, layers: u32, interval_s: f64) -> anyhow::Result<()> {
         let mut synth = Command::new(&exe)
             .args(["synth", "--no-images", "--stream", "--out"])
             .arg(&build)
-            .args(["--layers", &layers.to_string(), "--interval", &interval_s.to_string()])
+            .args([
+                "--layers",
+                &layers.to_string(),
+                "--interval",
+                &interval_s.to_string(),
+            ])
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()?;
@@ -63,7 +73,10 @@ pub fn run(dir: &Path, layers: u32, interval_s: f64) -> anyhow::Result<()> {
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
             .spawn()?;
-        let out = watch.stdout.take().ok_or_else(|| anyhow::anyhow!("no watch stdout"))?;
+        let out = watch
+            .stdout
+            .take()
+            .ok_or_else(|| anyhow::anyhow!("no watch stdout"))?;
         let (mut latency, mut work) = (Vec::new(), Vec::new());
         for line in BufReader::new(out).lines() {
             let e: Value = serde_json::from_str(&line?)?;
@@ -88,7 +101,11 @@ pub fn run(dir: &Path, layers: u32, interval_s: f64) -> anyhow::Result<()> {
                 quantile(v, 1.0)
             )
         };
-        println!("{label:<40} {:>24} {:>24}", row(&mut latency), row(&mut work));
+        println!(
+            "{label:<40} {:>24} {:>24}",
+            row(&mut latency),
+            row(&mut work)
+        );
     }
     Ok(())
 }

@@ -1883,4 +1883,36 @@ mod tests {
             assert!((4.6..5.8).contains(&f.score), "{} sigmas: {f:?}", f.score);
         }
     }
+
+    /// What a growing build carries is bounded: history deques stay at their length and the
+    /// line profiles grow by one across-line vector a layer, so layer 500 does the work of
+    /// layer 5. Layers are pushed straight from memory, as `watch` does after the store.
+    #[test]
+    fn a_long_build_carries_bounded_state() {
+        let grid = Grid {
+            origin_mm: [0.0, 0.0],
+            spacing_mm: 0.24,
+            nx: 24,
+            ny: 16,
+        };
+        let params = DetectParams::default();
+        let mut d = Detector::new(grid, Axis::X, &params);
+        let n = grid.nx * grid.ny;
+        for layer in 1..=500u32 {
+            let zu: Vec<f32> = (0..n)
+                .map(|k| 60.0 * layer as f32 + (k % 7) as f32)
+                .collect();
+            let zf: Vec<f32> = zu.iter().map(|z| z - 30.0).collect();
+            let geometry: Vec<u8> = (0..n).map(|k| u8::from(k % grid.nx < 8)).collect();
+            d.push(layer, &zu, &zf, geometry);
+            let keep = params.lift_history.max(2);
+            assert!(d.lift.masks.len() <= keep + 1, "layer {layer}");
+            assert!(d.lift.consensus.len() <= keep && d.lift.depths.len() <= keep);
+            assert!(d.lift.part.history.len() <= keep && d.lift.powder.history.len() <= keep);
+        }
+        assert_eq!(d.layers().len(), 500);
+        assert_eq!(d.profiles.len(), 500);
+        assert!(d.profiles.iter().all(|p| p.len() == grid.ny));
+        assert_eq!(d.detection().layers.len(), 500);
+    }
 }
