@@ -369,6 +369,7 @@ impl<'a> Watch<'a> {
             Ok(s) => s,
             Err(e) => return self.failed_layer(layer, complete.signature, e),
         };
+        let ingest_s = started.elapsed().as_secs_f64();
         self.failed.remove(&layer);
         self.waiting.retain(|_, b| *b != layer);
         self.taken.insert(layer, complete.signature);
@@ -385,6 +386,7 @@ impl<'a> Watch<'a> {
             .map_or(0.0, |d| d.as_secs_f64());
         emit(&json!({
             "event": "layer", "layer": layer, "seconds": round3(seconds),
+            "ingest_s": round3(ingest_s), "analysis_s": round3(seconds - ingest_s),
             "latency_s": round3(latency), "points": summary.points_read,
             "uncorrelated": summary.points_uncorrelated, "replaced": replaced,
             "recomputed": summary.layers_recomputed,

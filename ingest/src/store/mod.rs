@@ -157,18 +157,26 @@ pub struct LayerData {
     pub geometry: Mask2,
 }
 
+/// The field of a float channel in a struct with one field per channel (named as the
+/// channels are); `None` for [`Channel::Geometry`].
+macro_rules! float_field {
+    ($s:expr, $channel:expr) => {
+        match $channel {
+            Channel::Unfused => Some(&$s.unfused),
+            Channel::Fused => Some(&$s.fused),
+            Channel::Thickness => Some(&$s.thickness),
+            Channel::Densification => Some(&$s.densification),
+            Channel::FusedThickness => Some(&$s.fused_thickness),
+            Channel::Height => Some(&$s.height),
+            Channel::Geometry => None,
+        }
+    };
+}
+
 impl LayerData {
     /// The map of a float channel; `None` for [`Channel::Geometry`].
     pub fn map(&self, channel: Channel) -> Option<&Map2> {
-        match channel {
-            Channel::Unfused => Some(&self.unfused),
-            Channel::Fused => Some(&self.fused),
-            Channel::Thickness => Some(&self.thickness),
-            Channel::Densification => Some(&self.densification),
-            Channel::FusedThickness => Some(&self.fused_thickness),
-            Channel::Height => Some(&self.height),
-            Channel::Geometry => None,
-        }
+        float_field!(self, channel)
     }
 }
 
@@ -218,15 +226,7 @@ pub struct LayerStats {
 impl LayerStats {
     /// The stats of a float channel; `None` for [`Channel::Geometry`].
     pub fn channel(&self, channel: Channel) -> Option<&ChannelStats> {
-        match channel {
-            Channel::Unfused => Some(&self.unfused),
-            Channel::Fused => Some(&self.fused),
-            Channel::Thickness => Some(&self.thickness),
-            Channel::Densification => Some(&self.densification),
-            Channel::FusedThickness => Some(&self.fused_thickness),
-            Channel::Height => Some(&self.height),
-            Channel::Geometry => None,
-        }
+        float_field!(self, channel)
     }
 }
 
