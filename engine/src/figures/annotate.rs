@@ -2,14 +2,19 @@
 //! spread-direction arrow, plus the small drawing primitives they are made of.
 //!
 //! Everything is plain data in, pixels out, single threaded and deterministic: the same
-//! inputs give the same bytes. Text uses DejaVu Sans (bundled in `engine/assets/`, Bitstream
-//! Vera / DejaVu license in `engine/assets/LICENSE-DejaVu.txt`), rasterised with `ab_glyph`.
+//! inputs give the same bytes. Lines, dashes, polygons, circles and text halos are paths
+//! rasterised by `tiny-skia`; text uses DejaVu Sans (bundled in `engine/assets/`, Bitstream
+//! Vera / DejaVu license in `engine/assets/LICENSE-DejaVu.txt`), shaped and rasterised with
+//! `ab_glyph`.
 //!
 //! Coordinates are pixels, x right, y down, with pixel `(i, j)` covering `[i, i+1) x [j, j+1)`;
 //! so an integer-aligned rectangle covers whole pixels exactly. Colours are straight
 //! (non-premultiplied) RGBA8 and are alpha-blended "over" what is there.
 
-use ab_glyph::{Font, FontRef, GlyphId, PxScale, ScaleFont, point};
+use ab_glyph::{Font, FontRef, GlyphId, OutlineCurve, PxScale, ScaleFont, point};
+use tiny_skia::{
+    FillRule, LineCap, LineJoin, Mask, Path, PathBuilder, Stroke, StrokeDash, Transform,
+};
 
 /// DejaVu Sans 2.37.
 static FONT_BYTES: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
@@ -54,6 +59,46 @@ impl Canvas<'_> {
             px[ch] = v.round().clamp(0.0, 255.0) as u8;
         }
         px[3] = (oa * 255.0).round().clamp(0.0, 255.0) as u8;
+    }
+}
+
+impl Canvas<'_> {
+    /// Blends `rgba` over the union of `paths`, with tiny-skia's anti-aliased coverage. The
+    /// coverage goes through a mask over the paths' bounds, not a tiny-skia pixmap, because
+    /// canvases hold straight (not premultiplied) RGBA and blend by [`Canvas::blend`].
+    fn fill_paths<'p>(&mut self, paths: impl IntoIterator<Item = &'p Path>, rgba: [u8; 4]) {
+        let paths: Vec<&Path> = paths.into_iter().collect();
+        let (mut l, mut t, mut r, mut b) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
+        for p in &paths {
+            let bb = p.bounds();
+            (l, t, r, b) = (
+                l.min(bb.left()),
+                t.min(bb.top()),
+                r.max(bb.right()),
+                b.max(bb.bottom()),
+            );
+        }
+        if !(l.is_finite() && t.is_finite() && r.is_finite() && b.is_finite()) {
+            return;
+        }
+        let x0 = (l.floor() as i64 - 1).clamp(0, self.width as i64);
+        let y0 = (t.floor() as i64 - 1).clamp(0, self.height as i64);
+        let x1 = (r.ceil() as i64 + 1).clamp(0, self.width as i64);
+        let y1 = (b.ceil() as i64 + 1).clamp(0, self.height as i64);
+        let Some(mut mask) = Mask::new((x1 - x0) as u32, (y1 - y0) as u32) else {
+            return;
+        };
+        let shift = Transform::from_translate(-x0 as f32, -y0 as f32);
+        for p in &paths {
+            mask.fill_path(p, FillRule::Winding, true, shift);
+        }
+        let mw = mask.width() as usize;
+        for (k, &a) in mask.data().iter().enumerate() {
+            if a > 0 {
+                let (i, j) = ((k % mw) as i64, (k / mw) as i64);
+                self.blend(x0 + i, y0 + j, rgba, a as f32 / 255.0);
+            }
+        }
     }
 }
 
@@ -124,7 +169,7 @@ struct Coverage {
     a: Vec<f32>,
 }
 
-fn rasterize(x: f32, y: f32, px: f32, s: &str, pad: usize) -> Option<Coverage> {
+fn rasterize(x: f32, y: f32, px: f32, s: &str) -> Option<Coverage> {
     if !(px.is_finite() && px > 0.0 && x.is_finite() && y.is_finite()) {
         return None;
     }
@@ -143,10 +188,9 @@ fn rasterize(x: f32, y: f32, px: f32, s: &str, pad: usize) -> Option<Coverage> {
         x1 = x1.max(b.max.x);
         y1 = y1.max(b.max.y);
     }
-    let pad_i = pad as i64;
-    let (bx0, by0) = (x0.floor() as i64 - pad_i, y0.floor() as i64 - pad_i);
-    let w = (x1.ceil() as i64 - bx0 + pad_i).max(0) as usize;
-    let h = (y1.ceil() as i64 - by0 + pad_i).max(0) as usize;
+    let (bx0, by0) = (x0.floor() as i64, y0.floor() as i64);
+    let w = (x1.ceil() as i64 - bx0).max(0) as usize;
+    let h = (y1.ceil() as i64 - by0).max(0) as usize;
     if w == 0 || h == 0 || w.saturating_mul(h) > 1 << 26 {
         return None;
     }
@@ -182,59 +226,83 @@ fn blit(c: &mut Canvas<'_>, cov: &Coverage, rgba: [u8; 4]) {
     }
 }
 
-/// Dilates a coverage raster by a disc of `radius` pixels (anti-aliased edge).
-fn dilate(cov: &Coverage, radius: f32) -> Coverage {
-    let r = radius.ceil() as i64 + 1;
-    let (w, h) = (cov.w as i64, cov.h as i64);
-    let mut kernel = Vec::new();
-    for dy in -r..=r {
-        for dx in -r..=r {
-            let d = ((dx * dx + dy * dy) as f32).sqrt();
-            let k = (radius + 0.5 - d).clamp(0.0, 1.0);
-            if k > 0.0 {
-                kernel.push((dx, dy, k));
-            }
-        }
-    }
-    let mut a = vec![0.0f32; cov.a.len()];
-    for y in 0..h {
-        for x in 0..w {
-            let mut m = 0.0f32;
-            for &(dx, dy, k) in &kernel {
-                let (sx, sy) = (x + dx, y + dy);
-                if sx >= 0 && sy >= 0 && sx < w && sy < h {
-                    m = m.max(cov.a[(sy * w + sx) as usize] * k);
-                }
-            }
-            a[(y * w + x) as usize] = m;
-        }
-    }
-    Coverage {
-        x0: cov.x0,
-        y0: cov.y0,
-        w: cov.w,
-        h: cov.h,
-        a,
-    }
-}
-
 /// Draws one line of text with its baseline starting at `(x, y)`, size `px` (see
 /// [`text_width`]), anti-aliased and alpha-blended. Control characters are skipped.
 pub fn text(c: &mut Canvas<'_>, x: f32, y: f32, px: f32, rgba: [u8; 4], s: &str) {
-    if let Some(cov) = rasterize(x, y, px, s, 0) {
+    if let Some(cov) = rasterize(x, y, px, s) {
         blit(c, &cov, rgba);
     }
 }
 
 /// Text with a soft contrasting halo underneath, so it stays legible over rendered content.
+/// The halo is the glyph outlines filled and stroked `2 * radius` wide (round joins), which
+/// is the glyphs grown by a disc of `radius`.
 fn text_halo(c: &mut Canvas<'_>, x: f32, y: f32, px: f32, rgba: [u8; 4], halo: Halo, s: &str) {
-    let pad = halo.radius.ceil() as usize + 1;
-    if let Some(cov) = rasterize(x, y, px, s, pad) {
-        if halo.rgba[3] > 0 && halo.radius > 0.0 {
-            blit(c, &dilate(&cov, halo.radius), halo.rgba);
-        }
-        blit(c, &cov, rgba);
+    if halo.rgba[3] > 0
+        && halo.radius > 0.0
+        && let Some(outline) = glyph_path(x, y, px, s)
+    {
+        let stroke = Stroke {
+            width: 2.0 * halo.radius,
+            line_join: LineJoin::Round,
+            ..Stroke::default()
+        };
+        let grown = outline.stroke(&stroke, 1.0);
+        c.fill_paths(std::iter::once(&outline).chain(grown.as_ref()), halo.rgba);
     }
+    text(c, x, y, px, rgba, s);
+}
+
+/// The outlines of one line of text (baseline at `(x, y)`) as a tiny-skia path.
+fn glyph_path(x: f32, y: f32, px: f32, s: &str) -> Option<Path> {
+    if !(px.is_finite() && px > 0.0 && x.is_finite() && y.is_finite()) {
+        return None;
+    }
+    let f = font()?;
+    let sf = f.as_scaled(PxScale::from(px)).scale_factor();
+    let (glyphs, _) = shape(&f, px, s);
+    let mut pb = PathBuilder::new();
+    for (id, dx) in glyphs {
+        let Some(outline) = f.outline(id) else {
+            continue;
+        };
+        // Font units, y up, to pixels, y down.
+        let at = |p: ab_glyph::Point| (x + dx + p.x * sf.horizontal, y - p.y * sf.vertical);
+        let mut end: Option<ab_glyph::Point> = None;
+        for curve in &outline.curves {
+            let (from, to) = match *curve {
+                OutlineCurve::Line(a, b) => (a, b),
+                OutlineCurve::Quad(a, _, b) => (a, b),
+                OutlineCurve::Cubic(a, _, _, b) => (a, b),
+            };
+            if end != Some(from) {
+                if end.is_some() {
+                    pb.close();
+                }
+                let (fx, fy) = at(from);
+                pb.move_to(fx, fy);
+            }
+            match *curve {
+                OutlineCurve::Line(_, b) => {
+                    let (bx, by) = at(b);
+                    pb.line_to(bx, by);
+                }
+                OutlineCurve::Quad(_, c1, b) => {
+                    let ((cx, cy), (bx, by)) = (at(c1), at(b));
+                    pb.quad_to(cx, cy, bx, by);
+                }
+                OutlineCurve::Cubic(_, c1, c2, b) => {
+                    let ((c1x, c1y), (c2x, c2y), (bx, by)) = (at(c1), at(c2), at(b));
+                    pb.cubic_to(c1x, c1y, c2x, c2y, bx, by);
+                }
+            }
+            end = Some(to);
+        }
+        if end.is_some() {
+            pb.close();
+        }
+    }
+    pb.finish()
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -247,127 +315,116 @@ struct Halo {
 // Shapes
 
 /// Fills the rectangle `[x0, x1) x [y0, y1)` (corners in either order), with fractional
-/// edges anti-aliased by area coverage; integer-aligned rectangles cover whole pixels exactly.
+/// edges anti-aliased; integer-aligned rectangles cover whole pixels exactly.
 pub fn fill_rect(c: &mut Canvas<'_>, x0: f32, y0: f32, x1: f32, y1: f32, rgba: [u8; 4]) {
     if !(x0.is_finite() && y0.is_finite() && x1.is_finite() && y1.is_finite()) {
         return;
     }
-    let (x0, x1) = (x0.min(x1).max(0.0), x0.max(x1).min(c.width as f32));
-    let (y0, y1) = (y0.min(y1).max(0.0), y0.max(y1).min(c.height as f32));
-    if x1 <= x0 || y1 <= y0 {
-        return;
+    // Clipped first, so a huge rectangle never makes a huge path.
+    let (x0, x1) = (x0.min(x1).max(-1.0), x0.max(x1).min(c.width as f32 + 1.0));
+    let (y0, y1) = (y0.min(y1).max(-1.0), y0.max(y1).min(c.height as f32 + 1.0));
+    if let Some(r) = tiny_skia::Rect::from_ltrb(x0, y0, x1, y1) {
+        c.fill_paths([&PathBuilder::from_rect(r)], rgba);
     }
-    for j in y0.floor() as i64..y1.ceil() as i64 {
-        let cy = (y1.min(j as f32 + 1.0) - y0.max(j as f32)).clamp(0.0, 1.0);
-        for i in x0.floor() as i64..x1.ceil() as i64 {
-            let cx = (x1.min(i as f32 + 1.0) - x0.max(i as f32)).clamp(0.0, 1.0);
-            c.blend(i, j, rgba, cx * cy);
-        }
-    }
-}
-
-/// Distance from `p` to the segment `a`-`b`.
-fn seg_dist(p: [f32; 2], a: [f32; 2], b: [f32; 2]) -> f32 {
-    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-    let len2 = dx * dx + dy * dy;
-    let t = if len2 > 0.0 {
-        (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
-    let (qx, qy) = (a[0] + t * dx - p[0], a[1] + t * dy - p[1]);
-    (qx * qx + qy * qy).sqrt()
 }
 
 fn finite2(p: [f32; 2]) -> bool {
     p[0].is_finite() && p[1].is_finite()
 }
 
-/// Pixel index range `[lo, hi)` of a span widened by `pad`, clipped to `0..n`.
-fn span(lo: f32, hi: f32, pad: f32, n: u32) -> std::ops::Range<i64> {
-    let a = ((lo - pad).floor() as i64).max(0);
-    let b = ((hi + pad).ceil() as i64).min(n as i64);
-    a..b.max(a)
+/// A stroke `width` pixels wide with round caps and joins (so end points are covered),
+/// dashed `on` / `off` pixels when `dash` is given.
+pub(crate) fn stroke(
+    c: &mut Canvas<'_>,
+    path: &Path,
+    width: f32,
+    dash: Option<[f32; 2]>,
+    rgba: [u8; 4],
+) {
+    if !(width.is_finite() && width > 0.0) {
+        return;
+    }
+    let st = Stroke {
+        width,
+        line_cap: LineCap::Round,
+        line_join: LineJoin::Round,
+        dash: dash.and_then(|[on, off]| StrokeDash::new(vec![on, off], 0.0)),
+        ..Stroke::default()
+    };
+    let dashed;
+    let path = match &st.dash {
+        Some(d) => match path.dash(d, 1.0) {
+            Some(p) => {
+                dashed = p;
+                &dashed
+            }
+            None => return,
+        },
+        None => path,
+    };
+    if let Some(outline) = path.stroke(&st, 1.0) {
+        c.fill_paths([&outline], rgba);
+    }
 }
 
 /// An anti-aliased line of `width` pixels from `a` to `b`, with round caps (so both end
-/// points are covered).
+/// points are covered); `a == b` draws a dot of that diameter.
 pub fn line(c: &mut Canvas<'_>, a: [f32; 2], b: [f32; 2], width: f32, rgba: [u8; 4]) {
+    segment(c, a, b, width, None, rgba);
+}
+
+/// [`line`], dashed `on` / `off` pixels.
+pub(crate) fn dashed_line(c: &mut Canvas<'_>, a: [f32; 2], b: [f32; 2], width: f32, rgba: [u8; 4]) {
+    segment(c, a, b, width, Some([7.0, 5.0]), rgba);
+}
+
+fn segment(
+    c: &mut Canvas<'_>,
+    a: [f32; 2],
+    b: [f32; 2],
+    width: f32,
+    dash: Option<[f32; 2]>,
+    rgba: [u8; 4],
+) {
     if !(finite2(a) && finite2(b) && width.is_finite() && width > 0.0) {
         return;
     }
-    let hw = width * 0.5;
-    for j in span(a[1].min(b[1]), a[1].max(b[1]), hw + 1.0, c.height) {
-        for i in span(a[0].min(b[0]), a[0].max(b[0]), hw + 1.0, c.width) {
-            let d = seg_dist([i as f32 + 0.5, j as f32 + 0.5], a, b);
-            let cov = (hw + 0.5 - d).clamp(0.0, 1.0);
-            if cov > 0.0 {
-                c.blend(i, j, rgba, cov);
-            }
+    if (b[0] - a[0]).hypot(b[1] - a[1]) < 1e-3 {
+        if dash.is_none() {
+            fill_circle(c, a, 0.5 * width, rgba);
         }
+        return;
+    }
+    let mut pb = PathBuilder::new();
+    pb.move_to(a[0], a[1]);
+    pb.line_to(b[0], b[1]);
+    if let Some(path) = pb.finish() {
+        stroke(c, &path, width, dash, rgba);
     }
 }
 
-/// Fills a convex polygon (vertices in either winding), anti-aliased by signed distance.
-fn fill_convex(c: &mut Canvas<'_>, pts: &[[f32; 2]], rgba: [u8; 4]) {
+/// Fills a polygon (vertices in either winding; convex ones are what the figures use).
+pub(crate) fn fill_polygon(c: &mut Canvas<'_>, pts: &[[f32; 2]], rgba: [u8; 4]) {
     if pts.len() < 3 || !pts.iter().all(|p| finite2(*p)) {
         return;
     }
-    let mut area2 = 0.0;
-    for k in 0..pts.len() {
-        let (p, q) = (pts[k], pts[(k + 1) % pts.len()]);
-        area2 += p[0] * q[1] - q[0] * p[1];
+    let mut pb = PathBuilder::new();
+    pb.move_to(pts[0][0], pts[0][1]);
+    for p in &pts[1..] {
+        pb.line_to(p[0], p[1]);
     }
-    if area2.abs() < 1e-6 {
-        return;
-    }
-    let sign = area2.signum();
-    // Outward unit normals and offsets of each edge.
-    let edges: Vec<([f32; 2], f32)> = (0..pts.len())
-        .filter_map(|k| {
-            let (p, q) = (pts[k], pts[(k + 1) % pts.len()]);
-            let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
-            let len = (dx * dx + dy * dy).sqrt();
-            (len > 0.0).then(|| {
-                let n = [sign * dy / len, -sign * dx / len];
-                (n, n[0] * p[0] + n[1] * p[1])
-            })
-        })
-        .collect();
-    let (mut x0, mut y0, mut x1, mut y1) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
-    for p in pts {
-        x0 = x0.min(p[0]);
-        y0 = y0.min(p[1]);
-        x1 = x1.max(p[0]);
-        y1 = y1.max(p[1]);
-    }
-    for j in span(y0, y1, 1.0, c.height) {
-        for i in span(x0, x1, 1.0, c.width) {
-            let p = [i as f32 + 0.5, j as f32 + 0.5];
-            let sd = edges
-                .iter()
-                .map(|(n, o)| n[0] * p[0] + n[1] * p[1] - o)
-                .fold(f32::MIN, f32::max);
-            let cov = (0.5 - sd).clamp(0.0, 1.0);
-            if cov > 0.0 {
-                c.blend(i, j, rgba, cov);
-            }
-        }
+    pb.close();
+    if let Some(path) = pb.finish() {
+        c.fill_paths([&path], rgba);
     }
 }
 
-fn fill_circle(c: &mut Canvas<'_>, centre: [f32; 2], radius: f32, rgba: [u8; 4]) {
+pub(crate) fn fill_circle(c: &mut Canvas<'_>, centre: [f32; 2], radius: f32, rgba: [u8; 4]) {
     if !(finite2(centre) && radius.is_finite() && radius > 0.0) {
         return;
     }
-    for j in span(centre[1], centre[1], radius + 1.0, c.height) {
-        for i in span(centre[0], centre[0], radius + 1.0, c.width) {
-            let (dx, dy) = (i as f32 + 0.5 - centre[0], j as f32 + 0.5 - centre[1]);
-            let cov = (radius + 0.5 - (dx * dx + dy * dy).sqrt()).clamp(0.0, 1.0);
-            if cov > 0.0 {
-                c.blend(i, j, rgba, cov);
-            }
-        }
+    if let Some(path) = PathBuilder::from_circle(centre[0], centre[1], radius) {
+        c.fill_paths([&path], rgba);
     }
 }
 
@@ -394,7 +451,7 @@ pub fn arrow(c: &mut Canvas<'_>, from: [f32; 2], to: [f32; 2], width: f32, rgba:
         [base[0] - uy * half, base[1] + ux * half],
         [base[0] + uy * half, base[1] - ux * half],
     ];
-    fill_convex(c, &tri, rgba);
+    fill_polygon(c, &tri, rgba);
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -313,66 +313,6 @@ fn no_data_at(x: u32, y: u32) -> [u8; 3] {
     NO_DATA_RGB[(((x / NO_DATA_CELL_PX) + (y / NO_DATA_CELL_PX)) % 2) as usize]
 }
 
-/// Fills a triangle (4 x 4 supersampled, blended over the image).
-fn fill_triangle(c: &mut Canvas<'_>, p: [[f32; 2]; 3], rgba: [u8; 4]) {
-    let edge = |a: [f32; 2], b: [f32; 2], q: [f32; 2]| {
-        (b[0] - a[0]) * (q[1] - a[1]) - (b[1] - a[1]) * (q[0] - a[0])
-    };
-    let area = edge(p[0], p[1], p[2]);
-    if area.abs() < 1e-6 || !p.iter().all(|q| q[0].is_finite() && q[1].is_finite()) {
-        return;
-    }
-    let x0 = p
-        .iter()
-        .map(|q| q[0])
-        .fold(f32::MAX, f32::min)
-        .floor()
-        .max(0.0) as u32;
-    let y0 = p
-        .iter()
-        .map(|q| q[1])
-        .fold(f32::MAX, f32::min)
-        .floor()
-        .max(0.0) as u32;
-    let x1 = (p.iter().map(|q| q[0]).fold(f32::MIN, f32::max).ceil() as u32).min(c.width);
-    let y1 = (p.iter().map(|q| q[1]).fold(f32::MIN, f32::max).ceil() as u32).min(c.height);
-    for y in y0..y1 {
-        for x in x0..x1 {
-            let mut hits = 0u32;
-            for sy in 0..4 {
-                for sx in 0..4 {
-                    let q = [
-                        x as f32 + (sx as f32 + 0.5) / 4.0,
-                        y as f32 + (sy as f32 + 0.5) / 4.0,
-                    ];
-                    let (a, b, cc) = (
-                        edge(p[0], p[1], q),
-                        edge(p[1], p[2], q),
-                        edge(p[2], p[0], q),
-                    );
-                    let inside = if area > 0.0 {
-                        a >= 0.0 && b >= 0.0 && cc >= 0.0
-                    } else {
-                        a <= 0.0 && b <= 0.0 && cc <= 0.0
-                    };
-                    hits += u32::from(inside);
-                }
-            }
-            if hits > 0 {
-                let a = (rgba[3] as u32 * hits / 16) as u8;
-                annotate::fill_rect(
-                    c,
-                    x as f32,
-                    y as f32,
-                    x as f32 + 1.0,
-                    y as f32 + 1.0,
-                    [rgba[0], rgba[1], rgba[2], a],
-                );
-            }
-        }
-    }
-}
-
 /// A 1-px frame just outside `[x0, x1) x [y0, y1)`.
 fn frame(c: &mut Canvas<'_>, r: Rect, rgba: [u8; 4]) {
     annotate::fill_rect(c, r.x0 - 1.0, r.y0 - 1.0, r.x1 + 1.0, r.y0, rgba);
@@ -644,13 +584,13 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
             let col = color_of(hi_um);
             let base = colorbar.y0 - 2.0;
             let pts = [[cx - hw, base], [cx + hw, base], [cx, base - tri_h]];
-            fill_triangle(&mut c, pts, [col[0], col[1], col[2], 255]);
+            annotate::fill_polygon(&mut c, &pts, [col[0], col[1], col[2], 255]);
         }
         if sm.min < lo_um {
             let col = color_of(lo_um);
             let base = colorbar.y1 + 2.0;
             let pts = [[cx - hw, base], [cx + hw, base], [cx, base + tri_h]];
-            fill_triangle(&mut c, pts, [col[0], col[1], col[2], 255]);
+            annotate::fill_polygon(&mut c, &pts, [col[0], col[1], col[2], 255]);
         }
     }
 

@@ -231,28 +231,6 @@ fn step_of(ticks: &[f64]) -> f64 {
     }
 }
 
-/// Draws a dashed polyline segment.
-fn dashed_line(c: &mut Canvas<'_>, a: [f32; 2], b: [f32; 2], width: f32, rgba: [u8; 4]) {
-    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-    let len = (dx * dx + dy * dy).sqrt();
-    if len < 1e-3 {
-        return;
-    }
-    let (on, off) = (7.0f32, 5.0f32);
-    let mut t = 0.0f32;
-    while t < len {
-        let t1 = (t + on).min(len);
-        annotate::line(
-            c,
-            [a[0] + dx * t / len, a[1] + dy * t / len],
-            [a[0] + dx * t1 / len, a[1] + dy * t1 / len],
-            width,
-            rgba,
-        );
-        t += on + off;
-    }
-}
-
 /// Draws one chart into the pixel rectangle `[x0, y0, x1, y1]`.
 pub fn draw_chart(c: &mut Canvas<'_>, rect: [f32; 4], chart: &Chart) {
     let [rx0, ry0, rx1, ry1] = rect;
@@ -324,7 +302,7 @@ pub fn draw_chart(c: &mut Canvas<'_>, rect: [f32; 4], chart: &Chart) {
     }
     for &(v, color) in &chart.hlines {
         let y = sy(v).round() + 0.5;
-        dashed_line(c, [px0, y], [px1, y], 1.2, color);
+        annotate::dashed_line(c, [px0, y], [px1, y], 1.2, color);
     }
     // Axes frame (left and bottom).
     annotate::line(c, [px0 + 0.5, py0], [px0 + 0.5, py1 + 0.5], 1.0, AXIS);
@@ -352,7 +330,7 @@ pub fn draw_chart(c: &mut Canvas<'_>, rect: [f32; 4], chart: &Chart) {
             }
             let (a, b) = ([sx(xa), sy(ya)], [sx(xb), sy(yb)]);
             if s.dashed {
-                dashed_line(c, a, b, s.width, s.color);
+                annotate::dashed_line(c, a, b, s.width, s.color);
             } else {
                 annotate::line(c, a, b, s.width, s.color);
             }
@@ -397,7 +375,7 @@ pub fn draw_chart(c: &mut Canvas<'_>, rect: [f32; 4], chart: &Chart) {
                 annotate::fill_rect(c, x, y - 6.0, x + 20.0, y + 5.0, solid);
             }
             1 => annotate::line(c, [x, y], [x + 20.0, y], 2.0, color),
-            2 => dashed_line(c, [x, y], [x + 20.0, y], 2.0, color),
+            2 => annotate::dashed_line(c, [x, y], [x + 20.0, y], 2.0, color),
             _ => {
                 annotate::line(c, [x + 10.0, y - 6.0], [x + 10.0, y + 6.0], 1.6, color);
                 annotate::line(c, [x + 10.0, y], [x + 10.0, y], 6.0, color);
