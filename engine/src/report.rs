@@ -495,18 +495,18 @@ fn write_into(
     }
 
     progress("page");
-    let html = page(
+    let html = page(&PageInput {
         store,
-        manifest.as_ref(),
-        &st,
-        &det,
+        manifest: manifest.as_ref(),
+        st: &st,
+        det: &det,
         out,
-        &renders,
-        &plot_paths,
-        overview.as_deref(),
-        &layer_maps,
-        marcher.map(|m| m.describe()),
-    );
+        renders: &renders,
+        plots: &plot_paths,
+        overview: overview.as_deref(),
+        layer_maps: &layer_maps,
+        backend: marcher.map(|m| m.describe()),
+    });
     let index = out.join("index.html");
     write_text(&index, &html)?;
     Ok(ReportSummary {
@@ -634,37 +634,69 @@ fn preset_caption(p: Preset) -> &'static str {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn page(
-    store: &Store,
-    manifest: Option<&Manifest>,
-    st: &BuildStats,
-    det: &Detection,
-    out: &Path,
-    renders: &[(Preset, PathBuf)],
-    plots: &[PathBuf],
-    overview: Option<&Path>,
-    layer_maps: &[(u32, Vec<(Channel, PathBuf)>)],
+/// What the page is made of: the store and its analysis, and the files already written.
+struct PageInput<'a> {
+    store: &'a Store,
+    manifest: Option<&'a Manifest>,
+    st: &'a BuildStats,
+    det: &'a Detection,
+    out: &'a Path,
+    renders: &'a [(Preset, PathBuf)],
+    plots: &'a [PathBuf],
+    overview: Option<&'a Path>,
+    layer_maps: &'a [(u32, Vec<(Channel, PathBuf)>)],
     backend: Option<String>,
-) -> String {
-    let h = store.header();
-    let grid = h.grid;
-    let cal = &h.calibration;
-    let layers = store.layers();
-    let (first, last) = (
-        layers.first().copied().unwrap_or(0),
-        layers.last().copied().unwrap_or(0),
-    );
-    let name = if st.name.is_empty() {
-        "unnamed build".to_string()
-    } else {
-        st.name.clone()
+}
+
+/// The build's name, material and layer span, as every part of the page shows them.
+struct Names {
+    name: String,
+    material: String,
+    first: u32,
+    last: u32,
+}
+
+/// The whole HTML page: head and banner, summary cards, build and calibration, anomalies,
+/// renders, flagged layer maps, plots, the per-layer table and the detection footer.
+fn page(p: &PageInput<'_>) -> String {
+    let layers = p.store.layers();
+    let names = Names {
+        name: if p.st.name.is_empty() {
+            "unnamed build".to_string()
+        } else {
+            p.st.name.clone()
+        },
+        material: p
+            .manifest
+            .map(|m| m.material.clone())
+            .filter(|m| !m.is_empty())
+            .unwrap_or_else(|| "\u{2013}".into()),
+        first: layers.first().copied().unwrap_or(0),
+        last: layers.last().copied().unwrap_or(0),
     };
-    let material = manifest
-        .map(|m| m.material.clone())
-        .filter(|m| !m.is_empty())
-        .unwrap_or_else(|| "\u{2013}".into());
-    let cal_num = |k: &str| cal.get(k).and_then(|v| v.as_f64());
     let mut s = String::new();
+    page_head(&mut s, p, &names);
+    summary_cards(&mut s, p, &names);
+    build_section(&mut s, p, &names);
+    anomalies_section(&mut s, p);
+    renders_section(&mut s, p);
+    layer_maps_section(&mut s, p);
+    plots_section(&mut s, p);
+    table_section(&mut s, p.st);
+    footer(&mut s, p.det);
+    s.push_str("</div></main>\n</body>\n</html>\n");
+    s
+}
+
+/// `<head>`, the banner and the navigation bar.
+fn page_head(s: &mut String, p: &PageInput<'_>, n: &Names) {
+    let Names {
+        name,
+        material,
+        first,
+        last,
+    } = n;
+    let store = p.store;
     let _ = writeln!(
         s,
         "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n<title>Stereo-CT report \u{b7} {}</title>\n<style>{CSS}</style>\n<script>{SCRIPT}</script>\n</head>\n<body data-images-ok=\"pending\">",
@@ -678,8 +710,14 @@ fn page(
         esc(&store.path().display().to_string())
     );
     s.push_str("<nav><div class=\"wrap\"><a href=\"#build\">Build</a><a href=\"#anomalies\">Anomalies</a><a href=\"#renders\">Volume renders</a><a href=\"#maps\">Flagged layers</a><a href=\"#plots\">Statistics plots</a><a href=\"#table\">Per-layer table</a></div></nav>\n<main><div class=\"wrap\">\n");
+}
 
-    // Cards.
+/// The five numbers at the top: layers, grid, height drift, thickness outside the
+/// tolerance, anomalies.
+fn summary_cards(s: &mut String, p: &PageInput<'_>, n: &Names) {
+    let (st, det, grid) = (p.st, p.det, p.store.header().grid);
+    let (first, last) = (n.first, n.last);
+    let layers = p.store.layers();
     let drift_last = st.layers.last().and_then(|l| l.height_drift_um);
     let count = |k: Kind| det.anomalies_of(k).count();
     let mean_of = |f: &dyn Fn(&stats::LayerSummary) -> f64| {
@@ -720,8 +758,17 @@ fn page(
         count(Kind::Lifting),
         count(Kind::Pocket),
     );
+}
 
-    // Build and calibration.
+/// The build's facts and the calibration's uncertainty budget, side by side.
+fn build_section(s: &mut String, p: &PageInput<'_>, n: &Names) {
+    let (st, manifest) = (p.st, p.manifest);
+    let h = p.store.header();
+    let grid = h.grid;
+    let cal = &h.calibration;
+    let cal_num = |k: &str| cal.get(k).and_then(|v| v.as_f64());
+    let (name, material, first, last) = (&n.name, &n.material, n.first, n.last);
+    let layers = p.store.layers();
     let b = grid.node_bounds_mm();
     let spread = manifest.map_or_else(
         || "\u{2013}".into(),
@@ -830,8 +877,11 @@ fn page(
         kv(&build_rows),
         kv(&cal_rows)
     );
+}
 
-    // Anomalies.
+/// The anomaly table and the overview map.
+fn anomalies_section(s: &mut String, p: &PageInput<'_>) {
+    let (st, det, out, layer_maps) = (p.st, p.det, p.out, p.layer_maps);
     s.push_str("<section id=\"anomalies\"><h2>Anomalies</h2>");
     let _ = write!(
         s,
@@ -874,18 +924,21 @@ fn page(
         }
         s.push_str("</tbody></table></div>");
     }
-    if let Some(p) = overview {
+    if let Some(overview) = p.overview {
         let _ = write!(
             s,
             "<figure class=\"wide\">{}<figcaption>Gouges, lifting and pockets outlined over the map of the largest powder-thickness deviation per node over the build (|T \u{2212} {:.0} \u{b5}m|; the metric uncertainty is \u{b1}{:.1} \u{b5}m). Streaks are marked on the layer maps below.</figcaption></figure>",
-            img(out, p, "anomaly overview"),
+            img(out, overview, "anomaly overview"),
             st.nominal_layer_um,
             st.tolerance_um
         );
     }
     s.push_str("</section>\n");
+}
 
-    // Renders.
+/// The preset renders, two a row.
+fn renders_section(s: &mut String, p: &PageInput<'_>) {
+    let (out, renders) = (p.out, p.renders);
     s.push_str("<section id=\"renders\"><h2>Volume renders</h2>");
     if renders.is_empty() {
         s.push_str("<p class=\"note\">Renders were not made for this report.</p>");
@@ -896,7 +949,7 @@ fn page(
             "<p class=\"note\">The presets of chapter 4 at {} \u{d7} {} px ({}).</p><div class=\"grid2\">",
             rw,
             rh,
-            esc(&backend.unwrap_or_default())
+            esc(p.backend.as_deref().unwrap_or_default())
         );
         for (p, path) in renders {
             let _ = write!(
@@ -910,10 +963,13 @@ fn page(
         s.push_str("</div>");
     }
     s.push_str("</section>\n");
+}
 
-    // Layer maps.
+/// The maps of the layers with a gouge, lifting or pocket.
+fn layer_maps_section(s: &mut String, p: &PageInput<'_>) {
+    let (det, out) = (p.det, p.out);
     s.push_str("<section id=\"maps\"><h2>Flagged layers</h2><p class=\"note\">Unfused surface Z and powder layer thickness T of the layers where a gouge, lifting or a pocket appears. Boxes: flagged regions; ticks at the edges: streak rows (thin) and gouge rows (thick).</p>");
-    for (layer, files) in layer_maps {
+    for (layer, files) in p.layer_maps {
         let kinds: Vec<String> = det
             .flags
             .iter()
@@ -944,8 +1000,11 @@ fn page(
         s.push_str("</div>");
     }
     s.push_str("</section>\n");
+}
 
-    // Plots.
+/// The statistics plots with their captions.
+fn plots_section(s: &mut String, p: &PageInput<'_>) {
+    let out = p.out;
     s.push_str("<section id=\"plots\"><h2>Statistics plots</h2>");
     let caption = |name: &str| match name {
         "build_height.png" => {
@@ -961,21 +1020,23 @@ fn page(
         }
         _ => "",
     };
-    for p in plots {
-        let file = p
+    for path in p.plots {
+        let file = path
             .file_name()
             .map(|f| f.to_string_lossy().into_owned())
             .unwrap_or_default();
         let _ = write!(
             s,
             "<figure class=\"wide\">{}<figcaption>{}</figcaption></figure>",
-            img(out, p, &file),
+            img(out, path, &file),
             caption(&file)
         );
     }
     s.push_str("</section>\n");
+}
 
-    // Table.
+/// The per-layer statistics table.
+fn table_section(s: &mut String, st: &BuildStats) {
     let _ = write!(
         s,
         "<section id=\"table\"><h2>Per-layer statistics</h2><p class=\"note\">\u{b5}m; T, D and F as mean [1st, 99th percentile]; H in parts; \u{201c}T out\u{201d}: share of nodes whose T is more than \u{b1}{:.1} \u{b5}m off the nominal {:.0} \u{b5}m. Also as <a href=\"stats.csv\">stats.csv</a> and <a href=\"stats.json\">stats.json</a>; flags in <a href=\"anomalies.json\">anomalies.json</a>.</p>",
@@ -1000,7 +1061,10 @@ fn page(
         );
     }
     s.push_str("</tbody></table></div></section>\n");
+}
 
+/// The detection thresholds in force, and the version.
+fn footer(s: &mut String, det: &Detection) {
     let p = &det.params;
     let _ = writeln!(
         s,
@@ -1018,8 +1082,6 @@ fn page(
         p.lift_min_layers,
         env!("CARGO_PKG_VERSION")
     );
-    s.push_str("</div></main>\n</body>\n</html>\n");
-    s
 }
 
 fn png_size(renders: &[(Preset, PathBuf)]) -> (usize, usize) {

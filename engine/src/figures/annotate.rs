@@ -775,10 +775,26 @@ struct Plan {
 
 fn plan(w: u32, h: u32, a: &Annotation) -> Plan {
     let st = style(w, h, a.dark_background);
-    let (wf, hf) = (w as f32, h as f32);
-    let m = st.margin;
+    let title = plan_title(&st, a);
+    let title_rect = title
+        .iter()
+        .map(|(l, _)| l.rect())
+        .reduce(|p, q| p.union(&q));
+    let k = corner(&st, w, h);
+    Plan {
+        title,
+        title_rect,
+        bar: plan_colorbar(&st, w, h, a),
+        scale: plan_scale(&st, w, h, a),
+        triad: plan_triad(&st, &k, a.triad),
+        spread: plan_spread(&st, w, &k, a),
+        st,
+    }
+}
 
-    // Title block, top left.
+/// Title and subtitle, top left, one baseline under the other.
+fn plan_title(st: &Style, a: &Annotation) -> Vec<(Label, [u8; 4])> {
+    let m = st.margin;
     let mut title = Vec::new();
     let mut y = m;
     if !a.title.trim().is_empty() {
@@ -806,22 +822,43 @@ fn plan(w: u32, h: u32, a: &Annotation) -> Plan {
             st.fg_soft,
         ));
     }
-    let title_rect = title
-        .iter()
-        .map(|(l, _)| l.rect())
-        .reduce(|p, q| p.union(&q));
 
-    // Axis triad, bottom right, and the spread arrow to its left.
+    title
+}
+
+/// Where the axis triad and its labels go in the bottom-right corner.
+#[derive(Debug, Clone, Copy)]
+struct Corner {
+    centre: [f32; 2],
+    radius: f32,
+    /// Room for the axis labels around the triad.
+    lab: f32,
+    outer: Rect,
+}
+
+fn corner(st: &Style, w: u32, h: u32) -> Corner {
+    let (wf, hf, m) = (w as f32, h as f32, st.margin);
     let radius = (44.0 * st.stroke / 2.0).max(28.0);
     let lab = 1.25 * st.small_px;
     let tc = [wf - m - radius - lab, hf - m - radius - lab];
-    let triad_outer = Rect {
+    let outer = Rect {
         x0: tc[0] - radius - lab,
         y0: tc[1] - radius - lab,
         x1: tc[0] + radius + lab,
         y1: tc[1] + radius + lab,
     };
-    let triad = a.triad.map(|dirs| {
+    Corner {
+        centre: tc,
+        radius,
+        lab,
+        outer,
+    }
+}
+
+/// The axis triad: each world axis foreshortened as the view shows it, labelled past its tip.
+fn plan_triad(st: &Style, k: &Corner, dirs: Option<[[f32; 2]; 3]>) -> Option<TriadPlan> {
+    let (tc, radius) = (k.centre, k.radius);
+    dirs.map(|dirs| {
         let mut axes = [[0.0f32; 2]; 3];
         let mut labels: [Option<Label>; 3] = [None, None, None];
         for (i, d) in dirs.iter().enumerate() {
@@ -845,10 +882,16 @@ fn plan(w: u32, h: u32, a: &Annotation) -> Plan {
             radius,
             axes,
             labels,
-            outer: triad_outer,
+            outer: k.outer,
         }
-    });
-    let spread = a.spread.as_ref().and_then(|(d, name)| {
+    })
+}
+
+/// The spread arrow left of the triad (or in the corner without one), its label under it.
+fn plan_spread(st: &Style, w: u32, k: &Corner, a: &Annotation) -> Option<SpreadPlan> {
+    let (wf, m) = (w as f32, st.margin);
+    let (tc, radius, lab) = (k.centre, k.radius, k.lab);
+    a.spread.as_ref().and_then(|(d, name)| {
         let len = (d[0] * d[0] + d[1] * d[1]).sqrt();
         if !(len.is_finite() && len > 1e-6) {
             return None;
@@ -857,7 +900,7 @@ fn plan(w: u32, h: u32, a: &Annotation) -> Plan {
         let tw = text_width(st.small_px, name);
         let box_w = (1.8 * radius).max(tw);
         let x1 = if a.triad.is_some() {
-            triad_outer.x0 - 0.6 * st.small_px
+            k.outer.x0 - 0.6 * st.small_px
         } else {
             wf - m
         };
@@ -885,10 +928,13 @@ fn plan(w: u32, h: u32, a: &Annotation) -> Plan {
             outer: arrow_r.union(&label.rect()),
             label,
         })
-    });
+    })
+}
 
-    // Scale bar, bottom left.
-    let scale = a.scale_bar_mm_per_px.and_then(|mmpp| {
+/// The scale bar, bottom left: a round length near 20 % of the width, labelled above.
+fn plan_scale(st: &Style, w: u32, h: u32, a: &Annotation) -> Option<ScalePlan> {
+    let (wf, hf, m) = (w as f32, h as f32, st.margin);
+    a.scale_bar_mm_per_px.and_then(|mmpp| {
         if !(mmpp.is_finite() && mmpp > 0.0) {
             return None;
         }
@@ -917,10 +963,14 @@ fn plan(w: u32, h: u32, a: &Annotation) -> Plan {
             bar,
             label,
         })
-    });
+    })
+}
 
-    // Colour bar, right edge: the strip, tick marks and labels to its right, label above.
-    let bar = a.colorbar.as_ref().and_then(|cb| {
+/// The colour bar on the right edge: the strip, tick marks and labels to its right, its
+/// label above.
+fn plan_colorbar(st: &Style, w: u32, h: u32, a: &Annotation) -> Option<BarPlan> {
+    let (wf, hf, m) = (w as f32, h as f32, st.margin);
+    a.colorbar.as_ref().and_then(|cb| {
         if cb.colors.is_empty() {
             return None;
         }
@@ -990,17 +1040,7 @@ fn plan(w: u32, h: u32, a: &Annotation) -> Plan {
             tick_len,
             outer,
         })
-    });
-
-    Plan {
-        st,
-        title,
-        title_rect,
-        bar,
-        scale,
-        triad,
-        spread,
-    }
+    })
 }
 
 /// Where [`annotate`] would draw each element of `a` on a `width x height` image.
