@@ -358,6 +358,90 @@ fn sizes(width: u32) -> Sizes {
 /// Draws `map` (values in mm, NaN = no data) over `grid` as a figure. The map's own
 /// `nx x ny` decide the cells; `grid` gives their world position and spacing.
 pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
+    let lay = map_layout(map, grid, opts);
+    let scale = ColorScale {
+        lo_um: lay.range_um[0],
+        span_um: lay.range_um[1] - lay.range_um[0],
+        table: opts.colormap.table(),
+    };
+    let mut rgba = vec![0u8; lay.width as usize * lay.height as usize * 4];
+    for p in rgba.chunks_exact_mut(4) {
+        p.copy_from_slice(&BACKGROUND);
+    }
+    paint_cells(&mut rgba, &lay, map, &scale);
+    let mut c = Canvas {
+        width: lay.width,
+        height: lay.height,
+        rgba: &mut rgba,
+    };
+    draw_colorbar(&mut c, &lay, &scale, &opts.label);
+    draw_axes(&mut c, &lay);
+    draw_header(&mut c, &lay, opts);
+    MapImage {
+        width: lay.width,
+        height: lay.height,
+        rgba,
+        plot: lay.plot,
+        colorbar: lay.colorbar,
+        range_um: lay.range_um,
+    }
+}
+
+/// Where everything of a map figure goes, and the text that decided it.
+struct MapLayout {
+    sz: Sizes,
+    nx: usize,
+    ny: usize,
+    summary: Option<Summary>,
+    range_um: [f64; 2],
+    /// World extent of the cells, mm: x_lo, x_hi, y_lo, y_hi.
+    world: [f64; 4],
+    bar_ticks: Vec<(f64, String)>,
+    y_label_w: f32,
+    /// The legend's text; empty when every node has data.
+    no_data_text: String,
+    subtitle: String,
+    title_base: Option<f32>,
+    sub_base: Option<f32>,
+    /// Screen direction and label of the spread arrow.
+    spread: Option<([f32; 2], String)>,
+    spread_top: f32,
+    arrow_len: f32,
+    /// Height of the out-of-range triangles at the ends of the colour bar.
+    tri_h: f32,
+    /// Baseline of the labels above the plot ("Y (mm)", the colour bar's unit).
+    label_base: f32,
+    width: u32,
+    height: u32,
+    plot: Rect,
+    colorbar: Rect,
+}
+
+/// A colormap over a range of um.
+struct ColorScale {
+    lo_um: f64,
+    span_um: f64,
+    table: [[f32; 3]; 256],
+}
+
+impl ColorScale {
+    fn color_of(&self, v_um: f64) -> [u8; 3] {
+        let t = ((v_um - self.lo_um) / self.span_um).clamp(0.0, 1.0) as f32;
+        let x = t * 255.0;
+        let i = (x.floor() as usize).min(254);
+        let f = x - i as f32;
+        let (a, b) = (self.table[i], self.table[i + 1]);
+        [
+            to_u8(a[0] + (b[0] - a[0]) * f),
+            to_u8(a[1] + (b[1] - a[1]) * f),
+            to_u8(a[2] + (b[2] - a[2]) * f),
+        ]
+    }
+}
+
+/// Margins from the widest labels, whole pixels per node when they fit, the header's lines
+/// and where the spread arrow fits.
+fn map_layout(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapLayout {
     let req_w = opts.width.clamp(320, 8192);
     let sz = sizes(req_w);
     let (nx, ny) = (map.nx.max(1), map.ny.max(1));
@@ -508,11 +592,6 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
     let bottom = (axis_h.max(legend_h) + sz.margin).ceil();
     let width = fig_w as u32;
     let height = (top + plot_h as f32 + bottom).ceil() as u32;
-    let mut rgba = vec![0u8; width as usize * height as usize * 4];
-    for p in rgba.chunks_exact_mut(4) {
-        p.copy_from_slice(&BACKGROUND);
-    }
-
     let (px0, py0) = (left as u32, top as u32);
     let plot = Rect {
         x0: px0 as f32,
@@ -520,22 +599,43 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
         x1: (px0 + plot_w) as f32,
         y1: (py0 + plot_h) as f32,
     };
-
-    // The map: nearest node to each pixel centre, y up.
-    let span_um = hi_um - lo_um;
-    let table = opts.colormap.table();
-    let color_of = |v_um: f64| {
-        let t = ((v_um - lo_um) / span_um).clamp(0.0, 1.0) as f32;
-        let x = t * 255.0;
-        let i = (x.floor() as usize).min(254);
-        let f = x - i as f32;
-        let (a, b) = (table[i], table[i + 1]);
-        [
-            to_u8(a[0] + (b[0] - a[0]) * f),
-            to_u8(a[1] + (b[1] - a[1]) * f),
-            to_u8(a[2] + (b[2] - a[2]) * f),
-        ]
+    let bx0 = (plot.x1 + sz.bar_gap).round();
+    let colorbar = Rect {
+        x0: bx0,
+        y0: plot.y0,
+        x1: bx0 + sz.bar_w.trunc(),
+        y1: plot.y1,
     };
+    MapLayout {
+        sz,
+        nx,
+        ny,
+        summary,
+        range_um: [lo_um, hi_um],
+        world: [x_lo, x_hi, y_lo, y_hi],
+        bar_ticks,
+        y_label_w,
+        no_data_text,
+        subtitle,
+        title_base,
+        sub_base,
+        spread,
+        spread_top,
+        arrow_len,
+        tri_h,
+        label_base: plot.y0 - 2.0 - tri_h - 2.0 * sz.gap,
+        width,
+        height,
+        plot,
+        colorbar,
+    }
+}
+
+/// The map itself: the nearest node to each pixel centre, y up; no data as the checker.
+fn paint_cells(rgba: &mut [u8], lay: &MapLayout, map: &Map2, scale: &ColorScale) {
+    let (nx, ny, width) = (lay.nx, lay.ny, lay.width);
+    let (px0, py0) = (lay.plot.x0 as u32, lay.plot.y0 as u32);
+    let (plot_w, plot_h) = (lay.plot.width() as u32, lay.plot.height() as u32);
     let (sx, sy) = (nx as f32 / plot_w as f32, ny as f32 / plot_h as f32);
     for py in 0..plot_h {
         let j_from_top = (((py as f32 + 0.5) * sy) as usize).min(ny - 1);
@@ -544,61 +644,56 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
             let i = (((px as f32 + 0.5) * sx) as usize).min(nx - 1);
             let v = map.data.get(j * map.nx + i).copied().unwrap_or(f32::NAN);
             let c = if v.is_finite() {
-                color_of(v as f64 * 1000.0)
+                scale.color_of(v as f64 * 1000.0)
             } else {
                 no_data_at(px, py)
             };
-            put(&mut rgba, width, px0 + px, py0 + py, c);
+            put(rgba, width, px0 + px, py0 + py, c);
         }
     }
+}
 
-    // The colour strip, same height as the plot.
-    let bx0 = (plot.x1 + sz.bar_gap).round() as u32;
-    let bx1 = bx0 + sz.bar_w as u32;
+/// The colour strip beside the plot, its frame, out-of-range triangles, ticks and label, and
+/// the no-data legend under it.
+fn draw_colorbar(c: &mut Canvas<'_>, lay: &MapLayout, scale: &ColorScale, label: &str) {
+    let (sz, plot, colorbar, tri_h) = (&lay.sz, lay.plot, lay.colorbar, lay.tri_h);
+    let [lo_um, hi_um] = lay.range_um;
+    let span_um = hi_um - lo_um;
+    let (bx0, bx1) = (colorbar.x0 as u32, colorbar.x1 as u32);
+    let (py0, plot_h) = (plot.y0 as u32, plot.height() as u32);
+    let width = c.width;
     for py in 0..plot_h {
         let t = (plot_h as f32 - (py as f32 + 0.5)) / plot_h as f32;
-        let c = color_of(lo_um + t as f64 * span_um);
+        let col = scale.color_of(lo_um + t as f64 * span_um);
         for x in bx0..bx1 {
-            put(&mut rgba, width, x, py0 + py, c);
+            put(c.rgba, width, x, py0 + py, col);
         }
     }
-    let colorbar = Rect {
-        x0: bx0 as f32,
-        y0: plot.y0,
-        x1: bx1 as f32,
-        y1: plot.y1,
-    };
-
-    let mut c = Canvas {
-        width,
-        height,
-        rgba: &mut rgba,
-    };
-    frame(&mut c, plot, FRAME);
-    frame(&mut c, colorbar, FRAME);
+    frame(c, plot, FRAME);
+    frame(c, colorbar, FRAME);
 
     // Values beyond the range: a triangle at that end of the bar in the end colour.
-    if let Some(sm) = summary {
+    if let Some(sm) = lay.summary {
         let (cx, hw) = (0.5 * (colorbar.x0 + colorbar.x1), 0.5 * sz.bar_w);
         if sm.max > hi_um {
-            let col = color_of(hi_um);
+            let col = scale.color_of(hi_um);
             let base = colorbar.y0 - 2.0;
             let pts = [[cx - hw, base], [cx + hw, base], [cx, base - tri_h]];
-            annotate::fill_polygon(&mut c, &pts, [col[0], col[1], col[2], 255]);
+            annotate::fill_polygon(c, &pts, [col[0], col[1], col[2], 255]);
         }
         if sm.min < lo_um {
-            let col = color_of(lo_um);
+            let col = scale.color_of(lo_um);
             let base = colorbar.y1 + 2.0;
             let pts = [[cx - hw, base], [cx + hw, base], [cx, base + tri_h]];
-            annotate::fill_polygon(&mut c, &pts, [col[0], col[1], col[2], 255]);
+            annotate::fill_polygon(c, &pts, [col[0], col[1], col[2], 255]);
         }
     }
 
     // Colour-bar ticks and labels.
-    for (v, l) in &bar_ticks {
+    for (v, l) in &lay.bar_ticks {
         let ty = (plot.y1 - ((v - lo_um) / span_um) as f32 * plot_h as f32).round();
         annotate::fill_rect(
-            &mut c,
+            c,
             colorbar.x1,
             ty - 0.5 * sz.stroke,
             colorbar.x1 + sz.tick_len,
@@ -606,7 +701,7 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
             FRAME,
         );
         annotate::text(
-            &mut c,
+            c,
             colorbar.x1 + sz.tick_len + sz.gap,
             ty + 0.5 * cap(sz.tick_px),
             sz.tick_px,
@@ -614,18 +709,10 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
             l,
         );
     }
-    let label_base = plot.y0 - 2.0 - tri_h - 2.0 * sz.gap;
-    annotate::text(
-        &mut c,
-        colorbar.x0,
-        label_base,
-        sz.label_px,
-        INK,
-        &opts.label,
-    );
+    annotate::text(c, colorbar.x0, lay.label_base, sz.label_px, INK, label);
 
     // No-data legend under the colour bar.
-    if !no_data_text.is_empty() {
+    if !lay.no_data_text.is_empty() {
         let ly0 = (plot.y1 + 2.0 + tri_h + 2.0 * sz.gap).round();
         let ly1 = ly0 + (0.65 * sz.bar_w).round();
         for y in ly0 as u32..ly1 as u32 {
@@ -639,7 +726,7 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
             }
         }
         frame(
-            &mut c,
+            c,
             Rect {
                 x0: bx0 as f32,
                 y0: ly0,
@@ -649,16 +736,21 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
             FRAME,
         );
         annotate::text(
-            &mut c,
+            c,
             bx1 as f32 + sz.gap,
             0.5 * (ly0 + ly1) + 0.5 * cap(sz.tick_px),
             sz.tick_px,
             INK,
-            &no_data_text,
+            &lay.no_data_text,
         );
     }
+}
 
-    // Axes: ticks outside the frame, labels in mm.
+/// Axis ticks outside the frame, labels in mm, and the axis names.
+fn draw_axes(c: &mut Canvas<'_>, lay: &MapLayout) {
+    let (sz, plot) = (&lay.sz, lay.plot);
+    let [x_lo, x_hi, y_lo, y_hi] = lay.world;
+    let (plot_w, plot_h) = (plot.width() as u32, plot.height() as u32);
     let max_x_ticks = ((plot_w as f32 / (5.5 * sz.tick_px)).floor() as usize).clamp(2, 12);
     let max_y_ticks = ((plot_h as f32 / (2.8 * sz.tick_px)).floor() as usize).clamp(2, 12);
     let x_of = |xm: f64| plot.x0 + ((xm - x_lo) / (x_hi - x_lo)) as f32 * plot_w as f32;
@@ -667,7 +759,7 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
     for (v, l) in ticks_with_labels(x_lo, x_hi, max_x_ticks) {
         let tx = x_of(v).round();
         annotate::fill_rect(
-            &mut c,
+            c,
             tx - 0.5 * sz.stroke,
             plot.y1 + 1.0,
             tx + 0.5 * sz.stroke,
@@ -675,12 +767,12 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
             FRAME,
         );
         let tw = annotate::text_width(sz.tick_px, &l);
-        annotate::text(&mut c, tx - 0.5 * tw, label_y, sz.tick_px, INK, &l);
+        annotate::text(c, tx - 0.5 * tw, label_y, sz.tick_px, INK, &l);
     }
     for (v, l) in ticks_with_labels(y_lo, y_hi, max_y_ticks) {
         let ty = y_of(v).round();
         annotate::fill_rect(
-            &mut c,
+            c,
             plot.x0 - 1.0 - sz.tick_len,
             ty - 0.5 * sz.stroke,
             plot.x0 - 1.0,
@@ -689,7 +781,7 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
         );
         let tw = annotate::text_width(sz.tick_px, &l);
         annotate::text(
-            &mut c,
+            c,
             plot.x0 - 1.0 - sz.tick_len - sz.gap - tw,
             ty + 0.5 * cap(sz.tick_px),
             sz.tick_px,
@@ -700,7 +792,7 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
     let xl = "X (mm)";
     let xw = annotate::text_width(sz.label_px, xl);
     annotate::text(
-        &mut c,
+        c,
         plot.x0 + 0.5 * plot_w as f32 - 0.5 * xw,
         label_y + 0.6 * sz.label_px + ascent(sz.label_px),
         sz.label_px,
@@ -708,30 +800,34 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
         xl,
     );
     annotate::text(
-        &mut c,
-        (plot.x0 - 1.0 - sz.tick_len - sz.gap - y_label_w).max(sz.margin),
-        label_base,
+        c,
+        (plot.x0 - 1.0 - sz.tick_len - sz.gap - lay.y_label_w).max(sz.margin),
+        lay.label_base,
         sz.label_px,
         INK,
         "Y (mm)",
     );
+}
 
+/// Title and subtitle top left; the spread label and arrow top right.
+fn draw_header(c: &mut Canvas<'_>, lay: &MapLayout, opts: &MapOptions) {
+    let (sz, arrow_len, width) = (&lay.sz, lay.arrow_len, lay.width);
     // Title block.
-    if let Some(b) = title_base {
-        annotate::text(&mut c, sz.margin, b, sz.title_px, INK, opts.title.trim());
+    if let Some(b) = lay.title_base {
+        annotate::text(c, sz.margin, b, sz.title_px, INK, opts.title.trim());
     }
-    if let Some(b) = sub_base {
-        annotate::text(&mut c, sz.margin, b, sz.sub_px, INK_SOFT, &subtitle);
+    if let Some(b) = lay.sub_base {
+        annotate::text(c, sz.margin, b, sz.sub_px, INK_SOFT, &lay.subtitle);
     }
 
     // Spread direction, top right: the label, then the arrow in a square box.
-    if let Some((u, text)) = &spread {
+    if let Some((u, text)) = &lay.spread {
         let box_r = width as f32 - sz.margin;
         let cx = box_r - 0.5 * arrow_len;
-        let cy = spread_top + 0.5 * arrow_len;
+        let cy = lay.spread_top + 0.5 * arrow_len;
         let half = 0.5 * arrow_len;
         annotate::arrow(
-            &mut c,
+            c,
             [cx - u[0] * half, cy - u[1] * half],
             [cx + u[0] * half, cy + u[1] * half],
             sz.stroke * 1.2,
@@ -739,22 +835,13 @@ pub fn render_map(map: &Map2, grid: &Grid, opts: &MapOptions) -> MapImage {
         );
         let tw = annotate::text_width(sz.label_px, text);
         annotate::text(
-            &mut c,
+            c,
             box_r - arrow_len - sz.gap * 2.0 - tw,
             cy + 0.5 * cap(sz.label_px),
             sz.label_px,
             INK,
             text,
         );
-    }
-
-    MapImage {
-        width,
-        height,
-        rgba,
-        plot,
-        colorbar,
-        range_um: [lo_um, hi_um],
     }
 }
 
