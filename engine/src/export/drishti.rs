@@ -12,21 +12,14 @@
 //! short), then NZ, NY, NX as little-endian i32; the voxels follow z-major with x fastest,
 //! and the file is exactly `13 + NZ * NY * NX * bytes` long.
 
-use std::io::Write;
-
 use super::stage::{Staging, close, put};
-use super::{
-    Ctx, Encoding, ExportError, Format, Order, Volume, channel_meaning, io_err, num, xml_escape,
-};
+use super::{Ctx, Encoding, ExportError, Format, Order, Volume, channel_meaning, num, xml_escape};
 
 /// Bytes before the voxels in the `.001` file.
 pub(crate) const DATA_HEADER_BYTES: usize = 13;
 
-pub(crate) fn write(
-    ctx: &Ctx,
-    vols: &mut [Volume],
-    stage: &mut Staging,
-) -> Result<(), ExportError> {
+/// One volume: the `.001` voxels and the `.pvl.nc` header naming them.
+pub(crate) fn write(ctx: &Ctx, vol: &mut Volume, stage: &mut Staging) -> Result<(), ExportError> {
     let dim = |n: usize, what: &str, vol: &Volume| -> Result<i32, ExportError> {
         i32::try_from(n).map_err(|_| ExportError::TooLarge {
             path: vol.file.clone(),
@@ -34,39 +27,34 @@ pub(crate) fn write(
             what: format!("{what} = {n} does not fit the header's 32-bit field"),
         })
     };
-    for vol in vols.iter_mut() {
-        let Some(data_path) = vol.extra.clone() else {
-            continue;
-        };
-        let code: u8 = match vol.enc {
-            Encoding::Mask => 0,
-            Encoding::Quant { max, .. } if max <= 255 => 0,
-            Encoding::Quant { .. } => 2,
-            Encoding::F32 => {
-                return Err(ExportError::Usage {
-                    path: vol.file.clone(),
-                    message: "Drishti volumes are 8- or 16-bit".to_string(),
-                });
-            }
-        };
-        let mut head = Vec::with_capacity(DATA_HEADER_BYTES);
-        head.push(code);
-        head.extend_from_slice(&dim(ctx.nz, "NZ", vol)?.to_le_bytes());
-        head.extend_from_slice(&dim(ctx.ny, "NY", vol)?.to_le_bytes());
-        head.extend_from_slice(&dim(ctx.nx, "NX", vol)?.to_le_bytes());
+    let Some(data_path) = vol.extra.clone() else {
+        return Ok(());
+    };
+    let code: u8 = match vol.enc {
+        Encoding::Mask => 0,
+        Encoding::Quant { max, .. } if max <= 255 => 0,
+        Encoding::Quant { .. } => 2,
+        Encoding::F32 => {
+            return Err(ExportError::Usage {
+                path: vol.file.clone(),
+                message: "Drishti volumes are 8- or 16-bit".to_string(),
+            });
+        }
+    };
+    let mut head = Vec::with_capacity(DATA_HEADER_BYTES);
+    head.push(code);
+    head.extend_from_slice(&dim(ctx.nz, "NZ", vol)?.to_le_bytes());
+    head.extend_from_slice(&dim(ctx.ny, "NY", vol)?.to_le_bytes());
+    head.extend_from_slice(&dim(ctx.nx, "NX", vol)?.to_le_bytes());
 
-        let mut w = stage.create(&data_path, false)?;
-        put(&mut w, &head, &data_path)?;
-        ctx.stream(vol, Order::Little, &data_path, |b| {
-            put(&mut w, b, &data_path)
-        })?;
-        close(w, &data_path)?;
+    let mut w = stage.create(&data_path, false)?;
+    put(&mut w, &head, &data_path)?;
+    ctx.stream(vol, Order::Little, &data_path, |b| {
+        put(&mut w, b, &data_path)
+    })?;
+    close(w, &data_path)?;
 
-        let text = header_text(ctx, vol);
-        let mut h = stage.create(&vol.file, true)?;
-        h.write_all(text.as_bytes()).map_err(io_err(&vol.file))?;
-        close(h, &vol.file)?;
-    }
+    stage.write_text(&vol.file, &header_text(ctx, vol))?;
     Ok(())
 }
 

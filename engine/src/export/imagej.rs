@@ -44,30 +44,25 @@ fn per_mm(spacing_mm: f64) -> Rational {
     }
 }
 
-pub(crate) fn write(
-    ctx: &Ctx,
-    vols: &mut [Volume],
-    stage: &mut Staging,
-) -> Result<(), ExportError> {
-    for vol in vols.iter_mut() {
-        let path = vol.file.clone();
-        let page = ctx.layer_bytes(vol) as u64;
-        // Pixel data, plus generous room for the directories (about 200 bytes a page).
-        let needed = page * ctx.nz as u64 + 4096 + 256 * ctx.nz as u64;
-        if needed > u64::from(u32::MAX) {
-            return Err(ExportError::TooLarge {
-                path,
-                format: Format::Tiff,
-                what: format!(
-                    "{needed} bytes exceed a classic TIFF's 4 GiB; export fewer layers or use \
-                     nrrd or raw"
-                ),
-            });
-        }
-        let mut w = stage.create(&path, true)?;
-        write_stack(ctx, vol, &mut w, page)?;
-        close(w, &path)?;
+/// One volume as one stack.
+pub(crate) fn write(ctx: &Ctx, vol: &mut Volume, stage: &mut Staging) -> Result<(), ExportError> {
+    let path = vol.file.clone();
+    let page = ctx.layer_bytes(vol) as u64;
+    // Pixel data, plus generous room for the directories (about 200 bytes a page).
+    let needed = page * ctx.nz as u64 + 4096 + 256 * ctx.nz as u64;
+    if needed > u64::from(u32::MAX) {
+        return Err(ExportError::TooLarge {
+            path,
+            format: Format::Tiff,
+            what: format!(
+                "{needed} bytes exceed a classic TIFF's 4 GiB; export fewer layers or use \
+                 nrrd or raw"
+            ),
+        });
     }
+    let mut w = stage.create(&path, true)?;
+    write_stack(ctx, vol, &mut w, page)?;
+    close(w, &path)?;
     Ok(())
 }
 

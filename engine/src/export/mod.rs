@@ -582,12 +582,23 @@ pub fn export_with_progress(
             .flat_map(|v| std::iter::once(v.file.as_path()).chain(v.extra.as_deref())),
     );
     let mut stage = Staging::default();
-    match format {
-        Format::Drishti => drishti::write(&ctx, &mut vols, &mut stage)?,
-        Format::Vti => vti::write(&ctx, &mut vols, &mut stage)?,
-        Format::Nrrd => nrrd::write(&ctx, &mut vols, &mut stage)?,
-        Format::Tiff => imagej::write(&ctx, &mut vols, &mut stage)?,
-        Format::Raw => raw::write(&ctx, &mut vols, &mut stage)?,
+    // VTK puts every channel in one file; the others write one file (or a file and its
+    // companion) per volume.
+    type PerVolume = fn(&Ctx, &mut Volume, &mut Staging) -> Result<(), ExportError>;
+    let per_volume: Option<PerVolume> = match format {
+        Format::Vti => None,
+        Format::Drishti => Some(drishti::write),
+        Format::Nrrd => Some(nrrd::write),
+        Format::Tiff => Some(imagej::write),
+        Format::Raw => Some(raw::write),
+    };
+    match per_volume {
+        None => vti::write(&ctx, &mut vols, &mut stage)?,
+        Some(write) => {
+            for vol in vols.iter_mut() {
+                write(&ctx, vol, &mut stage)?;
+            }
+        }
     }
     let files = stage.commit()?;
     let mut bytes = 0;

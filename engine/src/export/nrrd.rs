@@ -17,34 +17,27 @@ use super::{Ctx, Encoding, ExportError, Order, Volume, channel_meaning, io_err, 
 /// gzip level of `--gzip`: see the note on vti's level.
 const GZIP_LEVEL: u32 = 1;
 
-pub(crate) fn write(
-    ctx: &Ctx,
-    vols: &mut [Volume],
-    stage: &mut Staging,
-) -> Result<(), ExportError> {
-    for vol in vols.iter_mut() {
-        let header_path = vol.file.clone();
-        let data_name = vol
-            .extra
-            .as_ref()
-            .and_then(|p| p.file_name())
-            .map(|n| n.to_string_lossy().into_owned());
-        let text = header_text(ctx, vol, data_name.as_deref());
-        match vol.extra.clone() {
-            Some(data_path) => {
-                let w = stage.create(&data_path, false)?;
-                let w = write_data(ctx, vol, w, &data_path)?;
-                close(w, &data_path)?;
-                let mut h = stage.create(&header_path, true)?;
-                put(&mut h, text.as_bytes(), &header_path)?;
-                close(h, &header_path)?;
-            }
-            None => {
-                let mut w = stage.create(&header_path, true)?;
-                put(&mut w, text.as_bytes(), &header_path)?;
-                let w = write_data(ctx, vol, w, &header_path)?;
-                close(w, &header_path)?;
-            }
+/// One volume: a header with its data attached, or a header and a detached data file.
+pub(crate) fn write(ctx: &Ctx, vol: &mut Volume, stage: &mut Staging) -> Result<(), ExportError> {
+    let header_path = vol.file.clone();
+    let data_name = vol
+        .extra
+        .as_ref()
+        .and_then(|p| p.file_name())
+        .map(|n| n.to_string_lossy().into_owned());
+    let text = header_text(ctx, vol, data_name.as_deref());
+    match vol.extra.clone() {
+        Some(data_path) => {
+            let w = stage.create(&data_path, false)?;
+            let w = write_data(ctx, vol, w, &data_path)?;
+            close(w, &data_path)?;
+            stage.write_text(&header_path, &text)?;
+        }
+        None => {
+            let mut w = stage.create(&header_path, true)?;
+            put(&mut w, text.as_bytes(), &header_path)?;
+            let w = write_data(ctx, vol, w, &header_path)?;
+            close(w, &header_path)?;
         }
     }
     Ok(())

@@ -123,6 +123,13 @@ impl Staging {
         Ok(BufWriter::with_capacity(BUFFER, file))
     }
 
+    /// A header or sidecar written whole: the text, flushed and synced.
+    pub(crate) fn write_text(&mut self, dest: &Path, text: &str) -> Result<(), ExportError> {
+        let mut w = self.create(dest, true)?;
+        put(&mut w, text.as_bytes(), dest)?;
+        close(w, dest)
+    }
+
     /// Moves every file into place: data files first, then headers. Returns them in that
     /// order.
     pub(crate) fn commit(mut self) -> Result<Vec<PathBuf>, ExportError> {
