@@ -28,7 +28,7 @@ use crate::analysis::detect::{self, DetectParams, Detection, Kind};
 use crate::analysis::stats::{self, BuildStats, Summary};
 use crate::export::stage;
 use crate::figures::annotate::Canvas;
-use crate::figures::maps::{self, MapError, MapOptions};
+use crate::figures::maps::{self, MapOptions};
 use crate::figures::plot::{self, Marker, MmToPx, PlotError};
 use crate::render::{self, FrameInfo, Marcher, Preset, RenderError, RenderSpec};
 
@@ -39,8 +39,6 @@ pub enum ReportError {
     Store(#[from] StoreError),
     #[error(transparent)]
     Plot(#[from] PlotError),
-    #[error(transparent)]
-    Map(#[from] MapError),
     #[error("rendering the {preset} preset: {source}")]
     Render {
         preset: String,
@@ -573,18 +571,10 @@ window.addEventListener('load', function () {
 });
 "#;
 
+/// A number for the page, as the figures print it; a dash when there is none.
 fn num(v: Option<f64>, d: usize) -> String {
     match v {
-        Some(v) if v.is_finite() => {
-            let s = format!("{v:.d$}");
-            match s.strip_prefix('-') {
-                Some(r) if r.chars().any(|c| c.is_ascii_digit() && c != '0') => {
-                    format!("\u{2212}{r}")
-                }
-                Some(r) => r.to_string(),
-                None => s,
-            }
-        }
+        Some(v) if v.is_finite() => crate::figures::annotate::fixed(v, d),
         _ => "\u{2013}".into(),
     }
 }

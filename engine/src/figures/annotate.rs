@@ -534,9 +534,9 @@ pub fn nice_length(target: f64) -> f64 {
     best.1
 }
 
-/// A tick label: as many decimals as the step needs, a real minus sign.
-fn format_tick(v: f64, step_exp: i32) -> String {
-    let decimals = (-step_exp).clamp(0, 9) as usize;
+/// `v` with `decimals` decimals and a real minus sign; a value that rounds to zero has no
+/// sign. Every label of the figures goes through this.
+pub(crate) fn fixed(v: f64, decimals: usize) -> String {
     let s = format!("{v:.decimals$}");
     match s.strip_prefix('-') {
         Some(rest) if rest.chars().any(|c| c.is_ascii_digit() && c != '0') => {
@@ -545,6 +545,21 @@ fn format_tick(v: f64, step_exp: i32) -> String {
         Some(rest) => rest.to_string(),
         None => s,
     }
+}
+
+/// Decimals a tick step needs: none from 1 up, one for 0.5 or 0.1, two for 0.05, ...
+pub(crate) fn step_decimals(step: f64) -> usize {
+    if step > 0.0 && step.is_finite() {
+        // 1e-9: log10 of a decimal step is not always exact.
+        (-(step.log10() + 1e-9).floor()).clamp(0.0, 6.0) as usize
+    } else {
+        0
+    }
+}
+
+/// A tick label: as many decimals as the step needs, a real minus sign.
+fn format_tick(v: f64, step_exp: i32) -> String {
+    fixed(v, (-step_exp).clamp(0, 9) as usize)
 }
 
 /// A scale-bar length in mm as a label: "10 mm", "2 mm", or "500 µm" below 1 mm.

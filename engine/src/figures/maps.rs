@@ -17,6 +17,7 @@ use stereoct_ingest::{Grid, Manifest, Map2};
 
 use crate::figures::annotate::{self, Canvas, Rect};
 use crate::figures::colormap::Colormap;
+use crate::figures::plot::PlotError;
 
 /// The two colours of the "no data" checker: a dark and a muted magenta-grey, neither of
 /// which occurs in any of the colormaps.
@@ -162,14 +163,6 @@ pub struct MapImage {
     pub range_um: [f64; 2],
 }
 
-/// Writing a map image failed; the message names the file.
-#[derive(Debug, thiserror::Error)]
-#[error("{}: {msg}", path.display())]
-pub struct MapError {
-    pub path: std::path::PathBuf,
-    pub msg: String,
-}
-
 impl MapImage {
     /// The pixel at `(x, y)`; transparent black outside the image.
     pub fn pixel(&self, x: u32, y: u32) -> [u8; 4] {
@@ -189,12 +182,8 @@ impl MapImage {
 
     /// Writes a PNG via a temporary name beside `path`, renamed into place, so a failed
     /// write leaves no partial file. The directory is created if needed.
-    pub fn save_png(&self, path: &Path) -> Result<(), MapError> {
-        let err = |msg: String| MapError {
-            path: path.to_path_buf(),
-            msg,
-        };
-        crate::figures::png::write_rgba(path, self.width, self.height, &self.rgba).map_err(err)
+    pub fn save_png(&self, path: &Path) -> Result<(), PlotError> {
+        PlotError::write_png(path, self.width, self.height, &self.rgba)
     }
 }
 
@@ -211,34 +200,12 @@ fn cap(px: f32) -> f32 {
 
 /// A tick label with as many decimals as `step` needs and a real minus sign.
 fn format_tick(v: f64, step: f64) -> String {
-    let decimals = if step > 0.0 && step.is_finite() {
-        (-(step.log10() + 1e-9).floor()).clamp(0.0, 6.0) as usize
-    } else {
-        0
-    };
-    let s = format!("{v:.decimals$}");
-    match s.strip_prefix('-') {
-        Some(rest) if rest.chars().any(|c| c.is_ascii_digit() && c != '0') => {
-            format!("\u{2212}{rest}")
-        }
-        Some(rest) => rest.to_string(),
-        None => s,
-    }
+    annotate::fixed(v, annotate::step_decimals(step))
 }
 
+/// A summary value in um: whole numbers from 100 up, one decimal below.
 fn fmt_um(v: f64) -> String {
-    let s = if v.abs() >= 100.0 {
-        format!("{v:.0}")
-    } else {
-        format!("{v:.1}")
-    };
-    match s.strip_prefix('-') {
-        Some(rest) if rest.chars().any(|c| c.is_ascii_digit() && c != '0') => {
-            format!("\u{2212}{rest}")
-        }
-        Some(rest) => rest.to_string(),
-        None => s,
-    }
+    annotate::fixed(v, if v.abs() >= 100.0 { 0 } else { 1 })
 }
 
 fn ticks_with_labels(lo: f64, hi: f64, max: usize) -> Vec<(f64, String)> {

@@ -13,7 +13,7 @@ use stereoct_ingest::{Grid, Map2};
 use crate::figures::annotate::{self, Canvas};
 use crate::figures::colormap::Colormap;
 
-/// Why a figure could not be written. Every message names the file.
+/// Why a figure (a plot or a map) could not be written. Every message names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
     #[error("{}: {source}", path.display())]
@@ -32,6 +32,16 @@ impl PlotError {
             path: path.to_path_buf(),
             source,
         }
+    }
+
+    /// Writes straight RGBA8 as a PNG (see [`crate::figures::png::write_rgba`]).
+    pub(crate) fn write_png(path: &Path, width: u32, height: u32, rgba: &[u8]) -> Result<(), Self> {
+        crate::figures::png::write_rgba(path, width, height, rgba).map_err(|msg| {
+            PlotError::Encode {
+                path: path.to_path_buf(),
+                msg,
+            }
+        })
     }
 }
 
@@ -74,11 +84,7 @@ impl Image {
 
     /// Writes the image as PNG through a temporary name (no partial file on failure).
     pub fn save_png(&self, path: &Path) -> Result<(), PlotError> {
-        let enc = |msg: String| PlotError::Encode {
-            path: path.to_path_buf(),
-            msg,
-        };
-        crate::figures::png::write_rgba(path, self.width, self.height, &self.rgba).map_err(enc)
+        PlotError::write_png(path, self.width, self.height, &self.rgba)
     }
 }
 
@@ -151,19 +157,7 @@ pub struct Chart {
 
 /// A tick label with as many decimals as the step needs and a real minus sign.
 pub fn tick_label(v: f64, step: f64) -> String {
-    let decimals = if step >= 1.0 || step <= 0.0 {
-        0
-    } else {
-        (-step.log10()).ceil().clamp(0.0, 6.0) as usize
-    };
-    let s = format!("{v:.decimals$}");
-    match s.strip_prefix('-') {
-        Some(rest) if rest.chars().any(|c| c.is_ascii_digit() && c != '0') => {
-            format!("\u{2212}{rest}")
-        }
-        Some(rest) => rest.to_string(),
-        None => s,
-    }
+    annotate::fixed(v, annotate::step_decimals(step))
 }
 
 fn extend(r: &mut [f64; 2], v: f64) {
