@@ -690,13 +690,13 @@ fn page_head(s: &mut String, p: &PageInput<'_>, n: &Names) {
     let _ = writeln!(
         s,
         "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n<title>Stereo-CT report \u{b7} {}</title>\n<style>{CSS}</style>\n<script>{SCRIPT}</script>\n</head>\n<body data-images-ok=\"pending\">",
-        esc(&name)
+        esc(name)
     );
     let _ = writeln!(
         s,
         "<header><div class=\"wrap\"><h1>Stereo-CT build report</h1><div class=\"sub\">{} \u{b7} {} \u{b7} layers {first}\u{2013}{last} \u{b7} store <code style=\"background:rgba(255,255,255,.12);color:#fff\">{}</code></div></div></header>",
-        esc(&name),
-        esc(&material),
+        esc(name),
+        esc(material),
         esc(&store.path().display().to_string())
     );
     s.push_str("<nav><div class=\"wrap\"><a href=\"#build\">Build</a><a href=\"#anomalies\">Anomalies</a><a href=\"#renders\">Volume renders</a><a href=\"#maps\">Flagged layers</a><a href=\"#plots\">Statistics plots</a><a href=\"#table\">Per-layer table</a></div></nav>\n<main><div class=\"wrap\">\n");
@@ -778,8 +778,8 @@ fn build_section(s: &mut String, p: &PageInput<'_>, n: &Names) {
         },
     );
     let build_rows = vec![
-        ("Name", esc(&name)),
-        ("Material", esc(&material)),
+        ("Name", esc(name)),
+        ("Material", esc(material)),
         (
             "Layers",
             format!("{} complete ({first}\u{2013}{last})", layers.len()),
