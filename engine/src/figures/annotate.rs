@@ -334,13 +334,7 @@ fn finite2(p: [f32; 2]) -> bool {
 
 /// A stroke `width` pixels wide with round caps and joins (so end points are covered),
 /// dashed `on` / `off` pixels when `dash` is given.
-pub(crate) fn stroke(
-    c: &mut Canvas<'_>,
-    path: &Path,
-    width: f32,
-    dash: Option<[f32; 2]>,
-    rgba: [u8; 4],
-) {
+fn stroke(c: &mut Canvas<'_>, path: &Path, width: f32, dash: Option<[f32; 2]>, rgba: [u8; 4]) {
     if !(width.is_finite() && width > 0.0) {
         return;
     }
