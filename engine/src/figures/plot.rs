@@ -13,7 +13,7 @@ use stereoct_ingest::{Grid, Map2};
 use crate::figures::annotate::{self, Canvas};
 use crate::figures::colormap::Colormap;
 
-/// Why a figure could not be written. Every message names the file.
+/// Why a figure (a plot or a map) could not be written. Every message names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum PlotError {
     #[error("{}: {source}", path.display())]
@@ -32,6 +32,16 @@ impl PlotError {
             path: path.to_path_buf(),
             source,
         }
+    }
+
+    /// Writes straight RGBA8 as a PNG (see [`crate::figures::png::write_rgba`]).
+    pub(crate) fn write_png(path: &Path, width: u32, height: u32, rgba: &[u8]) -> Result<(), Self> {
+        crate::figures::png::write_rgba(path, width, height, rgba).map_err(|msg| {
+            PlotError::Encode {
+                path: path.to_path_buf(),
+                msg,
+            }
+        })
     }
 }
 
@@ -74,11 +84,7 @@ impl Image {
 
     /// Writes the image as PNG through a temporary name (no partial file on failure).
     pub fn save_png(&self, path: &Path) -> Result<(), PlotError> {
-        let enc = |msg: String| PlotError::Encode {
-            path: path.to_path_buf(),
-            msg,
-        };
-        crate::figures::png::write_rgba(path, self.width, self.height, &self.rgba).map_err(enc)
+        PlotError::write_png(path, self.width, self.height, &self.rgba)
     }
 }
 
@@ -151,19 +157,7 @@ pub struct Chart {
 
 /// A tick label with as many decimals as the step needs and a real minus sign.
 pub fn tick_label(v: f64, step: f64) -> String {
-    let decimals = if step >= 1.0 || step <= 0.0 {
-        0
-    } else {
-        (-step.log10()).ceil().clamp(0.0, 6.0) as usize
-    };
-    let s = format!("{v:.decimals$}");
-    match s.strip_prefix('-') {
-        Some(rest) if rest.chars().any(|c| c.is_ascii_digit() && c != '0') => {
-            format!("\u{2212}{rest}")
-        }
-        Some(rest) => rest.to_string(),
-        None => s,
-    }
+    annotate::fixed(v, annotate::step_decimals(step))
 }
 
 fn extend(r: &mut [f64; 2], v: f64) {
@@ -228,28 +222,6 @@ fn step_of(ticks: &[f64]) -> f64 {
         ticks[1] - ticks[0]
     } else {
         1.0
-    }
-}
-
-/// Draws a dashed polyline segment.
-fn dashed_line(c: &mut Canvas<'_>, a: [f32; 2], b: [f32; 2], width: f32, rgba: [u8; 4]) {
-    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-    let len = (dx * dx + dy * dy).sqrt();
-    if len < 1e-3 {
-        return;
-    }
-    let (on, off) = (7.0f32, 5.0f32);
-    let mut t = 0.0f32;
-    while t < len {
-        let t1 = (t + on).min(len);
-        annotate::line(
-            c,
-            [a[0] + dx * t / len, a[1] + dy * t / len],
-            [a[0] + dx * t1 / len, a[1] + dy * t1 / len],
-            width,
-            rgba,
-        );
-        t += on + off;
     }
 }
 
@@ -324,7 +296,7 @@ pub fn draw_chart(c: &mut Canvas<'_>, rect: [f32; 4], chart: &Chart) {
     }
     for &(v, color) in &chart.hlines {
         let y = sy(v).round() + 0.5;
-        dashed_line(c, [px0, y], [px1, y], 1.2, color);
+        annotate::dashed_line(c, [px0, y], [px1, y], 1.2, color);
     }
     // Axes frame (left and bottom).
     annotate::line(c, [px0 + 0.5, py0], [px0 + 0.5, py1 + 0.5], 1.0, AXIS);
@@ -352,7 +324,7 @@ pub fn draw_chart(c: &mut Canvas<'_>, rect: [f32; 4], chart: &Chart) {
             }
             let (a, b) = ([sx(xa), sy(ya)], [sx(xb), sy(yb)]);
             if s.dashed {
-                dashed_line(c, a, b, s.width, s.color);
+                annotate::dashed_line(c, a, b, s.width, s.color);
             } else {
                 annotate::line(c, a, b, s.width, s.color);
             }
@@ -397,7 +369,7 @@ pub fn draw_chart(c: &mut Canvas<'_>, rect: [f32; 4], chart: &Chart) {
                 annotate::fill_rect(c, x, y - 6.0, x + 20.0, y + 5.0, solid);
             }
             1 => annotate::line(c, [x, y], [x + 20.0, y], 2.0, color),
-            2 => dashed_line(c, [x, y], [x + 20.0, y], 2.0, color),
+            2 => annotate::dashed_line(c, [x, y], [x + 20.0, y], 2.0, color),
             _ => {
                 annotate::line(c, [x + 10.0, y - 6.0], [x + 10.0, y + 6.0], 1.6, color);
                 annotate::line(c, [x + 10.0, y], [x + 10.0, y], 6.0, color);
