@@ -86,6 +86,24 @@ pub struct Limits {
     pub max_layers: u32,
 }
 
+impl Limits {
+    /// Reads a whole input file, refusing one larger than `max_text_bytes` before reading.
+    pub fn read_file(&self, path: &std::path::Path) -> Result<Vec<u8>> {
+        let meta = std::fs::metadata(path).map_err(|e| IngestError::io(path, e))?;
+        if meta.len() > self.max_text_bytes {
+            return Err(IngestError::Limits {
+                path: path.to_path_buf(),
+                msg: format!(
+                    "file is {} bytes, more than {}",
+                    meta.len(),
+                    self.max_text_bytes
+                ),
+            });
+        }
+        std::fs::read(path).map_err(|e| IngestError::io(path, e))
+    }
+}
+
 impl Default for Limits {
     fn default() -> Self {
         Limits {

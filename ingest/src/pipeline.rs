@@ -91,21 +91,6 @@ fn file_record(path: &Path, build_dir: &Path, bytes: &[u8]) -> Value {
     })
 }
 
-fn read_bytes(path: &Path, limits: &Limits) -> Result<Vec<u8>> {
-    let meta = std::fs::metadata(path).map_err(|e| IngestError::io(path, e))?;
-    if meta.len() > limits.max_text_bytes {
-        return Err(IngestError::Limits {
-            path: path.to_path_buf(),
-            msg: format!(
-                "file is {} bytes, more than {}",
-                meta.len(),
-                limits.max_text_bytes
-            ),
-        });
-    }
-    std::fs::read(path).map_err(|e| IngestError::io(path, e))
-}
-
 /// A `.tif`/`.tiff` surface is a height map on the grid; anything else a point-cloud export.
 fn is_point_cloud(path: &Path) -> bool {
     !path
@@ -135,7 +120,7 @@ fn read_surface(
 ) -> Result<Surface> {
     let grid = m.grid();
     let rules = m.point_rules();
-    let bytes = read_bytes(path, limits)?;
+    let bytes = limits.read_file(path)?;
     let mut record = file_record(path, build_dir, &bytes);
     if !is_point_cloud(path) {
         drop(bytes);
@@ -337,7 +322,7 @@ fn read_layer(
     let mut files = json!({ "unfused": unfused.record, "fused": fused.record });
     let geometry = if let Some(p) = &mask_path {
         let mask = tiffio::read_mask(p, &grid, limits)?;
-        let bytes = read_bytes(p, limits)?;
+        let bytes = limits.read_file(p)?;
         files["mask"] = file_record(p, build_dir, &bytes);
         Mask2 {
             nx: mask.nx,
@@ -349,7 +334,7 @@ fn read_layer(
                 .collect(),
         }
     } else if let (Some(intensity), Some(p)) = (&fused.intensity, &image_path) {
-        let bytes = read_bytes(p, limits)?;
+        let bytes = limits.read_file(p)?;
         files["image"] = file_record(p, build_dir, &bytes);
         let threshold = m
             .files
@@ -375,7 +360,7 @@ fn read_layer(
     let thickness = match m.files.thickness.as_deref().map(path_of) {
         Some(p) => {
             let map = tiffio::read_f32_map(&p, &grid, limits)?;
-            let bytes = read_bytes(&p, limits)?;
+            let bytes = limits.read_file(&p)?;
             files["thickness"] = file_record(&p, build_dir, &bytes);
             Some(map)
         }

@@ -782,18 +782,7 @@ pub fn read_points(
     rules: &PointRules,
     limits: &Limits,
 ) -> Result<PointCloud> {
-    let meta = std::fs::metadata(path).map_err(|e| IngestError::io(path, e))?;
-    if meta.len() > limits.max_text_bytes {
-        return Err(IngestError::Limits {
-            path: path.to_path_buf(),
-            msg: format!(
-                "file is {} bytes, more than {}",
-                meta.len(),
-                limits.max_text_bytes
-            ),
-        });
-    }
-    let bytes = std::fs::read(path).map_err(|e| IngestError::io(path, e))?;
+    let bytes = limits.read_file(path)?;
     parse_points(path, &bytes, opts, rules)
 }
 
