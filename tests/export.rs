@@ -864,6 +864,20 @@ fn raw_u8_several_channels_and_their_mapping() {
 // Ranges, clipping, failures
 
 #[test]
+fn an_output_directory_that_does_not_exist_is_named() {
+    let fx = fixture();
+    let out = fx.out("no/such/dir/v.nrrd");
+    let err = export::export(&fx.store, &opts(Format::Nrrd, &out)).unwrap_err();
+    assert!(!err.is_usage(), "{err}");
+    let msg = err.to_string();
+    assert!(
+        msg.contains("no/such/dir:") && msg.contains("does not exist"),
+        "{msg}"
+    );
+    assert!(fx.outputs().is_empty(), "{:?}", fx.outputs());
+}
+
+#[test]
 fn a_range_that_cuts_data_is_refused_then_clipped() {
     let fx = fixture();
     let out = fx.out("cut.raw");

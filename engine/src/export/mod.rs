@@ -437,6 +437,17 @@ pub fn export_with_progress(
         path: out.clone(),
         message,
     };
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty())
+        && !dir.is_dir()
+    {
+        return Err(ExportError::Io {
+            path: dir.to_path_buf(),
+            source: std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                "the output directory does not exist (create it first)",
+            ),
+        });
+    }
 
     // Channels, dtype and the other switches.
     let mut channels: Vec<Channel> = Vec::new();

@@ -1557,7 +1557,7 @@ mod tests {
     /// With `STEREOCT_BENCH_DIR` set, also writes `points.csv` (x,y,z), `grid.txt` and
     /// `rust_cubic.csv` there for `tests/python/bench_scipy_griddata.py`.
     #[test]
-    #[ignore]
+    #[ignore = "timing of a full surface; run in release with --ignored --nocapture"]
     fn resample_timing_full_surface() {
         let pitch = 0.240;
         let xy = lattice(425, 316, pitch, 0.25, 2024);
