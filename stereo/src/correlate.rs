@@ -1,0 +1,993 @@
+//! Stereo subset matching and triangulation: left image control points -> right image
+//! positions -> world X, Y, Z.
+//!
+//! The standard recipe (Pan et al. 2013): control points on a lattice every `step` px;
+//! ZNSSD criterion; inverse-compositional Gauss-Newton with a first-order (affine) shape
+//! function, the Hessian computed once per subset on the left image; bicubic B-spline
+//! interpolation of the right image from prefiltered coefficients. Initial guesses come from
+//! an epipolar-constrained ZNCC search at a few seed points, then spread to the lattice
+//! neighbours (each point starts from its best-correlated solved neighbour), wave by wave so
+//! the waves run in parallel and the result does not depend on the thread count.
+
+use std::io::Write;
+
+use nalgebra::{Matrix3, Point2, SMatrix, SVector, Vector3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::camera::StereoPair;
+use crate::error::{Result, StereoError};
+use crate::image::GrayImage;
+
+type Vec6 = SVector<f64, 6>;
+type Mat6 = SMatrix<f64, 6, 6>;
+
+/// What to correlate and when a match counts.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct CorrelateParams {
+    /// Subset side, px (odd).
+    pub subset_px: usize,
+    /// Lattice spacing of the control points, px.
+    pub step_px: usize,
+    /// Control points only within `[x0, y0, x1, y1]` (left-image px, inclusive); `None`:
+    /// wherever a subset fits in the image.
+    pub roi: Option<[usize; 4]>,
+    /// Matches with a lower ZNCC are failures.
+    pub min_zncc: f64,
+    /// IC-GN iterations at most.
+    pub max_iterations: usize,
+    /// IC-GN stops when the update moves the subset's corners less than this, px.
+    pub convergence_px: f64,
+    /// Seed points per lattice side (`n x n` seeds).
+    pub seeds_per_side: usize,
+    /// A subset whose grey-level standard deviation is under this fraction of the image's
+    /// has too little texture to match.
+    pub min_texture: f64,
+}
+
+impl Default for CorrelateParams {
+    fn default() -> Self {
+        CorrelateParams {
+            subset_px: 29,
+            step_px: 5,
+            roi: None,
+            min_zncc: 0.9,
+            max_iterations: 40,
+            convergence_px: 1e-4,
+            seeds_per_side: 3,
+            min_texture: 0.02,
+        }
+    }
+}
+
+/// One control point's result. Failed points have `sigma = -1` and zero coordinates.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MatchPoint {
+    /// Left-image pixel.
+    pub x: f64,
+    pub y: f64,
+    /// Right-image pixel.
+    pub q: f64,
+    pub r: f64,
+    /// World X, Y, Z, mm.
+    pub world_mm: [f64; 3],
+    /// Matching confidence, px (1 sigma of the position from the residual and Hessian);
+    /// -1 when the point failed.
+    pub sigma: f64,
+    /// Zero-normalised cross-correlation of the match (0 when failed).
+    pub zncc: f64,
+}
+
+impl MatchPoint {
+    fn failed(x: f64, y: f64) -> MatchPoint {
+        MatchPoint {
+            x,
+            y,
+            q: 0.0,
+            r: 0.0,
+            world_mm: [0.0; 3],
+            sigma: -1.0,
+            zncc: 0.0,
+        }
+    }
+
+    pub fn is_valid(&self) -> bool {
+        self.sigma >= 0.0
+    }
+}
+
+/// The points of one pair and how the matching went.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Correlation {
+    pub points: Vec<MatchPoint>,
+    /// Lattice columns and rows (points are row-major).
+    pub lattice: [usize; 2],
+    pub matched: usize,
+    pub failed: usize,
+    /// Seeds that matched.
+    pub seeds: usize,
+    /// Median sigma of the matched points, px.
+    pub median_sigma_px: f64,
+}
+
+/// Cubic B-spline coefficients of an image (Unser's recursive prefilter, mirror boundary),
+/// so interpolation reproduces the pixels exactly and is smooth between them.
+#[derive(Debug, Clone)]
+pub struct Spline {
+    width: usize,
+    height: usize,
+    c: Vec<f32>,
+}
+
+fn prefilter_line(s: &mut [f64]) {
+    let n = s.len();
+    if n < 2 {
+        return;
+    }
+    let z = 3f64.sqrt() - 2.0;
+    for v in s.iter_mut() {
+        *v *= 6.0;
+    }
+    // Initial causal coefficient, truncated where z^k is below 1e-12.
+    let horizon = (((1e-12f64).ln() / z.abs().ln()).ceil() as usize).min(n);
+    let mut zn = z;
+    let mut sum = s[0];
+    for v in s.iter().take(horizon).skip(1) {
+        sum += zn * v;
+        zn *= z;
+    }
+    s[0] = sum;
+    for k in 1..n {
+        s[k] += z * s[k - 1];
+    }
+    s[n - 1] = (z / (z * z - 1.0)) * (z * s[n - 2] + s[n - 1]);
+    for k in (0..n - 1).rev() {
+        s[k] = z * (s[k + 1] - s[k]);
+    }
+}
+
+#[inline]
+fn weights(t: f64) -> [f64; 4] {
+    let t2 = t * t;
+    let t3 = t2 * t;
+    let u = 1.0 - t;
+    [
+        u * u * u / 6.0,
+        (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0,
+        (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0,
+        t3 / 6.0,
+    ]
+}
+
+#[inline]
+fn dweights(t: f64) -> [f64; 4] {
+    let u = 1.0 - t;
+    [
+        -u * u / 2.0,
+        (3.0 * t * t - 4.0 * t) / 2.0,
+        (-3.0 * t * t + 2.0 * t + 1.0) / 2.0,
+        t * t / 2.0,
+    ]
+}
+
+impl Spline {
+    pub fn new(img: &GrayImage) -> Spline {
+        let (w, h) = (img.width, img.height);
+        let mut rows: Vec<f32> = vec![0.0; w * h];
+        rows.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
+            let mut line: Vec<f64> = img.data[y * w..(y + 1) * w]
+                .iter()
+                .map(|&v| v as f64)
+                .collect();
+            prefilter_line(&mut line);
+            for (o, v) in out.iter_mut().zip(line) {
+                *o = v as f32;
+            }
+        });
+        // Columns: filter the transposed image row by row.
+        let mut cols: Vec<f32> = vec![0.0; w * h];
+        cols.par_chunks_mut(h).enumerate().for_each(|(x, out)| {
+            let mut line: Vec<f64> = (0..h).map(|y| rows[y * w + x] as f64).collect();
+            prefilter_line(&mut line);
+            for (o, v) in out.iter_mut().zip(line) {
+                *o = v as f32;
+            }
+        });
+        let mut c = rows;
+        c.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
+            for (x, o) in out.iter_mut().enumerate() {
+                *o = cols[x * h + y];
+            }
+        });
+        Spline {
+            width: w,
+            height: h,
+            c,
+        }
+    }
+
+    #[inline]
+    fn coef(&self, x: isize, y: isize) -> f64 {
+        // Mirrored at the border, as the prefilter assumes.
+        let mirror = |v: isize, n: usize| {
+            let n = n as isize;
+            let v = if v < 0 {
+                -v
+            } else if v >= n {
+                2 * (n - 1) - v
+            } else {
+                v
+            };
+            v.clamp(0, n - 1) as usize
+        };
+        let xi = mirror(x, self.width);
+        let yi = mirror(y, self.height);
+        self.c[yi * self.width + xi] as f64
+    }
+
+    /// Interpolated value at (x, y); `None` outside the image.
+    #[inline]
+    pub fn value(&self, x: f64, y: f64) -> Option<f64> {
+        if !(x >= 0.0 && y >= 0.0 && x <= (self.width - 1) as f64 && y <= (self.height - 1) as f64)
+        {
+            return None;
+        }
+        let (fx, fy) = (x.floor(), y.floor());
+        let (wx, wy) = (weights(x - fx), weights(y - fy));
+        let (ix, iy) = (fx as isize - 1, fy as isize - 1);
+        if ix >= 0 && iy >= 0 && ix + 3 < self.width as isize && iy + 3 < self.height as isize {
+            // Fast path: no clamping inside the image.
+            let (ix, iy) = (ix as usize, iy as usize);
+            let mut acc = 0.0;
+            for (j, wyj) in wy.iter().enumerate() {
+                let row = &self.c[(iy + j) * self.width + ix..(iy + j) * self.width + ix + 4];
+                acc += wyj
+                    * (wx[0] * row[0] as f64
+                        + wx[1] * row[1] as f64
+                        + wx[2] * row[2] as f64
+                        + wx[3] * row[3] as f64);
+            }
+            return Some(acc);
+        }
+        let mut acc = 0.0;
+        for (j, wyj) in wy.iter().enumerate() {
+            for (i, wxi) in wx.iter().enumerate() {
+                acc += wyj * wxi * self.coef(ix + i as isize, iy + j as isize);
+            }
+        }
+        Some(acc)
+    }
+
+    /// Value and gradient at (x, y), clamped to the image.
+    pub fn value_grad(&self, x: f64, y: f64) -> (f64, f64, f64) {
+        let (fx, fy) = (x.floor(), y.floor());
+        let (wx, wy) = (weights(x - fx), weights(y - fy));
+        let (dx, dy) = (dweights(x - fx), dweights(y - fy));
+        let (ix, iy) = (fx as isize - 1, fy as isize - 1);
+        let (mut v, mut gx, mut gy) = (0.0, 0.0, 0.0);
+        for j in 0..4 {
+            for i in 0..4 {
+                let c = self.coef(ix + i as isize, iy + j as isize);
+                v += wy[j] * wx[i] * c;
+                gx += wy[j] * dx[i] * c;
+                gy += dy[j] * wx[i] * c;
+            }
+        }
+        (v, gx, gy)
+    }
+}
+
+/// The left subset of one control point, ready for IC-GN.
+struct Reference {
+    x0: f64,
+    y0: f64,
+    /// Offsets of the subset pixels from the control point.
+    offsets: Vec<(f64, f64)>,
+    /// Zero-mean grey levels.
+    f: Vec<f64>,
+    norm_f: f64,
+    /// Steepest-descent images, one row of 6 per pixel.
+    sd: Vec<Vec6>,
+    hessian_inv: Mat6,
+}
+
+impl Reference {
+    fn new(
+        left: &GrayImage,
+        spline: &Spline,
+        x0: usize,
+        y0: usize,
+        half: usize,
+        min_std: f64,
+    ) -> Option<Reference> {
+        let n = (2 * half + 1) * (2 * half + 1);
+        let mut offsets = Vec::with_capacity(n);
+        let mut f = Vec::with_capacity(n);
+        let mut sd = Vec::with_capacity(n);
+        let h = half as isize;
+        for dy in -h..=h {
+            for dx in -h..=h {
+                let (x, y) = ((x0 as isize + dx) as usize, (y0 as isize + dy) as usize);
+                let (_, gx, gy) = spline.value_grad(x as f64, y as f64);
+                let (dxf, dyf) = (dx as f64, dy as f64);
+                offsets.push((dxf, dyf));
+                f.push(left.at(x, y) as f64);
+                sd.push(Vec6::from([gx, gx * dxf, gx * dyf, gy, gy * dxf, gy * dyf]));
+            }
+        }
+        let mean = f.iter().sum::<f64>() / n as f64;
+        for v in f.iter_mut() {
+            *v -= mean;
+        }
+        let norm_f = f.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if norm_f / (n as f64).sqrt() < min_std {
+            return None;
+        }
+        let mut hess = Mat6::zeros();
+        for s in &sd {
+            hess += s * s.transpose();
+        }
+        let hessian_inv = hess.try_inverse()?;
+        Some(Reference {
+            x0: x0 as f64,
+            y0: y0 as f64,
+            offsets,
+            f,
+            norm_f,
+            sd,
+            hessian_inv,
+        })
+    }
+}
+
+/// Shape parameters `(u, ux, uy, v, vx, vy)` as an affine matrix on subset offsets.
+fn warp(p: &Vec6) -> Matrix3<f64> {
+    Matrix3::new(
+        1.0 + p[1],
+        p[2],
+        p[0],
+        p[4],
+        1.0 + p[5],
+        p[3],
+        0.0,
+        0.0,
+        1.0,
+    )
+}
+
+fn params(w: &Matrix3<f64>) -> Vec6 {
+    Vec6::from([
+        w[(0, 2)],
+        w[(0, 0)] - 1.0,
+        w[(0, 1)],
+        w[(1, 2)],
+        w[(1, 0)],
+        w[(1, 1)] - 1.0,
+    ])
+}
+
+/// Samples the warped subset in the right image: zero-mean values and their norm.
+fn sample(r: &Reference, right: &Spline, p: &Vec6, stride: usize, g: &mut Vec<f64>) -> Option<f64> {
+    g.clear();
+    let w = warp(p);
+    for &(dx, dy) in r.offsets.iter().step_by(stride) {
+        let x = r.x0 + w[(0, 0)] * dx + w[(0, 1)] * dy + w[(0, 2)];
+        let y = r.y0 + w[(1, 0)] * dx + w[(1, 1)] * dy + w[(1, 2)];
+        g.push(right.value(x, y)?);
+    }
+    let mean = g.iter().sum::<f64>() / g.len() as f64;
+    let mut ss = 0.0;
+    for v in g.iter_mut() {
+        *v -= mean;
+        ss += *v * *v;
+    }
+    Some(ss.sqrt())
+}
+
+/// ZNCC of the warped subset, on every `stride`-th pixel.
+fn zncc(r: &Reference, right: &Spline, p: &Vec6, stride: usize, g: &mut Vec<f64>) -> Option<f64> {
+    let ng = sample(r, right, p, stride, g)?;
+    let (mut num, mut nf) = (0.0, 0.0);
+    for (fv, gv) in r.f.iter().step_by(stride).zip(g.iter()) {
+        num += fv * gv;
+        nf += fv * fv;
+    }
+    (ng > 0.0 && nf > 0.0).then(|| num / (nf.sqrt() * ng))
+}
+
+/// Result of one IC-GN solve.
+struct Solved {
+    p: Vec6,
+    zncc: f64,
+    sigma: f64,
+}
+
+fn icgn(r: &Reference, right: &Spline, p0: Vec6, prm: &CorrelateParams) -> Option<Solved> {
+    let mut w = warp(&p0);
+    let mut g = Vec::with_capacity(r.f.len());
+    let half = r.offsets.last().map_or(1.0, |o| o.0.abs().max(1.0));
+    let mut converged = false;
+    for _ in 0..prm.max_iterations {
+        let p = params(&w);
+        let ng = sample(r, right, &p, 1, &mut g)?;
+        if ng <= 0.0 {
+            return None;
+        }
+        let scale = r.norm_f / ng;
+        let mut b = Vec6::zeros();
+        for ((s, fv), gv) in r.sd.iter().zip(&r.f).zip(&g) {
+            b += s * (fv - scale * gv);
+        }
+        let dp = -(r.hessian_inv * b);
+        let dw = warp(&dp).try_inverse()?;
+        w *= dw;
+        // How far the update moves the subset's corners.
+        let moved = (dp[0].powi(2)
+            + dp[3].powi(2)
+            + ((dp[1].abs() + dp[2].abs()) * half).powi(2)
+            + ((dp[4].abs() + dp[5].abs()) * half).powi(2))
+        .sqrt();
+        if !moved.is_finite() {
+            return None;
+        }
+        if moved < prm.convergence_px {
+            converged = true;
+            break;
+        }
+    }
+    if !converged {
+        return None;
+    }
+    let p = params(&w);
+    let ng = sample(r, right, &p, 1, &mut g)?;
+    if ng <= 0.0 {
+        return None;
+    }
+    let scale = r.norm_f / ng;
+    let (mut num, mut sse) = (0.0, 0.0);
+    for (fv, gv) in r.f.iter().zip(&g) {
+        num += fv * gv;
+        let e = fv - scale * gv;
+        sse += e * e;
+    }
+    let zncc = num / (r.norm_f * ng);
+    // Position covariance: residual variance times the inverse Hessian (u and v block).
+    let dof = (r.f.len() as f64 - 6.0).max(1.0);
+    let var = sse / dof;
+    let (a, bb, d) = (
+        r.hessian_inv[(0, 0)] * var,
+        r.hessian_inv[(0, 3)] * var,
+        r.hessian_inv[(3, 3)] * var,
+    );
+    let lmax = (a + d) / 2.0 + (((a - d) / 2.0).powi(2) + bb * bb).sqrt();
+    Some(Solved {
+        p,
+        zncc,
+        sigma: lmax.max(0.0).sqrt(),
+    })
+}
+
+/// Everything one pair's matching needs, checked.
+struct Setup<'a> {
+    pair: &'a StereoPair,
+    left: &'a GrayImage,
+    lspline: Spline,
+    rspline: Spline,
+    prm: CorrelateParams,
+    xs: Vec<usize>,
+    ys: Vec<usize>,
+    min_std: f64,
+}
+
+fn image_std(img: &GrayImage) -> f64 {
+    let n = img.data.len() as f64;
+    let mean = img.data.iter().map(|&v| v as f64).sum::<f64>() / n;
+    (img.data
+        .iter()
+        .map(|&v| (v as f64 - mean).powi(2))
+        .sum::<f64>()
+        / n)
+        .sqrt()
+}
+
+/// Correlates a stereo pair: every lattice point's right-image match and world position.
+pub fn correlate(
+    pair: &StereoPair,
+    left: &GrayImage,
+    right: &GrayImage,
+    prm: &CorrelateParams,
+) -> Result<Correlation> {
+    let CorrelateParams {
+        subset_px,
+        step_px,
+        roi,
+        min_zncc,
+        max_iterations,
+        convergence_px,
+        seeds_per_side: _,
+        min_texture,
+    } = *prm;
+    if subset_px < 5 || subset_px % 2 == 0 || subset_px > 301 {
+        return Err(StereoError::Usage(format!(
+            "subset must be an odd number of pixels from 5 to 301, got {subset_px}"
+        )));
+    }
+    if step_px == 0 {
+        return Err(StereoError::Usage("step must be at least 1 px".into()));
+    }
+    if !(-1.0..=1.0).contains(&min_zncc) || max_iterations == 0 || !(convergence_px > 0.0) {
+        return Err(StereoError::Usage(
+            "min_zncc in [-1, 1], max_iterations >= 1 and convergence_px > 0 are required".into(),
+        ));
+    }
+    if !min_texture.is_finite() || min_texture < 0.0 {
+        return Err(StereoError::Usage("min_texture must be >= 0".into()));
+    }
+    if (left.width, left.height) != (right.width, right.height) {
+        return Err(StereoError::Input(format!(
+            "left image is {} x {} px, right image {} x {}",
+            left.width, left.height, right.width, right.height
+        )));
+    }
+    if let Some([w, h]) = pair.image_size
+        && (w as usize, h as usize) != (left.width, left.height)
+    {
+        return Err(StereoError::Input(format!(
+            "the calibration is for {w} x {h} px images, these are {} x {}",
+            left.width, left.height
+        )));
+    }
+    for (img, which) in [(left, "left"), (right, "right")] {
+        img.check_usable()
+            .map_err(|m| StereoError::Input(format!("{which} image: {m}")))?;
+    }
+    let half = subset_px / 2;
+    let (w, h) = (left.width, left.height);
+    if w < subset_px || h < subset_px {
+        return Err(StereoError::Input(format!(
+            "images of {w} x {h} px are smaller than one {subset_px} px subset"
+        )));
+    }
+    // Control points whose subset lies in the left image.
+    let [x0, y0, x1, y1] = match roi {
+        Some(r) => {
+            if r[0] > r[2] || r[1] > r[3] || r[2] >= w || r[3] >= h {
+                return Err(StereoError::Input(format!(
+                    "region {},{},{},{} is not inside the {w} x {h} px image",
+                    r[0], r[1], r[2], r[3]
+                )));
+            }
+            [
+                r[0].max(half),
+                r[1].max(half),
+                r[2].min(w - 1 - half),
+                r[3].min(h - 1 - half),
+            ]
+        }
+        None => [half, half, w - 1 - half, h - 1 - half],
+    };
+    if x0 > x1 || y0 > y1 {
+        return Err(StereoError::Input(format!(
+            "no {subset_px} px subset fits in the region inside the {w} x {h} px image"
+        )));
+    }
+    // Lattice on multiples of the step, as Vic-3D places its grid.
+    let axis = |a: usize, b: usize| -> Vec<usize> {
+        (a.div_ceil(step_px) * step_px..=b)
+            .step_by(step_px)
+            .collect()
+    };
+    let (xs, ys) = (axis(x0, x1), axis(y0, y1));
+    if xs.is_empty() || ys.is_empty() {
+        return Err(StereoError::Input(
+            "the region holds no lattice point".into(),
+        ));
+    }
+    let (lspline, rspline) = rayon::join(|| Spline::new(left), || Spline::new(right));
+    let setup = Setup {
+        pair,
+        left,
+        lspline,
+        rspline,
+        prm: *prm,
+        xs,
+        ys,
+        min_std: min_texture * image_std(left),
+    };
+    Ok(run(&setup))
+}
+
+#[derive(Clone, Copy)]
+enum Node {
+    Open,
+    Solved { p: Vec6, zncc: f64, sigma: f64 },
+    Failed,
+}
+
+fn run(s: &Setup) -> Correlation {
+    let (nx, ny) = (s.xs.len(), s.ys.len());
+    let half = s.prm.subset_px / 2;
+    let reference = |i: usize| {
+        Reference::new(
+            s.left,
+            &s.lspline,
+            s.xs[i % nx],
+            s.ys[i / nx],
+            half,
+            s.min_std,
+        )
+    };
+    // Seeds: an n x n spread over the lattice, searched along their epipolar lines.
+    let k = s.prm.seeds_per_side.clamp(1, 16);
+    let mut seed_ids: Vec<usize> = (0..k)
+        .flat_map(|j| (0..k).map(move |i| (i, j)))
+        .map(|(i, j)| {
+            let gx = ((2 * i + 1) * nx) / (2 * k);
+            let gy = ((2 * j + 1) * ny) / (2 * k);
+            gy.min(ny - 1) * nx + gx.min(nx - 1)
+        })
+        .collect();
+    seed_ids.sort_unstable();
+    seed_ids.dedup();
+    let seeds: Vec<(usize, Option<Solved>)> = seed_ids
+        .par_iter()
+        .map(|&id| (id, reference(id).and_then(|r| seed_search(s, &r))))
+        .collect();
+    let mut nodes = vec![Node::Open; nx * ny];
+    let mut wave: Vec<usize> = Vec::new();
+    let mut seeds_ok = 0;
+    for (id, sol) in seeds {
+        match sol {
+            Some(v) if v.zncc >= s.prm.min_zncc => {
+                nodes[id] = Node::Solved {
+                    p: v.p,
+                    zncc: v.zncc,
+                    sigma: v.sigma,
+                };
+                wave.push(id);
+                seeds_ok += 1;
+            }
+            _ => nodes[id] = Node::Failed,
+        }
+    }
+    let neighbours = |id: usize| {
+        let (i, j) = (id % nx, id / nx);
+        let mut out = [usize::MAX; 4];
+        if i > 0 {
+            out[0] = id - 1;
+        }
+        if i + 1 < nx {
+            out[1] = id + 1;
+        }
+        if j > 0 {
+            out[2] = id - nx;
+        }
+        if j + 1 < ny {
+            out[3] = id + nx;
+        }
+        out.into_iter().filter(|&n| n != usize::MAX)
+    };
+    while !wave.is_empty() {
+        let mut frontier: Vec<usize> = wave
+            .iter()
+            .flat_map(|&id| neighbours(id))
+            .filter(|&n| matches!(nodes[n], Node::Open))
+            .collect();
+        frontier.sort_unstable();
+        frontier.dedup();
+        let results: Vec<(usize, Option<Solved>)> = frontier
+            .par_iter()
+            .map(|&id| {
+                // Start from the best-correlated solved neighbour, moved to this point.
+                let best = neighbours(id)
+                    .filter_map(|n| match nodes[n] {
+                        Node::Solved { p, zncc, .. } => Some((n, p, zncc)),
+                        _ => None,
+                    })
+                    .max_by(|a, b| a.2.total_cmp(&b.2).then(b.0.cmp(&a.0)));
+                let Some((n, p, _)) = best else {
+                    return (id, None);
+                };
+                let dx = s.xs[id % nx] as f64 - s.xs[n % nx] as f64;
+                let dy = s.ys[id / nx] as f64 - s.ys[n / nx] as f64;
+                let mut p0 = p;
+                p0[0] += p[1] * dx + p[2] * dy;
+                p0[3] += p[4] * dx + p[5] * dy;
+                let sol = reference(id)
+                    .and_then(|r| icgn(&r, &s.rspline, p0, &s.prm))
+                    .filter(|v| v.zncc >= s.prm.min_zncc);
+                (id, sol)
+            })
+            .collect();
+        wave.clear();
+        for (id, sol) in results {
+            nodes[id] = match sol {
+                Some(v) => {
+                    wave.push(id);
+                    Node::Solved {
+                        p: v.p,
+                        zncc: v.zncc,
+                        sigma: v.sigma,
+                    }
+                }
+                None => Node::Failed,
+            };
+        }
+    }
+    let points: Vec<MatchPoint> = nodes
+        .par_iter()
+        .enumerate()
+        .map(|(id, node)| {
+            let (x, y) = (s.xs[id % nx] as f64, s.ys[id / nx] as f64);
+            let Node::Solved { p, zncc, sigma } = *node else {
+                return MatchPoint::failed(x, y);
+            };
+            let (q, r) = (x + p[0], y + p[3]);
+            match s.pair.triangulate(Point2::new(x, y), Point2::new(q, r)) {
+                Some(t) if t.world_mm.iter().all(|v| v.is_finite()) => MatchPoint {
+                    x,
+                    y,
+                    q,
+                    r,
+                    world_mm: [t.world_mm.x, t.world_mm.y, t.world_mm.z],
+                    sigma,
+                    zncc,
+                },
+                _ => MatchPoint::failed(x, y),
+            }
+        })
+        .collect();
+    let mut sig: Vec<f64> = points
+        .iter()
+        .filter(|p| p.is_valid())
+        .map(|p| p.sigma)
+        .collect();
+    sig.sort_by(f64::total_cmp);
+    let matched = sig.len();
+    Correlation {
+        failed: points.len() - matched,
+        matched,
+        points,
+        lattice: [nx, ny],
+        seeds: seeds_ok,
+        median_sigma_px: sig.get(matched / 2).copied().unwrap_or(f64::NAN),
+    }
+}
+
+/// The shape parameters that a plane through `world` with normal `normal` induces at the
+/// control point: the right-image position and the local affine map left -> right.
+fn plane_guess(
+    s: &Setup,
+    r: &Reference,
+    world: &Vector3<f64>,
+    normal: &Vector3<f64>,
+) -> Option<Vec6> {
+    let [lc, rc] = &s.pair.cameras;
+    let q = rc.project(world)?;
+    let h = (s.prm.subset_px as f64 / 4.0).max(1.0);
+    let map = |dx: f64, dy: f64| -> Option<Point2<f64>> {
+        let (o, d) = lc.ray(Point2::new(r.x0 + dx, r.y0 + dy));
+        let den = d.dot(normal);
+        if den.abs() < 1e-12 {
+            return None;
+        }
+        let t = (world - o).dot(normal) / den;
+        rc.project(&(o + d * t))
+    };
+    let (xp, xm, yp, ym) = (map(h, 0.0)?, map(-h, 0.0)?, map(0.0, h)?, map(0.0, -h)?);
+    let ax = (xp - xm) / (2.0 * h);
+    let ay = (yp - ym) / (2.0 * h);
+    Some(Vec6::from([
+        q.x - r.x0,
+        ax.x - 1.0,
+        ay.x,
+        q.y - r.y0,
+        ax.y,
+        ay.y - 1.0,
+    ]))
+}
+
+/// Epipolar search of one seed: along the left pixel's ray, one candidate per ~0.7 px of
+/// movement in the right image, each scored by ZNCC with the shape a bed-parallel plane
+/// there would give; the best candidate is refined by IC-GN.
+fn seed_search(s: &Setup, r: &Reference) -> Option<Solved> {
+    let [lc, rc] = &s.pair.cameras;
+    let (o, d) = lc.ray(Point2::new(r.x0, r.y0));
+    // The bed's normal: world Z for a target or bed frame; when the world is the left
+    // camera's frame, the plane facing the left camera.
+    let normal = if (lc.rotation - Matrix3::identity()).norm() < 1e-9 {
+        -d
+    } else {
+        Vector3::z()
+    };
+    // Depth range: around where the left ray passes closest to the right optical axis.
+    let (ro, rd) = rc.ray(Point2::new(rc.intrinsics.cx, rc.intrinsics.cy));
+    let w0 = o - ro;
+    let (b, dd, e) = (d.dot(&rd), d.dot(&w0), rd.dot(&w0));
+    let den = 1.0 - b * b;
+    let t_mid = if den > 1e-12 { (b * e - dd) / den } else { 0.0 };
+    if !(t_mid > 0.0) {
+        return None;
+    }
+    let (t_lo, t_hi) = (0.5 * t_mid, 2.0 * t_mid);
+    let (wd, hd) = (s.rspline.width as f64, s.rspline.height as f64);
+    let margin = s.prm.subset_px as f64;
+    let mut g = Vec::new();
+    let mut best: Option<(f64, Vec6)> = None;
+    let mut t = t_lo;
+    let mut steps = 0;
+    while t < t_hi && steps < 200_000 {
+        steps += 1;
+        let pt = o + d * t;
+        let Some(q) = rc.project(&pt) else {
+            t *= 1.001;
+            continue;
+        };
+        // Step so the right-image position moves ~0.7 px.
+        let dt = 1e-3 * t;
+        let speed = rc
+            .project(&(o + d * (t + dt)))
+            .map_or(0.0, |q2| (q2 - q).norm() / dt);
+        let next = if speed > 0.0 {
+            t + (0.7 / speed).min(0.05 * t)
+        } else {
+            t * 1.01
+        };
+        if q.x >= margin
+            && q.y >= margin
+            && q.x <= wd - 1.0 - margin
+            && q.y <= hd - 1.0 - margin
+            && let Some(p) = plane_guess(s, r, &pt, &normal)
+            && let Some(c) = zncc(r, &s.rspline, &p, 3, &mut g)
+            && best.as_ref().is_none_or(|b| c > b.0)
+        {
+            best = Some((c, p));
+        }
+        t = next;
+    }
+    let (_, p) = best?;
+    icgn(r, &s.rspline, p, &s.prm)
+}
+
+/// Writes the points as a Vic-3D-style CSV: quoted header `"x","y","X","Y","Z","sigma","q","r"`,
+/// failed points with sigma -1 and every other value but x, y zero.
+pub fn write_vic3d_csv<W: Write>(out: &mut W, points: &[MatchPoint]) -> std::io::Result<()> {
+    writeln!(out, "\"x\",\"y\",\"X\",\"Y\",\"Z\",\"sigma\",\"q\",\"r\"")?;
+    for p in points {
+        if p.is_valid() {
+            writeln!(
+                out,
+                "{},{},{:.6},{:.6},{:.6},{:.6},{:.4},{:.4}",
+                p.x, p.y, p.world_mm[0], p.world_mm[1], p.world_mm[2], p.sigma, p.q, p.r
+            )?;
+        } else {
+            writeln!(out, "{},{},0,0,0,-1,0,0", p.x, p.y)?;
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn test_image(w: usize, h: usize) -> GrayImage {
+        let mut img = GrayImage::filled(w, h, 0.0);
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f64, y as f64);
+                img.data[y * w + x] = (100.0
+                    + 50.0 * (0.37 * xf).sin() * (0.23 * yf).cos()
+                    + 20.0 * (0.11 * (xf + 2.0 * yf)).sin())
+                    as f32;
+            }
+        }
+        img
+    }
+
+    #[test]
+    fn spline_reproduces_pixels_and_is_smooth() {
+        let img = test_image(40, 30);
+        let sp = Spline::new(&img);
+        for &(x, y) in &[(0usize, 0usize), (5, 7), (20, 15), (39, 29)] {
+            let v = sp.value(x as f64, y as f64).expect("inside");
+            assert!(
+                (v - img.at(x, y) as f64).abs() < 1e-3,
+                "({x},{y}): {v} vs {}",
+                img.at(x, y)
+            );
+        }
+        // Between pixels of a smooth image the spline is close to the function itself.
+        let f = |x: f64, y: f64| {
+            100.0 + 50.0 * (0.37 * x).sin() * (0.23 * y).cos() + 20.0 * (0.11 * (x + 2.0 * y)).sin()
+        };
+        let v = sp.value(10.5, 12.25).expect("inside");
+        assert!(
+            (v - f(10.5, 12.25)).abs() < 0.05,
+            "{v} vs {}",
+            f(10.5, 12.25)
+        );
+        let (_, gx, gy) = sp.value_grad(10.5, 12.25);
+        let (ex, ey) = (
+            (f(10.501, 12.25) - f(10.499, 12.25)) / 0.002,
+            (f(10.5, 12.251) - f(10.5, 12.249)) / 0.002,
+        );
+        assert!(
+            (gx - ex).abs() < 0.1 && (gy - ey).abs() < 0.1,
+            "{gx},{gy} vs {ex},{ey}"
+        );
+        assert!(sp.value(-0.1, 3.0).is_none() && sp.value(3.0, 29.5).is_none());
+    }
+
+    #[test]
+    fn icgn_recovers_a_known_affine_warp() {
+        // Right image = left image warped by a known affine map (sampled from the spline).
+        let left = test_image(120, 100);
+        let lsp = Spline::new(&left);
+        let truth = Vec6::from([3.3, 0.02, -0.015, -1.7, 0.01, 0.03]);
+        // right(W(x)) = left(x)  =>  right(y) = left(W^-1(y)), about the control point.
+        let (cx, cy) = (60.0, 50.0);
+        let winv = warp(&truth).try_inverse().expect("invertible");
+        let mut right = GrayImage::filled(120, 100, 0.0);
+        for y in 0..100 {
+            for x in 0..120 {
+                let v = winv * Vector3::new(x as f64 - cx, y as f64 - cy, 1.0);
+                right.data[y * 120 + x] = lsp.value(cx + v.x, cy + v.y).unwrap_or(0.0) as f32;
+            }
+        }
+        let rsp = Spline::new(&right);
+        let r = Reference::new(&left, &lsp, 60, 50, 10, 1.0).expect("textured");
+        let prm = CorrelateParams::default();
+        let sol =
+            icgn(&r, &rsp, Vec6::from([3.0, 0.0, 0.0, -2.0, 0.0, 0.0]), &prm).expect("converges");
+        assert!(
+            (sol.p[0] - truth[0]).abs() < 0.01 && (sol.p[3] - truth[3]).abs() < 0.01,
+            "{:?}",
+            sol.p
+        );
+        assert!(
+            (sol.p[1] - truth[1]).abs() < 2e-3 && (sol.p[5] - truth[5]).abs() < 2e-3,
+            "{:?}",
+            sol.p
+        );
+        assert!(
+            sol.zncc > 0.999 && sol.sigma < 0.01,
+            "zncc {} sigma {}",
+            sol.zncc,
+            sol.sigma
+        );
+        // A flat subset has no texture to match.
+        let flat = GrayImage::filled(120, 100, 7.0);
+        assert!(Reference::new(&flat, &Spline::new(&flat), 60, 50, 10, 0.1).is_none());
+    }
+
+    #[test]
+    fn csv_has_the_quoted_header_and_failed_rows() {
+        let pts = [
+            MatchPoint {
+                x: 10.0,
+                y: 20.0,
+                q: 11.5,
+                r: 20.25,
+                world_mm: [1.0, -2.0, 0.125],
+                sigma: 0.01,
+                zncc: 0.99,
+            },
+            MatchPoint::failed(15.0, 20.0),
+        ];
+        let mut buf = Vec::new();
+        write_vic3d_csv(&mut buf, &pts).expect("writes");
+        let text = String::from_utf8(buf).expect("utf8");
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(
+            lines[0],
+            "\"x\",\"y\",\"X\",\"Y\",\"Z\",\"sigma\",\"q\",\"r\""
+        );
+        assert_eq!(
+            lines[1],
+            "10,20,1.000000,-2.000000,0.125000,0.010000,11.5000,20.2500"
+        );
+        assert_eq!(lines[2], "15,20,0,0,0,-1,0,0");
+    }
+}

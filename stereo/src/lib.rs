@@ -1,0 +1,19 @@
+//! The stereo DIC front end: camera images -> calibration -> correlation -> point clouds.
+//!
+//! It owns the camera model ([`camera`]), the calibration files labs already have
+//! ([`calib_file`]: stereoct TOML, Vic-3D `cal.xml`, OpenCV YAML), grey images ([`image`]),
+//! the rendering of synthetic stereo pairs from a known surface ([`render`], for tests and
+//! synth), and subset matching with triangulation to a Vic-3D-style point cloud
+//! ([`correlate`]).
+//!
+//! Dependency rule: this crate depends on neither the GPU nor the store; `ingest` and the
+//! binary use it, never the other way round.
+
+pub mod calib_file;
+pub mod camera;
+pub mod correlate;
+pub mod error;
+pub mod image;
+pub mod render;
+
+pub use error::{Result, StereoError};
