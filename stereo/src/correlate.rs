@@ -54,7 +54,7 @@ impl Default for CorrelateParams {
             roi: None,
             min_zncc: 0.9,
             max_iterations: 40,
-            convergence_px: 1e-4,
+            convergence_px: 1e-3,
             seeds_per_side: 3,
             min_texture: 0.02,
         }
@@ -516,7 +516,11 @@ pub fn correlate(
     if step_px == 0 {
         return Err(StereoError::Usage("step must be at least 1 px".into()));
     }
-    if !(-1.0..=1.0).contains(&min_zncc) || max_iterations == 0 || !(convergence_px > 0.0) {
+    if !(-1.0..=1.0).contains(&min_zncc)
+        || max_iterations == 0
+        || convergence_px.is_nan()
+        || convergence_px <= 0.0
+    {
         return Err(StereoError::Usage(
             "min_zncc in [-1, 1], max_iterations >= 1 and convergence_px > 0 are required".into(),
         ));
@@ -807,7 +811,7 @@ fn seed_search(s: &Setup, r: &Reference) -> Option<Solved> {
     let (b, dd, e) = (d.dot(&rd), d.dot(&w0), rd.dot(&w0));
     let den = 1.0 - b * b;
     let t_mid = if den > 1e-12 { (b * e - dd) / den } else { 0.0 };
-    if !(t_mid > 0.0) {
+    if t_mid.is_nan() || t_mid <= 0.0 {
         return None;
     }
     let (t_lo, t_hi) = (0.5 * t_mid, 2.0 * t_mid);

@@ -82,7 +82,7 @@ impl GrayImage {
             lo = lo.min(v);
             hi = hi.max(v);
         }
-        if !(hi > lo) {
+        if hi <= lo {
             return Err(format!("image is blank (every pixel is {lo})"));
         }
         let at_max = self.data.iter().filter(|&&v| v == hi).count();

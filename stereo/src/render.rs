@@ -119,11 +119,11 @@ pub struct RenderParams {
 }
 
 impl RenderParams {
-    /// 8-bit speckle of 3 px particles, 3 x 3 samples a pixel, 0.5 % noise.
+    /// 8-bit speckle of 3 px particles, 2 x 2 samples a pixel, 0.5 % noise.
     pub fn speckle(seed: u64, mm_per_px: f64) -> RenderParams {
         RenderParams {
             texture: Texture::speckle(seed, mm_per_px),
-            supersample: 3,
+            supersample: 2,
             bits: 8,
             background: 0.1,
             contrast: 0.8,
