@@ -254,3 +254,33 @@ fn roi_limits_the_lattice_and_results_are_deterministic() {
     let b = correlate(&pair, &l, &r, &prm).expect("correlates");
     assert_eq!(a, b);
 }
+
+#[test]
+fn ingest_reads_the_csv_as_it_is() {
+    use stereoct_ingest::formats::vic3d::{ReadOptions, parse_csv};
+    use stereoct_stereo::correlate::write_vic3d_csv;
+    let pair = pair();
+    let plane = |x: f64, _: f64| 0.2 + 0.01 * x;
+    let [l, r] =
+        render_pair(&pair, SIZE, &plane, &RenderParams::speckle(4, mm_per_px())).expect("renders");
+    let prm = CorrelateParams {
+        step_px: 10,
+        ..CorrelateParams::default()
+    };
+    let c = correlate(&pair, &l, &r, &prm).expect("correlates");
+    let mut buf = Vec::new();
+    write_vic3d_csv(&mut buf, &c.points).expect("writes");
+    let opts = ReadOptions {
+        keep_mm: None,
+        need_pixels: true,
+    };
+    let cloud =
+        parse_csv(std::path::Path::new("points.csv"), &buf, &opts).expect("ingest reads it");
+    assert_eq!(cloud.rows, c.points.len());
+    assert_eq!(cloud.uncorrelated, c.failed);
+    assert_eq!(cloud.z.len(), c.matched);
+    let first = c.points.iter().find(|p| p.is_valid()).expect("one matched");
+    assert!((cloud.z[0] - first.world_mm[2]).abs() < 1e-6);
+    let px = cloud.pixel.as_ref().expect("pixels");
+    assert_eq!(px[0], [first.x, first.y]);
+}

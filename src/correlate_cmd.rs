@@ -1,0 +1,132 @@
+//! `stereoct correlate`: one stereo image pair and its calibration to a Vic-3D-style point
+//! cloud that `ingest` reads.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use stereoct_stereo::StereoError;
+use stereoct_stereo::calib_file::read_calibration;
+use stereoct_stereo::correlate::{CorrelateParams, correlate, write_vic3d_csv};
+use stereoct_stereo::image::GrayImage;
+
+use crate::{CmdResult, Failure};
+
+#[derive(clap::Args, Debug)]
+pub struct CorrelateArgs {
+    /// Calibration: stereoct TOML, Vic-3D cal.xml or OpenCV stereo YAML
+    #[arg(long, value_name = "CAL")]
+    calibration: PathBuf,
+    /// Left image (8- or 16-bit grey TIFF or PNG)
+    #[arg(long, value_name = "L.tif")]
+    left: PathBuf,
+    /// Right image, the same size
+    #[arg(long, value_name = "R.tif")]
+    right: PathBuf,
+    /// Output CSV: "x","y","X","Y","Z","sigma","q","r"; failed points have sigma -1
+    #[arg(long, value_name = "POINTS.csv")]
+    out: PathBuf,
+    /// Subset side in pixels (odd)
+    #[arg(long, default_value_t = 29)]
+    subset: usize,
+    /// Control point spacing in pixels
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=10_000))]
+    step: u32,
+    /// Control points only inside this left-image rectangle (pixels, inclusive)
+    #[arg(long, value_name = "X0,Y0,X1,Y1", value_parser = parse_roi)]
+    roi: Option<[usize; 4]>,
+    /// Print the summary as JSON
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_roi(s: &str) -> Result<[usize; 4], String> {
+    let v: Vec<usize> = s
+        .split(',')
+        .map(|t| t.trim().parse::<usize>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("expected four pixel numbers X0,Y0,X1,Y1, got {s:?}"))?;
+    match v[..] {
+        [x0, y0, x1, y1] if x0 <= x1 && y0 <= y1 => Ok([x0, y0, x1, y1]),
+        [_, _, _, _] => Err(format!("X0 <= X1 and Y0 <= Y1 are required, got {s:?}")),
+        _ => Err(format!("expected four numbers X0,Y0,X1,Y1, got {s:?}")),
+    }
+}
+
+#[derive(serde::Serialize)]
+struct Summary {
+    out: PathBuf,
+    points: usize,
+    matched: usize,
+    failed: usize,
+    lattice: [usize; 2],
+    seeds: usize,
+    median_sigma_px: f64,
+    subset_px: usize,
+    step_px: usize,
+    seconds: f64,
+}
+
+pub fn run_correlate(a: &CorrelateArgs) -> CmdResult {
+    let usage = |e: StereoError| -> Failure {
+        if e.is_usage() {
+            Failure::Usage(e.to_string())
+        } else {
+            Failure::Runtime(e.into())
+        }
+    };
+    let prm = CorrelateParams {
+        subset_px: a.subset,
+        step_px: a.step as usize,
+        roi: a.roi,
+        ..CorrelateParams::default()
+    };
+    let start = Instant::now();
+    let pair = read_calibration(&a.calibration).map_err(usage)?;
+    let left = GrayImage::read(&a.left).map_err(usage)?;
+    let right = GrayImage::read(&a.right).map_err(usage)?;
+    let c = match correlate(&pair, &left, &right, &prm) {
+        Ok(c) => c,
+        Err(e) if e.is_usage() => return Err(Failure::Usage(e.to_string())),
+        Err(e) => {
+            return Err(Failure::Runtime(anyhow::Error::new(e).context(format!(
+                "correlating {} and {} with {}",
+                a.left.display(),
+                a.right.display(),
+                a.calibration.display()
+            ))));
+        }
+    };
+    let file = std::fs::File::create(&a.out).with_context(|| format!("{}", a.out.display()))?;
+    let mut w = std::io::BufWriter::new(file);
+    write_vic3d_csv(&mut w, &c.points)
+        .and_then(|()| w.flush())
+        .with_context(|| format!("{}", a.out.display()))?;
+    let s = Summary {
+        out: a.out.clone(),
+        points: c.points.len(),
+        matched: c.matched,
+        failed: c.failed,
+        lattice: c.lattice,
+        seeds: c.seeds,
+        median_sigma_px: c.median_sigma_px,
+        subset_px: prm.subset_px,
+        step_px: prm.step_px,
+        seconds: start.elapsed().as_secs_f64(),
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    } else {
+        println!(
+            "wrote {} points to {} ({} matched, {} failed with sigma -1; median sigma {:.4} px; {:.2} s)",
+            s.points,
+            s.out.display(),
+            s.matched,
+            s.failed,
+            s.median_sigma_px,
+            s.seconds
+        );
+    }
+    Ok(())
+}

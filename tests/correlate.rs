@@ -1,0 +1,132 @@
+//! `stereoct correlate` on a rendered stereo pair: the CSV it writes, read back by ingest,
+//! against the plane that made the images; and the errors and exit codes of bad input.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::Path;
+
+use stereoct_ingest::Limits;
+use stereoct_ingest::formats::vic3d::{ReadOptions, read_csv};
+use stereoct_stereo::calib_file::{to_toml, to_vic3d_xml};
+use stereoct_stereo::camera::{Distortion, StereoPair};
+use stereoct_stereo::render::{RenderParams, render_pair, write_tiff};
+
+mod common;
+use common::run;
+
+const Z_MM: f64 = 0.25;
+
+/// Writes cal.toml, cal.xml, L.tif and R.tif (300 x 220 px of a plane at Z = 0.25 mm).
+fn scene(dir: &Path) {
+    let pair = StereoPair::looking_down(11328.0, [300, 220], 600.0, 676.0, Distortion::default());
+    std::fs::write(dir.join("cal.toml"), to_toml(&pair)).unwrap();
+    std::fs::write(dir.join("cal.xml"), to_vic3d_xml(&pair).unwrap()).unwrap();
+    let plane = |_: f64, _: f64| Z_MM;
+    let [l, r] = render_pair(&pair, [300, 220], &plane, &RenderParams::speckle(21, 0.053)).unwrap();
+    write_tiff(&dir.join("L.tif"), &l, 8).unwrap();
+    write_tiff(&dir.join("R.tif"), &r, 8).unwrap();
+}
+
+fn p(dir: &Path, name: &str) -> String {
+    dir.join(name).display().to_string()
+}
+
+#[test]
+fn correlate_writes_points_ingest_reads() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    scene(d);
+    for cal in ["cal.toml", "cal.xml"] {
+        let (code, out, err) = run(&[
+            "correlate",
+            "--calibration",
+            &p(d, cal),
+            "--left",
+            &p(d, "L.tif"),
+            "--right",
+            &p(d, "R.tif"),
+            "--out",
+            &p(d, "points.csv"),
+            "--step",
+            "8",
+            "--json",
+        ]);
+        assert_eq!(code, 0, "{cal}: {err}");
+        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+        let matched = v["matched"].as_u64().unwrap();
+        assert!(matched > 400, "{cal}: {out}");
+        let opts = ReadOptions {
+            keep_mm: None,
+            need_pixels: true,
+        };
+        let cloud = read_csv(&d.join("points.csv"), &opts, &Limits::default()).unwrap();
+        assert_eq!(cloud.z.len() as u64, matched);
+        assert_eq!(cloud.rows as u64, v["points"].as_u64().unwrap());
+        let worst = cloud.z.iter().map(|z| (z - Z_MM).abs()).fold(0.0, f64::max);
+        assert!(worst < 0.003, "{cal}: worst |Z - truth| {worst} mm");
+    }
+}
+
+#[test]
+fn correlate_bad_input_exit_codes() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    scene(d);
+    let args = |cal: &str, left: &str, extra: &[&str]| -> (i32, String, String) {
+        let mut a = vec![
+            "correlate".to_string(),
+            "--calibration".into(),
+            p(d, cal),
+            "--left".into(),
+            p(d, left),
+            "--right".into(),
+            p(d, "R.tif"),
+            "--out".into(),
+            p(d, "o.csv"),
+        ];
+        a.extend(extra.iter().map(|s| s.to_string()));
+        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+        run(&refs)
+    };
+    // A missing image: exit 1, naming it.
+    let (code, _, err) = args("cal.toml", "missing.tif", &[]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("missing.tif"), "{err}");
+    // A one-camera cal.xml: exit 1, naming it.
+    let xml = std::fs::read_to_string(d.join("cal.xml")).unwrap();
+    let cut = xml.find("  <camera id=\"1\">").unwrap();
+    let end = xml.find(" </calibration>").unwrap();
+    std::fs::write(d.join("one.xml"), format!("{}{}", &xml[..cut], &xml[end..])).unwrap();
+    let (code, _, err) = args("one.xml", "L.tif", &[]);
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("one.xml") && err.contains("2 cameras"),
+        "{err}"
+    );
+    // A blank image: exit 1, naming it.
+    let blank = image::GrayImage::from_pixel(300, 220, image::Luma([90u8]));
+    blank.save(d.join("blank.tif")).unwrap();
+    let (code, _, err) = args("cal.toml", "blank.tif", &[]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("blank.tif") && err.contains("blank"), "{err}");
+    // Images of another size than the calibration's sensor.
+    let small = image::GrayImage::from_fn(200, 220, |x, y| {
+        image::Luma([((x * 7 + y * 13) % 251) as u8])
+    });
+    small.save(d.join("small.tif")).unwrap();
+    let (code, _, err) = args("cal.toml", "small.tif", &[]);
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("small.tif") && err.contains("200 x 220"),
+        "{err}"
+    );
+    // A region outside the image: exit 1; malformed options: exit 2.
+    let (code, _, err) = args("cal.toml", "L.tif", &["--roi", "250,10,400,100"]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("not inside"), "{err}");
+    let (code, _, err) = args("cal.toml", "L.tif", &["--roi", "1,2,3"]);
+    assert_eq!(code, 2, "{err}");
+    let (code, _, err) = args("cal.toml", "L.tif", &["--subset", "30"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("odd"), "{err}");
+}
