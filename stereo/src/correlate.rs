@@ -293,9 +293,10 @@ struct Reference {
 }
 
 impl Reference {
+    /// `grad` holds the left image's spline gradient at every pixel (see [`gradients`]).
     fn new(
         left: &GrayImage,
-        spline: &Spline,
+        grad: &[[f32; 2]],
         x0: usize,
         y0: usize,
         half: usize,
@@ -309,7 +310,7 @@ impl Reference {
         for dy in -h..=h {
             for dx in -h..=h {
                 let (x, y) = ((x0 as isize + dx) as usize, (y0 as isize + dy) as usize);
-                let (_, gx, gy) = spline.value_grad(x as f64, y as f64);
+                let [gx, gy] = grad[y * left.width + x].map(f64::from);
                 let (dxf, dyf) = (dx as f64, dy as f64);
                 offsets.push((dxf, dyf));
                 f.push(left.at(x, y) as f64);
@@ -339,6 +340,21 @@ impl Reference {
             hessian_inv,
         })
     }
+}
+
+/// The spline gradient at every pixel, computed once: neighbouring subsets overlap by all
+/// but `step` px, so computing it per subset repeated the work dozens of times.
+fn gradients(img: &GrayImage, spline: &Spline) -> Vec<[f32; 2]> {
+    let mut out = vec![[0f32; 2]; img.width * img.height];
+    out.par_chunks_mut(img.width)
+        .enumerate()
+        .for_each(|(y, row)| {
+            for (x, o) in row.iter_mut().enumerate() {
+                let (_, gx, gy) = spline.value_grad(x as f64, y as f64);
+                *o = [gx as f32, gy as f32];
+            }
+        });
+    out
 }
 
 /// Shape parameters `(u, ux, uy, v, vx, vy)` as an affine matrix on subset offsets.
@@ -472,7 +488,7 @@ fn icgn(r: &Reference, right: &Spline, p0: Vec6, prm: &CorrelateParams) -> Optio
 struct Setup<'a> {
     pair: &'a StereoPair,
     left: &'a GrayImage,
-    lspline: Spline,
+    grad: Vec<[f32; 2]>,
     rspline: Spline,
     prm: CorrelateParams,
     xs: Vec<usize>,
@@ -589,10 +605,12 @@ pub fn correlate(
         ));
     }
     let (lspline, rspline) = rayon::join(|| Spline::new(left), || Spline::new(right));
+    let grad = gradients(left, &lspline);
+    drop(lspline);
     let setup = Setup {
         pair,
         left,
-        lspline,
+        grad,
         rspline,
         prm: *prm,
         xs,
@@ -612,16 +630,8 @@ enum Node {
 fn run(s: &Setup) -> Correlation {
     let (nx, ny) = (s.xs.len(), s.ys.len());
     let half = s.prm.subset_px / 2;
-    let reference = |i: usize| {
-        Reference::new(
-            s.left,
-            &s.lspline,
-            s.xs[i % nx],
-            s.ys[i / nx],
-            half,
-            s.min_std,
-        )
-    };
+    let reference =
+        |i: usize| Reference::new(s.left, &s.grad, s.xs[i % nx], s.ys[i / nx], half, s.min_std);
     // Seeds: an n x n spread over the lattice, searched along their epipolar lines.
     let k = s.prm.seeds_per_side.clamp(1, 16);
     let mut seed_ids: Vec<usize> = (0..k)
@@ -634,27 +644,6 @@ fn run(s: &Setup) -> Correlation {
         .collect();
     seed_ids.sort_unstable();
     seed_ids.dedup();
-    let seeds: Vec<(usize, Option<Solved>)> = seed_ids
-        .par_iter()
-        .map(|&id| (id, reference(id).and_then(|r| seed_search(s, &r))))
-        .collect();
-    let mut nodes = vec![Node::Open; nx * ny];
-    let mut wave: Vec<usize> = Vec::new();
-    let mut seeds_ok = 0;
-    for (id, sol) in seeds {
-        match sol {
-            Some(v) if v.zncc >= s.prm.min_zncc => {
-                nodes[id] = Node::Solved {
-                    p: v.p,
-                    zncc: v.zncc,
-                    sigma: v.sigma,
-                };
-                wave.push(id);
-                seeds_ok += 1;
-            }
-            _ => nodes[id] = Node::Failed,
-        }
-    }
     let neighbours = |id: usize| {
         let (i, j) = (id % nx, id / nx);
         let mut out = [usize::MAX; 4];
@@ -672,52 +661,92 @@ fn run(s: &Setup) -> Correlation {
         }
         out.into_iter().filter(|&n| n != usize::MAX)
     };
-    while !wave.is_empty() {
-        let mut frontier: Vec<usize> = wave
-            .iter()
-            .flat_map(|&id| neighbours(id))
-            .filter(|&n| matches!(nodes[n], Node::Open))
-            .collect();
-        frontier.sort_unstable();
-        frontier.dedup();
-        let results: Vec<(usize, Option<Solved>)> = frontier
+    let mut nodes = vec![Node::Open; nx * ny];
+    let mut seeds_ok = 0;
+    let mut candidates = seed_ids;
+    // Rounds: seeds, propagation, then fresh seeds among the points it could not reach
+    // (regions cut off by failed points), a few times at most.
+    for _round in 0..4 {
+        let seeds: Vec<(usize, Option<Solved>)> = candidates
             .par_iter()
-            .map(|&id| {
-                // Start from the best-correlated solved neighbour, moved to this point.
-                let best = neighbours(id)
-                    .filter_map(|n| match nodes[n] {
-                        Node::Solved { p, zncc, .. } => Some((n, p, zncc)),
-                        _ => None,
-                    })
-                    .max_by(|a, b| a.2.total_cmp(&b.2).then(b.0.cmp(&a.0)));
-                let Some((n, p, _)) = best else {
-                    return (id, None);
-                };
-                let dx = s.xs[id % nx] as f64 - s.xs[n % nx] as f64;
-                let dy = s.ys[id / nx] as f64 - s.ys[n / nx] as f64;
-                let mut p0 = p;
-                p0[0] += p[1] * dx + p[2] * dy;
-                p0[3] += p[4] * dx + p[5] * dy;
-                let sol = reference(id)
-                    .and_then(|r| icgn(&r, &s.rspline, p0, &s.prm))
-                    .filter(|v| v.zncc >= s.prm.min_zncc);
-                (id, sol)
-            })
+            .map(|&id| (id, reference(id).and_then(|r| seed_search(s, &r))))
             .collect();
-        wave.clear();
-        for (id, sol) in results {
-            nodes[id] = match sol {
-                Some(v) => {
-                    wave.push(id);
-                    Node::Solved {
+        let mut wave: Vec<usize> = Vec::new();
+        for (id, sol) in seeds {
+            match sol {
+                Some(v) if v.zncc >= s.prm.min_zncc => {
+                    nodes[id] = Node::Solved {
                         p: v.p,
                         zncc: v.zncc,
                         sigma: v.sigma,
-                    }
+                    };
+                    wave.push(id);
+                    seeds_ok += 1;
                 }
-                None => Node::Failed,
-            };
+                _ => nodes[id] = Node::Failed,
+            }
         }
+        if wave.is_empty() && seeds_ok == 0 {
+            break;
+        }
+        while !wave.is_empty() {
+            let mut frontier: Vec<usize> = wave
+                .iter()
+                .flat_map(|&id| neighbours(id))
+                .filter(|&n| matches!(nodes[n], Node::Open))
+                .collect();
+            frontier.sort_unstable();
+            frontier.dedup();
+            let results: Vec<(usize, Option<Solved>)> = frontier
+                .par_iter()
+                .map(|&id| {
+                    // Start from the best-correlated solved neighbour, moved to this point.
+                    let best = neighbours(id)
+                        .filter_map(|n| match nodes[n] {
+                            Node::Solved { p, zncc, .. } => Some((n, p, zncc)),
+                            _ => None,
+                        })
+                        .max_by(|a, b| a.2.total_cmp(&b.2).then(b.0.cmp(&a.0)));
+                    let Some((n, p, _)) = best else {
+                        return (id, None);
+                    };
+                    let dx = s.xs[id % nx] as f64 - s.xs[n % nx] as f64;
+                    let dy = s.ys[id / nx] as f64 - s.ys[n / nx] as f64;
+                    let mut p0 = p;
+                    p0[0] += p[1] * dx + p[2] * dy;
+                    p0[3] += p[4] * dx + p[5] * dy;
+                    let sol = reference(id)
+                        .and_then(|r| icgn(&r, &s.rspline, p0, &s.prm))
+                        .filter(|v| v.zncc >= s.prm.min_zncc);
+                    (id, sol)
+                })
+                .collect();
+            wave.clear();
+            for (id, sol) in results {
+                nodes[id] = match sol {
+                    Some(v) => {
+                        wave.push(id);
+                        Node::Solved {
+                            p: v.p,
+                            zncc: v.zncc,
+                            sigma: v.sigma,
+                        }
+                    }
+                    None => Node::Failed,
+                };
+            }
+        }
+        // Only points with texture can seed; the others stay open for the propagation.
+        let open: Vec<usize> = (0..nodes.len())
+            .into_par_iter()
+            .filter(|&i| matches!(nodes[i], Node::Open) && reference(i).is_some())
+            .collect();
+        if open.is_empty() {
+            break;
+        }
+        let want = (k * k).max(9).min(open.len());
+        candidates = (0..want).map(|i| open[i * open.len() / want]).collect();
+        candidates.dedup();
     }
     let points: Vec<MatchPoint> = nodes
         .par_iter()
@@ -941,7 +970,7 @@ mod tests {
             }
         }
         let rsp = Spline::new(&right);
-        let r = Reference::new(&left, &lsp, 60, 50, 10, 1.0).expect("textured");
+        let r = Reference::new(&left, &gradients(&left, &lsp), 60, 50, 10, 1.0).expect("textured");
         let prm = CorrelateParams::default();
         let sol =
             icgn(&r, &rsp, Vec6::from([3.0, 0.0, 0.0, -2.0, 0.0, 0.0]), &prm).expect("converges");
@@ -963,7 +992,8 @@ mod tests {
         );
         // A flat subset has no texture to match.
         let flat = GrayImage::filled(120, 100, 7.0);
-        assert!(Reference::new(&flat, &Spline::new(&flat), 60, 50, 10, 0.1).is_none());
+        let fg = gradients(&flat, &Spline::new(&flat));
+        assert!(Reference::new(&flat, &fg, 60, 50, 10, 0.1).is_none());
     }
 
     #[test]

@@ -284,3 +284,44 @@ fn ingest_reads_the_csv_as_it_is() {
     let px = cloud.pixel.as_ref().expect("pixels");
     assert_eq!(px[0], [first.x, first.y]);
 }
+
+#[test]
+fn regions_cut_off_by_failed_points_are_seeded_again() {
+    // One seed in the middle; a 60 px blank band in the left image to its right stops the
+    // propagation, so the points beyond it need a seed of their own.
+    let pair = pair();
+    let plane = |_: f64, _: f64| 0.0;
+    let [mut l, r] =
+        render_pair(&pair, SIZE, &plane, &RenderParams::speckle(6, mm_per_px())).expect("renders");
+    for y in 0..SIZE[1] {
+        for x in 250..310 {
+            l.data[y * SIZE[0] + x] = 80.0;
+        }
+    }
+    let prm = CorrelateParams {
+        seeds_per_side: 1,
+        step_px: 8,
+        ..CorrelateParams::default()
+    };
+    let c = correlate(&pair, &l, &r, &prm).expect("correlates");
+    let beyond = |p: &&stereoct_stereo::correlate::MatchPoint| p.x > 330.0 && p.x < 360.0;
+    let total = c.points.iter().filter(beyond).count();
+    let matched = c
+        .points
+        .iter()
+        .filter(beyond)
+        .filter(|p| p.is_valid())
+        .count();
+    assert!(
+        total > 0 && matched * 10 > total * 9,
+        "{matched} of {total} beyond the band"
+    );
+    assert!(c.seeds >= 2, "{} seeds", c.seeds);
+    // Inside the band nothing matches.
+    assert!(
+        c.points
+            .iter()
+            .filter(|p| p.x > 266.0 && p.x < 294.0)
+            .all(|p| !p.is_valid())
+    );
+}
