@@ -233,9 +233,11 @@ impl Spline {
         {
             return None;
         }
-        let (fx, fy) = (x.floor(), y.floor());
-        let (wx, wy) = (weights(x - fx), weights(y - fy));
-        let (ix, iy) = (fx as isize - 1, fy as isize - 1);
+        // x, y >= 0 here, so truncation is floor (and, unlike f64::floor without SSE4.1,
+        // no call into libm on this hot path).
+        let (xi, yi) = (x as usize, y as usize);
+        let (wx, wy) = (weights(x - xi as f64), weights(y - yi as f64));
+        let (ix, iy) = (xi as isize - 1, yi as isize - 1);
         if ix >= 0 && iy >= 0 && ix + 3 < self.width as isize && iy + 3 < self.height as isize {
             // Fast path: no clamping inside the image.
             let (ix, iy) = (ix as usize, iy as usize);
