@@ -80,7 +80,13 @@ pub fn run(dir: &Path, layers: u32, interval_s: f64) -> anyhow::Result<()> {
         let (mut latency, mut work) = (Vec::new(), Vec::new());
         for line in BufReader::new(out).lines() {
             let e: Value = serde_json::from_str(&line?)?;
-            if e["event"] == "layer" {
+            // With outputs to refresh, a layer is done when they are.
+            let done = if extra.is_empty() {
+                "layer"
+            } else {
+                "refreshed"
+            };
+            if e["event"] == done {
                 latency.push(e["latency_s"].as_f64().unwrap_or(f64::NAN));
                 work.push(e["seconds"].as_f64().unwrap_or(f64::NAN));
             } else if e["event"] == "error" {

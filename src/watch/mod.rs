@@ -403,7 +403,16 @@ impl<'a> Watch<'a> {
         );
         self.report_anomalies(layer, &detection.anomalies);
         self.reported = detection.anomalies;
-        self.refresh(layer);
+        if self.args.renders.is_some() || self.args.report.is_some() {
+            self.refresh(layer);
+            let latency = SystemTime::now()
+                .duration_since(complete.written)
+                .map_or(0.0, |d| d.as_secs_f64());
+            emit(&json!({
+                "event": "refreshed", "layer": layer,
+                "seconds": round3(started.elapsed().as_secs_f64()), "latency_s": round3(latency),
+            }));
+        }
         Ok(())
     }
 
