@@ -199,14 +199,15 @@ fn notifications(dir: &Path) -> (Option<notify::RecommendedWatcher>, mpsc::Recei
 impl<'a> Watch<'a> {
     fn start(args: &'a WatchArgs, presets: Vec<Preset>) -> Result<Watch<'a>, Failure> {
         let manifest = pipeline::load_manifest(&args.build_dir).map_err(ingest_failure)?;
-        let lock = pipeline::take_lock(&args.store, "watch").map_err(ingest_failure)?;
-        let store =
-            pipeline::open_or_create(&args.store, &manifest, lock).map_err(ingest_failure)?;
+        // The renderer first: a watch that cannot start leaves no store behind.
         let marcher = if args.renders.is_some() || args.report.is_some() {
             Some(Marcher::open(args.backend.backend()).map_err(|e| Failure::Runtime(e.into()))?)
         } else {
             None
         };
+        let lock = pipeline::take_lock(&args.store, "watch").map_err(ingest_failure)?;
+        let store =
+            pipeline::open_or_create(&args.store, &manifest, lock).map_err(ingest_failure)?;
         let mut opts = IngestOptions::new(&args.store);
         opts.append = true;
         let files = LayerFiles::new(

@@ -19,7 +19,7 @@ fn io_fail(path: &Path, e: std::io::Error) -> Failure {
     Failure::Runtime(anyhow::anyhow!("{}: {e}", path.display()))
 }
 
-/// Every file under `dir`, relative to it, sorted.
+/// Every file under `dir`, relative to `base`.
 fn walk(dir: &Path, base: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
     for entry in fs::read_dir(dir)? {
         let path = entry?.path();
@@ -29,7 +29,6 @@ fn walk(dir: &Path, base: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> 
             out.push(rel.to_path_buf());
         }
     }
-    out.sort();
     Ok(())
 }
 
@@ -76,6 +75,7 @@ pub fn run(out: &Path, params: &SynthParams, interval: Duration) -> Result<Synth
         .collect();
     let mut all = Vec::new();
     walk(staging.path(), staging.path(), &mut all).map_err(|e| io_fail(staging.path(), e))?;
+    all.sort();
     let manifest_name = PathBuf::from("build.toml");
     let mut rest: Vec<&PathBuf> = all
         .iter()
