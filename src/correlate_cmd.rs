@@ -98,11 +98,29 @@ pub fn run_correlate(a: &CorrelateArgs) -> CmdResult {
             ))));
         }
     };
-    let file = std::fs::File::create(&a.out).with_context(|| format!("{}", a.out.display()))?;
-    let mut w = std::io::BufWriter::new(file);
+    // Written beside the destination and renamed into place: a failed write leaves no
+    // truncated CSV for an ingest to read.
+    let dir = a
+        .out
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."));
+    let out_err = || format!("{}", a.out.display());
+    let tmp = tempfile::Builder::new()
+        .prefix(".correlate-")
+        .tempfile_in(dir)
+        .with_context(out_err)?;
+    let mut w = std::io::BufWriter::new(tmp);
     write_vic3d_csv(&mut w, &c.points)
         .and_then(|()| w.flush())
-        .with_context(|| format!("{}", a.out.display()))?;
+        .with_context(out_err)?;
+    let tmp = w
+        .into_inner()
+        .map_err(|e| e.into_error())
+        .with_context(out_err)?;
+    tmp.persist(&a.out)
+        .map_err(|e| e.error)
+        .with_context(out_err)?;
     let s = Summary {
         out: a.out.clone(),
         points: c.points.len(),

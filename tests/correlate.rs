@@ -68,6 +68,35 @@ fn correlate_writes_points_ingest_reads() {
 }
 
 #[test]
+fn an_unwritable_output_is_named_and_leaves_no_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    scene(d);
+    let out = p(d, "missing/points.csv");
+    let (code, _, err) = run(&[
+        "correlate",
+        "--calibration",
+        &p(d, "cal.toml"),
+        "--left",
+        &p(d, "L.tif"),
+        "--right",
+        &p(d, "R.tif"),
+        "--out",
+        &out,
+        "--step",
+        "20",
+    ]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("points.csv"), "{err}");
+    let left: Vec<_> = std::fs::read_dir(d)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.starts_with(".correlate-"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
+
+#[test]
 fn correlate_bad_input_exit_codes() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
