@@ -395,3 +395,251 @@ fn bad_arguments_are_usage_errors() {
     assert_eq!(code, 1, "{err}");
     assert!(err.contains("build.toml"), "{err}");
 }
+
+/// The report's data files, by name.
+fn report_data(dir: &Path) -> Vec<(String, String)> {
+    ["stats.json", "stats.csv", "anomalies.json"]
+        .iter()
+        .map(|n| {
+            let text = fs::read_to_string(dir.join(n))
+                .unwrap_or_else(|e| panic!("{}: {e}", dir.join(n).display()));
+            (n.to_string(), text)
+        })
+        .collect()
+}
+
+/// A batch `report` of `store`'s data files.
+fn batch_report_data(store: &Path, out: &Path) -> Vec<(String, String)> {
+    let (code, _, err) = run(&[
+        "report",
+        store.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-renders",
+        "--force",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    report_data(out)
+}
+
+#[test]
+fn the_report_and_renders_follow_the_store_layer_by_layer() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Layer 2's fused surface sits 40 um low over x > 3 mm: a thickness step the
+    // statistics see.
+    let build = csv_build(
+        &tmp.path().join("build"),
+        3,
+        30,
+        20,
+        |l, x, _| 0.06 * l as f64 + 0.0004 * x,
+        |l, x, _| 0.06 * l as f64 - 0.01 - if l == 2 && x > 3.0 { 0.04 } else { 0.0 },
+    );
+    let store = tmp.path().join("s.zarr");
+    let (report, renders) = (tmp.path().join("report"), tmp.path().join("renders"));
+    let outputs = [
+        "--once",
+        "--report",
+        report.to_str().unwrap(),
+        "--renders",
+        renders.to_str().unwrap(),
+        "--backend",
+        "cpu",
+    ];
+    let mut w = spawn_watch(&build, &store, &outputs);
+    assert_eq!(w.wait_exit(Duration::from_secs(180)), 0);
+    let events = w.events();
+    let refreshed: Vec<u64> = events
+        .iter()
+        .filter(|e| is(e, "refreshed"))
+        .map(|e| e["layer"].as_u64().unwrap())
+        .collect();
+    assert_eq!(refreshed, [1, 2, 3], "{events:?}");
+    assert!(events.iter().all(|e| !is(e, "error")), "{events:?}");
+    // The statistics and flags the watch carried from layer to layer are those a batch
+    // report computes from the whole store.
+    let batch = batch_report_data(&store, &tmp.path().join("batch-report"));
+    assert_eq!(report_data(&report), batch);
+    for name in ["latest-thickness.png", "enhanced.png", "thickness.png"] {
+        let png = image::open(renders.join(name)).unwrap();
+        assert!(png.width() > 100, "{name}");
+    }
+    assert!(report.join("index.html").is_file());
+
+    // Layer 1 rewritten 20 um lower: layers 2 and 3 are recomputed, and the carried
+    // statistics must follow, not keep the old layer's numbers.
+    let f = csv_surface(30, 20, |x, _| 0.06 - 0.03 + 0.0004 * x);
+    fs::write(layer_file(&build, 1, "fused"), f).unwrap();
+    let mut w = spawn_watch(&build, &store, &outputs);
+    assert_eq!(w.wait_exit(Duration::from_secs(180)), 0);
+    let layers: Vec<Value> = w.events().into_iter().filter(|e| is(e, "layer")).collect();
+    assert_eq!(layers.len(), 1, "{layers:?}");
+    assert_eq!(layers[0]["recomputed"], serde_json::json!([2, 3]));
+    let after = report_data(&report);
+    assert_ne!(after, batch, "the report did not change with layer 1");
+    assert_eq!(
+        after,
+        batch_report_data(&store, &tmp.path().join("batch-report"))
+    );
+}
+
+/// Runs `stereoct ARGS` with writes capped at `blocks` x 512 bytes per file (a full
+/// disk, as the process sees it: writes past the cap fail with EFBIG, SIGXFSZ ignored).
+fn run_with_file_cap(blocks: u32, args: &[&str]) -> (i32, String, String) {
+    let out = std::process::Command::new("sh")
+        .arg("-c")
+        .arg(format!(
+            "ulimit -f {blocks} && trap '' XFSZ && exec \"$0\" \"$@\""
+        ))
+        .arg(env!("CARGO_BIN_EXE_stereoct"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn stored_layers(store: &Path) -> Value {
+    let (code, out, err) = run(&["info", store.to_str().unwrap(), "--json"]);
+    assert_eq!(code, 0, "{err}");
+    serde_json::from_str::<Value>(&out).unwrap()["layers"].clone()
+}
+
+#[test]
+fn a_full_disk_is_an_error_event_and_loses_no_layer() {
+    let tmp = tempfile::tempdir().unwrap();
+    let build = flat_build(&tmp.path().join("build"), 4);
+    let store = tmp.path().join("s.zarr");
+    // Layers 3 and 4 arrive later.
+    let aside = tmp.path().join("aside");
+    fs::create_dir_all(&aside).unwrap();
+    for l in [3, 4] {
+        for which in ["unfused", "fused"] {
+            let f = layer_file(&build, l, which);
+            fs::rename(&f, aside.join(f.file_name().unwrap())).unwrap();
+        }
+    }
+    let watch = |extra: &[&str]| -> Vec<String> {
+        let mut a: Vec<String> = ["watch", build.to_str().unwrap(), "--store"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        a.push(store.display().to_string());
+        a.extend(["--once", "--settle-ms", "100"].map(String::from));
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let args = watch(&[]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let (code, _, err) = run(&args);
+    assert_eq!(code, 0, "{err}");
+    let before = all_bytes(&store);
+    for e in fs::read_dir(&aside).unwrap() {
+        let e = e.unwrap();
+        fs::rename(e.path(), build.join("layers").join(e.file_name())).unwrap();
+    }
+
+    // The disk fills: no file may grow past 512 bytes.
+    let (code, out, err) = run_with_file_cap(1, &args);
+    assert_eq!(code, 1, "{out}\n{err}");
+    let events: Vec<Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let error = events
+        .iter()
+        .find(|e| is(e, "error"))
+        .unwrap_or_else(|| panic!("no error event: {events:?}"));
+    assert_eq!(error["layer"], 3, "{error}");
+    let message = error["message"].as_str().unwrap();
+    assert!(
+        message.contains("s.zarr") && message.contains("too large"),
+        "{message}"
+    );
+    assert!(err.contains("s.zarr"), "{err}");
+    assert!(!events.iter().any(|e| is(e, "layer")), "{events:?}");
+    // Nothing stored was touched, and the store reads as the two layers it had.
+    assert_eq!(stored_layers(&store), serde_json::json!([1, 2]));
+    let (code, out, _) = run(&["verify", store.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}");
+    let now = all_bytes(&store);
+    for (name, bytes) in &before {
+        let kept = now.iter().find(|(n, _)| n == name);
+        assert!(
+            kept.is_some_and(|(_, b)| b == bytes),
+            "{name} changed or went missing"
+        );
+    }
+
+    // Space again: the watch takes layers 3 and 4 and the store is the batch one.
+    let (code, _, err) = run(&args);
+    assert_eq!(code, 0, "{err}");
+    let batched = tmp.path().join("b.zarr");
+    batch(&build, &batched);
+    assert_same_store(&store, &batched);
+}
+
+#[test]
+fn a_read_only_store_is_an_error_that_names_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let build = flat_build(&tmp.path().join("build"), 2);
+    let store = tmp.path().join("s.zarr");
+    batch(&build, &store);
+    let before = all_bytes(&store);
+    let csv = csv_surface(30, 20, |x, _| 0.18 + 0.0004 * x);
+    fs::write(layer_file(&build, 3, "unfused"), &csv).unwrap();
+    fs::write(layer_file(&build, 3, "fused"), &csv).unwrap();
+    let text = fs::read_to_string(build.join("build.toml")).unwrap();
+    fs::write(
+        build.join("build.toml"),
+        text.replace("last_layer = 2", "last_layer = 3"),
+    )
+    .unwrap();
+
+    // Root writes through permissions, so as root the watch runs as nobody; the store is
+    // read-only to it either way.
+    let root = std::process::Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0");
+    let chmod = |mode: &str, p: &Path| {
+        let ok = std::process::Command::new("chmod")
+            .args(["-R", mode])
+            .arg(p)
+            .status()
+            .unwrap();
+        assert!(ok.success());
+    };
+    chmod("a-w", &store);
+    chmod("a+rX", tmp.path());
+    let mut cmd = if root {
+        let mut c = std::process::Command::new("setpriv");
+        c.args(["--reuid=65534", "--regid=65534", "--clear-groups", "--"]);
+        c.arg(env!("CARGO_BIN_EXE_stereoct"));
+        c
+    } else {
+        bin()
+    };
+    let out = cmd
+        .args(["watch", build.to_str().unwrap(), "--store"])
+        .arg(&store)
+        .args(["--once", "--settle-ms", "100"])
+        .output()
+        .unwrap();
+    chmod("u+w", &store);
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert_eq!(out.status.code(), Some(1), "{stdout}\n{stderr}");
+    assert!(
+        stderr.contains("s.zarr") && stderr.to_lowercase().contains("permission denied"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(!stdout.contains("\"layer\":3"), "{stdout}");
+    assert!(all_bytes(&store) == before, "the read-only store changed");
+}

@@ -303,6 +303,24 @@ pub fn write_report(
     progress: &dyn Fn(&str),
 ) -> Result<ReportSummary, ReportError> {
     opts.validate()?;
+    progress("statistics");
+    let st = stats::compute(store, &|_| {})?;
+    progress("detection");
+    let det = detect::detect(store, &opts.detect, &|_| {})?;
+    write_report_from(store, &st, &det, opts, marcher, progress)
+}
+
+/// [`write_report`] from statistics and detection already computed for every layer of
+/// `store` with `opts.detect` (what `watch` carries from layer to layer).
+pub fn write_report_from(
+    store: &Store,
+    st: &BuildStats,
+    det: &Detection,
+    opts: &ReportOptions,
+    marcher: Option<&Marcher>,
+    progress: &dyn Fn(&str),
+) -> Result<ReportSummary, ReportError> {
+    opts.validate()?;
     let out = &opts.out;
     let exists = std::fs::symlink_metadata(out).is_ok();
     if exists && !opts.force {
@@ -314,7 +332,7 @@ pub fn write_report(
         std::fs::create_dir_all(parent).map_err(io_err(parent))?;
     }
     let staging = stage::temp_path(out);
-    let written = write_into(store, opts, &staging, marcher, progress)
+    let written = write_into(store, st, det, opts, &staging, marcher, progress)
         .and_then(|summary| put_in_place(&staging, out, exists, &aside).map(|()| summary));
     let mut summary = match written {
         Ok(s) => s,
@@ -369,6 +387,8 @@ fn put_in_place(
 /// Writes every file of the report into the directory `out`.
 fn write_into(
     store: &Store,
+    st: &BuildStats,
+    det: &Detection,
     opts: &ReportOptions,
     out: &Path,
     marcher: Option<&Marcher>,
@@ -380,11 +400,6 @@ fn write_into(
     }
     let manifest = stats::manifest(store);
     let last = store.layers().last().copied().unwrap_or(0);
-
-    progress("statistics");
-    let st = stats::compute(store, &|_| {})?;
-    progress("detection");
-    let det = detect::detect(store, &opts.detect, &|_| {})?;
 
     let mut images: Vec<PathBuf> = Vec::new();
     let mut data_files = Vec::new();
@@ -433,12 +448,12 @@ fn write_into(
 
     // Plots.
     progress("plots");
-    let plot_paths = stats::write_plots(&st, &out.join("plots"))?;
+    let plot_paths = stats::write_plots(st, &out.join("plots"))?;
     images.extend(plot_paths.iter().cloned());
 
     // The overview: the deviation map with every anomaly outlined.
     let mut overview = None;
-    if let Some(mut fig) = stats::deviation_map_figure(&st) {
+    if let Some(mut fig) = stats::deviation_map_figure(st) {
         fig.title = "Anomalies over the build".into();
         fig.subtitle =
             "gouges, lifting and pockets outlined on the largest |T \u{2212} nominal| per node"
@@ -463,7 +478,7 @@ fn write_into(
 
     // Layer maps of the flagged layers.
     let mut layer_maps: Vec<(u32, Vec<(Channel, PathBuf)>)> = Vec::new();
-    for layer in layers_to_map(&det, opts.max_layer_maps) {
+    for layer in layers_to_map(det, opts.max_layer_maps) {
         progress(&format!("maps of layer {layer}"));
         let mut files = Vec::new();
         for channel in [Channel::Unfused, Channel::Thickness] {
@@ -481,7 +496,7 @@ fn write_into(
                 format!("flags: {}", kinds.join(", "))
             };
             let mut img = maps::render_map(&map, &store.header().grid, &mo);
-            draw_layer_flags(&mut img, store, &det, layer);
+            draw_layer_flags(&mut img, store, det, layer);
             let path = out
                 .join("maps")
                 .join(format!("layer-{layer:04}-{}.png", channel.name()));
@@ -496,8 +511,8 @@ fn write_into(
     let html = page(&PageInput {
         store,
         manifest: manifest.as_ref(),
-        st: &st,
-        det: &det,
+        st,
+        det,
         out,
         renders: &renders,
         plots: &plot_paths,
@@ -512,8 +527,8 @@ fn write_into(
         images,
         data_files,
         backend: marcher.map(|m| m.describe()),
-        stats: st,
-        detection: det,
+        stats: st.clone(),
+        detection: det.clone(),
         stale_removed: Vec::new(),
     })
 }

@@ -19,8 +19,8 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant, SystemTime};
 
 use serde_json::json;
-use stereoct_engine::analysis::detect::{Anomaly, DetectParams, Detector, spread_axis};
-use stereoct_engine::analysis::stats;
+use stereoct_engine::analysis::detect::{Anomaly, DetectParams, Detection, Detector, spread_axis};
+use stereoct_engine::analysis::stats::BuildStats;
 use stereoct_engine::render::{Marcher, Preset};
 use stereoct_ingest::pipeline::{self, IngestOptions};
 use stereoct_ingest::store::{self, Store};
@@ -84,6 +84,8 @@ struct Watch<'a> {
     files: LayerFiles,
     opts: IngestOptions,
     detector: Detector,
+    /// The per-layer statistics, carried like the detector (the report's trends).
+    stats: BuildStats,
     /// Anomalies already reported.
     reported: Vec<Anomaly>,
     /// The files each stored layer was taken from, as they were then.
@@ -220,12 +222,14 @@ impl<'a> Watch<'a> {
             spread_axis(&store),
             &DetectParams::default(),
         );
+        let stats = BuildStats::new(&store);
         let mut w = Watch {
             args,
             manifest,
             store,
             files,
             opts,
+            stats,
             detector,
             reported: Vec::new(),
             taken: BTreeMap::new(),
@@ -270,7 +274,7 @@ impl<'a> Watch<'a> {
                 self.taken.insert(layer, sig);
             }
         }
-        self.rebuild_detector()?;
+        self.rebuild_analysis()?;
         self.reported = self.detector.detection().anomalies;
         Ok(())
     }
@@ -295,14 +299,18 @@ impl<'a> Watch<'a> {
             .is_some_and(|rec| files::matches_record(&self.args.build_dir, &rec.provenance))
     }
 
-    fn rebuild_detector(&mut self) -> Result<(), Failure> {
+    /// Runs the statistics and the detectors over every stored layer again (on resume, and
+    /// when a layer was replaced, so the layers above it changed).
+    fn rebuild_analysis(&mut self) -> Result<(), Failure> {
         self.detector = Detector::new(
             self.store.header().grid,
             spread_axis(&self.store),
             &DetectParams::default(),
         );
+        self.stats = BuildStats::new(&self.store);
         for layer in self.store.layers().to_vec() {
             self.detector.push_stored(&self.store, layer)?;
+            self.stats.push(&self.store, layer)?;
         }
         Ok(())
     }
@@ -375,11 +383,18 @@ impl<'a> Watch<'a> {
         self.waiting.retain(|_, b| *b != layer);
         self.taken.insert(layer, complete.signature);
         if replaced || !summary.layers_recomputed.is_empty() {
-            self.rebuild_detector()?;
+            self.rebuild_analysis()?;
         } else {
             self.detector.push_stored(&self.store, layer)?;
+            self.stats.push(&self.store, layer)?;
         }
-        let s = stats::layer_summary(&self.store, layer)?;
+        let s = self
+            .stats
+            .layers
+            .iter()
+            .find(|s| s.layer == layer)
+            .cloned()
+            .ok_or_else(|| Failure::Runtime(anyhow::anyhow!("layer {layer} has no statistics")))?;
         let detection = self.detector.detection();
         let seconds = started.elapsed().as_secs_f64();
         let latency = SystemTime::now()
@@ -403,9 +418,8 @@ impl<'a> Watch<'a> {
             latency
         );
         self.report_anomalies(layer, &detection.anomalies);
-        self.reported = detection.anomalies;
         if self.args.renders.is_some() || self.args.report.is_some() {
-            self.refresh(layer);
+            self.refresh(layer, &detection);
             let latency = SystemTime::now()
                 .duration_since(complete.written)
                 .map_or(0.0, |d| d.as_secs_f64());
@@ -414,6 +428,7 @@ impl<'a> Watch<'a> {
                 "seconds": round3(started.elapsed().as_secs_f64()), "latency_s": round3(latency),
             }));
         }
+        self.reported = detection.anomalies;
         Ok(())
     }
 
@@ -448,7 +463,7 @@ impl<'a> Watch<'a> {
     }
 
     /// Refreshes the renders and the report; a failure is an event, not the end.
-    fn refresh(&mut self, layer: u32) {
+    fn refresh(&mut self, layer: u32, detection: &Detection) {
         if let (Some(dir), Some(m)) = (&self.args.renders, &self.marcher)
             && let Err(e) = outputs::refresh_renders(&self.store, layer, dir, &self.presets, m)
         {
@@ -457,7 +472,13 @@ impl<'a> Watch<'a> {
             );
         }
         if let Some(dir) = &self.args.report
-            && let Err(e) = outputs::refresh_report(&self.store, dir, self.marcher.as_ref())
+            && let Err(e) = outputs::refresh_report(
+                &self.store,
+                &self.stats,
+                detection,
+                dir,
+                self.marcher.as_ref(),
+            )
         {
             emit(
                 &json!({"event": "error", "layer": layer, "file": dir.display().to_string(), "message": format!("report: {e:#}")}),

@@ -7,7 +7,8 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use serde_json::{Value, json};
-use stereoct_engine::analysis::detect::Anomaly;
+use stereoct_engine::analysis::detect::{Anomaly, Detection};
+use stereoct_engine::analysis::stats::BuildStats;
 use stereoct_engine::figures::maps::{self, MapOptions};
 use stereoct_engine::render::{self, Marcher, Preset};
 use stereoct_engine::report::{self, ReportOptions};
@@ -150,6 +151,8 @@ pub fn refresh_renders(
 /// Rewrites the report in `dir` (built beside it and renamed into place).
 pub fn refresh_report(
     store: &Store,
+    stats: &BuildStats,
+    detection: &Detection,
     dir: &Path,
     marcher: Option<&Marcher>,
 ) -> anyhow::Result<PathBuf> {
@@ -157,6 +160,6 @@ pub fn refresh_report(
         force: true,
         ..ReportOptions::new(dir)
     };
-    let summary = report::write_report(store, &opts, marcher, &|_| {})?;
+    let summary = report::write_report_from(store, stats, detection, &opts, marcher, &|_| {})?;
     Ok(summary.index)
 }

@@ -190,34 +190,49 @@ impl Counter {
 /// Computes the statistics of every layer of `store`, reading one layer at a time.
 /// `tick` is called after each layer with its number.
 pub fn compute(store: &Store, tick: &dyn Fn(u32)) -> Result<BuildStats, StoreError> {
-    let header = store.header();
-    let grid = header.grid;
-    let nominal = nominal_layer_um(store);
-    let (tol, tol_source) = tolerance_um(store);
-    let mut max_dev = Map2::nan(&grid);
-    let mut layers = Vec::with_capacity(store.layers().len());
+    let mut st = BuildStats::new(store);
     for &layer in store.layers() {
-        layers.push(summarise_layer(store, layer, nominal, tol, &mut max_dev)?);
+        st.push(store, layer)?;
         tick(layer);
     }
-    Ok(BuildStats {
-        store: store.path().to_path_buf(),
-        name: build_name(store),
-        grid,
-        first_layer: header.first_layer,
-        nominal_layer_um: nominal,
-        tolerance_um: tol,
-        tolerance_source: tol_source,
-        layers,
-        max_deviation: Some(max_dev),
-    })
+    Ok(st)
 }
 
-/// The statistics of one stored layer, on their own (what `watch` reports per layer).
-pub fn layer_summary(store: &Store, layer: u32) -> Result<LayerSummary, StoreError> {
-    let mut max_dev = Map2::nan(&store.header().grid);
-    let (tol, _) = tolerance_um(store);
-    summarise_layer(store, layer, nominal_layer_um(store), tol, &mut max_dev)
+impl BuildStats {
+    /// The statistics of no layer yet; [`BuildStats::push`] adds them in build order.
+    pub fn new(store: &Store) -> BuildStats {
+        let header = store.header();
+        let (tol, tol_source) = tolerance_um(store);
+        BuildStats {
+            store: store.path().to_path_buf(),
+            name: build_name(store),
+            grid: header.grid,
+            first_layer: header.first_layer,
+            nominal_layer_um: nominal_layer_um(store),
+            tolerance_um: tol,
+            tolerance_source: tol_source,
+            layers: Vec::with_capacity(store.layers().len()),
+            max_deviation: Some(Map2::nan(&header.grid)),
+        }
+    }
+
+    /// Adds a stored layer above those already in (what `watch` does per layer, so a
+    /// layer's cost does not grow with the build): its summary, and the deviation map
+    /// raised where it deviates more. Returns the new summary.
+    pub fn push(&mut self, store: &Store, layer: u32) -> Result<&LayerSummary, StoreError> {
+        let max_dev = self
+            .max_deviation
+            .get_or_insert_with(|| Map2::nan(&self.grid));
+        let s = summarise_layer(
+            store,
+            layer,
+            self.nominal_layer_um,
+            self.tolerance_um,
+            max_dev,
+        )?;
+        self.layers.push(s);
+        Ok(&self.layers[self.layers.len() - 1])
+    }
 }
 
 /// One layer's statistics against `nominal` um and tolerance `tol` um; raises `max_dev`
