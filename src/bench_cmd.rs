@@ -9,7 +9,7 @@ use stereoct_ingest::surface::resample::{self, Interp, ResampleParams};
 use stereoct_ingest::synth::{self, SurfaceFormat, SynthParams};
 use stereoct_ingest::{Limits, Manifest};
 
-use crate::CmdResult;
+use crate::{CmdResult, PlatformArg};
 
 #[derive(clap::Args, Debug)]
 pub struct BenchArgs {
@@ -28,6 +28,9 @@ pub struct BenchArgs {
     /// Seconds between layers of the streamed build for --watch
     #[arg(long, default_value_t = 5.0, requires = "watch")]
     interval: f64,
+    /// Region of the streamed build for --watch (as `synth --platform`)
+    #[arg(long, value_enum, default_value_t = PlatformArg::Sample, requires = "watch")]
+    platform: PlatformArg,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -52,7 +55,7 @@ pub fn run_bench(a: &BenchArgs) -> CmdResult {
                 a.interval
             )));
         }
-        crate::watch::bench::run(&tmp, a.layers, a.interval)?;
+        crate::watch::bench::run(&tmp, a.layers, a.interval, a.platform)?;
         if a.dir.is_none() {
             let _ = std::fs::remove_dir_all(&tmp);
         }

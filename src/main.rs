@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use stereoct_ingest::store::{Store, StoreError};
-use stereoct_ingest::synth::{self, Preset, SurfaceFormat, SynthParams};
+use stereoct_ingest::synth::{self, Platform, Preset, SurfaceFormat, SynthParams};
 
 mod bench_cmd;
 mod correlate_cmd;
@@ -76,6 +76,21 @@ enum PresetArg {
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum PlatformArg {
+    Sample,
+    Full,
+}
+
+impl From<PlatformArg> for Platform {
+    fn from(p: PlatformArg) -> Platform {
+        match p {
+            PlatformArg::Sample => Platform::Sample,
+            PlatformArg::Full => Platform::Full,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
 enum SurfacesArg {
     Csv,
     Tiff,
@@ -101,6 +116,10 @@ pub struct SynthArgs {
     /// Surfaces as Vic-3D point clouds (csv) or gridded float TIFF height maps (tiff)
     #[arg(long, value_enum, default_value_t = SurfacesArg::Csv)]
     surfaces: SurfacesArg,
+    /// Region measured: the sample's 102 x 76 mm at 240 um (425 x 316 nodes), or the whole
+    /// 203 x 135 mm platform at 144 um (1410 x 938 nodes)
+    #[arg(long, value_enum, default_value_t = PlatformArg::Sample)]
+    platform: PlatformArg,
     /// Skip the left-camera images (the manifest then names the true masks)
     #[arg(long)]
     no_images: bool,
@@ -130,6 +149,7 @@ impl SynthArgs {
                 SurfacesArg::Tiff => SurfaceFormat::Tiff,
             },
             images: !self.no_images,
+            platform: self.platform.into(),
         }
     }
 }

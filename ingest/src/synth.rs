@@ -47,6 +47,35 @@ pub enum Preset {
     Turbine,
 }
 
+/// How much of the platform the cameras measure.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Platform {
+    /// 102 x 76 mm on a 240 um grid (425 x 316 nodes): the sample build.
+    Sample,
+    /// The whole 203 x 135 mm platform on a 144 um grid (1410 x 938 nodes), as the
+    /// dissertation's turbine build; the parts stay in one corner of it.
+    Full,
+}
+
+impl Platform {
+    /// The measured region, [x0, x1, y0, y1] in mm.
+    pub fn region(self) -> [f64; 4] {
+        match self {
+            Platform::Sample => [0.0, 102.0, 0.0, 76.0],
+            // 1410 x 938 nodes of 144 um.
+            Platform::Full => [0.0, 203.04, 0.0, 135.072],
+        }
+    }
+
+    pub fn grid_spacing_um(self) -> f64 {
+        match self {
+            Platform::Sample => 240.0,
+            Platform::Full => 144.0,
+        }
+    }
+}
+
 /// How the synthetic surfaces are written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -67,6 +96,7 @@ pub struct SynthParams {
     pub surfaces: SurfaceFormat,
     /// Write the left-camera images (and name them in the manifest).
     pub images: bool,
+    pub platform: Platform,
 }
 
 impl Default for SynthParams {
@@ -78,6 +108,7 @@ impl Default for SynthParams {
             hole_fraction: 0.01,
             surfaces: SurfaceFormat::Csv,
             images: true,
+            platform: Platform::Sample,
         }
     }
 }
@@ -389,7 +420,7 @@ impl World {
     fn new(params: &SynthParams) -> World {
         let s = params.seed;
         let n = params.layers.max(1);
-        let region = [0.0, 102.0, 0.0, 76.0];
+        let region = params.platform.region();
         let streaks = (0..5)
             .map(|k| {
                 let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
@@ -656,9 +687,11 @@ impl LayerRaster {
         self.mask[gy as usize * self.nx + gx as usize] != 0
     }
 
-    /// The raster node under grid node (i, j).
-    fn node(&self, i: usize, j: usize) -> usize {
-        (RASTER_MARGIN_PX + STEP_PX * j) * self.nx + RASTER_MARGIN_PX + STEP_PX * i
+    /// The raster node under node (i, j) of `grid` (its spacing a whole number of pixels:
+    /// 5 px at 240 um, 3 px at 144 um).
+    fn node(&self, grid: &Grid, i: usize, j: usize) -> usize {
+        let step = (grid.spacing_mm / PIXEL_MM).round() as usize;
+        (RASTER_MARGIN_PX + step * j) * self.nx + RASTER_MARGIN_PX + step * i
     }
 }
 
@@ -870,12 +903,15 @@ pub fn manifest_for(params: &SynthParams) -> Manifest {
         material: material.into(),
         layer_thickness_um: layer_um,
         platform_drop_um: layer_um,
-        grid_spacing_um: 240.0,
+        grid_spacing_um: params.platform.grid_spacing_um(),
         first_layer: 1,
         last_layer: params.layers,
-        region: Region {
-            x_mm: [0.0, 102.0],
-            y_mm: [0.0, 76.0],
+        region: {
+            let r = params.platform.region();
+            Region {
+                x_mm: [r[0], r[1]],
+                y_mm: [r[2], r[3]],
+            }
         },
         calibration: Calibration {
             baseline_mm: 676.0,
@@ -986,7 +1022,7 @@ fn write_truth(out: &Path, grid: &Grid, r: &LayerRaster, layer: u32) -> Result<(
         let mut m = Map2::nan(grid);
         for j in 0..grid.ny {
             for i in 0..grid.nx {
-                m.set(i, j, field[r.node(i, j)]);
+                m.set(i, j, field[r.node(grid, i, j)]);
             }
         }
         m
@@ -1000,7 +1036,7 @@ fn write_truth(out: &Path, grid: &Grid, r: &LayerRaster, layer: u32) -> Result<(
     let mut mask = vec![0u8; grid.len()];
     for j in 0..grid.ny {
         for i in 0..grid.nx {
-            mask[j * grid.nx + i] = r.mask[r.node(i, j)];
+            mask[j * grid.nx + i] = r.mask[r.node(grid, i, j)];
         }
     }
     tiffio::write_gray8(
@@ -1130,7 +1166,7 @@ fn measured_map(
             let k = j * grid.nx + i;
             if !hole[k] {
                 let noise = NOISE_Z_MM * normal(&[s, 91, layer as u64, sk, k as u64]);
-                m.set(i, j, (field[raster.node(i, j)] as f64 + noise) as f32);
+                m.set(i, j, (field[raster.node(grid, i, j)] as f64 + noise) as f32);
             }
         }
     }
@@ -1223,6 +1259,40 @@ mod tests {
             (27 + STEP_PX * (cv - 1)) as f64,
         );
         assert!(x0 < 0.0 && y0 < 0.0 && x1 > 102.0 && y1 > 76.0);
+    }
+
+    #[test]
+    fn each_platform_grid_node_samples_the_raster_pixel_under_it() {
+        for (platform, nodes) in [
+            (Platform::Sample, [425, 316]),
+            (Platform::Full, [1410, 938]),
+        ] {
+            let params = SynthParams {
+                platform,
+                ..SynthParams::default()
+            };
+            let grid = manifest_for(&params).grid();
+            assert_eq!([grid.nx, grid.ny], nodes, "{platform:?}");
+            let (nx, ny) = raster_dims(platform.region());
+            let r = LayerRaster {
+                nx,
+                ny,
+                unfused: Vec::new(),
+                fused: Vec::new(),
+                mask: Vec::new(),
+            };
+            for (i, j) in [(0, 0), (7, 3), (grid.nx - 1, grid.ny - 1)] {
+                let k = r.node(&grid, i, j);
+                assert!(k < nx * ny, "{platform:?} node ({i}, {j}) past the raster");
+                let x = LayerRaster::x_mm(k % nx);
+                let y = LayerRaster::x_mm(k / nx);
+                let want = [i as f64 * grid.spacing_mm, j as f64 * grid.spacing_mm];
+                assert!(
+                    (x - want[0]).abs() < 1e-9 && (y - want[1]).abs() < 1e-9,
+                    "{platform:?} node ({i}, {j}) samples ({x}, {y}), not {want:?}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -8,6 +8,8 @@ use std::process::{Command, Stdio};
 
 use serde_json::Value;
 
+use crate::PlatformArg;
+
 /// One case: the extra `watch` arguments, and its label.
 fn cases(dir: &Path) -> Vec<(String, Vec<String>)> {
     let renders = dir.join("renders").display().to_string();
@@ -32,10 +34,14 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 
 /// Streams `layers` layers at `interval_s` into a watch per case and prints p50 / p95 /
 /// max of the per-layer latency and processing time.
-pub fn run(dir: &Path, layers: u32, interval_s: f64) -> anyhow::Result<()> {
+pub fn run(dir: &Path, layers: u32, interval_s: f64, platform: PlatformArg) -> anyhow::Result<()> {
     let exe = std::env::current_exe()?;
+    let (name, grid) = match platform {
+        PlatformArg::Sample => ("sample", "425 x 316"),
+        PlatformArg::Full => ("full", "1410 x 938"),
+    };
     println!(
-        "watch latency: {layers} layers of the 425 x 316 sample build, one every {interval_s} s, settle 1000 ms"
+        "watch latency: {layers} layers of a {grid} synthetic build, one every {interval_s} s, settle 1000 ms"
     );
     println!(
         "{:<40} {:>24} {:>24}",
@@ -47,7 +53,14 @@ pub fn run(dir: &Path, layers: u32, interval_s: f64) -> anyhow::Result<()> {
         let _ = std::fs::remove_dir_all(&build);
         let _ = std::fs::remove_dir_all(&store);
         let mut synth = Command::new(&exe)
-            .args(["synth", "--no-images", "--stream", "--out"])
+            .args([
+                "synth",
+                "--no-images",
+                "--stream",
+                "--platform",
+                name,
+                "--out",
+            ])
             .arg(&build)
             .args([
                 "--layers",
