@@ -14,6 +14,7 @@ use std::io::Write;
 use nalgebra::{Matrix3, Point2, SMatrix, SVector, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use wide::f32x4;
 
 use crate::camera::StereoPair;
 use crate::error::{Result, StereoError};
@@ -160,6 +161,17 @@ fn weights(t: f64) -> [f64; 4] {
     ]
 }
 
+/// [`weights`] of `t` as four f32 lanes, one Horner evaluation for all of them.
+#[inline]
+fn cubic_weights(t: f32) -> f32x4 {
+    const C0: f32x4 = f32x4::new([1.0 / 6.0, 4.0 / 6.0, 1.0 / 6.0, 0.0]);
+    const C1: f32x4 = f32x4::new([-0.5, 0.0, 0.5, 0.0]);
+    const C2: f32x4 = f32x4::new([0.5, -1.0, 0.5, 0.0]);
+    const C3: f32x4 = f32x4::new([-1.0 / 6.0, 0.5, -0.5, 1.0 / 6.0]);
+    let t = f32x4::splat(t);
+    C3.mul_add(t, C2).mul_add(t, C1).mul_add(t, C0)
+}
+
 #[inline]
 fn dweights(t: f64) -> [f64; 4] {
     let u = 1.0 - t;
@@ -261,6 +273,35 @@ impl Spline {
         Some(acc)
     }
 
+    /// Whether every point of the segment from (x0, y0) to (x1, y1) has its 4 x 4
+    /// coefficient block inside the image (no mirroring needed).
+    #[inline]
+    fn block_inside(&self, x0: f64, y0: f64, x1: f64, y1: f64) -> bool {
+        let (w, h) = ((self.width - 3) as f64, (self.height - 3) as f64);
+        x0.min(x1) >= 1.0 && y0.min(y1) >= 1.0 && x0.max(x1) < w && y0.max(y1) < h
+    }
+
+    /// Values at `out.len()` points from (x, y) in steps of (sx, sy), every one of them
+    /// inside by [`Spline::block_inside`]. Four taps at a time in f32 lanes: the weights
+    /// are one polynomial evaluation for all four, and each coefficient row one load.
+    fn line_inside(&self, x: f64, y: f64, sx: f64, sy: f64, out: &mut [f64]) {
+        let w = self.width;
+        for (k, o) in out.iter_mut().enumerate() {
+            let (px, py) = (x + sx * k as f64, y + sy * k as f64);
+            let (xi, yi) = (px as usize, py as usize);
+            let wx = cubic_weights((px - xi as f64) as f32);
+            let wy = cubic_weights((py - yi as f64) as f32);
+            let wy = wy.to_array();
+            let base = (yi - 1) * w + xi - 1;
+            let mut acc = f32x4::ZERO;
+            for (j, wyj) in wy.iter().enumerate() {
+                let r = &self.c[base + j * w..][..4];
+                acc = f32x4::new([r[0], r[1], r[2], r[3]]).mul_add(f32x4::splat(*wyj), acc);
+            }
+            *o = (acc * wx).reduce_add() as f64;
+        }
+    }
+
     /// Value and gradient at (x, y), clamped to the image.
     pub fn value_grad(&self, x: f64, y: f64) -> (f64, f64, f64) {
         let (fx, fy) = (x.floor(), y.floor());
@@ -284,6 +325,8 @@ impl Spline {
 struct Reference {
     x0: f64,
     y0: f64,
+    /// Half the subset side, px.
+    half: usize,
     /// Offsets of the subset pixels from the control point.
     offsets: Vec<(f64, f64)>,
     /// Zero-mean grey levels.
@@ -327,14 +370,31 @@ impl Reference {
         if norm_f / (n as f64).sqrt() < min_std {
             return None;
         }
-        let mut hess = Mat6::zeros();
+        // The Gauss-Newton Hessian, upper triangle only (it is symmetric).
+        let mut upper = [0.0f64; 21];
         for s in &sd {
-            hess += s * s.transpose();
+            let mut k = 0;
+            for a in 0..6 {
+                for b in a..6 {
+                    upper[k] += s[a] * s[b];
+                    k += 1;
+                }
+            }
+        }
+        let mut hess = Mat6::zeros();
+        let mut k = 0;
+        for a in 0..6 {
+            for b in a..6 {
+                hess[(a, b)] = upper[k];
+                hess[(b, a)] = upper[k];
+                k += 1;
+            }
         }
         let hessian_inv = hess.try_inverse()?;
         Some(Reference {
             x0: x0 as f64,
             y0: y0 as f64,
+            half,
             offsets,
             f,
             norm_f,
@@ -389,10 +449,29 @@ fn params(w: &Matrix3<f64>) -> Vec6 {
 fn sample(r: &Reference, right: &Spline, p: &Vec6, stride: usize, g: &mut Vec<f64>) -> Option<f64> {
     g.clear();
     let w = warp(p);
-    for &(dx, dy) in r.offsets.iter().step_by(stride) {
-        let x = r.x0 + w[(0, 0)] * dx + w[(0, 1)] * dy + w[(0, 2)];
-        let y = r.y0 + w[(1, 0)] * dx + w[(1, 1)] * dy + w[(1, 2)];
-        g.push(right.value(x, y)?);
+    let at = |dx: f64, dy: f64| {
+        (
+            r.x0 + w[(0, 0)] * dx + w[(0, 1)] * dy + w[(0, 2)],
+            r.y0 + w[(1, 0)] * dx + w[(1, 1)] * dy + w[(1, 2)],
+        )
+    };
+    let h = r.half as f64;
+    let corners = [at(-h, -h), at(h, -h), at(-h, h), at(h, h)];
+    let inside = right.block_inside(corners[0].0, corners[0].1, corners[3].0, corners[3].1)
+        && right.block_inside(corners[1].0, corners[1].1, corners[2].0, corners[2].1);
+    if stride == 1 && inside {
+        // Row by row: the warp is affine, so a subset row is a straight line of samples.
+        let side = 2 * r.half + 1;
+        g.resize(side * side, 0.0);
+        for (j, row) in g.chunks_exact_mut(side).enumerate() {
+            let (x, y) = at(-h, j as f64 - h);
+            right.line_inside(x, y, w[(0, 0)], w[(1, 0)], row);
+        }
+    } else {
+        for &(dx, dy) in r.offsets.iter().step_by(stride) {
+            let (x, y) = at(dx, dy);
+            g.push(right.value(x, y)?);
+        }
     }
     let mean = g.iter().sum::<f64>() / g.len() as f64;
     let mut ss = 0.0;
@@ -425,7 +504,9 @@ fn icgn(r: &Reference, right: &Spline, p0: Vec6, prm: &CorrelateParams) -> Optio
     let mut w = warp(&p0);
     let mut g = Vec::with_capacity(r.f.len());
     let half = r.offsets.last().map_or(1.0, |o| o.0.abs().max(1.0));
-    let mut converged = false;
+    // The last sample, taken at the parameters before the final (sub-convergence) update:
+    // its residual is the match's, to well within the convergence limit.
+    let mut last = None;
     for _ in 0..prm.max_iterations {
         let p = params(&w);
         let ng = sample(r, right, &p, 1, &mut g)?;
@@ -450,18 +531,12 @@ fn icgn(r: &Reference, right: &Spline, p0: Vec6, prm: &CorrelateParams) -> Optio
             return None;
         }
         if moved < prm.convergence_px {
-            converged = true;
+            last = Some(ng);
             break;
         }
     }
-    if !converged {
-        return None;
-    }
+    let ng = last?;
     let p = params(&w);
-    let ng = sample(r, right, &p, 1, &mut g)?;
-    if ng <= 0.0 {
-        return None;
-    }
     let scale = r.norm_f / ng;
     let (mut num, mut sse) = (0.0, 0.0);
     for (fv, gv) in r.f.iter().zip(&g) {
@@ -953,6 +1028,34 @@ mod tests {
             "{gx},{gy} vs {ex},{ey}"
         );
         assert!(sp.value(-0.1, 3.0).is_none() && sp.value(3.0, 29.5).is_none());
+    }
+
+    #[test]
+    fn the_line_kernel_matches_the_reference_interpolation_up_to_the_border() {
+        let img = test_image(40, 30);
+        let sp = Spline::new(&img);
+        // Slanted lines with fractional steps, the last one ending at the inside limit.
+        for &(x, y, sx, sy, n) in &[
+            (1.0, 1.0, 1.0, 0.0, 30),
+            (2.3, 4.7, 0.93, 0.041, 25),
+            (5.5, 26.9, 1.07, -0.013, 30),
+            (3.0, 10.25, 1.0, 0.0, 33),
+        ] {
+            let end = (x + sx * (n - 1) as f64, y + sy * (n - 1) as f64);
+            assert!(sp.block_inside(x, y, end.0, end.1), "({x}, {y}) .. {end:?}");
+            let mut out = vec![0.0; n];
+            sp.line_inside(x, y, sx, sy, &mut out);
+            for (k, v) in out.iter().enumerate() {
+                let (px, py) = (x + sx * k as f64, y + sy * k as f64);
+                let want = sp.value(px, py).expect("inside");
+                assert!((v - want).abs() < 1e-3, "({px}, {py}): {v} vs {want}");
+            }
+        }
+        // One pixel short of the border on each side is outside the fast path.
+        assert!(!sp.block_inside(0.99, 5.0, 10.0, 5.0));
+        assert!(!sp.block_inside(5.0, 5.0, 37.0, 5.0));
+        assert!(!sp.block_inside(5.0, 5.0, 5.0, 27.0));
+        assert!(sp.block_inside(5.0, 5.0, 36.99, 26.99));
     }
 
     #[test]
