@@ -13,16 +13,17 @@ use crate::PlatformArg;
 /// One case: the extra `watch` arguments, and its label.
 fn cases(dir: &Path) -> Vec<(String, Vec<String>)> {
     let renders = dir.join("renders").display().to_string();
+    let report = dir.join("report").display().to_string();
+    let cpu = || ["--backend".to_string(), "cpu".to_string()];
     vec![
         ("store + statistics + detectors".to_string(), vec![]),
         (
             "... + maps and 2 volume renders (CPU)".to_string(),
-            vec![
-                "--renders".into(),
-                renders,
-                "--backend".into(),
-                "cpu".into(),
-            ],
+            [vec!["--renders".into(), renders], cpu().to_vec()].concat(),
+        ),
+        (
+            "... + the report, 5 renders (CPU)".to_string(),
+            [vec!["--report".into(), report], cpu().to_vec()].concat(),
         ),
     ]
 }
