@@ -8,7 +8,7 @@ use std::time::Instant;
 use anyhow::Context;
 use stereoct_stereo::StereoError;
 use stereoct_stereo::calib_file::read_calibration;
-use stereoct_stereo::correlate::{CorrelateParams, correlate, write_vic3d_csv};
+use stereoct_stereo::correlate::{CorrelateParams, correlate_masked, write_vic3d_csv};
 use stereoct_stereo::image::GrayImage;
 
 use crate::{CmdResult, Failure};
@@ -36,6 +36,10 @@ pub struct CorrelateArgs {
     /// Control points only inside this left-image rectangle (pixels, inclusive)
     #[arg(long, value_name = "X0,Y0,X1,Y1", value_parser = parse_roi)]
     roi: Option<[usize; 4]>,
+    /// Control points only where this image (the left image's size; PNG or TIFF) is
+    /// non-zero: the area of interest
+    #[arg(long, value_name = "M.png")]
+    mask: Option<PathBuf>,
     /// Print the summary as JSON
     #[arg(long)]
     json: bool,
@@ -61,6 +65,7 @@ struct Summary {
     matched: usize,
     failed: usize,
     lattice: [usize; 2],
+    masked: usize,
     seeds: usize,
     median_sigma_px: f64,
     subset_px: usize,
@@ -86,12 +91,23 @@ pub fn run_correlate(a: &CorrelateArgs) -> CmdResult {
     let pair = read_calibration(&a.calibration).map_err(usage)?;
     let left = GrayImage::read(&a.left).map_err(usage)?;
     let right = GrayImage::read(&a.right).map_err(usage)?;
-    let c = match correlate(&pair, &left, &right, &prm) {
+    let mask = a
+        .mask
+        .as_deref()
+        .map(GrayImage::read_any)
+        .transpose()
+        .map_err(usage)?;
+    let c = match correlate_masked(&pair, &left, &right, &prm, mask.as_ref()) {
         Ok(c) => c,
         Err(e) if e.is_usage() => return Err(Failure::Usage(e.to_string())),
         Err(e) => {
+            let masked = a
+                .mask
+                .as_ref()
+                .map(|m| format!(" inside the mask {}", m.display()))
+                .unwrap_or_default();
             return Err(Failure::Runtime(anyhow::Error::new(e).context(format!(
-                "correlating {} and {} with {}",
+                "correlating {} and {} with {}{masked}",
                 a.left.display(),
                 a.right.display(),
                 a.calibration.display()
@@ -127,6 +143,7 @@ pub fn run_correlate(a: &CorrelateArgs) -> CmdResult {
         matched: c.matched,
         failed: c.failed,
         lattice: c.lattice,
+        masked: c.masked,
         seeds: c.seeds,
         median_sigma_px: c.median_sigma_px,
         subset_px: prm.subset_px,

@@ -159,3 +159,101 @@ fn correlate_bad_input_exit_codes() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("odd"), "{err}");
 }
+
+#[test]
+fn a_mask_selects_the_control_points_and_bad_masks_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    scene(d);
+    let correlate = |mask: &str| {
+        run(&[
+            "correlate",
+            "--calibration",
+            &p(d, "cal.toml"),
+            "--left",
+            &p(d, "L.tif"),
+            "--right",
+            &p(d, "R.tif"),
+            "--out",
+            &p(d, "m.csv"),
+            "--step",
+            "8",
+            "--mask",
+            &p(d, mask),
+            "--json",
+        ])
+    };
+    // The area of interest: x in [100, 220), y in [40, 180); a hole of zeros around (160, 110).
+    let aoi = image::GrayImage::from_fn(300, 220, |x, y| {
+        let inside = (100..220).contains(&x) && (40..180).contains(&y);
+        let hole = (150..170).contains(&x) && (100..120).contains(&y);
+        image::Luma([if inside && !hole { 255 } else { 0 }])
+    });
+    aoi.save(d.join("aoi.png")).unwrap();
+    let (code, out, err) = correlate("aoi.png");
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    // Lattice points on multiples of 8: x 104..=216 (15), y 40..=176 (18), less the hole's
+    // x 152..=168 (3) by y 104..=112 (2).
+    assert_eq!(v["points"], 15 * 18 - 3 * 2, "{out}");
+    let [nx, ny] = [
+        v["lattice"][0].as_u64().unwrap(),
+        v["lattice"][1].as_u64().unwrap(),
+    ];
+    assert_eq!(v["masked"].as_u64().unwrap(), nx * ny - (15 * 18 - 3 * 2));
+    assert!(v["matched"].as_u64().unwrap() > 250, "{out}");
+    let opts = ReadOptions {
+        keep_mm: None,
+        need_pixels: true,
+    };
+    let cloud = read_csv(&d.join("m.csv"), &opts, &Limits::default()).unwrap();
+    let worst = cloud.z.iter().map(|z| (z - Z_MM).abs()).fold(0.0, f64::max);
+    assert!(worst < 0.003, "worst |Z - truth| {worst} mm");
+    let text = std::fs::read_to_string(d.join("m.csv")).unwrap();
+    for line in text.lines().skip(1) {
+        let f: Vec<f64> = line.split(',').map(|t| t.parse().unwrap()).collect();
+        let (x, y) = (f[0], f[1]);
+        assert!(
+            (104.0..=216.0).contains(&x) && (40.0..=176.0).contains(&y),
+            "{line}"
+        );
+        assert!(
+            !((152.0..=168.0).contains(&x) && (104.0..=112.0).contains(&y)),
+            "{line}"
+        );
+    }
+
+    // An area of interest away from every default seed (lattice columns 56, 152, 240 and
+    // rows 48, 112, 176) is still matched, from seeds of its own.
+    image::GrayImage::from_fn(300, 220, |x, y| {
+        image::Luma([u8::from((64..140).contains(&x) && (56..100).contains(&y)) * 255])
+    })
+    .save(d.join("corner.png"))
+    .unwrap();
+    let (code, out, err) = correlate("corner.png");
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["points"], 10 * 6, "{out}");
+    assert!(v["matched"].as_u64().unwrap() >= 55, "{out}");
+
+    // A mask of another size, and one that selects nothing: exit 1, naming the mask.
+    image::GrayImage::from_pixel(299, 220, image::Luma([255u8]))
+        .save(d.join("narrow.png"))
+        .unwrap();
+    let (code, _, err) = correlate("narrow.png");
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("narrow.png") && err.contains("299 x 220"),
+        "{err}"
+    );
+    image::GrayImage::from_pixel(300, 220, image::Luma([0u8]))
+        .save(d.join("zero.png"))
+        .unwrap();
+    let (code, _, err) = correlate("zero.png");
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("zero.png") && err.contains("no control point"),
+        "{err}"
+    );
+    assert!(!d.join("m.csv.partial").exists());
+}

@@ -101,9 +101,12 @@ impl MatchPoint {
 /// The points of one pair and how the matching went.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Correlation {
+    /// The lattice's points in row-major order, less those a mask leaves out.
     pub points: Vec<MatchPoint>,
-    /// Lattice columns and rows (points are row-major).
+    /// Lattice columns and rows.
     pub lattice: [usize; 2],
+    /// Lattice points outside the mask (not in `points`).
+    pub masked: usize,
     pub matched: usize,
     pub failed: usize,
     /// Seeds that matched.
@@ -570,6 +573,8 @@ struct Setup<'a> {
     prm: CorrelateParams,
     xs: Vec<usize>,
     ys: Vec<usize>,
+    /// Per lattice point, whether the mask selects it (all when there is no mask).
+    selected: Vec<bool>,
     min_std: f64,
 }
 
@@ -590,6 +595,18 @@ pub fn correlate(
     left: &GrayImage,
     right: &GrayImage,
     prm: &CorrelateParams,
+) -> Result<Correlation> {
+    correlate_masked(pair, left, right, prm, None)
+}
+
+/// [`correlate`] with control points only where `mask` (an image the left image's size)
+/// is non-zero at the point, as a DIC area of interest.
+pub fn correlate_masked(
+    pair: &StereoPair,
+    left: &GrayImage,
+    right: &GrayImage,
+    prm: &CorrelateParams,
+    mask: Option<&GrayImage>,
 ) -> Result<Correlation> {
     let CorrelateParams {
         subset_px,
@@ -681,6 +698,25 @@ pub fn correlate(
             "the region holds no lattice point".into(),
         ));
     }
+    let selected: Vec<bool> = match mask {
+        None => vec![true; xs.len() * ys.len()],
+        Some(m) => {
+            if (m.width, m.height) != (w, h) {
+                return Err(StereoError::Input(format!(
+                    "the mask is {} x {} px, the images {w} x {h}",
+                    m.width, m.height
+                )));
+            }
+            ys.iter()
+                .flat_map(|&y| xs.iter().map(move |&x| m.at(x, y) > 0.0))
+                .collect()
+        }
+    };
+    if !selected.contains(&true) {
+        return Err(StereoError::Input(
+            "the mask selects no control point (it is zero at every lattice point)".into(),
+        ));
+    }
     let (lspline, rspline) = rayon::join(|| Spline::new(left), || Spline::new(right));
     let grad = gradients(left, &lspline);
     drop(lspline);
@@ -692,6 +728,7 @@ pub fn correlate(
         prm: *prm,
         xs,
         ys,
+        selected,
         min_std: min_texture * image_std(left),
     };
     Ok(run(&setup))
@@ -700,8 +737,22 @@ pub fn correlate(
 #[derive(Clone, Copy)]
 enum Node {
     Open,
-    Solved { p: Vec6, zncc: f64, sigma: f64 },
+    Solved {
+        p: Vec6,
+        zncc: f64,
+        sigma: f64,
+    },
     Failed,
+    /// Outside the mask: never matched, not written.
+    Masked,
+}
+
+/// `want` of `ids`, spread evenly over it.
+fn spread(ids: &[usize], want: usize) -> Vec<usize> {
+    let want = want.min(ids.len());
+    let mut out: Vec<usize> = (0..want).map(|i| ids[i * ids.len() / want]).collect();
+    out.dedup();
+    out
 }
 
 fn run(s: &Setup) -> Correlation {
@@ -721,6 +772,17 @@ fn run(s: &Setup) -> Correlation {
         .collect();
     seed_ids.sort_unstable();
     seed_ids.dedup();
+    let mut nodes: Vec<Node> = s
+        .selected
+        .iter()
+        .map(|&m| if m { Node::Open } else { Node::Masked })
+        .collect();
+    // Seeds outside the mask give way to selected points spread over the lattice.
+    seed_ids.retain(|&id| s.selected[id]);
+    if seed_ids.is_empty() {
+        let open: Vec<usize> = (0..nodes.len()).filter(|&i| s.selected[i]).collect();
+        seed_ids = spread(&open, k * k);
+    }
     let neighbours = |id: usize| {
         let (i, j) = (id % nx, id / nx);
         let mut out = [usize::MAX; 4];
@@ -738,7 +800,6 @@ fn run(s: &Setup) -> Correlation {
         }
         out.into_iter().filter(|&n| n != usize::MAX)
     };
-    let mut nodes = vec![Node::Open; nx * ny];
     let mut seeds_ok = 0;
     let mut candidates = seed_ids;
     // Rounds: seeds, propagation, then fresh seeds among the points it could not reach
@@ -821,13 +882,13 @@ fn run(s: &Setup) -> Correlation {
         if open.is_empty() {
             break;
         }
-        let want = (k * k).max(9).min(open.len());
-        candidates = (0..want).map(|i| open[i * open.len() / want]).collect();
-        candidates.dedup();
+        candidates = spread(&open, (k * k).max(9));
     }
+    let masked = nodes.iter().filter(|n| matches!(n, Node::Masked)).count();
     let points: Vec<MatchPoint> = nodes
         .par_iter()
         .enumerate()
+        .filter(|(_, node)| !matches!(node, Node::Masked))
         .map(|(id, node)| {
             let (x, y) = (s.xs[id % nx] as f64, s.ys[id / nx] as f64);
             let Node::Solved { p, zncc, sigma } = *node else {
@@ -860,6 +921,7 @@ fn run(s: &Setup) -> Correlation {
         matched,
         points,
         lattice: [nx, ny],
+        masked,
         seeds: seeds_ok,
         median_sigma_px: sig.get(matched / 2).copied().unwrap_or(f64::NAN),
     }

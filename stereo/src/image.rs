@@ -33,6 +33,14 @@ impl GrayImage {
     /// Reads an 8- or 16-bit grey (or colour, turned to luma) TIFF or PNG, and refuses an
     /// image with nothing to correlate: blank (one value) or mostly saturated.
     pub fn read(path: &Path) -> Result<GrayImage> {
+        let img = GrayImage::read_any(path)?;
+        img.check_usable()
+            .map_err(|msg| StereoError::image(path, msg))?;
+        Ok(img)
+    }
+
+    /// [`GrayImage::read`] without the texture checks: for masks, where one value is fine.
+    pub fn read_any(path: &Path) -> Result<GrayImage> {
         let reader = image::ImageReader::open(path)
             .map_err(|source| StereoError::Io {
                 path: path.to_path_buf(),
@@ -59,14 +67,11 @@ impl GrayImage {
                 .map(f32::from)
                 .collect(),
         };
-        let img = GrayImage {
+        Ok(GrayImage {
             width,
             height,
             data,
-        };
-        img.check_usable()
-            .map_err(|msg| StereoError::image(path, msg))?;
-        Ok(img)
+        })
     }
 
     /// Why an image cannot be correlated at all, if it cannot.
