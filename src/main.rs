@@ -10,6 +10,7 @@ use stereoct_ingest::store::{Store, StoreError};
 use stereoct_ingest::synth::{self, Preset, SurfaceFormat, SynthParams};
 
 mod bench_cmd;
+mod calibrate_cmd;
 mod correlate_cmd;
 mod demo;
 mod export_cmd;
@@ -40,6 +41,8 @@ struct Cli {
 enum Command {
     /// Write a deterministic synthetic build (Vic-3D CSVs, camera images, build.toml, truth/)
     Synth(SynthArgs),
+    /// Stereo calibration from image pairs of a planar target (dot grid or checkerboard)
+    Calibrate(calibrate_cmd::CalibrateArgs),
     /// Stereo DIC of one image pair: subset matching and triangulation to a Vic-3D-style CSV
     Correlate(correlate_cmd::CorrelateArgs),
     /// Resample a build's measurements, compute the build variance metrics, write the store
@@ -229,6 +232,7 @@ fn main() -> ExitCode {
         Command::Report(a) => report_cmd::run_report(a),
         Command::Demo(a) => demo::run(a),
         Command::Bench(a) => bench_cmd::run_bench(a),
+        Command::Calibrate(a) => calibrate_cmd::run_calibrate(a),
         Command::Correlate(a) => correlate_cmd::run_correlate(a),
         Command::Ingest(a) => ingest_cmd::run_ingest(a),
         Command::Info(a) => ingest_cmd::run_info(a),

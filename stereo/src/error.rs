@@ -17,6 +17,9 @@ pub enum StereoError {
     /// An image that cannot be decoded or is unusable (blank, saturated, wrong size).
     #[error("{}: {msg}", path.display())]
     Image { path: PathBuf, msg: String },
+    /// A calibration target file that is malformed or describes no usable target.
+    #[error("{}: {msg}", path.display())]
+    Target { path: PathBuf, msg: String },
     /// Inputs that do not fit together (image sizes, a region outside the image).
     #[error("{0}")]
     Input(String),

@@ -1,0 +1,304 @@
+//! `stereoct calibrate`: stereo pairs of a planar target (`*_0.tif` left, `*_1.tif` right)
+//! to a stereo calibration, with its quality report.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, anyhow};
+use rayon::prelude::*;
+use stereoct_ingest::uncertainty::{DEFAULT_INTERPOLATION_ERROR_PX, StereoSetup};
+use stereoct_stereo::calib_file::{to_toml, to_vic3d_xml};
+use stereoct_stereo::calibrate::{CalibrateOptions, Calibration, ViewFeatures, calibrate};
+use stereoct_stereo::detect::detect;
+use stereoct_stereo::image::GrayImage;
+use stereoct_stereo::target::TargetSpec;
+
+use crate::{CmdResult, Failure};
+
+#[derive(clap::Args, Debug)]
+pub struct CalibrateArgs {
+    /// Directory of stereo target images: NAME_0.tif (left) and NAME_1.tif (right)
+    images_dir: PathBuf,
+    /// Target file (TOML: kind, rows, cols, pitch_mm, dots and markers)
+    #[arg(long, value_name = "TARGET.toml")]
+    target: PathBuf,
+    /// Output calibration: .toml (stereoct) or .xml (Vic-3D cal.xml, no tangential terms)
+    #[arg(long, value_name = "CAL.toml")]
+    out: PathBuf,
+    /// Print the report as JSON
+    #[arg(long)]
+    json: bool,
+}
+
+/// Output format from the extension.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum OutFormat {
+    Toml,
+    Vic3dXml,
+}
+
+fn out_format(path: &Path) -> Result<OutFormat, Failure> {
+    match path.extension().and_then(|e| e.to_str()) {
+        Some(e) if e.eq_ignore_ascii_case("toml") => Ok(OutFormat::Toml),
+        Some(e) if e.eq_ignore_ascii_case("xml") => Ok(OutFormat::Vic3dXml),
+        _ => Err(Failure::Usage(format!(
+            "--out {}: the calibration is written as .toml (stereoct) or .xml (Vic-3D)",
+            path.display()
+        ))),
+    }
+}
+
+/// The `NAME_0.tif` / `NAME_1.tif` pairs of a directory, by name.
+fn image_pairs(dir: &Path) -> anyhow::Result<Vec<(String, PathBuf, PathBuf)>> {
+    let entries = std::fs::read_dir(dir).with_context(|| format!("{}", dir.display()))?;
+    let mut pairs = Vec::new();
+    for e in entries {
+        let e = e.with_context(|| format!("{}", dir.display()))?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some((stem, ext)) = name.rsplit_once('.') else {
+            continue;
+        };
+        if !(ext.eq_ignore_ascii_case("tif") || ext.eq_ignore_ascii_case("tiff")) {
+            continue;
+        }
+        let Some(base) = stem.strip_suffix("_0") else {
+            continue;
+        };
+        let right = ["tif", "tiff", "TIF", "TIFF"]
+            .iter()
+            .map(|x| dir.join(format!("{base}_1.{x}")))
+            .find(|p| p.is_file())
+            .ok_or_else(|| {
+                anyhow!(
+                    "{}: no right image {base}_1.tif beside it",
+                    e.path().display()
+                )
+            })?;
+        pairs.push((base.to_string(), e.path(), right));
+    }
+    pairs.sort();
+    if pairs.is_empty() {
+        return Err(anyhow!(
+            "{}: no stereo image pairs (NAME_0.tif left, NAME_1.tif right)",
+            dir.display()
+        ));
+    }
+    Ok(pairs)
+}
+
+/// One pose's detections, and why a camera's were rejected.
+struct Detected {
+    view: ViewFeatures,
+    skipped: Vec<(PathBuf, String)>,
+}
+
+/// Reads and checks the pair, then finds the target in both images.
+fn detect_pair(
+    spec: &TargetSpec,
+    (name, left, right): &(String, PathBuf, PathBuf),
+) -> anyhow::Result<(Detected, [u32; 2])> {
+    let l = GrayImage::read(left)?;
+    let r = GrayImage::read(right)?;
+    if (l.width, l.height) != (r.width, r.height) {
+        return Err(anyhow!(
+            "{}: the right image is {} x {} px, the left {} is {} x {} px",
+            right.display(),
+            r.width,
+            r.height,
+            left.display(),
+            l.width,
+            l.height
+        ));
+    }
+    let mut skipped = Vec::new();
+    let cameras = [(&l, left), (&r, right)].map(|(img, path)| match detect(img, spec) {
+        Ok(f) => Some(f),
+        Err(why) => {
+            skipped.push((path.clone(), why));
+            None
+        }
+    });
+    Ok((
+        Detected {
+            view: ViewFeatures {
+                name: name.clone(),
+                cameras,
+            },
+            skipped,
+        },
+        [l.width as u32, l.height as u32],
+    ))
+}
+
+#[derive(serde::Serialize)]
+struct Report<'a> {
+    out: &'a Path,
+    pairs: usize,
+    poses_used: usize,
+    skipped: Vec<Skipped>,
+    reprojection_error_px: f64,
+    views: &'a [stereoct_stereo::calibrate::ViewResult],
+    baseline_mm: f64,
+    camera_angle_deg: f64,
+    working_distance_mm: f64,
+    focal_length_px: [f64; 2],
+    coverage: [f64; 2],
+    z_uncertainty_um: f64,
+    interpolation_error_px: f64,
+    warnings: Vec<String>,
+}
+
+#[derive(serde::Serialize)]
+struct Skipped {
+    image: PathBuf,
+    reason: String,
+}
+
+/// Writes `text` beside `out` and renames it into place, so a failure leaves no partial
+/// calibration.
+fn write_atomically(out: &Path, text: &str) -> anyhow::Result<()> {
+    use std::io::Write;
+    let dir = out
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let ctx = || format!("{}", out.display());
+    let mut tmp = tempfile::Builder::new()
+        .prefix(".calibrate-")
+        .tempfile_in(dir)
+        .with_context(ctx)?;
+    tmp.write_all(text.as_bytes()).with_context(ctx)?;
+    tmp.persist(out).map_err(|e| e.error).with_context(ctx)?;
+    Ok(())
+}
+
+pub fn run_calibrate(a: &CalibrateArgs) -> CmdResult {
+    let format = out_format(&a.out)?;
+    let spec = TargetSpec::read(&a.target)?;
+    let pairs = image_pairs(&a.images_dir)?;
+    let detected: Vec<(Detected, [u32; 2])> = pairs
+        .par_iter()
+        .map(|p| detect_pair(&spec, p))
+        .collect::<anyhow::Result<_>>()?;
+    let size = detected[0].1;
+    if let Some((i, (_, s))) = detected.iter().enumerate().find(|(_, d)| d.1 != size) {
+        return Err(Failure::Runtime(anyhow!(
+            "{}: {} x {} px, but {} is {} x {} px",
+            pairs[i].1.display(),
+            s[0],
+            s[1],
+            pairs[0].1.display(),
+            size[0],
+            size[1]
+        )));
+    }
+    let skipped: Vec<Skipped> = detected
+        .iter()
+        .flat_map(|(d, _)| &d.skipped)
+        .map(|(p, why)| Skipped {
+            image: p.clone(),
+            reason: format!("target not found: {why}"),
+        })
+        .collect();
+    for s in &skipped {
+        eprintln!("skipped {}: {}", s.image.display(), s.reason);
+    }
+    let views: Vec<ViewFeatures> = detected.into_iter().map(|(d, _)| d.view).collect();
+    let opts = CalibrateOptions {
+        fix_tangential: format == OutFormat::Vic3dXml,
+    };
+    let cal = calibrate(&views, size, &opts).map_err(|e| {
+        Failure::Runtime(anyhow!(
+            "{}: {e} ({} of {} images skipped: see above)",
+            a.images_dir.display(),
+            skipped.len(),
+            2 * pairs.len()
+        ))
+    })?;
+    let text = match format {
+        OutFormat::Toml => to_toml(&cal.pair),
+        OutFormat::Vic3dXml => to_vic3d_xml(&cal.pair)?,
+    };
+    write_atomically(&a.out, &text)?;
+    let report = report(a, &cal, pairs.len(), skipped);
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_report(&report);
+    }
+    for w in &report.warnings {
+        eprintln!("warning: {w}");
+    }
+    Ok(())
+}
+
+fn report<'a>(
+    a: &'a CalibrateArgs,
+    cal: &'a Calibration,
+    pairs: usize,
+    skipped: Vec<Skipped>,
+) -> Report<'a> {
+    let [l, r] = &cal.pair.cameras;
+    let focal = [l, r].map(|c| (c.intrinsics.fx + c.intrinsics.fy) / 2.0);
+    let setup = StereoSetup {
+        working_distance_mm: cal.working_distance_mm,
+        baseline_mm: cal.pair.baseline_mm(),
+        focal_length_px: (focal[0] + focal[1]) / 2.0,
+        reprojection_error_px: cal.rms_px,
+        interpolation_error_px: DEFAULT_INTERPOLATION_ERROR_PX,
+    };
+    Report {
+        out: &a.out,
+        pairs,
+        poses_used: cal.stereo_views,
+        skipped,
+        reprojection_error_px: cal.rms_px,
+        views: &cal.views,
+        baseline_mm: cal.pair.baseline_mm(),
+        camera_angle_deg: cal.camera_angle_deg(),
+        working_distance_mm: cal.working_distance_mm,
+        focal_length_px: focal,
+        coverage: cal.coverage,
+        z_uncertainty_um: setup.z_error_um(),
+        interpolation_error_px: DEFAULT_INTERPOLATION_ERROR_PX,
+        warnings: cal.warnings(),
+    }
+}
+
+fn print_report(r: &Report) {
+    println!("pose                      left px   right px   (points)");
+    let cell = |v: Option<f64>, n: usize| match v {
+        Some(e) => format!("{e:>8.4} ({n:>3})"),
+        None => format!("{:>14}", "-"),
+    };
+    for v in r.views {
+        println!(
+            "{:<24} {} {}",
+            v.name,
+            cell(v.rms_px[0], v.points[0]),
+            cell(v.rms_px[1], v.points[1])
+        );
+    }
+    println!(
+        "reprojection error {:.4} px over {} poses ({} pairs, {} images skipped)",
+        r.reprojection_error_px,
+        r.poses_used,
+        r.pairs,
+        r.skipped.len()
+    );
+    println!(
+        "baseline {:.2} mm, angle between the cameras {:.2} deg, working distance {:.1} mm, focal length {:.1} / {:.1} px",
+        r.baseline_mm,
+        r.camera_angle_deg,
+        r.working_distance_mm,
+        r.focal_length_px[0],
+        r.focal_length_px[1]
+    );
+    println!(
+        "predicted z uncertainty +-{:.2} um (with {} px interpolation error); target coverage {:.0}% / {:.0}% of the fields",
+        r.z_uncertainty_um,
+        r.interpolation_error_px,
+        100.0 * r.coverage[0],
+        100.0 * r.coverage[1]
+    );
+    println!("wrote {}", r.out.display());
+}

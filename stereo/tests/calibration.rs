@@ -1,0 +1,132 @@
+//! Truth round trips of the calibration: render target images through a known stereo pair,
+//! find the features, calibrate, and compare with the cameras that made the images.
+
+use nalgebra::Vector3;
+use stereoct_stereo::calibrate::{CalibrateOptions, Calibration, ViewFeatures, calibrate};
+use stereoct_stereo::camera::StereoPair;
+use stereoct_stereo::detect::detect;
+use stereoct_stereo::target::TargetSpec;
+use stereoct_stereo::target_set::{TargetSet, TargetSetParams, synth_target_set};
+
+/// Detection error of every image against the true projections (rms px), and the features.
+fn detect_all(p: &TargetSetParams, set: &TargetSet) -> (Vec<ViewFeatures>, Vec<[Option<f64>; 2]>) {
+    let world = p.world_pair();
+    let mut errors = Vec::new();
+    let views = set
+        .images
+        .iter()
+        .enumerate()
+        .map(|(v, imgs)| {
+            let mut err = [None, None];
+            let cameras = [0, 1].map(|k| {
+                let f = detect(&imgs[k], &p.spec).ok()?;
+                let s2: f64 = f
+                    .iter()
+                    .map(|f| {
+                        let w = set.poses[v].apply(&Vector3::new(f.xy_mm.x, f.xy_mm.y, 0.0));
+                        let t = world.cameras[k].project(&w).expect("in front");
+                        (t - f.px).norm_squared()
+                    })
+                    .sum();
+                err[k] = Some((s2 / f.len() as f64).sqrt());
+                Some(f)
+            });
+            errors.push(err);
+            ViewFeatures {
+                name: format!("pose_{:02}", v + 1),
+                cameras,
+            }
+        })
+        .collect();
+    (views, errors)
+}
+
+/// The calibration's cameras against the truth: relative focal error, principal point
+/// error (px), rotation error of the stereo pose (deg), baseline error (relative).
+fn compare(truth: &StereoPair, c: &Calibration) {
+    for k in 0..2 {
+        let (a, b) = (&c.pair.cameras[k].intrinsics, &truth.cameras[k].intrinsics);
+        let dfx = (a.fx - b.fx).abs() / b.fx;
+        let dfy = (a.fy - b.fy).abs() / b.fy;
+        println!(
+            "camera {k}: fx {:.2} (truth {:.2}), fy {:.2} ({:.2}), cx {:.2} ({:.2}), cy {:.2} ({:.2}), k1 {:.4} ({:.4})",
+            a.fx,
+            b.fx,
+            a.fy,
+            b.fy,
+            a.cx,
+            b.cx,
+            a.cy,
+            b.cy,
+            c.pair.cameras[k].distortion.k1,
+            truth.cameras[k].distortion.k1
+        );
+        assert!(
+            dfx < 1e-3 && dfy < 1e-3,
+            "camera {k}: focal off by {dfx:.2e}/{dfy:.2e}"
+        );
+        assert!(
+            (a.cx - b.cx).abs() < 2.0 && (a.cy - b.cy).abs() < 2.0,
+            "camera {k}: {a:?} vs {b:?}"
+        );
+    }
+    let (rc, tc) = c.pair.right_from_left();
+    let (rt, tt) = truth.right_from_left();
+    let angle = ((rc * rt.transpose()).trace() - 1.0) / 2.0;
+    let angle_deg = angle.clamp(-1.0, 1.0).acos().to_degrees();
+    let db = (tc.norm() - tt.norm()).abs() / tt.norm();
+    println!("stereo pose: rotation off by {angle_deg:.4} deg, baseline off by {db:.2e}");
+    assert!(angle_deg < 0.02, "stereo rotation off by {angle_deg} deg");
+    assert!(db < 1e-3, "baseline off by {db}");
+    // The world is the first pose's target frame: the cameras sit where the truth has them.
+    for k in 0..2 {
+        let d = (c.pair.cameras[k].centre() - truth.cameras[k].centre()).norm();
+        println!("camera {k} centre off by {d:.3} mm");
+        assert!(d < 1e-3 * 600.0, "camera {k} centre off by {d} mm");
+    }
+}
+
+fn round_trip(spec: TargetSpec) {
+    let p = TargetSetParams::standard(spec);
+    let set = synth_target_set(&p).expect("renders");
+    let (views, errors) = detect_all(&p, &set);
+    for (v, e) in errors.iter().enumerate() {
+        println!("pose {:02}: detection rms vs truth {:?} px", v + 1, e);
+    }
+    let found = errors.iter().flatten().flatten().count();
+    assert!(
+        found >= 2 * p.views - 2,
+        "found the target in only {found} images"
+    );
+    let worst = errors
+        .iter()
+        .flatten()
+        .flatten()
+        .fold(0.0f64, |a, &b| a.max(b));
+    assert!(worst < 0.05, "worst image's detection rms {worst} px");
+    let c = calibrate(
+        &views,
+        [p.size[0] as u32, p.size[1] as u32],
+        &CalibrateOptions::default(),
+    )
+    .expect("calibrates");
+    println!(
+        "reprojection {:.4} px, {} iterations, coverage {:?}, warnings {:?}",
+        c.rms_px,
+        c.iterations,
+        c.coverage,
+        c.warnings()
+    );
+    assert!(c.rms_px < 0.05, "reprojection {} px", c.rms_px);
+    compare(&set.truth, &c);
+}
+
+#[test]
+fn dot_grid_truth_round_trip() {
+    round_trip(TargetSpec::standard_dot_grid());
+}
+
+#[test]
+fn checkerboard_truth_round_trip() {
+    round_trip(TargetSpec::standard_checkerboard());
+}
