@@ -572,27 +572,59 @@ fn checkerboard(img: &GrayImage, spec: &TargetSpec) -> Result<Vec<Feature>, Stri
     if cands.len() < 8 {
         return Err(format!("only {} checkerboard corners found", cands.len()));
     }
-    let labels = grow_lattice(&cands)?;
-    let (imin, imax) = labels
-        .iter()
-        .fold((i64::MAX, i64::MIN), |a, l| (a.0.min(l.0), a.1.max(l.0)));
-    let (jmin, jmax) = labels
-        .iter()
-        .fold((i64::MAX, i64::MIN), |a, l| (a.0.min(l.1), a.1.max(l.1)));
-    let (ni, nj) = ((imax - imin + 1) as u32, (jmax - jmin + 1) as u32);
+    let grown = grow_lattice(&cands)?;
     let [nr, nc] = spec.feature_dims();
-    let full = labels.len() as u32 == ni * nj;
-    if !full || !((ni == nc && nj == nr) || (ni == nr && nj == nc)) {
+    let extent = |l: &[(i64, i64, usize)]| {
+        let (imin, imax) = l
+            .iter()
+            .fold((i64::MAX, i64::MIN), |a, l| (a.0.min(l.0), a.1.max(l.0)));
+        let (jmin, jmax) = l
+            .iter()
+            .fold((i64::MAX, i64::MIN), |a, l| (a.0.min(l.1), a.1.max(l.1)));
+        (
+            imin,
+            jmin,
+            (imax - imin + 1) as u32,
+            (jmax - jmin + 1) as u32,
+        )
+    };
+    // The seed's basis may be a sheared one of the lattice (under perspective a diagonal
+    // can be as short as a side): re-base with the unimodular map that makes the labels
+    // the board's full rectangle.
+    let fits = |l: &[(i64, i64, usize)]| {
+        let (_, _, ni, nj) = extent(l);
+        l.len() as u32 == ni * nj && ((ni == nc && nj == nr) || (ni == nr && nj == nc))
+    };
+    let mut labels = None;
+    'search: for m in [
+        [1, 0, 0, 1],
+        [1, 1, 0, 1],
+        [1, -1, 0, 1],
+        [1, 0, 1, 1],
+        [1, 0, -1, 1],
+    ] {
+        let l: Vec<(i64, i64, usize)> = grown
+            .iter()
+            .map(|&(i, j, k)| (m[0] * i + m[1] * j, m[2] * i + m[3] * j, k))
+            .collect();
+        if fits(&l) {
+            labels = Some(l);
+            break 'search;
+        }
+    }
+    let Some(labels) = labels else {
+        let (_, _, ni, nj) = extent(&grown);
         return Err(format!(
             "the whole checkerboard must be visible: found {} corners spanning {} x {}, \
              expected {} x {}",
-            labels.len(),
+            grown.len(),
             nj,
             ni,
             nr,
             nc
         ));
-    }
+    };
+    let (imin, jmin, ni, nj) = extent(&labels);
     let mut grid = vec![Vector2::zeros(); (ni * nj) as usize];
     for &(i, j, k) in &labels {
         grid[((j - jmin) as u32 * ni + (i - imin) as u32) as usize] = cands[k];
