@@ -480,8 +480,8 @@ pub fn calibrate(
             [None, None] => continue,
         };
         base.as_mut_slice()[VIEWS + 6 * slot..VIEWS + 6 * slot + 6].copy_from_slice(&left.params());
-        for cam in 0..2 {
-            if let (Some(f), Some(_)) = (&views[i].cameras[cam], poses[i][cam]) {
+        for (cam, (f, pose)) in views[i].cameras.iter().zip(poses[i]).enumerate() {
+            if let (Some(f), Some(_)) = (f, pose) {
                 groups.push(Group {
                     view: slot,
                     cam,

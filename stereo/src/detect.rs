@@ -196,8 +196,8 @@ fn dot_grid(img: &GrayImage, spec: &TargetSpec) -> Result<Vec<Feature>, String> 
     }
     // Markers: blobs clearly larger than their neighbours (perspective changes sizes
     // across the image, so the comparison is local).
-    let expect = spec.marker_diameter_mm() / spec.dot_diameter_mm();
-    let threshold = expect; // sqrt of the expected area ratio
+    // The geometric mean of 1 and the expected area ratio, the diameters' ratio.
+    let threshold = spec.marker_diameter_mm() / spec.dot_diameter_mm();
     let mut is_marker = vec![false; blobs.len()];
     for (i, b) in blobs.iter().enumerate() {
         let mut near: Vec<(f64, f64)> = blobs
@@ -223,7 +223,8 @@ fn dot_grid(img: &GrayImage, spec: &TargetSpec) -> Result<Vec<Feature>, String> 
     let grid_xy = |r: u32, c: u32| spec.xy_of(r as f64, c as f64);
     let spec_m: [Vector2<f64>; 3] =
         [0, 1, 2].map(|k| grid_xy(spec.markers[k][0], spec.markers[k][1]));
-    let mut best: Option<(usize, f64, Vec<Option<usize>>, Matrix3<f64>)> = None;
+    // (matched count, anisotropy, the matches)
+    let mut best: Option<(usize, f64, Vec<Option<usize>>)> = None;
     for perm in [
         [0, 1, 2],
         [0, 2, 1],
@@ -253,13 +254,13 @@ fn dot_grid(img: &GrayImage, spec: &TargetSpec) -> Result<Vec<Feature>, String> 
         let aniso = sv.max() / sv.min().max(1e-300);
         let better = match &best {
             None => true,
-            Some((n, an, _, _)) => count > *n || (count == *n && aniso < *an),
+            Some((n, an, _)) => count > *n || (count == *n && aniso < *an),
         };
         if better {
-            best = Some((count, aniso, matched, h));
+            best = Some((count, aniso, matched));
         }
     }
-    let Some((_, _, matched, h)) = best else {
+    let Some((_, _, matched)) = best else {
         return Err("the three markers do not fit the target file's layout".into());
     };
     let mut feats: Vec<Feature> = Vec::new();
@@ -276,7 +277,6 @@ fn dot_grid(img: &GrayImage, spec: &TargetSpec) -> Result<Vec<Feature>, String> 
             }
         }
     }
-    let _ = h;
     // Two passes: the second uses neighbours refined by the first.
     for _ in 0..2 {
         let current = feats.clone();

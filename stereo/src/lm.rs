@@ -220,8 +220,8 @@ mod tests {
         )
         .expect("defined");
         let want = [3.0, 1.7, 0.5];
-        for k in 0..3 {
-            assert!((r.x[k] - want[k]).abs() < 1e-7, "{:?}", r.x);
+        for (got, want) in r.x.iter().zip(want) {
+            assert!((got - want).abs() < 1e-7, "{:?}", r.x);
         }
         // Undefined residuals at the start are reported, not solved.
         struct Never;

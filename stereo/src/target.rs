@@ -144,7 +144,7 @@ impl TargetSpec {
         }
         match self.kind {
             TargetKind::Checkerboard => {
-                if (self.rows + self.cols) % 2 == 0 {
+                if (self.rows + self.cols).is_multiple_of(2) {
                     return Err(format!(
                         "a checkerboard needs one even and one odd count of squares, so its \
                          orientation is unique; got {} x {}",
