@@ -11,6 +11,7 @@ use stereoct_stereo::calibrate::{CalibrateOptions, Calibration, ViewFeatures, ca
 use stereoct_stereo::detect::detect;
 use stereoct_stereo::image::GrayImage;
 use stereoct_stereo::target::TargetSpec;
+use stereoct_stereo::target_set::{TargetSetParams, synth_target_set, write_target_set};
 
 use crate::{CmdResult, Failure};
 
@@ -265,7 +266,10 @@ fn report<'a>(
 }
 
 fn print_report(r: &Report) {
-    println!("pose                      left px   right px   (points)");
+    println!(
+        "{:<24} {:>14} {:>14}",
+        "pose", "left px (pts)", "right px (pts)"
+    );
     let cell = |v: Option<f64>, n: usize| match v {
         Some(e) => format!("{e:>8.4} ({n:>3})"),
         None => format!("{:>14}", "-"),
@@ -301,4 +305,52 @@ fn print_report(r: &Report) {
         100.0 * r.coverage[1]
     );
     println!("wrote {}", r.out.display());
+}
+
+/// The targets `synth --stereo-target` renders.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum TargetArg {
+    DotGrid,
+    Checkerboard,
+}
+
+#[derive(serde::Serialize)]
+struct SynthTargetSummary<'a> {
+    dir: &'a Path,
+    poses: usize,
+    image_size: [usize; 2],
+    target: &'a str,
+    truth: PathBuf,
+}
+
+/// `stereoct synth --out DIR --stereo-target KIND`: the synthetic target set at the
+/// dissertation's geometry on a 640 x 480 sensor, with its true calibration.
+pub fn run_synth_target(dir: &Path, kind: TargetArg, seed: u64, json: bool) -> CmdResult {
+    let (spec, name) = match kind {
+        TargetArg::DotGrid => (TargetSpec::standard_dot_grid(), "dot-grid"),
+        TargetArg::Checkerboard => (TargetSpec::standard_checkerboard(), "checkerboard"),
+    };
+    let mut p = TargetSetParams::standard(spec.clone());
+    p.seed = seed;
+    let set = synth_target_set(&p)?;
+    write_target_set(dir, &set, &spec, p.render.bits)?;
+    let s = SynthTargetSummary {
+        dir,
+        poses: p.views,
+        image_size: p.size,
+        target: name,
+        truth: dir.join("truth.toml"),
+    };
+    if json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    } else {
+        println!(
+            "wrote {} stereo pairs of a {name} target ({} x {} px) to {}, with target.toml and the true calibration truth.toml",
+            s.poses,
+            s.image_size[0],
+            s.image_size[1],
+            dir.display()
+        );
+    }
+    Ok(())
 }

@@ -116,6 +116,10 @@ pub struct SynthArgs {
     /// Seconds between layers with --stream
     #[arg(long, default_value_t = 1.0, requires = "stream")]
     interval: f64,
+    /// Instead of a build, write a stereo calibration target set (NAME_0.tif / NAME_1.tif,
+    /// target.toml, the true calibration truth.toml) for `stereoct calibrate`
+    #[arg(long, value_enum, value_name = "KIND", conflicts_with = "stream")]
+    stereo_target: Option<calibrate_cmd::TargetArg>,
 }
 
 impl SynthArgs {
@@ -184,6 +188,9 @@ pub fn open_store(path: &std::path::Path) -> Result<Store, StoreError> {
 }
 
 pub fn run_synth(args: &SynthArgs) -> CmdResult {
+    if let Some(kind) = args.stereo_target {
+        return calibrate_cmd::run_synth_target(&args.out, kind, args.seed, args.json);
+    }
     let params = args.params();
     if args.stream {
         return watch::stream::run_cmd(&args.out, &params, args.interval);

@@ -242,3 +242,30 @@ fn calibrate_bad_input_exit_codes() {
     assert!(err.contains("--target"), "{err}");
     no_leftovers(d, "cal.toml");
 }
+
+#[test]
+fn synth_writes_a_stereo_target_set_with_its_truth() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("set");
+    let (code, out, err) = run(&[
+        "synth",
+        "--out",
+        &s(&dir),
+        "--stereo-target",
+        "checkerboard",
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["poses"].as_u64(), Some(14));
+    let spec = TargetSpec::read(&dir.join("target.toml")).unwrap();
+    assert_eq!(spec, TargetSpec::standard_checkerboard());
+    let truth = read_calibration(&dir.join("truth.toml")).unwrap();
+    assert!((truth.baseline_mm() - 676.0).abs() < 1e-6);
+    for k in 0..2 {
+        let img = image::open(dir.join(format!("pose_14_{k}.tif"))).unwrap();
+        assert_eq!((img.width(), img.height()), (640, 480));
+        assert!(matches!(img, image::DynamicImage::ImageLuma8(_)));
+    }
+    assert!(!dir.join("pose_15_0.tif").exists());
+}
