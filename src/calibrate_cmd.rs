@@ -7,7 +7,10 @@ use anyhow::{Context, anyhow};
 use rayon::prelude::*;
 use stereoct_ingest::uncertainty::{DEFAULT_INTERPOLATION_ERROR_PX, StereoSetup};
 use stereoct_stereo::calib_file::{to_toml, to_vic3d_xml};
-use stereoct_stereo::calibrate::{CalibrateOptions, Calibration, ViewFeatures, calibrate};
+use stereoct_stereo::calibrate::{
+    CalibrateOptions, Calibration, PlatformFit, ViewFeatures, calibrate, level_on_platform,
+};
+use stereoct_stereo::correlate::CorrelateParams;
 use stereoct_stereo::detect::detect;
 use stereoct_stereo::image::GrayImage;
 use stereoct_stereo::target::TargetSpec;
@@ -25,6 +28,10 @@ pub struct CalibrateArgs {
     /// Output calibration: .toml (stereoct) or .xml (Vic-3D cal.xml, no tangential terms)
     #[arg(long, value_name = "CAL.toml")]
     out: PathBuf,
+    /// Left image of the bare platform (its right NAME_1.tif beside it): the world gets
+    /// Z = 0 on the platform's plane, X along the first pose's target X laid onto it
+    #[arg(long, value_name = "NAME_0.tif")]
+    platform: Option<PathBuf>,
     /// Print the report as JSON
     #[arg(long)]
     json: bool,
@@ -84,6 +91,46 @@ fn image_pairs(dir: &Path) -> anyhow::Result<Vec<(String, PathBuf, PathBuf)>> {
         ));
     }
     Ok(pairs)
+}
+
+/// The platform pair from its left image's name.
+fn platform_pair(left: &Path) -> anyhow::Result<(PathBuf, PathBuf)> {
+    let name = left.file_name().and_then(|n| n.to_str()).unwrap_or("");
+    let right = name
+        .rsplit_once('.')
+        .and_then(|(stem, ext)| Some(format!("{}_1.{ext}", stem.strip_suffix("_0")?)))
+        .ok_or_else(|| {
+            anyhow!(
+                "{}: --platform takes the left image, NAME_0.tif",
+                left.display()
+            )
+        })?;
+    Ok((left.to_path_buf(), left.with_file_name(right)))
+}
+
+/// Correlates the bare platform with the new calibration and levels the world on it.
+fn platform_levelling(
+    cal: &Calibration,
+    left: &Path,
+    right: &Path,
+) -> anyhow::Result<(stereoct_stereo::camera::StereoPair, PlatformFit)> {
+    let l = GrayImage::read(left)?;
+    let r = GrayImage::read(right)?;
+    let size = cal.pair.image_size.unwrap_or([0, 0]);
+    for (img, p) in [(&l, left), (&r, right)] {
+        if [img.width as u32, img.height as u32] != size {
+            return Err(anyhow!(
+                "{}: {} x {} px, but the target images are {} x {} px",
+                p.display(),
+                img.width,
+                img.height,
+                size[0],
+                size[1]
+            ));
+        }
+    }
+    level_on_platform(&cal.pair, &l, &r, &CorrelateParams::default())
+        .with_context(|| format!("levelling on the platform {}", left.display()))
 }
 
 /// One pose's detections, and why a camera's were rejected.
@@ -146,6 +193,9 @@ struct Report<'a> {
     z_uncertainty_um: f64,
     interpolation_error_px: f64,
     warnings: Vec<String>,
+    /// The platform plane the world was levelled on (`--platform`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    platform: Option<PlatformFit>,
 }
 
 #[derive(serde::Serialize)]
@@ -175,7 +225,19 @@ fn write_atomically(out: &Path, text: &str) -> anyhow::Result<()> {
 pub fn run_calibrate(a: &CalibrateArgs) -> CmdResult {
     let format = out_format(&a.out)?;
     let spec = TargetSpec::read(&a.target)?;
-    let pairs = image_pairs(&a.images_dir)?;
+    let platform = a.platform.as_deref().map(platform_pair).transpose()?;
+    let mut pairs = image_pairs(&a.images_dir)?;
+    // The platform's pair may sit among the target images; it shows no target.
+    if let Some((l, _)) = &platform {
+        let same = |p: &Path| p.canonicalize().ok() == l.canonicalize().ok();
+        pairs.retain(|(_, left, _)| !same(left));
+    }
+    if pairs.is_empty() {
+        return Err(Failure::Runtime(anyhow!(
+            "{}: no stereo image pairs of the target",
+            a.images_dir.display()
+        )));
+    }
     let detected: Vec<(Detected, [u32; 2])> = pairs
         .par_iter()
         .map(|p| detect_pair(&spec, p))
@@ -207,7 +269,7 @@ pub fn run_calibrate(a: &CalibrateArgs) -> CmdResult {
     let opts = CalibrateOptions {
         fix_tangential: format == OutFormat::Vic3dXml,
     };
-    let cal = calibrate(&views, size, &opts).map_err(|e| {
+    let mut cal = calibrate(&views, size, &opts).map_err(|e| {
         Failure::Runtime(anyhow!(
             "{}: {e} ({} of {} images skipped: see above)",
             a.images_dir.display(),
@@ -215,12 +277,21 @@ pub fn run_calibrate(a: &CalibrateArgs) -> CmdResult {
             2 * pairs.len()
         ))
     })?;
+    let levelled = match &platform {
+        Some((l, r)) => {
+            let (pair, fit) = platform_levelling(&cal, l, r)?;
+            cal.pair = pair;
+            Some(fit)
+        }
+        None => None,
+    };
     let text = match format {
         OutFormat::Toml => to_toml(&cal.pair),
         OutFormat::Vic3dXml => to_vic3d_xml(&cal.pair)?,
     };
     write_atomically(&a.out, &text)?;
-    let report = report(a, &cal, pairs.len(), skipped);
+    let mut report = report(a, &cal, pairs.len(), skipped);
+    report.platform = levelled;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
@@ -262,6 +333,7 @@ fn report<'a>(
         z_uncertainty_um: setup.z_error_um(),
         interpolation_error_px: DEFAULT_INTERPOLATION_ERROR_PX,
         warnings: cal.warnings(),
+        platform: None,
     }
 }
 
@@ -304,6 +376,12 @@ fn print_report(r: &Report) {
         100.0 * r.coverage[0],
         100.0 * r.coverage[1]
     );
+    if let Some(p) = &r.platform {
+        println!(
+            "world levelled on the platform: {} points, {:.2} um rms off the plane, tilted {:.3} deg from the target's first pose",
+            p.points, p.rms_um, p.tilt_deg
+        );
+    }
     println!("wrote {}", r.out.display());
 }
 

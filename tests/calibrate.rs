@@ -6,6 +6,7 @@
 use std::path::Path;
 
 use stereoct_stereo::calib_file::read_calibration;
+use stereoct_stereo::render::{RenderParams, render_pair, write_tiff};
 use stereoct_stereo::target::TargetSpec;
 use stereoct_stereo::target_set::{TargetSetParams, synth_target_set, write_target_set};
 
@@ -14,12 +15,19 @@ use common::run;
 
 /// Writes a rendered set of `views` poses into `dir` with `bits`-bit data in TIFFs of
 /// `container` bits.
-fn target_set(dir: &Path, spec: TargetSpec, views: usize, bits: u8, container: u8) {
+fn target_set(
+    dir: &Path,
+    spec: TargetSpec,
+    views: usize,
+    bits: u8,
+    container: u8,
+) -> TargetSetParams {
     let mut p = TargetSetParams::standard(spec.clone());
     p.views = views;
     p.render.bits = bits;
     let set = synth_target_set(&p).unwrap();
     write_target_set(dir, &set, &spec, container).unwrap();
+    p
 }
 
 fn s(p: &Path) -> String {
@@ -55,7 +63,7 @@ fn calibrate_recovers_the_cameras_that_rendered_the_target() {
     let tmp = tempfile::tempdir().unwrap();
     let imgs = tmp.path().join("imgs");
     // 12-bit data in 16-bit TIFFs, as many DIC cameras write it.
-    target_set(&imgs, TargetSpec::standard_dot_grid(), 12, 12, 16);
+    let params = target_set(&imgs, TargetSpec::standard_dot_grid(), 12, 12, 16);
     let out = tmp.path().join("cal.toml");
     let (code, stdout, err) = calibrate(&imgs, &imgs.join("target.toml"), &out, &["--json"]);
     assert_eq!(code, 0, "{err}");
@@ -107,6 +115,45 @@ fn calibrate_recovers_the_cameras_that_rendered_the_target() {
     let x = read_calibration(&xml).unwrap();
     assert_eq!(x.cameras[0].distortion.p1, 0.0);
     assert!((x.cameras[0].intrinsics.fx / truth.cameras[0].intrinsics.fx - 1.0).abs() < 2e-3);
+
+    // --platform: the bare bed (Z = 0 of the rendering's world), speckled, seen by the same
+    // cameras; the levelled world puts the cameras at their true heights above it.
+    let bed = params.world_pair();
+    let flat = |_: f64, _: f64| 0.0;
+    let speckle = RenderParams::speckle(5, params.distance_mm / params.focal_px);
+    let [l, r] = render_pair(&bed, params.size, &flat, &speckle).unwrap();
+    // Among the target images: it is recognised as the platform, not a failed pose.
+    write_tiff(&imgs.join("bed_0.tif"), &l, 8).unwrap();
+    write_tiff(&imgs.join("bed_1.tif"), &r, 8).unwrap();
+    let lev = tmp.path().join("levelled.toml");
+    let (code, stdout, err) = calibrate(
+        &imgs,
+        &imgs.join("target.toml"),
+        &lev,
+        &["--platform", &s(&imgs.join("bed_0.tif")), "--json"],
+    );
+    assert_eq!(code, 0, "{err}");
+    assert!(!err.contains("bed_0"), "{err}");
+    let v: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert!(v["platform"]["points"].as_u64().unwrap() > 2000, "{stdout}");
+    assert!(v["platform"]["rms_um"].as_f64().unwrap() < 20.0, "{stdout}");
+    let cal = read_calibration(&lev).unwrap();
+    for k in 0..2 {
+        let (got, want) = (cal.cameras[k].centre().z, bed.cameras[k].centre().z);
+        assert!(
+            (got - want).abs() < 0.3,
+            "camera {k} at {got} mm, truth {want} mm"
+        );
+    }
+    // A platform image that is not there is named.
+    let (code, _, err) = calibrate(
+        &imgs,
+        &imgs.join("target.toml"),
+        &lev,
+        &["--platform", &s(&imgs.join("nope_0.tif"))],
+    );
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("nope_0.tif"), "{err}");
 }
 
 #[test]

@@ -598,6 +598,128 @@ pub fn calibrate(
     })
 }
 
+/// How well the bare platform fits a plane.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct PlatformFit {
+    /// Points the plane was fitted to (after dropping those over 3 rms off it).
+    pub points: usize,
+    /// RMS distance of those points from the plane, um.
+    pub rms_um: f64,
+    /// Angle between the plane's normal and the old frame's Z, degrees.
+    pub tilt_deg: f64,
+}
+
+/// The pair in a new frame with axes `q`'s rows and origin `origin` (both in the old
+/// frame): `x_new = q (x_old - origin)`.
+fn reframe(pair: &StereoPair, q: &Matrix3<f64>, origin: &Vector3<f64>) -> StereoPair {
+    let mut out = *pair;
+    for cam in &mut out.cameras {
+        cam.translation_mm += cam.rotation * origin;
+        cam.rotation *= q.transpose();
+    }
+    out
+}
+
+/// Correlates an image pair of the bare platform and levels the world on its plane (see
+/// [`level_to_plane`]). The correlation's seeds assume a surface facing world +Z, which
+/// the target's first pose need not be, so the platform is correlated in a frame whose Z
+/// bisects the two optical axes (what a platform both cameras look at roughly faces).
+pub fn level_on_platform(
+    pair: &StereoPair,
+    left: &crate::image::GrayImage,
+    right: &crate::image::GrayImage,
+    prm: &crate::correlate::CorrelateParams,
+) -> Result<(StereoPair, PlatformFit)> {
+    let axis = |c: &Camera| c.rotation.transpose() * Vector3::z();
+    let [l, r] = &pair.cameras;
+    let z = -(axis(l) + axis(r)).normalize();
+    let base = r.centre() - l.centre();
+    let x = (base - z * z.dot(&base)).normalize();
+    let q = Matrix3::from_rows(&[x.transpose(), z.cross(&x).transpose(), z.transpose()]);
+    // Origin: the middle of the shortest segment between the optical axes.
+    let (o1, d1, o2, d2) = (l.centre(), axis(l), r.centre(), axis(r));
+    let w0 = o1 - o2;
+    let (b, d, e) = (d1.dot(&d2), d1.dot(&w0), d2.dot(&w0));
+    let den = (1.0 - b * b).max(1e-12);
+    let (s1, s2) = ((b * e - d) / den, (e - b * d) / den);
+    let origin = (o1 + d1 * s1 + o2 + d2 * s2) / 2.0;
+    let facing = reframe(pair, &q, &origin);
+    let c = crate::correlate::correlate(&facing, left, right, prm)?;
+    let pts: Vec<[f64; 3]> = c
+        .points
+        .iter()
+        .filter(|p| p.is_valid())
+        .map(|p| {
+            let v = q.transpose() * Vector3::from(p.world_mm) + origin;
+            [v.x, v.y, v.z]
+        })
+        .collect();
+    level_to_plane(pair, &pts)
+}
+
+/// Least-squares plane: a point on it and its unit normal.
+fn fit_plane(points: &[Vector3<f64>]) -> Option<(Vector3<f64>, Vector3<f64>)> {
+    if points.len() < 3 {
+        return None;
+    }
+    let c = points.iter().fold(Vector3::zeros(), |a, p| a + p) / points.len() as f64;
+    let cov = points
+        .iter()
+        .fold(Matrix3::zeros(), |a, p| a + (p - c) * (p - c).transpose());
+    let eig = SymmetricEigen::new(cov);
+    let (imin, _) = eig.eigenvalues.argmin();
+    Some((c, eig.eigenvectors.column(imin).into_owned()))
+}
+
+/// Re-frames `pair` so that Z = 0 is the plane through `points` (world mm, e.g. the bare
+/// platform correlated with this calibration), Z toward the cameras, X along the old X
+/// laid onto the plane, the origin the old origin's foot on the plane.
+pub fn level_to_plane(pair: &StereoPair, points: &[[f64; 3]]) -> Result<(StereoPair, PlatformFit)> {
+    let points: Vec<Vector3<f64>> = points.iter().map(|&p| Vector3::from(p)).collect();
+    let few = || {
+        StereoError::Input(format!(
+            "the platform gave {} matched points; at least 100 are needed to fit its plane",
+            points.len()
+        ))
+    };
+    if points.len() < 100 {
+        return Err(few());
+    }
+    let (c, n) = fit_plane(&points).ok_or_else(few)?;
+    let dist = |p: &Vector3<f64>, c: &Vector3<f64>, n: &Vector3<f64>| n.dot(&(p - c));
+    let rms =
+        (points.iter().map(|p| dist(p, &c, &n).powi(2)).sum::<f64>() / points.len() as f64).sqrt();
+    let kept: Vec<Vector3<f64>> = points
+        .iter()
+        .filter(|p| dist(p, &c, &n).abs() <= 3.0 * rms)
+        .copied()
+        .collect();
+    let (c, mut n) = fit_plane(&kept).ok_or_else(few)?;
+    let rms =
+        (kept.iter().map(|p| dist(p, &c, &n).powi(2)).sum::<f64>() / kept.len() as f64).sqrt();
+    let towards = (pair.cameras[0].centre() + pair.cameras[1].centre()) / 2.0 - c;
+    if n.dot(&towards) < 0.0 {
+        n = -n;
+    }
+    let along = |v: Vector3<f64>| v - n * n.dot(&v);
+    let x = if along(Vector3::x()).norm() > 1e-6 {
+        along(Vector3::x()).normalize()
+    } else {
+        along(Vector3::y()).normalize()
+    };
+    let y = n.cross(&x);
+    let q = Matrix3::from_rows(&[x.transpose(), y.transpose(), n.transpose()]);
+    let out = reframe(pair, &q, &(n * n.dot(&c)));
+    Ok((
+        out,
+        PlatformFit {
+            points: kept.len(),
+            rms_um: rms * 1000.0,
+            tilt_deg: n.z.clamp(-1.0, 1.0).acos().to_degrees(),
+        },
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -650,5 +772,37 @@ mod tests {
         // Too few poses is an error, not a guess.
         let e = calibrate(&views[..2], [640, 480], &CalibrateOptions::default()).expect_err("two");
         assert!(e.to_string().contains("only 2 poses"), "{e}");
+    }
+
+    /// Points on a tilted plane: after levelling they lie at Z = 0 and the cameras keep
+    /// their distances to the plane.
+    #[test]
+    fn levelling_puts_the_plane_at_z_zero() {
+        let pair =
+            StereoPair::looking_down(2000.0, [640, 480], 600.0, 300.0, Distortion::default());
+        let tilt = *Rotation3::from_euler_angles(0.1, -0.05, 0.3).matrix();
+        let shift = Vector3::new(3.0, -2.0, 7.0);
+        let pts: Vec<Vector3<f64>> = (0..400)
+            .map(|i| {
+                let (u, v) = ((i % 20) as f64 * 5.0 - 50.0, (i / 20) as f64 * 5.0 - 50.0);
+                tilt * Vector3::new(u, v, 0.0) + shift
+            })
+            .collect();
+        let raw: Vec<[f64; 3]> = pts.iter().map(|p| [p.x, p.y, p.z]).collect();
+        let (lev, fit) = level_to_plane(&pair, &raw).expect("levels");
+        assert!(fit.rms_um < 1e-6 && fit.points == 400, "{fit:?}");
+        let want_tilt = (tilt * Vector3::z()).z.acos().to_degrees();
+        assert!((fit.tilt_deg - want_tilt).abs() < 1e-9, "{fit:?}");
+        let n = tilt * Vector3::z();
+        for (a, b) in pair.cameras.iter().zip(&lev.cameras) {
+            // The same pixels see the same points, now with Z = 0 on the plane.
+            let p = pts[37];
+            let px = a.project(&p).expect("in front");
+            let (o, d) = b.ray(px);
+            let hit = o + d * (-o.z / d.z);
+            assert!((b.project(&hit).expect("in front") - px).norm() < 1e-6);
+            assert!((b.centre().z - n.dot(&(a.centre() - shift))).abs() < 1e-9);
+        }
+        assert!(level_to_plane(&pair, &raw[..50]).is_err());
     }
 }
