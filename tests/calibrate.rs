@@ -177,6 +177,16 @@ fn calibrate_warns_on_few_poses_and_reports_skipped_images() {
     assert_eq!(v["poses_used"].as_u64(), Some(4));
     assert_eq!(v["skipped"].as_array().unwrap().len(), 1);
     assert!(v["views"][2]["rms_px"][1].is_null(), "{stdout}");
+    // An output that cannot be written is named, and nothing is left behind.
+    let (code, _, err) = calibrate(
+        &imgs,
+        &imgs.join("target.toml"),
+        &tmp.path().join("missing/cal.toml"),
+        &[],
+    );
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("missing/cal.toml"), "{err}");
+    no_leftovers(tmp.path(), "missing");
 }
 
 #[test]

@@ -136,3 +136,25 @@ fn dot_grid_truth_round_trip() {
 fn checkerboard_truth_round_trip() {
     round_trip(TargetSpec::standard_checkerboard());
 }
+
+/// Black dots on a white plate, and a checkerboard pushed half out of the image: the dots
+/// are found as accurately; the board is refused with the reason.
+#[test]
+fn black_dots_and_a_partial_checkerboard() {
+    let mut spec = TargetSpec::standard_dot_grid();
+    spec.dots = stereoct_stereo::target::DotColour::Black;
+    let mut p = TargetSetParams::standard(spec);
+    p.views = 3;
+    let set = synth_target_set(&p).expect("renders");
+    let (_, errors) = detect_all(&p, &set);
+    for e in errors.iter().flatten() {
+        let e = e.expect("found");
+        assert!(e < 0.03, "black dots: {e} px");
+    }
+    let mut p = TargetSetParams::standard(TargetSpec::standard_checkerboard());
+    p.views = 1;
+    p.partial_views = 1;
+    let set = synth_target_set(&p).expect("renders");
+    let e = detect(&set.images[0][0], &p.spec).expect_err("partly outside");
+    assert!(e.contains("whole checkerboard"), "{e}");
+}
