@@ -94,16 +94,16 @@ fn image_pairs(dir: &Path) -> anyhow::Result<Vec<(String, PathBuf, PathBuf)>> {
 }
 
 /// The platform pair from its left image's name.
-fn platform_pair(left: &Path) -> anyhow::Result<(PathBuf, PathBuf)> {
+fn platform_pair(left: &Path) -> Result<(PathBuf, PathBuf), Failure> {
     let name = left.file_name().and_then(|n| n.to_str()).unwrap_or("");
     let right = name
         .rsplit_once('.')
         .and_then(|(stem, ext)| Some(format!("{}_1.{ext}", stem.strip_suffix("_0")?)))
         .ok_or_else(|| {
-            anyhow!(
-                "{}: --platform takes the left image, NAME_0.tif",
+            Failure::Usage(format!(
+                "--platform {}: takes the left image of the pair, NAME_0.tif",
                 left.display()
-            )
+            ))
         })?;
     Ok((left.to_path_buf(), left.with_file_name(right)))
 }

@@ -294,6 +294,17 @@ fn calibrate_bad_input_exit_codes() {
     let (code, _, err) = calibrate(&none, &target, &d.join("cal.yml"), &[]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains(".toml") && err.contains(".xml"), "{err}");
+    let (code, _, err) = calibrate(
+        &none,
+        &target,
+        &out,
+        &["--platform", &s(&d.join("bed.tif"))],
+    );
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("bed.tif") && err.contains("NAME_0.tif"),
+        "{err}"
+    );
     let (code, _, err) = run(&["calibrate", &s(&none), "--out", &s(&out)]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--target"), "{err}");
