@@ -158,3 +158,78 @@ fn black_dots_and_a_partial_checkerboard() {
     let e = detect(&set.images[0][0], &p.spec).expect_err("partly outside");
     assert!(e.contains("whole checkerboard"), "{e}");
 }
+
+/// Centroid of the image of a dot (a polygon of its projected rim) minus the image of its
+/// centre: the bias a centroid taken in the image would have.
+fn image_centroid_bias(
+    cam: &stereoct_stereo::camera::Camera,
+    pose: &stereoct_stereo::target_set::Pose,
+    centre: nalgebra::Vector2<f64>,
+    radius_mm: f64,
+) -> f64 {
+    let rim: Vec<nalgebra::Point2<f64>> = (0..720)
+        .map(|i| {
+            let a = i as f64 * std::f64::consts::TAU / 720.0;
+            let p = centre + nalgebra::Vector2::new(a.cos(), a.sin()) * radius_mm;
+            cam.project(&pose.apply(&Vector3::new(p.x, p.y, 0.0)))
+                .expect("in front")
+        })
+        .collect();
+    let (mut area, mut cx, mut cy) = (0.0, 0.0, 0.0);
+    for i in 0..rim.len() {
+        let (a, b) = (rim[i], rim[(i + 1) % rim.len()]);
+        let cross = a.x * b.y - b.x * a.y;
+        area += cross;
+        cx += (a.x + b.x) * cross;
+        cy += (a.y + b.y) * cross;
+    }
+    let c = nalgebra::Point2::new(cx / (3.0 * area), cy / (3.0 * area));
+    let truth = cam
+        .project(&pose.apply(&Vector3::new(centre.x, centre.y, 0.0)))
+        .expect("in front");
+    (c - truth).norm()
+}
+
+/// A close, wide-angle view of a steeply tilted grid, where a centroid taken in the image
+/// would be off by a tenth of a pixel or more: the centres refined in the target plane
+/// are not.
+#[test]
+fn dot_centres_carry_no_perspective_bias() {
+    let mut p = TargetSetParams::standard(TargetSpec::standard_dot_grid());
+    p.views = 2;
+    p.partial_views = 0;
+    p.focal_px = 700.0;
+    p.distance_mm = 260.0;
+    p.baseline_mm = 120.0;
+    p.max_tilt_deg = 40.0;
+    let set = synth_target_set(&p).expect("renders");
+    let world = p.world_pair();
+    let (views, errors) = detect_all(&p, &set);
+    let mut worst_bias: f64 = 0.0;
+    for (v, view) in views.iter().enumerate() {
+        for k in 0..2 {
+            let f = view.cameras[k].as_ref().expect("found");
+            assert!(f.len() > 100, "pose {v} camera {k}: {} dots", f.len());
+            let e = errors[v][k].expect("found");
+            assert!(e < 0.03, "pose {v} camera {k}: {e} px rms");
+            for d in f {
+                let r = if p.spec.is_marker(d.row, d.col) {
+                    p.spec.marker_diameter_mm()
+                } else {
+                    p.spec.dot_diameter_mm()
+                } / 2.0;
+                worst_bias = worst_bias.max(image_centroid_bias(
+                    &world.cameras[k],
+                    &set.poses[v],
+                    d.xy_mm,
+                    r,
+                ));
+            }
+        }
+    }
+    println!("worst image-centroid bias {worst_bias:.3} px; detection rms {errors:?}");
+    assert!(
+        worst_bias > 0.1,
+        "the set-up is not steep enough to test: {worst_bias}"
+    );
+}
