@@ -207,10 +207,10 @@ fn dot_centres_carry_no_perspective_bias() {
     let (views, errors) = detect_all(&p, &set);
     let mut worst_bias: f64 = 0.0;
     for (v, view) in views.iter().enumerate() {
-        for k in 0..2 {
-            let f = view.cameras[k].as_ref().expect("found");
+        for (k, (found, e)) in view.cameras.iter().zip(errors[v]).enumerate() {
+            let f = found.as_ref().expect("found");
             assert!(f.len() > 100, "pose {v} camera {k}: {} dots", f.len());
-            let e = errors[v][k].expect("found");
+            let e = e.expect("found");
             assert!(e < 0.03, "pose {v} camera {k}: {e} px rms");
             for d in f {
                 let r = if p.spec.is_marker(d.row, d.col) {
