@@ -10,6 +10,7 @@ use stereoct_ingest::store::{Store, StoreError};
 use stereoct_ingest::synth::{self, Platform, Preset, SurfaceFormat, SynthParams};
 
 mod bench_cmd;
+mod calibrate_cmd;
 mod correlate_cmd;
 mod demo;
 mod export_cmd;
@@ -40,6 +41,8 @@ struct Cli {
 enum Command {
     /// Write a deterministic synthetic build (Vic-3D CSVs, camera images, build.toml, truth/)
     Synth(SynthArgs),
+    /// Stereo calibration from image pairs of a planar target (dot grid or checkerboard)
+    Calibrate(calibrate_cmd::CalibrateArgs),
     /// Stereo DIC of one image pair: subset matching and triangulation to a Vic-3D-style CSV
     Correlate(correlate_cmd::CorrelateArgs),
     /// Resample a build's measurements, compute the build variance metrics, write the store
@@ -132,6 +135,10 @@ pub struct SynthArgs {
     /// Seconds between layers with --stream
     #[arg(long, default_value_t = 1.0, requires = "stream")]
     interval: f64,
+    /// Instead of a build, write a stereo calibration target set (NAME_0.tif / NAME_1.tif,
+    /// target.toml, the true calibration truth.toml) for `stereoct calibrate`
+    #[arg(long, value_enum, value_name = "KIND", conflicts_with = "stream")]
+    stereo_target: Option<calibrate_cmd::TargetArg>,
 }
 
 impl SynthArgs {
@@ -201,6 +208,9 @@ pub fn open_store(path: &std::path::Path) -> Result<Store, StoreError> {
 }
 
 pub fn run_synth(args: &SynthArgs) -> CmdResult {
+    if let Some(kind) = args.stereo_target {
+        return calibrate_cmd::run_synth_target(&args.out, kind, args.seed, args.json);
+    }
     let params = args.params();
     if args.stream {
         return watch::stream::run_cmd(&args.out, &params, args.interval);
@@ -249,6 +259,7 @@ fn main() -> ExitCode {
         Command::Report(a) => report_cmd::run_report(a),
         Command::Demo(a) => demo::run(a),
         Command::Bench(a) => bench_cmd::run_bench(a),
+        Command::Calibrate(a) => calibrate_cmd::run_calibrate(a),
         Command::Correlate(a) => correlate_cmd::run_correlate(a),
         Command::Ingest(a) => ingest_cmd::run_ingest(a),
         Command::Info(a) => ingest_cmd::run_info(a),
