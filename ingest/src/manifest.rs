@@ -3,6 +3,7 @@
 //! The same file describes a real machine's exports and a synthetic build; every key is
 //! documented in README.md ("The manifest").
 
+use std::io::Read as _;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -260,7 +261,20 @@ impl Manifest {
     /// Per-layer files that exist must lie inside the directory that holds `path`, also
     /// through symbolic links.
     pub fn load(path: &Path) -> Result<Manifest> {
-        let text = std::fs::read_to_string(path).map_err(|e| IngestError::io(path, e))?;
+        // A manifest is a page of TOML; more than this is the wrong file, not a build.
+        const MAX_BYTES: u64 = 1 << 20;
+        let mut text = String::new();
+        std::fs::File::open(path)
+            .and_then(|f| f.take(MAX_BYTES + 1).read_to_string(&mut text))
+            .map_err(|e| IngestError::io(path, e))?;
+        if text.len() as u64 > MAX_BYTES {
+            return Err(IngestError::Limits {
+                path: path.to_path_buf(),
+                msg: format!(
+                    "a build manifest of more than {MAX_BYTES} bytes; is it the right file?"
+                ),
+            });
+        }
         let m = Manifest::parse(&text, path)?;
         m.check_links(path)?;
         Ok(m)
