@@ -510,8 +510,28 @@ fn absurd_dimensions_are_capped() {
         .unwrap()
         .replace("platform = \"platform.tif\"\n", "")
         .replace("x_mm = [0.0, 2.4]", "x_mm = [0.0, 1e9]");
-    std::fs::write(b.join("build.toml"), m).unwrap();
+    std::fs::write(b.join("build.toml"), &m).unwrap();
     assert_fails(&b, &[], 1, &["build.toml", "limit exceeded"]);
+    // Both sides absurd: their product would overflow; still a clear error, no panic.
+    let m: String = m
+        .lines()
+        .map(|l| {
+            if l.starts_with("y_mm") {
+                "y_mm = [0.0, 1e15]"
+            } else {
+                l
+            }
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    assert!(m.contains("1e15"), "the manifest has no y range");
+    std::fs::write(b.join("build.toml"), &m).unwrap();
+    assert_fails(
+        &b,
+        &[],
+        1,
+        &["build.toml", "more grid nodes than can be counted"],
+    );
 }
 
 #[test]

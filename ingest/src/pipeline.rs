@@ -444,9 +444,10 @@ fn plan(build_dir: &Path, opts: &IngestOptions) -> Result<(Manifest, u32, u32)> 
             msg: format!("{} layers asked for", last - first + 1),
         });
     }
-    if grid.len() > opts.limits.max_samples
-        || grid.nx > opts.limits.max_side
+    // The sides first: a product of two absurd sides would overflow.
+    if grid.nx > opts.limits.max_side
         || grid.ny > opts.limits.max_side
+        || grid.len() > opts.limits.max_samples
     {
         return Err(IngestError::Limits {
             path: manifest_path,
