@@ -31,6 +31,12 @@ pub struct BenchArgs {
     /// Region of the streamed build for --watch (as `synth --platform`)
     #[arg(long, value_enum, default_value_t = PlatformArg::Sample, requires = "watch")]
     platform: PlatformArg,
+    /// Instead: stereo correlation of one rendered pair at 55 and 29 px subsets (uses --runs)
+    #[arg(long, conflicts_with = "watch")]
+    correlate: bool,
+    /// Image size for --correlate
+    #[arg(long, default_value = "1400x1000", value_parser = crate::render_cmd::parse_size, requires = "correlate")]
+    size: [u32; 2],
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -47,6 +53,17 @@ pub fn peak_rss_mb() -> Option<f64> {
 }
 
 pub fn run_bench(a: &BenchArgs) -> CmdResult {
+    if a.correlate {
+        let [w, h] = a.size.map(|v| v as usize);
+        if w < 200 || h < 200 {
+            return Err(crate::Failure::Usage(format!(
+                "--size must be at least 200x200 for --correlate, got {w}x{h}"
+            )));
+        }
+        let table = stereoct_stereo::bench::correlate_table([w, h], a.runs as usize)?;
+        println!("{table}");
+        return Ok(());
+    }
     let tmp = tempfile_dir(a.dir.clone())?;
     if a.watch {
         if !(a.interval.is_finite() && (0.0..=3600.0).contains(&a.interval)) {
