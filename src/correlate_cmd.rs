@@ -40,6 +40,10 @@ pub struct CorrelateArgs {
     /// non-zero: the area of interest
     #[arg(long, value_name = "M.png")]
     mask: Option<PathBuf>,
+    /// Match every point back from the right image and fail those that land more than PX
+    /// from where they started (doubles the work)
+    #[arg(long, value_name = "PX")]
+    lr_check: Option<f64>,
     /// Print the summary as JSON
     #[arg(long)]
     json: bool,
@@ -66,6 +70,7 @@ struct Summary {
     failed: usize,
     lattice: [usize; 2],
     masked: usize,
+    lr_rejected: usize,
     seeds: usize,
     median_sigma_px: f64,
     subset_px: usize,
@@ -85,6 +90,7 @@ pub fn run_correlate(a: &CorrelateArgs) -> CmdResult {
         subset_px: a.subset,
         step_px: a.step as usize,
         roi: a.roi,
+        lr_check_px: a.lr_check,
         ..CorrelateParams::default()
     };
     let start = Instant::now();
@@ -144,6 +150,7 @@ pub fn run_correlate(a: &CorrelateArgs) -> CmdResult {
         failed: c.failed,
         lattice: c.lattice,
         masked: c.masked,
+        lr_rejected: c.lr_rejected,
         seeds: c.seeds,
         median_sigma_px: c.median_sigma_px,
         subset_px: prm.subset_px,

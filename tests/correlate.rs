@@ -36,25 +36,36 @@ fn correlate_writes_points_ingest_reads() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     scene(d);
-    for cal in ["cal.toml", "cal.xml"] {
-        let (code, out, err) = run(&[
+    // With cal.xml, the left-right check too: good matches hold when matched back.
+    for (cal, lr) in [("cal.toml", None), ("cal.xml", Some("0.05"))] {
+        let (cal_p, l, r, o) = (p(d, cal), p(d, "L.tif"), p(d, "R.tif"), p(d, "points.csv"));
+        let mut a = vec![
             "correlate",
             "--calibration",
-            &p(d, cal),
+            &cal_p,
             "--left",
-            &p(d, "L.tif"),
+            &l,
             "--right",
-            &p(d, "R.tif"),
+            &r,
             "--out",
-            &p(d, "points.csv"),
+            &o,
             "--step",
             "8",
             "--json",
-        ]);
+        ];
+        if let Some(tol) = lr {
+            a.extend(["--lr-check", tol]);
+        }
+        let (code, out, err) = run(&a);
         assert_eq!(code, 0, "{cal}: {err}");
         let v: serde_json::Value = serde_json::from_str(&out).unwrap();
         let matched = v["matched"].as_u64().unwrap();
         assert!(matched > 400, "{cal}: {out}");
+        let rejected = v["lr_rejected"].as_u64().unwrap();
+        match lr {
+            None => assert_eq!(rejected, 0, "{out}"),
+            Some(_) => assert!(rejected * 50 < matched, "{out}"),
+        }
         let opts = ReadOptions {
             keep_mm: None,
             need_pixels: true,
@@ -149,6 +160,10 @@ fn correlate_bad_input_exit_codes() {
         err.contains("small.tif") && err.contains("200 x 220"),
         "{err}"
     );
+    // A left-right check tolerance that is not a positive number: exit 2.
+    let (code, _, err) = args("cal.toml", "L.tif", &["--lr-check", "0"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("left-right"), "{err}");
     // A region outside the image: exit 1; malformed options: exit 2.
     let (code, _, err) = args("cal.toml", "L.tif", &["--roi", "250,10,400,100"]);
     assert_eq!(code, 1, "{err}");

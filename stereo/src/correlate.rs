@@ -45,6 +45,9 @@ pub struct CorrelateParams {
     /// A subset whose grey-level standard deviation is under this fraction of the image's
     /// has too little texture to match.
     pub min_texture: f64,
+    /// Left-right check: each match is matched back from the right image, and fails when
+    /// the two disagree by more than this, px. `None`: no check (it doubles the work).
+    pub lr_check_px: Option<f64>,
 }
 
 impl Default for CorrelateParams {
@@ -58,6 +61,7 @@ impl Default for CorrelateParams {
             convergence_px: 1e-3,
             seeds_per_side: 3,
             min_texture: 0.02,
+            lr_check_px: None,
         }
     }
 }
@@ -107,6 +111,8 @@ pub struct Correlation {
     pub lattice: [usize; 2],
     /// Lattice points outside the mask (not in `points`).
     pub masked: usize,
+    /// Matches the left-right check turned into failures (counted in `failed`).
+    pub lr_rejected: usize,
     pub matched: usize,
     pub failed: usize,
     /// Seeds that matched.
@@ -568,14 +574,57 @@ fn icgn(r: &Reference, right: &Spline, p0: Vec6, prm: &CorrelateParams) -> Optio
 struct Setup<'a> {
     pair: &'a StereoPair,
     left: &'a GrayImage,
+    right: &'a GrayImage,
     grad: Vec<[f32; 2]>,
     rspline: Spline,
+    back: Option<Back>,
     prm: CorrelateParams,
     xs: Vec<usize>,
     ys: Vec<usize>,
     /// Per lattice point, whether the mask selects it (all when there is no mask).
     selected: Vec<bool>,
     min_std: f64,
+}
+
+/// What matching from the right image back to the left needs.
+struct Back {
+    grad: Vec<[f32; 2]>,
+    lspline: Spline,
+}
+
+/// Whether the match `p` of the subset at (x, y) holds when matched back: the right
+/// subset at the nearest pixel to the match, solved against the left image from the
+/// inverse warp, must land where `p` says, within `tol` px.
+fn consistent_back(s: &Setup, back: &Back, x: f64, y: f64, p: &Vec6, tol: f64) -> bool {
+    let (q, r) = (x + p[0], y + p[3]);
+    let (qi, ri) = (q.round(), r.round());
+    let half = s.prm.subset_px / 2;
+    let (w, h) = (s.right.width as f64, s.right.height as f64);
+    if qi < half as f64 || ri < half as f64 || qi + half as f64 >= w || ri + half as f64 >= h {
+        return false;
+    }
+    let Some(rref) = Reference::new(s.right, &back.grad, qi as usize, ri as usize, half, 0.0)
+    else {
+        return false;
+    };
+    // Where the forward warp puts (qi, ri) in the left image, and its local inverse.
+    let a = nalgebra::Matrix2::new(1.0 + p[1], p[2], p[4], 1.0 + p[5]);
+    let Some(inv) = a.try_inverse() else {
+        return false;
+    };
+    let lx = nalgebra::Vector2::new(x, y) + inv * nalgebra::Vector2::new(qi - q, ri - r);
+    let p0 = Vec6::from([
+        lx.x - qi,
+        inv[(0, 0)] - 1.0,
+        inv[(0, 1)],
+        lx.y - ri,
+        inv[(1, 0)],
+        inv[(1, 1)] - 1.0,
+    ]);
+    icgn(&rref, &back.lspline, p0, &s.prm).is_some_and(|v| {
+        let (bx, by) = (qi + v.p[0], ri + v.p[3]);
+        v.zncc >= s.prm.min_zncc && ((bx - lx.x).powi(2) + (by - lx.y).powi(2)).sqrt() <= tol
+    })
 }
 
 fn image_std(img: &GrayImage) -> f64 {
@@ -617,6 +666,7 @@ pub fn correlate_masked(
         convergence_px,
         seeds_per_side: _,
         min_texture,
+        lr_check_px,
     } = *prm;
     if subset_px < 5 || subset_px % 2 == 0 || subset_px > 301 {
         return Err(StereoError::Usage(format!(
@@ -637,6 +687,11 @@ pub fn correlate_masked(
     }
     if !min_texture.is_finite() || min_texture < 0.0 {
         return Err(StereoError::Usage("min_texture must be >= 0".into()));
+    }
+    if lr_check_px.is_some_and(|t| !(t.is_finite() && t > 0.0)) {
+        return Err(StereoError::Usage(
+            "the left-right check tolerance must be a positive number of pixels".into(),
+        ));
     }
     if (left.width, left.height) != (right.width, right.height) {
         return Err(StereoError::Input(format!(
@@ -719,13 +774,19 @@ pub fn correlate_masked(
     }
     let (lspline, rspline) = rayon::join(|| Spline::new(left), || Spline::new(right));
     let grad = gradients(left, &lspline);
-    drop(lspline);
+    // The way back, only for the left-right check.
+    let back = lr_check_px.map(|_| Back {
+        grad: gradients(right, &rspline),
+        lspline,
+    });
     let setup = Setup {
         pair,
         left,
         grad,
         rspline,
+        back,
         prm: *prm,
+        right,
         xs,
         ys,
         selected,
@@ -885,17 +946,22 @@ fn run(s: &Setup) -> Correlation {
         candidates = spread(&open, (k * k).max(9));
     }
     let masked = nodes.iter().filter(|n| matches!(n, Node::Masked)).count();
-    let points: Vec<MatchPoint> = nodes
+    let (points, rejected): (Vec<MatchPoint>, Vec<bool>) = nodes
         .par_iter()
         .enumerate()
         .filter(|(_, node)| !matches!(node, Node::Masked))
         .map(|(id, node)| {
             let (x, y) = (s.xs[id % nx] as f64, s.ys[id / nx] as f64);
             let Node::Solved { p, zncc, sigma } = *node else {
-                return MatchPoint::failed(x, y);
+                return (MatchPoint::failed(x, y), false);
             };
+            if let (Some(back), Some(tol)) = (&s.back, s.prm.lr_check_px)
+                && !consistent_back(s, back, x, y, &p, tol)
+            {
+                return (MatchPoint::failed(x, y), true);
+            }
             let (q, r) = (x + p[0], y + p[3]);
-            match s.pair.triangulate(Point2::new(x, y), Point2::new(q, r)) {
+            let point = match s.pair.triangulate(Point2::new(x, y), Point2::new(q, r)) {
                 Some(t) if t.world_mm.iter().all(|v| v.is_finite()) => MatchPoint {
                     x,
                     y,
@@ -906,7 +972,8 @@ fn run(s: &Setup) -> Correlation {
                     zncc,
                 },
                 _ => MatchPoint::failed(x, y),
-            }
+            };
+            (point, false)
         })
         .collect();
     let mut sig: Vec<f64> = points
@@ -922,6 +989,7 @@ fn run(s: &Setup) -> Correlation {
         points,
         lattice: [nx, ny],
         masked,
+        lr_rejected: rejected.iter().filter(|&&r| r).count(),
         seeds: seeds_ok,
         median_sigma_px: sig.get(matched / 2).copied().unwrap_or(f64::NAN),
     }
@@ -1157,6 +1225,41 @@ mod tests {
             sol.zncc,
             sol.sigma
         );
+        // Matched back from the right image, the solution holds; moved 0.3 px it does not,
+        // at a tolerance either side of that.
+        let pair = crate::camera::StereoPair::looking_down(
+            11328.0,
+            [120, 100],
+            600.0,
+            676.0,
+            crate::camera::Distortion::default(),
+        );
+        let setup = Setup {
+            pair: &pair,
+            left: &left,
+            right: &right,
+            grad: Vec::new(),
+            back: None,
+            rspline: rsp.clone(),
+            prm: CorrelateParams {
+                subset_px: 21,
+                ..prm
+            },
+            xs: Vec::new(),
+            ys: Vec::new(),
+            selected: Vec::new(),
+            min_std: 0.0,
+        };
+        let back = Back {
+            grad: gradients(&right, &rsp),
+            lspline: lsp.clone(),
+        };
+        assert!(consistent_back(&setup, &back, 60.0, 50.0, &sol.p, 0.05));
+        let mut off = sol.p;
+        off[0] += 0.3;
+        assert!(!consistent_back(&setup, &back, 60.0, 50.0, &off, 0.2));
+        assert!(consistent_back(&setup, &back, 60.0, 50.0, &off, 0.4));
+
         // A flat subset has no texture to match.
         let flat = GrayImage::filled(120, 100, 7.0);
         let fg = gradients(&flat, &Spline::new(&flat));
