@@ -19,6 +19,7 @@ mod render_cmd;
 mod report_cmd;
 #[cfg(unix)]
 mod runtime_dir;
+mod serve_cmd;
 mod stats_cmd;
 mod uncertainty_cmd;
 mod verify_cmd;
@@ -67,6 +68,9 @@ enum Command {
     /// Follow a running build: take each layer when its files are complete, analyse it,
     /// refresh renders and report, and print events as JSON lines
     Watch(watch::WatchArgs),
+    /// A browser viewer of a store: orbit, thresholds, layers, maps, anomalies, rendered
+    /// live by the engine, refreshed as the store grows
+    Serve(serve_cmd::ServeArgs),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -209,7 +213,11 @@ impl Command {
     fn may_use_gpu(&self) -> bool {
         matches!(
             self,
-            Command::Render(_) | Command::Report(_) | Command::Demo(_) | Command::Watch(_)
+            Command::Render(_)
+                | Command::Report(_)
+                | Command::Demo(_)
+                | Command::Watch(_)
+                | Command::Serve(_)
         )
     }
 }
@@ -238,6 +246,7 @@ fn main() -> ExitCode {
         Command::Uncertainty(a) => uncertainty_cmd::run_uncertainty(a),
         Command::Verify(a) => verify_cmd::run_verify(a),
         Command::Watch(a) => watch::run_watch(a),
+        Command::Serve(a) => serve_cmd::run_serve(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,11 +6,9 @@ use std::time::Instant;
 
 use clap::ValueEnum;
 use serde_json::json;
-use stereoct_engine::figures::colormap::Colormap;
-use stereoct_engine::render::scene::{CameraSpec, Projection, Skipping};
+use stereoct_engine::render::scene::{Projection, Skipping};
 use stereoct_engine::render::tf::Mode;
-use stereoct_engine::render::{self, Backend, FrameInfo, Marcher, Preset, RenderSpec};
-use stereoct_ingest::Manifest;
+use stereoct_engine::render::{self, Backend, Marcher, Preset, RenderSpec, query};
 use stereoct_ingest::store::Store;
 
 use crate::ingest_cmd::LayerRange;
@@ -52,44 +50,8 @@ enum ProjectionArg {
     Perspective,
 }
 
-pub fn parse_size(s: &str) -> Result<[u32; 2], String> {
-    let (w, h) = s
-        .split_once(['x', 'X'])
-        .ok_or_else(|| format!("expected WxH, got \"{s}\""))?;
-    let n = |t: &str| {
-        t.trim()
-            .parse::<u32>()
-            .map_err(|_| format!("expected WxH, got \"{s}\""))
-    };
-    Ok([n(w)?, n(h)?])
-}
-
-fn parse_pair(s: &str) -> Result<[f64; 2], String> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|t| t.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| format!("expected LO,HI, got \"{s}\""))?;
-    match v.as_slice() {
-        [a, b] if a < b => Ok([*a, *b]),
-        [_, _] => Err(format!("LO must be below HI in \"{s}\"")),
-        _ => Err(format!("expected LO,HI, got \"{s}\"")),
-    }
-}
-
-fn parse_box(s: &str) -> Result<[f64; 4], String> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|t| t.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| format!("expected X0,X1,Y0,Y1 in mm, got \"{s}\""))?;
-    match v.as_slice() {
-        [a, b, c, d] if a < b && c < d => Ok([*a, *b, *c, *d]),
-        _ => Err(format!(
-            "expected X0,X1,Y0,Y1 in mm with X0 < X1 and Y0 < Y1, got \"{s}\""
-        )),
-    }
-}
+pub use stereoct_engine::render::query::parse_size;
+use stereoct_engine::render::query::{Overrides, parse_box, parse_pair};
 
 #[derive(clap::Args, Debug)]
 pub struct RenderArgs {
@@ -104,6 +66,9 @@ pub struct RenderArgs {
     /// A TOML render spec (see samples/); flags override its fields
     #[arg(long)]
     spec: Option<PathBuf>,
+    /// The view of a `stereoct serve` page (or /api/render.png) URL; flags override it
+    #[arg(long, value_name = "URL")]
+    from_url: Option<String>,
     /// raw, enhanced, geometry, overlay, thickness (figures 4.7-4.12)
     #[arg(long)]
     preset: Option<String>,
@@ -170,137 +135,59 @@ fn usage(e: impl std::fmt::Display) -> Failure {
     Failure::Usage(e.to_string())
 }
 
-/// The spec: preset or spec file first, then the flags.
+/// The spec: the URL's view (with --from-url), the preset or spec file, then the flags.
 fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
-    let preset = match &a.preset {
-        Some(p) => Some(Preset::parse(p).ok_or_else(|| {
-            usage(format!(
-                "unknown preset \"{p}\"; presets: raw, enhanced, geometry, overlay, thickness"
-            ))
-        })?),
-        None => None,
-    };
-    let mut spec = match &a.spec {
+    let file = match &a.spec {
         Some(path) => {
             let text = std::fs::read_to_string(path)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-            let mut s = RenderSpec::from_toml(&text, path)?;
-            if let Some(p) = preset {
-                // A preset flag replaces the file's look but keeps its channel and framing.
-                let keep = s.clone();
-                s = RenderSpec {
-                    channel: keep.channel,
-                    size: keep.size,
-                    view: keep.view,
-                    camera: keep.camera,
-                    layers: keep.layers,
-                    crop_mm: keep.crop_mm,
-                    ..p.spec()
-                };
-            }
-            s
+            Some(RenderSpec::from_toml(&text, path)?)
         }
-        None => preset.map_or_else(|| Preset::Enhanced.spec(), Preset::spec),
+        None => None,
     };
-    if let Some(c) = &a.channel {
-        spec.channel = c.clone();
-    }
-    spec.channel()?;
-    if let Some(s) = a.size {
-        spec.size = s;
-    }
-    if let Some(v) = &a.view {
-        spec.view = Some(v.clone());
-    }
-    spec.camera = render::camera_of(&spec)?;
-    if let Some(v) = a.azimuth {
-        spec.camera.azimuth_deg = v;
-    }
-    if let Some(v) = a.elevation {
-        spec.camera.elevation_deg = v;
-    }
-    // The view stays named only while the camera still looks from it.
-    spec.view = spec.view.take().filter(|v| {
-        CameraSpec::view(v).is_some_and(|n| {
-            (n.azimuth_deg, n.elevation_deg) == (spec.camera.azimuth_deg, spec.camera.elevation_deg)
-        })
-    });
-    if let Some(z) = a.zoom {
-        spec.camera.zoom = z;
-    }
-    if let Some(p) = a.projection {
-        spec.camera.projection = match p {
+    let url = match &a.from_url {
+        Some(u) => Overrides::from_url(u).map_err(|e| usage(format!("--from-url: {e}")))?,
+        None => Overrides::default(),
+    };
+    let flags = Overrides {
+        preset: match &a.preset {
+            Some(p) => Some(query::parse_preset(p).map_err(usage)?),
+            None => None,
+        },
+        channel: a.channel.clone(),
+        size: a.size,
+        view: a.view.clone(),
+        azimuth_deg: a.azimuth,
+        elevation_deg: a.elevation,
+        zoom: a.zoom,
+        projection: a.projection.map(|p| match p {
             ProjectionArg::Orthographic => Projection::Orthographic,
             ProjectionArg::Perspective => Projection::Perspective,
-        };
-    }
-    if let Some(r) = a.layers {
-        spec.layers = Some([r.0, r.1]);
-    }
-    if let Some(t) = a.threshold_um {
-        let center = spec.transfer.hidden_band_um.map_or(
-            if spec.channel == "thickness" {
-                60.0
-            } else {
-                0.0
-            },
-            |b| b[0],
-        );
-        spec.transfer.hidden_band_um = (t != 0.0).then_some([center, t]);
-    }
-    if let Some(r) = a.range_um {
-        spec.transfer.range_um = r;
-    }
-    if let Some(c) = &a.colormap {
-        spec.transfer.colormap = Colormap::parse(c).ok_or_else(|| {
-            usage(format!(
-                "unknown colormap \"{c}\"; colormaps: coolwarm, viridis, grayscale, jet"
-            ))
-        })?;
-    }
-    if let Some(g) = a.geometry {
-        spec.geometry.overlay = matches!(g, OnOff::On);
-    }
-    if let Some(b) = a.backend {
-        spec.backend = b.backend();
-    }
-    if let Some(m) = a.mode {
-        spec.transfer.mode = match m {
+        }),
+        layers: a.layers.map(|r| [r.0, r.1]),
+        threshold_um: a.threshold_um,
+        range_um: a.range_um,
+        colormap: match &a.colormap {
+            Some(c) => Some(query::parse_colormap(c).map_err(usage)?),
+            None => None,
+        },
+        geometry: a.geometry.map(|g| matches!(g, OnOff::On)),
+        backend: a.backend.map(BackendArg::backend),
+        mode: a.mode.map(|m| match m {
             ModeArg::Composite => Mode::Composite,
             ModeArg::Mip => Mode::Mip,
             ModeArg::Minip => Mode::Minip,
-        };
-    }
-    if let Some(k) = a.z_exaggeration {
-        spec.z_exaggeration = k;
-    }
-    if let Some(c) = a.crop_mm {
-        spec.crop_mm = Some(c);
-    }
-    if let Some(t) = &a.title {
-        spec.title = Some(t.clone());
-    }
-    if a.no_annotate {
-        spec.annotate = false;
-    }
-    spec.validate()?;
-    Ok(spec)
+        }),
+        z_exaggeration: a.z_exaggeration,
+        crop_mm: a.crop_mm,
+        clip_plane: None,
+        title: a.title.clone(),
+        annotate: a.no_annotate.then_some(false),
+    };
+    Ok(flags.over(url).spec(file)?)
 }
 
-/// Build name and the top layer's spread direction, from the manifest the store keeps.
-pub fn frame_info(store: &Store, last_layer: u32) -> FrameInfo {
-    let manifest: Option<Manifest> = serde_json::from_value(store.header().manifest.clone()).ok();
-    FrameInfo {
-        build_name: manifest
-            .as_ref()
-            .map(|m| m.name.clone())
-            .unwrap_or_default(),
-        spread: manifest.map(|m| {
-            let d = m.spread_dir(last_layer);
-            (d.vector(), d.label().to_string())
-        }),
-    }
-}
+pub use stereoct_engine::render::frame_info;
 
 fn render_err(e: render::RenderError) -> Failure {
     match e {
@@ -537,16 +424,6 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn flag_parsers() {
-        assert_eq!(parse_size("1024x768").unwrap(), [1024, 768]);
-        assert!(parse_size("1024").is_err());
-        assert_eq!(parse_pair("-30,30").unwrap(), [-30.0, 30.0]);
-        assert!(parse_pair("30,-30").is_err());
-        assert_eq!(parse_box("0,10,5,6").unwrap(), [0.0, 10.0, 5.0, 6.0]);
-        assert!(parse_box("0,10,5").is_err());
-    }
 
     #[test]
     fn benchmark_cases_run_round_robin() {

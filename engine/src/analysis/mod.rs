@@ -2,4 +2,5 @@
 //! and the anomaly detectors. Reads the store layer by layer; draws nothing itself.
 
 pub mod detect;
+pub mod info;
 pub mod stats;

@@ -29,6 +29,24 @@ pub fn write_rgba(path: &Path, width: u32, height: u32, rgba: &[u8]) -> Result<(
     written
 }
 
+/// Encodes straight RGBA8 pixels as PNG bytes (what an HTTP response carries).
+pub fn encode_rgba(width: u32, height: u32, rgba: &[u8]) -> Result<Vec<u8>, String> {
+    if rgba.len() != width as usize * height as usize * 4 {
+        return Err("image buffer has the wrong size".into());
+    }
+    let mut out = std::io::Cursor::new(Vec::new());
+    image::write_buffer_with_format(
+        &mut out,
+        rgba,
+        width,
+        height,
+        image::ExtendedColorType::Rgba8,
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| e.to_string())?;
+    Ok(out.into_inner())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -3,6 +3,7 @@
 
 pub mod cpu;
 pub mod gpu;
+pub mod query;
 pub mod scene;
 pub mod tf;
 pub mod volume;
@@ -606,6 +607,22 @@ pub struct FrameInfo {
     pub spread: Option<([f64; 2], String)>,
 }
 
+/// Build name and the top layer's spread direction, from the manifest the store keeps.
+pub fn frame_info(store: &Store, last_layer: u32) -> FrameInfo {
+    let manifest: Option<stereoct_ingest::Manifest> =
+        serde_json::from_value(store.header().manifest.clone()).ok();
+    FrameInfo {
+        build_name: manifest
+            .as_ref()
+            .map(|m| m.name.clone())
+            .unwrap_or_default(),
+        spread: manifest.map(|m| {
+            let d = m.spread_dir(last_layer);
+            (d.vector(), d.label().to_string())
+        }),
+    }
+}
+
 /// The title and subtitle of a frame of `volume` under `spec`.
 pub fn frame_titles(volume: &Volume, spec: &RenderSpec, info: &FrameInfo) -> (String, String) {
     let tf = &spec.transfer;
@@ -721,7 +738,8 @@ pub fn render_store(
     finish(marcher, &volume, spec, &prepared, info)
 }
 
-fn finish(
+/// Marches and annotates a prepared volume (a viewer keeps one resident and swaps its scene).
+pub fn finish(
     marcher: &Marcher,
     volume: &Volume,
     spec: &RenderSpec,

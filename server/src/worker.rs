@@ -1,0 +1,199 @@
+//! The render thread: owns the backend (a GPU context is opened once) and keeps the last
+//! volume resident, so a request that changes only the camera or the transfer function
+//! rebuilds the scene and marches, without reading or uploading the volume again.
+
+use std::collections::HashMap;
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use stereoct_engine::figures::png;
+use stereoct_engine::render::volume::Volume;
+use stereoct_engine::render::{self, Marcher, Prepared, RenderError, RenderSpec};
+use tokio::sync::oneshot;
+
+use crate::Snapshot;
+
+/// Why a render did not give an image.
+#[derive(Debug)]
+pub enum Refusal {
+    /// The queue is full: try again later (503).
+    Busy,
+    /// A newer request of the same client came before this one started (409).
+    Superseded,
+    /// The spec cannot be rendered from this store (400).
+    Spec(String),
+    /// The backend failed (500).
+    Failed(String),
+}
+
+pub struct Rendered {
+    pub png: Vec<u8>,
+    pub render_ms: f64,
+}
+
+struct Job {
+    snapshot: Arc<Snapshot>,
+    spec: RenderSpec,
+    /// The client and the number of this request among its requests.
+    client: Option<(String, u64)>,
+    reply: oneshot::Sender<Result<Rendered, Refusal>>,
+}
+
+/// Clients remembered for superseding at most; beyond, the oldest are forgotten.
+const MAX_CLIENTS: usize = 4096;
+
+/// The sending side: handlers put jobs in, the render thread takes them out.
+pub struct Queue {
+    jobs: SyncSender<Job>,
+    /// Each client's newest request number.
+    latest: Arc<Mutex<HashMap<String, u64>>>,
+}
+
+impl Queue {
+    /// Queues a render; the answer comes on the returned receiver.
+    pub fn submit(
+        &self,
+        snapshot: Arc<Snapshot>,
+        spec: RenderSpec,
+        client: Option<String>,
+    ) -> Result<oneshot::Receiver<Result<Rendered, Refusal>>, Refusal> {
+        let client = client.map(|id| {
+            let mut latest = self.latest.lock().unwrap_or_else(|e| e.into_inner());
+            if latest.len() >= MAX_CLIENTS && !latest.contains_key(&id) {
+                latest.clear();
+            }
+            let n = latest.entry(id.clone()).or_insert(0);
+            *n += 1;
+            (id, *n)
+        });
+        let (reply, rx) = oneshot::channel();
+        let job = Job {
+            snapshot,
+            spec,
+            client,
+            reply,
+        };
+        match self.jobs.try_send(job) {
+            Ok(()) => Ok(rx),
+            Err(TrySendError::Full(_)) => Err(Refusal::Busy),
+            Err(TrySendError::Disconnected(_)) => {
+                Err(Refusal::Failed("the render thread has stopped".into()))
+            }
+        }
+    }
+}
+
+/// Starts the render thread with room for `queue` waiting jobs.
+pub fn start(marcher: Marcher, queue: usize) -> Queue {
+    let (jobs, rx) = sync_channel(queue.max(1));
+    let latest = Arc::new(Mutex::new(HashMap::new()));
+    let l2 = latest.clone();
+    std::thread::Builder::new()
+        .name("render".into())
+        .spawn(move || run(&marcher, &rx, &l2))
+        .map_or_else(
+            |e| eprintln!("error: cannot start the render thread: {e}"),
+            drop,
+        );
+    Queue { jobs, latest }
+}
+
+/// What decides whether a resident volume serves a spec: everything [`render::load`] and
+/// the quantiser read.
+#[derive(Debug, Clone, PartialEq)]
+struct VolumeKey {
+    generation: u64,
+    channel: String,
+    layers: Option<[u32; 2]>,
+    crop_mm: Option<[f64; 4]>,
+    geometry: bool,
+    quant_range_um: Option<[f64; 2]>,
+}
+
+impl VolumeKey {
+    fn of(generation: u64, spec: &RenderSpec) -> VolumeKey {
+        VolumeKey {
+            generation,
+            channel: spec.channel.clone(),
+            layers: spec.layers,
+            crop_mm: spec.crop_mm,
+            geometry: spec.geometry.overlay,
+            quant_range_um: spec.quant_range_um,
+        }
+    }
+}
+
+struct Resident {
+    key: VolumeKey,
+    volume: Volume,
+    prepared: Prepared,
+}
+
+fn run(marcher: &Marcher, rx: &Receiver<Job>, latest: &Mutex<HashMap<String, u64>>) {
+    let mut resident: Option<Resident> = None;
+    while let Ok(job) = rx.recv() {
+        if let Some((id, n)) = &job.client {
+            let newest = latest
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .get(id)
+                .copied();
+            if newest.is_some_and(|m| m > *n) {
+                let _ = job.reply.send(Err(Refusal::Superseded));
+                continue;
+            }
+        }
+        let t0 = Instant::now();
+        let out = render_one(marcher, &mut resident, &job).map(|png| Rendered {
+            png,
+            render_ms: t0.elapsed().as_secs_f64() * 1000.0,
+        });
+        // The client may have gone; its image is then simply dropped.
+        let _ = job.reply.send(out);
+    }
+}
+
+fn render_one(
+    marcher: &Marcher,
+    resident: &mut Option<Resident>,
+    job: &Job,
+) -> Result<Vec<u8>, Refusal> {
+    let store = &job.snapshot.store;
+    let spec = &job.spec;
+    let key = VolumeKey::of(job.snapshot.generation, spec);
+    let refusal = |e: RenderError| match e {
+        RenderError::Usage(m) => Refusal::Spec(m),
+        other => Refusal::Failed(other.to_string()),
+    };
+    let r = match resident.take() {
+        Some(mut r) if r.key == key => {
+            let camera = render::camera_of(spec).map_err(refusal)?;
+            r.prepared.scene = render::scene_for(
+                &r.volume,
+                &r.prepared.packed,
+                r.prepared.quant,
+                spec,
+                camera,
+            );
+            r
+        }
+        _ => {
+            // The old volume goes before the new one is read: two need not fit at once.
+            let (volume, prepared) = render::load(store, spec).map_err(refusal)?;
+            Resident {
+                key,
+                volume,
+                prepared,
+            }
+        }
+    };
+    let last = spec
+        .layers
+        .map_or_else(|| store.layers().last().copied().unwrap_or(1), |l| l[1]);
+    let info = render::frame_info(store, last);
+    let frame = render::finish(marcher, &r.volume, spec, &r.prepared, &info);
+    *resident = Some(r);
+    let frame = frame.map_err(refusal)?;
+    png::encode_rgba(frame.width, frame.height, &frame.rgba).map_err(Refusal::Failed)
+}

@@ -1,0 +1,779 @@
+//! `stereoct serve` against a real HTTP client on 127.0.0.1: status codes, PNG sizes,
+//! errors, the token, limits, the event stream while another process appends, the page in
+//! headless Chromium, and a bounded load benchmark (ignored; run on request).
+#![allow(clippy::unwrap_used)]
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use stereoct_ingest::pipeline::{IngestOptions, ingest};
+use stereoct_ingest::synth::{self, SynthParams};
+
+mod common;
+use common::{bin, run};
+
+/// A synthetic build of 6 layers and its store with the first `layers` of them.
+fn make_store(dir: &Path, layers: u32) -> PathBuf {
+    let params = SynthParams {
+        layers: 6,
+        seed: 1,
+        ..SynthParams::default()
+    };
+    synth::synth(&dir.join("build"), &params, &|| {}).unwrap();
+    let mut opts = IngestOptions::new(dir.join("s.zarr"));
+    opts.force = true;
+    opts.layers = Some((1, layers));
+    ingest(&dir.join("build"), &opts, &|| {}).unwrap();
+    dir.join("s.zarr")
+}
+
+/// One store shared by the tests that only read.
+fn sample() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("stereoct-serve-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        make_store(&dir, 6)
+    })
+}
+
+/// A running `stereoct serve`, killed when dropped.
+struct Server {
+    child: Child,
+    addr: SocketAddr,
+    /// The address line printed on start.
+    line: String,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn serve(store: &Path, extra: &[&str]) -> Server {
+    let mut child = bin()
+        .arg("serve")
+        .arg(store)
+        .args(["--port", "0", "--backend", "cpu"])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let url = line
+        .split_whitespace()
+        .find(|w| w.starts_with("http://"))
+        .unwrap_or_else(|| panic!("no address in {line:?}"));
+    let hostport = url
+        .trim_start_matches("http://")
+        .split('/')
+        .next()
+        .unwrap()
+        .replace("0.0.0.0", "127.0.0.1");
+    Server {
+        child,
+        addr: hostport.parse().unwrap(),
+        line,
+    }
+}
+
+struct Resp {
+    status: u16,
+    headers: Vec<(String, String)>,
+    body: Vec<u8>,
+}
+
+impl Resp {
+    fn header(&self, name: &str) -> Option<&str> {
+        self.headers
+            .iter()
+            .find(|(k, _)| k.eq_ignore_ascii_case(name))
+            .map(|(_, v)| v.as_str())
+    }
+    fn json(&self) -> serde_json::Value {
+        serde_json::from_slice(&self.body)
+            .unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&self.body)))
+    }
+    fn png_size(&self) -> (u32, u32) {
+        assert_eq!(self.header("content-type"), Some("image/png"));
+        let img = image::load_from_memory(&self.body).unwrap();
+        (img.width(), img.height())
+    }
+}
+
+/// Undoes chunked transfer coding.
+fn dechunk(mut b: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    loop {
+        let Some(eol) = b.windows(2).position(|w| w == b"\r\n") else {
+            return out;
+        };
+        let n = usize::from_str_radix(std::str::from_utf8(&b[..eol]).unwrap().trim(), 16).unwrap();
+        if n == 0 {
+            return out;
+        }
+        out.extend_from_slice(&b[eol + 2..eol + 2 + n]);
+        b = &b[eol + 4 + n..];
+    }
+}
+
+/// A plain HTTP/1.1 request; the connection closes after the answer.
+fn request(addr: SocketAddr, target: &str, headers: &[(&str, &str)]) -> Resp {
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(120))).unwrap();
+    let mut req = format!("GET {target} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n");
+    for (k, v) in headers {
+        req.push_str(&format!("{k}: {v}\r\n"));
+    }
+    req.push_str("\r\n");
+    s.write_all(req.as_bytes()).unwrap();
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw).unwrap();
+    let split = raw
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("no end of headers");
+    let head = String::from_utf8_lossy(&raw[..split]).into_owned();
+    let mut lines = head.lines();
+    let status = lines.next().unwrap().split_whitespace().nth(1).unwrap();
+    let headers: Vec<(String, String)> = lines
+        .filter_map(|l| l.split_once(':'))
+        .map(|(k, v)| (k.trim().to_string(), v.trim().to_string()))
+        .collect();
+    let mut body = raw[split + 4..].to_vec();
+    if headers
+        .iter()
+        .any(|(k, v)| k.eq_ignore_ascii_case("transfer-encoding") && v.contains("chunked"))
+    {
+        body = dechunk(&body);
+    }
+    Resp {
+        status: status.parse().unwrap(),
+        headers,
+        body,
+    }
+}
+
+fn get(addr: SocketAddr, target: &str) -> Resp {
+    request(addr, target, &[])
+}
+
+fn error_of(r: &Resp, status: u16) -> String {
+    assert_eq!(r.status, status, "{}", String::from_utf8_lossy(&r.body));
+    let v = r.json();
+    assert_eq!(v["status"], status);
+    v["error"].as_str().unwrap().to_string()
+}
+
+#[test]
+fn api_answers_with_pngs_json_and_reasons() {
+    let store = sample();
+    let s = serve(store, &["--max-size", "800x600"]);
+    assert!(s.line.contains("cpu reference"), "{}", s.line);
+
+    let page = get(s.addr, "/");
+    assert_eq!(page.status, 200);
+    assert!(
+        page.header("content-type")
+            .unwrap()
+            .starts_with("text/html")
+    );
+    assert!(String::from_utf8_lossy(&page.body).contains("/api/render.png"));
+
+    // /api/info is `stereoct info --json`, plus what the server says about itself.
+    let mut info = get(s.addr, "/api/info").json();
+    assert_eq!(info["server"]["max_size"], serde_json::json!([800, 600]));
+    info.as_object_mut().unwrap().remove("server");
+    let (code, out, err) = run(&["info", store.to_str().unwrap(), "--json"]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(
+        info,
+        serde_json::from_str::<serde_json::Value>(&out).unwrap()
+    );
+
+    let a = get(
+        s.addr,
+        "/api/render.png?size=320x240&azimuth=-60&preset=enhanced",
+    );
+    assert_eq!(a.status, 200);
+    assert_eq!(a.png_size(), (320, 240));
+    assert_eq!(a.header("x-cache"), Some("miss"));
+    let b = get(
+        s.addr,
+        "/api/render.png?size=320x240&azimuth=30&preset=enhanced",
+    );
+    assert_eq!(b.png_size(), (320, 240));
+    assert_ne!(a.body, b.body, "two azimuths gave the same image");
+    // The same request again comes from the cache, byte for byte.
+    let a2 = get(
+        s.addr,
+        "/api/render.png?size=320x240&azimuth=-60&preset=enhanced",
+    );
+    assert_eq!(a2.header("x-cache"), Some("hit"));
+    assert_eq!(a.body, a2.body);
+    // The same view through the key order and encoding a browser may choose.
+    let a3 = get(
+        s.addr,
+        "/api/render.png?preset=enhanced&azimuth=%2D60&size=320x240",
+    );
+    assert_eq!(a.body, a3.body);
+    // Another channel and a layer range are other images, still the asked size.
+    let t = get(
+        s.addr,
+        "/api/render.png?size=200x150&preset=thickness&layers=2..4&range_um=-50,150&mode=mip",
+    );
+    assert_eq!(t.png_size(), (200, 150));
+    // Exactly the largest size is fine.
+    assert_eq!(
+        get(s.addr, "/api/render.png?size=800x600&annotate=off").png_size(),
+        (800, 600)
+    );
+
+    // Bad values and keys: 400 with the reason.
+    for (target, needle) in [
+        ("/api/render.png?azimuth=abc", "azimuth: expected a number"),
+        ("/api/render.png?bogus=1", "unknown key \"bogus\""),
+        ("/api/render.png?elevation=91", "elevation"),
+        ("/api/render.png?size=801x600", "--max-size 800x600"),
+        ("/api/render.png?size=8x8", "16-8192"),
+        ("/api/render.png?channel=nope", "unknown channel"),
+        ("/api/render.png?layers=5..2", "empty layer range"),
+        (
+            "/api/render.png?size=64x64&layers=5..9",
+            "layer 7 is not in the store",
+        ),
+        ("/api/render.png?zoom=1&zoom=2", "twice"),
+        ("/api/map.png?layer=2&channel=geometry", "unknown channel"),
+        ("/api/map.png?layer=two", "layer: expected a number"),
+        ("/api/map.png?layer=2&width=100", "width 100"),
+        ("/api/value?layer=2&x_mm=1", "y_mm is required"),
+        ("/api/value?layer=2&x_mm=-50&y_mm=1", "outside the grid"),
+        ("/api/value?layer=2&x_mm=inf&y_mm=1", "finite"),
+        ("/api/info?x=1", "unknown key \"x\""),
+    ] {
+        let m = error_of(&get(s.addr, target), 400);
+        assert!(m.contains(needle), "{target}: {m}");
+    }
+    // Unknown layers, paths and every traversal: 404, and no file is ever read.
+    let m = error_of(&get(s.addr, "/api/map.png?layer=99"), 404);
+    assert!(m.contains("layer 99 is not in the store"), "{m}");
+    for target in [
+        "/api/nothing",
+        "/index.html",
+        "/../../../../etc/passwd",
+        "/api/../../Cargo.toml",
+        "/%2e%2e/%2e%2e/etc/passwd",
+        "/api/render.png/../../s.zarr/zarr.json",
+        "/s.zarr/zarr.json",
+    ] {
+        let r = get(s.addr, target);
+        error_of(&r, 404);
+        assert!(!String::from_utf8_lossy(&r.body).contains("root:"));
+    }
+
+    // Maps and hover values of a layer.
+    let m = get(s.addr, "/api/map.png?layer=3&channel=thickness&width=400");
+    assert_eq!(m.status, 200);
+    let (mw, _) = m.png_size();
+    // The same figure as `stereoct maps` draws.
+    let dir = tempfile::tempdir().unwrap();
+    let (code, _, err) = run(&[
+        "maps",
+        store.to_str().unwrap(),
+        "--layer",
+        "3",
+        "--channel",
+        "thickness",
+        "--width",
+        "400",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let cli = image::open(dir.path().join("layer-0003-thickness.png"))
+        .unwrap()
+        .to_rgba8();
+    assert!(cli == image::load_from_memory(&m.body).unwrap().to_rgba8());
+    let plot: Vec<f64> = m
+        .header("x-map-plot-px")
+        .unwrap()
+        .split(',')
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert!(
+        plot[0] > 0.0 && plot[2] < mw as f64 && plot[1] < plot[3],
+        "{plot:?}"
+    );
+    let v = get(s.addr, "/api/value?layer=3&x_mm=20&y_mm=20").json();
+    let node = v["node_mm"].as_array().unwrap();
+    assert!((node[0].as_f64().unwrap() - 20.0).abs() <= 0.121, "{v}");
+    for c in [
+        "unfused",
+        "fused",
+        "thickness",
+        "densification",
+        "fused_thickness",
+        "height",
+    ] {
+        assert!(v["values_um"].get(c).is_some(), "{c} missing: {v}");
+    }
+    // The value is the stored one: the same node read from the store directly.
+    let st = stereoct_ingest::store::Store::open(store).unwrap();
+    let map = st
+        .read_map(stereoct_ingest::store::Channel::Thickness, 3)
+        .unwrap();
+    let [i, j] = [
+        v["node"][0].as_u64().unwrap(),
+        v["node"][1].as_u64().unwrap(),
+    ];
+    let want = map.get(i as usize, j as usize);
+    if want.is_finite() {
+        let got = v["values_um"]["thickness"].as_f64().unwrap();
+        assert!(
+            (got - f64::from(want) * 1000.0).abs() < 1e-3,
+            "{got} vs {want}"
+        );
+    }
+
+    let stats = get(s.addr, "/api/stats").json();
+    let (code, out, _) = run(&["stats", store.to_str().unwrap(), "--json"]);
+    assert_eq!(code, 0);
+    assert_eq!(
+        stats,
+        serde_json::from_str::<serde_json::Value>(&out).unwrap()
+    );
+    let an = get(s.addr, "/api/anomalies").json();
+    assert_eq!(an["layers"], serde_json::json!([1, 2, 3, 4, 5, 6]));
+    assert!(an["anomalies"].is_array());
+
+    // A query longer than the limit: 414 before anything parses it.
+    let long = format!("/api/render.png?title={}", "a".repeat(5000));
+    error_of(&get(s.addr, &long), 414);
+}
+
+#[test]
+fn render_from_url_reproduces_the_servers_image() {
+    let store = sample();
+    let s = serve(store, &[]);
+    let q = "size=256x192&azimuth=-20&elevation=50&zoom=1.3&preset=overlay&threshold_um=20";
+    let served = get(s.addr, &format!("/api/render.png?{q}"));
+    assert_eq!(served.status, 200);
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("v.png");
+    // The page's own URL, page keys and all.
+    let url = format!("http://{}/?{q}&layer=3", s.addr);
+    let (code, _, err) = run(&[
+        "render",
+        store.to_str().unwrap(),
+        "--from-url",
+        &url,
+        "--backend",
+        "cpu",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let a = image::load_from_memory(&served.body).unwrap().to_rgba8();
+    let b = image::open(&out).unwrap().to_rgba8();
+    assert_eq!(a.dimensions(), (256, 192));
+    assert!(a == b, "render --from-url differs from the served image");
+    // A bad URL is a usage error naming the flag.
+    let (code, _, err) = run(&[
+        "render",
+        store.to_str().unwrap(),
+        "--from-url",
+        "http://x/?azimuth=north",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("--from-url") && err.contains("azimuth"),
+        "{err}"
+    );
+}
+
+#[test]
+fn another_address_needs_the_token_and_every_request_checks_it() {
+    let store = sample();
+    let (code, _, err) = run(&["serve", store.to_str().unwrap(), "--bind", "0.0.0.0"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--token"), "{err}");
+    let (code, _, err) = run(&[
+        "serve",
+        store.to_str().unwrap(),
+        "--bind",
+        "0.0.0.0",
+        "--token",
+        "short",
+    ]);
+    assert_eq!(code, 2, "{err}");
+
+    let token = "s3cret-token-42";
+    let s = serve(store, &["--bind", "0.0.0.0", "--token", token]);
+    assert!(s.line.contains(&format!("?token={token}")), "{}", s.line);
+    for target in [
+        "/",
+        "/api/info",
+        "/api/render.png?size=64x64",
+        "/api/events",
+    ] {
+        error_of(&get(s.addr, target), 401);
+        error_of(
+            &request(s.addr, target, &[("X-Stereoct-Token", "s3cret-token-43")]),
+            401,
+        );
+    }
+    let ok = request(s.addr, "/api/info", &[("X-Stereoct-Token", token)]);
+    assert_eq!(ok.status, 200);
+    let ok = request(
+        s.addr,
+        "/api/render.png?size=64x64",
+        &[("Authorization", &format!("Bearer {token}"))],
+    );
+    assert_eq!(ok.png_size(), (64, 64));
+    // The one-time URL sets the cookie and sends the browser on without the token.
+    let r = get(s.addr, &format!("/?azimuth=10&token={token}"));
+    assert_eq!(r.status, 303);
+    assert_eq!(r.header("location"), Some("/?azimuth=10"));
+    let cookie = r.header("set-cookie").unwrap();
+    assert!(cookie.contains("HttpOnly"), "{cookie}");
+    let pair = cookie.split(';').next().unwrap();
+    assert_eq!(
+        request(s.addr, "/api/info", &[("Cookie", pair)]).status,
+        200
+    );
+    error_of(&get(s.addr, "/?token=wrong-token-000"), 401);
+}
+
+#[test]
+fn a_full_queue_answers_503_and_newer_requests_supersede_queued_ones() {
+    let store = sample();
+    let s = serve(store, &["--queue", "1"]);
+    let addr = s.addr;
+    // Different views, so none is served from the cache.
+    let codes: Vec<u16> = std::thread::scope(|sc| {
+        let hs: Vec<_> = (0..8)
+            .map(|k| {
+                sc.spawn(move || {
+                    get(addr, &format!("/api/render.png?size=1024x768&azimuth={k}")).status
+                })
+            })
+            .collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert!(codes.contains(&200), "{codes:?}");
+    assert!(codes.contains(&503), "{codes:?}");
+    assert!(codes.iter().all(|c| [200, 503].contains(c)), "{codes:?}");
+
+    // One client: a long render runs, two more wait; the older of them is superseded.
+    let s = serve(store, &[]);
+    let addr = s.addr;
+    let client = [("X-Stereoct-Client", "viewer-1")];
+    let codes: Vec<u16> = std::thread::scope(|sc| {
+        let first = sc.spawn(move || {
+            request(addr, "/api/render.png?size=1600x1200&azimuth=1", &client).status
+        });
+        std::thread::sleep(Duration::from_millis(150));
+        let second =
+            sc.spawn(move || request(addr, "/api/render.png?size=64x64&azimuth=2", &client).status);
+        std::thread::sleep(Duration::from_millis(50));
+        let third =
+            sc.spawn(move || request(addr, "/api/render.png?size=64x64&azimuth=3", &client).status);
+        [first, second, third]
+            .into_iter()
+            .map(|h| h.join().unwrap())
+            .collect()
+    });
+    assert_eq!(codes, [200, 409, 200]);
+}
+
+#[test]
+fn an_append_in_another_process_sends_a_layer_event() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = make_store(dir.path(), 4);
+    let s = serve(&store, &[]);
+    let mut sock = TcpStream::connect(s.addr).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(60)))
+        .unwrap();
+    write!(
+        sock,
+        "GET /api/events HTTP/1.1\r\nHost: x\r\nAccept: text/event-stream\r\n\r\n"
+    )
+    .unwrap();
+    let mut seen = String::new();
+    let mut buf = [0u8; 4096];
+    let mut read_until = |sock: &mut TcpStream, seen: &mut String, needle: &str| {
+        let t0 = Instant::now();
+        while !seen.contains(needle) {
+            assert!(
+                t0.elapsed() < Duration::from_secs(60),
+                "no {needle}: {seen}"
+            );
+            let n = sock.read(&mut buf).unwrap();
+            assert!(n > 0, "stream closed: {seen}");
+            seen.push_str(&String::from_utf8_lossy(&buf[..n]));
+        }
+    };
+    read_until(&mut sock, &mut seen, "event: ready");
+    let before = get(s.addr, "/api/render.png?size=128x96").body;
+
+    let out = bin()
+        .arg("ingest")
+        .arg(dir.path().join("build"))
+        .arg("--out")
+        .arg(&store)
+        .args(["--append", "--layers", "5..5"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    read_until(&mut sock, &mut seen, "\"layer\":5");
+    assert!(seen.contains("event: layer"), "{seen}");
+    assert!(seen.contains("\"change\":\"added\""), "{seen}");
+    let info = get(s.addr, "/api/info").json();
+    assert_eq!(info["layers"], serde_json::json!([1, 2, 3, 4, 5]));
+    // The same request now shows the new layer: not the cached image.
+    let after = get(s.addr, "/api/render.png?size=128x96");
+    assert_eq!(after.header("x-cache"), Some("miss"));
+    assert_ne!(before, after.body);
+
+    // Replacing a layer with other values is an event too (the same input gives the same
+    // bytes, and no event).
+    let out = bin()
+        .arg("ingest")
+        .arg(dir.path().join("build"))
+        .arg("--out")
+        .arg(&store)
+        .args(["--append", "--layers", "2..2", "--interp", "linear"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    read_until(&mut sock, &mut seen, "\"change\":\"replaced\"");
+}
+
+#[test]
+fn a_client_that_never_finishes_its_headers_is_cut_off() {
+    let s = serve(sample(), &[]);
+    let mut sock = TcpStream::connect(s.addr).unwrap();
+    sock.write_all(b"GET /api/info HTTP/1.1\r\nHost: x\r\n")
+        .unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    let t0 = Instant::now();
+    let mut buf = Vec::new();
+    // The server closes the connection (the read ends) instead of waiting forever.
+    let _ = sock.read_to_end(&mut buf);
+    let waited = t0.elapsed();
+    assert!(waited < Duration::from_secs(25), "{waited:?}");
+    assert!(
+        waited >= Duration::from_secs(5),
+        "closed before the timeout: {waited:?}"
+    );
+    // Meanwhile others were served.
+    assert_eq!(get(s.addr, "/api/info").status, 200);
+}
+
+fn chromium() -> Option<PathBuf> {
+    [
+        "chromium",
+        "chromium-browser",
+        "google-chrome",
+        "google-chrome-stable",
+    ]
+    .iter()
+    .flat_map(|name| {
+        std::env::split_paths(&std::env::var_os("PATH").unwrap_or_default())
+            .map(move |d| d.join(name))
+            .collect::<Vec<_>>()
+    })
+    .find(|p| p.is_file())
+}
+
+fn headless(browser: &Path, profile: &Path) -> Command {
+    let mut cmd = Command::new(browser);
+    cmd.args([
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--no-first-run",
+        "--hide-scrollbars",
+        "--enable-logging=stderr",
+        "--v=0",
+        "--window-size=1280,900",
+    ])
+    .arg(format!("--user-data-dir={}", profile.display()));
+    cmd
+}
+
+/// The page's own test drives it through its real handlers (pointer drag on the view, the
+/// layer slider, a hover over a map) and writes the outcome into the DOM; runs only when
+/// asked for (`STEREOCT_REQUIRE_CHROMIUM=1 bash tests/run.sh`), and then fails without a
+/// browser. `STEREOCT_SERVE_SCREENSHOT=FILE` keeps a screenshot of the page.
+#[test]
+#[ignore = "needs chromium: STEREOCT_REQUIRE_CHROMIUM=1 bash tests/run.sh runs it"]
+fn serve_page_drags_and_steps_layers_in_headless_chromium() {
+    let browser = chromium()
+        .expect("no chromium on PATH (apt-get install -y chromium): this test needs a browser");
+    let s = serve(sample(), &[]);
+    let profile = tempfile::tempdir().unwrap();
+    let out = headless(&browser, profile.path())
+        .arg("--virtual-time-budget=120000")
+        .arg("--dump-dom")
+        .arg(format!("http://{}/?azimuth=-60&layer=6#selftest", s.addr))
+        .output()
+        .unwrap();
+    let dom = String::from_utf8_lossy(&out.stdout);
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "chromium failed: {log}");
+    let body = dom
+        .lines()
+        .find(|l| l.contains("<body"))
+        .unwrap_or("(no body)");
+    assert!(body.contains("data-selftest=\"pass\""), "{body}\n{log}");
+    // Console errors the page could not see itself (failed loads, CSP) reach the log.
+    let console_errors: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("CONSOLE") && (l.contains("rror") || l.contains("Refused")))
+        .collect();
+    assert!(console_errors.is_empty(), "{console_errors:#?}");
+
+    if let Ok(keep) = std::env::var("STEREOCT_SERVE_SCREENSHOT") {
+        let shot = profile.path().join("shot.png");
+        let out = headless(&browser, profile.path())
+            .arg("--virtual-time-budget=60000")
+            .arg(format!("--screenshot={}", shot.display()))
+            .arg(format!(
+                "http://{}/?azimuth=-50&elevation=30&layer=4",
+                s.addr
+            ))
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        std::fs::copy(&shot, keep).unwrap();
+    }
+}
+
+/// Peak resident memory of a process (kB), from /proc.
+fn peak_rss_kb(pid: u32) -> Option<u64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    s.lines()
+        .find(|l| l.starts_with("VmHWM:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
+}
+
+fn spread(ms: &mut [f64]) -> String {
+    ms.sort_by(f64::total_cmp);
+    let q = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
+    format!(
+        "min {:.0} / p50 {:.0} / p95 {:.0} / max {:.0} ms",
+        q(0.0),
+        q(0.5),
+        q(0.95),
+        q(1.0)
+    )
+}
+
+/// The load benchmark: the 100-layer sample (STEREOCT_BENCH_LAYERS), one client dragging
+/// (512 x 384 frames, each a new azimuth, alternating with 16-client rounds of the same)
+/// and 16 clients at once; prints min/p50/p95/max end to end and the server's peak RSS.
+#[test]
+#[ignore = "benchmark: cargo test --test serve -- --ignored bench --nocapture"]
+fn serve_load_bench() {
+    let layers: u32 = std::env::var("STEREOCT_BENCH_LAYERS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(100);
+    let backend = std::env::var("STEREOCT_BENCH_BACKEND").unwrap_or_else(|_| "auto".into());
+    let dir = tempfile::tempdir().unwrap();
+    let params = SynthParams {
+        layers,
+        seed: 1,
+        ..SynthParams::default()
+    };
+    synth::synth(&dir.path().join("build"), &params, &|| {}).unwrap();
+    let mut opts = IngestOptions::new(dir.path().join("s.zarr"));
+    opts.force = true;
+    ingest(&dir.path().join("build"), &opts, &|| {}).unwrap();
+    let s = serve(
+        &dir.path().join("s.zarr"),
+        &["--backend", &backend, "--queue", "64"],
+    );
+    let addr = s.addr;
+    let frame = |az: u32| {
+        let t0 = Instant::now();
+        let r = get(
+            addr,
+            &format!("/api/render.png?size=512x384&azimuth={az}.5"),
+        );
+        assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+        t0.elapsed().as_secs_f64() * 1000.0
+    };
+    // Warm-up: the volume loads and uploads once.
+    frame(0);
+    let (clients, per_client, rounds) = (16u32, 4u32, 3u32);
+    let mut single = Vec::new();
+    let mut many = Vec::new();
+    let mut az = 1;
+    for _ in 0..rounds {
+        for _ in 0..10 {
+            single.push(frame(az));
+            az += 1;
+        }
+        let base = az;
+        let round: Vec<f64> = std::thread::scope(|sc| {
+            let hs: Vec<_> = (0..clients)
+                .map(|c| {
+                    sc.spawn(move || {
+                        (0..per_client)
+                            .map(|k| frame(base + c * per_client + k))
+                            .collect::<Vec<f64>>()
+                    })
+                })
+                .collect();
+            hs.into_iter().flat_map(|h| h.join().unwrap()).collect()
+        });
+        many.extend(round);
+        az += clients * per_client;
+    }
+    println!(
+        "serve benchmark: {layers} layers, 512 x 384 frames, backend {backend}; {}",
+        s.line.trim()
+    );
+    println!("1 client, {} frames: {}", single.len(), spread(&mut single));
+    println!(
+        "{clients} clients x {per_client} frames x {rounds} rounds: {}",
+        spread(&mut many)
+    );
+    println!(
+        "server peak RSS: {} MiB",
+        peak_rss_kb(s.child.id()).map_or("?".into(), |k| format!("{:.0}", k as f64 / 1024.0))
+    );
+}
