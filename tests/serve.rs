@@ -137,12 +137,17 @@ fn request(addr: SocketAddr, target: &str, headers: &[(&str, &str)]) -> Resp {
     }
     req.push_str("\r\n");
     s.write_all(req.as_bytes()).unwrap();
+    // Up to the end of the headers, then Content-Length bytes (or to the close).
     let mut raw = Vec::new();
-    s.read_to_end(&mut raw).unwrap();
-    let split = raw
-        .windows(4)
-        .position(|w| w == b"\r\n\r\n")
-        .expect("no end of headers");
+    let mut buf = [0u8; 65536];
+    let split = loop {
+        if let Some(p) = raw.windows(4).position(|w| w == b"\r\n\r\n") {
+            break p;
+        }
+        let n = s.read(&mut buf).unwrap();
+        assert!(n > 0, "closed before the end of the headers");
+        raw.extend_from_slice(&buf[..n]);
+    };
     let head = String::from_utf8_lossy(&raw[..split]).into_owned();
     let mut lines = head.lines();
     let status = lines.next().unwrap().split_whitespace().nth(1).unwrap();
@@ -150,6 +155,22 @@ fn request(addr: SocketAddr, target: &str, headers: &[(&str, &str)]) -> Resp {
         .filter_map(|l| l.split_once(':'))
         .map(|(k, v)| (k.trim().to_string(), v.trim().to_string()))
         .collect();
+    let length = headers
+        .iter()
+        .find(|(k, _)| k.eq_ignore_ascii_case("content-length"))
+        .map(|(_, v)| v.parse::<usize>().unwrap());
+    match length {
+        Some(n) => {
+            while raw.len() < split + 4 + n {
+                let k = s.read(&mut buf).unwrap();
+                assert!(k > 0, "closed before the end of the body");
+                raw.extend_from_slice(&buf[..k]);
+            }
+        }
+        None => {
+            s.read_to_end(&mut raw).unwrap();
+        }
+    }
     let mut body = raw[split + 4..].to_vec();
     if headers
         .iter()
@@ -476,7 +497,8 @@ fn a_full_queue_answers_503_and_newer_requests_supersede_queued_ones() {
     assert!(codes.contains(&503), "{codes:?}");
     assert!(codes.iter().all(|c| [200, 503].contains(c)), "{codes:?}");
 
-    // One client: a long render runs, two more wait; the older of them is superseded.
+    // One client: a long render runs, two more wait; the older of them is superseded (204,
+    // no image).
     let s = serve(store, &[]);
     let addr = s.addr;
     let client = [("X-Stereoct-Client", "viewer-1")];
@@ -495,7 +517,7 @@ fn a_full_queue_answers_503_and_newer_requests_supersede_queued_ones() {
             .map(|h| h.join().unwrap())
             .collect()
     });
-    assert_eq!(codes, [200, 409, 200]);
+    assert_eq!(codes, [200, 204, 200]);
 }
 
 #[test]
@@ -607,75 +629,289 @@ fn chromium() -> Option<PathBuf> {
     .find(|p| p.is_file())
 }
 
-fn headless(browser: &Path, profile: &Path) -> Command {
-    let mut cmd = Command::new(browser);
-    cmd.args([
-        "--headless",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-        "--no-first-run",
-        "--hide-scrollbars",
-        "--enable-logging=stderr",
-        "--v=0",
-        "--window-size=1280,900",
-    ])
-    .arg(format!("--user-data-dir={}", profile.display()));
-    cmd
+/// Headless Chromium driven over the DevTools protocol: real input events, the page's
+/// console and log collected as they come.
+struct Browser {
+    child: Child,
+    ws: tungstenite::WebSocket<TcpStream>,
+    next_id: u64,
+    /// Console errors, exceptions and error log entries (failed loads, CSP refusals).
+    errors: Vec<String>,
+    _profile: tempfile::TempDir,
 }
 
-/// The page's own test drives it through its real handlers (pointer drag on the view, the
-/// layer slider, a hover over a map) and writes the outcome into the DOM; runs only when
-/// asked for (`STEREOCT_REQUIRE_CHROMIUM=1 bash tests/run.sh`), and then fails without a
-/// browser. `STEREOCT_SERVE_SCREENSHOT=FILE` keeps a screenshot of the page.
+impl Drop for Browser {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Browser {
+    fn start(width: u32, height: u32) -> Browser {
+        let path = chromium()
+            .expect("no chromium on PATH (apt-get install -y chromium): this test needs a browser");
+        let profile = tempfile::tempdir().unwrap();
+        let mut child = Command::new(path)
+            .args([
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--no-first-run",
+                "--hide-scrollbars",
+                "--remote-debugging-port=0",
+            ])
+            .arg(format!("--window-size={width},{height}"))
+            .arg(format!("--user-data-dir={}", profile.path().display()))
+            .arg("about:blank")
+            .stderr(Stdio::piped())
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap();
+        let mut err = BufReader::new(child.stderr.take().unwrap());
+        let mut line = String::new();
+        let port = loop {
+            line.clear();
+            assert!(err.read_line(&mut line).unwrap() > 0, "chromium ended");
+            if let Some(rest) = line
+                .trim()
+                .strip_prefix("DevTools listening on ws://127.0.0.1:")
+            {
+                break rest.split('/').next().unwrap().parse::<u16>().unwrap();
+            }
+        };
+        // Keep draining stderr so chromium never blocks on it.
+        std::thread::spawn(move || std::io::copy(&mut err, &mut std::io::sink()));
+        let devtools: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+        let list = get(devtools, "/json/list").json();
+        let page = list
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|t| t["type"] == "page")
+            .expect("no page target");
+        let url = page["webSocketDebuggerUrl"].as_str().unwrap().to_string();
+        let stream = TcpStream::connect(devtools).unwrap();
+        stream
+            .set_read_timeout(Some(Duration::from_secs(120)))
+            .unwrap();
+        let (ws, _) = tungstenite::client(url.as_str(), stream).unwrap();
+        let mut b = Browser {
+            child,
+            ws,
+            next_id: 0,
+            errors: Vec::new(),
+            _profile: profile,
+        };
+        for m in ["Runtime.enable", "Log.enable", "Page.enable"] {
+            b.call(m, serde_json::json!({}));
+        }
+        b
+    }
+
+    fn note(&mut self, ev: &serde_json::Value) {
+        let p = &ev["params"];
+        match ev["method"].as_str() {
+            Some("Runtime.consoleAPICalled") if p["type"] == "error" => {
+                self.errors.push(format!("console.error: {}", p["args"]));
+            }
+            Some("Runtime.exceptionThrown") => {
+                self.errors
+                    .push(format!("exception: {}", p["exceptionDetails"]));
+            }
+            Some("Log.entryAdded") if p["entry"]["level"] == "error" => {
+                self.errors.push(format!("log: {}", p["entry"]["text"]));
+            }
+            _ => {}
+        }
+    }
+
+    fn call(&mut self, method: &str, params: serde_json::Value) -> serde_json::Value {
+        self.next_id += 1;
+        let id = self.next_id;
+        let msg = serde_json::json!({"id": id, "method": method, "params": params});
+        self.ws
+            .send(tungstenite::Message::text(msg.to_string()))
+            .unwrap();
+        loop {
+            let m = self.ws.read().unwrap();
+            let Ok(text) = m.to_text() else { continue };
+            let v: serde_json::Value = serde_json::from_str(text).unwrap();
+            if v["id"] == id {
+                assert!(v.get("error").is_none(), "{method}: {v}");
+                return v["result"].clone();
+            }
+            self.note(&v);
+        }
+    }
+
+    fn eval(&mut self, expr: &str) -> serde_json::Value {
+        let r = self.call(
+            "Runtime.evaluate",
+            serde_json::json!({"expression": expr, "returnByValue": true, "awaitPromise": true}),
+        );
+        assert!(r.get("exceptionDetails").is_none(), "{expr}: {r}");
+        r["result"]["value"].clone()
+    }
+
+    /// Waits (real time) until `expr` is true.
+    fn until(&mut self, expr: &str, what: &str) {
+        let t0 = Instant::now();
+        // Before the page's script ran, its names do not exist yet: not true, not an error.
+        let guarded =
+            format!("(() => {{ try {{ return {expr}; }} catch (e) {{ return false; }} }})()");
+        while self.eval(&guarded) != serde_json::json!(true) {
+            assert!(
+                t0.elapsed() < Duration::from_secs(90),
+                "timed out waiting for {what}"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    fn mouse(&mut self, kind: &str, x: f64, y: f64, buttons: u32) {
+        self.call(
+            "Input.dispatchMouseEvent",
+            serde_json::json!({"type": kind, "x": x, "y": y, "button": if kind == "mouseMoved" && buttons == 0 { "none" } else { "left" }, "buttons": buttons, "clickCount": 1}),
+        );
+    }
+
+    fn key(&mut self, key: &str, code: u32) {
+        for kind in ["rawKeyDown", "keyUp"] {
+            self.call(
+                "Input.dispatchKeyEvent",
+                serde_json::json!({"type": kind, "key": key, "code": key, "windowsVirtualKeyCode": code}),
+            );
+        }
+    }
+
+    fn center(&mut self, id: &str) -> (f64, f64) {
+        let r = self.eval(&format!(
+            "(() => {{ const r = document.getElementById('{id}').getBoundingClientRect(); return [r.left + r.width / 2, r.top + r.height / 2]; }})()"
+        ));
+        (r[0].as_f64().unwrap(), r[1].as_f64().unwrap())
+    }
+}
+
+/// A reviewer's session in headless Chromium: the page loads, a mouse drag orbits the view
+/// (half-size frames during the drag, the full size after), the layer slider (keyboard)
+/// changes the maps, a hover reads values, an `ingest --append` in another process updates
+/// the page, and the console stays clean. Runs only when asked for
+/// (`STEREOCT_REQUIRE_CHROMIUM=1 bash tests/run.sh`), and then fails without a browser.
+/// `STEREOCT_SERVE_SCREENSHOT=FILE` keeps a screenshot of the page.
 #[test]
 #[ignore = "needs chromium: STEREOCT_REQUIRE_CHROMIUM=1 bash tests/run.sh runs it"]
 fn serve_page_drags_and_steps_layers_in_headless_chromium() {
-    let browser = chromium()
-        .expect("no chromium on PATH (apt-get install -y chromium): this test needs a browser");
-    let s = serve(sample(), &[]);
-    let profile = tempfile::tempdir().unwrap();
-    let out = headless(&browser, profile.path())
-        .arg("--virtual-time-budget=120000")
-        .arg("--dump-dom")
-        .arg(format!("http://{}/?azimuth=-60&layer=6#selftest", s.addr))
+    let dir = tempfile::tempdir().unwrap();
+    let store = make_store(dir.path(), 5);
+    let s = serve(&store, &[]);
+    let mut b = Browser::start(1280, 900);
+    b.call(
+        "Page.navigate",
+        serde_json::json!({"url": format!("http://{}/?azimuth=-60&elevation=35&layer=5", s.addr)}),
+    );
+    b.until(
+        "document.body.dataset.loaded === '1' && probe.viewBytes !== '' && Object.keys(probe.mapBytes).length === 4",
+        "the first images",
+    );
+    let v0 = b.eval("probe.viewBytes");
+    let m0 = b.eval("probe.mapBytes.thickness");
+    assert_eq!(
+        b.eval("document.getElementById('view').alt.startsWith('Volume render')"),
+        true
+    );
+
+    // Drag across the view.
+    let (x, y) = b.center("stage");
+    b.mouse("mousePressed", x, y, 1);
+    for k in 1..=8 {
+        b.mouse(
+            "mouseMoved",
+            x + 15.0 * f64::from(k),
+            y + 4.0 * f64::from(k),
+            1,
+        );
+        std::thread::sleep(Duration::from_millis(80));
+    }
+    b.mouse("mouseReleased", x + 120.0, y + 32.0, 0);
+    b.until(
+        &format!("probe.viewBytes !== {v0} && viewSeq === shownSeq"),
+        "the view after the drag",
+    );
+    assert_ne!(b.eval("st.azimuth"), serde_json::json!(-60));
+    assert!(
+        b.eval("probe.small").as_u64().unwrap() >= 1,
+        "no drag frame shown"
+    );
+    assert_eq!(
+        b.eval("document.getElementById('view').naturalWidth === Number(st.size.split('x')[0])"),
+        true,
+        "the view after the drag is not full size"
+    );
+    assert_eq!(b.eval("location.search.includes('azimuth=-60.0')"), false);
+
+    // The layer slider, from the keyboard.
+    b.eval("document.getElementById('layer').focus()");
+    b.key("ArrowLeft", 37);
+    b.until(
+        &format!("st.layer === 4 && probe.mapBytes.thickness !== {m0}"),
+        "the maps of layer 4",
+    );
+    assert_eq!(b.eval("location.search.includes('layer=4')"), true);
+
+    // Hover over the middle of the thickness map's plot area.
+    let (mx, my) = b.center("map_thickness");
+    b.mouse("mouseMoved", mx, my, 0);
+    b.until(
+        "document.getElementById('readout').textContent.startsWith('layer 4 at')",
+        "the hover read-out",
+    );
+    let readout = b.eval("document.getElementById('readout').textContent");
+    assert!(
+        readout.as_str().unwrap().contains(" um") || readout.as_str().unwrap().contains("no data"),
+        "{readout}"
+    );
+
+    // Another process appends a layer: the page hears of it and shows it.
+    let v1 = b.eval("probe.viewBytes");
+    let out = bin()
+        .arg("ingest")
+        .arg(dir.path().join("build"))
+        .arg("--out")
+        .arg(&store)
+        .args(["--append", "--layers", "6..6"])
         .output()
         .unwrap();
-    let dom = String::from_utf8_lossy(&out.stdout);
-    let log = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "chromium failed: {log}");
-    let body = dom
-        .lines()
-        .find(|l| l.contains("<body"))
-        .unwrap_or("(no body)");
-    assert!(body.contains("data-selftest=\"pass\""), "{body}\n{log}");
-    // Console errors the page could not see itself (failed loads, CSP) reach the log.
-    let console_errors: Vec<&str> = log
-        .lines()
-        .filter(|l| l.contains("CONSOLE") && (l.contains("rror") || l.contains("Refused")))
-        .collect();
-    assert!(console_errors.is_empty(), "{console_errors:#?}");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    b.until(
+        &format!(
+            "document.getElementById('layer').max === '6' && (document.body.dataset.lastEvent || '').includes('\"layer\":6') && probe.viewBytes !== {v1}"
+        ),
+        "the page to show layer 6",
+    );
 
     if let Ok(keep) = std::env::var("STEREOCT_SERVE_SCREENSHOT") {
-        let shot = profile.path().join("shot.png");
-        let out = headless(&browser, profile.path())
-            .arg("--virtual-time-budget=60000")
-            .arg(format!("--screenshot={}", shot.display()))
-            .arg(format!(
-                "http://{}/?azimuth=-50&elevation=30&layer=4",
-                s.addr
-            ))
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
+        use base64::Engine as _;
+        b.eval("window.scrollTo(0, 0)");
+        let shot = b.call(
+            "Page.captureScreenshot",
+            serde_json::json!({"format": "png"}),
         );
-        std::fs::copy(&shot, keep).unwrap();
+        let png = base64::engine::general_purpose::STANDARD
+            .decode(shot["data"].as_str().unwrap())
+            .unwrap();
+        std::fs::write(keep, png).unwrap();
     }
+    // Drain what came in last, then check the console.
+    b.eval("1");
+    assert!(b.errors.is_empty(), "{:#?}", b.errors);
 }
 
 /// Peak resident memory of a process (kB), from /proc.

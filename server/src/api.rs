@@ -173,7 +173,7 @@ async fn page() -> Response {
             (header::CONTENT_TYPE, "text/html; charset=utf-8"),
             (
                 header::CONTENT_SECURITY_POLICY,
-                "default-src 'self'; img-src 'self' blob:; style-src 'self' 'unsafe-inline'; \
+                "default-src 'self'; img-src 'self' blob: data:; style-src 'self' 'unsafe-inline'; \
                  script-src 'self' 'unsafe-inline'",
             ),
         ],
@@ -322,10 +322,14 @@ async fn render_png(
         .map(str::to_string);
     let generation = snap.generation;
     let rx = app.renders.submit(snap, spec, client).map_err(refused)?;
-    let done = rx
-        .await
-        .map_err(|_| refused(Refusal::Failed("the render thread stopped".into())))?
-        .map_err(refused)?;
+    let done = match rx.await {
+        // No image and no error: the client asked for a newer view meanwhile.
+        Ok(Err(Refusal::Superseded)) => {
+            return Ok((StatusCode::NO_CONTENT, [("x-superseded", "1")]).into_response());
+        }
+        Ok(r) => r.map_err(refused)?,
+        Err(_) => return Err(refused(Refusal::Failed("the render thread stopped".into()))),
+    };
     let entry = Entry {
         png: Arc::new(done.png),
         headers: vec![

@@ -19,7 +19,7 @@ use crate::Snapshot;
 pub enum Refusal {
     /// The queue is full: try again later (503).
     Busy,
-    /// A newer request of the same client came before this one started (409).
+    /// A newer request of the same client came before this one started (204, no image).
     Superseded,
     /// The spec cannot be rendered from this store (400).
     Spec(String),
