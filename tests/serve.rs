@@ -60,7 +60,13 @@ fn serve(store: &Path, extra: &[&str]) -> Server {
     let mut child = bin()
         .arg("serve")
         .arg(store)
-        .args(["--port", "0", "--backend", "cpu"])
+        .args(["--port", "0"])
+        // The CPU reference unless the caller names a backend: it runs everywhere.
+        .args(if extra.contains(&"--backend") {
+            &[][..]
+        } else {
+            &["--backend", "cpu"][..]
+        })
         .args(extra)
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
@@ -948,18 +954,21 @@ fn serve_load_bench() {
         .and_then(|v| v.parse().ok())
         .unwrap_or(100);
     let backend = std::env::var("STEREOCT_BENCH_BACKEND").unwrap_or_else(|_| "auto".into());
-    let dir = tempfile::tempdir().unwrap();
-    let params = SynthParams {
-        layers,
-        seed: 1,
-        ..SynthParams::default()
-    };
-    synth::synth(&dir.path().join("build"), &params, &|| {}).unwrap();
-    let mut opts = IngestOptions::new(dir.path().join("s.zarr"));
-    opts.force = true;
-    ingest(&dir.path().join("build"), &opts, &|| {}).unwrap();
+    // Kept between runs: building the sample takes minutes.
+    let dir = std::env::temp_dir().join(format!("stereoct-serve-bench-{layers}"));
+    if !dir.join("s.zarr").is_dir() {
+        let params = SynthParams {
+            layers,
+            seed: 1,
+            ..SynthParams::default()
+        };
+        synth::synth(&dir.join("build"), &params, &|| {}).unwrap();
+        let mut opts = IngestOptions::new(dir.join("s.zarr"));
+        opts.force = true;
+        ingest(&dir.join("build"), &opts, &|| {}).unwrap();
+    }
     let s = serve(
-        &dir.path().join("s.zarr"),
+        &dir.join("s.zarr"),
         &["--backend", &backend, "--queue", "64"],
     );
     let addr = s.addr;
