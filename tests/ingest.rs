@@ -556,9 +556,9 @@ fn manifest_typo_and_store_exists() {
     );
     // A huge file in the manifest's place is refused before it is read whole.
     let mut huge = good.clone();
-    huge.push_str(&"# padding\n".repeat(120_000));
+    huge.push_str(&"# padding\n".repeat(1_700_000));
     std::fs::write(b.join("build.toml"), &huge).unwrap();
-    assert_fails(&b, &[], 1, &["build.toml", "more than 1048576 bytes"]);
+    assert_fails(&b, &[], 1, &["build.toml", "more than 16777216 bytes"]);
     std::fs::write(b.join("build.toml"), &good).unwrap();
 
     let out = b.join("s.zarr");

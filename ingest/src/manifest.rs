@@ -262,7 +262,7 @@ impl Manifest {
     /// through symbolic links.
     pub fn load(path: &Path) -> Result<Manifest> {
         // A manifest is a page of TOML; more than this is the wrong file, not a build.
-        const MAX_BYTES: u64 = 1 << 20;
+        const MAX_BYTES: u64 = 16 << 20;
         let mut text = String::new();
         std::fs::File::open(path)
             .and_then(|f| f.take(MAX_BYTES + 1).read_to_string(&mut text))
