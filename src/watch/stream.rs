@@ -14,6 +14,8 @@ use crate::{CmdResult, Failure};
 
 /// Pieces each layer file is written in.
 const PIECES: usize = 4;
+/// The longest pause between two pieces of a file.
+const MAX_PAUSE: Duration = Duration::from_millis(250);
 
 fn io_fail(path: &Path, e: std::io::Error) -> Failure {
     Failure::Runtime(anyhow::anyhow!("{}: {e}", path.display()))
@@ -85,7 +87,9 @@ pub fn run(out: &Path, params: &SynthParams, interval: Duration) -> Result<Synth
     for rel in rest {
         trickle(&staging.path().join(rel), &out.join(rel), Duration::ZERO)?;
     }
-    let pause = interval / (2 * PIECES as u32);
+    // Pauses stay well inside `watch`'s default settle time (1 s): a writer that stops for
+    // longer mid-file looks finished to any settle rule, and needs `[files] ready` markers.
+    let pause = (interval / (2 * PIECES as u32)).min(MAX_PAUSE);
     for (k, files) in layer_files.iter().enumerate() {
         if k > 0 {
             std::thread::sleep(interval);
