@@ -19,7 +19,7 @@ use stereoct_engine::figures::maps::{self, MapOptions};
 use stereoct_engine::figures::png;
 use stereoct_engine::render::query::Overrides;
 use stereoct_ingest::Manifest;
-use stereoct_ingest::store::Channel;
+use stereoct_ingest::store::{Channel, Store};
 
 use crate::cache::Entry;
 use crate::worker::Refusal;
@@ -488,58 +488,72 @@ pub struct Derived {
     anomalies: Option<(u64, Arc<Value>)>,
 }
 
-async fn stats_json(State(app): State<Arc<App>>, RawQuery(q): RawQuery) -> ApiResult {
-    params(q.as_deref(), &[])?;
+/// Which cached whole-store value a [`derived`] call reads and fills.
+type Slot = fn(&mut Derived) -> &mut Option<(u64, Arc<Value>)>;
+
+/// A JSON value derived from the whole store, computed once per store generation (on a
+/// blocking thread) and then served from the cache.
+async fn derived(
+    app: Arc<App>,
+    slot: Slot,
+    compute: fn(&Store) -> Result<Value, ApiError>,
+) -> ApiResult {
     let snap = app.snapshot();
     let v = blocking(move || {
         let mut d = app.derived.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some((g, v)) = &d.stats
+        if let Some((g, v)) = slot(&mut d)
             && *g == snap.generation
         {
             return Ok(v.clone());
         }
-        let st = stats::compute(&snap.store, &|_| {}).map_err(store_error)?;
-        let v = Arc::new(serde_json::to_value(&st).map_err(store_error)?);
-        d.stats = Some((snap.generation, v.clone()));
+        let v = Arc::new(compute(&snap.store)?);
+        *slot(&mut d) = Some((snap.generation, v.clone()));
         Ok(v)
     })
     .await?;
     Ok(json_response(&v))
 }
 
+async fn stats_json(State(app): State<Arc<App>>, RawQuery(q): RawQuery) -> ApiResult {
+    params(q.as_deref(), &[])?;
+    derived(
+        app,
+        |d| &mut d.stats,
+        |store| {
+            let st = stats::compute(store, &|_| {}).map_err(store_error)?;
+            serde_json::to_value(&st).map_err(store_error)
+        },
+    )
+    .await
+}
+
 async fn anomalies(State(app): State<Arc<App>>, RawQuery(q): RawQuery) -> ApiResult {
     params(q.as_deref(), &[])?;
-    let snap = app.snapshot();
-    let v = blocking(move || {
-        let mut d = app.derived.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some((g, v)) = &d.anomalies
-            && *g == snap.generation
-        {
-            return Ok(v.clone());
-        }
-        let det = detect::detect(&snap.store, &detect::DetectParams::default(), &|_| {})
-            .map_err(store_error)?;
-        let list: Vec<Value> = det
-            .anomalies
-            .iter()
-            .map(|a| {
-                let mut v = serde_json::to_value(a).unwrap_or(Value::Null);
-                v["kind_name"] = json!(a.kind.name());
-                v["description"] = json!(a.kind.describe());
-                v["layer_text"] = json!(a.layer_text());
-                v
-            })
-            .collect();
-        let v = Arc::new(json!({
-            "spread_axis": det.spread_axis,
-            "layers": det.layers,
-            "anomalies": list,
-        }));
-        d.anomalies = Some((snap.generation, v.clone()));
-        Ok(v)
-    })
-    .await?;
-    Ok(json_response(&v))
+    derived(
+        app,
+        |d| &mut d.anomalies,
+        |store| {
+            let det = detect::detect(store, &detect::DetectParams::default(), &|_| {})
+                .map_err(store_error)?;
+            let list: Vec<Value> = det
+                .anomalies
+                .iter()
+                .map(|a| {
+                    let mut v = serde_json::to_value(a).unwrap_or(Value::Null);
+                    v["kind_name"] = json!(a.kind.name());
+                    v["description"] = json!(a.kind.describe());
+                    v["layer_text"] = json!(a.layer_text());
+                    v
+                })
+                .collect();
+            Ok(json!({
+                "spread_axis": det.spread_axis,
+                "layers": det.layers,
+                "anomalies": list,
+            }))
+        },
+    )
+    .await
 }
 
 /// `layer` events (a layer added or replaced); a `ready` event first, so a client knows it
