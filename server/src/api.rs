@@ -242,6 +242,12 @@ fn json_response(v: &Value) -> Response {
         .into_response()
 }
 
+/// The cached image under `key`, as a response marked as a hit.
+fn cached_png(app: &App, key: &str) -> Option<Response> {
+    let mut cache = app.cache.lock().unwrap_or_else(|e| e.into_inner());
+    cache.get(key).map(|e| png_response(&e, "hit"))
+}
+
 fn png_response(e: &Entry, cache: &str) -> Response {
     let mut r = (
         [
@@ -306,13 +312,8 @@ async fn render_png(
     let snap = app.snapshot();
     let spec_json = serde_json::to_string(&spec).map_err(store_error)?;
     let key = format!("render|{}|{spec_json}", snap.generation);
-    if let Some(e) = app
-        .cache
-        .lock()
-        .unwrap_or_else(|e| e.into_inner())
-        .get(&key)
-    {
-        return Ok(png_response(&e, "hit"));
+    if let Some(hit) = cached_png(&app, &key) {
+        return Ok(hit);
     }
     // A client names itself so its newer requests supersede its queued older ones.
     let client = headers
@@ -385,13 +386,8 @@ async fn map_png(State(app): State<Arc<App>>, RawQuery(q): RawQuery) -> ApiResul
         )));
     }
     let key = format!("map|{}|{layer}|{}|{width}", snap.generation, channel.name());
-    if let Some(e) = app
-        .cache
-        .lock()
-        .unwrap_or_else(|e| e.into_inner())
-        .get(&key)
-    {
-        return Ok(png_response(&e, "hit"));
+    if let Some(hit) = cached_png(&app, &key) {
+        return Ok(hit);
     }
     let entry = blocking(move || {
         let store = &snap.store;
