@@ -418,6 +418,63 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
             Spread::text(spread(c, &cpu)),
         );
     }
+    print_budget(store, base, frames, gpu.is_some())
+}
+
+/// The frame budget of `spec` (its own preset and channel): every stage of a first frame
+/// from a cold start and of a further frame, GPU and CPU runs interleaved.
+fn print_budget(store: &Store, spec: &RenderSpec, runs: u32, gpu: bool) -> CmdResult {
+    use stereoct_engine::render::budget::{self, Budget, STAGES};
+    let dir = tempfile::tempdir()?;
+    let backends: Vec<Backend> = if gpu {
+        vec![Backend::Gpu, Backend::Cpu]
+    } else {
+        vec![Backend::Cpu]
+    };
+    let mut budgets: Vec<Vec<Budget>> = vec![Vec::new(); backends.len()];
+    round_robin(backends.len(), runs, |k| {
+        let b = budget::measure(store, spec, backends[k], dir.path()).map_err(render_err)?;
+        budgets[k].push(b);
+        Ok::<f64, Failure>(0.0)
+    })?;
+    println!(
+        "\nframe budget: {} {}, {} x {} px, {runs} runs, cold start each run; ms as min / median / max",
+        spec.channel,
+        spec.preset.map_or("custom", Preset::name),
+        spec.size[0],
+        spec.size[1]
+    );
+    let mut header = format!("{:<10}", "stage");
+    for b in &backends {
+        let name = if *b == Backend::Gpu { "gpu" } else { "cpu" };
+        header += &format!(
+            " {:>24} {:>24}",
+            format!("{name} first frame"),
+            format!("{name} next frame")
+        );
+    }
+    println!("{header}");
+    let cell = |v: Vec<f64>| Spread::text(Spread::of(&v));
+    for (i, stage) in STAGES.iter().enumerate() {
+        let mut line = format!("{stage:<10}");
+        for runs in &budgets {
+            line += &format!(
+                " {:>24} {:>24}",
+                cell(runs.iter().map(|b| b.first[i]).collect()),
+                cell(runs.iter().map(|b| b.next[i]).collect())
+            );
+        }
+        println!("{line}");
+    }
+    let mut line = format!("{:<10}", "total");
+    for runs in &budgets {
+        line += &format!(
+            " {:>24} {:>24}",
+            cell(runs.iter().map(|b| b.first.iter().sum()).collect()),
+            cell(runs.iter().map(|b| b.next.iter().sum()).collect())
+        );
+    }
+    println!("{line}");
     Ok(())
 }
 

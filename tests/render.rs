@@ -410,6 +410,58 @@ fn render_bench_interleaves_cases_and_reports_their_spread() {
             .collect();
         assert!(v.len() == 3 && v[0] <= v[1] && v[1] <= v[2], "{r}");
     }
+    // The frame budget: every stage in order, then the total; the first frame pays for
+    // the load and the march, a further frame only for the march and after.
+    assert!(text.contains("frame budget: unfused"), "{text}");
+    let budget: Vec<&str> = text
+        .lines()
+        .skip_while(|l| !l.starts_with("frame budget"))
+        .skip(2)
+        .collect();
+    let stages = [
+        "load",
+        "quantise",
+        "scene",
+        "gpu start",
+        "upload",
+        "pipeline",
+        "march",
+        "read-back",
+        "annotate",
+        "encode",
+        "write",
+        "total",
+    ];
+    assert_eq!(budget.len(), stages.len(), "{text}");
+    let spreads = |line: &str| -> Vec<[f64; 3]> {
+        line.split("  ")
+            .filter(|c| c.contains(" / "))
+            .map(|c| {
+                let v: Vec<f64> = c.split(" / ").map(|x| x.trim().parse().unwrap()).collect();
+                assert!(v.len() == 3 && v[0] <= v[1] && v[1] <= v[2], "{line}");
+                [v[0], v[1], v[2]]
+            })
+            .collect()
+    };
+    for (line, stage) in budget.iter().zip(stages) {
+        assert!(line.starts_with(stage), "{line} is not {stage}");
+        // First and next frame per backend; the CPU's pair comes last.
+        let cells = spreads(line);
+        assert!(cells.len() == 2 || cells.len() == 4, "{line}");
+        let [cpu_first, cpu_next] = [cells[cells.len() - 2], cells[cells.len() - 1]];
+        match stage {
+            "load" | "quantise" | "scene" => {
+                assert!(cpu_first[0] > 0.0 && cpu_next == [0.0; 3], "{line}")
+            }
+            "gpu start" | "upload" | "pipeline" | "read-back" => {
+                assert!(cpu_first == [0.0; 3] && cpu_next == [0.0; 3], "{line}")
+            }
+            "march" | "encode" | "total" => {
+                assert!(cpu_first[0] > 0.0 && cpu_next[0] > 0.0, "{line}")
+            }
+            _ => {}
+        }
+    }
 }
 
 /// Mesa (through libwayland) complains on stderr when XDG_RUNTIME_DIR is unset or unusable;

@@ -3,7 +3,7 @@
 
 use std::collections::HashMap;
 use std::sync::Mutex;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use wgpu::util::DeviceExt;
 
@@ -26,6 +26,19 @@ pub enum GpuError {
     /// Submitting or reading back the frame failed.
     #[error("GPU frame: {0}")]
     Frame(String),
+}
+
+/// Milliseconds a frame spent in each GPU stage (upload and pipeline are 0 once cached).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct GpuStages {
+    pub upload_ms: f64,
+    pub pipeline_ms: f64,
+    pub march_ms: f64,
+    pub readback_ms: f64,
+}
+
+fn ms_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1000.0
 }
 
 /// The pipeline constants of one frame (see the `override`s in the shader).
@@ -244,6 +257,16 @@ impl GpuContext {
 
     /// Renders one frame; RGB floats row-major, top row first (as [`crate::render::cpu::render`]).
     pub fn render(&self, scene: &Scene, vol: &Packed) -> Result<Vec<[f32; 3]>, GpuError> {
+        self.render_timed(scene, vol, &mut GpuStages::default())
+    }
+
+    /// [`GpuContext::render`], adding the time of each stage to `t` (the frame budget).
+    pub fn render_timed(
+        &self,
+        scene: &Scene,
+        vol: &Packed,
+        t: &mut GpuStages,
+    ) -> Result<Vec<[f32; 3]>, GpuError> {
         let [w, h, ..] = scene.params.image;
         let n_px = (w as u64) * (h as u64);
         let out_bytes = n_px * 16;
@@ -272,6 +295,7 @@ impl GpuContext {
             bytemuck::bytes_of(&scene.params),
             wgpu::BufferUsages::UNIFORM,
         );
+        let t_upload = Instant::now();
         let mut resident = self.resident.lock().unwrap_or_else(|e| e.into_inner());
         if resident.as_ref().is_none_or(|r| r.id != vol.id()) {
             // Drop the old volume first: two large volumes need not fit at once.
@@ -311,7 +335,10 @@ impl GpuContext {
         let Some(Target { out, readback, .. }) = target.as_ref() else {
             return Err(GpuError::Frame("output buffers failed".into()));
         };
+        t.upload_ms += ms_since(t_upload);
+        let t_pipeline = Instant::now();
         let pipeline = self.pipeline(Variant::of(scene));
+        t.pipeline_ms += ms_since(t_pipeline);
         let entries: Vec<wgpu::BindGroupEntry> = [
             &params,
             &res.values,
@@ -334,6 +361,7 @@ impl GpuContext {
             layout: &self.layout,
             entries: &entries,
         });
+        let t_march = Instant::now();
         let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor {
             label: Some("raymarch"),
         });
@@ -346,6 +374,14 @@ impl GpuContext {
             pass.set_bind_group(0, &bind, &[]);
             pass.dispatch_workgroups(w.div_ceil(8), h.div_ceil(8), 1);
         }
+        // The march and the copy are two submissions, so the budget can tell them apart.
+        self.queue.submit([enc.finish()]);
+        self.wait()?;
+        t.march_ms += ms_since(t_march);
+        let t_read = Instant::now();
+        let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor {
+            label: Some("readback"),
+        });
         enc.copy_buffer_to_buffer(out, 0, readback, 0, out_bytes);
         self.queue.submit([enc.finish()]);
         let slice = readback.slice(..);
@@ -353,12 +389,7 @@ impl GpuContext {
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        // Software adapters can take a while on big frames.
-        d.poll(wgpu::PollType::Wait {
-            submission_index: None,
-            timeout: Some(Duration::from_secs(600)),
-        })
-        .map_err(|e| GpuError::Frame(e.to_string()))?;
+        self.wait()?;
         rx.recv()
             .map_err(|e| GpuError::Frame(e.to_string()))?
             .map_err(|e| GpuError::Frame(e.to_string()))?;
@@ -369,6 +400,18 @@ impl GpuContext {
         let rgb = px.iter().map(|p| [p[0], p[1], p[2]]).collect();
         drop(data);
         readback.unmap();
+        t.readback_ms += ms_since(t_read);
         Ok(rgb)
+    }
+
+    /// Waits for everything submitted (software adapters can take a while on big frames).
+    fn wait(&self) -> Result<(), GpuError> {
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: None,
+                timeout: Some(Duration::from_secs(600)),
+            })
+            .map(|_| ())
+            .map_err(|e| GpuError::Frame(e.to_string()))
     }
 }

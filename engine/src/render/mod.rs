@@ -1,6 +1,7 @@
 //! A render, end to end: the spec (presets, a TOML file, overrides) -> the volume from the
 //! store -> the scene -> GPU or CPU march -> annotated RGBA image.
 
+pub mod budget;
 pub mod cpu;
 pub mod gpu;
 pub mod query;
@@ -191,7 +192,7 @@ pub struct RenderSpec {
     pub transfer: TransferSpec,
     pub geometry: GeometrySpec,
     pub background: [f32; 3],
-    /// Sampling step as a fraction of the shortest voxel side (at most 0.5).
+    /// Sampling step as a fraction of a voxel along the axis a ray crosses fastest (at most 0.5).
     pub step_fraction: f64,
     /// Empty-space skipping: "grid" (default), "bvh" or "off" (true/false also read).
     pub skipping: Skipping,
@@ -673,8 +674,31 @@ pub fn annotate_frame(
     prepared: &Prepared,
     info: &FrameInfo,
 ) {
+    if let Some(a) = annotation(volume, spec, prepared, info) {
+        draw_annotation(frame, &a);
+    }
+}
+
+/// Draws an annotation computed by [`annotation`] (it needs nothing else, so a turntable
+/// draws one frame's while the next marches).
+pub fn draw_annotation(frame: &mut Frame, a: &Annotation) {
+    let mut canvas = Canvas {
+        width: frame.width,
+        height: frame.height,
+        rgba: &mut frame.rgba,
+    };
+    annotate::annotate(&mut canvas, a);
+}
+
+/// What `spec` annotates a frame of `prepared` with (None without annotations).
+pub fn annotation(
+    volume: &Volume,
+    spec: &RenderSpec,
+    prepared: &Prepared,
+    info: &FrameInfo,
+) -> Option<Annotation> {
     if !spec.annotate {
-        return;
+        return None;
     }
     let quant = prepared.quant;
     let tf = &spec.transfer;
@@ -708,7 +732,7 @@ pub fn annotate_frame(
         (n > 1e-3).then(|| ([s[0] / n, s[1] / n], format!("spread {label}")))
     });
     let bg = spec.background;
-    let a = Annotation {
+    Some(Annotation {
         title,
         subtitle,
         colorbar,
@@ -718,13 +742,7 @@ pub fn annotate_frame(
         triad: Some(axes),
         spread,
         dark_background: (bg[0] + bg[1] + bg[2]) / 3.0 < 0.5,
-    };
-    let mut canvas = Canvas {
-        width: frame.width,
-        height: frame.height,
-        rgba: &mut frame.rgba,
-    };
-    annotate::annotate(&mut canvas, &a);
+    })
 }
 
 /// Renders `spec` from `store` with an open backend.
@@ -758,31 +776,72 @@ pub fn finish(
 }
 
 /// Renders `n` frames of `spec` around the build (azimuth + 360 k / n), loading the volume
-/// once, and hands each to `each` as it is done.
+/// once, and hands each to `each` as it is done. Frame k is converted, annotated and handed
+/// over on a second thread while frame k + 1 marches; `each` sees the frames in order.
 pub fn render_turntable(
     store: &Store,
     spec: &RenderSpec,
     marcher: &Marcher,
     info: &FrameInfo,
     n: u32,
-    mut each: impl FnMut(u32, Frame) -> Result<(), RenderError>,
+    mut each: impl FnMut(u32, Frame) -> Result<(), RenderError> + Send,
 ) -> Result<(), RenderError> {
     let (volume, mut prepared) = load(store, spec)?;
     // The named view is resolved once: each frame turns the camera it gives.
     let start = camera_of(spec)?;
-    for k in 0..n {
-        let mut s = spec.clone();
-        s.view = None;
-        s.camera = start;
-        s.camera.azimuth_deg += 360.0 * k as f64 / n.max(1) as f64;
-        prepared.scene.set_camera(&s.camera);
-        each(k, finish(marcher, &volume, &s, &prepared, info)?)?;
-    }
-    Ok(())
+    let (width, height) = (spec.size[0], spec.size[1]);
+    let backend = marcher.describe();
+    // One frame waits while one is finished: memory stays at about three frames.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<(u32, Vec<[f32; 3]>, Option<Annotation>)>(1);
+    std::thread::scope(|scope| {
+        let finisher = scope.spawn(move || -> Result<(), RenderError> {
+            for (k, rgb, a) in rx {
+                let mut frame = Frame {
+                    width,
+                    height,
+                    rgba: to_rgba8(&rgb),
+                    backend: backend.clone(),
+                };
+                if let Some(a) = &a {
+                    draw_annotation(&mut frame, a);
+                }
+                each(k, frame)?;
+            }
+            Ok(())
+        });
+        let marched = (|| {
+            for k in 0..n {
+                let mut s = spec.clone();
+                s.view = None;
+                s.camera = start;
+                s.camera.azimuth_deg += 360.0 * k as f64 / n.max(1) as f64;
+                prepared.scene.set_camera(&s.camera);
+                let rgb = marcher.march(&prepared)?;
+                let a = annotation(&volume, &s, &prepared, info);
+                if tx.send((k, rgb, a)).is_err() {
+                    break; // the finisher stopped on an error, which it returns
+                }
+            }
+            Ok(())
+        })();
+        drop(tx);
+        let finished = finisher
+            .join()
+            .unwrap_or_else(|p| std::panic::resume_unwind(p));
+        marched.and(finished)
+    })
 }
 
 /// Loads the spec's volume from the store and prepares its scene.
 pub fn load(store: &Store, spec: &RenderSpec) -> Result<(Volume, Prepared), RenderError> {
+    let volume = load_volume(store, spec)?;
+    let camera = camera_of(spec)?;
+    let prepared = prepare(&volume, spec, camera);
+    Ok((volume, prepared))
+}
+
+/// Reads the spec's channel, layers and crop from the store (checked against what it holds).
+pub fn load_volume(store: &Store, spec: &RenderSpec) -> Result<Volume, RenderError> {
     let channel = spec.channel()?;
     spec.validate()?;
     let layers = store.layers();
@@ -825,9 +884,7 @@ pub fn load(store: &Store, spec: &RenderSpec) -> Result<(Volume, Prepared), Rend
             end(g.origin_mm[1], g.ny),
         )));
     }
-    let camera = camera_of(spec)?;
-    let prepared = prepare(&volume, spec, camera);
-    Ok((volume, prepared))
+    Ok(volume)
 }
 
 /// Writes a frame as PNG via a temporary name, so a failed write leaves no partial file.
