@@ -2,6 +2,8 @@
 //! memory), quantised linearly to 16 bits with the mapping kept, plus the geometry mask.
 
 use std::sync::atomic::{AtomicU64, Ordering};
+
+use rayon::prelude::*;
 use stereoct_ingest::store::{Channel, Store, StoreError};
 
 /// Stored integer reserved for "no data" (NaN): fully transparent in every transfer function.
@@ -31,7 +33,9 @@ impl Quantizer {
             return NO_DATA;
         }
         let t = (v as f64 - self.lo_mm) / (self.hi_mm - self.lo_mm);
-        (1.0 + (t.clamp(0.0, 1.0) * 65534.0).round()) as u16
+        // floor(x + 1.5) is 1 + round(x) for x >= 0 and, unlike `round`, inlines: this
+        // runs once per voxel of every render.
+        (t.clamp(0.0, 1.0) * 65534.0 + 1.5) as u16
     }
 
     /// The mm value a stored integer stands for (NaN for [`NO_DATA`]).
@@ -108,19 +112,37 @@ impl Volume {
         };
         let (nx, ny) = (i1.saturating_sub(i0), j1.saturating_sub(j0));
         let nz = (layers.1 - layers.0 + 1) as usize;
-        let mut values = Vec::with_capacity(nx * ny * nz);
-        let mut geometry = Vec::new();
-        for layer in layers.0..=layers.1 {
-            let m = store.read_map(channel, layer)?;
-            for j in j0..j1 {
-                values.extend_from_slice(&m.data[j * g.nx + i0..j * g.nx + i1]);
-            }
-            if with_geometry {
-                let gm = store.read_geometry(layer)?;
-                for j in j0..j1 {
-                    geometry.extend_from_slice(&gm.data[j * g.nx + i0..j * g.nx + i1]);
-                }
-            }
+        let plane = nx * ny;
+        let mut values = vec![f32::NAN; plane * nz];
+        let mut geometry = vec![0u8; if with_geometry { plane * nz } else { 0 }];
+        if plane > 0 {
+            // Layers decode in parallel, each into its own z slab; the first failing layer
+            // (lowest number) is the error, whatever the threads' timing.
+            let mut geo_slabs: Vec<Option<&mut [u8]>> = if with_geometry {
+                geometry.chunks_mut(plane).map(Some).collect()
+            } else {
+                (0..nz).map(|_| None).collect()
+            };
+            let results: Vec<Result<(), StoreError>> = values
+                .par_chunks_mut(plane)
+                .zip(geo_slabs.par_iter_mut())
+                .enumerate()
+                .map(|(k, (slab, geo))| {
+                    let layer = layers.0 + k as u32;
+                    let m = store.read_map(channel, layer)?;
+                    for (row, j) in slab.chunks_mut(nx).zip(j0..j1) {
+                        row.copy_from_slice(&m.data[j * g.nx + i0..j * g.nx + i1]);
+                    }
+                    if let Some(geo) = geo {
+                        let gm = store.read_geometry(layer)?;
+                        for (row, j) in geo.chunks_mut(nx).zip(j0..j1) {
+                            row.copy_from_slice(&gm.data[j * g.nx + i0..j * g.nx + i1]);
+                        }
+                    }
+                    Ok(())
+                })
+                .collect();
+            results.into_iter().collect::<Result<(), StoreError>>()?;
         }
         let dz = h.layer_spacing_mm;
         Ok(Volume {
@@ -155,15 +177,28 @@ impl Packed {
     pub fn new(v: &Volume, quant: Quantizer) -> Packed {
         let n = v.len();
         let mut values = vec![0u32; n.div_ceil(2)];
-        for (k, &x) in v.values.iter().enumerate() {
-            values[k >> 1] |= (quant.quantize(x) as u32) << ((k & 1) * 16);
-        }
+        values
+            .par_iter_mut()
+            .zip(v.values.par_chunks(2))
+            .with_min_len(1 << 14)
+            .for_each(|(w, pair)| {
+                *w = pair
+                    .iter()
+                    .enumerate()
+                    .fold(0, |w, (k, &x)| w | (quant.quantize(x) as u32) << (k * 16));
+            });
         let mut geometry = vec![0u32; n.div_ceil(4)];
         if v.geometry.len() == n {
-            for (k, &g) in v.geometry.iter().enumerate() {
-                let bit = u32::from(g != 0) * 255;
-                geometry[k >> 2] |= bit << ((k & 3) * 8);
-            }
+            geometry
+                .par_iter_mut()
+                .zip(v.geometry.par_chunks(4))
+                .with_min_len(1 << 14)
+                .for_each(|(w, quad)| {
+                    *w = quad
+                        .iter()
+                        .enumerate()
+                        .fold(0, |w, (k, &g)| w | (u32::from(g != 0) * 255) << (k * 8));
+                });
         }
         static NEXT_ID: AtomicU64 = AtomicU64::new(1);
         Packed {
