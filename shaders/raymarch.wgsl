@@ -77,6 +77,9 @@ struct Ray {
     // floor(ov + dv * t), with no division per sample.
     ov: vec3<f32>,
     dv: vec3<f32>,
+    // Sample spacing (mm): the step fraction of a voxel along the axis the ray crosses
+    // fastest, so no axis advances more than that fraction of a voxel per sample.
+    step: f32,
 }
 
 fn safe_inv(d: f32) -> f32 {
@@ -112,6 +115,8 @@ fn camera_ray(px: u32, py: u32) -> Ray {
     ray.inv = vec3<f32>(safe_inv(ray.d.x), safe_inv(ray.d.y), safe_inv(ray.d.z));
     ray.ov = (ray.o - p.box_min.xyz) / p.voxel.xyz;
     ray.dv = ray.d / p.voxel.xyz;
+    let a = abs(ray.dv);
+    ray.step = p.voxel.w / max(max(a.x, a.y), a.z);
     return ray;
 }
 
@@ -231,7 +236,7 @@ fn sample(r: Ray, t: f32, ijk: vec3<u32>, acc: ptr<function, Acc>) {
     }
     let sigma = sigma_v + sigma_g;
     if (sigma > 0.0) {
-        let alpha = 1.0 - exp(-sigma * p.voxel.w);
+        let alpha = 1.0 - exp(-sigma * r.step);
         let col = (col_v * sigma_v + p.geometry.xyz * sigma_g) / sigma;
         (*acc).rgb = (*acc).rgb + (*acc).t * alpha * col;
         (*acc).t = (*acc).t * (1.0 - alpha);
@@ -247,7 +252,7 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
     if (t_enter >= t_exit) {
         return bg;
     }
-    let step = p.voxel.w;
+    let step = r.step;
     var jit = 0.5;
     if (JITTER) {
         jit = jitter(px, py);

@@ -565,7 +565,7 @@ fn slab_transmission_does_not_depend_on_the_step(m: &Marcher) {
             s.jitter = false;
             let (scene, packed) = scene(&v, &white(opacity), &s);
             let step = scene.params.voxel[3] as f64;
-            assert!((step - dz * fraction).abs() < 1e-7, "step {step} mm");
+            assert!((step - fraction).abs() < 1e-7, "step {step} of a voxel");
             let (name, img) = (m.name(), m.render(&scene, &packed));
             let c = img[24 * 64 + 28][0] as f64;
             assert!(
@@ -573,5 +573,23 @@ fn slab_transmission_does_not_depend_on_the_step(m: &Marcher) {
                 "{name}: {dz} mm layers, step {fraction} voxel: {c} vs 1 - exp(-sigma L) = {want}"
             );
         }
+    }
+    // Seen from the front, a ray crosses 0.24 mm voxels along y: the step is a fraction of
+    // those (4x the top view's), and the slab still transmits exp(-sigma L).
+    let opacity = 0.02;
+    let sigma = sigma_from_opacity(opacity, 0.24);
+    let v = volume([20, 20, 10], |_, _, _| 0.05);
+    let want = 1.0 - (-sigma * 20.0 * 0.24).exp();
+    for fraction in [0.1, 0.25, 0.5] {
+        let mut s = spec(64, 48, CameraSpec::view("front").unwrap());
+        s.step_fraction = fraction;
+        s.jitter = false;
+        let (scene, packed) = scene(&v, &white(opacity), &s);
+        let (name, img) = (m.name(), m.render(&scene, &packed));
+        let c = img[24 * 64 + 32][0] as f64;
+        assert!(
+            (c - want).abs() < 2e-4,
+            "{name}: front view, step {fraction} voxel: {c} vs 1 - exp(-sigma L) = {want}"
+        );
     }
 }

@@ -36,6 +36,9 @@ struct Ray {
     /// floor(ov + dv * t), with no division per sample.
     ov: [f32; 3],
     dv: [f32; 3],
+    /// Sample spacing (mm): the step fraction of a voxel along the axis the ray crosses
+    /// fastest, so no axis advances more than that fraction of a voxel per sample.
+    step: f32,
 }
 
 fn safe_inv(d: f32) -> f32 {
@@ -86,6 +89,7 @@ fn camera_ray(p: &RayParams, px: u32, py: u32) -> Ray {
         (o, [f[0], f[1], f[2]])
     };
     let (b, v) = (p.box_min, p.voxel);
+    let dv = [d[0] / v[0], d[1] / v[1], d[2] / v[2]];
     Ray {
         o,
         d,
@@ -95,7 +99,8 @@ fn camera_ray(p: &RayParams, px: u32, py: u32) -> Ray {
             (o[1] - b[1]) / v[1],
             (o[2] - b[2]) / v[2],
         ],
-        dv: [d[0] / v[0], d[1] / v[1], d[2] / v[2]],
+        dv,
+        step: v[3] / dv[0].abs().max(dv[1].abs()).max(dv[2].abs()),
     }
 }
 
@@ -235,7 +240,7 @@ fn sample(
     };
     let sigma = sigma_v + sigma_g;
     if sigma > 0.0 {
-        let alpha = 1.0 - (-sigma * p.voxel[3]).exp();
+        let alpha = 1.0 - (-sigma * r.step).exp();
         for (c, rgb) in acc.rgb.iter_mut().enumerate() {
             let col = (col_v[c] * sigma_v + p.geometry[c] * sigma_g) / sigma;
             *rgb += acc.t * alpha * col;
@@ -258,7 +263,7 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
     if t_enter >= t_exit {
         return bg;
     }
-    let step = p.voxel[3];
+    let step = r.step;
     let jit = if p.dims[3] & FLAG_JITTER != 0 {
         jitter(px, py)
     } else {

@@ -7,6 +7,7 @@ use bytemuck::{Pod, Zeroable};
 use glam::Vec3;
 use obvhs::aabb::Aabb;
 use obvhs::{BvhBuildParams, bvh2::builder::build_bvh2};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::render::tf::{LUT_LEN, Mode, lut_index};
@@ -93,7 +94,7 @@ pub struct RayParams {
     /// World box of the volume (mm, z exaggerated); w unused.
     pub box_min: [f32; 4],
     pub box_max: [f32; 4],
-    /// World voxel size (x, y, z); w = sampling step (mm).
+    /// World voxel size (x, y, z); w = sampling step as a fraction of a voxel.
     pub voxel: [f32; 4],
     /// nx, ny, nz, flags.
     pub dims: [u32; 4],
@@ -223,7 +224,7 @@ pub struct SceneSpec {
     pub camera: CameraSpec,
     pub z_exaggeration: f64,
     pub mode: Mode,
-    /// Sampling step as a fraction of the shortest world voxel side (<= 0.5).
+    /// Sampling step as a fraction of a voxel along the axis a ray crosses fastest (<= 0.5).
     pub step_fraction: f64,
     pub skipping: Skipping,
     pub jitter: bool,
@@ -285,7 +286,8 @@ impl Scene {
         );
         let [nx, ny, nz] = packed.dims;
         let bmax = bmin + vox * Vec3::new(nx as f32, ny as f32, nz as f32);
-        let step = (vox.min_element() as f64 * s.step_fraction.clamp(0.01, 0.5)) as f32;
+        // Each ray scales it by its fastest axis (see the marchers' `Ray::step`).
+        let step = s.step_fraction.clamp(0.01, 0.5) as f32;
 
         let (camera, framing) = camera_frame(bmin, bmax, s.width, s.height, &s.camera);
 
@@ -479,18 +481,29 @@ pub fn occupied_cells(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> Vec<
         nz.div_ceil(BRICK[2]),
     );
     let vis = visible_voxels(packed, lut, geometry);
-    let mut bits = vec![0u32; (bx * by * bz).div_ceil(32)];
-    for k in 0..nz {
-        for j in 0..ny {
-            let row = (k * ny + j) * nx;
-            let cell_row = ((k / BRICK[2]) * by + j / BRICK[1]) * bx;
-            for i in 0..nx {
-                if vis(row + i) {
-                    let c = cell_row + i / BRICK[0];
-                    bits[c >> 5] |= 1 << (c & 31);
+    // Each slab of brick layers is scanned on its own thread; the bits are packed after,
+    // since a word of them can span two slabs.
+    let slabs: Vec<Vec<bool>> = (0..bz)
+        .into_par_iter()
+        .map(|kb| {
+            let mut seen = vec![false; bx * by];
+            for k in kb * BRICK[2]..((kb + 1) * BRICK[2]).min(nz) {
+                for j in 0..ny {
+                    let row = (k * ny + j) * nx;
+                    let cells = &mut seen[(j / BRICK[1]) * bx..][..bx];
+                    for i in 0..nx {
+                        if !cells[i / BRICK[0]] && vis(row + i) {
+                            cells[i / BRICK[0]] = true;
+                        }
+                    }
                 }
             }
-        }
+            seen
+        })
+        .collect();
+    let mut bits = vec![0u32; (bx * by * bz).div_ceil(32)];
+    for (c, _) in slabs.iter().flatten().enumerate().filter(|(_, v)| **v) {
+        bits[c >> 5] |= 1 << (c & 31);
     }
     bits
 }
