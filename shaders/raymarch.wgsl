@@ -202,8 +202,9 @@ struct Acc {
 
 // The voxel a sample at t reads (clamped into the volume).
 fn voxel(r: Ray, t: f32) -> vec3<u32> {
-    let hi = vec3<f32>(f32(p.dims.x - 1u), f32(p.dims.y - 1u), f32(p.dims.z - 1u));
-    return vec3<u32>(min(max(floor(r.ov + r.dv * t), vec3<f32>(0.0)), hi));
+    // Converting a non-negative value to u32 truncates, which is its floor.
+    let hi = vec3<u32>(p.dims.x - 1u, p.dims.y - 1u, p.dims.z - 1u);
+    return min(vec3<u32>(max(r.ov + r.dv * t, vec3<f32>(0.0))), hi);
 }
 
 fn sample(r: Ray, t: f32, ijk: vec3<u32>, acc: ptr<function, Acc>) {

@@ -176,9 +176,10 @@ struct Acc {
 /// The voxel a sample at `t` reads (clamped into the volume).
 #[inline]
 fn voxel(p: &RayParams, r: &Ray, t: f32) -> [usize; 3] {
+    // Truncating a non-negative value is its floor (and NaN maxes to 0): no floorf call,
+    // which x86-64 without SSE4.1 makes a libm call per sample.
     std::array::from_fn(|c| {
-        let f = (r.ov[c] + r.dv[c] * t).floor();
-        (f.max(0.0) as usize).min(p.dims[c] as usize - 1)
+        (((r.ov[c] + r.dv[c] * t).max(0.0)) as usize).min(p.dims[c] as usize - 1)
     })
 }
 
