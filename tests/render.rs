@@ -384,6 +384,40 @@ fn render_json_names_the_view_the_camera_looks_from() {
     assert_eq!(spec["camera"]["azimuth_deg"], 10.0);
 }
 
+/// A turntable finishes frames on a second thread: a frame that can't be written still
+/// stops the render with exit 1 naming the file, after the frames before it, and leaves no
+/// partial file.
+#[test]
+fn a_turntable_frame_that_cannot_be_written_stops_it() {
+    let s = sample().to_str().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    // A directory where frame 1 goes: its rename into place fails.
+    std::fs::create_dir(dir.path().join("t-001.png")).unwrap();
+    let out = dir.path().join("t.png");
+    let (c, _, e) = run(&[
+        "render",
+        s,
+        "--size",
+        "48x32",
+        "--backend",
+        "cpu",
+        "--turntable",
+        "4",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(c, 1, "{e}");
+    assert!(e.contains("t-001.png"), "{e}");
+    assert!(!e.contains("panicked"), "{e}");
+    let mut names: Vec<String> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|d| d.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(names, ["t-000.png", "t-001.png"], "{e}");
+    image::open(dir.path().join("t-000.png")).unwrap();
+}
+
 #[test]
 fn render_bench_interleaves_cases_and_reports_their_spread() {
     let s = sample().to_str().unwrap();
