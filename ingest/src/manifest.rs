@@ -77,6 +77,11 @@ pub struct Calibration {
     pub subset_px: Option<u32>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub step_px: Option<u32>,
+    /// The cameras' stereo calibration (stereoct TOML, Vic-3D `cal.xml` or OpenCV YAML),
+    /// relative to the build directory: needed when `[files]` gives camera images, which
+    /// ingest then correlates with `subset_px` and `step_px`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub file: Option<String>,
 }
 
 fn default_interp_error() -> f64 {
@@ -160,11 +165,24 @@ impl SpreadDir {
 /// File-name patterns relative to the build directory. `{layer}` is the layer number,
 /// `{layer:04}` the same zero-padded to 4 digits. A `.tif`/`.tiff` surface is a float32
 /// height map already on the grid, anything else a point-cloud export (Vic-3D, DICe, ARAMIS).
+/// Instead of a surface file, a state may name its left and right camera images.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Files {
+    #[serde(default, skip_serializing_if = "String::is_empty")]
     pub unfused: String,
+    #[serde(default, skip_serializing_if = "String::is_empty")]
     pub fused: String,
+    /// Left and right camera images of the unfused and fused surfaces (8- or 16-bit grey
+    /// TIFF or PNG), correlated with `[calibration] file` instead of reading a point cloud.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unfused_left: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unfused_right: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fused_left: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fused_right: Option<String>,
     /// Left-camera grayscale image of the fused surface (8-bit TIFF/PNG), registered through
     /// the control points' pixel coordinates.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -201,6 +219,67 @@ pub struct Files {
     /// takes the layer at once instead of waiting for its files to settle).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ready: Option<String>,
+}
+
+/// The two surfaces of a layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum State {
+    /// The powder just spread.
+    Unfused,
+    /// The same layer after the laser.
+    Fused,
+}
+
+impl State {
+    pub const BOTH: [State; 2] = [State::Unfused, State::Fused];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            State::Unfused => "unfused",
+            State::Fused => "fused",
+        }
+    }
+}
+
+/// Where a surface comes from: a surface file (point cloud or height map), or a stereo
+/// image pair that ingest correlates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source<'a> {
+    Surface(&'a str),
+    Images { left: &'a str, right: &'a str },
+}
+
+impl Files {
+    /// The patterns `state`'s surface is read from (a checked manifest has exactly one kind).
+    pub fn source(&self, state: State) -> Source<'_> {
+        let (surface, left, right) = self.of(state);
+        match (left, right) {
+            (Some(left), Some(right)) if surface.is_empty() => Source::Images { left, right },
+            _ => Source::Surface(surface),
+        }
+    }
+
+    /// Whether any state is given as camera images.
+    pub fn has_images(&self) -> bool {
+        State::BOTH
+            .iter()
+            .any(|&s| matches!(self.source(s), Source::Images { .. }))
+    }
+
+    fn of(&self, state: State) -> (&str, Option<&str>, Option<&str>) {
+        match state {
+            State::Unfused => (
+                &self.unfused,
+                self.unfused_left.as_deref(),
+                self.unfused_right.as_deref(),
+            ),
+            State::Fused => (
+                &self.fused,
+                self.fused_left.as_deref(),
+                self.fused_right.as_deref(),
+            ),
+        }
+    }
 }
 
 fn is_default<T: Default + PartialEq>(v: &T) -> bool {
@@ -292,7 +371,118 @@ impl Manifest {
             }
         })?;
         manifest.validate(path)?;
+        manifest.check_sources(text, path)?;
         Ok(manifest)
+    }
+
+    /// Each surface from one source, and what camera images need: a calibration and
+    /// correlation settings that can work. Errors point at the key (or its table).
+    fn check_sources(&self, text: &str, path: &Path) -> Result<()> {
+        let at = |table: &str, key: Option<&str>, msg: String| {
+            let (line, column) = key_position(text, table, key);
+            Err(IngestError::Text {
+                path: path.to_path_buf(),
+                line,
+                column,
+                msg,
+            })
+        };
+        for state in State::BOTH {
+            let n = state.name();
+            let (surface, left, right) = self.files.of(state);
+            match (surface.is_empty(), left, right) {
+                (false, None, None) | (true, Some(_), Some(_)) => {}
+                (false, l, _) => {
+                    let side = if l.is_some() { "left" } else { "right" };
+                    return at(
+                        "files",
+                        Some(&format!("{n}_{side}")),
+                        format!(
+                            "files.{n} (a surface file) and files.{n}_{side} (a camera image) are both given; the {n} surface comes from one of them"
+                        ),
+                    );
+                }
+                (true, None, None) => {
+                    return at(
+                        "files",
+                        None,
+                        format!(
+                            "missing files.{n} (a point-cloud or height-map pattern), or files.{n}_left and files.{n}_right (camera image patterns)"
+                        ),
+                    );
+                }
+                (true, l, _) => {
+                    let (has, lacks) = if l.is_some() {
+                        ("left", "right")
+                    } else {
+                        ("right", "left")
+                    };
+                    return at(
+                        "files",
+                        Some(&format!("{n}_{has}")),
+                        format!(
+                            "files.{n}_{has} needs files.{n}_{lacks}: a stereo pair has two images"
+                        ),
+                    );
+                }
+            }
+        }
+        if let Some(file) = &self.calibration.file {
+            let msg = if file.contains('{') {
+                Err("one file for the whole build, not a per-layer pattern".to_string())
+            } else {
+                check_pattern(file)
+            };
+            if let Err(msg) = msg {
+                return at(
+                    "calibration",
+                    Some("file"),
+                    format!("calibration.file = {file:?}: {msg}"),
+                );
+            }
+        }
+        if !self.files.has_images() {
+            return Ok(());
+        }
+        if self.calibration.file.is_none() {
+            return at(
+                "calibration",
+                None,
+                "[files] gives camera images, which need the cameras' stereo calibration: add file = \"cal.xml\" (a Vic-3D cal.xml, stereoct TOML or OpenCV YAML) under [calibration]".into(),
+            );
+        }
+        if let Err(e) = self.correlate_params().check() {
+            let key = if self.calibration.subset_px.is_some() {
+                "subset_px"
+            } else {
+                "step_px"
+            };
+            return at(
+                "calibration",
+                Some(key),
+                format!("calibration.subset_px / step_px: {e}"),
+            );
+        }
+        Ok(())
+    }
+
+    /// How camera images are correlated: `calibration.subset_px` and `step_px`, else the
+    /// defaults of `stereoct correlate`.
+    pub fn correlate_params(&self) -> stereoct_stereo::correlate::CorrelateParams {
+        let d = stereoct_stereo::correlate::CorrelateParams::default();
+        stereoct_stereo::correlate::CorrelateParams {
+            subset_px: self
+                .calibration
+                .subset_px
+                .map_or(d.subset_px, |v| v as usize),
+            step_px: self.calibration.step_px.map_or(d.step_px, |v| v as usize),
+            ..d
+        }
+    }
+
+    /// The calibration file under `build_dir`, when the manifest names one.
+    pub fn calibration_path(&self, build_dir: &Path) -> Option<PathBuf> {
+        self.calibration.file.as_deref().map(|f| build_dir.join(f))
     }
 
     fn validate(&self, path: &Path) -> Result<()> {
@@ -365,7 +555,7 @@ impl Manifest {
         }
         for (key, pattern) in self.patterns() {
             if let Err(msg) = check_pattern(pattern) {
-                return bad(format!("files.{key} = {pattern:?}: {msg}"));
+                return bad(format!("{key} = {pattern:?}: {msg}"));
             }
         }
         if let Some([lo, hi]) = self.files.plausible_z_mm
@@ -412,7 +602,7 @@ impl Manifest {
                         return Err(IngestError::format(
                             manifest_path,
                             format!(
-                                "files.{key} = {pattern:?}: {rel} leads out of the build directory (to {}) through a symbolic link; put the files inside {}",
+                                "{key} = {pattern:?}: {rel} leads out of the build directory (to {}) through a symbolic link; put the files inside {}",
                                 real.display(),
                                 root.display()
                             ),
@@ -424,14 +614,25 @@ impl Manifest {
         Ok(())
     }
 
+    /// Every file pattern with its key.
     fn patterns(&self) -> Vec<(&'static str, &str)> {
         let f = &self.files;
-        let mut v = vec![("unfused", f.unfused.as_str()), ("fused", f.fused.as_str())];
+        let mut v = Vec::new();
+        for (k, p) in [("files.unfused", &f.unfused), ("files.fused", &f.fused)] {
+            if !p.is_empty() {
+                v.push((k, p.as_str()));
+            }
+        }
         for (k, p) in [
-            ("image", &f.image),
-            ("mask", &f.mask),
-            ("thickness", &f.thickness),
-            ("platform", &f.platform),
+            ("files.unfused_left", &f.unfused_left),
+            ("files.unfused_right", &f.unfused_right),
+            ("files.fused_left", &f.fused_left),
+            ("files.fused_right", &f.fused_right),
+            ("files.image", &f.image),
+            ("files.mask", &f.mask),
+            ("files.thickness", &f.thickness),
+            ("files.platform", &f.platform),
+            ("calibration.file", &self.calibration.file),
         ] {
             if let Some(p) = p {
                 v.push((k, p.as_str()));
@@ -561,6 +762,36 @@ fn check_pattern(pattern: &str) -> std::result::Result<(), String> {
     Ok(())
 }
 
+/// 1-based line and column of `key` in the manifest's `[table]`, or of the table's header
+/// when the key is not there (1, 1 when neither is).
+fn key_position(text: &str, table: &str, key: Option<&str>) -> (usize, usize) {
+    let mut current = String::new();
+    let mut header = None;
+    for (k, line) in text.lines().enumerate() {
+        let t = line.trim_start();
+        if let Some(rest) = t.strip_prefix('[') {
+            current = rest
+                .split(']')
+                .next()
+                .unwrap_or_default()
+                .trim()
+                .to_string();
+            if current == table && header.is_none() {
+                header = Some((k + 1, line.len() - t.len() + 1));
+            }
+            continue;
+        }
+        if current == table
+            && let Some(key) = key
+            && let Some(rest) = t.strip_prefix(key)
+            && rest.trim_start().starts_with('=')
+        {
+            return (k + 1, line[..line.len() - t.len()].chars().count() + 1);
+        }
+    }
+    header.unwrap_or((1, 1))
+}
+
 /// 1-based line and column (in characters) of byte offset `at`.
 pub fn line_col(text: &str, at: usize) -> (usize, usize) {
     let at = at.min(text.len());
@@ -671,6 +902,102 @@ fused = "layers/{layer:04}-fused.csv"
                 .to_string();
             assert!(err.contains(needle), "{from} -> {to}: {err}");
         }
+    }
+
+    fn with_images(fused: bool) -> String {
+        let mut text = SAMPLE.replace(
+            "unfused = \"layers/{layer:04}-unfused.csv\"",
+            "unfused_left = \"images/{layer:04}-unfused_0.tif\"\nunfused_right = \"images/{layer:04}-unfused_1.tif\"",
+        );
+        if fused {
+            text = text.replace(
+                "fused = \"layers/{layer:04}-fused.csv\"",
+                "fused_left = \"images/{layer:04}-fused_0.tif\"\nfused_right = \"images/{layer:04}-fused_1.tif\"",
+            );
+        }
+        text.replace(
+            "reprojection_error_px = 0.064",
+            "reprojection_error_px = 0.064\nfile = \"cal.xml\"",
+        )
+    }
+
+    #[test]
+    fn image_pairs_are_a_source_per_state() {
+        let m = Manifest::parse(&with_images(false), Path::new("build.toml")).unwrap();
+        assert_eq!(
+            m.files.source(State::Unfused),
+            Source::Images {
+                left: "images/{layer:04}-unfused_0.tif",
+                right: "images/{layer:04}-unfused_1.tif"
+            }
+        );
+        assert_eq!(
+            m.files.source(State::Fused),
+            Source::Surface("layers/{layer:04}-fused.csv")
+        );
+        assert_eq!(
+            m.calibration_path(Path::new("b")),
+            Some(PathBuf::from("b/cal.xml"))
+        );
+        // The defaults of `stereoct correlate`, or the manifest's.
+        assert_eq!(
+            (m.correlate_params().subset_px, m.correlate_params().step_px),
+            (29, 5)
+        );
+        let text = with_images(true).replace("file = ", "subset_px = 41\nstep_px = 7\nfile = ");
+        let m = Manifest::parse(&text, Path::new("build.toml")).unwrap();
+        assert_eq!(
+            (m.correlate_params().subset_px, m.correlate_params().step_px),
+            (41, 7)
+        );
+        assert_eq!(
+            Manifest::parse(&m.to_toml(), Path::new("build.toml")).unwrap(),
+            m
+        );
+    }
+
+    #[test]
+    fn image_sources_are_checked_with_the_place() {
+        let err = |text: &str| {
+            Manifest::parse(text, Path::new("b/build.toml"))
+                .unwrap_err()
+                .to_string()
+        };
+        // A state from a point cloud and an image at once (line 30: fused_left).
+        let mixed = with_images(false).replace(
+            "fused = \"layers/{layer:04}-fused.csv\"",
+            "fused = \"layers/{layer:04}-fused.csv\"\nfused_left = \"images/{layer:04}-fused_0.tif\"",
+        );
+        let e = err(&mixed);
+        assert!(e.starts_with("b/build.toml:30:1: "), "{e}");
+        assert!(
+            e.contains("files.fused (a surface file) and files.fused_left"),
+            "{e}"
+        );
+        // Images but no calibration file: the [calibration] table is named.
+        let e = err(&with_images(true).replace("file = \"cal.xml\"\n", ""));
+        assert!(e.starts_with("b/build.toml:14:1: "), "{e}");
+        assert!(e.contains("need the cameras' stereo calibration"), "{e}");
+        // Half a pair.
+        let e = err(
+            &with_images(true).replace("fused_right = \"images/{layer:04}-fused_1.tif\"\n", "")
+        );
+        assert!(
+            e.contains("files.fused_left needs files.fused_right"),
+            "{e}"
+        );
+        // Neither source.
+        let e = err(&SAMPLE.replace("fused = \"layers/{layer:04}-fused.csv\"\n", ""));
+        assert!(e.starts_with("b/build.toml:25:1: "), "{e}");
+        assert!(e.contains("missing files.fused"), "{e}");
+        // A calibration outside the build, a per-layer calibration, a subset that cannot work.
+        let e = err(&with_images(true).replace("\"cal.xml\"", "\"../cal.xml\""));
+        assert!(e.contains("calibration.file = \"../cal.xml\": '..'"), "{e}");
+        let e = err(&with_images(true).replace("\"cal.xml\"", "\"cal-{layer}.xml\""));
+        assert!(e.contains("not a per-layer pattern"), "{e}");
+        let e = err(&with_images(true).replace("file = ", "subset_px = 30\nfile = "));
+        assert!(e.starts_with("b/build.toml:19:1: "), "{e}");
+        assert!(e.contains("odd number of pixels"), "{e}");
     }
 
     #[test]

@@ -15,13 +15,17 @@ use crate::error::{IngestError, Limits, Result};
 use crate::formats::outliers;
 use crate::formats::tiffio;
 use crate::formats::vic3d::{self, PointRules, ReadOptions, ZRange};
-use crate::manifest::{Manifest, OutlierPolicy, SpikePolicy};
+use crate::manifest::{Manifest, OutlierPolicy, Source, SpikePolicy, State};
 use crate::store::{
     self, Channel, LayerData, Presence, Rewrite, Store, StoreError, StoreHeader, WriteLock,
 };
 use crate::surface::metrics::{self, Below};
 use crate::surface::resample::{self, Interp, ResampleParams};
 use crate::{Map2, Mask2};
+use stereoct_stereo::StereoError;
+use stereoct_stereo::camera::StereoPair;
+use stereoct_stereo::correlate::{self, CorrelateParams};
+use stereoct_stereo::image::GrayImage;
 
 /// How to ingest.
 #[derive(Debug, Clone)]
@@ -39,6 +43,9 @@ pub struct IngestOptions {
     pub max_gap_mm: Option<f64>,
     /// Layers read and resampled at once.
     pub batch: usize,
+    /// Where the point clouds correlated from camera images are also written, as the
+    /// Vic-3D-style CSVs `stereoct correlate` writes (`{layer:04}-unfused.csv`, ...).
+    pub keep_points: Option<PathBuf>,
     pub limits: Limits,
 }
 
@@ -52,6 +59,7 @@ impl IngestOptions {
             interp: Interp::Cubic,
             max_gap_mm: None,
             batch: 2,
+            keep_points: None,
             limits: Limits::default(),
         }
     }
@@ -109,10 +117,90 @@ struct Surface {
     counts: [usize; 3],
 }
 
+/// What a surface is read from: a file of the build, or a stereo pair to correlate.
+enum Input {
+    File(PathBuf),
+    Images { left: PathBuf, right: PathBuf },
+}
+
+/// What the layers of one run share: the cameras (when the manifest gives images), how
+/// they are correlated, and where the correlated points are kept.
+struct Stereo<'a> {
+    pair: Option<StereoPair>,
+    params: CorrelateParams,
+    keep_points: Option<&'a Path>,
+}
+
+/// A stereo library error as an ingest error naming the file (`left` for what concerns
+/// the pair as a whole).
+fn stereo_err(e: StereoError, left: &Path, right: &Path) -> IngestError {
+    match e {
+        StereoError::Io { path, source } => IngestError::io(path, source),
+        StereoError::Calibration { path, msg }
+        | StereoError::Image { path, msg }
+        | StereoError::Target { path, msg } => IngestError::format(path, msg),
+        StereoError::Input(msg) | StereoError::Usage(msg) => {
+            IngestError::format(left, format!("{msg} (with {})", right.display()))
+        }
+    }
+}
+
+/// Correlates one stereo pair into the Vic-3D-style CSV `stereoct correlate` writes, so
+/// the points take the same path into the grid as an exported CSV's (and `--keep-points`
+/// files re-ingest to the same values). Returns the name the points go by in messages, the
+/// CSV and the record of what was read.
+fn correlate_pair(
+    left: &Path,
+    right: &Path,
+    name: &str,
+    build_dir: &Path,
+    stereo: &Stereo,
+    limits: &Limits,
+) -> Result<(PathBuf, Vec<u8>, Value)> {
+    let Some(pair) = &stereo.pair else {
+        return Err(IngestError::Usage(
+            "camera images need [calibration] file in build.toml".into(),
+        ));
+    };
+    let err = |e| stereo_err(e, left, right);
+    let (l, r) = rayon::join(|| GrayImage::read(left), || GrayImage::read(right));
+    let (l, r) = (l.map_err(err)?, r.map_err(err)?);
+    let mut record = json!({
+        "left": file_record(left, build_dir, &limits.read_file(left)?),
+        "right": file_record(right, build_dir, &limits.read_file(right)?),
+    });
+    let c = correlate::correlate(pair, &l, &r, &stereo.params).map_err(err)?;
+    let mut csv = Vec::with_capacity(c.points.len() * 64 + 64);
+    correlate::write_vic3d_csv(&mut csv, &c.points).map_err(|e| IngestError::io(left, e))?;
+    record["correlation"] = json!({
+        "subset_px": stereo.params.subset_px, "step_px": stereo.params.step_px,
+        "lattice": c.lattice, "matched": c.matched, "failed": c.failed,
+        "seeds": c.seeds, "median_sigma_px": c.median_sigma_px,
+    });
+    let path = match stereo.keep_points {
+        Some(dir) => {
+            let kept = dir.join(name);
+            crate::store::write_atomic(&kept, &csv).map_err(|e| IngestError::io(&kept, e))?;
+            record["kept"] = json!(kept.display().to_string());
+            kept
+        }
+        // Lines and columns of a point the checks refuse are counted in this CSV.
+        None => PathBuf::from(format!(
+            "{} (correlated with {})",
+            left.display(),
+            right.display()
+        )),
+    };
+    Ok((path, csv, record))
+}
+
+#[allow(clippy::too_many_arguments)]
 fn read_surface(
-    path: &Path,
+    input: Input,
+    name: &str,
     build_dir: &Path,
     m: &Manifest,
+    stereo: &Stereo,
     image: Option<&tiffio::Gray8>,
     image_path: Option<&Path>,
     params: &ResampleParams,
@@ -120,19 +208,28 @@ fn read_surface(
 ) -> Result<Surface> {
     let grid = m.grid();
     let rules = m.point_rules();
-    let bytes = limits.read_file(path)?;
-    let mut record = file_record(path, build_dir, &bytes);
-    if !is_point_cloud(path) {
-        drop(bytes);
-        let mut map = tiffio::read_f32_map(path, &grid, limits)?;
-        record["outliers_dropped"] = json!(check_map(path, &mut map, &rules)?);
-        return Ok(Surface {
-            map,
-            intensity: None,
-            record,
-            counts: [grid.len(), 0, 0],
-        });
-    }
+    let (path, bytes, mut record) = match input {
+        Input::File(path) => {
+            let bytes = limits.read_file(&path)?;
+            let mut record = file_record(&path, build_dir, &bytes);
+            if !is_point_cloud(&path) {
+                drop(bytes);
+                let mut map = tiffio::read_f32_map(&path, &grid, limits)?;
+                record["outliers_dropped"] = json!(check_map(&path, &mut map, &rules)?);
+                return Ok(Surface {
+                    map,
+                    intensity: None,
+                    record,
+                    counts: [grid.len(), 0, 0],
+                });
+            }
+            (path, bytes, record)
+        }
+        Input::Images { left, right } => {
+            correlate_pair(&left, &right, name, build_dir, stereo, limits)?
+        }
+    };
+    let path = path.as_path();
     // Points a little beyond the region still shape the interpolant at its border.
     let pad = 3.0 * grid.spacing_mm;
     let [x0, x1, y0, y1] = grid.node_bounds_mm();
@@ -275,17 +372,30 @@ pub fn otsu_threshold(values: &[f32]) -> f64 {
     best_t
 }
 
+/// Where layer `layer`'s `state` surface comes from.
+fn input_of(m: &Manifest, build_dir: &Path, layer: u32, state: State) -> Input {
+    let path_of = |pattern: &str| Manifest::layer_path(build_dir, pattern, layer);
+    match m.files.source(state) {
+        Source::Surface(p) => Input::File(path_of(p)),
+        Source::Images { left, right } => Input::Images {
+            left: path_of(left),
+            right: path_of(right),
+        },
+    }
+}
+
 fn read_layer(
     m: &Manifest,
     build_dir: &Path,
     layer: u32,
+    stereo: &Stereo,
     params: &ResampleParams,
     limits: &Limits,
 ) -> Result<Resampled> {
     let grid = m.grid();
     let path_of = |pattern: &str| Manifest::layer_path(build_dir, pattern, layer);
-    let unfused_path = path_of(&m.files.unfused);
-    let fused_path = path_of(&m.files.fused);
+    let unfused_in = input_of(m, build_dir, layer, State::Unfused);
+    let fused_in = input_of(m, build_dir, layer, State::Fused);
     let mask_path = m.files.mask.as_deref().map(path_of);
     let image_path = if mask_path.is_none() {
         m.files.image.as_deref().map(path_of)
@@ -294,9 +404,11 @@ fn read_layer(
     };
     let image = match &image_path {
         Some(p) => {
-            if !is_point_cloud(&fused_path) {
+            if let Input::File(fused_path) = &fused_in
+                && !is_point_cloud(fused_path)
+            {
                 return Err(IngestError::format(
-                    &fused_path,
+                    fused_path,
                     "files.image needs the fused surface as a point cloud (its control points register the image); give files.mask instead",
                 ));
             }
@@ -304,13 +416,21 @@ fn read_layer(
         }
         None => None,
     };
+    let kept_name = |state: State| format!("{layer:04}-{}.csv", state.name());
     let (unfused, fused) = rayon::join(
-        || read_surface(&unfused_path, build_dir, m, None, None, params, limits),
+        || {
+            let name = kept_name(State::Unfused);
+            read_surface(
+                unfused_in, &name, build_dir, m, stereo, None, None, params, limits,
+            )
+        },
         || {
             read_surface(
-                &fused_path,
+                fused_in,
+                &kept_name(State::Fused),
                 build_dir,
                 m,
+                stereo,
                 image.as_ref(),
                 image_path.as_deref(),
                 params,
@@ -320,6 +440,11 @@ fn read_layer(
     );
     let (unfused, fused) = (unfused?, fused?);
     let mut files = json!({ "unfused": unfused.record, "fused": fused.record });
+    if let Some(p) = m.calibration_path(build_dir)
+        && stereo.pair.is_some()
+    {
+        files["calibration"] = file_record(&p, build_dir, &limits.read_file(&p)?);
+    }
     let geometry = if let Some(p) = &mask_path {
         let mask = tiffio::read_mask(p, &grid, limits)?;
         let bytes = limits.read_file(p)?;
@@ -391,16 +516,34 @@ fn read_layer(
 /// The files layer `layer` is read from, with what each one is.
 pub fn required_files(m: &Manifest, build_dir: &Path, layer: u32) -> Vec<(PathBuf, &'static str)> {
     let f = &m.files;
-    let mut v = vec![
-        (
-            Manifest::layer_path(build_dir, &f.unfused, layer),
-            "unfused surface",
-        ),
-        (
-            Manifest::layer_path(build_dir, &f.fused, layer),
-            "fused surface",
-        ),
-    ];
+    let mut v = Vec::new();
+    for state in State::BOTH {
+        let fused = state == State::Fused;
+        match input_of(m, build_dir, layer, state) {
+            Input::File(p) => v.push((
+                p,
+                if fused {
+                    "fused surface"
+                } else {
+                    "unfused surface"
+                },
+            )),
+            Input::Images { left, right } => {
+                let [l, r] = if fused {
+                    ["fused left image", "fused right image"]
+                } else {
+                    ["unfused left image", "unfused right image"]
+                };
+                v.push((left, l));
+                v.push((right, r));
+            }
+        }
+    }
+    if f.has_images()
+        && let Some(p) = m.calibration_path(build_dir)
+    {
+        v.push((p, "stereo calibration"));
+    }
     if let Some(p) = &f.mask {
         v.push((Manifest::layer_path(build_dir, p, layer), "geometry mask"));
     } else if let Some(p) = &f.image {
@@ -699,6 +842,17 @@ pub fn ingest_into(
         Some(p) => tiffio::read_f32_map(&build_dir.join(p), &grid, &opts.limits)?,
         None => Map2::filled(grid.nx, grid.ny, 0.0),
     };
+    let stereo = Stereo {
+        pair: match m.calibration_path(build_dir) {
+            Some(p) if m.files.has_images() => Some(
+                stereoct_stereo::calib_file::read_calibration(&p)
+                    .map_err(|e| stereo_err(e, &p, &p))?,
+            ),
+            _ => None,
+        },
+        params: m.correlate_params(),
+        keep_points: opts.keep_points.as_deref(),
+    };
     let start = work.before.first().copied().unwrap_or(first);
     check_below(store, m, start, opts.append)?;
     begin_rewrite(store, &work)?;
@@ -725,7 +879,7 @@ pub fn ingest_into(
         // reports whichever failure finishes first, and the error must not depend on timing.
         let read: Vec<Result<Resampled>> = batch
             .par_iter()
-            .map(|&layer| read_layer(m, build_dir, layer, &params, &opts.limits))
+            .map(|&layer| read_layer(m, build_dir, layer, &stereo, &params, &opts.limits))
             .collect();
         let read: Vec<Resampled> = read.into_iter().collect::<Result<_>>()?;
         for r in read {

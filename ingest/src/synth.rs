@@ -922,6 +922,7 @@ pub fn manifest_for(params: &SynthParams) -> Manifest {
             pixel_size_um: Some(3.1),
             subset_px: Some(SUBSET_PX as u32),
             step_px: Some(STEP_PX as u32),
+            file: None,
         },
         spread: Spread {
             axis: Axis::X,

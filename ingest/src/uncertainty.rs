@@ -723,6 +723,7 @@ mod tests {
             pixel_size_um: None,
             subset_px: None,
             step_px: None,
+            file: None,
         };
         let s = StereoSetup::from_calibration(&c);
         assert!((s.z_error_um() - c.z_error_um()).abs() < 1e-12);

@@ -297,6 +297,16 @@ impl StereoPair {
         self.cameras.iter().all(Camera::is_valid)
     }
 
+    /// The same pair moved rigidly by `by` (mm, world frame): each camera's centre moves by
+    /// `by`, its orientation stays. A pair aimed at the origin is then aimed at `by`.
+    pub fn moved_by(&self, by: Vector3<f64>) -> StereoPair {
+        let mut out = *self;
+        for c in &mut out.cameras {
+            c.translation_mm -= c.rotation * by;
+        }
+        out
+    }
+
     /// A pair looking down at the plane Z = 0 of a bed frame (X right, Y away from the
     /// viewer, Z up): both cameras at `distance_mm` from the origin, `baseline_mm` apart
     /// along X, aimed at the origin; the dissertation's geometry with `focal_px`.
@@ -356,6 +366,22 @@ mod tests {
                 p2: -5e-4,
             },
         )
+    }
+
+    #[test]
+    fn a_moved_pair_sees_the_moved_point_where_it_saw_the_origin() {
+        let p = pair();
+        let by = Vector3::new(51.0, 38.0, 0.5);
+        let q = p.moved_by(by);
+        for (a, b) in p.cameras.iter().zip(&q.cameras) {
+            assert!((b.centre() - a.centre() - by).norm() < 1e-9);
+            let pa = a.project(&Vector3::new(3.0, -2.0, 0.1)).expect("in front");
+            let pb = b
+                .project(&(Vector3::new(3.0, -2.0, 0.1) + by))
+                .expect("in front");
+            assert!((pa - pb).norm() < 1e-9, "{pa} vs {pb}");
+        }
+        assert!((q.baseline_mm() - p.baseline_mm()).abs() < 1e-9);
     }
 
     #[test]

@@ -66,6 +66,43 @@ impl Default for CorrelateParams {
     }
 }
 
+impl CorrelateParams {
+    /// Why these settings cannot correlate anything, if they cannot.
+    pub fn check(&self) -> Result<()> {
+        if self.subset_px < 5 || self.subset_px.is_multiple_of(2) || self.subset_px > 301 {
+            return Err(StereoError::Usage(format!(
+                "subset must be an odd number of pixels from 5 to 301, got {}",
+                self.subset_px
+            )));
+        }
+        if self.step_px == 0 {
+            return Err(StereoError::Usage("step must be at least 1 px".into()));
+        }
+        if !(-1.0..=1.0).contains(&self.min_zncc)
+            || self.max_iterations == 0
+            || self.convergence_px.is_nan()
+            || self.convergence_px <= 0.0
+        {
+            return Err(StereoError::Usage(
+                "min_zncc in [-1, 1], max_iterations >= 1 and convergence_px > 0 are required"
+                    .into(),
+            ));
+        }
+        if !self.min_texture.is_finite() || self.min_texture < 0.0 {
+            return Err(StereoError::Usage("min_texture must be >= 0".into()));
+        }
+        if self
+            .lr_check_px
+            .is_some_and(|t| !(t.is_finite() && t > 0.0))
+        {
+            return Err(StereoError::Usage(
+                "the left-right check tolerance must be a positive number of pixels".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// One control point's result. Failed points have `sigma = -1` and zero coordinates.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct MatchPoint {
@@ -661,38 +698,14 @@ pub fn correlate_masked(
         subset_px,
         step_px,
         roi,
-        min_zncc,
-        max_iterations,
-        convergence_px,
+        min_zncc: _,
+        max_iterations: _,
+        convergence_px: _,
         seeds_per_side: _,
         min_texture,
         lr_check_px,
     } = *prm;
-    if subset_px < 5 || subset_px % 2 == 0 || subset_px > 301 {
-        return Err(StereoError::Usage(format!(
-            "subset must be an odd number of pixels from 5 to 301, got {subset_px}"
-        )));
-    }
-    if step_px == 0 {
-        return Err(StereoError::Usage("step must be at least 1 px".into()));
-    }
-    if !(-1.0..=1.0).contains(&min_zncc)
-        || max_iterations == 0
-        || convergence_px.is_nan()
-        || convergence_px <= 0.0
-    {
-        return Err(StereoError::Usage(
-            "min_zncc in [-1, 1], max_iterations >= 1 and convergence_px > 0 are required".into(),
-        ));
-    }
-    if !min_texture.is_finite() || min_texture < 0.0 {
-        return Err(StereoError::Usage("min_texture must be >= 0".into()));
-    }
-    if lr_check_px.is_some_and(|t| !(t.is_finite() && t > 0.0)) {
-        return Err(StereoError::Usage(
-            "the left-right check tolerance must be a positive number of pixels".into(),
-        ));
-    }
+    prm.check()?;
     if (left.width, left.height) != (right.width, right.height) {
         return Err(StereoError::Input(format!(
             "left image is {} x {} px, right image {} x {}",

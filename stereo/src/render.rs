@@ -112,6 +112,9 @@ pub struct RenderParams {
     /// Grey level of a dark surface and the texture's contrast, as fractions of full scale.
     pub background: f64,
     pub contrast: f64,
+    /// Light falloff toward the image corners (vignetting): the fraction of the light lost
+    /// at a corner, falling off with the squared distance from the centre.
+    pub vignetting: f64,
     /// Gaussian sensor noise, fraction of full scale.
     pub noise: f64,
     /// Seed of the noise (the texture has its own).
@@ -127,9 +130,26 @@ impl RenderParams {
             bits: 8,
             background: 0.1,
             contrast: 0.8,
+            vignetting: 0.0,
             noise: 0.005,
             noise_seed: seed ^ 0x5eed,
         }
+    }
+}
+
+/// What the surface looks like at one place: its texture and how bright it is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Material {
+    pub texture: Texture,
+    /// Grey level of the texture's dark parts and its contrast, fractions of full scale.
+    pub background: f64,
+    pub contrast: f64,
+}
+
+impl Material {
+    /// The grey level (fraction of full scale) at a surface point.
+    pub fn shade(&self, x_mm: f64, y_mm: f64) -> f64 {
+        self.background + self.contrast * self.texture.value(x_mm, y_mm)
     }
 }
 
@@ -167,6 +187,24 @@ pub fn render_pair(
     surface: &dyn HeightField,
     p: &RenderParams,
 ) -> Result<[GrayImage; 2]> {
+    let material = Material {
+        texture: p.texture,
+        background: p.background,
+        contrast: p.contrast,
+    };
+    render_pair_with(pair, size, surface, &|_, _| material, p)
+}
+
+/// [`render_pair`] of a surface whose material changes from place to place (`look` at world
+/// X, Y in mm); `p`'s texture, background and contrast are then unused, except that a ray
+/// missing the surface sees `p.background`.
+pub fn render_pair_with(
+    pair: &StereoPair,
+    size: [usize; 2],
+    surface: &dyn HeightField,
+    look: &(dyn Fn(f64, f64) -> Material + Sync),
+    p: &RenderParams,
+) -> Result<[GrayImage; 2]> {
     if size[0] == 0 || size[1] == 0 || size[0] * size[1] > 100_000_000 {
         return Err(StereoError::Usage(format!(
             "image size {} x {} out of range",
@@ -179,8 +217,16 @@ pub fn render_pair(
             p.bits, p.supersample
         )));
     }
+    if !(0.0..1.0).contains(&p.vignetting) {
+        return Err(StereoError::Usage(format!(
+            "vignetting {} out of range [0, 1)",
+            p.vignetting
+        )));
+    }
     let full = ((1u32 << p.bits) - 1) as f64;
     let n = p.supersample as usize;
+    let centre = [(size[0] as f64 - 1.0) / 2.0, (size[1] as f64 - 1.0) / 2.0];
+    let r2_corner = (centre[0] * centre[0] + centre[1] * centre[1]).max(1.0);
     let images = [0usize, 1].map(|which| {
         let cam = &pair.cameras[which];
         let mut data = vec![0f32; size[0] * size[1]];
@@ -197,17 +243,18 @@ pub fn render_pair(
                                 y as f64 - 0.5 + (sj as f64 + 0.5) / n as f64,
                             );
                             acc += surface_point(cam, px, surface)
-                                .map_or(0.0, |w| p.texture.value(w.x, w.y));
+                                .map_or(p.background, |w| look(w.x, w.y).shade(w.x, w.y));
                         }
                     }
-                    let tex = acc / (n * n) as f64;
+                    let r2 = (x as f64 - centre[0]).powi(2) + (y as f64 - centre[1]).powi(2);
+                    let light = 1.0 - p.vignetting * r2 / r2_corner;
                     // Box-Muller from two hashed uniforms: deterministic per pixel.
                     rng = mix(rng);
                     let u1 = unit(rng).max(1e-300);
                     rng = mix(rng);
                     let u2 = unit(rng);
                     let g = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
-                    let v = (p.background + p.contrast * tex + p.noise * g).clamp(0.0, 1.0);
+                    let v = (light * acc / (n * n) as f64 + p.noise * g).clamp(0.0, 1.0);
                     *out = (v * full).round() as f32;
                 }
             });

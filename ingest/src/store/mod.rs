@@ -47,6 +47,7 @@
 //!   listed layer's missing chunk is an error naming the file, never "no data".
 
 mod fsio;
+pub(crate) use fsio::write_atomic;
 pub mod lock;
 pub mod verify;
 
