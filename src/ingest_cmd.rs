@@ -70,6 +70,10 @@ pub struct IngestArgs {
     /// Layers read and resampled at once (memory grows with it)
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=64))]
     batch: u32,
+    /// Also write the point clouds correlated from camera images to DIR, as the
+    /// Vic-3D-style CSVs `correlate` writes (LAYER-unfused.csv, LAYER-fused.csv)
+    #[arg(long, value_name = "DIR")]
+    keep_points: Option<PathBuf>,
     /// Print the summary as JSON
     #[arg(long)]
     json: bool,
@@ -94,6 +98,7 @@ pub fn run_ingest(a: &IngestArgs) -> CmdResult {
     };
     opts.max_gap_mm = a.max_gap_mm;
     opts.batch = a.batch as usize;
+    opts.keep_points = a.keep_points.clone();
     let total = a.layers.map_or(0, |r| (r.1 - r.0 + 1) as u64);
     let bar = progress(total, "ingest");
     let t0 = std::time::Instant::now();

@@ -143,6 +143,23 @@ pub struct SynthArgs {
     /// target.toml, the true calibration truth.toml) for `stereoct calibrate`
     #[arg(long, value_enum, value_name = "KIND", conflicts_with = "stream")]
     stereo_target: Option<calibrate_cmd::TargetArg>,
+    /// Write each layer as the stereo image pairs two calibrated cameras record of its
+    /// unfused and fused surfaces, with the true calibration (cal.xml) and a manifest of
+    /// image patterns, instead of point clouds; `ingest` correlates them
+    #[arg(long, conflicts_with_all = ["stream", "stereo_target"])]
+    stereo: bool,
+    /// With --stereo: the sensor size WxH in px (default: both cameras see the whole
+    /// region; a smaller sensor sees its middle)
+    #[arg(long, value_parser = crate::render_cmd::parse_size, requires = "stereo")]
+    stereo_size: Option<[u32; 2]>,
+    /// With --stereo: bits per pixel, 8 or 12 (12 in 16-bit TIFFs)
+    #[arg(long, value_parser = clap::value_parser!(u8).range(8..=12), requires = "stereo")]
+    bits: Option<u8>,
+    /// With --stereo: the subset (odd, px) and step (px) the manifest asks ingest to correlate with
+    #[arg(long, requires = "stereo")]
+    subset: Option<u32>,
+    #[arg(long, requires = "stereo")]
+    step: Option<u32>,
 }
 
 impl SynthArgs {
@@ -216,6 +233,9 @@ pub fn run_synth(args: &SynthArgs) -> CmdResult {
         return calibrate_cmd::run_synth_target(&args.out, kind, args.seed, args.json);
     }
     let params = args.params();
+    if args.stereo {
+        return run_synth_stereo(args, &params);
+    }
     if args.stream {
         return watch::stream::run_cmd(&args.out, &params, args.interval);
     }
@@ -233,6 +253,36 @@ pub fn run_synth(args: &SynthArgs) -> CmdResult {
             summary.grid[0],
             summary.grid[1],
             summary.hole_fraction * 100.0
+        );
+    }
+    Ok(())
+}
+
+fn run_synth_stereo(args: &SynthArgs, params: &SynthParams) -> CmdResult {
+    let d = synth::stereo::StereoParams::default();
+    let sp = synth::stereo::StereoParams {
+        size: args.stereo_size.map(|[w, h]| [w as usize, h as usize]),
+        bits: args.bits.unwrap_or(d.bits),
+        subset_px: args.subset.unwrap_or(d.subset_px),
+        step_px: args.step.unwrap_or(d.step_px),
+    };
+    let bar = progress(params.layers as u64, "synth");
+    let summary = synth::stereo::synth_stereo(&args.out, params, &sp, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "wrote {} layers of stereo pairs to {} ({} x {} px, {} bit, {} control points a pair, grid {} x {}, calibration {})",
+            summary.layers,
+            summary.dir.display(),
+            summary.image_size[0],
+            summary.image_size[1],
+            summary.bits,
+            summary.points_per_pair,
+            summary.grid[0],
+            summary.grid[1],
+            summary.calibration
         );
     }
     Ok(())

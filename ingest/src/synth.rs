@@ -21,6 +21,8 @@ use crate::manifest::{
 };
 use crate::{Grid, Map2};
 
+pub mod stereo;
+
 /// Camera pixel pitch on the platform (mm): 48 um/px with 35 mm lenses at ~600 mm.
 pub const PIXEL_MM: f64 = 0.048;
 /// DIC control points every 5 px, 55 px subsets (so points start 27 px from the edge).
@@ -944,26 +946,11 @@ pub fn manifest_for(params: &SynthParams) -> Manifest {
 
 /// Writes a synthetic build into `out` (created if needed). `tick` is called once a layer.
 pub fn synth(out: &Path, params: &SynthParams, tick: &(dyn Fn() + Sync)) -> Result<SynthSummary> {
-    if params.layers == 0 {
-        return Err(IngestError::Usage("--layers must be at least 1".into()));
-    }
-    if !(0.0..0.9).contains(&params.hole_fraction) {
-        return Err(IngestError::Usage(format!(
-            "--hole-fraction must be in [0, 0.9), got {}",
-            params.hole_fraction
-        )));
-    }
-    let world = World::new(params);
     let manifest = manifest_for(params);
+    let world = start(out, params, &manifest)?;
     let grid = manifest.grid();
     let camera = Camera::new(world.region);
     let (cu, cv) = camera.control_points();
-    std::fs::create_dir_all(out).map_err(|e| IngestError::io(out, e))?;
-    write_file(&out.join("build.toml"), manifest_text(&manifest).as_bytes())?;
-    let json = serde_json::to_string_pretty(&world.anomalies).unwrap_or_default();
-    write_file(&out.join("truth/anomalies.json"), json.as_bytes())?;
-    let parts_json = serde_json::to_string_pretty(&parts(params.preset, 1)).unwrap_or_default();
-    write_file(&out.join("truth/parts-layer1.json"), parts_json.as_bytes())?;
 
     (1..=params.layers)
         .into_par_iter()
@@ -1016,6 +1003,28 @@ pub fn synth(out: &Path, params: &SynthParams, tick: &(dyn Fn() + Sync)) -> Resu
         grid: [grid.nx, grid.ny],
         image_size: [camera.width, camera.height],
     })
+}
+
+/// Checks `params`, and writes the parts every synthetic build has: the manifest, the
+/// planted anomalies and the first layer's parts. Returns the world its layers come from.
+fn start(out: &Path, params: &SynthParams, manifest: &Manifest) -> Result<World> {
+    if params.layers == 0 {
+        return Err(IngestError::Usage("--layers must be at least 1".into()));
+    }
+    if !(0.0..0.9).contains(&params.hole_fraction) {
+        return Err(IngestError::Usage(format!(
+            "--hole-fraction must be in [0, 0.9), got {}",
+            params.hole_fraction
+        )));
+    }
+    let world = World::new(params);
+    std::fs::create_dir_all(out).map_err(|e| IngestError::io(out, e))?;
+    write_file(&out.join("build.toml"), manifest_text(manifest).as_bytes())?;
+    let json = serde_json::to_string_pretty(&world.anomalies).unwrap_or_default();
+    write_file(&out.join("truth/anomalies.json"), json.as_bytes())?;
+    let parts_json = serde_json::to_string_pretty(&parts(params.preset, 1)).unwrap_or_default();
+    write_file(&out.join("truth/parts-layer1.json"), parts_json.as_bytes())?;
+    Ok(world)
 }
 
 fn write_truth(out: &Path, grid: &Grid, r: &LayerRaster, layer: u32) -> Result<()> {

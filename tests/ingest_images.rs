@@ -1,0 +1,350 @@
+//! `ingest` of a build given as stereo image pairs (`synth --stereo`): correlated,
+//! triangulated and resampled like exported point clouds, against the build ingested from
+//! the truth surfaces; `--keep-points`; and the manifest and file errors of image builds.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use stereoct_ingest::Map2;
+use stereoct_ingest::store::{Channel, Store};
+use stereoct_ingest::synth::SynthParams;
+use stereoct_ingest::synth::stereo::{StereoParams, synth_stereo};
+
+mod common;
+use common::run;
+
+/// Two layers seen by a 640 x 480 px pair at the dissertation's geometry (the middle
+/// 37 x 26 mm of the sample, across the L-shaped extrusion, the comb and a rectangle).
+const SIZE: [usize; 2] = [640, 480];
+
+struct Built {
+    _dir: tempfile::TempDir,
+    build: PathBuf,
+    images: PathBuf,
+}
+
+/// The stereo build, ingested from its images (points kept) once for all tests.
+fn built() -> &'static Built {
+    static B: OnceLock<Built> = OnceLock::new();
+    B.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let build = dir.path().join("build");
+        let params = SynthParams {
+            layers: 2,
+            seed: 3,
+            ..SynthParams::default()
+        };
+        let sp = StereoParams {
+            size: Some(SIZE),
+            ..StereoParams::default()
+        };
+        synth_stereo(&build, &params, &sp, &|| {}).unwrap();
+        let images = dir.path().join("images.zarr");
+        let (c, _, e) = run(&[
+            "ingest",
+            build.to_str().unwrap(),
+            "--out",
+            images.to_str().unwrap(),
+            "--keep-points",
+            build.join("points").to_str().unwrap(),
+        ]);
+        assert_eq!(c, 0, "{e}");
+        Built {
+            _dir: dir,
+            build,
+            images,
+        }
+    })
+}
+
+/// A copy of the build's manifest whose `[files]` section is `files`, in a new build
+/// directory `dir` holding copies of `copy` (paths relative to the build).
+fn rebuild(dir: &Path, files: &str, copy: &[String]) {
+    let b = built();
+    let text = std::fs::read_to_string(b.build.join("build.toml")).unwrap();
+    let head = &text[..text.find("[files]").unwrap()];
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(dir.join("build.toml"), format!("{head}[files]\n{files}\n")).unwrap();
+    for rel in copy {
+        let to = dir.join(rel);
+        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+        std::fs::copy(b.build.join(rel), to).unwrap();
+    }
+}
+
+/// RMS difference in um over the nodes where both maps have data, and that count.
+fn rms_um(a: &Map2, b: &Map2) -> (f64, usize) {
+    let (mut ss, mut n) = (0.0, 0);
+    for (x, y) in a.data.iter().zip(&b.data) {
+        if x.is_finite() && y.is_finite() {
+            ss += ((*x as f64 - *y as f64) * 1000.0).powi(2);
+            n += 1;
+        }
+    }
+    ((ss / n.max(1) as f64).sqrt(), n)
+}
+
+/// The nodes within `r` nodes of a change of `mask`.
+fn near_a_part_edge(mask: &stereoct_ingest::Mask2, r: usize) -> Vec<bool> {
+    let (nx, ny) = (mask.nx, mask.ny);
+    let mut out = vec![false; nx * ny];
+    for j in 0..ny {
+        for i in 0..nx {
+            let v = mask.data[j * nx + i] != 0;
+            let (i0, i1, j0, j1) = (
+                i.saturating_sub(r),
+                (i + r).min(nx - 1),
+                j.saturating_sub(r),
+                (j + r).min(ny - 1),
+            );
+            out[j * nx + i] =
+                (j0..=j1).any(|jj| (i0..=i1).any(|ii| (mask.data[jj * nx + ii] != 0) != v));
+        }
+    }
+    out
+}
+
+const CHANNELS: [(Channel, &str); 6] = [
+    (Channel::Unfused, "unfused"),
+    (Channel::Fused, "fused"),
+    (Channel::Thickness, "T"),
+    (Channel::Densification, "D"),
+    (Channel::FusedThickness, "F"),
+    (Channel::Height, "H"),
+];
+
+#[test]
+fn a_build_from_images_matches_the_build_from_its_truth_surfaces() {
+    let b = built();
+    let tmp = tempfile::tempdir().unwrap();
+    let truth_build = tmp.path().join("truth-build");
+    let copy: Vec<String> = (1..=2)
+        .flat_map(|l| ["unfused", "fused", "mask"].map(|w| format!("truth/{l:04}-{w}.tif")))
+        .collect();
+    rebuild(
+        &truth_build,
+        "unfused = \"truth/{layer:04}-unfused.tif\"\nfused = \"truth/{layer:04}-fused.tif\"\nmask = \"truth/{layer:04}-mask.tif\"",
+        &copy,
+    );
+    let truth = tmp.path().join("truth.zarr");
+    let (c, _, e) = run(&[
+        "ingest",
+        truth_build.to_str().unwrap(),
+        "--out",
+        truth.to_str().unwrap(),
+    ]);
+    assert_eq!(c, 0, "{e}");
+    let (got, want) = (
+        Store::open(&b.images).unwrap(),
+        Store::open(&truth).unwrap(),
+    );
+    for layer in 1..=2 {
+        let near_edge = near_a_part_edge(&want.read_geometry(layer).unwrap(), 5);
+        for (ch, name) in CHANNELS {
+            let g = got.read_map(ch, layer).unwrap();
+            let w = want.read_map(ch, layer).unwrap();
+            let (rms, n) = rms_um(&g, &w);
+            let mut away = g.clone();
+            for (v, &e) in away.data.iter_mut().zip(&near_edge) {
+                if e {
+                    *v = f32::NAN;
+                }
+            }
+            let (rms_away, n_away) = rms_um(&away, &w);
+            eprintln!(
+                "layer {layer} {name}: rms {rms:.2} um over {n} nodes, {rms_away:.2} um over the {n_away} more than 1.2 mm from a part edge"
+            );
+            // The pair sees about 37 x 26 mm of the 102 x 76 mm region: 150 x 105 nodes.
+            assert!(n > 12_000 && n < 25_000, "layer {layer} {name}: {n} nodes");
+            assert!(
+                n_away > n / 2,
+                "layer {layer} {name}: {n_away} of {n} nodes"
+            );
+            // Subsets of 1.5 mm round the 60-120 um part edges; away from them the error is
+            // the matching noise. A mirrored axis, a wrong frame or a swapped camera is off
+            // by tens to hundreds of um over the whole view (surfaces tilt, parts move).
+            assert!(rms < 15.0, "layer {layer} {name}: rms {rms:.2} um");
+            assert!(
+                rms_away < 7.0,
+                "layer {layer} {name}: rms {rms_away:.2} um off the edges"
+            );
+        }
+        // The registered geometry (the fused left image, Otsu's threshold) against the truth.
+        let (g, w) = (
+            got.read_geometry(layer).unwrap(),
+            want.read_geometry(layer).unwrap(),
+        );
+        let seen = got.read_map(Channel::Fused, layer).unwrap();
+        let (mut inter, mut union) = (0, 0);
+        for k in 0..g.data.len() {
+            if seen.data[k].is_finite() {
+                inter += usize::from(g.data[k] != 0 && w.data[k] != 0);
+                union += usize::from(g.data[k] != 0 || w.data[k] != 0);
+            }
+        }
+        let iou = inter as f64 / union.max(1) as f64;
+        eprintln!("layer {layer}: geometry IoU {iou:.3} over {union} nodes");
+        assert!(union > 500 && iou > 0.9, "IoU {iou} over {union}");
+    }
+}
+
+#[test]
+fn kept_points_reingest_to_the_same_values() {
+    let b = built();
+    let tmp = tempfile::tempdir().unwrap();
+    let csv_build = tmp.path().join("csv-build");
+    let copy: Vec<String> = (1..=2)
+        .flat_map(|l| {
+            [
+                format!("points/{l:04}-unfused.csv"),
+                format!("points/{l:04}-fused.csv"),
+                format!("images/{l:04}-fused_0.tif"),
+            ]
+        })
+        .collect();
+    rebuild(
+        &csv_build,
+        "unfused = \"points/{layer:04}-unfused.csv\"\nfused = \"points/{layer:04}-fused.csv\"\nimage = \"images/{layer:04}-fused_0.tif\"\nimage_threshold = 128.0",
+        &copy,
+    );
+    let head = std::fs::read_to_string(csv_build.join("points/0001-fused.csv")).unwrap();
+    assert!(head.starts_with("\"x\",\"y\",\"X\",\"Y\",\"Z\",\"sigma\",\"q\",\"r\"\n"));
+    let out = tmp.path().join("csv.zarr");
+    let (c, _, e) = run(&[
+        "ingest",
+        csv_build.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(c, 0, "{e}");
+    let (a, k) = (Store::open(&b.images).unwrap(), Store::open(&out).unwrap());
+    for layer in 1..=2 {
+        for (ch, name) in CHANNELS {
+            let (x, y) = (
+                a.read_map(ch, layer).unwrap(),
+                k.read_map(ch, layer).unwrap(),
+            );
+            let same = x
+                .data
+                .iter()
+                .zip(&y.data)
+                .all(|(p, q)| p.to_bits() == q.to_bits());
+            assert!(same, "layer {layer} {name} differs");
+        }
+        let (x, y) = (
+            a.read_geometry(layer).unwrap(),
+            k.read_geometry(layer).unwrap(),
+        );
+        let differ = x.data.iter().zip(&y.data).filter(|(p, q)| p != q).count();
+        assert_eq!(
+            differ, 0,
+            "layer {layer}: geometry differs at {differ} nodes"
+        );
+    }
+}
+
+/// Runs `ingest` on a copy of the build with `edit` applied to its manifest and returns
+/// (exit code, stderr); the store must not appear on failure.
+fn ingest_edited(edit: impl Fn(&Path, String) -> String) -> (i32, String, PathBuf) {
+    let b = built();
+    let tmp = tempfile::tempdir().unwrap().keep();
+    let dir = tmp.join("build");
+    let mut copy = vec!["cal.xml".to_string()];
+    for side in ["0", "1"] {
+        for w in ["unfused", "fused"] {
+            copy.push(format!("images/0001-{w}_{side}.tif"));
+        }
+    }
+    let text = std::fs::read_to_string(b.build.join("build.toml")).unwrap();
+    let files = &text[text.find("[files]").unwrap() + 8..];
+    rebuild(&dir, files.trim_end(), &copy);
+    let m = std::fs::read_to_string(dir.join("build.toml")).unwrap();
+    std::fs::write(
+        dir.join("build.toml"),
+        edit(&dir, m.replace("last_layer = 2", "last_layer = 1")),
+    )
+    .unwrap();
+    let out = tmp.join("s.zarr");
+    let (c, _, e) = run(&[
+        "ingest",
+        dir.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    if c != 0 {
+        assert!(!out.exists(), "a failed ingest left {}", out.display());
+    }
+    (c, e, dir)
+}
+
+#[test]
+fn image_builds_without_a_usable_calibration_fail_naming_the_file() {
+    // No calibration file named.
+    let (c, e, _) = ingest_edited(|_, m| m.replace("file = \"cal.xml\"\n", ""));
+    assert_eq!(c, 1, "{e}");
+    assert!(
+        e.contains("build.toml:") && e.contains("stereo calibration"),
+        "{e}"
+    );
+    // Named but not there.
+    let (c, e, _) = ingest_edited(|d, m| {
+        std::fs::remove_file(d.join("cal.xml")).unwrap();
+        m
+    });
+    assert_eq!(c, 1, "{e}");
+    assert!(e.contains("cal.xml") && e.contains("missing"), "{e}");
+    // A calibration that is not one.
+    let (c, e, _) = ingest_edited(|d, m| {
+        std::fs::write(d.join("cal.xml"), "<project><calibration/></project>").unwrap();
+        m
+    });
+    assert_eq!(c, 1, "{e}");
+    assert!(e.contains("cal.xml"), "{e}");
+}
+
+#[test]
+fn unreadable_or_mismatched_images_fail_naming_the_file() {
+    let (c, e, _) = ingest_edited(|d, m| {
+        std::fs::write(d.join("images/0001-fused_1.tif"), b"II*\0 not a tiff").unwrap();
+        m
+    });
+    assert_eq!(c, 1, "{e}");
+    assert!(e.contains("images/0001-fused_1.tif"), "{e}");
+    // A right image of another size than the left.
+    let (c, e, _) = ingest_edited(|d, m| {
+        std::fs::copy(d.join("cal.xml"), d.join("images/0001-unfused_1.tif")).unwrap();
+        m
+    });
+    assert_eq!(c, 1, "{e}");
+    assert!(e.contains("images/0001-unfused_1.tif"), "{e}");
+    // The image missing altogether.
+    let (c, e, _) = ingest_edited(|d, m| {
+        std::fs::remove_file(d.join("images/0001-unfused_0.tif")).unwrap();
+        m
+    });
+    assert_eq!(c, 1, "{e}");
+    assert!(
+        e.contains("images/0001-unfused_0.tif") && e.contains("unfused left image"),
+        "{e}"
+    );
+}
+
+#[test]
+fn mixing_a_point_cloud_and_images_for_one_state_fails_with_the_line() {
+    let (c, e, _) = ingest_edited(|_, m| {
+        m.replace(
+            "[files]\n",
+            "[files]\nunfused = \"layers/{layer:04}-unfused.csv\"\n",
+        )
+    });
+    assert_eq!(c, 1, "{e}");
+    assert!(
+        e.contains("build.toml:")
+            && e.contains("files.unfused (a surface file) and files.unfused_left"),
+        "{e}"
+    );
+    let line = e.split("build.toml:").nth(1).unwrap();
+    assert!(line.starts_with(|ch: char| ch.is_ascii_digit()), "{e}");
+}
