@@ -314,11 +314,19 @@ fn unreadable_or_mismatched_images_fail_naming_the_file() {
     assert!(e.contains("images/0001-fused_1.tif"), "{e}");
     // A right image of another size than the left.
     let (c, e, _) = ingest_edited(|d, m| {
-        std::fs::copy(d.join("cal.xml"), d.join("images/0001-unfused_1.tif")).unwrap();
+        let mut img = stereoct_stereo::image::GrayImage::filled(320, 240, 0.0);
+        for (k, v) in img.data.iter_mut().enumerate() {
+            *v = ((k * 37) % 251) as f32;
+        }
+        stereoct_stereo::render::write_tiff(&d.join("images/0001-unfused_1.tif"), &img, 8).unwrap();
         m
     });
     assert_eq!(c, 1, "{e}");
-    assert!(e.contains("images/0001-unfused_1.tif"), "{e}");
+    assert!(
+        e.contains("images/0001-unfused_0.tif") && e.contains("images/0001-unfused_1.tif"),
+        "{e}"
+    );
+    assert!(e.contains("320 x 240"), "{e}");
     // The image missing altogether.
     let (c, e, _) = ingest_edited(|d, m| {
         std::fs::remove_file(d.join("images/0001-unfused_0.tif")).unwrap();
@@ -347,4 +355,113 @@ fn mixing_a_point_cloud_and_images_for_one_state_fails_with_the_line() {
     );
     let line = e.split("build.toml:").nth(1).unwrap();
     assert!(line.starts_with(|ch: char| ch.is_ascii_digit()), "{e}");
+}
+
+/// Ingest speed from images: layers correlated two at a time (`--batch 2`, the default)
+/// against one at a time (`--batch 1`, the two pairs of a layer still side by side and
+/// each correlation parallel inside), interleaved. A 1400 x 1000 px pair (step 5, 29 px
+/// subsets) is about 52,000 points.
+/// `cargo test --test ingest_images bench -- --ignored --nocapture`
+#[test]
+#[ignore = "benchmark: prints the table, takes minutes"]
+fn bench_ingest_from_images() {
+    use stereoct_ingest::pipeline::{IngestOptions, ingest};
+    let dir = tempfile::tempdir().unwrap();
+    let build = dir.path().join("build");
+    let layers = 4;
+    let params = SynthParams {
+        layers,
+        seed: 9,
+        ..SynthParams::default()
+    };
+    let sp = StereoParams {
+        size: Some([1400, 1000]),
+        ..StereoParams::default()
+    };
+    synth_stereo(&build, &params, &sp, &|| {}).unwrap();
+    let runs = 3;
+    let mut times: Vec<Vec<f64>> = vec![Vec::new(); 2];
+    for run in 0..runs {
+        for (case, batch) in [1usize, 2].into_iter().enumerate() {
+            let mut opts = IngestOptions::new(dir.path().join(format!("s{run}-{batch}.zarr")));
+            opts.batch = batch;
+            let t = std::time::Instant::now();
+            ingest(&build, &opts, &|| {}).unwrap();
+            times[case].push(t.elapsed().as_secs_f64());
+        }
+    }
+    println!("| layers at once | s per {layers} layers min / median / max | layers/s (median) |");
+    println!("| --- | --- | --- |");
+    for (case, batch) in [1, 2].into_iter().enumerate() {
+        let t = &mut times[case];
+        t.sort_by(f64::total_cmp);
+        println!(
+            "| {batch} | {:.2} / {:.2} / {:.2} | {:.3} |",
+            t[0],
+            t[t.len() / 2],
+            t[t.len() - 1],
+            layers as f64 / t[t.len() / 2]
+        );
+    }
+}
+
+#[test]
+fn synth_stereo_is_deterministic_and_refuses_bad_options() {
+    let tmp = tempfile::tempdir().unwrap();
+    let params = SynthParams {
+        layers: 1,
+        seed: 11,
+        ..SynthParams::default()
+    };
+    let sp = StereoParams {
+        size: Some([96, 64]),
+        bits: 12,
+        ..StereoParams::default()
+    };
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    synth_stereo(&a, &params, &sp, &|| {}).unwrap();
+    synth_stereo(&b, &params, &sp, &|| {}).unwrap();
+    for rel in [
+        "build.toml",
+        "cal.xml",
+        "images/0001-unfused_0.tif",
+        "images/0001-unfused_1.tif",
+        "images/0001-fused_0.tif",
+        "images/0001-fused_1.tif",
+    ] {
+        let (x, y) = (
+            std::fs::read(a.join(rel)).unwrap(),
+            std::fs::read(b.join(rel)).unwrap(),
+        );
+        assert!(x == y, "{rel} differs between two runs");
+    }
+    // 12 bits in 16-bit pixels, and the manifest names the true masks for the geometry.
+    let img = stereoct_stereo::image::GrayImage::read(&a.join("images/0001-fused_0.tif")).unwrap();
+    let max = img.data.iter().copied().fold(0.0f32, f32::max);
+    assert!(max > 255.0 && max <= 4095.0, "max {max}");
+    let m = std::fs::read_to_string(a.join("build.toml")).unwrap();
+    assert!(
+        m.contains("mask = \"truth/{layer:04}-mask.tif\"") && !m.contains("image ="),
+        "{m}"
+    );
+    let out = tmp.path().join("c");
+    for bad in [
+        &["--bits", "10"][..],
+        &["--stereo-size", "10x10"],
+        &["--subset", "30"],
+    ] {
+        let mut args = vec![
+            "synth",
+            "--out",
+            out.to_str().unwrap(),
+            "--layers",
+            "1",
+            "--stereo",
+        ];
+        args.extend_from_slice(bad);
+        let (c, _, e) = run(&args);
+        assert_eq!(c, 2, "{bad:?}: {e}");
+    }
+    let (c, _, e) = run(&["synth", "--out", out.to_str().unwrap(), "--bits", "8"]);
+    assert_eq!(c, 2, "--bits without --stereo: {e}");
 }

@@ -30,7 +30,7 @@ pub const BASELINE_MM: f64 = 676.0;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct StereoParams {
     /// Image width and height, px; `None`: large enough that both cameras see the whole
-    /// region (about 2400 x 1800 px for the sample's 102 x 76 mm). A smaller sensor sees
+    /// region (1795 x 1646 px for the sample's 102 x 76 mm). A smaller sensor sees
     /// the middle of the region.
     pub size: Option<[usize; 2]>,
     /// Bits per pixel: 8, or 12 stored in 16-bit TIFFs.
@@ -309,7 +309,7 @@ mod tests {
         let pair = cameras(region, None, 29).expect("cameras");
         let [w, h] = pair.image_size.expect("sized");
         assert!(
-            (2000..3200).contains(&w) && (1400..2400).contains(&h),
+            (1600..2000).contains(&w) && (1450..1850).contains(&h),
             "{w} x {h}"
         );
         for cam in &pair.cameras {
