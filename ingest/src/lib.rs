@@ -5,10 +5,13 @@
 //! - [`surface`]: the grid, resampling scattered points onto it, the build variance metrics.
 //! - [`pipeline`]: one ingest run, input files to stored layers.
 //! - [`store`]: the OME-Zarr store: one writer, crash-safe appends, checked chunks.
-//! - [`synth`]: synthetic builds with their truth; [`uncertainty`]: the z uncertainty budget.
+//! - [`synth`]: synthetic builds with their truth (and [`synth::stereo`], the same as
+//!   stereo image pairs); [`uncertainty`]: the z uncertainty budget.
 //!
-//! No GPU code and no rendering live here, so the stereo front end and tools that only
-//! read or write stores do not pay for them.
+//! No GPU code and no volume rendering live here, so tools that only read or write stores
+//! do not pay for them. Builds of camera images are correlated with the stereo front end
+//! (stereoct-stereo, which has no GPU code either); its camera model, correlation and
+//! pair renderer are used from there, not repeated here.
 
 pub mod error;
 pub mod formats;

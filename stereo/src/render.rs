@@ -342,6 +342,40 @@ mod tests {
     }
 
     #[test]
+    fn materials_change_by_place_and_vignetting_darkens_the_corners() {
+        let pair = StereoPair::looking_down(11328.0, [64, 48], 600.0, 676.0, Distortion::default());
+        let p = RenderParams {
+            noise: 0.0,
+            vignetting: 0.2,
+            ..RenderParams::speckle(3, 0.053)
+        };
+        let flat = |_: f64, _: f64| 0.0;
+        // No texture contrast: the grey is the material's, times the light.
+        let plain = |background: f64| Material {
+            texture: p.texture,
+            background,
+            contrast: 0.0,
+        };
+        let look = |x: f64, _: f64| if x < 0.0 { plain(0.8) } else { plain(0.4) };
+        let [l, _] = render_pair_with(&pair, [64, 48], &flat, &look, &p).expect("renders");
+        // World -X is the left of the image; light falls with the squared distance from
+        // the centre, to 80 % in a corner.
+        let expect = |x: usize, y: usize, grey: f64| {
+            let r2 = (x as f64 - 31.5).powi(2) + (y as f64 - 23.5).powi(2);
+            (grey * (1.0 - 0.2 * r2 / (31.5f64.powi(2) + 23.5f64.powi(2))) * 255.0).round() as f32
+        };
+        for (x, y, grey) in [(20, 24, 0.8), (44, 24, 0.4), (0, 0, 0.8), (63, 47, 0.4)] {
+            assert_eq!(l.at(x, y), expect(x, y, grey), "pixel ({x}, {y})");
+        }
+        assert_eq!(expect(0, 0, 0.8), (0.8f64 * 0.8 * 255.0).round() as f32);
+        let bad = RenderParams {
+            vignetting: 1.0,
+            ..p
+        };
+        assert!(render_pair_with(&pair, [64, 48], &flat, &look, &bad).is_err());
+    }
+
+    #[test]
     fn rendering_is_deterministic_and_sized() {
         let pair = StereoPair::looking_down(11328.0, [64, 48], 600.0, 676.0, Distortion::default());
         let p = RenderParams::speckle(3, 0.053);
