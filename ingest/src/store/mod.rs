@@ -1329,10 +1329,16 @@ fn store_slice<T: Element + Copy>(
     })
 }
 
+/// crc32c of the values' little-endian bytes. They go through a buffer a few thousand at a
+/// time: a call per value (4 bytes) ran at under 0.5 GB/s and was a tenth of a render's
+/// start-up.
 fn crc_f32(values: &[f32]) -> String {
-    let crc = values
-        .iter()
-        .fold(0, |c, x| crc32c::crc32c_append(c, &x.to_le_bytes()));
+    let mut buf = Vec::with_capacity(4 * 4096);
+    let crc = values.chunks(4096).fold(0, |c, chunk| {
+        buf.clear();
+        buf.extend(chunk.iter().flat_map(|x| x.to_le_bytes()));
+        crc32c::crc32c_append(c, &buf)
+    });
     format!("{crc:08x}")
 }
 

@@ -762,3 +762,30 @@ fn appending_after_a_reopen_gives_the_bytes_of_one_go() {
         .expect("write");
     assert_eq!(snapshot(&one_go), snapshot(&reopened));
 }
+
+#[test]
+fn channel_checksums_are_the_crc32c_of_the_little_endian_bytes() {
+    // Layer records of every store so far hold this checksum: a faster computation must
+    // give the same value, across its buffer's boundaries and for NaN and signed zero.
+    let values: Vec<f32> = (0..10_001)
+        .map(|k| match k % 7 {
+            0 => f32::NAN,
+            1 => -0.0,
+            _ => (k as f32 * 0.37).sin() * 0.2,
+        })
+        .collect();
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    for n in [0, 1, 4095, 4096, 4097, 10_001] {
+        assert_eq!(
+            crc_f32(&values[..n]),
+            format!("{:08x}", crc32c::crc32c(&bytes[..4 * n])),
+            "{n} values"
+        );
+    }
+    // The empty slice and one known value pin the format itself.
+    assert_eq!(crc_f32(&[]), "00000000");
+    assert_eq!(
+        crc_f32(&[1.0]),
+        format!("{:08x}", crc32c::crc32c(&[0, 0, 0x80, 0x3f]))
+    );
+}
