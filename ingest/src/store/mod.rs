@@ -9,7 +9,8 @@
 //! STORE.zarr/<channel>/zarr.json      one NGFF 0.5 image per channel: attributes["ome"]
 //! STORE.zarr/<channel>/0/zarr.json    that image's only level: a (nz, ny, nx) array
 //! STORE.zarr/<channel>/0/c/<z>/<j>/<i>  chunks of shape (1, min(ny, 512), min(nx, 512)),
-//!                                     gzip then a crc32c checksum
+//!                                     zstd then a crc32c checksum (gzip before
+//!                                     format 4)
 //! .STORE.zarr.lock                    beside the store: the one writer's lock
 //! ```
 //!
@@ -59,7 +60,7 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
-use zarrs::array::codec::{Crc32cCodec, GzipCodec};
+use zarrs::array::codec::{Crc32cCodec, ZstdCodec};
 use zarrs::array::{Array, ArrayBuilder, CodecOptions, Element, data_type};
 use zarrs::config::global_config;
 
@@ -68,15 +69,17 @@ use fsio::AtomicFsStore;
 pub use lock::{LockHolder, WriteLock};
 
 /// The `format_version` this build writes for new stores. It also reads and appends to
-/// versions 1 (records in the root, converted to 2 when next written) and 2 (no crc32c
-/// codec on the chunks; its layers written by this build carry content checksums).
-pub const FORMAT_VERSION: u32 = 3;
+/// versions 1 (records in the root, converted to 2 when next written), 2 (no crc32c
+/// codec on the chunks; its layers written by this build carry content checksums) and 3
+/// (gzip chunks, which appends keep: an array's codecs are part of its metadata).
+pub const FORMAT_VERSION: u32 = 4;
 
 /// Largest chunk edge in y and x: one layer of the 425 x 316 sample grid is one chunk.
 const MAX_CHUNK_EDGE: usize = 512;
 
-/// Moderate gzip: most of the size gain of level 9 at a fraction of its time.
-const GZIP_LEVEL: u32 = 5;
+/// zstd's default level. Float heights barely compress (gzip 5 kept 91 % of the bytes at
+/// about 17 MB/s); zstd keeps about as much at several times the speed either way.
+const ZSTD_LEVEL: i32 = 3;
 
 /// How long a reader waits for a live writer to finish the layer it caught mid-rewrite.
 const READ_RETRY: Duration = Duration::from_secs(20);
@@ -520,9 +523,9 @@ impl Store {
             } else {
                 ArrayBuilder::new(shape.clone(), chunk.clone(), data_type::float32(), f32::NAN)
             };
-            let gzip = GzipCodec::new(GZIP_LEVEL).map_err(|e| zarr_err(path, e.to_string()))?;
+            let zstd = ZstdCodec::new(ZSTD_LEVEL, false);
             builder
-                .bytes_to_bytes_codecs(vec![Arc::new(gzip), Arc::new(Crc32cCodec::new())])
+                .bytes_to_bytes_codecs(vec![Arc::new(zstd), Arc::new(Crc32cCodec::new())])
                 .dimension_names(Some(["z", "y", "x"]));
             let array = builder
                 .build(storage.clone(), &array_node_path(channel))

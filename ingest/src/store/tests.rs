@@ -295,7 +295,7 @@ fn records_live_beside_the_root_and_format_1_converts() {
         |p: &Path| -> Value { serde_json::from_slice(&fs::read(p).expect("read")).expect("json") };
     let doc = read(&root);
     let attrs = &doc["attributes"]["stereoct"];
-    assert_eq!(attrs["format_version"], json!(3));
+    assert_eq!(attrs["format_version"], json!(4));
     assert!(attrs.get("layer_records").is_none());
     let rec = read(&path.join("records/2/zarr.json"));
     assert_eq!(
@@ -788,4 +788,79 @@ fn channel_checksums_are_the_crc32c_of_the_little_endian_bytes() {
         crc_f32(&[1.0]),
         format!("{:08x}", crc32c::crc32c(&[0, 0, 0x80, 0x3f]))
     );
+}
+
+/// Rewrites `path`'s chunks as format 3 wrote them (gzip then crc32c) and marks it format 3.
+fn as_format_3(path: &Path, layers: u32) {
+    use zarrs::array::Array;
+    use zarrs::filesystem::FilesystemStore;
+    let fs_store = Arc::new(FilesystemStore::new(path).expect("fs store"));
+    for channel in Channel::ALL {
+        let node = format!("/{}/0", channel.name());
+        let meta_path = path.join(channel.name()).join("0/zarr.json");
+        let old = Array::open(fs_store.clone(), &node).expect("open array");
+        let chunks: Vec<zarrs::array::ArrayBytes<'static>> = (0..u64::from(layers))
+            .map(|z| old.retrieve_chunk(&[z, 0, 0]).expect("chunk"))
+            .collect();
+        let mut meta: Value = serde_json::from_slice(&fs::read(&meta_path).unwrap()).unwrap();
+        let codecs = meta["codecs"].as_array_mut().expect("codecs");
+        let zstd = codecs
+            .iter()
+            .position(|c| c["name"] == "zstd")
+            .expect("a zstd codec");
+        codecs[zstd] = json!({"name": "gzip", "configuration": {"level": 5}});
+        fs::write(&meta_path, serde_json::to_vec(&meta).unwrap()).unwrap();
+        let gz = Array::open(fs_store.clone(), &node).expect("reopen array");
+        for (z, bytes) in chunks.into_iter().enumerate() {
+            let keep = CodecOptions::default().with_store_empty_chunks(true);
+            gz.store_chunk_opt(&[z as u64, 0, 0], bytes, &keep)
+                .expect("store chunk");
+        }
+    }
+    let root = path.join("zarr.json");
+    let mut doc: Value = serde_json::from_slice(&fs::read(&root).unwrap()).unwrap();
+    doc["attributes"]["stereoct"]["format_version"] = json!(3);
+    fs::write(&root, serde_json::to_vec(&doc).unwrap()).unwrap();
+}
+
+#[test]
+fn new_stores_are_zstd_and_format_3_gzip_stores_still_read_and_append() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = three_layer_store(dir.path());
+    let meta: Value =
+        serde_json::from_slice(&fs::read(path.join("fused/0/zarr.json")).unwrap()).unwrap();
+    let names: Vec<&str> = meta["codecs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["bytes", "zstd", "crc32c"]);
+    // zstd's frame magic, before the 4 checksum bytes' codec ends the chunk.
+    let chunk = fs::read(chunk_file(&path, Channel::Fused, 0)).unwrap();
+    assert_eq!(chunk[..4], [0x28, 0xb5, 0x2f, 0xfd]);
+
+    as_format_3(&path, 3);
+    assert_eq!(
+        fs::read(chunk_file(&path, Channel::Fused, 0)).unwrap()[..2],
+        [0x1f, 0x8b]
+    );
+    let mut store = Store::open(&path).expect("open format 3");
+    assert_eq!(store.format_version(), 3);
+    for layer in 1..=3 {
+        assert_layer_eq(&store, &sample(small_grid(), layer));
+    }
+    // An append keeps the array's own codecs: the new layer is gzip too, and reads back.
+    store
+        .write_layer(&sample(small_grid(), 4), json!(4))
+        .expect("append to format 3");
+    assert_eq!(
+        fs::read(chunk_file(&path, Channel::Fused, 3)).unwrap()[..2],
+        [0x1f, 0x8b]
+    );
+    let store = Store::open(&path).expect("reopen");
+    assert_eq!(store.format_version(), 3);
+    for layer in 1..=4 {
+        assert_layer_eq(&store, &sample(small_grid(), layer));
+    }
 }
