@@ -1,9 +1,8 @@
-//! The store's arrays read straight from their files (zarr.json and gzip chunks), not
+//! The store's arrays read straight from their files (zarr.json and zstd chunks), not
 //! through `Store`: slice z holds layer `first_layer + z`, whatever order layers arrive in.
 
 #![allow(clippy::unwrap_used)]
 
-use std::io::Read;
 use std::path::Path;
 
 use serde_json::{Value, json};
@@ -60,12 +59,16 @@ fn json_at(path: &Path) -> Value {
 /// The decompressed bytes of chunk (z, 0, 0) of a channel's array.
 fn chunk(store: &Path, channel: Channel, z: u64) -> Vec<u8> {
     let path = store.join(format!("{}/0/c/{z}/0/0", channel.name()));
-    let file = std::fs::File::open(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let mut bytes = Vec::new();
-    flate2::read::GzDecoder::new(file)
-        .read_to_end(&mut bytes)
-        .unwrap();
-    bytes
+    let file = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    // A zstd frame, then the crc32c codec's 4 bytes: the checksum of that frame.
+    let (frame, crc) = file.split_at(file.len() - 4);
+    assert_eq!(
+        crc,
+        crc32c::crc32c(frame).to_le_bytes(),
+        "{}",
+        path.display()
+    );
+    zstd::stream::decode_all(frame).unwrap()
 }
 
 #[test]
@@ -99,10 +102,11 @@ fn slice_zero_holds_the_first_layer() {
             json!([1, g.ny, g.nx]),
             "{channel}"
         );
-        // What the raw decoding below assumes: little-endian elements, then gzip.
+        // What the raw decoding below assumes: little-endian elements, zstd, crc32c.
         let codecs = &meta["codecs"];
         assert_eq!(codecs[0]["name"], "bytes", "{channel}");
-        assert_eq!(codecs[1]["name"], "gzip", "{channel}");
+        assert_eq!(codecs[1]["name"], "zstd", "{channel}");
+        assert_eq!(codecs[2]["name"], "crc32c", "{channel}");
         if channel != Channel::Geometry {
             assert_eq!(codecs[0]["configuration"]["endian"], "little", "{channel}");
         }
