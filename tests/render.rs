@@ -483,16 +483,14 @@ fn render_bench_interleaves_cases_and_reports_their_spread() {
         let cells = spreads(line);
         assert!(cells.len() == 2 || cells.len() == 4, "{line}");
         let [cpu_first, cpu_next] = [cells[cells.len() - 2], cells[cells.len() - 1]];
+        // Stages of a tiny frame can print as 0.0 ms in a release build; the zeros that
+        // must be exact are the stages a CPU frame or a further frame does not have.
         match stage {
-            "load" | "quantise" | "scene" => {
-                assert!(cpu_first[0] > 0.0 && cpu_next == [0.0; 3], "{line}")
-            }
+            "load" | "quantise" | "scene" => assert!(cpu_next == [0.0; 3], "{line}"),
             "gpu start" | "upload" | "pipeline" | "read-back" => {
                 assert!(cpu_first == [0.0; 3] && cpu_next == [0.0; 3], "{line}")
             }
-            "march" | "encode" | "total" => {
-                assert!(cpu_first[0] > 0.0 && cpu_next[0] > 0.0, "{line}")
-            }
+            "total" => assert!(cpu_first[0] > 0.0 && cpu_next[0] > 0.0, "{line}"),
             _ => {}
         }
     }
