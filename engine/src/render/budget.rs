@@ -8,7 +8,7 @@ use std::time::Instant;
 use stereoct_ingest::store::Store;
 
 use crate::figures::png;
-use crate::render::gpu::{GpuContext, GpuStages};
+use crate::render::gpu::{GpuContext, GpuStages, ms_since};
 use crate::render::volume::Packed;
 use crate::render::{
     Backend, Frame, Prepared, RenderError, RenderSpec, annotate_frame, camera_of, cpu, frame_info,
@@ -48,10 +48,6 @@ const READBACK: usize = 7;
 const ANNOTATE: usize = 8;
 const ENCODE: usize = 9;
 const WRITE: usize = 10;
-
-fn ms_since(t: Instant) -> f64 {
-    t.elapsed().as_secs_f64() * 1000.0
-}
 
 /// Runs `spec` from a cold start as `render` does, stage by stage and one after another
 /// (no overlap, so each stage's cost shows on its own): a first frame, then a further

@@ -37,7 +37,8 @@ pub struct GpuStages {
     pub readback_ms: f64,
 }
 
-fn ms_since(t: Instant) -> f64 {
+/// Milliseconds since `t` (the frame budget's unit).
+pub(crate) fn ms_since(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1000.0
 }
 
