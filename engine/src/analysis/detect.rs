@@ -18,6 +18,8 @@
 //! nothing. The store is read one layer at a time; the detector keeps a few layers of
 //! history and one height profile per layer.
 
+mod lines;
+
 use std::collections::VecDeque;
 use std::fmt::Write as _;
 
@@ -1010,11 +1012,12 @@ struct Sizes {
 /// The detectors as a build grows, a layer at a time (what `watch` keeps between layers).
 ///
 /// Carried from layer to layer: each layer's line profile (one value per line across the
-/// spread), its noise levels and its flags; the lifting state of the last
-/// `params.lift_history` layers (masks, part consensus, edge depths, surface history) and
-/// the regions being tracked. A layer's maps are read once and dropped, so the work of
-/// [`Detector::push`] does not grow with the layers before it; [`Detector::detection`]
-/// runs the line detectors over the carried profiles, a few numbers per line and layer.
+/// spread) with the line detectors' final per-layer results, its noise levels and its
+/// flags; the lifting state of the last `params.lift_history` layers (masks, part
+/// consensus, edge depths, surface history) and the regions being tracked. A layer's maps
+/// are read once and dropped, and the line detectors rework only the last few layers (see
+/// `lines.rs`), so neither [`Detector::push`] nor [`Detector::detection`] does more work on
+/// layer 500 than on layer 50.
 pub struct Detector {
     params: DetectParams,
     grid: Grid,
@@ -1023,7 +1026,7 @@ pub struct Detector {
     sizes: Sizes,
     rise: Rise,
     layers: Vec<u32>,
-    profiles: Vec<Vec<f32>>,
+    line_track: lines::LineTrack,
     noise: Vec<LayerNoise>,
     /// Pocket flags; lifting and line flags are made by [`Detector::detection`].
     flags: Vec<Flag>,
@@ -1056,7 +1059,7 @@ impl Detector {
                 grid,
             },
             layers: Vec::new(),
-            profiles: Vec::new(),
+            line_track: lines::LineTrack::new(grid, axis, params),
             noise: Vec::new(),
             flags: Vec::new(),
             lift: LiftState {
@@ -1106,7 +1109,7 @@ impl Detector {
             lift_um: lift_sigma,
             powder_rise_um: powder_sigma,
         });
-        self.profiles.push(residual);
+        self.line_track.push(layer, residual, line_sigma);
         self.layers.push(layer);
     }
 
@@ -1287,7 +1290,7 @@ impl Detector {
         for t in &lifted {
             flags.extend(t.flags.iter().cloned());
         }
-        flags.extend(self.line_flags());
+        flags.extend(self.line_track.flags());
         flags.sort_by(|a, b| {
             (a.kind, a.layer)
                 .cmp(&(b.kind, b.layer))
@@ -1326,156 +1329,6 @@ impl Detector {
         }
 
         lifted
-    }
-
-    /// Streaks and gouges over the carried line profiles.
-    fn line_flags(&self) -> Vec<Flag> {
-        let (grid, axis, lines, params) = (self.grid, self.axis, self.lines, &self.params);
-        let (layers, profiles, noise) = (&self.layers, &self.profiles, &self.noise);
-        let sp = grid.spacing_mm;
-        let bounds = grid.node_bounds_mm();
-        let mut flags = Vec::new();
-        // Lines over the whole build. What stands below a line's running upper quartile over
-        // layers for a few layers is a gouge (a quartile, so a gouge may fill most of a short
-        // build's window); what stands off the neighbouring lines in the running median of the
-        // other layers is a streak.
-        let n_across = lines.across_len();
-        let h = params.gouge_max_layers.max(2) as usize;
-        let nl = layers.len();
-        let window = |l: usize| l.saturating_sub(h)..(l + h + 1).min(nl);
-        let upper: Vec<Vec<f32>> = (0..nl)
-            .map(|l| {
-                (0..n_across)
-                    .map(|a| {
-                        let mut v: Vec<f32> = profiles[window(l)]
-                            .iter()
-                            .map(|p| p[a])
-                            .filter(|x| x.is_finite())
-                            .collect();
-                        if v.is_empty() {
-                            return f32::NAN;
-                        }
-                        v.sort_unstable_by(f32::total_cmp);
-                        crate::analysis::stats::percentile_sorted(&v, 75.0) as f32
-                    })
-                    .collect()
-            })
-            .collect();
-        let gap = ((0.7 / sp).round() as usize).max(2);
-        let outer = gap + ((2.0 / sp).round() as usize).max(4);
-        let transient: Vec<Vec<f32>> = profiles
-            .iter()
-            .zip(&upper)
-            .map(|(r, b)| r.iter().zip(b).map(|(x, y)| x - y).collect())
-            .collect();
-        let all_t: Vec<f32> = transient.iter().flatten().copied().collect();
-        let t_sigma = robust_sigma(&all_t, 1);
-        let transient: Vec<Vec<f32>> = transient.iter().map(|t| two_sided(t, gap, outer)).collect();
-        let gouge_thr = params.gouge_min_um.max(params.gouge_sigmas * t_sigma) as f32;
-        let reach = ((0.72 / sp).round() as usize).max(1);
-        let along = match axis {
-            Axis::X => [bounds[0], bounds[1]],
-            Axis::Y => [bounds[2], bounds[3]],
-        };
-        let across_mm = |a: f64| match axis {
-            Axis::X => grid.origin_mm[1] + a * sp,
-            Axis::Y => grid.origin_mm[0] + a * sp,
-        };
-        let line_flag = |kind: Kind, layer: u32, v: &[f32], a: usize, amp: f64, sigma: f64| {
-            let c = across_mm(refine(v, a));
-            let hw = half_width(v, a) as f64 * sp;
-            let mid = 0.5 * (along[0] + along[1]);
-            let (x_mm, y_mm, bbox_mm) = match axis {
-                Axis::X => (mid, c, [along[0], along[1], c - hw, c + hw]),
-                Axis::Y => (c, mid, [c - hw, c + hw, along[0], along[1]]),
-            };
-            Flag {
-                kind,
-                layer,
-                x_mm,
-                y_mm,
-                bbox_mm,
-                amplitude_um: amp,
-                area_mm2: (along[1] - along[0]) * 2.0 * hw,
-                score: if sigma > 0.0 { amp.abs() / sigma } else { 0.0 },
-            }
-        };
-        // Gouge candidates, then runs of consecutive layers at one place.
-        let mut candidates: Vec<(usize, f64, usize)> = Vec::new(); // (layer index, across mm, across index)
-        for (l, t) in transient.iter().enumerate() {
-            for a in peaks(t, -1.0, gouge_thr, reach) {
-                candidates.push((l, across_mm(refine(t, a)), a));
-            }
-        }
-        let mut runs: Vec<Vec<(usize, f64, usize)>> = Vec::new();
-        for c in candidates {
-            let open = runs.iter_mut().find(|r| {
-                r.last()
-                    .is_some_and(|&(l, y, _)| l + 1 == c.0 && (y - c.1).abs() <= 1.0)
-            });
-            match open {
-                Some(r) => r.push(c),
-                None => runs.push(vec![c]),
-            }
-        }
-        // Lines of each layer a gouge covers, left out of the streaks' persistent level.
-        let mut gouged = vec![vec![false; n_across]; nl];
-        for r in &runs {
-            if r.len() < params.gouge_min_layers.max(1) as usize {
-                continue;
-            }
-            for &(l, _, a) in r {
-                let t = &transient[l];
-                flags.push(line_flag(
-                    Kind::Gouge,
-                    layers[l],
-                    t,
-                    a,
-                    t[a] as f64,
-                    t_sigma,
-                ));
-                let hw = half_width(t, a) + reach;
-                for g in &mut gouged[l][a.saturating_sub(hw)..(a + hw + 1).min(n_across)] {
-                    *g = true;
-                }
-            }
-        }
-        let persistent: Vec<Vec<f32>> = (0..nl)
-            .map(|l| {
-                let level: Vec<f32> = (0..n_across)
-                    .map(|a| {
-                        let mut v: Vec<f32> = window(l)
-                            .filter(|&m| !gouged[m][a])
-                            .map(|m| profiles[m][a])
-                            .filter(|x| x.is_finite())
-                            .collect();
-                        median(&mut v)
-                    })
-                    .collect();
-                two_sided(&level, gap, outer)
-            })
-            .collect();
-        // Streaks: lines off their neighbours persistently, and in this layer too (unless a
-        // gouge covers the line in this layer).
-        for (l, b) in persistent.iter().enumerate() {
-            let sigma = noise[l].line_um;
-            let thr = params.streak_min_um.max(params.streak_sigmas * sigma) as f32;
-            let now = two_sided(&profiles[l], gap, outer);
-            for sign in [1.0f32, -1.0] {
-                for a in peaks(b, sign, thr, reach) {
-                    let here = if gouged[l][a] {
-                        b[a]
-                    } else if now[a].is_finite() && sign * now[a] >= 0.5 * thr {
-                        now[a]
-                    } else {
-                        continue;
-                    };
-                    flags.push(line_flag(Kind::Streak, layers[l], b, a, here as f64, sigma));
-                }
-            }
-        }
-
-        flags
     }
 }
 
@@ -1911,8 +1764,6 @@ mod tests {
             assert!(d.lift.part.history.len() <= keep && d.lift.powder.history.len() <= keep);
         }
         assert_eq!(d.layers().len(), 500);
-        assert_eq!(d.profiles.len(), 500);
-        assert!(d.profiles.iter().all(|p| p.len() == grid.ny));
         assert_eq!(d.detection().layers.len(), 500);
     }
 }
