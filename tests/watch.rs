@@ -20,6 +20,10 @@ struct Running {
 }
 
 fn spawn_watch(build: &Path, store: &Path, extra: &[&str]) -> Running {
+    spawn_watch_settling(build, store, 150, extra)
+}
+
+fn spawn_watch_settling(build: &Path, store: &Path, settle_ms: u32, extra: &[&str]) -> Running {
     let events = store.with_extension("events.jsonl");
     let out = fs::File::create(&events).unwrap();
     let child = bin()
@@ -29,7 +33,7 @@ fn spawn_watch(build: &Path, store: &Path, extra: &[&str]) -> Running {
             "--store",
             store.to_str().unwrap(),
         ])
-        .args(["--poll-ms", "50", "--settle-ms", "150"])
+        .args(["--poll-ms", "50", "--settle-ms", &settle_ms.to_string()])
         .args(extra)
         .stdout(out)
         .stderr(Stdio::null())
@@ -209,6 +213,64 @@ fn a_clean_build_raises_no_anomaly_and_once_takes_what_is_there() {
     assert_eq!(events.iter().filter(|e| is(e, "layer")).count(), 4);
     assert!(!events.iter().any(|e| is(e, "anomaly")), "{events:?}");
     assert!(!hook.exists(), "the hook ran on a clean build");
+    let batched = tmp.path().join("b.zarr");
+    batch(&build, &batched);
+    assert_same_store(&store, &batched);
+}
+
+/// A layer is read while its files settle (from a third of the settle time on), and that
+/// read is stored only if the files are still the ones it read. Here the machine rewrites
+/// a file after the read and marks the layer ready at once: the layer is read again.
+#[test]
+fn a_file_rewritten_after_the_read_ahead_is_read_again() {
+    let tmp = tempfile::tempdir().unwrap();
+    let build = flat_build(&tmp.path().join("build"), 1);
+    let manifest = build.join("build.toml");
+    let text = fs::read_to_string(&manifest).unwrap();
+    let fused = "fused = \"layers/{layer:04}-fused.csv\"";
+    assert!(text.contains(fused));
+    let marked = text.replace(
+        fused,
+        &format!("{fused}\nready = \"layers/{{layer:04}}.ready\""),
+    );
+    fs::write(&manifest, marked).unwrap();
+    let store = tmp.path().join("s.zarr");
+    let unfused = layer_file(&build, 1, "unfused");
+    let before = fs::read(&unfused).unwrap();
+    // Read ahead 0.2 s after the watch first sees the files; rewritten at 1.5 s.
+    let mut w = spawn_watch_settling(&build, &store, 600, &[]);
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(
+        w.events().is_empty(),
+        "taken before its marker: {:?}",
+        w.events()
+    );
+    fs::write(&unfused, csv_surface(30, 20, |x, _| 0.07 + 0.0002 * x)).unwrap();
+    assert_ne!(fs::read(&unfused).unwrap(), before);
+    fs::write(build.join("layers/0001.ready"), "").unwrap();
+    assert_eq!(w.wait_exit(Duration::from_secs(120)), 0);
+    let taken: Vec<Value> = w.events().into_iter().filter(|e| is(e, "layer")).collect();
+    assert_eq!(taken.len(), 1, "{taken:?}");
+    assert_eq!(
+        taken[0]["read_ahead"], false,
+        "the stale read was used: {taken:?}"
+    );
+    let batched = tmp.path().join("b.zarr");
+    batch(&build, &batched);
+    assert_same_store(&store, &batched);
+}
+
+/// Without a marker, the layer is read while it settles and that read is what is stored.
+#[test]
+fn a_settling_layer_is_read_ahead_and_stored_as_read() {
+    let tmp = tempfile::tempdir().unwrap();
+    let build = flat_build(&tmp.path().join("build"), 2);
+    let store = tmp.path().join("s.zarr");
+    let mut w = spawn_watch_settling(&build, &store, 600, &[]);
+    assert_eq!(w.wait_exit(Duration::from_secs(120)), 0);
+    let taken: Vec<Value> = w.events().into_iter().filter(|e| is(e, "layer")).collect();
+    assert_eq!(taken.len(), 2, "{taken:?}");
+    assert!(taken.iter().all(|e| e["read_ahead"] == true), "{taken:?}");
     let batched = tmp.path().join("b.zarr");
     batch(&build, &batched);
     assert_same_store(&store, &batched);

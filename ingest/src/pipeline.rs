@@ -783,7 +783,7 @@ pub fn ingest(
     let (m, first, last) = plan(build_dir, opts)?;
     let lock = take_lock(&opts.out, "ingest")?;
     let (mut store, overwrite) = open_target(&m, opts, lock)?;
-    let summary = ingest_into(&mut store, &m, build_dir, (first, last), opts, tick)?;
+    let summary = ingest_into(&mut store, &m, build_dir, (first, last), opts, tick, None)?;
     store.commit(overwrite).map_err(store_err)?;
     Ok(summary)
 }
@@ -823,26 +823,33 @@ pub fn open_or_create(path: &Path, m: &Manifest, lock: WriteLock) -> Result<Stor
     Ok(store)
 }
 
-/// Ingests layers `range` (inclusive) of the build `m` in `build_dir` into `store`, which
-/// the caller holds open for writing: replaced layers are marked for rewrite first, the
-/// layers above them are recomputed after, and an interrupted rewrite is resumed.
-pub fn ingest_into(
-    store: &mut Store,
+/// A layer read from its files and resampled onto the grid, not yet stored: `watch` reads
+/// a layer while its files settle and stores it with [`ingest_into`] once they have.
+pub struct Prepared {
+    read: Resampled,
+}
+
+impl Prepared {
+    pub fn layer(&self) -> u32 {
+        self.read.layer
+    }
+}
+
+/// Reads layer `layer` of the build `m` as [`ingest_into`] would with `opts`.
+pub fn prepare_layer(
     m: &Manifest,
     build_dir: &Path,
-    range: (u32, u32),
+    layer: u32,
     opts: &IngestOptions,
-    tick: &(dyn Fn() + Sync),
-) -> Result<IngestSummary> {
-    let grid = m.grid();
-    let work = plan_work(store, m, range.0, range.1)?;
-    let (first, last) = (work.first, work.last);
-    check_inputs(m, build_dir, first, last)?;
-    let platform = match &m.files.platform {
-        Some(p) => tiffio::read_f32_map(&build_dir.join(p), &grid, &opts.limits)?,
-        None => Map2::filled(grid.nx, grid.ny, 0.0),
-    };
-    let stereo = Stereo {
+) -> Result<Prepared> {
+    let stereo = stereo_of(m, build_dir, opts)?;
+    let params = resample_params(m, opts);
+    let read = read_layer(m, build_dir, layer, &stereo, &params, &opts.limits)?;
+    Ok(Prepared { read })
+}
+
+fn stereo_of<'a>(m: &Manifest, build_dir: &Path, opts: &'a IngestOptions) -> Result<Stereo<'a>> {
+    Ok(Stereo {
         pair: match m.calibration_path(build_dir) {
             Some(p) if m.files.has_images() => Some(
                 stereoct_stereo::calib_file::read_calibration(&p)
@@ -852,15 +859,43 @@ pub fn ingest_into(
         },
         params: m.correlate_params(),
         keep_points: opts.keep_points.as_deref(),
+    })
+}
+
+fn resample_params(m: &Manifest, opts: &IngestOptions) -> ResampleParams {
+    ResampleParams {
+        interp: opts.interp,
+        max_edge_mm: opts.max_gap_mm.unwrap_or(4.0 * m.grid().spacing_mm),
+    }
+}
+
+/// Ingests layers `range` (inclusive) of the build `m` in `build_dir` into `store`, which
+/// the caller holds open for writing: replaced layers are marked for rewrite first, the
+/// layers above them are recomputed after, and an interrupted rewrite is resumed. A
+/// `prepared` layer in the range is stored as it was read instead of being read again.
+pub fn ingest_into(
+    store: &mut Store,
+    m: &Manifest,
+    build_dir: &Path,
+    range: (u32, u32),
+    opts: &IngestOptions,
+    tick: &(dyn Fn() + Sync),
+    mut prepared: Option<Prepared>,
+) -> Result<IngestSummary> {
+    let grid = m.grid();
+    let work = plan_work(store, m, range.0, range.1)?;
+    let (first, last) = (work.first, work.last);
+    check_inputs(m, build_dir, first, last)?;
+    let platform = match &m.files.platform {
+        Some(p) => tiffio::read_f32_map(&build_dir.join(p), &grid, &opts.limits)?,
+        None => Map2::filled(grid.nx, grid.ny, 0.0),
     };
+    let stereo = stereo_of(m, build_dir, opts)?;
     let start = work.before.first().copied().unwrap_or(first);
     check_below(store, m, start, opts.append)?;
     begin_rewrite(store, &work)?;
 
-    let params = ResampleParams {
-        interp: opts.interp,
-        max_edge_mm: opts.max_gap_mm.unwrap_or(4.0 * grid.spacing_mm),
-    };
+    let params = resample_params(m, opts);
     let drop_mm = m.platform_drop_um / 1000.0;
     let mut summary = IngestSummary {
         store: store.path().to_path_buf(),
@@ -877,11 +912,18 @@ pub fn ingest_into(
     for batch in layers.chunks(opts.batch.max(1)) {
         // Collect every result before looking at errors: rayon's short-circuiting collect
         // reports whichever failure finishes first, and the error must not depend on timing.
-        let read: Vec<Result<Resampled>> = batch
+        let is_prepared = |layer: u32| prepared.as_ref().is_some_and(|p| p.read.layer == layer);
+        let read: Vec<Option<Result<Resampled>>> = batch
             .par_iter()
-            .map(|&layer| read_layer(m, build_dir, layer, &stereo, &params, &opts.limits))
+            .map(|&layer| {
+                (!is_prepared(layer))
+                    .then(|| read_layer(m, build_dir, layer, &stereo, &params, &opts.limits))
+            })
             .collect();
-        let read: Vec<Resampled> = read.into_iter().collect::<Result<_>>()?;
+        let read: Vec<Resampled> = read
+            .into_iter()
+            .map(|r| r.unwrap_or_else(|| Ok(prepared.take().expect("prepared layer").read)))
+            .collect::<Result<_>>()?;
         for r in read {
             below = write_measured(store, r, &below, drop_mm, &mut summary)?;
             tick();

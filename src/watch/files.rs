@@ -42,8 +42,13 @@ pub struct Complete {
 pub enum FileState {
     /// Some file is not there yet.
     Missing,
-    /// All there, but written too recently (or the ready marker is not there yet).
-    Settling,
+    /// All there, but written too recently (or the ready marker is not there yet):
+    /// unchanged for `unchanged`, and complete after `left` more if nothing changes
+    /// (`None` while a ready marker is awaited).
+    Settling {
+        unchanged: Duration,
+        left: Option<Duration>,
+    },
     Complete(Complete),
 }
 
@@ -64,6 +69,10 @@ impl LayerFiles {
             settle,
             seen: HashMap::new(),
         }
+    }
+
+    pub fn settle(&self) -> Duration {
+        self.settle
     }
 
     pub fn paths(&self, layer: u32) -> Vec<PathBuf> {
@@ -110,10 +119,19 @@ impl LayerFiles {
         } else {
             now.duration_since(since) >= self.settle
         };
+        let unchanged = now.duration_since(since);
         if settled {
             FileState::Complete(Complete { signature, written })
         } else {
-            FileState::Settling
+            FileState::Settling {
+                unchanged,
+                left: self
+                    .manifest
+                    .files
+                    .ready
+                    .is_none()
+                    .then(|| self.settle.saturating_sub(unchanged)),
+            }
         }
     }
 }

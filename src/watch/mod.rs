@@ -97,14 +97,17 @@ struct Watch<'a> {
     presets: Vec<Preset>,
     marcher: Option<Marcher>,
     hooks: Vec<std::thread::JoinHandle<()>>,
+    /// A layer read while its files settled, the signature they had before it was read,
+    /// and the read (`None` when it failed: the files may have been half-written then).
+    prepared: Option<(u32, Signature, Option<pipeline::Prepared>)>,
 }
 
 /// What one scan found to do.
 enum Step {
     /// A layer was taken (or failed): scan again at once.
     Worked,
-    /// The next layer's files are there but still being written.
-    Settling,
+    /// The next layer's files are there but still being written: look again after this.
+    Settling(Duration),
     /// Nothing to do until files change.
     Idle,
     /// Every layer of the build is in the store and unchanged.
@@ -142,8 +145,8 @@ pub fn run_watch(a: &WatchArgs) -> CmdResult {
     while !stop.load(Ordering::Relaxed) {
         match w.step()? {
             Step::Worked => idle_said = false,
-            Step::Settling => {
-                let _ = wake.recv_timeout(poll);
+            Step::Settling(wait) => {
+                let _ = wake.recv_timeout(wait.min(poll));
                 while wake.try_recv().is_ok() {}
             }
             Step::Finished => break,
@@ -238,6 +241,7 @@ impl<'a> Watch<'a> {
             presets,
             marcher,
             hooks: Vec::new(),
+            prepared: None,
         };
         w.resume()?;
         Ok(w)
@@ -264,6 +268,7 @@ impl<'a> Watch<'a> {
                 (layer, layer),
                 &self.opts,
                 &|| {},
+                None,
             );
             done.map_err(ingest_failure)?;
         }
@@ -331,7 +336,17 @@ impl<'a> Watch<'a> {
         let now = Instant::now();
         let complete = match self.files.state(layer, now) {
             FileState::Complete(c) => c,
-            FileState::Settling => return Ok(Step::Settling),
+            FileState::Settling { unchanged, left } => {
+                // Read the layer while its files settle (once they have been still for a
+                // while, so a file written in pieces is rarely read for nothing); it is
+                // stored only if the files are still the ones read when they are complete.
+                let early = self.files.settle() / 3;
+                if unchanged >= early {
+                    self.prepare(layer);
+                    return Ok(Step::Settling(left.unwrap_or(Duration::MAX)));
+                }
+                return Ok(Step::Settling(early - unchanged));
+            }
             FileState::Missing => {
                 self.say_waiting(layer, now);
                 return Ok(Step::Idle);
@@ -343,6 +358,31 @@ impl<'a> Watch<'a> {
         }
         self.take(layer, complete)?;
         Ok(Step::Worked)
+    }
+
+    /// Reads layer `layer` ahead of its files' settling, once for each signature they have.
+    fn prepare(&mut self, layer: u32) {
+        let Some(signature) = self.files.signature(layer) else {
+            return;
+        };
+        if self
+            .prepared
+            .as_ref()
+            .is_some_and(|(l, sig, _)| *l == layer && *sig == signature)
+        {
+            return;
+        }
+        let read =
+            pipeline::prepare_layer(&self.manifest, &self.args.build_dir, layer, &self.opts).ok();
+        self.prepared = Some((layer, signature, read));
+    }
+
+    /// The layer read ahead, if it was read from the files as they are now complete.
+    fn take_prepared(&mut self, layer: u32, signature: &Signature) -> Option<pipeline::Prepared> {
+        match self.prepared.take() {
+            Some((l, sig, read)) if l == layer && sig == *signature => read,
+            _ => None,
+        }
     }
 
     /// Says once that the complete layers above `blocker` wait for it.
@@ -366,6 +406,8 @@ impl<'a> Watch<'a> {
     fn take(&mut self, layer: u32, complete: Complete) -> Result<(), Failure> {
         let started = Instant::now();
         let replaced = self.store.layers().contains(&layer);
+        let prepared = self.take_prepared(layer, &complete.signature);
+        let read_ahead = prepared.is_some();
         let result = pipeline::ingest_into(
             &mut self.store,
             &self.manifest,
@@ -373,6 +415,7 @@ impl<'a> Watch<'a> {
             (layer, layer),
             &self.opts,
             &|| {},
+            prepared,
         );
         let summary = match result {
             Ok(s) => s,
@@ -403,7 +446,7 @@ impl<'a> Watch<'a> {
         emit(&json!({
             "event": "layer", "layer": layer, "seconds": round3(seconds),
             "ingest_s": round3(ingest_s), "analysis_s": round3(seconds - ingest_s),
-            "latency_s": round3(latency), "points": summary.points_read,
+            "latency_s": round3(latency), "read_ahead": read_ahead, "points": summary.points_read,
             "uncorrelated": summary.points_uncorrelated, "replaced": replaced,
             "recomputed": summary.layers_recomputed,
             "thickness_mean_um": s.thickness.part.mean.or(s.thickness.powder.mean),
