@@ -397,7 +397,8 @@ def to_text(result, by_layer):
 
 
 def csv_num(v):
-    return "" if v is None else f"{v:.6g}" if isinstance(v, float) else str(v)
+    # repr: the shortest text that reads back as the same float.
+    return "" if v is None else repr(v) if isinstance(v, float) else str(v)
 
 
 def to_csv(result, by_layer):
