@@ -100,7 +100,8 @@ def open_store(url):
     if "://" not in url and not os.path.isdir(url):
         raise fail("no such directory")
     try:
-        root = zarr.open_group(url, mode="r", storage_options=storage_options(url))
+        root = zarr.open_group(url, mode="r", zarr_format=3,
+                               storage_options=storage_options(url))
     except FileNotFoundError:
         raise fail("no zarr.json") from None
     except Exception as e:  # zarr and fsspec raise many kinds for a missing or bad group
@@ -356,36 +357,51 @@ def fmt(v, spec="{:.1f}"):
 
 
 def to_text(result, by_layer):
+    """Tables with one row per build: mean, std and trend of each metric over the build's
+    layers and the deviations from the fleet; then, with by_layer, each build's layers."""
+    builds = result["builds"]
+    width = max(len("store"), *(len(b["store"]) for b in builds))
     out = io.StringIO()
-    keys = list(BUILD_METRICS)
-    out.write("per build: mean over layers (um; T out as %), trend per mm of build height, "
-              "and deviation from the fleet median in robust sigmas\n\n")
-    for b in result["builds"]:
+
+    def table(title, cell):
+        out.write(f"{title}\n{'store':<{width}}")
+        out.write("".join(f" {label:>13}" for label, _ in BUILD_METRICS.values()) + "\n")
+        for b in builds:
+            out.write(f"{b['store']:<{width}}")
+            out.write("".join(f" {cell(b, k):>13}" for k in BUILD_METRICS) + "\n")
+        out.write("\n")
+
+    def scaled(b, k, stat):
+        # The share outside the tolerance reads better in per cent.
+        v = b["summary"][k][stat]
+        return None if v is None else v * (100.0 if k == "thickness_outside_fraction" else 1)
+
+    for b in builds:
         out.write(f"{b['store']}: {b['name'] or 'build'}, {len(b['layers'])} layers, "
                   f"nominal {b['nominal_layer_um']:.1f} um, tolerance "
                   f"+-{b['tolerance_um']:.1f} um\n")
-        out.write(f"  {'metric':<10} {'mean':>8} {'std':>7} {'per mm':>8} "
-                  f"{'z mean':>7} {'z trend':>7}\n")
-        for k in keys:
-            s, dev = b["summary"][k], b["deviation"][k]
-            scale = 100.0 if k == "thickness_outside_fraction" else 1.0
-            mul = (lambda v: None if v is None else v * scale)
-            out.write(f"  {BUILD_METRICS[k][0]:<10} {fmt(mul(s['mean'])):>8} "
-                      f"{fmt(mul(s['std'])):>7} {fmt(mul(s['slope_per_mm'])):>8} "
-                      f"{fmt(dev['mean']):>7} {fmt(dev['slope_per_mm']):>7}\n")
-        if by_layer:
-            out.write(f"  {'layer':>5} {'T part':>7} {'T pow':>7} {'D part':>7} "
-                      f"{'F part':>7} {'H drift':>8} {'T out %':>7}\n")
+    out.write("\n")
+    table("mean over the layers (um; T out in %)", lambda b, k: fmt(scaled(b, k, "mean")))
+    table("std over the layers", lambda b, k: fmt(scaled(b, k, "std")))
+    table("trend per mm of nominal build height (um/mm; T out in %/mm)",
+          lambda b, k: fmt(scaled(b, k, "slope_per_mm")))
+    table("from the fleet median in robust sigmas: mean (trend)",
+          lambda b, k: f"{fmt(b['deviation'][k]['mean'], '{:+.1f}')} "
+                       f"({fmt(b['deviation'][k]['slope_per_mm'], '{:+.1f}')})")
+    if by_layer:
+        for b in builds:
+            out.write(f"{b['store']}\n{'layer':>5} {'T part':>7} {'T pow':>7} "
+                      f"{'D part':>7} {'F part':>7} {'H drift':>8} {'T out %':>7}\n")
             for l in b["layers"]:
-                out.write(f"  {l['layer']:>5} {fmt(l['thickness']['part']['mean']):>7} "
+                out.write(f"{l['layer']:>5} {fmt(l['thickness']['part']['mean']):>7} "
                           f"{fmt(l['thickness']['powder']['mean']):>7} "
                           f"{fmt(l['densification']['part']['mean']):>7} "
                           f"{fmt(l['fused_thickness']['part']['mean']):>7} "
                           f"{fmt(l['height_drift_um']):>8} "
                           f"{100.0 * l['thickness_outside']:>7.1f}\n")
-        out.write("\n")
-    flagged = [(b, f) for b in result["builds"] for f in b["flagged"]]
-    if len(result["builds"]) < 3:
+            out.write("\n")
+    flagged = [(b, f) for b in builds for f in b["flagged"]]
+    if len(builds) < 3:
         out.write("fleet: fewer than 3 builds, no build can be told apart\n")
     elif not flagged:
         out.write(f"fleet: no build beyond {result['threshold_sigmas']:g} robust sigmas\n")
