@@ -211,6 +211,8 @@ def layer_row(t, d, f, h, g, nominal_um, tol_um):
 def layer_rows_lazy(store, nominal_um, tol_um):
     """A lazy (layers, len(ROW)) array of the store's listed layers, one block per layer."""
     z = [layer - store["header"].get("first_layer", 1) for layer in store["layers"]]
+    if not z:
+        return np.zeros((0, len(ROW)))  # no complete layer yet: nothing to read
     slabs = []
     for name in CHANNELS:
         a = da.from_zarr(store["arrays"][name])

@@ -227,27 +227,59 @@ def test_csv_rows_match_json_and_stats_csv(stores, result):
     assert len(ours) == start
 
 
-def test_tiled_and_sharded_copy_gives_the_same_numbers(fleet, result, tmp_path):
-    """Stores chunked in tiles (inside shards) are rechunked into layer slabs: the numbers
-    are those of the one-chunk-a-layer store."""
-    src = fleet[0][0]
-    dst = tmp_path / "tiled.zarr"
+def copy_store(src, dst, chunks=None, shards=None, layers=None):
+    """A copy of a store's channels through zarr-python, rechunked, and with another list
+    of complete layers when `layers` is given (the per-layer records are left out)."""
     a = zarr.open_group(src, mode="r")
-    b = zarr.open_group(dst, mode="w", zarr_format=3, attributes=a.attrs.asdict())
+    attrs = a.attrs.asdict()
+    if layers is not None:
+        attrs["stereoct"]["layers"] = layers
+    b = zarr.open_group(dst, mode="w", zarr_format=3, attributes=attrs)
     for name, group in a.groups():
         if name == "records":
             continue
         g = b.create_group(name, attributes=group.attrs.asdict())
         arr = group["0"]
-        out = g.create_array("0", shape=arr.shape, dtype=arr.dtype, chunks=(1, 128, 128),
-                             shards=(2, 384, 512), fill_value=arr.fill_value)
+        out = g.create_array("0", shape=arr.shape, dtype=arr.dtype,
+                             chunks=chunks or arr.chunks, shards=shards,
+                             fill_value=arr.fill_value)
         out[:] = arr[:]
-    assert b["thickness/0"].chunks == (1, 128, 128)
+    return b
+
+
+def test_tiled_and_sharded_copy_gives_the_same_numbers(fleet, result, tmp_path):
+    """Stores chunked in tiles (inside shards) are rechunked into layer slabs: the numbers
+    are those of the one-chunk-a-layer store."""
+    src = fleet[0][0]
+    dst = tmp_path / "tiled.zarr"
+    copy = copy_store(src, dst, chunks=(1, 128, 128), shards=(2, 384, 512))
+    assert copy["thickness/0"].chunks == (1, 128, 128)
     tiled = json.loads(run_script(dst, "--json", "--by-layer").stdout)["builds"][0]
     original = next(x for x in result["builds"] if x["store"] == str(src))
     for ours, theirs in zip(tiled["layers"], original["layers"], strict=True):
         assert_same(ours, theirs, f"tiled layer {theirs['layer']}")
     assert_same(tiled["summary"], original["summary"], "tiled summary")
+
+
+def test_only_listed_layers_count(fleet, result, tmp_path):
+    """Layers the store does not list as complete (an append in progress) are not read; a
+    store with none has no values, and the others are still compared."""
+    src = fleet[0][0]
+    original = next(x for x in result["builds"] if x["store"] == str(src))
+    partial, empty = tmp_path / "partial.zarr", tmp_path / "empty.zarr"
+    copy_store(src, partial, layers=[1, 2, 3])
+    copy_store(src, empty, layers=[])
+    out = json.loads(run_script(partial, empty, *fleet[0][1:], "--json", "--by-layer").stdout)
+    p, e = out["builds"][:2]
+    assert [l["layer"] for l in p["layers"]] == [1, 2, 3]
+    assert p["layers"] == original["layers"][:3]
+    y = [l["thickness"]["powder"]["mean"] for l in original["layers"][:3]]
+    assert p["summary"]["thickness_powder_um"]["mean"] == pytest.approx(np.mean(y), rel=REL)
+    assert e["layers"] == []
+    assert all(s["layers"] == 0 and s["mean"] is None and s["slope_per_mm"] is None
+               for s in e["summary"].values())
+    assert all(v["mean"] is None for v in e["deviation"].values())
+    assert all(v["mean"] is not None for v in out["builds"][2]["deviation"].values())
 
 
 def load_module():
