@@ -350,8 +350,8 @@ def s3_server():
     try:
         from moto.server import ThreadedMotoServer
     except ImportError as e:
-        pytest.fail(f"moto[server] is not installed ({e}); tests/python/requirements.txt "
-                    "lists it")
+        pytest.fail(f"no S3 server to test against: {e} (tests/python/requirements.txt "
+                    "lists moto[s3], flask and flask-cors)")
     logging.getLogger("werkzeug").setLevel(logging.ERROR)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
