@@ -37,6 +37,7 @@ import sys
 
 import dask
 import dask.array as da
+import google_crc32c
 import numpy as np
 import zarr
 
@@ -131,7 +132,28 @@ def open_store(url):
     if header.get("rewrite"):
         print(f"warning: {url}: an interrupted or running rewrite; metrics of listed "
               "layers may be stale", file=sys.stderr)
-    return {"url": url, "header": header, "layers": layers, "arrays": arrays}
+    checksums = layer_checksums(root, header, layers, fail)
+    return {"url": url, "header": header, "layers": layers, "arrays": arrays,
+            "checksums": checksums}
+
+
+def layer_checksums(root, header, layers, fail):
+    """Per listed layer, the crc32c of each channel's values its record holds (None for
+    records without them, before format 3). Format 1 kept the records in the root."""
+    records = header.get("layer_records")
+    if isinstance(records, dict):
+        records = {str(k): v for k, v in records.items()}
+    else:
+        try:
+            # One concurrent read of every record's metadata.
+            members = root["records"].members(max_depth=0)
+        except KeyError:
+            members = ()
+        records = {name: g.attrs.asdict().get("stereoct", {}) for name, g in members}
+    missing = [layer for layer in layers if str(layer) not in records]
+    if missing:
+        raise fail(f"layer {missing[0]} is listed without a record")
+    return [records[str(layer)].get("checksums") for layer in layers]
 
 
 def nominal_layer_um(header):
@@ -208,9 +230,22 @@ def layer_row(t, d, f, h, g, nominal_um, tol_um):
     return np.asarray(row, dtype=np.float64)[None, :]
 
 
+def check_record(layer, slabs, expected):
+    """The values read are those the layer's record names: a missing chunk (read as fill
+    NaN) or one replaced while we read is an error, as in stereoct's own reader."""
+    for name, slab in zip(CHANNELS, slabs):
+        want = (expected or {}).get(name)
+        data = slab if slab.dtype == np.uint8 else slab.astype("<f4")
+        got = f"{google_crc32c.value(np.ascontiguousarray(data).tobytes()):08x}"
+        if want is not None and got != want:
+            raise ValueError(f"layer {layer}, channel {name}: the values' crc32c {got} is "
+                             f"not the record's {want} (a chunk missing or rewritten)")
+
+
 def layer_rows_lazy(store, nominal_um, tol_um):
     """A lazy (layers, len(ROW)) array of the store's listed layers, one block per layer."""
-    z = [layer - store["header"].get("first_layer", 1) for layer in store["layers"]]
+    layers, checksums = store["layers"], store["checksums"]
+    z = [layer - store["header"].get("first_layer", 1) for layer in layers]
     if not z:
         return np.zeros((0, len(ROW)))  # no complete layer yet: nothing to read
     slabs = []
@@ -218,9 +253,14 @@ def layer_rows_lazy(store, nominal_um, tol_um):
         a = da.from_zarr(store["arrays"][name])
         # Whole-layer blocks: exact percentiles need a layer's values together.
         slabs.append(a[z].rechunk((1, -1, -1)))
+
+    def block(*slabs, block_id):
+        k = block_id[0]
+        check_record(layers[k], slabs, checksums[k])
+        return layer_row(*slabs, nominal_um, tol_um)
+
     return da.map_blocks(
-        layer_row, *slabs, nominal_um, tol_um,
-        dtype=np.float64, drop_axis=2, chunks=((1,) * len(z), (len(ROW),)),
+        block, *slabs, dtype=np.float64, drop_axis=2, chunks=((1,) * len(z), (len(ROW),)),
     )
 
 
@@ -323,6 +363,22 @@ def fleet_comparison(builds, threshold):
     return fleet
 
 
+def compute_rows(stores, lazy):
+    """Computes every store's rows in one graph; a chunk that cannot be read (damaged,
+    unreachable) is a StoreError naming its store."""
+    try:
+        return dask.compute(*lazy)
+    except Exception:
+        # The error does not say which store it came from: find it, one store at a time.
+        for store, rows in zip(stores, lazy):
+            try:
+                dask.compute(rows)
+            except Exception as e:
+                raise StoreError(f"{store['url']}: cannot be read "
+                                 f"({type(e).__name__}: {e})") from None
+        raise
+
+
 def analyse(urls, threshold):
     """Everything the outputs show, for the stores at `urls` (StoreError on a bad one)."""
     stores = [open_store(u) for u in urls]
@@ -331,7 +387,7 @@ def analyse(urls, threshold):
         s["nominal_um"] = nominal_layer_um(s["header"])
         s["tolerance"] = tolerance_um(s["header"])
         lazy.append(layer_rows_lazy(s, s["nominal_um"], s["tolerance"][0]))
-    rows = dask.compute(*lazy)  # one graph over every store, computed once
+    rows = compute_rows(stores, lazy)
     builds = []
     for s, r in zip(stores, rows):
         h = s["header"]

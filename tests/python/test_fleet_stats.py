@@ -228,17 +228,19 @@ def test_csv_rows_match_json_and_stats_csv(stores, result):
 
 
 def copy_store(src, dst, chunks=None, shards=None, layers=None):
-    """A copy of a store's channels through zarr-python, rechunked, and with another list
-    of complete layers when `layers` is given (the per-layer records are left out)."""
+    """A copy of a store through zarr-python, its arrays rechunked, and with another list
+    of complete layers when `layers` is given."""
     a = zarr.open_group(src, mode="r")
     attrs = a.attrs.asdict()
     if layers is not None:
         attrs["stereoct"]["layers"] = layers
     b = zarr.open_group(dst, mode="w", zarr_format=3, attributes=attrs)
     for name, group in a.groups():
-        if name == "records":
-            continue
         g = b.create_group(name, attributes=group.attrs.asdict())
+        if name == "records":
+            for layer, record in group.groups():
+                g.create_group(layer, attributes=record.attrs.asdict())
+            continue
         arr = group["0"]
         out = g.create_array("0", shape=arr.shape, dtype=arr.dtype,
                              chunks=chunks or arr.chunks, shards=shards,
@@ -332,6 +334,49 @@ def test_not_a_store_is_an_error_naming_it(stores, tmp_path):
     zarr.open_group(broken, mode="w", zarr_format=3, attributes=a.attrs.asdict())
     r = run_script(broken, check=False)
     assert r.returncode == 1 and str(broken) in r.stderr and "thickness" in r.stderr
+
+
+def test_a_damaged_chunk_is_an_error_naming_the_store(fleet, tmp_path):
+    """A flipped bit fails the chunk's crc32c: exit 1 naming the store, not a number."""
+    import shutil
+
+    src = fleet[0][1]
+    bad = tmp_path / "damaged.zarr"
+    shutil.copytree(src, bad)
+    chunk = bad / "densification" / "0" / "c" / "2" / "0" / "0"
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    chunk.write_bytes(bytes(data))
+    r = run_script(src, bad, "--json", check=False)
+    assert r.returncode == 1, r.stderr
+    assert f"{bad}: cannot be read" in r.stderr and "checksum" in r.stderr
+    assert str(src) + ":" not in r.stderr and r.stdout == ""
+
+
+def test_values_unlike_the_record_are_an_error(fleet, tmp_path):
+    """A chunk gone (zarr reads it as fill NaN) or rewritten with valid chunk checksums
+    but other values: the layer's record says so, and the store is named."""
+    import shutil
+
+    src = fleet[0][2]
+    gone = tmp_path / "gone.zarr"
+    shutil.copytree(src, gone)
+    (gone / "height" / "0" / "c" / "1" / "0" / "0").unlink()
+    changed = tmp_path / "changed.zarr"
+    shutil.copytree(src, changed)
+    arr = zarr.open_array(changed / "thickness" / "0", mode="r+")
+    arr[2, 100, 100] = arr[2, 100, 100] + np.float32(0.001)
+    for bad, layer, channel in ((gone, 2, "height"), (changed, 3, "thickness")):
+        r = run_script(src, bad, check=False)
+        assert r.returncode == 1, r.stderr
+        assert f"{bad}: cannot be read" in r.stderr, r.stderr
+        assert f"layer {layer}, channel {channel}" in r.stderr and "record" in r.stderr
+        assert r.stdout == ""
+    # A listed layer without a record is refused when the store is opened.
+    shutil.rmtree(changed / "records" / "4")
+    r = run_script(changed, check=False)
+    assert r.returncode == 1 and f"{changed}: not a stereoct store (layer 4 is listed " \
+        "without a record)" in r.stderr
 
 
 def test_usage_errors_exit_2(stores):
