@@ -24,7 +24,9 @@ each build, how far its mean and its trend lie from the fleet median in robust s
 
 Dask does the reading and the per-layer reductions: one graph over all the stores, layer
 slabs as blocks, computed once. Percentiles are exact per layer, as stats gives them, so a
-block holds a whole layer (stores chunked in tiles are rechunked into layer slabs).
+block holds a whole layer (stores chunked in tiles are rechunked into layer slabs). Each
+layer's values are checked against the crc32c its record holds, so a chunk missing or
+rewritten is an error, not a layer of no data.
 """
 
 import argparse
@@ -113,7 +115,11 @@ def open_store(url):
     if header.get("format_version") not in FORMAT_VERSIONS:
         raise StoreError(
             f"{url}: store format version {header.get('format_version')!r} is not supported")
-    grid = header.get("grid", {})
+    grid = header.get("grid") if isinstance(header.get("grid"), dict) else {}
+    for key, value in (("grid nx", grid.get("nx")), ("grid ny", grid.get("ny")),
+                       ("layer_spacing_mm", header.get("layer_spacing_mm"))):
+        if not isinstance(value, (int, float)) or not value > 0:
+            raise fail(f"{key} is {value!r}")
     arrays = {}
     for name in CHANNELS:
         try:

@@ -334,6 +334,18 @@ def test_not_a_store_is_an_error_naming_it(stores, tmp_path):
     zarr.open_group(broken, mode="w", zarr_format=3, attributes=a.attrs.asdict())
     r = run_script(broken, check=False)
     assert r.returncode == 1 and str(broken) in r.stderr and "thickness" in r.stderr
+    # Root attributes without a layer spacing, or of a format this script does not know.
+    for name, change, says in (("spacing", "layer_spacing_mm", "layer_spacing_mm is None"),
+                               ("future", "format_version", "format version 99 is not")):
+        attrs = a.attrs.asdict()
+        if change == "format_version":
+            attrs["stereoct"]["format_version"] = 99
+        else:
+            del attrs["stereoct"][change]
+        path = tmp_path / f"{name}.zarr"
+        zarr.open_group(path, mode="w", zarr_format=3, attributes=attrs)
+        r = run_script(path, check=False)
+        assert r.returncode == 1 and f"{path}: " in r.stderr and says in r.stderr, r.stderr
 
 
 def test_a_damaged_chunk_is_an_error_naming_the_store(fleet, tmp_path):
