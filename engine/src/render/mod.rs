@@ -11,6 +11,7 @@ pub mod volume;
 
 use std::path::Path;
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use stereoct_ingest::store::{Channel, Store, StoreError};
 
@@ -442,16 +443,28 @@ pub struct Frame {
     pub backend: String,
 }
 
-/// Converts the marchers' float output to 8-bit (the one conversion both backends share).
+/// Converts the marchers' float output to 8-bit (the one conversion both backends share),
+/// rounding half away from zero like `f32::round`, without its libm call per channel.
 pub fn to_rgba8(rgb: &[[f32; 3]]) -> Vec<u8> {
-    let mut out = Vec::with_capacity(rgb.len() * 4);
-    for p in rgb {
-        for c in p {
-            out.push((c.clamp(0.0, 1.0) * 255.0).round() as u8);
-        }
-        out.push(255);
-    }
+    let mut out = vec![255u8; rgb.len() * 4];
+    out.par_chunks_mut(4 * 4096)
+        .zip(rgb.par_chunks(4096))
+        .for_each(|(o, p)| {
+            for (px, c) in o.chunks_exact_mut(4).zip(p) {
+                for k in 0..3 {
+                    px[k] = to_u8(c[k]);
+                }
+            }
+        });
     out
+}
+
+fn to_u8(c: f32) -> u8 {
+    // NaN clamps to NaN and converts to 0, as `round() as u8` does.
+    let x = c.clamp(0.0, 1.0) * 255.0;
+    let whole = x as u32;
+    // x - whole is exact here (x < 256), so the half is decided exactly.
+    (whole + u32::from(x - whole as f32 >= 0.5)) as u8
 }
 
 /// A volume and its spec turned into what the marchers need.
@@ -898,6 +911,41 @@ pub fn save_png(frame: &Frame, path: &Path) -> Result<(), RenderError> {
 
 #[cfg(test)]
 mod tests {
+    /// The 8-bit conversion rounds as `f32::round` does, at every half step, at the ends
+    /// and for values a marcher should never give (NaN, negative, above 1).
+    #[test]
+    fn to_rgba8_rounds_like_round() {
+        let mut values: Vec<f32> = (0..=2 * 255 * 8)
+            .map(|k| k as f32 / (2.0 * 255.0 * 8.0))
+            .collect();
+        for k in 0..=255 {
+            let half = (k as f32 + 0.5) / 255.0;
+            values.extend([
+                half,
+                f32::from_bits(half.to_bits() - 1),
+                f32::from_bits(half.to_bits() + 1),
+            ]);
+        }
+        values.extend([
+            f32::NAN,
+            -0.3,
+            -0.0,
+            1.0,
+            1.7,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+        ]);
+        let rgb: Vec<[f32; 3]> = values.iter().map(|&v| [v, 1.0 - v, v * 0.5]).collect();
+        let got = super::to_rgba8(&rgb);
+        for (p, px) in rgb.iter().zip(got.chunks_exact(4)) {
+            for k in 0..3 {
+                let want = (p[k].clamp(0.0, 1.0) * 255.0).round() as u8;
+                assert_eq!(px[k], want, "{}", p[k]);
+            }
+            assert_eq!(px[3], 255);
+        }
+    }
+
     use super::*;
 
     fn usage_of(spec: &RenderSpec) -> String {
