@@ -30,6 +30,7 @@ use crate::export::stage;
 use crate::figures::annotate::Canvas;
 use crate::figures::maps::{self, MapOptions};
 use crate::figures::plot::{self, Marker, MmToPx, PlotError};
+use crate::render::volume::VolumeCache;
 use crate::render::{self, FrameInfo, Marcher, Preset, RenderError, RenderSpec};
 
 /// Why the report could not be written. Every message names the file or store.
@@ -307,17 +308,20 @@ pub fn write_report(
     let st = stats::compute(store, &|_| {})?;
     progress("detection");
     let det = detect::detect(store, &opts.detect, &|_| {})?;
-    write_report_from(store, &st, &det, opts, marcher, progress)
+    let mut cache = VolumeCache::new(VolumeCache::DEFAULT_BUDGET);
+    write_report_from(store, &st, &det, opts, marcher, &mut cache, progress)
 }
 
 /// [`write_report`] from statistics and detection already computed for every layer of
-/// `store` with `opts.detect` (what `watch` carries from layer to layer).
+/// `store` with `opts.detect`, and the volumes `cache` keeps (what `watch` carries from
+/// layer to layer).
 pub fn write_report_from(
     store: &Store,
     st: &BuildStats,
     det: &Detection,
     opts: &ReportOptions,
     marcher: Option<&Marcher>,
+    cache: &mut VolumeCache,
     progress: &dyn Fn(&str),
 ) -> Result<ReportSummary, ReportError> {
     opts.validate()?;
@@ -332,7 +336,8 @@ pub fn write_report_from(
         std::fs::create_dir_all(parent).map_err(io_err(parent))?;
     }
     let staging = stage::temp_path(out);
-    let written = write_into(store, st, det, opts, &staging, marcher, progress)
+    let renderer = marcher.map(|m| (m, cache));
+    let written = write_into(store, st, det, opts, &staging, renderer, progress)
         .and_then(|summary| put_in_place(&staging, out, exists, &aside).map(|()| summary));
     let mut summary = match written {
         Ok(s) => s,
@@ -391,9 +396,10 @@ fn write_into(
     det: &Detection,
     opts: &ReportOptions,
     out: &Path,
-    marcher: Option<&Marcher>,
+    renderer: Option<(&Marcher, &mut VolumeCache)>,
     progress: &dyn Fn(&str),
 ) -> Result<ReportSummary, ReportError> {
+    let backend = renderer.as_ref().map(|(m, _)| m.describe());
     for d in ["renders", "plots", "maps"] {
         let p = out.join(d);
         std::fs::create_dir_all(&p).map_err(io_err(&p))?;
@@ -427,7 +433,7 @@ fn write_into(
 
     // Renders.
     let mut renders: Vec<(Preset, PathBuf)> = Vec::new();
-    if let Some(m) = marcher
+    if let Some((m, cache)) = renderer
         && !store.layers().is_empty()
     {
         let info = frame_info(manifest.as_ref(), last);
@@ -438,7 +444,8 @@ fn write_into(
                 preset: p.name().into(),
                 source,
             };
-            let frame = render::render_store(store, &spec, m, &info).map_err(err)?;
+            let frame =
+                render::render_store_cached(store, &spec, m, &info, Some(cache)).map_err(err)?;
             let path = out.join("renders").join(format!("{}.png", p.name()));
             render::save_png(&frame, &path).map_err(err)?;
             images.push(path.clone());
@@ -518,7 +525,7 @@ fn write_into(
         plots: &plot_paths,
         overview: overview.as_deref(),
         layer_maps: &layer_maps,
-        backend: marcher.map(|m| m.describe()),
+        backend: backend.clone(),
     });
     let index = out.join("index.html");
     write_text(&index, &html)?;
@@ -526,7 +533,7 @@ fn write_into(
         index,
         images,
         data_files,
-        backend: marcher.map(|m| m.describe()),
+        backend,
         stats: st.clone(),
         detection: det.clone(),
         stale_removed: Vec::new(),

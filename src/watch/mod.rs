@@ -21,6 +21,7 @@ use std::time::{Duration, Instant, SystemTime};
 use serde_json::json;
 use stereoct_engine::analysis::detect::{Anomaly, DetectParams, Detection, Detector, spread_axis};
 use stereoct_engine::analysis::stats::BuildStats;
+use stereoct_engine::render::volume::VolumeCache;
 use stereoct_engine::render::{Marcher, Preset};
 use stereoct_ingest::pipeline::{self, IngestOptions};
 use stereoct_ingest::store::{self, Store};
@@ -100,6 +101,8 @@ struct Watch<'a> {
     /// A layer read while its files settled, the signature they had before it was read,
     /// and the read (`None` when it failed: the files may have been half-written then).
     prepared: Option<(u32, Signature, Option<pipeline::Prepared>)>,
+    /// The channel volumes the renders and the report march, grown a layer at a time.
+    volumes: VolumeCache,
 }
 
 /// What one scan found to do.
@@ -242,6 +245,7 @@ impl<'a> Watch<'a> {
             marcher,
             hooks: Vec::new(),
             prepared: None,
+            volumes: VolumeCache::new(VolumeCache::DEFAULT_BUDGET),
         };
         w.resume()?;
         Ok(w)
@@ -508,7 +512,14 @@ impl<'a> Watch<'a> {
     /// Refreshes the renders and the report; a failure is an event, not the end.
     fn refresh(&mut self, layer: u32, detection: &Detection) {
         if let (Some(dir), Some(m)) = (&self.args.renders, &self.marcher)
-            && let Err(e) = outputs::refresh_renders(&self.store, layer, dir, &self.presets, m)
+            && let Err(e) = outputs::refresh_renders(
+                &self.store,
+                layer,
+                dir,
+                &self.presets,
+                m,
+                &mut self.volumes,
+            )
         {
             emit(
                 &json!({"event": "error", "layer": layer, "file": dir.display().to_string(), "message": format!("renders: {e:#}")}),
@@ -521,6 +532,7 @@ impl<'a> Watch<'a> {
                 detection,
                 dir,
                 self.marcher.as_ref(),
+                &mut self.volumes,
             )
         {
             emit(

@@ -10,6 +10,7 @@ use serde_json::{Value, json};
 use stereoct_engine::analysis::detect::{Anomaly, Detection};
 use stereoct_engine::analysis::stats::BuildStats;
 use stereoct_engine::figures::maps::{self, MapOptions};
+use stereoct_engine::render::volume::VolumeCache;
 use stereoct_engine::render::{self, Marcher, Preset};
 use stereoct_engine::report::{self, ReportOptions};
 use stereoct_ingest::Manifest;
@@ -124,6 +125,7 @@ pub fn refresh_renders(
     dir: &Path,
     presets: &[Preset],
     marcher: &Marcher,
+    cache: &mut VolumeCache,
 ) -> anyhow::Result<Vec<PathBuf>> {
     std::fs::create_dir_all(dir)
         .map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", dir.display()))?;
@@ -140,7 +142,7 @@ pub fn refresh_renders(
     let info = crate::render_cmd::frame_info(store, layer);
     for preset in presets {
         let spec = preset.spec();
-        let frame = render::render_store(store, &spec, marcher, &info)?;
+        let frame = render::render_store_cached(store, &spec, marcher, &info, Some(cache))?;
         let path = dir.join(format!("{}.png", preset.name()));
         render::save_png(&frame, &path)?;
         written.push(path);
@@ -155,11 +157,13 @@ pub fn refresh_report(
     detection: &Detection,
     dir: &Path,
     marcher: Option<&Marcher>,
+    cache: &mut VolumeCache,
 ) -> anyhow::Result<PathBuf> {
     let opts = ReportOptions {
         force: true,
         ..ReportOptions::new(dir)
     };
-    let summary = report::write_report_from(store, stats, detection, &opts, marcher, &|_| {})?;
+    let summary =
+        report::write_report_from(store, stats, detection, &opts, marcher, cache, &|_| {})?;
     Ok(summary.index)
 }

@@ -9,6 +9,7 @@ pub mod scene;
 pub mod tf;
 pub mod volume;
 
+use std::borrow::Cow;
 use std::path::Path;
 
 use rayon::prelude::*;
@@ -18,7 +19,7 @@ use stereoct_ingest::store::{Channel, Store, StoreError};
 use self::gpu::{GpuContext, GpuError};
 use self::scene::{CameraSpec, Scene, SceneSpec, Skipping};
 use self::tf::{Mode, TransferSpec, lut_index};
-use self::volume::{Packed, Quantizer, Volume};
+use self::volume::{Packed, Quantizer, Volume, VolumeCache};
 use crate::figures::annotate::{self, Annotation, Canvas, ColorBar};
 use crate::figures::colormap::Colormap;
 
@@ -765,7 +766,19 @@ pub fn render_store(
     marcher: &Marcher,
     info: &FrameInfo,
 ) -> Result<Frame, RenderError> {
-    let (volume, prepared) = load(store, spec)?;
+    render_store_cached(store, spec, marcher, info, None)
+}
+
+/// [`render_store`], taking the volume from `cache` where it keeps it.
+pub fn render_store_cached(
+    store: &Store,
+    spec: &RenderSpec,
+    marcher: &Marcher,
+    info: &FrameInfo,
+    cache: Option<&mut VolumeCache>,
+) -> Result<Frame, RenderError> {
+    let volume = load_volume_cached(store, spec, cache)?;
+    let prepared = prepare(&volume, spec, camera_of(spec)?);
     finish(marcher, &volume, spec, &prepared, info)
 }
 
@@ -855,6 +868,15 @@ pub fn load(store: &Store, spec: &RenderSpec) -> Result<(Volume, Prepared), Rend
 
 /// Reads the spec's channel, layers and crop from the store (checked against what it holds).
 pub fn load_volume(store: &Store, spec: &RenderSpec) -> Result<Volume, RenderError> {
+    load_volume_cached(store, spec, None).map(Cow::into_owned)
+}
+
+/// [`load_volume`], from `cache` when the spec asks for the whole store and it keeps it.
+pub fn load_volume_cached<'c>(
+    store: &Store,
+    spec: &RenderSpec,
+    cache: Option<&'c mut VolumeCache>,
+) -> Result<Cow<'c, Volume>, RenderError> {
     let channel = spec.channel()?;
     spec.validate()?;
     let layers = store.layers();
@@ -882,6 +904,13 @@ pub fn load_volume(store: &Store, spec: &RenderSpec) -> Result<Volume, RenderErr
         )));
     }
     let with_geometry = spec.geometry.overlay;
+    if let Some(cache) = cache
+        && spec.crop_mm.is_none()
+        && (a, b) == (first, last)
+        && let Some(v) = cache.get(store, channel, (a, b), with_geometry)?
+    {
+        return Ok(Cow::Borrowed(v));
+    }
     let volume = Volume::from_store(store, channel, (a, b), spec.crop_mm, with_geometry)?;
     if let (Some([x0, x1, y0, y1]), true) =
         (spec.crop_mm, volume.dims[0] == 0 || volume.dims[1] == 0)
@@ -897,7 +926,7 @@ pub fn load_volume(store: &Store, spec: &RenderSpec) -> Result<Volume, RenderErr
             end(g.origin_mm[1], g.ny),
         )));
     }
-    Ok(volume)
+    Ok(Cow::Owned(volume))
 }
 
 /// Writes a frame as PNG via a temporary name, so a failed write leaves no partial file.

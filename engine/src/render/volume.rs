@@ -1,6 +1,7 @@
 //! The volume a render marches through: one channel of the store (or a volume built in
 //! memory), quantised linearly to 16 bits with the mapping kept, plus the geometry mask.
 
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use rayon::prelude::*;
@@ -72,6 +73,11 @@ impl Volume {
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+
+    /// Whether the part mask was read with the values.
+    pub fn has_geometry(&self) -> bool {
+        !self.is_empty() && self.geometry.len() == self.len()
     }
 
     pub fn index(&self, i: usize, j: usize, k: usize) -> usize {
@@ -158,6 +164,97 @@ impl Volume {
             first_layer: layers.0,
             channel: channel.name().to_string(),
         })
+    }
+}
+
+/// Whole-store channel volumes kept between renders (what `watch` keeps between layers, and
+/// what the presets of one report share): a channel is read once, and when the store has
+/// grown by layers on top, only those are read. Each kept layer carries the checksums its
+/// record had when read, so a layer rewritten since (a re-ingest, or the layers above it
+/// recomputed) is noticed and the volume read again; stores whose records have no checksums
+/// (format 1 and 2) are not kept. At most `budget_bytes` are kept; a volume beyond that is
+/// read for each render, as without a cache.
+pub struct VolumeCache {
+    budget_bytes: usize,
+    kept: Vec<Kept>,
+}
+
+struct Kept {
+    volume: Volume,
+    /// The record checksums of each layer of the volume, from its first layer up.
+    stamps: Vec<BTreeMap<Channel, String>>,
+}
+
+impl Kept {
+    fn bytes(&self) -> usize {
+        self.volume.values.len() * 4 + self.volume.geometry.len()
+    }
+}
+
+impl VolumeCache {
+    /// What a report or a watch keeps by default: 3 GiB, the sample's channels several
+    /// hundred layers deep.
+    pub const DEFAULT_BUDGET: usize = 3 << 30;
+
+    pub fn new(budget_bytes: usize) -> VolumeCache {
+        VolumeCache {
+            budget_bytes,
+            kept: Vec::new(),
+        }
+    }
+
+    /// The volume of `channel` over all of the store's layers `layers` (contiguous), with
+    /// the geometry mask when `with_geometry` (a kept volume may carry it anyway: renders
+    /// that do not overlay it ignore it); `None` when it is not kept (over budget, or a
+    /// store without record checksums): read it then with [`Volume::from_store`].
+    pub fn get(
+        &mut self,
+        store: &Store,
+        channel: Channel,
+        layers: (u32, u32),
+        with_geometry: bool,
+    ) -> Result<Option<&Volume>, StoreError> {
+        let Some(stamps) = (layers.0..=layers.1)
+            .map(|l| store.record(l).and_then(|r| r.checksums.clone()))
+            .collect::<Option<Vec<_>>>()
+        else {
+            return Ok(None);
+        };
+        let name = channel.name();
+        let at = self.kept.iter().position(|k| {
+            k.volume.channel == name
+                && k.volume.first_layer == layers.0
+                && (!with_geometry || k.volume.has_geometry())
+                && k.stamps.len() <= stamps.len()
+                && k.stamps[..] == stamps[..k.stamps.len()]
+        });
+        let mut kept = match at {
+            Some(i) => self.kept.swap_remove(i),
+            None => {
+                self.kept.retain(|k| k.volume.channel != name);
+                let volume =
+                    Volume::from_store(store, channel, (layers.0, layers.0), None, with_geometry)?;
+                Kept {
+                    volume,
+                    stamps: stamps[..1].to_vec(),
+                }
+            }
+        };
+        let have = kept.stamps.len() as u32;
+        if layers.0 + have <= layers.1 {
+            let geo = kept.volume.has_geometry();
+            let above = Volume::from_store(store, channel, (layers.0 + have, layers.1), None, geo)?;
+            kept.volume.values.extend_from_slice(&above.values);
+            kept.volume.geometry.extend_from_slice(&above.geometry);
+            kept.volume.dims[2] += above.dims[2];
+            kept.stamps = stamps;
+        }
+        let others: usize = self.kept.iter().map(Kept::bytes).sum();
+        if others + kept.bytes() > self.budget_bytes {
+            return Ok(None);
+        }
+        self.kept.push(kept);
+        Ok(self.kept.last().map(|k| &k.volume))
     }
 }
 
@@ -268,5 +365,115 @@ mod tests {
         assert_eq!(p.value(2), 1);
         assert_eq!(p.value(0), Quantizer::HEIGHTS.quantize(0.1));
         assert_eq!((p.geometry(0), p.geometry(1), p.geometry(2)), (0, 255, 0));
+    }
+
+    mod cache {
+        use super::super::*;
+        use serde_json::json;
+        use stereoct_ingest::store::{LayerData, StoreHeader};
+        use stereoct_ingest::{Grid, Map2, Mask2};
+
+        const GRID: Grid = Grid {
+            origin_mm: [0.0, 0.0],
+            spacing_mm: 0.24,
+            nx: 7,
+            ny: 5,
+        };
+
+        /// Layer `layer` of version `v`: unfused heights with a NaN, a part mask.
+        fn layer(layer: u32, v: f32) -> LayerData {
+            let mut unfused = Map2::nan(&GRID);
+            for j in 0..GRID.ny {
+                for i in 0..GRID.nx {
+                    if !(i + j + layer as usize).is_multiple_of(5) {
+                        unfused.set(i, j, v + 0.06 * layer as f32 + 0.001 * (i * j) as f32);
+                    }
+                }
+            }
+            let geometry =
+                (0..GRID.len()).map(|k| u8::from((k + layer as usize).is_multiple_of(3)) * 255);
+            LayerData {
+                layer,
+                fused: unfused.zip_with(&unfused, |u, _| u - 0.02),
+                thickness: unfused.clone(),
+                densification: unfused.clone(),
+                fused_thickness: unfused.clone(),
+                height: unfused.clone(),
+                unfused,
+                geometry: Mask2 {
+                    nx: GRID.nx,
+                    ny: GRID.ny,
+                    data: geometry.collect(),
+                },
+            }
+        }
+
+        /// The kept volume `a` holds what the fresh read `b` does (and perhaps a mask `b`
+        /// was read without, which renders that do not overlay it ignore).
+        fn same(a: &Volume, b: &Volume) {
+            assert_eq!(
+                (a.dims, a.first_layer, &a.channel),
+                (b.dims, b.first_layer, &b.channel)
+            );
+            assert_eq!((a.voxel_mm, a.box_min_mm), (b.voxel_mm, b.box_min_mm));
+            let bits = |v: &Volume| v.values.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(a), bits(b));
+            if b.has_geometry() {
+                assert_eq!(a.geometry, b.geometry);
+            }
+        }
+
+        /// Grown a layer at a time, with and without the mask, and after a layer below the
+        /// top is rewritten, the kept volume is the one a fresh read gives.
+        #[test]
+        fn a_kept_volume_is_what_a_fresh_read_gives() {
+            let dir = tempfile::tempdir().unwrap();
+            let header = StoreHeader {
+                grid: GRID,
+                layer_spacing_mm: 0.06,
+                first_layer: 1,
+                manifest: json!({}),
+                calibration: json!({}),
+            };
+            let mut store = Store::create(&dir.path().join("s.zarr"), header, false).unwrap();
+            let mut cache = VolumeCache::new(1 << 20);
+            let c = Channel::Unfused;
+            for l in 1..=4 {
+                store.write_layer(&layer(l, 0.0), json!(null)).unwrap();
+                for geo in [false, true] {
+                    let kept = cache.get(&store, c, (1, l), geo).unwrap().unwrap().clone();
+                    same(
+                        &kept,
+                        &Volume::from_store(&store, c, (1, l), None, geo).unwrap(),
+                    );
+                }
+            }
+            store.write_layer(&layer(2, 0.5), json!(null)).unwrap();
+            let kept = cache
+                .get(&store, c, (1, 4), false)
+                .unwrap()
+                .unwrap()
+                .clone();
+            let fresh = Volume::from_store(&store, c, (1, 4), None, false).unwrap();
+            assert!(
+                fresh.values[GRID.len() + 1] > 0.5,
+                "layer 2 was not rewritten"
+            );
+            same(&kept, &fresh);
+            // Another channel is kept beside it; over the budget nothing is.
+            let t = Channel::Thickness;
+            let kept = cache
+                .get(&store, t, (1, 4), false)
+                .unwrap()
+                .unwrap()
+                .clone();
+            same(
+                &kept,
+                &Volume::from_store(&store, t, (1, 4), None, false).unwrap(),
+            );
+            let mut small = VolumeCache::new(4 * GRID.len() * 4 - 1);
+            assert!(small.get(&store, c, (1, 4), false).unwrap().is_none());
+            assert!(small.get(&store, c, (1, 3), false).unwrap().is_some());
+        }
     }
 }
