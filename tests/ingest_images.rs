@@ -465,3 +465,48 @@ fn synth_stereo_is_deterministic_and_refuses_bad_options() {
     let (c, _, e) = run(&["synth", "--out", out.to_str().unwrap(), "--bits", "8"]);
     assert_eq!(c, 2, "--bits without --stereo: {e}");
 }
+
+/// `watch` takes an image build as `ingest` does: each pair correlated (while its files
+/// settle), and the watched store is the batch one byte for byte.
+#[test]
+fn a_watched_image_build_equals_the_batch_ingest() {
+    let b = built();
+    let dir = tempfile::tempdir().unwrap();
+    let watched = dir.path().join("watched.zarr");
+    let (c, out, e) = run(&[
+        "watch",
+        b.build.to_str().unwrap(),
+        "--store",
+        watched.to_str().unwrap(),
+        "--once",
+        "--settle-ms",
+        "300",
+    ]);
+    assert_eq!(c, 0, "{e}");
+    let events: Vec<serde_json::Value> = out
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let layers: Vec<&serde_json::Value> = events.iter().filter(|e| e["event"] == "layer").collect();
+    assert_eq!(layers.len(), 2, "{events:?}");
+    assert!(layers.iter().all(|e| e["read_ahead"] == true), "{events:?}");
+    assert!(
+        layers.iter().all(|e| e["points"].as_u64().unwrap() > 1000),
+        "{events:?}"
+    );
+    // The shared store kept its points (its records say where), so batch it again.
+    let batched = dir.path().join("batched.zarr");
+    let (c, _, e) = run(&[
+        "ingest",
+        b.build.to_str().unwrap(),
+        "--out",
+        batched.to_str().unwrap(),
+    ]);
+    assert_eq!(c, 0, "{e}");
+    let (a, z) = (common::all_bytes(&watched), common::all_bytes(&batched));
+    let names = |v: &[(String, Vec<u8>)]| v.iter().map(|x| x.0.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&a), names(&z));
+    for ((name, x), (_, y)) in a.iter().zip(&z) {
+        assert!(x == y, "{name} differs from the batch ingest's");
+    }
+}
