@@ -7,10 +7,13 @@
 //! STORE.zarr/records/<layer>/zarr.json  one group per layer; attributes["stereoct"]: its
 //!                                     provenance, statistics and content checksums
 //! STORE.zarr/<channel>/zarr.json      one NGFF 0.5 image per channel: attributes["ome"]
-//! STORE.zarr/<channel>/0/zarr.json    that image's only level: a (nz, ny, nx) array
+//! STORE.zarr/<channel>/0/zarr.json    that image's level 0: a (nz, ny, nx) array
 //! STORE.zarr/<channel>/0/c/<z>/<j>/<i>  chunks of shape (1, min(ny, 512), min(nx, 512)),
 //!                                     zstd then a crc32c checksum (gzip before
 //!                                     format 4)
+//! STORE.zarr/<channel>/<l>/...        from format 5, levels l = 1, 2, ...: x and y
+//!                                     halved l times, (nz, ceil(ny / 2^l), ceil(nx / 2^l)),
+//!                                     chunked and encoded as level 0
 //! .STORE.zarr.lock                    beside the store: the one writer's lock
 //! ```
 //!
@@ -21,6 +24,16 @@
 //! image and ome-zarr-py (0.21) reads only `multiscales[0]` of a group: seven entries in the
 //! root would show one channel. The root carries no `ome` key; open `STORE.zarr/<channel>`
 //! with an OME-Zarr reader, or `STORE.zarr/<channel>/0` as a plain Zarr array.
+//!
+//! # Levels
+//!
+//! A format-5 store keeps a pyramid per channel ([`levels`]): level `l` is the mean of the
+//! finite values of each `2^l x 2^l` block of level 0 (geometry by majority), down to the
+//! first level at most 128 nodes a side; its `multiscales` entry lists every level with
+//! its scale (the xy spacing doubles per level) and translation (a node at the centre of
+//! its block). z is never halved. Each layer's slice of every level is written with the
+//! layer, so an append writes that layer's chunks and no other chunk. Stores of formats 1
+//! to 4 have level 0 only and keep it so when appended to.
 //!
 //! # Coordinates
 //!
@@ -34,9 +47,9 @@
 //! - One writer: every write holds the lock beside the store ([`lock`]).
 //! - Every file is replaced atomically (temporary name, fsync, rename; [`fsio`]), so a
 //!   reader sees a chunk, record or root either old or new, never torn.
-//! - [`Store::write_layer`] writes the layer's chunks first, then its record (which holds a
-//!   crc32c of each channel's content), then the root listing it: a killed writer leaves
-//!   only complete layers listed. A reader checks every layer it reads against its record; a
+//! - [`Store::write_layer`] writes the layer's chunks first (every level), then its record
+//!   (which holds a crc32c of each channel's content at every level), then the root listing
+//!   it: a killed writer leaves only complete layers listed. A reader checks every layer it reads against its record; a
 //!   layer caught between its new chunks and its new record is read again once the record
 //!   lands, so a reader sees the old layer or the new one, never a mix.
 //! - Replacing listed layers (a re-ingest, and the recompute of the layers above it) is
@@ -49,6 +62,7 @@
 
 mod fsio;
 pub(crate) use fsio::write_atomic;
+pub mod levels;
 pub mod lock;
 pub mod verify;
 
@@ -71,8 +85,16 @@ pub use lock::{LockHolder, WriteLock};
 /// The `format_version` this build writes for new stores. It also reads and appends to
 /// versions 1 (records in the root, converted to 2 when next written), 2 (no crc32c
 /// codec on the chunks; its layers written by this build carry content checksums) and 3
-/// (gzip chunks, which appends keep: an array's codecs are part of its metadata).
-pub const FORMAT_VERSION: u32 = 4;
+/// (gzip chunks, which appends keep: an array's codecs are part of its metadata) and 4
+/// (level 0 only, which appends keep: a level must hold every layer or none).
+pub const FORMAT_VERSION: u32 = 5;
+
+/// The first format version with levels above 0.
+const LEVELS_VERSION: u32 = 5;
+
+/// More levels than any grid a `usize` can index could have: a bound on what a damaged
+/// root can make a reader open.
+const MAX_LEVELS: usize = 40;
 
 /// Largest chunk edge in y and x: one layer of the 425 x 316 sample grid is one chunk.
 const MAX_CHUNK_EDGE: usize = 512;
@@ -245,6 +267,19 @@ pub struct LayerRecord {
     /// written before format 3.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checksums: Option<BTreeMap<Channel, String>>,
+    /// The same for each level above 0 (keyed by level): absent in stores without levels.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub level_checksums: Option<BTreeMap<u32, BTreeMap<Channel, String>>>,
+}
+
+impl LayerRecord {
+    /// The checksums the record holds for `level`.
+    fn checksums_at(&self, level: usize) -> Option<&BTreeMap<Channel, String>> {
+        if level == 0 {
+            return self.checksums.as_ref();
+        }
+        self.level_checksums.as_ref()?.get(&(level as u32))
+    }
 }
 
 /// A replacement of listed layers in progress, recorded in the root before it starts and
@@ -357,6 +392,13 @@ pub enum StoreError {
     /// The path already exists and overwriting was not asked for.
     #[error("{} already exists (overwrite it to replace it)", path.display())]
     Exists { path: PathBuf },
+    /// The store has no such resolution level.
+    #[error("{}: no level {level} (the store has levels 0 to {})", path.display(), count - 1)]
+    NoSuchLevel {
+        path: PathBuf,
+        level: usize,
+        count: usize,
+    },
     /// Another process is writing the store.
     #[error("{}: the store is being written by {holder}; one writer per store", path.display())]
     Locked { path: PathBuf, holder: String },
@@ -374,6 +416,9 @@ struct StereoctAttrs {
     calibration: Value,
     conventions: Value,
     layers: Vec<u32>,
+    /// The number of levels, level 0 included; absent before format 5 (level 0 only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    levels: Option<usize>,
     /// A replacement of listed layers that has not finished.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     rewrite: Option<Rewrite>,
@@ -446,8 +491,8 @@ pub struct Store {
     /// False for a format-1 store until its records are written out as files.
     records_on_disk: bool,
     storage: Arc<AtomicFsStore>,
-    /// One array per channel, in [`Channel::ALL`] order.
-    arrays: Vec<Array<AtomicFsStore>>,
+    /// Per channel, in [`Channel::ALL`] order, one array per level.
+    arrays: Vec<Vec<Array<AtomicFsStore>>>,
     /// Held by a store opened for writing; taken on the first write otherwise.
     lock: Option<WriteLock>,
 }
@@ -471,7 +516,7 @@ impl Drop for Store {
     }
 }
 
-/// The values of one channel of one layer, as stored.
+/// The values of one channel of one layer at one level, as stored.
 enum Slice {
     F32(Vec<f32>),
     U8(Vec<u8>),
@@ -484,6 +529,21 @@ impl Slice {
             Slice::U8(v) => crc_u8(v),
         }
     }
+}
+
+/// One channel at one level over consecutive layers (see [`Store::read_volume_level`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LevelVolume {
+    pub channel: Channel,
+    pub level: usize,
+    /// The level's grid in x and y.
+    pub grid: Grid,
+    /// The layer of slice 0.
+    pub first_layer: u32,
+    /// The number of slices (layers).
+    pub nz: usize,
+    /// `nz * grid.ny * grid.nx` values, x fastest, then y, then z.
+    pub values: Vec<f32>,
 }
 
 impl Store {
@@ -509,34 +569,39 @@ impl Store {
         let root = staging_dir(path);
         fs::create_dir_all(&root).map_err(io_err(&root))?;
         let storage = Arc::new(AtomicFsStore::new(&root).map_err(|e| zarr_err(path, e))?);
-        let grid = header.grid;
-        let chunk = vec![
-            1,
-            grid.ny.min(MAX_CHUNK_EDGE) as u64,
-            grid.nx.min(MAX_CHUNK_EDGE) as u64,
-        ];
-        let shape = vec![0, grid.ny as u64, grid.nx as u64];
+        let level_count = levels::level_count(&header.grid);
         let mut arrays = Vec::with_capacity(Channel::ALL.len());
         for channel in Channel::ALL {
-            let mut builder = if channel == Channel::Geometry {
-                ArrayBuilder::new(shape.clone(), chunk.clone(), data_type::uint8(), 0u8)
-            } else {
-                ArrayBuilder::new(shape.clone(), chunk.clone(), data_type::float32(), f32::NAN)
-            };
-            let zstd = ZstdCodec::new(ZSTD_LEVEL, false);
-            builder
-                .bytes_to_bytes_codecs(vec![Arc::new(zstd), Arc::new(Crc32cCodec::new())])
-                .dimension_names(Some(["z", "y", "x"]));
-            let array = builder
-                .build(storage.clone(), &array_node_path(channel))
-                .map_err(|e| zarr_err(path, e.to_string()))?;
+            let mut channel_arrays = Vec::with_capacity(level_count);
+            for level in 0..level_count {
+                let grid = levels::level_grid(&header.grid, level);
+                let chunk = vec![
+                    1,
+                    grid.ny.min(MAX_CHUNK_EDGE) as u64,
+                    grid.nx.min(MAX_CHUNK_EDGE) as u64,
+                ];
+                let shape = vec![0, grid.ny as u64, grid.nx as u64];
+                let mut builder = if channel == Channel::Geometry {
+                    ArrayBuilder::new(shape, chunk, data_type::uint8(), 0u8)
+                } else {
+                    ArrayBuilder::new(shape, chunk, data_type::float32(), f32::NAN)
+                };
+                let zstd = ZstdCodec::new(ZSTD_LEVEL, false);
+                builder
+                    .bytes_to_bytes_codecs(vec![Arc::new(zstd), Arc::new(Crc32cCodec::new())])
+                    .dimension_names(Some(["z", "y", "x"]));
+                let array = builder
+                    .build(storage.clone(), &array_node_path(channel, level))
+                    .map_err(|e| zarr_err(path, e.to_string()))?;
+                write_array_json(&root, &array)?;
+                channel_arrays.push(array);
+            }
             write_group_json(
                 &root,
                 &root.join(channel.name()),
-                ome_image_attrs(channel, &header),
+                ome_image_attrs(channel, &header, level_count),
             )?;
-            write_array_json(&root, &array)?;
-            arrays.push(array);
+            arrays.push(channel_arrays);
         }
         let mut store = Store {
             path: path.to_path_buf(),
@@ -595,9 +660,11 @@ impl Store {
         fsio::sync_dir(&lock::parent_dir(&path)).map_err(io_err(&path))?;
         self.root = path.clone();
         self.storage = Arc::new(AtomicFsStore::new(&path).map_err(|e| zarr_err(&path, e))?);
-        for (array, channel) in self.arrays.iter_mut().zip(Channel::ALL) {
-            *array = Array::open(self.storage.clone(), &array_node_path(channel))
-                .map_err(|e| zarr_err(&path, e.to_string()))?;
+        for (channel_arrays, channel) in self.arrays.iter_mut().zip(Channel::ALL) {
+            for (level, array) in channel_arrays.iter_mut().enumerate() {
+                *array = Array::open(self.storage.clone(), &array_node_path(channel, level))
+                    .map_err(|e| zarr_err(&path, e.to_string()))?;
+            }
         }
         Ok(())
     }
@@ -639,27 +706,38 @@ impl Store {
             })? as u32;
         let attrs: StereoctAttrs = serde_json::from_value(attrs.clone())
             .map_err(|e| not_a_store(format!("\"stereoct\" attributes: {e}")))?;
+        let level_count = match attrs.levels {
+            None if format_version < LEVELS_VERSION => 1,
+            Some(n) if format_version >= LEVELS_VERSION && (1..=MAX_LEVELS).contains(&n) => n,
+            other => {
+                return Err(not_a_store(format!(
+                    "format {format_version} with levels {other:?} (format {LEVELS_VERSION} on records 1 to {MAX_LEVELS}, earlier formats none)"
+                )));
+            }
+        };
 
         let storage = Arc::new(AtomicFsStore::new(path).map_err(|e| zarr_err(path, e))?);
         let mut arrays = Vec::with_capacity(Channel::ALL.len());
         for channel in Channel::ALL {
-            check_channel_group(path, channel).map_err(&not_a_store)?;
-            let array = Array::open(storage.clone(), &array_node_path(channel))
-                .map_err(|e| not_a_store(format!("channel {channel}: {e}")))?;
-            let shape = array.shape();
-            if shape.len() != 3
-                || shape[1] != attrs.grid.ny as u64
-                || shape[2] != attrs.grid.nx as u64
-            {
-                return Err(StoreError::ShapeMismatch {
-                    path: path.to_path_buf(),
-                    what: format!(
-                        "channel {channel} has shape {shape:?}, grid is ny = {}, nx = {}",
-                        attrs.grid.ny, attrs.grid.nx
-                    ),
-                });
+            check_channel_group(path, channel, level_count).map_err(&not_a_store)?;
+            let mut channel_arrays = Vec::with_capacity(level_count);
+            for level in 0..level_count {
+                let array = Array::open(storage.clone(), &array_node_path(channel, level))
+                    .map_err(|e| not_a_store(format!("channel {channel}, level {level}: {e}")))?;
+                let grid = levels::level_grid(&attrs.grid, level);
+                let shape = array.shape();
+                if shape.len() != 3 || shape[1] != grid.ny as u64 || shape[2] != grid.nx as u64 {
+                    return Err(StoreError::ShapeMismatch {
+                        path: path.to_path_buf(),
+                        what: format!(
+                            "channel {channel} level {level} has shape {shape:?}, its grid is ny = {}, nx = {}",
+                            grid.ny, grid.nx
+                        ),
+                    });
+                }
+                channel_arrays.push(array);
             }
-            arrays.push(array);
+            arrays.push(channel_arrays);
         }
 
         let mut layers = attrs.layers;
@@ -672,7 +750,7 @@ impl Store {
                     attrs.first_layer
                 ))
             })?);
-            if arrays.iter().any(|a| a.shape()[0] <= z) {
+            if arrays.iter().flatten().any(|a| a.shape()[0] <= z) {
                 return Err(not_a_store(format!(
                     "layer {layer} is listed but lies beyond an array's z extent"
                 )));
@@ -785,27 +863,28 @@ impl Store {
         Ok(())
     }
 
-    /// Writes (or replaces) one layer: chunks for every channel first, then its record, then
-    /// the root listing it. Writing the same data and provenance again leaves every file
-    /// byte-identical.
+    /// Writes (or replaces) one layer: chunks for every channel at every level first, then
+    /// its record, then the root listing it. Writing the same data and provenance again
+    /// leaves every file byte-identical.
     pub fn write_layer(&mut self, data: &LayerData, provenance: Value) -> Result<(), StoreError> {
         self.check_layer_data(data)?;
         self.z_of(data.layer)?;
         self.ensure_lock()?;
-        let checksums = Channel::ALL
-            .iter()
-            .map(|&c| {
-                let crc = data
-                    .map(c)
-                    .map_or_else(|| crc_u8(&data.geometry.data), |m| crc_f32(&m.data));
-                (c, crc)
-            })
-            .collect();
-        self.write_layer_chunks(data)?;
+        let sums = self.write_layer_chunks(data)?;
+        let mut by_level = vec![BTreeMap::new(); self.level_count()];
+        for (&channel, channel_sums) in Channel::ALL.iter().zip(sums) {
+            for (level, crc) in channel_sums.into_iter().enumerate() {
+                by_level[level].insert(channel, crc);
+            }
+        }
+        let mut by_level = by_level.into_iter();
+        let checksums = by_level.next();
+        let upper: BTreeMap<u32, _> = (1..).zip(by_level).collect();
         let record = LayerRecord {
             provenance,
             stats: layer_stats(data),
-            checksums: Some(checksums),
+            checksums,
+            level_checksums: (!upper.is_empty()).then_some(upper),
         };
         self.write_record(data.layer, &record)?;
         if let Err(i) = self.layers.binary_search(&data.layer) {
@@ -832,12 +911,32 @@ impl Store {
         )
     }
 
+    /// The number of resolution levels, level 0 included: 1 before format 5.
+    pub fn level_count(&self) -> usize {
+        self.arrays.first().map_or(1, Vec::len)
+    }
+
+    /// The grid of `level` (see [`levels::level_grid`]); `None` past the last level.
+    pub fn level_grid(&self, level: usize) -> Option<Grid> {
+        (level < self.level_count()).then(|| levels::level_grid(&self.header.grid, level))
+    }
+
     /// A float channel of a stored layer. [`Channel::Geometry`] is also accepted: its bytes
     /// come back converted to f32 (0.0 = powder), which suits exporters that treat every
     /// channel as float.
     pub fn read_map(&self, channel: Channel, layer: u32) -> Result<Map2, StoreError> {
-        let mut slices = self.read_checked(layer, &[channel])?;
-        let grid = self.header.grid;
+        self.read_map_level(channel, layer, 0)
+    }
+
+    /// [`Store::read_map`] at a resolution level: a map on [`Store::level_grid`].
+    pub fn read_map_level(
+        &self,
+        channel: Channel,
+        layer: u32,
+        level: usize,
+    ) -> Result<Map2, StoreError> {
+        let grid = self.checked_level_grid(level)?;
+        let mut slices = self.read_checked(layer, level, &[channel])?;
         let data = match slices.pop() {
             Some(Slice::F32(v)) => v,
             Some(Slice::U8(v)) => v.into_iter().map(f32::from).collect(),
@@ -852,8 +951,13 @@ impl Store {
 
     /// The geometry mask of a stored layer.
     pub fn read_geometry(&self, layer: u32) -> Result<Mask2, StoreError> {
-        let grid = self.header.grid;
-        let data = match self.read_checked(layer, &[Channel::Geometry])?.pop() {
+        self.read_geometry_level(layer, 0)
+    }
+
+    /// [`Store::read_geometry`] at a resolution level: a mask on [`Store::level_grid`].
+    pub fn read_geometry_level(&self, layer: u32, level: usize) -> Result<Mask2, StoreError> {
+        let grid = self.checked_level_grid(level)?;
+        let data = match self.read_checked(layer, level, &[Channel::Geometry])?.pop() {
             Some(Slice::U8(v)) => v,
             _ => Vec::new(),
         };
@@ -864,10 +968,56 @@ impl Store {
         })
     }
 
+    /// One channel of the listed layers `first..=last` at a resolution level, the layers
+    /// decoded in parallel; geometry comes as f32 as in [`Store::read_map`]. An unlisted
+    /// layer in the range is an error, as in [`Store::read_map`]; of several failing layers
+    /// the lowest is the one reported, whatever the threads' timing.
+    pub fn read_volume_level(
+        &self,
+        channel: Channel,
+        level: usize,
+        (first, last): (u32, u32),
+    ) -> Result<LevelVolume, StoreError> {
+        use rayon::prelude::*;
+        let grid = self.checked_level_grid(level)?;
+        let nz = last.saturating_add(1).saturating_sub(first) as usize;
+        let mut values = vec![f32::NAN; nz * grid.len()];
+        if !values.is_empty() {
+            values
+                .par_chunks_mut(grid.len())
+                .enumerate()
+                .map(|(k, slab)| {
+                    let map = self.read_map_level(channel, first + k as u32, level)?;
+                    slab.copy_from_slice(&map.data);
+                    Ok(())
+                })
+                .collect::<Vec<Result<(), StoreError>>>()
+                .into_iter()
+                .collect::<Result<(), StoreError>>()?;
+        }
+        Ok(LevelVolume {
+            channel,
+            level,
+            grid,
+            first_layer: first,
+            nz,
+            values,
+        })
+    }
+
+    fn checked_level_grid(&self, level: usize) -> Result<Grid, StoreError> {
+        self.level_grid(level)
+            .ok_or_else(|| StoreError::NoSuchLevel {
+                path: self.path.clone(),
+                level,
+                count: self.level_count(),
+            })
+    }
+
     /// Every channel of a stored layer, all of one version of it.
     pub fn read_layer(&self, layer: u32) -> Result<LayerData, StoreError> {
         let grid = self.header.grid;
-        let mut slices = self.read_checked(layer, &Channel::ALL)?.into_iter();
+        let mut slices = self.read_checked(layer, 0, &Channel::ALL)?.into_iter();
         let mut map = || match slices.next() {
             Some(Slice::F32(data)) => Map2 {
                 nx: grid.nx,
@@ -902,18 +1052,26 @@ impl Store {
         })
     }
 
-    /// Reads `channels` of a listed layer and checks them against the layer's record. A
-    /// mismatch while a writer runs means the layer was caught between its new chunks and
-    /// its new record (or was replaced since this store was opened): the record is read
-    /// again from disk and the chunks with it, until they agree or [`READ_RETRY`] passes.
-    fn read_checked(&self, layer: u32, channels: &[Channel]) -> Result<Vec<Slice>, StoreError> {
+    /// Reads `channels` of a listed layer at `level` and checks them against the layer's
+    /// record. A mismatch while a writer runs means the layer was caught between its new
+    /// chunks and its new record (or was replaced since this store was opened): the record
+    /// is read again from disk and the chunks with it, until they agree or [`READ_RETRY`]
+    /// passes.
+    fn read_checked(
+        &self,
+        layer: u32,
+        level: usize,
+        channels: &[Channel],
+    ) -> Result<Vec<Slice>, StoreError> {
         let z = self.listed_z(layer)?;
-        let mut expected = self.records.get(&layer).and_then(|r| r.checksums.clone());
+        self.checked_level_grid(level)?;
+        let sums_of = |r: &LayerRecord| r.checksums_at(level).cloned();
+        let mut expected = self.records.get(&layer).and_then(sums_of);
         let deadline = Instant::now() + READ_RETRY;
         loop {
             let slices: Vec<Slice> = channels
                 .iter()
-                .map(|&c| self.read_slice(c, layer, z))
+                .map(|&c| self.read_slice(c, level, layer, z))
                 .collect::<Result<_, _>>()?;
             let Some(sums) = &expected else {
                 return Ok(slices);
@@ -926,7 +1084,7 @@ impl Store {
             let Some((channel, found, want)) = bad else {
                 return Ok(slices);
             };
-            let fresh = read_record(&self.root, layer)?.checksums;
+            let fresh = sums_of(&read_record(&self.root, layer)?);
             if fresh != expected {
                 expected = fresh;
                 continue;
@@ -937,21 +1095,33 @@ impl Store {
                     Some(h) => format!("{h} has been rewriting it for too long"),
                     None => "damaged, or partly rewritten by an interrupted writer (run `stereoct verify`; re-ingesting the layer repairs it)".to_string(),
                 };
+                let at = if level == 0 {
+                    String::new()
+                } else {
+                    format!("level {level}: ")
+                };
                 return Err(StoreError::ChecksumMismatch {
                     path: self.path.clone(),
                     layer,
                     channel,
-                    detail: format!("crc32c {found}, recorded {want}: {why}"),
+                    detail: format!("{at}crc32c {found}, recorded {want}: {why}"),
                 });
             }
             std::thread::sleep(Duration::from_millis(20));
         }
     }
 
-    /// One channel of one layer, chunk by chunk; a missing chunk is an error, never fill.
-    fn read_slice(&self, channel: Channel, layer: u32, z: u64) -> Result<Slice, StoreError> {
-        let array = &self.arrays[channel.index()];
-        let grid = self.header.grid;
+    /// One channel of one layer at one level, chunk by chunk; a missing chunk is an error,
+    /// never fill.
+    fn read_slice(
+        &self,
+        channel: Channel,
+        level: usize,
+        layer: u32,
+        z: u64,
+    ) -> Result<Slice, StoreError> {
+        let array = &self.arrays[channel.index()][level];
+        let grid = levels::level_grid(&self.header.grid, level);
         let file_of = |indices: &[u64]| self.storage.file_of(&array.chunk_key(indices));
         let chunk_err = |indices: &[u64], message: String| StoreError::DamagedChunk {
             path: self.path.clone(),
@@ -992,19 +1162,25 @@ impl Store {
         })
     }
 
-    /// Grows the arrays to hold `data.layer` and writes its chunks for every channel,
-    /// without touching the record or the root. Crate-visible so tests can stage an
-    /// interrupted write.
-    pub(crate) fn write_layer_chunks(&mut self, data: &LayerData) -> Result<(), StoreError> {
+    /// Grows the arrays to hold `data.layer` and writes its chunks for every channel at
+    /// every level, without touching the record or the root; returns the crc32c of each
+    /// channel's values at each level (`[channel][level]`). Crate-visible so tests can stage
+    /// an interrupted write.
+    pub(crate) fn write_layer_chunks(
+        &mut self,
+        data: &LayerData,
+    ) -> Result<Vec<Vec<String>>, StoreError> {
         self.check_layer_data(data)?;
         self.ensure_lock()?;
         let z = self.z_of(data.layer)?;
         let path = self.path.clone();
         let grid = self.header.grid;
-        for array in &mut self.arrays {
+        for array in self.arrays.iter_mut().flatten() {
             if array.shape()[0] <= z {
+                let mut shape = array.shape().to_vec();
+                shape[0] = z + 1;
                 array
-                    .set_shape(vec![z + 1, grid.ny as u64, grid.nx as u64])
+                    .set_shape(shape)
                     .map_err(|e| zarr_err(&path, e.to_string()))?;
                 write_array_json(&self.root, array)?;
             }
@@ -1012,23 +1188,19 @@ impl Store {
         // One thread per channel, not a rayon task: every chunk is fsynced, so the time
         // goes to waiting on the disk, and seven overlapping syncs beat two.
         let arrays = &self.arrays;
-        let results: Vec<Result<(), StoreError>> = std::thread::scope(|scope| {
+        let results: Vec<Result<Vec<String>, StoreError>> = std::thread::scope(|scope| {
             let handles: Vec<_> = Channel::ALL
                 .iter()
                 .map(|&channel| {
                     let path = &path;
                     scope.spawn(move || {
-                        let array = &arrays[channel.index()];
-                        let result = match data.map(channel) {
-                            Some(map) => store_slice(array, z, &map.data, grid, f32::NAN),
-                            None => store_slice(array, z, &data.geometry.data, grid, 0u8),
-                        };
-                        result.map_err(|e| {
-                            zarr_err(
-                                path,
-                                format!("channel {channel}, layer {}: {e}", data.layer),
-                            )
-                        })
+                        store_channel_levels(&arrays[channel.index()], z, data, channel, grid)
+                            .map_err(|e| {
+                                zarr_err(
+                                    path,
+                                    format!("channel {channel}, layer {}: {e}", data.layer),
+                                )
+                            })
                     })
                 })
                 .collect();
@@ -1113,6 +1285,7 @@ impl Store {
             calibration: h.calibration.clone(),
             conventions: conventions(),
             layers: self.layers.clone(),
+            levels: (self.format_version >= LEVELS_VERSION).then(|| self.level_count()),
             rewrite: self.rewrite.clone(),
             layer_records: None,
         };
@@ -1202,28 +1375,39 @@ fn conventions() -> Value {
     })
 }
 
-/// The `ome` attributes of a channel's image group: one multiscales with one level.
-fn ome_image_attrs(channel: Channel, header: &StoreHeader) -> Value {
-    let g = &header.grid;
+/// The `ome` attributes of a channel's image group: one multiscales whose datasets are the
+/// `level_count` levels, finest first, each node at the centre of its level-0 block.
+fn ome_image_attrs(channel: Channel, header: &StoreHeader, level_count: usize) -> Value {
     let dz = header.layer_spacing_mm;
     let z0 = (f64::from(header.first_layer) - 1.0) * dz;
     let axis = |name: &str| json!({"name": name, "type": "space", "unit": "millimeter"});
-    json!({
-        "ome": {
-            "version": "0.5",
-            "multiscales": [{
-                "name": channel.name(),
-                "axes": [axis("z"), axis("y"), axis("x")],
-                "datasets": [{
-                    "path": "0",
-                    "coordinateTransformations": [
-                        {"type": "scale", "scale": [dz, g.spacing_mm, g.spacing_mm]},
-                        {"type": "translation", "translation": [z0, g.origin_mm[1], g.origin_mm[0]]}
-                    ]
-                }]
-            }]
-        }
-    })
+    let datasets: Vec<Value> = (0..level_count)
+        .map(|level| {
+            let g = levels::level_grid(&header.grid, level);
+            json!({
+                "path": level.to_string(),
+                "coordinateTransformations": [
+                    {"type": "scale", "scale": [dz, g.spacing_mm, g.spacing_mm]},
+                    {"type": "translation", "translation": [z0, g.origin_mm[1], g.origin_mm[0]]}
+                ]
+            })
+        })
+        .collect();
+    let mut multiscale = json!({
+        "name": channel.name(),
+        "axes": [axis("z"), axis("y"), axis("x")],
+        "datasets": datasets,
+    });
+    if level_count > 1 {
+        let method = if channel == Channel::Geometry {
+            "majority of each 2^l x 2^l block of level 0 (a tie is part), holding the block's largest value"
+        } else {
+            "mean of the finite values of each 2^l x 2^l block of level 0, NaN where none is finite"
+        };
+        multiscale["type"] = json!("mean");
+        multiscale["metadata"] = json!({"description": method, "z": "not downsampled"});
+    }
+    json!({ "ome": { "version": "0.5", "multiscales": [multiscale] } })
 }
 
 fn validate_header(path: &Path, header: &StoreHeader) -> Result<(), StoreError> {
@@ -1250,8 +1434,8 @@ fn validate_header(path: &Path, header: &StoreHeader) -> Result<(), StoreError> 
     Ok(())
 }
 
-fn array_node_path(channel: Channel) -> String {
-    format!("/{}/0", channel.name())
+fn array_node_path(channel: Channel, level: usize) -> String {
+    format!("/{}/{level}", channel.name())
 }
 
 /// Where one chunk of a layer sits on the grid.
@@ -1332,6 +1516,38 @@ fn store_slice<T: Element + Copy>(
     })
 }
 
+/// Writes one channel of a layer at every level of `arrays` (level 0 first) and returns
+/// the crc32c of its values at each level.
+fn store_channel_levels(
+    arrays: &[Array<AtomicFsStore>],
+    z: u64,
+    data: &LayerData,
+    channel: Channel,
+    grid: Grid,
+) -> Result<Vec<String>, StoreError> {
+    let count = arrays.len();
+    let level_grid = |level: usize| levels::level_grid(&grid, level);
+    let mut sums = Vec::with_capacity(count);
+    match data.map(channel) {
+        Some(map) => {
+            let upper = levels::float_levels(&map.data, grid.nx, grid.ny, count);
+            for (level, values) in std::iter::once(&map.data).chain(&upper).enumerate() {
+                store_slice(&arrays[level], z, values, level_grid(level), f32::NAN)?;
+                sums.push(crc_f32(values));
+            }
+        }
+        None => {
+            let mask = &data.geometry.data;
+            let upper = levels::mask_levels(mask, grid.nx, grid.ny, count);
+            for (level, values) in std::iter::once(mask).chain(&upper).enumerate() {
+                store_slice(&arrays[level], z, values, level_grid(level), 0u8)?;
+                sums.push(crc_u8(values));
+            }
+        }
+    }
+    Ok(sums)
+}
+
 /// crc32c of the values' little-endian bytes. They go through a buffer a few thousand at a
 /// time: a call per value (4 bytes) ran at under 0.5 GB/s and was a tenth of a render's
 /// start-up.
@@ -1358,18 +1574,30 @@ fn check_group(doc: &Value) -> Result<(), String> {
 }
 
 /// Validates a channel's image group: a Zarr v3 group whose NGFF `multiscales` names
-/// level `0`, as this store writes it.
-fn check_channel_group(store: &Path, channel: Channel) -> Result<(), String> {
+/// levels `0` to `level_count - 1` in order, as this store writes it.
+fn check_channel_group(store: &Path, channel: Channel, level_count: usize) -> Result<(), String> {
     let file = store.join(channel.name()).join("zarr.json");
     let bad = |why: String| format!("{}: {why}", file.display());
     let bytes = fs::read(&file).map_err(|e| bad(e.to_string()))?;
     let doc: Value = serde_json::from_slice(&bytes).map_err(|e| bad(format!("not JSON: {e}")))?;
     check_group(&doc).map_err(&bad)?;
-    let level = &doc["attributes"]["ome"]["multiscales"][0]["datasets"][0]["path"];
-    if level != &json!("0") {
+    let datasets = &doc["attributes"]["ome"]["multiscales"][0]["datasets"];
+    if datasets[0]["path"] != json!("0") {
         return Err(bad(
             "no OME-Zarr multiscales with level \"0\" in attributes[\"ome\"]".to_string(),
         ));
+    }
+    let paths: Vec<&Value> = datasets
+        .as_array()
+        .into_iter()
+        .flatten()
+        .map(|d| &d["path"])
+        .collect();
+    let want: Vec<Value> = (0..level_count).map(|l| json!(l.to_string())).collect();
+    if paths.len() != want.len() || paths.iter().zip(&want).any(|(p, w)| *p != w) {
+        return Err(bad(format!(
+            "its multiscales lists levels {paths:?}, the store has {level_count}"
+        )));
     }
     Ok(())
 }

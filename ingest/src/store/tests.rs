@@ -163,7 +163,7 @@ fn out_of_order_layers_grow_the_arrays() {
             .expect_err("missing layer");
         assert!(matches!(err, StoreError::LayerNotInStore { layer, .. } if layer == missing));
     }
-    let shape = store.arrays[Channel::Height.index()].shape().to_vec();
+    let shape = store.arrays[Channel::Height.index()][0].shape().to_vec();
     assert_eq!(shape, vec![6, 7, 13]);
 
     let mut store = store;
@@ -295,7 +295,9 @@ fn records_live_beside_the_root_and_format_1_converts() {
         |p: &Path| -> Value { serde_json::from_slice(&fs::read(p).expect("read")).expect("json") };
     let doc = read(&root);
     let attrs = &doc["attributes"]["stereoct"];
-    assert_eq!(attrs["format_version"], json!(4));
+    assert_eq!(attrs["format_version"], json!(5));
+    // A grid this small has level 0 only.
+    assert_eq!(attrs["levels"], json!(1));
     assert!(attrs.get("layer_records").is_none());
     let rec = read(&path.join("records/2/zarr.json"));
     assert_eq!(
@@ -321,6 +323,10 @@ fn records_live_beside_the_root_and_format_1_converts() {
         records.insert(layer.to_string(), r["attributes"]["stereoct"].clone());
     }
     v1["attributes"]["stereoct"]["format_version"] = json!(1);
+    v1["attributes"]["stereoct"]
+        .as_object_mut()
+        .expect("attributes")
+        .remove("levels");
     v1["attributes"]["stereoct"]["layer_records"] = Value::Object(records);
     fs::write(&root, serde_json::to_vec(&v1).expect("ser")).expect("write");
     fs::remove_dir_all(path.join("records")).expect("rm");
@@ -820,6 +826,10 @@ fn as_format_3(path: &Path, layers: u32) {
     let root = path.join("zarr.json");
     let mut doc: Value = serde_json::from_slice(&fs::read(&root).unwrap()).unwrap();
     doc["attributes"]["stereoct"]["format_version"] = json!(3);
+    doc["attributes"]["stereoct"]
+        .as_object_mut()
+        .unwrap()
+        .remove("levels");
     fs::write(&root, serde_json::to_vec(&doc).unwrap()).unwrap();
 }
 

@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use super::{Channel, Store, StoreError, describe_layers, fsio, lock, stale_siblings};
+use super::{
+    Channel, Slice, Store, StoreError, describe_layers, fsio, levels, lock, stale_siblings,
+};
 
 /// One thing wrong with a store: data that is missing, damaged or may be stale.
 #[derive(Debug, Clone, Serialize, PartialEq)]
@@ -25,7 +27,7 @@ pub struct Report {
     pub store: PathBuf,
     pub format_version: Option<u32>,
     pub layers: Vec<u32>,
-    /// Layer-channel pairs read and checked.
+    /// Layer-channel pairs read and checked (each at every level).
     pub checked: usize,
     /// Missing, damaged or stale data: the store is not as its layer list says.
     pub problems: Vec<Problem>,
@@ -40,8 +42,9 @@ impl Report {
 }
 
 /// Checks the store at `path`: its metadata, every listed layer's record and every chunk of
-/// every channel (present, decodable, crc32c as recorded), and an unfinished rewrite.
-/// Never fails: what cannot be read is a problem in the report.
+/// every channel at every level (present, decodable, crc32c as recorded; each level as
+/// computed from level 0), and an unfinished rewrite. Never fails: what cannot be read is
+/// a problem in the report.
 pub fn verify(path: &Path) -> Report {
     let mut report = Report {
         store: path.to_path_buf(),
@@ -101,9 +104,9 @@ pub fn verify(path: &Path) -> Report {
         }
         for channel in Channel::ALL {
             report.checked += 1;
-            if let Err(e) = store.read_checked(layer, &[channel]) {
-                report.problems.push(problem_of(&e));
-            }
+            report
+                .problems
+                .extend(check_levels(&store, layer, channel).iter().map(problem_of));
         }
     }
     let unlisted = unlisted_chunk_layers(&store);
@@ -122,6 +125,49 @@ pub fn verify(path: &Path) -> Report {
         ));
     }
     report
+}
+
+/// Every level of one channel of one layer: each as recorded, and levels above 0 as
+/// computed from level 0 (a record and chunks that agree with each other but not with the
+/// layer's level 0 are as wrong as a damaged chunk).
+fn check_levels(store: &Store, layer: u32, channel: Channel) -> Vec<StoreError> {
+    let base = match store.read_checked(layer, 0, &[channel]) {
+        Ok(mut s) => s.pop(),
+        Err(e) => return vec![e],
+    };
+    let count = store.level_count();
+    let grid = store.header().grid;
+    let want: Vec<String> = match &base {
+        Some(Slice::F32(v)) => levels::float_levels(v, grid.nx, grid.ny, count)
+            .iter()
+            .map(|l| super::crc_f32(l))
+            .collect(),
+        Some(Slice::U8(v)) => levels::mask_levels(v, grid.nx, grid.ny, count)
+            .iter()
+            .map(|l| super::crc_u8(l))
+            .collect(),
+        None => Vec::new(),
+    };
+    let mut errors = Vec::new();
+    for (level, want) in (1..count).zip(want) {
+        match store.read_checked(layer, level, &[channel]) {
+            Err(e) => errors.push(e),
+            Ok(slices) => {
+                let got = slices.first().map(Slice::crc).unwrap_or_default();
+                if got != want {
+                    errors.push(StoreError::ChecksumMismatch {
+                        path: store.path().to_path_buf(),
+                        layer,
+                        channel,
+                        detail: format!(
+                            "level {level}: crc32c {got}, computed from level 0 {want}: the level is not level 0 downsampled (re-ingesting the layer repairs it)"
+                        ),
+                    });
+                }
+            }
+        }
+    }
+    errors
 }
 
 fn problem_of(e: &StoreError) -> Problem {
