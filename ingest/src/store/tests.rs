@@ -874,3 +874,542 @@ fn new_stores_are_zstd_and_format_3_gzip_stores_still_read_and_append() {
         assert_layer_eq(&store, &sample(small_grid(), layer));
     }
 }
+
+/// 261 x 131 nodes: odd both ways, so the last column and row of every level cover what
+/// the edge leaves (1 x 1, 1 x 3, ... level-0 nodes). Three levels: 131 x 66, 66 x 33.
+fn level_grid_0() -> Grid {
+    Grid {
+        origin_mm: [1.0, 2.0],
+        spacing_mm: 0.25,
+        nx: 261,
+        ny: 131,
+    }
+}
+
+/// Integers `i + 1000 j (+ 10^6 layer)` (sums of them are exact in f64, and their means of
+/// 2^k values exact in f32), NaN at `i % 7 == 3 && j % 3 == 1`; `fused` NaN on the 4 x 4
+/// corner block too, and geometry part on an odd-sided rectangle with one stray node.
+fn level_layer(layer: u32) -> LayerData {
+    let g = level_grid_0();
+    let base = 1.0e6 * layer as f32;
+    let field = |k: f32, hole: &dyn Fn(usize, usize) -> bool| {
+        let mut m = Map2::filled(g.nx, g.ny, 0.0);
+        for j in 0..g.ny {
+            for i in 0..g.nx {
+                let hole = (i % 7 == 3 && j % 3 == 1) || hole(i, j);
+                let v = base + k + i as f32 + 1000.0 * j as f32;
+                m.set(i, j, if hole { f32::NAN } else { v });
+            }
+        }
+        m
+    };
+    let none = |_: usize, _: usize| false;
+    let mut geometry = Mask2 {
+        nx: g.nx,
+        ny: g.ny,
+        data: vec![0; g.len()],
+    };
+    for j in 5..40 {
+        for i in (10 + layer as usize)..77 {
+            geometry.data[j * g.nx + i] = 255;
+        }
+    }
+    geometry.data[100 * g.nx + 200] = 9;
+    LayerData {
+        layer,
+        unfused: field(0.0, &none),
+        fused: field(0.5, &|i, j| i < 4 && j < 4),
+        thickness: field(-3.0, &none),
+        densification: field(2.0, &none),
+        fused_thickness: field(7.0, &none),
+        height: Map2::nan(&g),
+        geometry,
+    }
+}
+
+/// Level `level` of `m` computed the plain way: every node's block of level 0, its finite
+/// values summed in f64 and divided by their count.
+fn block_means(m: &Map2, level: usize) -> Map2 {
+    let b = 1usize << level;
+    let (nx, ny) = (m.nx.div_ceil(b), m.ny.div_ceil(b));
+    let mut out = Map2::filled(nx, ny, f32::NAN);
+    for jj in 0..ny {
+        for ii in 0..nx {
+            let (mut s, mut n) = (0.0f64, 0u32);
+            for j in jj * b..((jj + 1) * b).min(m.ny) {
+                for i in ii * b..((ii + 1) * b).min(m.nx) {
+                    let v = m.get(i, j);
+                    if v.is_finite() {
+                        s += f64::from(v);
+                        n += 1;
+                    }
+                }
+            }
+            if n > 0 {
+                out.set(ii, jj, (s / f64::from(n)) as f32);
+            }
+        }
+    }
+    out
+}
+
+fn block_majority(m: &Mask2, level: usize) -> Mask2 {
+    let b = 1usize << level;
+    let (nx, ny) = (m.nx.div_ceil(b), m.ny.div_ceil(b));
+    let mut data = vec![0u8; nx * ny];
+    for jj in 0..ny {
+        for ii in 0..nx {
+            let mut block = Vec::new();
+            for j in jj * b..((jj + 1) * b).min(m.ny) {
+                for i in ii * b..((ii + 1) * b).min(m.nx) {
+                    block.push(m.data[j * m.nx + i]);
+                }
+            }
+            let part = block.iter().filter(|&&g| g != 0).count();
+            if 2 * part >= block.len() {
+                data[jj * nx + ii] = block.iter().copied().max().unwrap_or(0);
+            }
+        }
+    }
+    Mask2 { nx, ny, data }
+}
+
+fn level_store(dir: &Path, layers: std::ops::RangeInclusive<u32>) -> (PathBuf, Store) {
+    let path = dir.join("levels.zarr");
+    let mut store = Store::create(&path, header(level_grid_0(), 1), false).expect("create");
+    for layer in layers {
+        store
+            .write_layer(&level_layer(layer), json!(layer))
+            .expect("write");
+    }
+    (path, store)
+}
+
+fn assert_levels_of(store: &Store, want: &LayerData) {
+    for level in 0..store.level_count() {
+        for c in Channel::FLOAT {
+            let got = store
+                .read_map_level(c, want.layer, level)
+                .expect("read level");
+            let w = block_means(want.map(c).expect("float"), level);
+            assert_eq!((got.nx, got.ny), (w.nx, w.ny), "{c} level {level}");
+            assert_eq!(
+                bits(&got),
+                bits(&w),
+                "{c} layer {} level {level}",
+                want.layer
+            );
+        }
+        let got = store
+            .read_geometry_level(want.layer, level)
+            .expect("geometry level");
+        assert_eq!(
+            got,
+            block_majority(&want.geometry, level),
+            "geometry layer {} level {level}",
+            want.layer
+        );
+    }
+}
+
+#[test]
+fn levels_are_the_block_means_of_level_0_cut_by_the_edge() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (path, store) = level_store(dir.path(), 1..=2);
+    assert_eq!(store.level_count(), 3);
+    let l1 = store.level_grid(1).expect("level 1");
+    let l2 = store.level_grid(2).expect("level 2");
+    assert_eq!((l1.nx, l1.ny, l1.spacing_mm), (131, 66, 0.5));
+    assert_eq!((l2.nx, l2.ny, l2.spacing_mm), (66, 33, 1.0));
+    assert!(store.level_grid(3).is_none());
+    let reopened = Store::open(&path).expect("open");
+    for layer in 1..=2 {
+        assert_levels_of(&store, &level_layer(layer));
+        assert_levels_of(&reopened, &level_layer(layer));
+    }
+
+    // By hand, layer 1 (base 10^6). Level 1, node (1, 0): nodes (2..4, 0..2) less the hole
+    // at (3, 1): (2 + 3 + 1002) / 3.
+    let u1 = store
+        .read_map_level(Channel::Unfused, 1, 1)
+        .expect("level 1");
+    assert_eq!(u1.get(1, 0), (1.0e6 + 1007.0f64 / 3.0) as f32);
+    // The corner of level 1 covers node (260, 130) alone; of level 2, (260, 128..131).
+    assert_eq!(u1.get(130, 65), 1.0e6 + 260.0 + 130_000.0);
+    let u2 = store
+        .read_map_level(Channel::Unfused, 1, 2)
+        .expect("level 2");
+    assert_eq!(u2.get(65, 32), 1.0e6 + 260.0 + 129_000.0);
+    // Level 2, node (2, 1): the full block i 8..12, j 4..8 less its holes (10, 4), (10, 7).
+    let sum: f64 = (8..12)
+        .flat_map(|i| (4..8).map(move |j| (i, j)))
+        .filter(|&(i, j)| (i, j) != (10, 4) && (i, j) != (10, 7))
+        .map(|(i, j)| 1.0e6 + f64::from(i) + 1000.0 * f64::from(j))
+        .sum();
+    assert_eq!(u2.get(2, 1), (sum / 14.0) as f32);
+    // All NaN below: NaN above, at every level.
+    for level in 1..=2 {
+        let f = store
+            .read_map_level(Channel::Fused, 1, level)
+            .expect("fused");
+        assert!(f.get(0, 0).is_nan(), "level {level}");
+        assert!(!f.get(2, 2).is_nan(), "level {level}");
+    }
+    // Height is all NaN: so is each level.
+    let h = store.read_map_level(Channel::Height, 2, 2).expect("height");
+    assert!(h.data.iter().all(|v| v.is_nan()));
+    // Geometry: the rectangle x 11..77, y 5..40 of layer 1. Level 1 node (5, 2) covers
+    // x 10..12 (x 11 part), y 4..6 (y 5 part): 1 of 4, powder; (38, 19) covers x 76..78:
+    // 2 of 4, part. The stray node of value 9 is outvoted.
+    let g1 = store.read_geometry_level(1, 1).expect("geometry 1");
+    assert_eq!(g1.data[2 * g1.nx + 5], 0);
+    assert_eq!(g1.data[3 * g1.nx + 6], 255);
+    assert_eq!(g1.data[19 * g1.nx + 38], 255);
+    assert_eq!(g1.data[50 * g1.nx + 100], 0);
+
+    // A volume at a level is the level's slices stacked.
+    let vol = store
+        .read_volume_level(Channel::Thickness, 2, (1, 2))
+        .expect("volume");
+    assert_eq!((vol.grid.nx, vol.grid.ny, vol.nz), (66, 33, 2));
+    assert_eq!(vol.values.len(), 2 * 66 * 33);
+    let second = block_means(&level_layer(2).thickness, 2);
+    assert_eq!(
+        vol.values[66 * 33..]
+            .iter()
+            .map(|v| v.to_bits())
+            .collect::<Vec<_>>(),
+        bits(&second)
+    );
+    assert!(matches!(
+        store.read_volume_level(Channel::Thickness, 2, (1, 3)),
+        Err(StoreError::LayerNotInStore { layer: 3, .. })
+    ));
+    let err = store
+        .read_map_level(Channel::Fused, 1, 3)
+        .expect_err("no level 3");
+    assert!(
+        matches!(
+            err,
+            StoreError::NoSuchLevel {
+                level: 3,
+                count: 3,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    assert!(err.to_string().contains("levels 0 to 2"), "{err}");
+}
+
+#[test]
+fn level_metadata_is_ngff_multiscales_with_doubling_xy_scale() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (path, _store) = level_store(dir.path(), 1..=2);
+    let read =
+        |p: &Path| -> Value { serde_json::from_slice(&fs::read(p).expect("read")).expect("json") };
+    assert_eq!(
+        read(&path.join("zarr.json"))["attributes"]["stereoct"]["levels"],
+        json!(3)
+    );
+    for channel in Channel::ALL {
+        let doc = read(&path.join(channel.name()).join("zarr.json"));
+        let ms = &doc["attributes"]["ome"]["multiscales"][0];
+        assert_eq!(ms["type"], json!("mean"));
+        let datasets = ms["datasets"].as_array().expect("datasets");
+        assert_eq!(datasets.len(), 3);
+        for (level, d) in datasets.iter().enumerate() {
+            assert_eq!(d["path"], json!(level.to_string()));
+            let f = (1u32 << level) as f64;
+            let ct = &d["coordinateTransformations"];
+            assert_eq!(ct[0]["scale"], json!([0.06, 0.25 * f, 0.25 * f]));
+            // Node 0 of level l sits at the centre of level-0 nodes 0..2^l.
+            let shift = (f - 1.0) / 2.0 * 0.25;
+            assert_eq!(ct[1]["translation"], json!([0.0, 2.0 + shift, 1.0 + shift]));
+            let arr = read(&path.join(format!("{}/{level}/zarr.json", channel.name())));
+            let (nx, ny) = (261usize.div_ceil(1 << level), 131usize.div_ceil(1 << level));
+            assert_eq!(arr["shape"], json!([2, ny, nx]), "{channel} {level}");
+            assert_eq!(
+                arr["chunk_grid"]["configuration"]["chunk_shape"],
+                json!([1, ny, nx])
+            );
+        }
+    }
+    let rec = read(&path.join("records/2/zarr.json"));
+    let sums = &rec["attributes"]["stereoct"]["level_checksums"];
+    assert_eq!(
+        sums.as_object()
+            .expect("level checksums")
+            .keys()
+            .collect::<Vec<_>>(),
+        ["1", "2"]
+    );
+    assert_eq!(
+        sums["2"]["unfused"],
+        json!(crc_f32(&block_means(&level_layer(2).unfused, 2).data))
+    );
+}
+
+/// Every file under `root` with its bytes and modification time.
+fn snapshot_times(root: &Path) -> BTreeMap<PathBuf, (Vec<u8>, std::time::SystemTime)> {
+    snapshot(root)
+        .into_iter()
+        .map(|(rel, bytes)| {
+            let mtime = fs::metadata(root.join(&rel))
+                .and_then(|m| m.modified())
+                .expect("mtime");
+            (rel, (bytes, mtime))
+        })
+        .collect()
+}
+
+/// The files that differ (added, removed, other bytes or a new mtime) between snapshots.
+fn changed(
+    before: &BTreeMap<PathBuf, (Vec<u8>, std::time::SystemTime)>,
+    after: &BTreeMap<PathBuf, (Vec<u8>, std::time::SystemTime)>,
+) -> Vec<String> {
+    let mut out: Vec<String> = after
+        .iter()
+        .filter(|(p, v)| before.get(*p) != Some(v))
+        .chain(before.iter().filter(|(p, _)| !after.contains_key(*p)))
+        .map(|(p, _)| p.display().to_string())
+        .collect();
+    out.sort();
+    out.dedup();
+    out
+}
+
+#[test]
+fn an_append_writes_its_own_chunks_at_every_level_and_no_other_chunk() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (path, mut store) = level_store(dir.path(), 1..=2);
+    let before = snapshot_times(&path);
+    // Past the file system's timestamp granularity, so a rewrite would show.
+    std::thread::sleep(Duration::from_millis(50));
+    store
+        .write_layer(&level_layer(3), json!(3))
+        .expect("append");
+    let mut want: Vec<String> = vec!["records/3/zarr.json".into(), "zarr.json".into()];
+    for c in Channel::ALL {
+        for level in 0..3 {
+            want.push(format!("{c}/{level}/c/2/0/0"));
+            // The z extent grows: the array's metadata, not another layer's chunk.
+            want.push(format!("{c}/{level}/zarr.json"));
+        }
+    }
+    want.sort();
+    assert_eq!(changed(&before, &snapshot_times(&path)), want);
+
+    // Replacing a layer in the middle rewrites its chunks at every level and its record.
+    let before = snapshot_times(&path);
+    std::thread::sleep(Duration::from_millis(50));
+    let mut other = level_layer(2);
+    other.unfused.data.iter_mut().for_each(|v| *v += 0.5);
+    other.geometry.data.fill(0);
+    store.write_layer(&other, json!(2)).expect("replace");
+    let got = changed(&before, &snapshot_times(&path));
+    let mut want: Vec<String> = vec!["records/2/zarr.json".into(), "zarr.json".into()];
+    for c in Channel::ALL {
+        for level in 0..3 {
+            want.push(format!("{c}/{level}/c/1/0/0"));
+        }
+    }
+    want.sort();
+    assert_eq!(got, want);
+    assert_levels_of(&store, &other);
+    assert_levels_of(&store, &level_layer(3));
+}
+
+#[test]
+fn a_replaced_layer_caught_before_its_record_fails_at_every_level_and_verify_says_so() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (path, mut store) = level_store(dir.path(), 1..=3);
+    // An interrupted replacement of layer 2 (chunks of other data, old record) and an
+    // interrupted append of layer 5.
+    let mut other = level_layer(2);
+    other.densification.data.iter_mut().for_each(|v| *v *= 2.0);
+    store.write_layer_chunks(&other).expect("chunks");
+    store.write_layer_chunks(&level_layer(5)).expect("chunks");
+    drop(store);
+    let store = Store::open(&path).expect("open");
+    for level in 0..3 {
+        let err = store
+            .read_map_level(Channel::Densification, 2, level)
+            .expect_err("stale record");
+        assert!(
+            matches!(
+                err,
+                StoreError::ChecksumMismatch {
+                    layer: 2,
+                    channel: Channel::Densification,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        assert_eq!(
+            err.to_string().contains(&format!("level {level}:")),
+            level > 0,
+            "{err}"
+        );
+        assert!(matches!(
+            store.read_map_level(Channel::Unfused, 5, level),
+            Err(StoreError::LayerNotInStore { layer: 5, .. })
+        ));
+    }
+    let report = verify::verify(&path);
+    let bad: Vec<_> = report
+        .problems
+        .iter()
+        .map(|p| (p.layer, p.channel))
+        .collect();
+    // Level 0 fails its record; levels 1 and 2 are not checked against a level 0 that
+    // failed, so one problem.
+    assert_eq!(bad, vec![(Some(2), Some(Channel::Densification))]);
+    assert!(
+        report.notes.iter().any(|n| n.contains("unlisted layer 5")),
+        "{:?}",
+        report.notes
+    );
+    // The next write of the layer repairs every level.
+    let mut store = Store::open(&path).expect("open");
+    store.write_layer(&other, json!(2)).expect("rewrite");
+    assert_levels_of(&store, &other);
+    assert!(verify::verify(&path).ok());
+}
+
+#[test]
+fn verify_checks_level_chunks_and_that_levels_are_level_0_downsampled() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (path, store) = level_store(dir.path(), 1..=3);
+    drop(store);
+    let clean = verify::verify(&path);
+    assert!(clean.ok(), "{:?}", clean.problems);
+    assert_eq!(clean.checked, 3 * Channel::ALL.len());
+    // A missing level-2 chunk, named.
+    let missing = path.join("thickness/2/c/0/0/0");
+    fs::remove_file(&missing).expect("rm");
+    // A flipped bit in a level-1 chunk.
+    let flipped = path.join("geometry/1/c/1/0/0");
+    let mut bytes = fs::read(&flipped).expect("read");
+    let at = bytes.len() / 2;
+    bytes[at] ^= 0x08;
+    fs::write(&flipped, &bytes).expect("write");
+    // A level that agrees with its record but is not level 0 downsampled: layer 2's
+    // level-1 fused chunk in layer 3's place, and the record's checksum to match it.
+    fs::copy(path.join("fused/1/c/1/0/0"), path.join("fused/1/c/2/0/0")).expect("cp");
+    let rec_path = path.join("records/3/zarr.json");
+    let mut rec: Value = serde_json::from_slice(&fs::read(&rec_path).expect("read")).expect("json");
+    rec["attributes"]["stereoct"]["level_checksums"]["1"]["fused"] =
+        json!(crc_f32(&block_means(&level_layer(2).fused, 1).data));
+    fs::write(&rec_path, serde_json::to_vec(&rec).expect("ser")).expect("write");
+
+    let report = verify::verify(&path);
+    let found: Vec<_> = report
+        .problems
+        .iter()
+        .map(|p| (p.layer, p.channel, p.file.clone()))
+        .collect();
+    assert_eq!(
+        found,
+        vec![
+            (Some(1), Some(Channel::Thickness), Some(missing)),
+            (Some(2), Some(Channel::Geometry), Some(flipped)),
+            (Some(3), Some(Channel::Fused), None),
+        ],
+        "{:?}",
+        report.problems
+    );
+    assert!(
+        report.problems[2]
+            .message
+            .contains("not level 0 downsampled"),
+        "{}",
+        report.problems[2].message
+    );
+}
+
+/// Turns a format-5 store into what format 4 wrote: level 0 only.
+fn as_format_4(path: &Path) {
+    let read =
+        |p: &Path| -> Value { serde_json::from_slice(&fs::read(p).expect("read")).expect("json") };
+    for channel in Channel::ALL {
+        for level in 1.. {
+            let dir = path.join(channel.name()).join(level.to_string());
+            if !dir.exists() {
+                break;
+            }
+            fs::remove_dir_all(dir).expect("rm level");
+        }
+        let group = path.join(channel.name()).join("zarr.json");
+        let mut doc = read(&group);
+        let ms = &mut doc["attributes"]["ome"]["multiscales"][0];
+        ms["datasets"].as_array_mut().expect("datasets").truncate(1);
+        let ms = ms.as_object_mut().expect("multiscales");
+        ms.remove("type");
+        ms.remove("metadata");
+        fs::write(&group, serde_json::to_vec(&doc).expect("ser")).expect("write");
+    }
+    for entry in fs::read_dir(path.join("records")).expect("records") {
+        let file = entry.expect("entry").path().join("zarr.json");
+        if file.exists() {
+            let mut doc = read(&file);
+            doc["attributes"]["stereoct"]
+                .as_object_mut()
+                .expect("record")
+                .remove("level_checksums");
+            fs::write(&file, serde_json::to_vec(&doc).expect("ser")).expect("write");
+        }
+    }
+    let root = path.join("zarr.json");
+    let mut doc = read(&root);
+    doc["attributes"]["stereoct"]["format_version"] = json!(4);
+    doc["attributes"]["stereoct"]
+        .as_object_mut()
+        .expect("attrs")
+        .remove("levels");
+    fs::write(&root, serde_json::to_vec(&doc).expect("ser")).expect("write");
+}
+
+#[test]
+fn a_format_4_store_reads_and_appends_at_level_0_only() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (path, store) = level_store(dir.path(), 1..=2);
+    drop(store);
+    as_format_4(&path);
+    let mut store = Store::open(&path).expect("open format 4");
+    assert_eq!((store.format_version(), store.level_count()), (4, 1));
+    store
+        .write_layer(&level_layer(3), json!(3))
+        .expect("append");
+    drop(store);
+    let store = Store::open(&path).expect("reopen");
+    assert_eq!((store.format_version(), store.level_count()), (4, 1));
+    for layer in 1..=3 {
+        assert_levels_of(&store, &level_layer(layer));
+    }
+    assert!(matches!(
+        store.read_map_level(Channel::Fused, 3, 1),
+        Err(StoreError::NoSuchLevel {
+            level: 1,
+            count: 1,
+            ..
+        })
+    ));
+    assert!(!path.join("fused/1").exists());
+    assert!(store.record(3).expect("record").level_checksums.is_none());
+    let root: Value =
+        serde_json::from_slice(&fs::read(path.join("zarr.json")).expect("read")).expect("json");
+    assert!(root["attributes"]["stereoct"].get("levels").is_none());
+    assert!(verify::verify(&path).ok());
+    // A root whose level count disagrees with its format is refused, naming it.
+    let mut bad = root.clone();
+    bad["attributes"]["stereoct"]["levels"] = json!(3);
+    fs::write(
+        path.join("zarr.json"),
+        serde_json::to_vec(&bad).expect("ser"),
+    )
+    .expect("write");
+    let err = Store::open(&path).expect_err("format 4 with levels");
+    assert!(err.to_string().contains("levels"), "{err}");
+}
