@@ -74,6 +74,10 @@ pub struct IngestArgs {
     /// Vic-3D-style CSVs `correlate` writes (LAYER-unfused.csv, LAYER-fused.csv)
     #[arg(long, value_name = "DIR")]
     keep_points: Option<PathBuf>,
+    /// Resolution levels of the new store, level 0 included (1 = full resolution only;
+    /// default: x and y halved down to the first level at most 128 nodes a side)
+    #[arg(long, conflicts_with = "append", value_parser = clap::value_parser!(u32).range(1..=40))]
+    levels: Option<u32>,
     /// Print the summary as JSON
     #[arg(long)]
     json: bool,
@@ -99,6 +103,7 @@ pub fn run_ingest(a: &IngestArgs) -> CmdResult {
     opts.max_gap_mm = a.max_gap_mm;
     opts.batch = a.batch as usize;
     opts.keep_points = a.keep_points.clone();
+    opts.levels = a.levels.map(|n| n as usize);
     let total = a.layers.map_or(0, |r| (r.1 - r.0 + 1) as u64);
     let bar = progress(total, "ingest");
     let t0 = std::time::Instant::now();
@@ -164,6 +169,22 @@ pub fn run_info(a: &InfoArgs) -> CmdResult {
         (Some(a), Some(b)) => println!("layers      {} complete ({a}..{b})", layers.len()),
         _ => println!("layers      none complete"),
     }
+    let level_list: Vec<String> = v["levels"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .map(|l| {
+            let n = |k: usize| l["grid"][k].as_u64().unwrap_or(0);
+            let mm = l["spacing_mm"][1].as_f64().unwrap_or(f64::NAN);
+            format!("{} x {} at {mm:.3} mm", n(2), n(1))
+        })
+        .collect();
+    println!(
+        "levels      {}: {} (format {})",
+        level_list.len(),
+        level_list.join(", "),
+        store.format_version()
+    );
     let c = &h.calibration;
     println!(
         "calibration baseline {} mm, focal {} px, distance {} mm, reprojection {} px: z error +-{:.1} um, metric +-{:.1} um",

@@ -23,6 +23,7 @@ mod runtime_dir;
 mod serve_cmd;
 mod stats_cmd;
 mod uncertainty_cmd;
+mod upgrade_cmd;
 mod verify_cmd;
 mod watch;
 
@@ -68,6 +69,9 @@ enum Command {
     Bench(bench_cmd::BenchArgs),
     /// Check every chunk and record of a store against its layer list
     Verify(verify_cmd::VerifyArgs),
+    /// Rewrite a store of an older format in place as the current one (levels included),
+    /// crash-safe: built beside it and swapped in
+    Upgrade(upgrade_cmd::UpgradeArgs),
     /// Follow a running build: take each layer when its files are complete, analyse it,
     /// refresh renders and report, and print events as JSON lines
     Watch(watch::WatchArgs),
@@ -326,6 +330,7 @@ fn main() -> ExitCode {
         Command::Maps(a) => maps_cmd::run_maps(a),
         Command::Uncertainty(a) => uncertainty_cmd::run_uncertainty(a),
         Command::Verify(a) => verify_cmd::run_verify(a),
+        Command::Upgrade(a) => upgrade_cmd::run_upgrade(a),
         Command::Watch(a) => watch::run_watch(a),
         Command::Serve(a) => serve_cmd::run_serve(a),
     };

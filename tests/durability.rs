@@ -10,9 +10,12 @@ use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
 use common::{all_bytes, bin, csv_build, run};
-use stereoct_ingest::store::{Channel, Store, lock};
+use stereoct_ingest::Map2;
+use stereoct_ingest::store::{Channel, Store, StoreError, lock};
 
-const NX: usize = 90;
+/// Wide enough for a second resolution level (70 x 35), so every kill below also lands
+/// among level chunks.
+const NX: usize = 140;
 const NY: usize = 70;
 const LAYERS: u32 = 8;
 
@@ -266,7 +269,7 @@ fn kill_minus_9_anywhere_loses_nothing() {
         &fx.ref_new,
     );
 
-    // Appends: only complete layers are listed.
+    // Appends: only complete layers are listed, each at every level.
     let first_half = |store: &Path| {
         remove(store);
         let (code, _, err) = run(&[
@@ -279,7 +282,10 @@ fn kill_minus_9_anywhere_loses_nothing() {
         ]);
         assert_eq!(code, 0, "{err}");
     };
-    let listed_complete = |_: &Path, code: i32, report: &str| assert_eq!(code, 0, "{report}");
+    let listed_complete = |store: &Path, code: i32, report: &str| {
+        assert_eq!(code, 0, "{report}");
+        assert_whole_at_every_level(store);
+    };
     crash_each(
         &fx,
         "append",
@@ -394,6 +400,58 @@ fn a_second_writer_is_refused_naming_the_first() {
     assert!(all_bytes(&store) == fx.ref_new);
 }
 
+/// Level 1 computed plainly from level 0: means of the finite values of 2 x 2 blocks.
+fn halved(m: &Map2) -> Vec<u32> {
+    let (nx, ny) = (m.nx.div_ceil(2), m.ny.div_ceil(2));
+    let mut out = Vec::with_capacity(nx * ny);
+    for jj in 0..ny {
+        for ii in 0..nx {
+            let (mut s, mut n) = (0.0f64, 0u32);
+            for j in 2 * jj..(2 * jj + 2).min(m.ny) {
+                for i in 2 * ii..(2 * ii + 2).min(m.nx) {
+                    let v = m.get(i, j);
+                    if v.is_finite() {
+                        s += f64::from(v);
+                        n += 1;
+                    }
+                }
+            }
+            let mean = if n == 0 {
+                f32::NAN
+            } else {
+                (s / f64::from(n)) as f32
+            };
+            out.push(mean.to_bits());
+        }
+    }
+    out
+}
+
+/// Every listed layer is there at both levels, level 1 the halving of level 0; every
+/// unlisted one is at neither.
+fn assert_whole_at_every_level(path: &Path) {
+    let store = Store::open(path).unwrap();
+    assert_eq!(store.level_count(), 2);
+    for layer in 1..=LAYERS {
+        let listed = store.layers().contains(&layer);
+        for c in Channel::FLOAT {
+            let level0 = store.read_map(c, layer);
+            let level1 = store.read_map_level(c, layer, 1);
+            if listed {
+                let bits: Vec<u32> = level1.unwrap().data.iter().map(|v| v.to_bits()).collect();
+                assert_eq!(bits, halved(&level0.unwrap()), "layer {layer} {c}");
+            } else {
+                for r in [level0.map(|_| ()), level1.map(|_| ())] {
+                    assert!(
+                        matches!(r, Err(StoreError::LayerNotInStore { .. })),
+                        "unlisted layer {layer} {c}: {r:?}"
+                    );
+                }
+            }
+        }
+    }
+}
+
 /// A digest of every channel of one layer.
 fn layer_digest(store: &Store, layer: u32) -> Vec<u32> {
     let data = store.read_layer(layer).unwrap();
@@ -497,4 +555,71 @@ fn a_failed_force_keeps_the_old_store_and_a_rerun_replaces_an_unfinished_one() {
     let (code, _, err) = run(&["ingest", fx.old.to_str().unwrap(), "--out", u]);
     assert_eq!(code, 0, "{err}");
     assert!(all_bytes(&unfinished) == fx.ref_old);
+}
+
+#[test]
+fn a_killed_upgrade_leaves_the_old_store_or_the_new_one() {
+    let fx = fixture();
+    // The old build as format 4 wrote it: level 0 only, no level count in the root.
+    let v4 = fx.root.join("v4.zarr");
+    let (code, _, err) = run(&[
+        "ingest",
+        fx.old.to_str().unwrap(),
+        "--out",
+        v4.to_str().unwrap(),
+        "--levels",
+        "1",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let root = v4.join("zarr.json");
+    let mut doc: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&root).unwrap()).unwrap();
+    let attrs = doc["attributes"]["stereoct"].as_object_mut().unwrap();
+    attrs.insert("format_version".into(), 4.into());
+    attrs.remove("levels");
+    std::fs::write(&root, serde_json::to_vec_pretty(&doc).unwrap()).unwrap();
+    assert_eq!(Store::open(&v4).unwrap().format_version(), 4);
+    let v4_bytes = all_bytes(&v4);
+
+    // Upgraded, it is byte for byte the store a fresh ingest writes: same layers, same
+    // provenance, every level.
+    let put_v4 = |store: &Path| copy_dir(&v4, store);
+    let old_bytes = fx.ref_old.clone();
+    let old_or_upgraded = |store: &Path, code: i32, report: &str| {
+        assert_eq!(code, 0, "{report}");
+        let b = all_bytes(store);
+        assert!(
+            b == v4_bytes || b == old_bytes,
+            "a killed upgrade left neither the old store nor the new one"
+        );
+    };
+    crash_each(
+        &fx,
+        "upgrade",
+        6,
+        5,
+        &put_v4,
+        &["upgrade", "STORE"],
+        &old_or_upgraded,
+        &["upgrade", "STORE"],
+        &fx.ref_old,
+    );
+    // Once upgraded, again is a no-op.
+    let store = fx.root.join("upgrade.zarr");
+    let (code, out, err) = run(&["upgrade", store.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("already format 5"), "{out}");
+    assert!(all_bytes(&store) == fx.ref_old);
+    // A damaged layer stops it before anything changes, naming the chunk.
+    copy_dir(&v4, &store);
+    let chunk = store.join("height/0/c/2/0/0");
+    let mut bytes = std::fs::read(&chunk).unwrap();
+    let at = bytes.len() / 2;
+    bytes[at] ^= 1;
+    std::fs::write(&chunk, &bytes).unwrap();
+    let before = all_bytes(&store);
+    let (code, _, err) = run(&["upgrade", store.to_str().unwrap()]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("height/0/c/2/0/0"), "{err}");
+    assert!(all_bytes(&store) == before);
 }

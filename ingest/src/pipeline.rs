@@ -47,6 +47,9 @@ pub struct IngestOptions {
     /// Vic-3D-style CSVs `stereoct correlate` writes (`{layer:04}-unfused.csv`, ...).
     pub keep_points: Option<PathBuf>,
     pub limits: Limits,
+    /// Resolution levels of a new store, level 0 included; the store's default when
+    /// `None` (an existing store keeps its own).
+    pub levels: Option<usize>,
 }
 
 impl IngestOptions {
@@ -60,6 +63,7 @@ impl IngestOptions {
             max_gap_mm: None,
             batch: 2,
             keep_points: None,
+            levels: None,
             limits: Limits::default(),
         }
     }
@@ -665,7 +669,7 @@ fn open_target(m: &Manifest, opts: &IngestOptions, lock: WriteLock) -> Result<(S
         Presence::Empty => true,
         Presence::Absent => false,
     };
-    let s = Store::create_staged(out, store_header(m), lock).map_err(store_err)?;
+    let s = Store::create_staged(out, store_header(m), lock, opts.levels).map_err(store_err)?;
     Ok((s, overwrite))
 }
 

@@ -80,7 +80,9 @@ def expected(channel: str) -> np.ndarray:
 
 def test_root_attributes(root):
     attrs = root.attrs["stereoct"]
-    assert attrs["format_version"] == 4
+    assert attrs["format_version"] == 5
+    # 40 x 30 nodes is already at most 128 a side: level 0 only.
+    assert attrs["levels"] == 1
     assert attrs["first_layer"] == 1
     assert attrs["layers"] == [1, 2, 3]
     assert attrs["layer_spacing_mm"] == pytest.approx(LAYER_SPACING)

@@ -52,6 +52,20 @@ pub fn info_json(store: &Store) -> Value {
     let nz = layers
         .last()
         .map_or(0, |&l| (l - h.first_layer + 1) as usize);
+    let z0 = (h.first_layer as f64 - 1.0) * h.layer_spacing_mm;
+    // Each level as its `multiscales` dataset describes it: path, shape, scale, origin.
+    let levels: Vec<Value> = (0..store.level_count())
+        .filter_map(|level| store.level_grid(level).map(|lg| (level, lg)))
+        .map(|(level, lg)| {
+            json!({
+                "level": level,
+                "path": level.to_string(),
+                "grid": [nz, lg.ny, lg.nx],
+                "spacing_mm": [h.layer_spacing_mm, lg.spacing_mm, lg.spacing_mm],
+                "origin_mm": [z0, lg.origin_mm[1], lg.origin_mm[0]],
+            })
+        })
+        .collect();
     json!({
         "store": store.path().display().to_string(),
         "format_version": store.format_version(),
@@ -61,7 +75,8 @@ pub fn info_json(store: &Store) -> Value {
         "layer_range": [layers.first(), layers.last()],
         "grid": [nz, g.ny, g.nx],
         "spacing_mm": [h.layer_spacing_mm, g.spacing_mm, g.spacing_mm],
-        "origin_mm": [(h.first_layer as f64 - 1.0) * h.layer_spacing_mm, g.origin_mm[1], g.origin_mm[0]],
+        "origin_mm": [z0, g.origin_mm[1], g.origin_mm[0]],
+        "levels": levels,
         "channels": channels,
         "geometry": { "dtype": "uint8", "values": {"0": "powder", "255": "part"} },
         "calibration": h.calibration,

@@ -35,6 +35,17 @@ pub(crate) fn level_count(grid: &Grid) -> usize {
     count
 }
 
+/// The most levels `grid` can have: down to a level one node across in x or y (the
+/// larger side of the one before it is 2).
+pub(crate) fn max_level_count(grid: &Grid) -> usize {
+    let (mut side, mut count) = (grid.nx.max(grid.ny), 1);
+    while side > 1 && count < super::MAX_LEVELS {
+        side = side.div_ceil(2);
+        count += 1;
+    }
+    count
+}
+
 /// The grid of level `level` of `grid`: `2^level` times the spacing, each node at the
 /// centre of the level-0 block it covers (were the block not cut by the edge).
 pub fn level_grid(grid: &Grid, level: usize) -> Grid {
@@ -143,6 +154,10 @@ mod tests {
         // The sample (2 halvings: 107 x 79) and the full platform at 144 um (4: 89 x 59).
         assert_eq!(level_count(&grid(425, 316)), 3);
         assert_eq!(level_count(&grid(1410, 938)), 5);
+        // 425 -> 213 -> 107 -> 54 -> 27 -> 14 -> 7 -> 4 -> 2 -> 1.
+        assert_eq!(max_level_count(&grid(425, 316)), 10);
+        assert_eq!(max_level_count(&grid(1, 1)), 1);
+        assert_eq!(max_level_count(&grid(2, 1)), 2);
         assert_eq!(
             level_grid(&grid(1410, 938), 4)
                 .nx

@@ -64,6 +64,7 @@ mod fsio;
 pub(crate) use fsio::write_atomic;
 pub mod levels;
 pub mod lock;
+pub mod upgrade;
 pub mod verify;
 
 use std::collections::BTreeMap;
@@ -551,25 +552,38 @@ impl Store {
     /// (replacing an existing store only if `overwrite`, see [`Store::commit`]).
     pub fn create(path: &Path, header: StoreHeader, overwrite: bool) -> Result<Store, StoreError> {
         let lock = lock::acquire(path, "create")?;
-        let mut store = Store::create_staged(path, header, lock)?;
+        let mut store = Store::create_staged(path, header, lock, None)?;
         store.commit(overwrite)?;
         Ok(store)
     }
 
     /// Creates an empty store in a staging directory beside `path` (`.NAME.partial-PID`),
     /// to be filled and then moved into place by [`Store::commit`]. Readers of `path` see
-    /// nothing of it until then. `lock` must be the lock of `path`.
+    /// nothing of it until then. `lock` must be the lock of `path`. `level_count` is the
+    /// number of resolution levels, level 0 included (see [`levels`]); `None` for the
+    /// default, down to the first level at most 128 nodes a side.
     pub fn create_staged(
         path: &Path,
         header: StoreHeader,
         lock: WriteLock,
+        level_count: Option<usize>,
     ) -> Result<Store, StoreError> {
         validate_header(path, &header)?;
+        let most = levels::max_level_count(&header.grid);
+        let level_count = level_count.unwrap_or_else(|| levels::level_count(&header.grid));
+        if !(1..=most).contains(&level_count) {
+            return Err(StoreError::InvalidHeader {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "{level_count} levels: a {} x {} grid has 1 to {most} (the last 1 node wide)",
+                    header.grid.nx, header.grid.ny
+                ),
+            });
+        }
         remove_stale_siblings(path)?;
         let root = staging_dir(path);
         fs::create_dir_all(&root).map_err(io_err(&root))?;
         let storage = Arc::new(AtomicFsStore::new(&root).map_err(|e| zarr_err(path, e))?);
-        let level_count = levels::level_count(&header.grid);
         let mut arrays = Vec::with_capacity(Channel::ALL.len());
         for channel in Channel::ALL {
             let mut channel_arrays = Vec::with_capacity(level_count);

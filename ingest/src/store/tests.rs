@@ -606,7 +606,7 @@ fn staged_stores_appear_complete_or_not_at_all() {
     let path = dir.path().join("new.zarr");
     let grid = small_grid();
     let lock = lock::acquire(&path, "test").expect("lock");
-    let mut store = Store::create_staged(&path, header(grid, 1), lock).expect("stage");
+    let mut store = Store::create_staged(&path, header(grid, 1), lock, None).expect("stage");
     store
         .write_layer(&sample(grid, 1), json!(1))
         .expect("write");
@@ -616,7 +616,7 @@ fn staged_stores_appear_complete_or_not_at_all() {
     drop(store);
     // A replacement swaps in whole; nothing is left beside it.
     let lock = lock::acquire(&path, "test").expect("lock");
-    let mut store = Store::create_staged(&path, header(grid, 1), lock).expect("stage");
+    let mut store = Store::create_staged(&path, header(grid, 1), lock, None).expect("stage");
     store
         .write_layer(&sample(grid, 7), json!(7))
         .expect("write");
@@ -628,7 +628,7 @@ fn staged_stores_appear_complete_or_not_at_all() {
     assert_eq!(Store::open(&path).expect("old kept").layers(), &[1]);
     drop(store);
     let lock = lock::acquire(&path, "test").expect("lock");
-    let mut store = Store::create_staged(&path, header(grid, 1), lock).expect("stage");
+    let mut store = Store::create_staged(&path, header(grid, 1), lock, None).expect("stage");
     store
         .write_layer(&sample(grid, 7), json!(7))
         .expect("write");
@@ -1412,4 +1412,52 @@ fn a_format_4_store_reads_and_appends_at_level_0_only() {
     .expect("write");
     let err = Store::open(&path).expect_err("format 4 with levels");
     assert!(err.to_string().contains("levels"), "{err}");
+}
+
+#[test]
+fn upgrade_rewrites_a_format_4_store_as_a_fresh_format_5_one() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (path, store) = level_store(dir.path(), 1..=3);
+    drop(store);
+    let fresh = snapshot(&path);
+    as_format_4(&path);
+    let done = upgrade::upgrade(&path).expect("upgrade");
+    assert_eq!(
+        done,
+        upgrade::Upgraded {
+            from: 4,
+            to: 5,
+            layers: 3,
+            levels: 3
+        }
+    );
+    // Every level, record and checksum as a store written at format 5 from the start.
+    assert_eq!(snapshot(&path), fresh);
+    let names: Vec<_> = fs::read_dir(dir.path())
+        .expect("ls")
+        .map(|e| e.expect("entry").file_name())
+        .collect();
+    assert_eq!(names, vec![std::ffi::OsString::from("levels.zarr")]);
+    let again = upgrade::upgrade(&path).expect("no-op");
+    assert_eq!((again.from, again.to), (5, 5));
+    assert_eq!(snapshot(&path), fresh);
+
+    // An unfinished rewrite is resumed by ingest, not papered over by an upgrade.
+    as_format_4(&path);
+    let mut store = Store::open(&path).expect("open");
+    store
+        .begin_rewrite(Rewrite {
+            layers: vec![2],
+            from_inputs: vec![2],
+            command: "ingest".into(),
+        })
+        .expect("mark");
+    drop(store);
+    let before = snapshot(&path);
+    let err = upgrade::upgrade(&path).expect_err("rewrite pending");
+    assert!(
+        err.to_string().contains("interrupted rewrite of layer 2"),
+        "{err}"
+    );
+    assert_eq!(snapshot(&path), before);
 }
