@@ -534,7 +534,10 @@ fn a_failed_force_keeps_the_old_store_and_a_rerun_replaces_an_unfinished_one() {
     copy_dir(&fx.old, &broken);
     let bad = broken.join("layers/0005-fused.csv");
     let text = std::fs::read_to_string(&bad).unwrap();
-    std::fs::write(&bad, &text[..text.len() / 2 + 3]).unwrap();
+    // Cut after the first field of a line in the middle: a row with columns missing.
+    let line = text.len() / 2 + text[text.len() / 2..].find('\n').unwrap() + 1;
+    let cut = line + text[line..].find(',').unwrap() + 1;
+    std::fs::write(&bad, &text[..cut]).unwrap();
     let s = store.to_str().unwrap();
     let (code, _, err) = run(&["ingest", broken.to_str().unwrap(), "--out", s, "--force"]);
     assert_eq!(code, 1, "{err}");

@@ -109,7 +109,7 @@ def test_levels_are_means_not_samples(store):
     np.testing.assert_allclose(level2, want, rtol=2e-7, equal_nan=True)
     differs = np.isfinite(want) & (np.abs(mean_of_means - want) > 1e-6)
     # Blocks cut by a hole or the edge weigh their nodes, not their sub-blocks.
-    assert differs.any() or not np.isnan(level0).any()
+    assert differs.any()
 
 
 def test_ngff_models_validate_the_pyramid(store):
