@@ -725,7 +725,7 @@ impl Store {
             Some(n) if format_version >= LEVELS_VERSION && (1..=MAX_LEVELS).contains(&n) => n,
             other => {
                 return Err(not_a_store(format!(
-                    "format {format_version} with levels {other:?} (format {LEVELS_VERSION} on records 1 to {MAX_LEVELS}, earlier formats none)"
+                    "format {format_version} with levels {other:?} (from format {LEVELS_VERSION} a count of 1 to {MAX_LEVELS}, before it none)"
                 )));
             }
         };
