@@ -1187,34 +1187,50 @@ impl Store {
         self.check_layer_data(data)?;
         self.ensure_lock()?;
         let z = self.z_of(data.layer)?;
-        let path = self.path.clone();
         let grid = self.header.grid;
-        for array in self.arrays.iter_mut().flatten() {
-            if array.shape()[0] <= z {
-                let mut shape = array.shape().to_vec();
-                shape[0] = z + 1;
-                array
-                    .set_shape(shape)
-                    .map_err(|e| zarr_err(&path, e.to_string()))?;
-                write_array_json(&self.root, array)?;
-            }
-        }
-        // One thread per channel, not a rayon task: every chunk is fsynced, so the time
-        // goes to waiting on the disk, and seven overlapping syncs beat two.
-        let arrays = &self.arrays;
-        let results: Vec<Result<Vec<String>, StoreError>> = std::thread::scope(|scope| {
-            let handles: Vec<_> = Channel::ALL
-                .iter()
-                .map(|&channel| {
-                    let path = &path;
-                    scope.spawn(move || {
-                        store_channel_levels(&arrays[channel.index()], z, data, channel, grid)
-                            .map_err(|e| {
+        let count = self.level_count();
+        // Every level of every channel first: under a millisecond a channel.
+        let upper: Vec<Slice> = Channel::ALL
+            .iter()
+            .flat_map(|&c| match data.map(c) {
+                Some(m) => levels::float_levels(&m.data, grid.nx, grid.ny, count)
+                    .into_iter()
+                    .map(Slice::F32)
+                    .collect::<Vec<_>>(),
+                None => levels::mask_levels(&data.geometry.data, grid.nx, grid.ny, count)
+                    .into_iter()
+                    .map(Slice::U8)
+                    .collect(),
+            })
+            .collect();
+        let values = |channel: Channel, level: usize| match (level, data.map(channel)) {
+            (0, Some(m)) => Values::F32(&m.data),
+            (0, None) => Values::U8(&data.geometry.data),
+            _ => upper[channel.index() * (count - 1) + level - 1].values(),
+        };
+        // One thread per array, not a rayon task: every file is fsynced, so the time goes
+        // to waiting on the disk, and overlapping syncs beat two at a time.
+        let (path, root) = (&self.path, &self.root);
+        let results: Vec<Result<String, StoreError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = self
+                .arrays
+                .iter_mut()
+                .zip(Channel::ALL)
+                .flat_map(|(arrays, channel)| {
+                    arrays.iter_mut().enumerate().map(move |(level, array)| {
+                        let v = values(channel, level);
+                        scope.spawn(move || {
+                            let g = levels::level_grid(&grid, level);
+                            store_level(array, root, z, v, g).map_err(|e| {
                                 zarr_err(
                                     path,
-                                    format!("channel {channel}, layer {}: {e}", data.layer),
+                                    format!(
+                                        "channel {channel}, level {level}, layer {}: {e}",
+                                        data.layer
+                                    ),
                                 )
                             })
+                        })
                     })
                 })
                 .collect();
@@ -1223,14 +1239,15 @@ impl Store {
                 .map(|h| {
                     h.join().unwrap_or_else(|_| {
                         Err(zarr_err(
-                            &path,
+                            path,
                             "a chunk-writing thread panicked".to_string(),
                         ))
                     })
                 })
                 .collect()
         });
-        results.into_iter().collect()
+        let sums: Vec<String> = results.into_iter().collect::<Result<_, _>>()?;
+        Ok(sums.chunks(count).map(<[String]>::to_vec).collect())
     }
 
     fn check_layer_data(&self, data: &LayerData) -> Result<(), StoreError> {
@@ -1530,36 +1547,43 @@ fn store_slice<T: Element + Copy>(
     })
 }
 
-/// Writes one channel of a layer at every level of `arrays` (level 0 first) and returns
-/// the crc32c of its values at each level.
-fn store_channel_levels(
-    arrays: &[Array<AtomicFsStore>],
-    z: u64,
-    data: &LayerData,
-    channel: Channel,
-    grid: Grid,
-) -> Result<Vec<String>, StoreError> {
-    let count = arrays.len();
-    let level_grid = |level: usize| levels::level_grid(&grid, level);
-    let mut sums = Vec::with_capacity(count);
-    match data.map(channel) {
-        Some(map) => {
-            let upper = levels::float_levels(&map.data, grid.nx, grid.ny, count);
-            for (level, values) in std::iter::once(&map.data).chain(&upper).enumerate() {
-                store_slice(&arrays[level], z, values, level_grid(level), f32::NAN)?;
-                sums.push(crc_f32(values));
-            }
-        }
-        None => {
-            let mask = &data.geometry.data;
-            let upper = levels::mask_levels(mask, grid.nx, grid.ny, count);
-            for (level, values) in std::iter::once(mask).chain(&upper).enumerate() {
-                store_slice(&arrays[level], z, values, level_grid(level), 0u8)?;
-                sums.push(crc_u8(values));
-            }
+/// Borrowed values of one channel of one layer at one level.
+#[derive(Clone, Copy)]
+enum Values<'a> {
+    F32(&'a [f32]),
+    U8(&'a [u8]),
+}
+
+impl Slice {
+    fn values(&self) -> Values<'_> {
+        match self {
+            Slice::F32(v) => Values::F32(v),
+            Slice::U8(v) => Values::U8(v),
         }
     }
-    Ok(sums)
+}
+
+/// Grows `array` (one level of one channel) to hold slice `z` if it does not yet, writes
+/// the slice, and returns the crc32c of its values.
+fn store_level(
+    array: &mut Array<AtomicFsStore>,
+    root: &Path,
+    z: u64,
+    values: Values<'_>,
+    grid: Grid,
+) -> Result<String, StoreError> {
+    if array.shape()[0] <= z {
+        let mut shape = array.shape().to_vec();
+        shape[0] = z + 1;
+        array
+            .set_shape(shape)
+            .map_err(|e| zarr_err(root, e.to_string()))?;
+        write_array_json(root, array)?;
+    }
+    match values {
+        Values::F32(v) => store_slice(array, z, v, grid, f32::NAN).map(|()| crc_f32(v)),
+        Values::U8(v) => store_slice(array, z, v, grid, 0u8).map(|()| crc_u8(v)),
+    }
 }
 
 /// crc32c of the values' little-endian bytes. They go through a buffer a few thousand at a
