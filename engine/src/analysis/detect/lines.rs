@@ -738,3 +738,49 @@ mod tests {
         assert!(t.streaked > 480);
     }
 }
+
+#[cfg(test)]
+mod bench {
+    use super::*;
+
+    /// Push and flags of one layer (ms, min / median / max over 10 layers) at growing
+    /// depths, on the sample's and the full platform's line counts.
+    #[test]
+    #[ignore = "benchmark: cargo test --release -p stereoct-engine --lib line_track_bench -- --ignored --nocapture"]
+    fn line_track_bench() {
+        println!("line detectors, ms a layer (push and flags), min / median / max of 10 layers");
+        for (nx, ny) in [(425usize, 316usize), (1410, 938)] {
+            let grid = Grid {
+                origin_mm: [0.0, 0.0],
+                spacing_mm: 0.144,
+                nx,
+                ny,
+            };
+            let mut t = LineTrack::new(grid, Axis::X, &DetectParams::default());
+            let mut row = format!("{nx} x {ny}:");
+            for depth in [10usize, 100, 500, 1667] {
+                let mut ms = Vec::new();
+                while t.layers.len() < depth {
+                    let l = t.layers.len() as u32 + 1;
+                    let p: Vec<f32> = (0..ny)
+                        .map(|j| ((j as u32 * 7919 + l * 104_729) % 1000) as f32 / 100.0)
+                        .collect();
+                    let t0 = std::time::Instant::now();
+                    t.push(l, p, 1.0);
+                    std::hint::black_box(t.flags());
+                    if t.layers.len() + 10 > depth {
+                        ms.push(t0.elapsed().as_secs_f64() * 1e3);
+                    }
+                }
+                ms.sort_by(f64::total_cmp);
+                row += &format!(
+                    "  layer {depth}: {:.1} / {:.1} / {:.1}",
+                    ms[0],
+                    ms[ms.len() / 2],
+                    ms[ms.len() - 1]
+                );
+            }
+            println!("{row}");
+        }
+    }
+}
