@@ -232,11 +232,10 @@ impl VolumeCache {
             Some(i) => self.kept.swap_remove(i),
             None => {
                 self.kept.retain(|k| k.volume.channel != name);
-                let volume =
-                    Volume::from_store(store, channel, (layers.0, layers.0), None, with_geometry)?;
+                let volume = Volume::from_store(store, channel, layers, None, with_geometry)?;
                 Kept {
                     volume,
-                    stamps: stamps[..1].to_vec(),
+                    stamps: stamps.clone(),
                 }
             }
         };
