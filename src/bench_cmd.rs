@@ -37,6 +37,19 @@ pub struct BenchArgs {
     /// Image size for --correlate
     #[arg(long, default_value = "1400x1000", value_parser = crate::render_cmd::parse_size, requires = "correlate")]
     size: [u32; 2],
+    /// Instead: `stereoct serve` under load on a --layers build: one client dragging
+    /// (--frame-size frames), then --clients at once, for --runs rounds
+    #[arg(long, conflicts_with_all = ["watch", "correlate"])]
+    serve: bool,
+    /// Concurrent clients for --serve
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..=256), requires = "serve")]
+    clients: u32,
+    /// Frame size for --serve (the page's drag frame is half its view)
+    #[arg(long, default_value = "512x384", value_parser = crate::render_cmd::parse_size, requires = "serve")]
+    frame_size: [u32; 2],
+    /// Backend of the server for --serve
+    #[arg(long, value_enum, default_value_t = crate::render_cmd::BackendArg::Auto, requires = "serve")]
+    backend: crate::render_cmd::BackendArg,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -46,7 +59,12 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Peak resident memory of this process so far (MB), where the OS tells it.
 pub fn peak_rss_mb() -> Option<f64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    peak_rss_mb_of("self")
+}
+
+/// Peak resident memory of process `pid` ("self": this one) so far (MB).
+pub fn peak_rss_mb_of(pid: &str) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
     let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
     let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kb / 1024.0)
@@ -65,6 +83,13 @@ pub fn run_bench(a: &BenchArgs) -> CmdResult {
         return Ok(());
     }
     let tmp = tempfile_dir(a.dir.clone())?;
+    if a.serve {
+        crate::serve_cmd::bench(&tmp, a.layers, a.runs, a.clients, a.frame_size, a.backend)?;
+        if a.dir.is_none() {
+            let _ = std::fs::remove_dir_all(&tmp);
+        }
+        return Ok(());
+    }
     if a.watch {
         if !(a.interval.is_finite() && (0.0..=3600.0).contains(&a.interval)) {
             return Err(crate::Failure::Usage(format!(

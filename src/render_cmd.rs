@@ -84,6 +84,9 @@ pub struct RenderArgs {
     elevation: Option<f64>,
     #[arg(long)]
     zoom: Option<f64>,
+    /// The world point X,Y,Z (mm) the view centres on and orbits around
+    #[arg(long, value_parser = query::parse_point, allow_hyphen_values = true)]
+    target_mm: Option<[f64; 3]>,
     #[arg(long, value_enum)]
     projection: Option<ProjectionArg>,
     /// Inclusive layer range A..B
@@ -160,6 +163,7 @@ fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
         azimuth_deg: a.azimuth,
         elevation_deg: a.elevation,
         zoom: a.zoom,
+        target_mm: a.target_mm,
         projection: a.projection.map(|p| match p {
             ProjectionArg::Orthographic => Projection::Orthographic,
             ProjectionArg::Perspective => Projection::Perspective,

@@ -795,8 +795,13 @@ impl Browser {
     }
 
     fn center(&mut self, id: &str) -> (f64, f64) {
+        self.center_of(&format!("#{id}"))
+    }
+
+    /// The middle of the first element `selector` matches, scrolled into view.
+    fn center_of(&mut self, selector: &str) -> (f64, f64) {
         let r = self.eval(&format!(
-            "(() => {{ const r = document.getElementById('{id}').getBoundingClientRect(); return [r.left + r.width / 2, r.top + r.height / 2]; }})()"
+            "(() => {{ const e = document.querySelector('{selector}'); e.scrollIntoView({{block: 'center'}}); const r = e.getBoundingClientRect(); return [r.left + r.width / 2, r.top + r.height / 2]; }})()"
         ));
         (r[0].as_f64().unwrap(), r[1].as_f64().unwrap())
     }
@@ -825,6 +830,7 @@ fn serve_page_drags_and_steps_layers_in_headless_chromium() {
     );
     let v0 = b.eval("probe.viewBytes");
     let m0 = b.eval("probe.mapBytes.thickness");
+    assert_trends(&mut b, s.addr, 5);
     assert_eq!(
         b.eval("document.getElementById('view').alt.startsWith('Volume render')"),
         true
@@ -881,6 +887,68 @@ fn serve_page_drags_and_steps_layers_in_headless_chromium() {
         "{readout}"
     );
 
+    // An anomaly's entry centres the camera on it, its layer on top; "Whole build" undoes it.
+    b.until(
+        "document.querySelector('#anomalies button') !== null",
+        "the anomaly list",
+    );
+    let before = b.eval("probe.viewBytes");
+    // The most local anomaly (a streak spans the platform: the whole-build zoom fits it).
+    let list = get(s.addr, "/api/anomalies").json()["anomalies"].clone();
+    let width = |a: &serde_json::Value| {
+        let b: Vec<f64> = a["bbox_mm"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        (b[1] - b[0]).max(b[3] - b[2])
+    };
+    let (k, an) = list
+        .as_array()
+        .unwrap()
+        .iter()
+        .enumerate()
+        .min_by(|a, b| width(a.1).total_cmp(&width(b.1)))
+        .unwrap();
+    let (ax, ay) = b.center_of(&format!("#anomalies li:nth-child({}) button", k + 1));
+    b.mouse("mousePressed", ax, ay, 1);
+    b.mouse("mouseReleased", ax, ay, 0);
+    b.until(
+        &format!("location.search.includes('target_mm=') && probe.viewBytes !== {before} && viewSeq === shownSeq"),
+        "the view centred on the anomaly",
+    );
+    let target = b.eval("st.target_mm.split(',').map(Number)");
+    assert!((target[0].as_f64().unwrap() - an["x_mm"].as_f64().unwrap()).abs() < 1e-3);
+    assert!((target[1].as_f64().unwrap() - an["y_mm"].as_f64().unwrap()).abs() < 1e-3);
+    assert_eq!(
+        b.eval("st.layers.split('..')[1]"),
+        serde_json::json!(an["first_layer"].to_string())
+    );
+    // Zoomed so the anomaly and 8 mm around it fill the view.
+    let info = get(s.addr, "/api/info").json();
+    let extent =
+        |k: usize| info["grid"][k].as_f64().unwrap() * info["spacing_mm"][k].as_f64().unwrap();
+    let bb: Vec<f64> = an["bbox_mm"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    let want = (extent(2) / (bb[1] - bb[0] + 16.0))
+        .min(extent(1) / (bb[3] - bb[2] + 16.0))
+        .clamp(1.0, 20.0);
+    assert!(want > 1.5, "the test build has no local anomaly: {list}");
+    let zoom = b.eval("st.zoom").as_f64().unwrap();
+    assert!((zoom - want).abs() < 1e-6, "zoom {zoom}, want {want}");
+    let (wx, wy) = b.center("whole");
+    b.mouse("mousePressed", wx, wy, 1);
+    b.mouse("mouseReleased", wx, wy, 0);
+    b.until(
+        "!location.search.includes('target_mm=') && !location.search.includes('layers=') && viewSeq === shownSeq",
+        "the whole build again",
+    );
+
     // Another process appends a layer: the page hears of it and shows it.
     let v1 = b.eval("probe.viewBytes");
     let out = bin()
@@ -903,6 +971,8 @@ fn serve_page_drags_and_steps_layers_in_headless_chromium() {
         "the page to show layer 6",
     );
 
+    assert_trends(&mut b, s.addr, 6);
+
     if let Ok(keep) = std::env::var("STEREOCT_SERVE_SCREENSHOT") {
         use base64::Engine as _;
         b.eval("window.scrollTo(0, 0)");
@@ -920,105 +990,100 @@ fn serve_page_drags_and_steps_layers_in_headless_chromium() {
     assert!(b.errors.is_empty(), "{:#?}", b.errors);
 }
 
-/// Peak resident memory of a process (kB), from /proc.
-fn peak_rss_kb(pid: u32) -> Option<u64> {
-    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    s.lines()
-        .find(|l| l.starts_with("VmHWM:"))?
-        .split_whitespace()
-        .nth(1)?
-        .parse()
-        .ok()
-}
-
-fn spread(ms: &mut [f64]) -> String {
-    ms.sort_by(f64::total_cmp);
-    let q = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
-    format!(
-        "min {:.0} / p50 {:.0} / p95 {:.0} / max {:.0} ms",
-        q(0.0),
-        q(0.5),
-        q(0.95),
-        q(1.0)
-    )
-}
-
-/// The load benchmark: the 100-layer sample (STEREOCT_BENCH_LAYERS), one client dragging
-/// (512 x 384 frames, each a new azimuth, alternating with 16-client rounds of the same)
-/// and 16 clients at once; prints min/p50/p95/max end to end and the server's peak RSS.
-#[test]
-#[ignore = "benchmark: cargo test --test serve -- --ignored bench --nocapture"]
-fn serve_load_bench() {
-    let layers: u32 = std::env::var("STEREOCT_BENCH_LAYERS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(100);
-    let backend = std::env::var("STEREOCT_BENCH_BACKEND").unwrap_or_else(|_| "auto".into());
-    // Kept between runs: building the sample takes minutes.
-    let dir = std::env::temp_dir().join(format!("stereoct-serve-bench-{layers}"));
-    if !dir.join("s.zarr").is_dir() {
-        let params = SynthParams {
-            layers,
-            seed: 1,
-            ..SynthParams::default()
-        };
-        synth::synth(&dir.join("build"), &params, &|| {}).unwrap();
-        let mut opts = IngestOptions::new(dir.join("s.zarr"));
-        opts.force = true;
-        ingest(&dir.join("build"), &opts, &|| {}).unwrap();
-    }
-    let s = serve(
-        &dir.join("s.zarr"),
-        &["--backend", &backend, "--queue", "64"],
+/// The page's four trend plots hold the part means of T, D, F and H per layer, as
+/// `/api/stats` gives them, once for each of `layers` layers.
+fn assert_trends(b: &mut Browser, addr: SocketAddr, layers: usize) {
+    b.until(
+        &format!(
+            "['trend_t','trend_d','trend_f','trend_h'].every((id) => (document.getElementById(id).dataset.values || '').split(',').length === {layers})"
+        ),
+        "the trend plots",
     );
-    let addr = s.addr;
-    let frame = |az: u32| {
-        let t0 = Instant::now();
-        let r = get(
-            addr,
-            &format!("/api/render.png?size=512x384&azimuth={az}.5"),
-        );
-        assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
-        t0.elapsed().as_secs_f64() * 1000.0
-    };
-    // Warm-up: the volume loads and uploads once.
-    frame(0);
-    let (clients, per_client, rounds) = (16u32, 4u32, 3u32);
-    let mut single = Vec::new();
-    let mut many = Vec::new();
-    let mut az = 1;
-    for _ in 0..rounds {
-        for _ in 0..10 {
-            single.push(frame(az));
-            az += 1;
+    let stats = get(addr, "/api/stats").json();
+    let rows = stats["layers"].as_array().unwrap();
+    for (id, metric) in [
+        ("trend_t", "thickness"),
+        ("trend_d", "densification"),
+        ("trend_f", "fused_thickness"),
+        ("trend_h", "height_part"),
+    ] {
+        let shown = b.eval(&format!("document.getElementById('{id}').dataset.values"));
+        let shown: Vec<f64> = shown
+            .as_str()
+            .unwrap()
+            .split(',')
+            .map(|v| v.parse().unwrap())
+            .collect();
+        let want: Vec<f64> = rows
+            .iter()
+            .map(|r| {
+                let m = if metric == "height_part" {
+                    &r[metric]["mean"]
+                } else {
+                    &r[metric]["part"]["mean"]
+                };
+                m.as_f64().unwrap()
+            })
+            .collect();
+        assert_eq!(shown.len(), want.len(), "{id}");
+        for (s, w) in shown.iter().zip(&want) {
+            assert!(
+                (s - w).abs() < 1e-3,
+                "{id}: shown {shown:?}, stats {want:?}"
+            );
         }
-        let base = az;
-        let round: Vec<f64> = std::thread::scope(|sc| {
-            let hs: Vec<_> = (0..clients)
-                .map(|c| {
-                    sc.spawn(move || {
-                        (0..per_client)
-                            .map(|k| frame(base + c * per_client + k))
-                            .collect::<Vec<f64>>()
-                    })
-                })
-                .collect();
-            hs.into_iter().flat_map(|h| h.join().unwrap()).collect()
-        });
-        many.extend(round);
-        az += clients * per_client;
     }
-    println!(
-        "serve benchmark: {layers} layers, 512 x 384 frames, backend {backend}; {}",
-        s.line.trim()
+    assert_eq!(
+        b.eval("document.querySelectorAll('#trend_h polyline').length"),
+        2,
+        "the height trend has no nominal line"
     );
-    println!("1 client, {} frames: {}", single.len(), spread(&mut single));
-    println!(
-        "{clients} clients x {per_client} frames x {rounds} rounds: {}",
-        spread(&mut many)
+}
+
+/// `stereoct bench --serve` runs real clients against a real server and prints the table.
+#[test]
+fn the_serve_benchmark_prints_its_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = bin()
+        .args([
+            "bench",
+            "--serve",
+            "--layers",
+            "2",
+            "--runs",
+            "2",
+            "--clients",
+            "3",
+        ])
+        .args(["--frame-size", "64x48", "--backend", "cpu", "--dir"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
     );
-    println!(
-        "server peak RSS: {} MiB",
-        peak_rss_kb(s.child.id()).map_or("?".into(), |k| format!("{:.0}", k as f64 / 1024.0))
-    );
+    let row = |name: &str| -> Vec<f64> {
+        let line = text
+            .lines()
+            .find(|l| l.starts_with(name))
+            .unwrap_or_else(|| panic!("no row \"{name}\" in:\n{text}"));
+        line[name.len()..]
+            .split_whitespace()
+            .filter_map(|v| v.parse().ok())
+            .collect()
+    };
+    // Two rounds: 10 lone frames each, and 3 clients x 4 frames each.
+    for name in ["1 client, 20 frames", "3 clients x 8 frames"] {
+        let v = row(name);
+        assert_eq!(v.len(), 4, "{name}: {v:?}");
+        assert!(
+            v[0] > 0.0 && v.windows(2).all(|w| w[0] <= w[1]),
+            "{name}: {v:?}"
+        );
+    }
+    assert!(text.contains("64 x 48 frames"), "{text}");
+    assert!(row("server peak RSS")[0] > 1.0, "{text}");
 }

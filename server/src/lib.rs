@@ -7,6 +7,7 @@
 //! run on tokio's blocking pool. No request path or parameter ever names a file.
 
 mod api;
+pub mod bench;
 mod cache;
 mod follow;
 mod worker;

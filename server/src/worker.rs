@@ -128,6 +128,21 @@ struct Resident {
     key: VolumeKey,
     volume: Volume,
     prepared: Prepared,
+    /// What the scene was built from, less the camera and the image size.
+    scene_of: RenderSpec,
+}
+
+/// The parts of a spec a scene's transfer function and skipping structure depend on: all
+/// but the camera and the image size, which [`Scene::set_view`] changes in place.
+///
+/// [`Scene::set_view`]: stereoct_engine::render::scene::Scene::set_view
+fn scene_part(spec: &RenderSpec) -> RenderSpec {
+    RenderSpec {
+        camera: Default::default(),
+        view: None,
+        size: [0, 0],
+        ..spec.clone()
+    }
 }
 
 fn run(marcher: &Marcher, rx: &Receiver<Job>, latest: &Mutex<HashMap<String, u64>>) {
@@ -169,13 +184,22 @@ fn render_one(
     let r = match resident.take() {
         Some(mut r) if r.key == key => {
             let camera = render::camera_of(spec).map_err(refusal)?;
-            r.prepared.scene = render::scene_for(
-                &r.volume,
-                &r.prepared.packed,
-                r.prepared.quant,
-                spec,
-                camera,
-            );
+            let scene_of = scene_part(spec);
+            if scene_of == r.scene_of {
+                // A drag: only the camera moved (and the size, between drag and full frames).
+                r.prepared
+                    .scene
+                    .set_view(&camera, spec.size[0], spec.size[1]);
+            } else {
+                r.prepared.scene = render::scene_for(
+                    &r.volume,
+                    &r.prepared.packed,
+                    r.prepared.quant,
+                    spec,
+                    camera,
+                );
+                r.scene_of = scene_of;
+            }
             r
         }
         _ => {
@@ -185,6 +209,7 @@ fn render_one(
                 key,
                 volume,
                 prepared,
+                scene_of: scene_part(spec),
             }
         }
     };

@@ -325,6 +325,16 @@ impl RenderSpec {
         )?;
         in_range("camera.zoom (--zoom)", c.zoom, ZOOM_RANGE[0], ZOOM_RANGE[1])?;
         in_range("camera.fov_deg", c.fov_deg, 1.0, 170.0)?;
+        if let Some(t) = c.target_mm {
+            for (axis, v) in ["x", "y", "z"].iter().zip(t) {
+                in_range(
+                    &format!("camera.target_mm {axis} (--target-mm)"),
+                    v,
+                    -1e6,
+                    1e6,
+                )?;
+            }
+        }
         in_range(
             "z_exaggeration (--z-exaggeration)",
             self.z_exaggeration,
@@ -977,6 +987,48 @@ mod tests {
 
     use super::*;
 
+    /// A scene turned and resized in place is the scene built for that camera and size.
+    #[test]
+    fn set_view_equals_a_scene_built_for_the_view() {
+        let dims = [20usize, 16, 6];
+        let n = dims.iter().product::<usize>();
+        let volume = Volume {
+            dims,
+            voxel_mm: [0.24, 0.24, 0.06],
+            box_min_mm: [1.0, 2.0, 0.0],
+            values: (0..n)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) / 500.0)
+                .collect(),
+            geometry: (0..n).map(|i| u8::from(i % 7 == 0)).collect(),
+            first_layer: 1,
+            channel: "unfused".into(),
+        };
+        let spec = |size: [u32; 2]| RenderSpec {
+            size,
+            ..Preset::Enhanced.spec()
+        };
+        let a = CameraSpec {
+            azimuth_deg: 20.0,
+            ..CameraSpec::default()
+        };
+        let b = CameraSpec {
+            azimuth_deg: -75.0,
+            elevation_deg: 50.0,
+            zoom: 2.5,
+            target_mm: Some([3.0, 4.0, 0.2]),
+            ..CameraSpec::default()
+        };
+        let mut turned = prepare(&volume, &spec([64, 48]), a).scene;
+        turned.set_view(&b, 100, 80);
+        let built = prepare(&volume, &spec([100, 80]), b).scene;
+        assert_eq!(
+            bytemuck::bytes_of(&turned.params),
+            bytemuck::bytes_of(&built.params)
+        );
+        assert_eq!(turned.framing, built.framing);
+        assert_eq!(turned.cells, built.cells);
+    }
+
     fn usage_of(spec: &RenderSpec) -> String {
         match spec.validate() {
             Err(RenderError::Usage(m)) => m,
@@ -1001,6 +1053,10 @@ mod tests {
             (with(&|s| s.camera.zoom = f64::NAN), "--zoom"),
             (with(&|s| s.camera.zoom = 0.0), "--zoom"),
             (with(&|s| s.camera.zoom = 100.01), "--zoom"),
+            (
+                with(&|s| s.camera.target_mm = Some([0.0, f64::NAN, 0.0])),
+                "--target-mm",
+            ),
             (with(&|s| s.z_exaggeration = 1e30), "--z-exaggeration"),
             (with(&|s| s.z_exaggeration = f64::NAN), "--z-exaggeration"),
             (with(&|s| s.z_exaggeration = 0.0), "--z-exaggeration"),

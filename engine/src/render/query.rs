@@ -17,6 +17,8 @@ pub struct Overrides {
     pub azimuth_deg: Option<f64>,
     pub elevation_deg: Option<f64>,
     pub zoom: Option<f64>,
+    /// The world point (mm) the view centres on and orbits around.
+    pub target_mm: Option<[f64; 3]>,
     pub projection: Option<Projection>,
     pub layers: Option<[u32; 2]>,
     /// Half width of the hidden band around its centre (um); 0 shows everything.
@@ -34,7 +36,7 @@ pub struct Overrides {
 }
 
 /// The keys of a render query, in the order the viewer writes them.
-pub const QUERY_KEYS: [&str; 18] = [
+pub const QUERY_KEYS: [&str; 19] = [
     "preset",
     "channel",
     "size",
@@ -42,6 +44,7 @@ pub const QUERY_KEYS: [&str; 18] = [
     "azimuth",
     "elevation",
     "zoom",
+    "target_mm",
     "projection",
     "layers",
     "threshold_um",
@@ -98,6 +101,14 @@ pub fn parse_box(s: &str) -> Result<[f64; 4], String> {
         _ => Err(format!(
             "expected X0,X1,Y0,Y1 in mm with X0 < X1 and Y0 < Y1, got \"{s}\""
         )),
+    }
+}
+
+/// `X,Y,Z` in mm.
+pub fn parse_point(s: &str) -> Result<[f64; 3], String> {
+    match numbers(s).as_deref() {
+        Some([x, y, z]) => Ok([*x, *y, *z]),
+        _ => Err(format!("expected X,Y,Z in mm, got \"{s}\"")),
     }
 }
 
@@ -218,6 +229,7 @@ impl Overrides {
             "azimuth" => self.azimuth_deg = Some(parse_number(v)?),
             "elevation" => self.elevation_deg = Some(parse_number(v)?),
             "zoom" => self.zoom = Some(parse_number(v)?),
+            "target_mm" => self.target_mm = Some(parse_point(v)?),
             "projection" => self.projection = Some(parse_projection(v)?),
             "layers" => self.layers = Some(parse_layers(v)?),
             "threshold_um" => self.threshold_um = Some(parse_number(v)?),
@@ -249,6 +261,7 @@ impl Overrides {
             azimuth_deg,
             elevation_deg,
             zoom,
+            target_mm,
             projection,
             layers,
             threshold_um,
@@ -271,6 +284,7 @@ impl Overrides {
             azimuth_deg: azimuth_deg.or(under.azimuth_deg),
             elevation_deg: elevation_deg.or(under.elevation_deg),
             zoom: zoom.or(under.zoom),
+            target_mm: target_mm.or(under.target_mm),
             projection: projection.or(under.projection),
             layers: layers.or(under.layers),
             threshold_um: threshold_um.or(under.threshold_um),
@@ -298,6 +312,7 @@ impl Overrides {
             azimuth_deg,
             elevation_deg,
             zoom,
+            target_mm,
             projection,
             layers,
             threshold_um,
@@ -354,6 +369,9 @@ impl Overrides {
         });
         if let Some(z) = zoom {
             spec.camera.zoom = *z;
+        }
+        if let Some(t) = target_mm {
+            spec.camera.target_mm = Some(*t);
         }
         if let Some(p) = projection {
             spec.camera.projection = *p;
@@ -436,7 +454,8 @@ mod tests {
     fn a_query_sets_the_spec_it_names() {
         let o = Overrides::from_query(
             "preset=thickness&azimuth=-30.5&elevation=20&zoom=1.5&size=320x240&layers=2..5\
-             &range_um=-50%2C150&threshold_um=10&mode=mip&projection=perspective&clip=0,0,1,3",
+             &range_um=-50%2C150&threshold_um=10&mode=mip&projection=perspective&clip=0,0,1,3\
+             &target_mm=12.5,-3,0.25",
             &[],
         )
         .unwrap();
@@ -447,6 +466,7 @@ mod tests {
         assert_eq!(s.camera.elevation_deg, 20.0);
         assert_eq!(s.camera.zoom, 1.5);
         assert_eq!(s.camera.projection, Projection::Perspective);
+        assert_eq!(s.camera.target_mm, Some([12.5, -3.0, 0.25]));
         assert_eq!(s.size, [320, 240]);
         assert_eq!(s.layers, Some([2, 5]));
         assert_eq!(s.transfer.range_um, [-50.0, 150.0]);
@@ -471,6 +491,10 @@ mod tests {
         assert!(m.contains("expected a number"), "{m}");
         let m = usage_of(Overrides::from_query("zoom=1&zoom=2", &[]));
         assert!(m.contains("twice"), "{m}");
+        let m = usage_of(Overrides::from_query("target_mm=1,2", &[]));
+        assert!(m.starts_with("target_mm: expected X,Y,Z"), "{m}");
+        let o = Overrides::from_query("target_mm=1,2,3e7", &[]).unwrap();
+        assert!(matches!(o.spec(None), Err(RenderError::Usage(m)) if m.contains("target_mm z")));
         let m = usage_of(Overrides::from_query("preset=fancy", &[]));
         assert!(m.contains("unknown preset"), "{m}");
         // Values parse but the spec refuses them.

@@ -147,6 +147,9 @@ pub struct CameraSpec {
     pub zoom: f64,
     /// Vertical field of view of the perspective camera.
     pub fov_deg: f64,
+    /// World point (mm, z in real mm above the platform) the view centres on and orbits
+    /// around; None centres the volume. The framing scale stays the whole volume's.
+    pub target_mm: Option<[f64; 3]>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -165,6 +168,7 @@ impl Default for CameraSpec {
             elevation_deg: 35.0,
             zoom: 1.0,
             fov_deg: 30.0,
+            target_mm: None,
         })
     }
 }
@@ -185,6 +189,7 @@ impl CameraSpec {
             elevation_deg: el,
             zoom: 1.0,
             fov_deg: 30.0,
+            target_mm: None,
         })
     }
 }
@@ -214,6 +219,8 @@ pub struct Scene {
     /// the grid.
     pub cells: Vec<u32>,
     pub framing: Framing,
+    /// The vertical exaggeration the box was built with (a camera target's z follows it).
+    pub z_exaggeration: f64,
 }
 
 /// Inputs of [`Scene::build`] besides the volume.
@@ -250,6 +257,14 @@ impl Scene {
         count_bits(&self.cells)
     }
 
+    /// Another camera and image size over the same volume, transfer function and skipping
+    /// structure (a viewer's drag frames and the full frame after them).
+    pub fn set_view(&mut self, camera: &CameraSpec, width: u32, height: u32) {
+        self.params.image[0] = width;
+        self.params.image[1] = height;
+        self.set_camera(camera);
+    }
+
     /// Points the scene's camera elsewhere, keeping the volume, transfer function and
     /// skipping structure (turntables).
     pub fn set_camera(&mut self, camera: &CameraSpec) {
@@ -261,6 +276,7 @@ impl Scene {
             p.image[0],
             p.image[1],
             camera,
+            self.z_exaggeration,
         );
         [p.cam_origin, p.cam_right, p.cam_up, p.cam_forward] = rows;
         self.framing = framing;
@@ -289,7 +305,7 @@ impl Scene {
         // Each ray scales it by its fastest axis (see the marchers' `Ray::step`).
         let step = s.step_fraction.clamp(0.01, 0.5) as f32;
 
-        let (camera, framing) = camera_frame(bmin, bmax, s.width, s.height, &s.camera);
+        let (camera, framing) = camera_frame(bmin, bmax, s.width, s.height, &s.camera, k);
 
         let mut flags = 0;
         match s.skipping {
@@ -353,18 +369,20 @@ impl Scene {
             boxes,
             cells,
             framing,
+            z_exaggeration: k,
         }
     }
 }
 
 /// The camera rows of [`RayParams`] (origin, right, up, forward) and the framing that puts
-/// the box `bmin..bmax` in a `width x height` image.
+/// the box `bmin..bmax` (z exaggerated by `k`) in a `width x height` image.
 fn camera_frame(
     bmin: Vec3,
     bmax: Vec3,
     width: u32,
     height: u32,
     camera: &CameraSpec,
+    k: f64,
 ) -> ([[f32; 4]; 4], Framing) {
     // Camera basis.
     let (az, el) = (
@@ -385,6 +403,10 @@ fn camera_frame(
     let right = right.normalize_or_zero();
     let up = right.cross(forward).normalize_or_zero();
     let center = 0.5 * (bmin + bmax);
+    // The point that lands at CENTER_AT; the scale is fitted to the whole box either way.
+    let target = camera.target_mm.map_or(center, |t| {
+        Vec3::new(t[0] as f32, t[1] as f32, (t[2] * k) as f32)
+    });
     let corners: Vec<Vec3> = (0..8)
         .map(|c| {
             Vec3::new(
@@ -422,8 +444,10 @@ fn camera_frame(
             // Shift the view so the centre lands at CENTER_AT.
             let du = (0.5 - CENTER_AT[0]) * 2.0 * hw;
             let dv = (CENTER_AT[1] - 0.5) * 2.0 * hh;
-            let view_center = center + right * du as f32 + up * dv as f32;
-            origin = view_center - forward * (2.0 * radius + 1.0);
+            let view_center = target + right * du as f32 + up * dv as f32;
+            // Far enough back that every ray starts outside the box.
+            let back = 2.0 * radius + (target - center).length() + 1.0;
+            origin = view_center - forward * back;
             persp = 0.0;
         }
         Projection::Perspective => {
@@ -435,7 +459,7 @@ fn camera_frame(
             mm_per_px = 2.0 * (dist - 0.0) * tan_half / h;
             let du = (0.5 - CENTER_AT[0]) * 2.0 * tan_half * aspect * dist;
             let dv = (CENTER_AT[1] - 0.5) * 2.0 * tan_half * dist;
-            origin = center - forward * dist as f32 + right * du as f32 + up * dv as f32;
+            origin = target - forward * dist as f32 + right * du as f32 + up * dv as f32;
             persp = 1.0;
         }
     }
@@ -626,5 +650,66 @@ mod tests {
         assert_eq!(std::mem::offset_of!(GpuNode, first), 28);
         assert_eq!(std::mem::size_of::<GpuBox>(), 32);
         assert_eq!(std::mem::offset_of!(RayParams, misc), 12 * 16);
+    }
+
+    /// Where a scene point lands in the image (px, y down), as the marchers' rays see it.
+    fn project(rows: &[[f32; 4]; 4], p: Vec3, w: f32, h: f32) -> [f32; 2] {
+        let row = |r: [f32; 4]| Vec3::new(r[0], r[1], r[2]);
+        let (o, right, up, fwd) = (row(rows[0]), row(rows[1]), row(rows[2]), row(rows[3]));
+        let d = p - o;
+        let z = if rows[0][3] > 0.5 { d.dot(fwd) } else { 1.0 };
+        let (u, v) = (d.dot(right) / z / rows[1][3], d.dot(up) / z / rows[2][3]);
+        [(u + 1.0) / 2.0 * w, (1.0 - v) / 2.0 * h]
+    }
+
+    #[test]
+    fn a_camera_target_lands_where_the_centre_would_at_the_same_scale() {
+        let (bmin, bmax) = (Vec3::new(10.0, 20.0, 0.0), Vec3::new(110.0, 90.0, 12.0));
+        let (w, h) = (800u32, 600u32);
+        let want = [
+            CENTER_AT[0] as f32 * w as f32,
+            CENTER_AT[1] as f32 * h as f32,
+        ];
+        let k = 2.0;
+        for projection in [Projection::Orthographic, Projection::Perspective] {
+            let mut cam = CameraSpec {
+                projection,
+                azimuth_deg: -50.0,
+                elevation_deg: 30.0,
+                zoom: 3.0,
+                ..CameraSpec::default()
+            };
+            let (rows, plain) = camera_frame(bmin, bmax, w, h, &cam, k);
+            let at = project(&rows, 0.5 * (bmin + bmax), w as f32, h as f32);
+            assert!(
+                (at[0] - want[0]).abs() < 0.01 && (at[1] - want[1]).abs() < 0.01,
+                "{at:?}"
+            );
+
+            // A world point near a corner, 3 mm up: z is exaggerated like the box's.
+            cam.target_mm = Some([100.0, 30.0, 3.0]);
+            let (rows, framing) = camera_frame(bmin, bmax, w, h, &cam, k);
+            let t = Vec3::new(100.0, 30.0, 6.0);
+            let at = project(&rows, t, w as f32, h as f32);
+            assert!(
+                (at[0] - want[0]).abs() < 0.01 && (at[1] - want[1]).abs() < 0.01,
+                "{projection:?}: the target lands at {at:?}, not {want:?}"
+            );
+            assert!((framing.mm_per_px - plain.mm_per_px).abs() < 1e-9 * plain.mm_per_px);
+            // Every orthographic ray starts in front of the box (a perspective eye may
+            // sit inside it, as in a fly-through; its rays start at the eye).
+            if projection == Projection::Perspective {
+                continue;
+            }
+            let row = |r: [f32; 4]| Vec3::new(r[0], r[1], r[2]);
+            for c in 0..8 {
+                let corner = Vec3::new(
+                    if c & 1 == 0 { bmin.x } else { bmax.x },
+                    if c & 2 == 0 { bmin.y } else { bmax.y },
+                    if c & 4 == 0 { bmin.z } else { bmax.z },
+                );
+                assert!((corner - row(rows[0])).dot(row(rows[3])) > 0.0);
+            }
+        }
     }
 }
