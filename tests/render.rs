@@ -301,6 +301,9 @@ fn render_refuses_non_finite_and_absurd_numbers() {
         ("--z-exaggeration", "nan"),
         ("--threshold-um", "nan"),
         ("--threshold-um", "-5"),
+        ("--target-mm", "1,2"),
+        ("--target-mm", "1,nan,2"),
+        ("--target-mm", "1,2,1e9"),
     ] {
         let (c, _, e) = run(&[
             "render",
