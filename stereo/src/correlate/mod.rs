@@ -9,19 +9,20 @@
 //! neighbours (each point starts from its best-correlated solved neighbour), wave by wave so
 //! the waves run in parallel and the result does not depend on the thread count.
 
+mod spline;
+mod subset;
+
 use std::io::Write;
 
-use nalgebra::{Matrix3, Point2, SMatrix, SVector, Vector3};
+use nalgebra::{Matrix3, Point2, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use wide::f32x4;
 
+pub use self::spline::Spline;
+use self::subset::{Reference, Solved, Texture, Vec6, icgn, zncc};
 use crate::camera::StereoPair;
 use crate::error::{Result, StereoError};
 use crate::image::GrayImage;
-
-type Vec6 = SVector<f64, 6>;
-type Mat6 = SMatrix<f64, 6, 6>;
 
 /// What to correlate and when a match counts.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -158,463 +159,13 @@ pub struct Correlation {
     pub median_sigma_px: f64,
 }
 
-/// Cubic B-spline coefficients of an image (Unser's recursive prefilter, mirror boundary),
-/// so interpolation reproduces the pixels exactly and is smooth between them.
-#[derive(Debug, Clone)]
-pub struct Spline {
-    width: usize,
-    height: usize,
-    c: Vec<f32>,
-}
-
-fn prefilter_line(s: &mut [f64]) {
-    let n = s.len();
-    if n < 2 {
-        return;
-    }
-    let z = 3f64.sqrt() - 2.0;
-    for v in s.iter_mut() {
-        *v *= 6.0;
-    }
-    // Initial causal coefficient, truncated where z^k is below 1e-12.
-    let horizon = (((1e-12f64).ln() / z.abs().ln()).ceil() as usize).min(n);
-    let mut zn = z;
-    let mut sum = s[0];
-    for v in s.iter().take(horizon).skip(1) {
-        sum += zn * v;
-        zn *= z;
-    }
-    s[0] = sum;
-    for k in 1..n {
-        s[k] += z * s[k - 1];
-    }
-    s[n - 1] = (z / (z * z - 1.0)) * (z * s[n - 2] + s[n - 1]);
-    for k in (0..n - 1).rev() {
-        s[k] = z * (s[k + 1] - s[k]);
-    }
-}
-
-#[inline]
-fn weights(t: f64) -> [f64; 4] {
-    let t2 = t * t;
-    let t3 = t2 * t;
-    let u = 1.0 - t;
-    [
-        u * u * u / 6.0,
-        (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0,
-        (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0,
-        t3 / 6.0,
-    ]
-}
-
-/// [`weights`] of `t` as four f32 lanes, one Horner evaluation for all of them.
-#[inline]
-fn cubic_weights(t: f32) -> f32x4 {
-    const C0: f32x4 = f32x4::new([1.0 / 6.0, 4.0 / 6.0, 1.0 / 6.0, 0.0]);
-    const C1: f32x4 = f32x4::new([-0.5, 0.0, 0.5, 0.0]);
-    const C2: f32x4 = f32x4::new([0.5, -1.0, 0.5, 0.0]);
-    const C3: f32x4 = f32x4::new([-1.0 / 6.0, 0.5, -0.5, 1.0 / 6.0]);
-    let t = f32x4::splat(t);
-    C3.mul_add(t, C2).mul_add(t, C1).mul_add(t, C0)
-}
-
-#[inline]
-fn dweights(t: f64) -> [f64; 4] {
-    let u = 1.0 - t;
-    [
-        -u * u / 2.0,
-        (3.0 * t * t - 4.0 * t) / 2.0,
-        (-3.0 * t * t + 2.0 * t + 1.0) / 2.0,
-        t * t / 2.0,
-    ]
-}
-
-impl Spline {
-    pub fn new(img: &GrayImage) -> Spline {
-        let (w, h) = (img.width, img.height);
-        let mut rows: Vec<f32> = vec![0.0; w * h];
-        rows.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
-            let mut line: Vec<f64> = img.data[y * w..(y + 1) * w]
-                .iter()
-                .map(|&v| v as f64)
-                .collect();
-            prefilter_line(&mut line);
-            for (o, v) in out.iter_mut().zip(line) {
-                *o = v as f32;
-            }
-        });
-        // Columns: filter the transposed image row by row.
-        let mut cols: Vec<f32> = vec![0.0; w * h];
-        cols.par_chunks_mut(h).enumerate().for_each(|(x, out)| {
-            let mut line: Vec<f64> = (0..h).map(|y| rows[y * w + x] as f64).collect();
-            prefilter_line(&mut line);
-            for (o, v) in out.iter_mut().zip(line) {
-                *o = v as f32;
-            }
-        });
-        let mut c = rows;
-        c.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
-            for (x, o) in out.iter_mut().enumerate() {
-                *o = cols[x * h + y];
-            }
-        });
-        Spline {
-            width: w,
-            height: h,
-            c,
-        }
-    }
-
-    #[inline]
-    fn coef(&self, x: isize, y: isize) -> f64 {
-        // Mirrored at the border, as the prefilter assumes.
-        let mirror = |v: isize, n: usize| {
-            let n = n as isize;
-            let v = if v < 0 {
-                -v
-            } else if v >= n {
-                2 * (n - 1) - v
-            } else {
-                v
-            };
-            v.clamp(0, n - 1) as usize
-        };
-        let xi = mirror(x, self.width);
-        let yi = mirror(y, self.height);
-        self.c[yi * self.width + xi] as f64
-    }
-
-    /// Interpolated value at (x, y); `None` outside the image.
-    #[inline]
-    pub fn value(&self, x: f64, y: f64) -> Option<f64> {
-        if !(x >= 0.0 && y >= 0.0 && x <= (self.width - 1) as f64 && y <= (self.height - 1) as f64)
-        {
-            return None;
-        }
-        // x, y >= 0 here, so truncation is floor (and, unlike f64::floor without SSE4.1,
-        // no call into libm on this hot path).
-        let (xi, yi) = (x as usize, y as usize);
-        let (wx, wy) = (weights(x - xi as f64), weights(y - yi as f64));
-        let (ix, iy) = (xi as isize - 1, yi as isize - 1);
-        if ix >= 0 && iy >= 0 && ix + 3 < self.width as isize && iy + 3 < self.height as isize {
-            // Fast path: no clamping inside the image.
-            let (ix, iy) = (ix as usize, iy as usize);
-            let mut acc = 0.0;
-            for (j, wyj) in wy.iter().enumerate() {
-                let row = &self.c[(iy + j) * self.width + ix..(iy + j) * self.width + ix + 4];
-                acc += wyj
-                    * (wx[0] * row[0] as f64
-                        + wx[1] * row[1] as f64
-                        + wx[2] * row[2] as f64
-                        + wx[3] * row[3] as f64);
-            }
-            return Some(acc);
-        }
-        let mut acc = 0.0;
-        for (j, wyj) in wy.iter().enumerate() {
-            for (i, wxi) in wx.iter().enumerate() {
-                acc += wyj * wxi * self.coef(ix + i as isize, iy + j as isize);
-            }
-        }
-        Some(acc)
-    }
-
-    /// Whether every point of the segment from (x0, y0) to (x1, y1) has its 4 x 4
-    /// coefficient block inside the image (no mirroring needed).
-    #[inline]
-    fn block_inside(&self, x0: f64, y0: f64, x1: f64, y1: f64) -> bool {
-        let (w, h) = ((self.width - 3) as f64, (self.height - 3) as f64);
-        x0.min(x1) >= 1.0 && y0.min(y1) >= 1.0 && x0.max(x1) < w && y0.max(y1) < h
-    }
-
-    /// Values at `out.len()` points from (x, y) in steps of (sx, sy), every one of them
-    /// inside by [`Spline::block_inside`]. Four taps at a time in f32 lanes: the weights
-    /// are one polynomial evaluation for all four, and each coefficient row one load.
-    fn line_inside(&self, x: f64, y: f64, sx: f64, sy: f64, out: &mut [f64]) {
-        let w = self.width;
-        for (k, o) in out.iter_mut().enumerate() {
-            let (px, py) = (x + sx * k as f64, y + sy * k as f64);
-            let (xi, yi) = (px as usize, py as usize);
-            let wx = cubic_weights((px - xi as f64) as f32);
-            let wy = cubic_weights((py - yi as f64) as f32);
-            let wy = wy.to_array();
-            let base = (yi - 1) * w + xi - 1;
-            let mut acc = f32x4::ZERO;
-            for (j, wyj) in wy.iter().enumerate() {
-                let r = &self.c[base + j * w..][..4];
-                acc = f32x4::new([r[0], r[1], r[2], r[3]]).mul_add(f32x4::splat(*wyj), acc);
-            }
-            *o = (acc * wx).reduce_add() as f64;
-        }
-    }
-
-    /// Value and gradient at (x, y), clamped to the image.
-    pub fn value_grad(&self, x: f64, y: f64) -> (f64, f64, f64) {
-        let (fx, fy) = (x.floor(), y.floor());
-        let (wx, wy) = (weights(x - fx), weights(y - fy));
-        let (dx, dy) = (dweights(x - fx), dweights(y - fy));
-        let (ix, iy) = (fx as isize - 1, fy as isize - 1);
-        let (mut v, mut gx, mut gy) = (0.0, 0.0, 0.0);
-        for j in 0..4 {
-            for i in 0..4 {
-                let c = self.coef(ix + i as isize, iy + j as isize);
-                v += wy[j] * wx[i] * c;
-                gx += wy[j] * dx[i] * c;
-                gy += dy[j] * wx[i] * c;
-            }
-        }
-        (v, gx, gy)
-    }
-}
-
-/// The left subset of one control point, ready for IC-GN.
-struct Reference {
-    x0: f64,
-    y0: f64,
-    /// Half the subset side, px.
-    half: usize,
-    /// Offsets of the subset pixels from the control point.
-    offsets: Vec<(f64, f64)>,
-    /// Zero-mean grey levels.
-    f: Vec<f64>,
-    norm_f: f64,
-    /// Steepest-descent images, one row of 6 per pixel.
-    sd: Vec<Vec6>,
-    hessian_inv: Mat6,
-}
-
-impl Reference {
-    /// `grad` holds the left image's spline gradient at every pixel (see [`gradients`]).
-    fn new(
-        left: &GrayImage,
-        grad: &[[f32; 2]],
-        x0: usize,
-        y0: usize,
-        half: usize,
-        min_std: f64,
-    ) -> Option<Reference> {
-        let n = (2 * half + 1) * (2 * half + 1);
-        let mut offsets = Vec::with_capacity(n);
-        let mut f = Vec::with_capacity(n);
-        let mut sd = Vec::with_capacity(n);
-        let h = half as isize;
-        for dy in -h..=h {
-            for dx in -h..=h {
-                let (x, y) = ((x0 as isize + dx) as usize, (y0 as isize + dy) as usize);
-                let [gx, gy] = grad[y * left.width + x].map(f64::from);
-                let (dxf, dyf) = (dx as f64, dy as f64);
-                offsets.push((dxf, dyf));
-                f.push(left.at(x, y) as f64);
-                sd.push(Vec6::from([gx, gx * dxf, gx * dyf, gy, gy * dxf, gy * dyf]));
-            }
-        }
-        let mean = f.iter().sum::<f64>() / n as f64;
-        for v in f.iter_mut() {
-            *v -= mean;
-        }
-        let norm_f = f.iter().map(|v| v * v).sum::<f64>().sqrt();
-        if norm_f / (n as f64).sqrt() < min_std {
-            return None;
-        }
-        // The Gauss-Newton Hessian, upper triangle only (it is symmetric).
-        let mut upper = [0.0f64; 21];
-        for s in &sd {
-            let mut k = 0;
-            for a in 0..6 {
-                for b in a..6 {
-                    upper[k] += s[a] * s[b];
-                    k += 1;
-                }
-            }
-        }
-        let mut hess = Mat6::zeros();
-        let mut k = 0;
-        for a in 0..6 {
-            for b in a..6 {
-                hess[(a, b)] = upper[k];
-                hess[(b, a)] = upper[k];
-                k += 1;
-            }
-        }
-        let hessian_inv = hess.try_inverse()?;
-        Some(Reference {
-            x0: x0 as f64,
-            y0: y0 as f64,
-            half,
-            offsets,
-            f,
-            norm_f,
-            sd,
-            hessian_inv,
-        })
-    }
-}
-
-/// The spline gradient at every pixel, computed once: neighbouring subsets overlap by all
-/// but `step` px, so computing it per subset repeated the work dozens of times.
-fn gradients(img: &GrayImage, spline: &Spline) -> Vec<[f32; 2]> {
-    let mut out = vec![[0f32; 2]; img.width * img.height];
-    out.par_chunks_mut(img.width)
-        .enumerate()
-        .for_each(|(y, row)| {
-            for (x, o) in row.iter_mut().enumerate() {
-                let (_, gx, gy) = spline.value_grad(x as f64, y as f64);
-                *o = [gx as f32, gy as f32];
-            }
-        });
-    out
-}
-
-/// Shape parameters `(u, ux, uy, v, vx, vy)` as an affine matrix on subset offsets.
-fn warp(p: &Vec6) -> Matrix3<f64> {
-    Matrix3::new(
-        1.0 + p[1],
-        p[2],
-        p[0],
-        p[4],
-        1.0 + p[5],
-        p[3],
-        0.0,
-        0.0,
-        1.0,
-    )
-}
-
-fn params(w: &Matrix3<f64>) -> Vec6 {
-    Vec6::from([
-        w[(0, 2)],
-        w[(0, 0)] - 1.0,
-        w[(0, 1)],
-        w[(1, 2)],
-        w[(1, 0)],
-        w[(1, 1)] - 1.0,
-    ])
-}
-
-/// Samples the warped subset in the right image: zero-mean values and their norm.
-fn sample(r: &Reference, right: &Spline, p: &Vec6, stride: usize, g: &mut Vec<f64>) -> Option<f64> {
-    g.clear();
-    let w = warp(p);
-    let at = |dx: f64, dy: f64| {
-        (
-            r.x0 + w[(0, 0)] * dx + w[(0, 1)] * dy + w[(0, 2)],
-            r.y0 + w[(1, 0)] * dx + w[(1, 1)] * dy + w[(1, 2)],
-        )
-    };
-    let h = r.half as f64;
-    let corners = [at(-h, -h), at(h, -h), at(-h, h), at(h, h)];
-    let inside = right.block_inside(corners[0].0, corners[0].1, corners[3].0, corners[3].1)
-        && right.block_inside(corners[1].0, corners[1].1, corners[2].0, corners[2].1);
-    if stride == 1 && inside {
-        // Row by row: the warp is affine, so a subset row is a straight line of samples.
-        let side = 2 * r.half + 1;
-        g.resize(side * side, 0.0);
-        for (j, row) in g.chunks_exact_mut(side).enumerate() {
-            let (x, y) = at(-h, j as f64 - h);
-            right.line_inside(x, y, w[(0, 0)], w[(1, 0)], row);
-        }
-    } else {
-        for &(dx, dy) in r.offsets.iter().step_by(stride) {
-            let (x, y) = at(dx, dy);
-            g.push(right.value(x, y)?);
-        }
-    }
-    let mean = g.iter().sum::<f64>() / g.len() as f64;
-    let mut ss = 0.0;
-    for v in g.iter_mut() {
-        *v -= mean;
-        ss += *v * *v;
-    }
-    Some(ss.sqrt())
-}
-
-/// ZNCC of the warped subset, on every `stride`-th pixel.
-fn zncc(r: &Reference, right: &Spline, p: &Vec6, stride: usize, g: &mut Vec<f64>) -> Option<f64> {
-    let ng = sample(r, right, p, stride, g)?;
-    let (mut num, mut nf) = (0.0, 0.0);
-    for (fv, gv) in r.f.iter().step_by(stride).zip(g.iter()) {
-        num += fv * gv;
-        nf += fv * fv;
-    }
-    (ng > 0.0 && nf > 0.0).then(|| num / (nf.sqrt() * ng))
-}
-
-/// Result of one IC-GN solve.
-struct Solved {
-    p: Vec6,
-    zncc: f64,
-    sigma: f64,
-}
-
-fn icgn(r: &Reference, right: &Spline, p0: Vec6, prm: &CorrelateParams) -> Option<Solved> {
-    let mut w = warp(&p0);
-    let mut g = Vec::with_capacity(r.f.len());
-    let half = r.offsets.last().map_or(1.0, |o| o.0.abs().max(1.0));
-    // The last sample, taken at the parameters before the final (sub-convergence) update:
-    // its residual is the match's, to well within the convergence limit.
-    let mut last = None;
-    for _ in 0..prm.max_iterations {
-        let p = params(&w);
-        let ng = sample(r, right, &p, 1, &mut g)?;
-        if ng <= 0.0 {
-            return None;
-        }
-        let scale = r.norm_f / ng;
-        let mut b = Vec6::zeros();
-        for ((s, fv), gv) in r.sd.iter().zip(&r.f).zip(&g) {
-            b += s * (fv - scale * gv);
-        }
-        let dp = -(r.hessian_inv * b);
-        let dw = warp(&dp).try_inverse()?;
-        w *= dw;
-        // How far the update moves the subset's corners.
-        let moved = (dp[0].powi(2)
-            + dp[3].powi(2)
-            + ((dp[1].abs() + dp[2].abs()) * half).powi(2)
-            + ((dp[4].abs() + dp[5].abs()) * half).powi(2))
-        .sqrt();
-        if !moved.is_finite() {
-            return None;
-        }
-        if moved < prm.convergence_px {
-            last = Some(ng);
-            break;
-        }
-    }
-    let ng = last?;
-    let p = params(&w);
-    let scale = r.norm_f / ng;
-    let (mut num, mut sse) = (0.0, 0.0);
-    for (fv, gv) in r.f.iter().zip(&g) {
-        num += fv * gv;
-        let e = fv - scale * gv;
-        sse += e * e;
-    }
-    let zncc = num / (r.norm_f * ng);
-    // Position covariance: residual variance times the inverse Hessian (u and v block).
-    let dof = (r.f.len() as f64 - 6.0).max(1.0);
-    let var = sse / dof;
-    let (a, bb, d) = (
-        r.hessian_inv[(0, 0)] * var,
-        r.hessian_inv[(0, 3)] * var,
-        r.hessian_inv[(3, 3)] * var,
-    );
-    let lmax = (a + d) / 2.0 + (((a - d) / 2.0).powi(2) + bb * bb).sqrt();
-    Some(Solved {
-        p,
-        zncc,
-        sigma: lmax.max(0.0).sqrt(),
-    })
-}
-
 /// Everything one pair's matching needs, checked.
 struct Setup<'a> {
     pair: &'a StereoPair,
-    left: &'a GrayImage,
+    left: Texture<'a>,
     right: &'a GrayImage,
-    grad: Vec<[f32; 2]>,
     rspline: Spline,
-    back: Option<Back>,
+    back: Option<Back<'a>>,
     prm: CorrelateParams,
     xs: Vec<usize>,
     ys: Vec<usize>,
@@ -624,8 +175,8 @@ struct Setup<'a> {
 }
 
 /// What matching from the right image back to the left needs.
-struct Back {
-    grad: Vec<[f32; 2]>,
+struct Back<'a> {
+    right: Texture<'a>,
     lspline: Spline,
 }
 
@@ -640,8 +191,7 @@ fn consistent_back(s: &Setup, back: &Back, x: f64, y: f64, p: &Vec6, tol: f64) -
     if qi < half as f64 || ri < half as f64 || qi + half as f64 >= w || ri + half as f64 >= h {
         return false;
     }
-    let Some(rref) = Reference::new(s.right, &back.grad, qi as usize, ri as usize, half, 0.0)
-    else {
+    let Some(rref) = Reference::new(&back.right, qi as usize, ri as usize, half, 0.0) else {
         return false;
     };
     // Where the forward warp puts (qi, ri) in the left image, and its local inverse.
@@ -786,16 +336,16 @@ pub fn correlate_masked(
         ));
     }
     let (lspline, rspline) = rayon::join(|| Spline::new(left), || Spline::new(right));
-    let grad = gradients(left, &lspline);
+    let min_std = min_texture * image_std(left);
+    let left = Texture::new(left, &lspline);
     // The way back, only for the left-right check.
     let back = lr_check_px.map(|_| Back {
-        grad: gradients(right, &rspline),
+        right: Texture::new(right, &rspline),
         lspline,
     });
     let setup = Setup {
         pair,
         left,
-        grad,
         rspline,
         back,
         prm: *prm,
@@ -803,7 +353,7 @@ pub fn correlate_masked(
         xs,
         ys,
         selected,
-        min_std: min_texture * image_std(left),
+        min_std,
     };
     Ok(run(&setup))
 }
@@ -832,8 +382,7 @@ fn spread(ids: &[usize], want: usize) -> Vec<usize> {
 fn run(s: &Setup) -> Correlation {
     let (nx, ny) = (s.xs.len(), s.ys.len());
     let half = s.prm.subset_px / 2;
-    let reference =
-        |i: usize| Reference::new(s.left, &s.grad, s.xs[i % nx], s.ys[i / nx], half, s.min_std);
+    let reference = |i: usize| Reference::new(&s.left, s.xs[i % nx], s.ys[i / nx], half, s.min_std);
     // Seeds: an n x n spread over the lattice, searched along their epipolar lines.
     let k = s.prm.seeds_per_side.clamp(1, 16);
     let mut seed_ids: Vec<usize> = (0..k)
@@ -1125,7 +674,7 @@ pub fn write_vic3d_csv<W: Write>(out: &mut W, points: &[MatchPoint]) -> std::io:
 mod tests {
     use super::*;
 
-    fn test_image(w: usize, h: usize) -> GrayImage {
+    pub(super) fn test_image(w: usize, h: usize) -> GrayImage {
         let mut img = GrayImage::filled(w, h, 0.0);
         for y in 0..h {
             for x in 0..w {
@@ -1140,68 +689,6 @@ mod tests {
     }
 
     #[test]
-    fn spline_reproduces_pixels_and_is_smooth() {
-        let img = test_image(40, 30);
-        let sp = Spline::new(&img);
-        for &(x, y) in &[(0usize, 0usize), (5, 7), (20, 15), (39, 29)] {
-            let v = sp.value(x as f64, y as f64).expect("inside");
-            assert!(
-                (v - img.at(x, y) as f64).abs() < 1e-3,
-                "({x},{y}): {v} vs {}",
-                img.at(x, y)
-            );
-        }
-        // Between pixels of a smooth image the spline is close to the function itself.
-        let f = |x: f64, y: f64| {
-            100.0 + 50.0 * (0.37 * x).sin() * (0.23 * y).cos() + 20.0 * (0.11 * (x + 2.0 * y)).sin()
-        };
-        let v = sp.value(10.5, 12.25).expect("inside");
-        assert!(
-            (v - f(10.5, 12.25)).abs() < 0.05,
-            "{v} vs {}",
-            f(10.5, 12.25)
-        );
-        let (_, gx, gy) = sp.value_grad(10.5, 12.25);
-        let (ex, ey) = (
-            (f(10.501, 12.25) - f(10.499, 12.25)) / 0.002,
-            (f(10.5, 12.251) - f(10.5, 12.249)) / 0.002,
-        );
-        assert!(
-            (gx - ex).abs() < 0.1 && (gy - ey).abs() < 0.1,
-            "{gx},{gy} vs {ex},{ey}"
-        );
-        assert!(sp.value(-0.1, 3.0).is_none() && sp.value(3.0, 29.5).is_none());
-    }
-
-    #[test]
-    fn the_line_kernel_matches_the_reference_interpolation_up_to_the_border() {
-        let img = test_image(40, 30);
-        let sp = Spline::new(&img);
-        // Slanted lines with fractional steps, the last one ending at the inside limit.
-        for &(x, y, sx, sy, n) in &[
-            (1.0, 1.0, 1.0, 0.0, 30),
-            (2.3, 4.7, 0.93, 0.041, 25),
-            (5.5, 26.9, 1.07, -0.013, 30),
-            (3.0, 10.25, 1.0, 0.0, 33),
-        ] {
-            let end = (x + sx * (n - 1) as f64, y + sy * (n - 1) as f64);
-            assert!(sp.block_inside(x, y, end.0, end.1), "({x}, {y}) .. {end:?}");
-            let mut out = vec![0.0; n];
-            sp.line_inside(x, y, sx, sy, &mut out);
-            for (k, v) in out.iter().enumerate() {
-                let (px, py) = (x + sx * k as f64, y + sy * k as f64);
-                let want = sp.value(px, py).expect("inside");
-                assert!((v - want).abs() < 1e-3, "({px}, {py}): {v} vs {want}");
-            }
-        }
-        // One pixel short of the border on each side is outside the fast path.
-        assert!(!sp.block_inside(0.99, 5.0, 10.0, 5.0));
-        assert!(!sp.block_inside(5.0, 5.0, 37.0, 5.0));
-        assert!(!sp.block_inside(5.0, 5.0, 5.0, 27.0));
-        assert!(sp.block_inside(5.0, 5.0, 36.99, 26.99));
-    }
-
-    #[test]
     fn icgn_recovers_a_known_affine_warp() {
         // Right image = left image warped by a known affine map (sampled from the spline).
         let left = test_image(120, 100);
@@ -1209,7 +696,7 @@ mod tests {
         let truth = Vec6::from([3.3, 0.02, -0.015, -1.7, 0.01, 0.03]);
         // right(W(x)) = left(x)  =>  right(y) = left(W^-1(y)), about the control point.
         let (cx, cy) = (60.0, 50.0);
-        let winv = warp(&truth).try_inverse().expect("invertible");
+        let winv = subset::warp(&truth).try_inverse().expect("invertible");
         let mut right = GrayImage::filled(120, 100, 0.0);
         for y in 0..100 {
             for x in 0..120 {
@@ -1218,7 +705,8 @@ mod tests {
             }
         }
         let rsp = Spline::new(&right);
-        let r = Reference::new(&left, &gradients(&left, &lsp), 60, 50, 10, 1.0).expect("textured");
+        let ltex = Texture::new(&left, &lsp);
+        let r = Reference::new(&ltex, 60, 50, 10, 1.0).expect("textured");
         let prm = CorrelateParams::default();
         let sol =
             icgn(&r, &rsp, Vec6::from([3.0, 0.0, 0.0, -2.0, 0.0, 0.0]), &prm).expect("converges");
@@ -1249,9 +737,8 @@ mod tests {
         );
         let setup = Setup {
             pair: &pair,
-            left: &left,
+            left: Texture::new(&left, &lsp),
             right: &right,
-            grad: Vec::new(),
             back: None,
             rspline: rsp.clone(),
             prm: CorrelateParams {
@@ -1264,7 +751,7 @@ mod tests {
             min_std: 0.0,
         };
         let back = Back {
-            grad: gradients(&right, &rsp),
+            right: Texture::new(&right, &rsp),
             lspline: lsp.clone(),
         };
         assert!(consistent_back(&setup, &back, 60.0, 50.0, &sol.p, 0.05));
@@ -1275,8 +762,8 @@ mod tests {
 
         // A flat subset has no texture to match.
         let flat = GrayImage::filled(120, 100, 7.0);
-        let fg = gradients(&flat, &Spline::new(&flat));
-        assert!(Reference::new(&flat, &fg, 60, 50, 10, 0.1).is_none());
+        let ftex = Texture::new(&flat, &Spline::new(&flat));
+        assert!(Reference::new(&ftex, 60, 50, 10, 0.1).is_none());
     }
 
     #[test]

@@ -1,0 +1,319 @@
+//! Cubic B-spline interpolation of an image from prefiltered coefficients: values anywhere,
+//! gradients, and rows of samples along a line for the subset sampler.
+
+use rayon::prelude::*;
+use wide::{f32x4, i32x4};
+
+use crate::image::GrayImage;
+
+/// Cubic B-spline coefficients of an image (Unser's recursive prefilter, mirror boundary),
+/// so interpolation reproduces the pixels exactly and is smooth between them.
+#[derive(Debug, Clone)]
+pub struct Spline {
+    pub(super) width: usize,
+    pub(super) height: usize,
+    c: Vec<f32>,
+}
+
+fn prefilter_line(s: &mut [f64]) {
+    let n = s.len();
+    if n < 2 {
+        return;
+    }
+    let z = 3f64.sqrt() - 2.0;
+    for v in s.iter_mut() {
+        *v *= 6.0;
+    }
+    // Initial causal coefficient, truncated where z^k is below 1e-12.
+    let horizon = (((1e-12f64).ln() / z.abs().ln()).ceil() as usize).min(n);
+    let mut zn = z;
+    let mut sum = s[0];
+    for v in s.iter().take(horizon).skip(1) {
+        sum += zn * v;
+        zn *= z;
+    }
+    s[0] = sum;
+    for k in 1..n {
+        s[k] += z * s[k - 1];
+    }
+    s[n - 1] = (z / (z * z - 1.0)) * (z * s[n - 2] + s[n - 1]);
+    for k in (0..n - 1).rev() {
+        s[k] = z * (s[k + 1] - s[k]);
+    }
+}
+
+#[inline]
+fn weights(t: f64) -> [f64; 4] {
+    let t2 = t * t;
+    let t3 = t2 * t;
+    let u = 1.0 - t;
+    [
+        u * u * u / 6.0,
+        (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0,
+        (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0,
+        t3 / 6.0,
+    ]
+}
+
+/// [`weights`] of four values of `t` at once, one per lane: weight `i` of each.
+#[inline]
+fn cubic_weights(t: f32x4) -> [f32x4; 4] {
+    let c = |a: f32, b: f32, c: f32, d: f32| {
+        f32x4::splat(a)
+            .mul_add(t, f32x4::splat(b))
+            .mul_add(t, f32x4::splat(c))
+            .mul_add(t, f32x4::splat(d))
+    };
+    [
+        c(-1.0 / 6.0, 0.5, -0.5, 1.0 / 6.0),
+        c(0.5, -1.0, 0.0, 4.0 / 6.0),
+        c(-0.5, 0.5, 0.5, 1.0 / 6.0),
+        c(1.0 / 6.0, 0.0, 0.0, 0.0),
+    ]
+}
+
+#[inline]
+fn dweights(t: f64) -> [f64; 4] {
+    let u = 1.0 - t;
+    [
+        -u * u / 2.0,
+        (3.0 * t * t - 4.0 * t) / 2.0,
+        (-3.0 * t * t + 2.0 * t + 1.0) / 2.0,
+        t * t / 2.0,
+    ]
+}
+
+impl Spline {
+    pub fn new(img: &GrayImage) -> Spline {
+        let (w, h) = (img.width, img.height);
+        let mut rows: Vec<f32> = vec![0.0; w * h];
+        rows.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
+            let mut line: Vec<f64> = img.data[y * w..(y + 1) * w]
+                .iter()
+                .map(|&v| v as f64)
+                .collect();
+            prefilter_line(&mut line);
+            for (o, v) in out.iter_mut().zip(line) {
+                *o = v as f32;
+            }
+        });
+        // Columns: filter the transposed image row by row.
+        let mut cols: Vec<f32> = vec![0.0; w * h];
+        cols.par_chunks_mut(h).enumerate().for_each(|(x, out)| {
+            let mut line: Vec<f64> = (0..h).map(|y| rows[y * w + x] as f64).collect();
+            prefilter_line(&mut line);
+            for (o, v) in out.iter_mut().zip(line) {
+                *o = v as f32;
+            }
+        });
+        let mut c = rows;
+        c.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
+            for (x, o) in out.iter_mut().enumerate() {
+                *o = cols[x * h + y];
+            }
+        });
+        Spline {
+            width: w,
+            height: h,
+            c,
+        }
+    }
+
+    #[inline]
+    fn coef(&self, x: isize, y: isize) -> f64 {
+        // Mirrored at the border, as the prefilter assumes.
+        let mirror = |v: isize, n: usize| {
+            let n = n as isize;
+            let v = if v < 0 {
+                -v
+            } else if v >= n {
+                2 * (n - 1) - v
+            } else {
+                v
+            };
+            v.clamp(0, n - 1) as usize
+        };
+        let xi = mirror(x, self.width);
+        let yi = mirror(y, self.height);
+        self.c[yi * self.width + xi] as f64
+    }
+
+    /// Interpolated value at (x, y); `None` outside the image.
+    #[inline]
+    pub fn value(&self, x: f64, y: f64) -> Option<f64> {
+        if !(x >= 0.0 && y >= 0.0 && x <= (self.width - 1) as f64 && y <= (self.height - 1) as f64)
+        {
+            return None;
+        }
+        // x, y >= 0 here, so truncation is floor (and, unlike f64::floor without SSE4.1,
+        // no call into libm on this hot path).
+        let (xi, yi) = (x as usize, y as usize);
+        let (wx, wy) = (weights(x - xi as f64), weights(y - yi as f64));
+        let (ix, iy) = (xi as isize - 1, yi as isize - 1);
+        if ix >= 0 && iy >= 0 && ix + 3 < self.width as isize && iy + 3 < self.height as isize {
+            // Fast path: no clamping inside the image.
+            let (ix, iy) = (ix as usize, iy as usize);
+            let mut acc = 0.0;
+            for (j, wyj) in wy.iter().enumerate() {
+                let row = &self.c[(iy + j) * self.width + ix..(iy + j) * self.width + ix + 4];
+                acc += wyj
+                    * (wx[0] * row[0] as f64
+                        + wx[1] * row[1] as f64
+                        + wx[2] * row[2] as f64
+                        + wx[3] * row[3] as f64);
+            }
+            return Some(acc);
+        }
+        let mut acc = 0.0;
+        for (j, wyj) in wy.iter().enumerate() {
+            for (i, wxi) in wx.iter().enumerate() {
+                acc += wyj * wxi * self.coef(ix + i as isize, iy + j as isize);
+            }
+        }
+        Some(acc)
+    }
+
+    /// Whether every point of the segment from (x0, y0) to (x1, y1) has its 4 x 4
+    /// coefficient block inside the image (no mirroring needed).
+    #[inline]
+    pub(super) fn block_inside(&self, x0: f64, y0: f64, x1: f64, y1: f64) -> bool {
+        let (w, h) = ((self.width - 3) as f64, (self.height - 3) as f64);
+        x0.min(x1) >= 1.0 && y0.min(y1) >= 1.0 && x0.max(x1) < w && y0.max(y1) < h
+    }
+
+    /// Values at `out.len()` points from (x, y) in steps of (sx, sy), every one of them
+    /// inside by [`Spline::block_inside`]. Four samples at a time, one per f32 lane: the
+    /// weights are four polynomial evaluations for all of them, and the 4 x 4 coefficient
+    /// blocks are transposed into lanes row by row. Positions step in 32.32 fixed point, so
+    /// the k-th sample is where `x + k sx` is to 1e-7 px with no rounding drift.
+    pub(super) fn line_inside(&self, x: f64, y: f64, sx: f64, sy: f64, out: &mut [f32]) {
+        const ONE: f64 = (1u64 << 32) as f64;
+        const FRACTION: f32 = 1.0 / (1u32 << 24) as f32;
+        let Some(last) = out.len().checked_sub(1) else {
+            return;
+        };
+        let w = self.width;
+        let fixed = |v: f64| (v * ONE).round() as i64;
+        let (x, y, sx, sy) = (fixed(x), fixed(y), fixed(sx), fixed(sy));
+        for (c, chunk) in out.chunks_mut(4).enumerate() {
+            let mut base = [0usize; 4];
+            let (mut tx, mut ty) = ([0i32; 4], [0i32; 4]);
+            for (lane, ((b, fx), fy)) in base.iter_mut().zip(&mut tx).zip(&mut ty).enumerate() {
+                // Lanes past the end repeat the last sample, which is inside.
+                let k = (4 * c + lane).min(last) as i64;
+                let (px, py) = ((x + k * sx) as u64, (y + k * sy) as u64);
+                *b = ((py >> 32) as usize - 1) * w + (px >> 32) as usize - 1;
+                // The top 24 bits of the fraction: exact in an f32.
+                (*fx, *fy) = ((px as u32 >> 8) as i32, (py as u32 >> 8) as i32);
+            }
+            let wx = cubic_weights(i32x4::new(tx).round_float() * f32x4::splat(FRACTION));
+            let wy = cubic_weights(i32x4::new(ty).round_float() * f32x4::splat(FRACTION));
+            let mut acc = f32x4::ZERO;
+            for (j, wyj) in wy.iter().enumerate() {
+                let row = |b: usize| {
+                    let r = &self.c[b + j * w..b + j * w + 4];
+                    f32x4::new([r[0], r[1], r[2], r[3]])
+                };
+                // Column i of the four blocks' row j, one sample per lane.
+                let cols = f32x4::transpose(base.map(row));
+                let mut v = wx[0] * cols[0];
+                for i in 1..4 {
+                    v = wx[i].mul_add(cols[i], v);
+                }
+                acc = wyj.mul_add(v, acc);
+            }
+            for (o, v) in chunk.iter_mut().zip(acc.to_array()) {
+                *o = v;
+            }
+        }
+    }
+
+    /// Value and gradient at (x, y), clamped to the image.
+    pub fn value_grad(&self, x: f64, y: f64) -> (f64, f64, f64) {
+        let (fx, fy) = (x.floor(), y.floor());
+        let (wx, wy) = (weights(x - fx), weights(y - fy));
+        let (dx, dy) = (dweights(x - fx), dweights(y - fy));
+        let (ix, iy) = (fx as isize - 1, fy as isize - 1);
+        let (mut v, mut gx, mut gy) = (0.0, 0.0, 0.0);
+        for j in 0..4 {
+            for i in 0..4 {
+                let c = self.coef(ix + i as isize, iy + j as isize);
+                v += wy[j] * wx[i] * c;
+                gx += wy[j] * dx[i] * c;
+                gy += dy[j] * wx[i] * c;
+            }
+        }
+        (v, gx, gy)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::correlate::tests::test_image;
+
+    #[test]
+    fn spline_reproduces_pixels_and_is_smooth() {
+        let img = test_image(40, 30);
+        let sp = Spline::new(&img);
+        for &(x, y) in &[(0usize, 0usize), (5, 7), (20, 15), (39, 29)] {
+            let v = sp.value(x as f64, y as f64).expect("inside");
+            assert!(
+                (v - img.at(x, y) as f64).abs() < 1e-3,
+                "({x},{y}): {v} vs {}",
+                img.at(x, y)
+            );
+        }
+        // Between pixels of a smooth image the spline is close to the function itself.
+        let f = |x: f64, y: f64| {
+            100.0 + 50.0 * (0.37 * x).sin() * (0.23 * y).cos() + 20.0 * (0.11 * (x + 2.0 * y)).sin()
+        };
+        let v = sp.value(10.5, 12.25).expect("inside");
+        assert!(
+            (v - f(10.5, 12.25)).abs() < 0.05,
+            "{v} vs {}",
+            f(10.5, 12.25)
+        );
+        let (_, gx, gy) = sp.value_grad(10.5, 12.25);
+        let (ex, ey) = (
+            (f(10.501, 12.25) - f(10.499, 12.25)) / 0.002,
+            (f(10.5, 12.251) - f(10.5, 12.249)) / 0.002,
+        );
+        assert!(
+            (gx - ex).abs() < 0.1 && (gy - ey).abs() < 0.1,
+            "{gx},{gy} vs {ex},{ey}"
+        );
+        assert!(sp.value(-0.1, 3.0).is_none() && sp.value(3.0, 29.5).is_none());
+    }
+
+    #[test]
+    fn the_line_kernel_matches_the_reference_interpolation_up_to_the_border() {
+        let img = test_image(40, 30);
+        let sp = Spline::new(&img);
+        // Slanted lines with fractional steps, the last one ending at the inside limit.
+        for &(x, y, sx, sy, n) in &[
+            (1.0, 1.0, 1.0, 0.0, 30),
+            (2.3, 4.7, 0.93, 0.041, 25),
+            (5.5, 26.9, 1.07, -0.013, 30),
+            (3.0, 10.25, 1.0, 0.0, 33),
+        ] {
+            let end = (x + sx * (n - 1) as f64, y + sy * (n - 1) as f64);
+            assert!(sp.block_inside(x, y, end.0, end.1), "({x}, {y}) .. {end:?}");
+            let mut out = vec![0f32; n];
+            sp.line_inside(x, y, sx, sy, &mut out);
+            for (k, v) in out.iter().enumerate() {
+                let (px, py) = (x + sx * k as f64, y + sy * k as f64);
+                let want = sp.value(px, py).expect("inside");
+                assert!(
+                    (*v as f64 - want).abs() < 1e-3,
+                    "({px}, {py}): {v} vs {want}"
+                );
+            }
+        }
+        // One pixel short of the border on each side is outside the fast path.
+        assert!(!sp.block_inside(0.99, 5.0, 10.0, 5.0));
+        assert!(!sp.block_inside(5.0, 5.0, 37.0, 5.0));
+        assert!(!sp.block_inside(5.0, 5.0, 5.0, 27.0));
+        assert!(sp.block_inside(5.0, 5.0, 36.99, 26.99));
+    }
+}
