@@ -45,7 +45,7 @@ struct Box3 {
 }
 
 const STACK: u32 = 64u;
-const BRICK: vec3<u32> = vec3<u32>(4u, 4u, 4u);
+const BRICK: vec3<u32> = vec3<u32>(2u, 2u, 4u);
 const MAX_SAMPLES: u32 = 1048576u;
 const LUT_LEN: u32 = 1024u;
 const INTERVALS: u32 = 8u;
@@ -176,9 +176,10 @@ fn collect(r: Ray, t: f32, list: ptr<function, array<vec2<f32>, 8>>) -> u32 {
     return n;
 }
 
-fn occupied(c: vec3<u32>) -> bool {
+// The brick distance of `cells` at brick c (0: occupied; see Scene::cells).
+fn jump(c: vec3<u32>) -> u32 {
     let i = (c.z * p.grid.y + c.y) * p.grid.x + c.x;
-    return ((cells[i >> 5u] >> (i & 31u)) & 1u) != 0u;
+    return (cells[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu;
 }
 
 fn lut_index(q: u32) -> u32 {
@@ -268,8 +269,9 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
     var taken = 0u;
     if (SKIP == 2u) {
         // Samples stay on the brute-force grid t_enter + (k + jit) * step. One whose voxel
-        // lies in a clear brick is skipped along with the rest of the ray's path through
-        // that brick (which, up to rounding at its faces, reads only that brick's voxels).
+        // lies in a clear brick at distance d from the nearest occupied one is skipped along
+        // with the rest of the ray's path through the clear cube of bricks within d - 1 of
+        // it (which, up to rounding at its faces, reads only clear voxels).
         let idv = p.voxel.xyz * r.inv;
         var k = 0.0;
         var steps = 0u;
@@ -279,13 +281,16 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
             steps = steps + 1u;
             let ijk = voxel(r, tk);
             let b = ijk / BRICK;
-            if (occupied(b)) {
+            let d = jump(b);
+            if (d == 0u) {
                 sample(r, tk, ijk, &acc);
                 k = k + 1.0;
                 if (composite && acc.t < stop) { break; }
             } else {
-                let lo = vec3<f32>(b * BRICK);
-                let far = select(lo, lo + vec3<f32>(BRICK), r.dv >= vec3<f32>(0.0));
+                let dd = vec3<u32>(d);
+                let lo = vec3<f32>((b + 1u - min(dd, b + 1u)) * BRICK);
+                let hi = vec3<f32>((b + dd) * BRICK);
+                let far = select(lo, hi, r.dv >= vec3<f32>(0.0));
                 let te = (far - r.ov) * idv;
                 let t_out = min(min(te.x, te.y), te.z);
                 k = max(k + 1.0, ceil((t_out - t_enter) / step - jit));

@@ -334,6 +334,9 @@ fn skipping_matches_brute_force(m: &Marcher) {
                     let total: u32 = with.params.grid[..3].iter().product();
                     assert!(with.params.dims[3] & FLAG_GRID != 0);
                     assert!(on > 20 && on * 10 < total, "{on} of {total} bricks");
+                    // Clear bricks far from the blobs jump further than one brick.
+                    let far = with.cells.iter().flat_map(|w| w.to_le_bytes()).max();
+                    assert!(far > Some(2), "largest jump {far:?}");
                 }
             }
             let a = m.render(&with, &packed);
@@ -370,8 +373,8 @@ fn dense_volumes_march_brute_force() {
     let on = sparse.occupied_bricks();
     assert_eq!(
         on,
-        5 * 8 * 3,
-        "bricks of x >= 20 (4^3 bricks of a 40 x 30 x 12 grid)"
+        10 * 15 * 3,
+        "bricks of x >= 20 (2 x 2 x 4 bricks of a 40 x 30 x 12 grid)"
     );
 }
 
@@ -468,6 +471,15 @@ fn shaders_validate_with_naga() {
         stereoct_engine::render::gpu::RAYMARCH_WGSL,
         include_str!("../../shaders/raymarch.wgsl")
     );
+}
+
+/// The shader's brick size is the one the scene builds its distances for.
+#[test]
+fn shader_brick_matches_rust() {
+    let src = stereoct_engine::render::gpu::RAYMARCH_WGSL;
+    let [x, y, z] = stereoct_engine::render::scene::BRICK;
+    let want = format!("const BRICK: vec3<u32> = vec3<u32>({x}u, {y}u, {z}u);");
+    assert!(src.contains(&want), "the shader lacks {want}");
 }
 
 #[test]

@@ -183,10 +183,11 @@ fn voxel(p: &RayParams, r: &Ray, t: f32) -> [usize; 3] {
     })
 }
 
+/// The brick distance of [`Scene::cells`] at brick `b` (0: occupied).
 #[inline]
-fn occupied(p: &RayParams, cells: &[u32], b: [usize; 3]) -> bool {
+fn jump(p: &RayParams, cells: &[u32], b: [usize; 3]) -> u32 {
     let i = (b[2] * p.grid[1] as usize + b[1]) * p.grid[0] as usize + b[0];
-    (cells[i >> 5] >> (i & 31)) & 1 != 0
+    (cells[i >> 2] >> ((i & 3) * 8)) & 0xff
 }
 
 #[inline]
@@ -281,8 +282,9 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
     let mut taken = 0u32;
     if p.dims[3] & FLAG_GRID != 0 {
         // Samples stay on the brute-force grid t_enter + (k + jit) * step. One whose voxel
-        // lies in a clear brick is skipped along with the rest of the ray's path through
-        // that brick (which, up to rounding at its faces, reads only that brick's voxels).
+        // lies in a clear brick at distance d from the nearest occupied one is skipped along
+        // with the rest of the ray's path through the clear cube of bricks within d - 1 of
+        // it (which, up to rounding at its faces, reads only clear voxels).
         let idv = [
             p.voxel[0] * r.inv[0],
             p.voxel[1] * r.inv[1],
@@ -298,7 +300,8 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
             steps += 1;
             let ijk = voxel(p, &r, tk);
             let b = [ijk[0] / BRICK[0], ijk[1] / BRICK[1], ijk[2] / BRICK[2]];
-            if occupied(p, &scene.cells, b) {
+            let d = jump(p, &scene.cells, b);
+            if d == 0 {
                 sample(p, vol, &scene.lut, &r, tk, ijk, &mut acc);
                 k += 1.0;
                 if composite && acc.t < stop {
@@ -307,13 +310,12 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
             } else {
                 let mut t_out = f32::INFINITY;
                 for c in 0..3 {
-                    let lo = (b[c] * BRICK[c]) as f32;
                     let far = if r.dv[c] >= 0.0 {
-                        lo + BRICK[c] as f32
+                        (b[c] + d as usize) * BRICK[c]
                     } else {
-                        lo
+                        (b[c] + 1).saturating_sub(d as usize) * BRICK[c]
                     };
-                    t_out = t_out.min((far - r.ov[c]) * idv[c]);
+                    t_out = t_out.min((far as f32 - r.ov[c]) * idv[c]);
                 }
                 k = (k + 1.0).max(((t_out - t_enter) / step - jit).ceil());
             }

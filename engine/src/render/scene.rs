@@ -14,10 +14,12 @@ use crate::render::tf::{LUT_LEN, Mode, lut_index};
 use crate::render::volume::{NO_DATA, Packed};
 
 /// Bricks of the skipping grid, in voxels (x, y, z); keep in sync with `BRICK` in the
-/// shader. 0.96 x 0.96 x 0.24 mm at 240 x 240 x 60 um voxels: on the sample build small
-/// bricks clip the march to the visible voxels more tightly than they cost in extra jumps
-/// (enhanced preset on lavapipe: 8^3 bricks ~145 ms a frame, 4^3 ~105 ms).
-pub const BRICK: [usize; 3] = [4, 4, 4];
+/// shader. 0.48 x 0.48 x 0.24 mm at 240 x 240 x 60 um voxels. With distance jumps, small
+/// bricks clip the march to the visible voxels more tightly than they cost in extra jumps:
+/// the enhanced iso view of the 100-layer sample at 1024 x 768 takes 3.70 M steps (samples
+/// and jumps) with these, 4.05 M with 2^3, 4.76 M with 4^3, 4.85 M with 4 x 4 x 8 and 3.80 M
+/// with single voxels.
+pub const BRICK: [usize; 3] = [2, 2, 4];
 /// Bricks merged into the BVH's boxes: about 2 x 2 x 0.5 mm.
 pub const BVH_BRICK: [usize; 3] = [8, 8, 8];
 /// Above this fraction of occupied bricks the grid skips too little to pay for its checks,
@@ -209,10 +211,14 @@ pub struct Scene {
     pub lut: Vec<[f32; 4]>,
     pub nodes: Vec<GpuNode>,
     pub boxes: Vec<GpuBox>,
-    /// One bit per [`BRICK`] (x fastest), set where the brick holds a voxel the transfer
-    /// function (or the geometry overlay) can make visible. Empty unless the scene skips on
-    /// the grid.
+    /// One byte per [`BRICK`] (x fastest, four to a u32, low byte first): 0 where the brick
+    /// holds a voxel the transfer function (or the geometry overlay) can make visible, else
+    /// the chessboard distance in bricks to the nearest such brick (see [`brick_distances`]),
+    /// so a ray in a clear brick leaves the whole clear cube around it in one jump. Empty
+    /// unless the scene skips on the grid.
     pub cells: Vec<u32>,
+    /// Bricks of [`Scene::cells`] that are occupied.
+    pub occupied: u32,
     pub framing: Framing,
 }
 
@@ -239,15 +245,10 @@ fn v3(a: Vec3) -> [f32; 4] {
     [a.x, a.y, a.z, 0.0]
 }
 
-/// Set bits of an occupancy bitset.
-fn count_bits(words: &[u32]) -> u32 {
-    words.iter().map(|w| w.count_ones()).sum()
-}
-
 impl Scene {
     /// Bricks of the skipping grid marked occupied (0 when the scene does not skip on it).
     pub fn occupied_bricks(&self) -> u32 {
-        count_bits(&self.cells)
+        self.occupied
     }
 
     /// Points the scene's camera elsewhere, keeping the volume, transfer function and
@@ -320,15 +321,16 @@ impl Scene {
             nz.div_ceil(BRICK[2]) as u32,
             0,
         ];
-        let mut cells = if s.skipping == Skipping::Grid {
+        let (mut cells, mut occupied) = if s.skipping == Skipping::Grid {
             occupied_cells(packed, &lut, s.geometry.is_some())
         } else {
-            Vec::new()
+            (Vec::new(), 0)
         };
         let total = (grid[0] * grid[1] * grid[2]) as f64;
-        if !cells.is_empty() && count_bits(&cells) as f64 > DENSE_GRID * total {
+        if !cells.is_empty() && occupied as f64 > DENSE_GRID * total {
             flags &= !FLAG_GRID;
             cells.clear();
+            occupied = 0;
         }
         let params = RayParams {
             cam_origin: camera[0],
@@ -352,6 +354,7 @@ impl Scene {
             nodes,
             boxes,
             cells,
+            occupied,
             framing,
         }
     }
@@ -472,8 +475,8 @@ fn visible_voxels(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> impl Fn(
     }
 }
 
-/// The occupancy bits of [`Scene::cells`].
-pub fn occupied_cells(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> Vec<u32> {
+/// Whether each brick of the skipping grid holds a voxel that can be visible, x fastest.
+fn occupied_bricks_of(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> Vec<bool> {
     let [nx, ny, nz] = packed.dims;
     let (bx, by, bz) = (
         nx.div_ceil(BRICK[0]),
@@ -481,16 +484,15 @@ pub fn occupied_cells(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> Vec<
         nz.div_ceil(BRICK[2]),
     );
     let vis = visible_voxels(packed, lut, geometry);
-    // Each slab of brick layers is scanned on its own thread; the bits are packed after,
-    // since a word of them can span two slabs.
-    let slabs: Vec<Vec<bool>> = (0..bz)
-        .into_par_iter()
-        .map(|kb| {
-            let mut seen = vec![false; bx * by];
+    // Each slab of brick layers is scanned on its own thread.
+    let mut seen = vec![false; bx * by * bz];
+    seen.par_chunks_mut(bx * by)
+        .enumerate()
+        .for_each(|(kb, slab)| {
             for k in kb * BRICK[2]..((kb + 1) * BRICK[2]).min(nz) {
                 for j in 0..ny {
                     let row = (k * ny + j) * nx;
-                    let cells = &mut seen[(j / BRICK[1]) * bx..][..bx];
+                    let cells = &mut slab[(j / BRICK[1]) * bx..][..bx];
                     for i in 0..nx {
                         if !cells[i / BRICK[0]] && vis(row + i) {
                             cells[i / BRICK[0]] = true;
@@ -498,14 +500,95 @@ pub fn occupied_cells(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> Vec<
                     }
                 }
             }
-            seen
+        });
+    seen
+}
+
+/// The largest jump [`Scene::cells`] stores (bricks).
+pub const MAX_JUMP: u8 = 255;
+
+/// Chessboard distance (in bricks, at most [`MAX_JUMP`]) from each brick of a `dims` grid
+/// (x fastest) to the nearest occupied one; 0 for an occupied brick. The metric separates:
+/// the distance along x first, then for y and z in turn
+/// `d(p) = min over q on p's line of max(|p - q|, d_before(q))`, each line on its own thread.
+pub fn brick_distances(occupied: &[bool], dims: [usize; 3]) -> Vec<u8> {
+    let [bx, by, bz] = dims;
+    let mut d = vec![MAX_JUMP; occupied.len()];
+    // Along x: two sweeps over each row.
+    d.par_chunks_mut(bx.max(1))
+        .zip(occupied.par_chunks(bx.max(1)))
+        .for_each(|(row, occ)| {
+            let mut run = MAX_JUMP;
+            for (v, &o) in row.iter_mut().zip(occ) {
+                run = if o { 0 } else { run.saturating_add(1) };
+                *v = run;
+            }
+            let mut run = MAX_JUMP;
+            for (v, &o) in row.iter_mut().zip(occ).rev() {
+                run = if o { 0 } else { run.saturating_add(1) };
+                *v = (*v).min(run);
+            }
+        });
+    // Along y, then z: lines of `n` bricks `stride` apart.
+    for (n, stride) in [(by, bx), (bz, bx * by)] {
+        let before = d.clone();
+        let lines = d.len() / n.max(1);
+        let line_start = |l: usize| (l / stride) * stride * n + l % stride;
+        let out: Vec<(usize, Vec<u8>)> = (0..lines)
+            .into_par_iter()
+            .map(|l| {
+                let s0 = line_start(l);
+                let g: Vec<u8> = (0..n).map(|m| before[s0 + m * stride]).collect();
+                let best = (0..n)
+                    .map(|m| {
+                        let mut best = g[m];
+                        // Points r away can only win while r < best.
+                        let mut r = 1;
+                        while r < best as usize {
+                            for q in [m.checked_sub(r), Some(m + r).filter(|&q| q < n)]
+                                .into_iter()
+                                .flatten()
+                            {
+                                best = best.min(g[q].max(r as u8));
+                            }
+                            r += 1;
+                        }
+                        best
+                    })
+                    .collect();
+                (s0, best)
+            })
+            .collect();
+        for (s0, best) in out {
+            for (m, v) in best.into_iter().enumerate() {
+                d[s0 + m * stride] = v;
+            }
+        }
+    }
+    d
+}
+
+/// [`Scene::cells`]: the brick distances of the visible voxels, four to a u32 (low byte
+/// first), and how many bricks are occupied.
+pub fn occupied_cells(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> (Vec<u32>, u32) {
+    let [nx, ny, nz] = packed.dims;
+    let dims = [
+        nx.div_ceil(BRICK[0]),
+        ny.div_ceil(BRICK[1]),
+        nz.div_ceil(BRICK[2]),
+    ];
+    let occupied = occupied_bricks_of(packed, lut, geometry);
+    let on = occupied.iter().filter(|&&o| o).count() as u32;
+    let d = brick_distances(&occupied, dims);
+    let words = d
+        .chunks(4)
+        .map(|q| {
+            q.iter()
+                .enumerate()
+                .fold(0u32, |w, (k, &v)| w | u32::from(v) << (8 * k))
         })
         .collect();
-    let mut bits = vec![0u32; (bx * by * bz).div_ceil(32)];
-    for (c, _) in slabs.iter().flatten().enumerate().filter(|(_, v)| **v) {
-        bits[c >> 5] |= 1 << (c & 31);
-    }
-    bits
+    (words, on)
 }
 
 /// Bricks the transfer function can make visible, merged into runs along x, and a BVH over
@@ -626,5 +709,47 @@ mod tests {
         assert_eq!(std::mem::offset_of!(GpuNode, first), 28);
         assert_eq!(std::mem::size_of::<GpuBox>(), 32);
         assert_eq!(std::mem::offset_of!(RayParams, misc), 12 * 16);
+    }
+
+    /// The two-pass transform against the definition (the nearest occupied brick by brute
+    /// force) on a sparse pseudo-random grid, an empty one and a single occupied corner.
+    #[test]
+    fn brick_distances_are_chessboard_distances() {
+        let dims = [13, 9, 7];
+        let n = dims[0] * dims[1] * dims[2];
+        let coords = |c: usize| {
+            [
+                (c % dims[0]) as i64,
+                ((c / dims[0]) % dims[1]) as i64,
+                (c / (dims[0] * dims[1])) as i64,
+            ]
+        };
+        let brute = |occ: &[bool], c: usize| {
+            let a = coords(c);
+            (0..n)
+                .filter(|&o| occ[o])
+                .map(|o| {
+                    let b = coords(o);
+                    (0..3).map(|k| (a[k] - b[k]).abs()).max().unwrap_or(0)
+                })
+                .min()
+                .map_or(MAX_JUMP, |d| d.min(MAX_JUMP as i64) as u8)
+        };
+        let sparse: Vec<bool> = (0..n as u32)
+            .map(|c| c.wrapping_mul(2_654_435_761) % 97 < 3)
+            .collect();
+        let mut corner = vec![false; n];
+        corner[n - 1] = true;
+        for occ in [sparse, vec![false; n], corner] {
+            let d = brick_distances(&occ, dims);
+            assert_eq!(d.len(), n);
+            for (c, &got) in d.iter().enumerate() {
+                assert_eq!(got, brute(&occ, c), "brick {:?}", coords(c));
+            }
+        }
+        // The corner's far end is 12 bricks away along x: jumps are more than one brick.
+        let mut corner = vec![false; n];
+        corner[n - 1] = true;
+        assert_eq!(brick_distances(&corner, dims)[0], 12);
     }
 }
