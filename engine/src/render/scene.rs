@@ -504,8 +504,9 @@ fn occupied_bricks_of(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> Vec<
     seen
 }
 
-/// The largest jump [`Scene::cells`] stores (bricks).
-pub const MAX_JUMP: u8 = 255;
+/// The largest jump [`Scene::cells`] stores (bricks): further jumps would save a few steps
+/// of rays through large empty regions and cost the transform more than they save.
+pub const MAX_JUMP: u8 = 8;
 
 /// Chessboard distance (in bricks, at most [`MAX_JUMP`]) from each brick of a `dims` grid
 /// (x fastest) to the nearest occupied one; 0 for an occupied brick. The metric separates:
@@ -520,12 +521,12 @@ pub fn brick_distances(occupied: &[bool], dims: [usize; 3]) -> Vec<u8> {
         .for_each(|(row, occ)| {
             let mut run = MAX_JUMP;
             for (v, &o) in row.iter_mut().zip(occ) {
-                run = if o { 0 } else { run.saturating_add(1) };
+                run = if o { 0 } else { (run + 1).min(MAX_JUMP) };
                 *v = run;
             }
             let mut run = MAX_JUMP;
             for (v, &o) in row.iter_mut().zip(occ).rev() {
-                run = if o { 0 } else { run.saturating_add(1) };
+                run = if o { 0 } else { (run + 1).min(MAX_JUMP) };
                 *v = (*v).min(run);
             }
         });
@@ -542,14 +543,16 @@ pub fn brick_distances(occupied: &[bool], dims: [usize; 3]) -> Vec<u8> {
                 let best = (0..n)
                     .map(|m| {
                         let mut best = g[m];
-                        // Points r away can only win while r < best.
+                        // Points r away can only win while r < best, and the line ends
+                        // r_end away on its longer side.
+                        let r_end = (m + 1).max(n - m);
                         let mut r = 1;
-                        while r < best as usize {
-                            for q in [m.checked_sub(r), Some(m + r).filter(|&q| q < n)]
-                                .into_iter()
-                                .flatten()
-                            {
-                                best = best.min(g[q].max(r as u8));
+                        while r < (best as usize).min(r_end) {
+                            if r <= m {
+                                best = best.min(g[m - r].max(r as u8));
+                            }
+                            if m + r < n {
+                                best = best.min(g[m + r].max(r as u8));
                             }
                             r += 1;
                         }
@@ -740,16 +743,17 @@ mod tests {
             .collect();
         let mut corner = vec![false; n];
         corner[n - 1] = true;
-        for occ in [sparse, vec![false; n], corner] {
+        for occ in [sparse, vec![false; n], corner.clone()] {
             let d = brick_distances(&occ, dims);
             assert_eq!(d.len(), n);
             for (c, &got) in d.iter().enumerate() {
                 assert_eq!(got, brute(&occ, c), "brick {:?}", coords(c));
             }
         }
-        // The corner's far end is 12 bricks away along x: jumps are more than one brick.
-        let mut corner = vec![false; n];
-        corner[n - 1] = true;
-        assert_eq!(brick_distances(&corner, dims)[0], 12);
+        // The corner's far end is 12 bricks away along x, beyond the cap; 5 bricks from
+        // it along x is 5.
+        let d = brick_distances(&corner, dims);
+        assert_eq!(d[0], MAX_JUMP);
+        assert_eq!(d[n - 1 - 5], 5);
     }
 }
