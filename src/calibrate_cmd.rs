@@ -32,6 +32,9 @@ pub struct CalibrateArgs {
     /// Z = 0 on the platform's plane, X along the first pose's target X laid onto it
     #[arg(long, value_name = "NAME_0.tif")]
     platform: Option<PathBuf>,
+    /// Hold the radial k3 at 0 (a narrow field cannot measure it)
+    #[arg(long)]
+    fix_k3: bool,
     /// Print the report as JSON
     #[arg(long)]
     json: bool,
@@ -199,14 +202,14 @@ struct Report<'a> {
 }
 
 #[derive(serde::Serialize)]
-struct Skipped {
-    image: PathBuf,
-    reason: String,
+pub struct Skipped {
+    pub image: PathBuf,
+    pub reason: String,
 }
 
 /// Writes `text` beside `out` and renames it into place, so a failure leaves no partial
 /// calibration.
-fn write_atomically(out: &Path, text: &str) -> anyhow::Result<()> {
+pub(crate) fn write_atomically(out: &Path, text: &str) -> anyhow::Result<()> {
     use std::io::Write;
     let dir = out
         .parent()
@@ -222,25 +225,37 @@ fn write_atomically(out: &Path, text: &str) -> anyhow::Result<()> {
     Ok(())
 }
 
-pub fn run_calibrate(a: &CalibrateArgs) -> CmdResult {
-    let format = out_format(&a.out)?;
-    let spec = TargetSpec::read(&a.target)?;
-    let platform = a.platform.as_deref().map(platform_pair).transpose()?;
-    let mut pairs = image_pairs(&a.images_dir)?;
-    // The platform's pair may sit among the target images; it shows no target.
-    if let Some((l, _)) = &platform {
+/// A calibration from a directory of target images, and what was left out.
+pub struct Calibrated {
+    pub cal: Calibration,
+    /// Stereo pairs found.
+    pub pairs: usize,
+    /// Images where the target was not found (also reported on stderr).
+    pub skipped: Vec<Skipped>,
+}
+
+/// Finds the target `spec` in every `NAME_0.tif` / `NAME_1.tif` pair of `dir` (but
+/// `exclude`, the left image of a pair that shows no target) and calibrates the pair.
+pub fn calibrate_dir(
+    dir: &Path,
+    spec: &TargetSpec,
+    exclude: Option<&Path>,
+    opts: &CalibrateOptions,
+) -> Result<Calibrated, Failure> {
+    let mut pairs = image_pairs(dir)?;
+    if let Some(l) = exclude {
         let same = |p: &Path| p.canonicalize().ok() == l.canonicalize().ok();
         pairs.retain(|(_, left, _)| !same(left));
     }
     if pairs.is_empty() {
         return Err(Failure::Runtime(anyhow!(
             "{}: no stereo image pairs of the target",
-            a.images_dir.display()
+            dir.display()
         )));
     }
     let detected: Vec<(Detected, [u32; 2])> = pairs
         .par_iter()
-        .map(|p| detect_pair(&spec, p))
+        .map(|p| detect_pair(spec, p))
         .collect::<anyhow::Result<_>>()?;
     let size = detected[0].1;
     if let Some((i, (_, s))) = detected.iter().enumerate().find(|(_, d)| d.1 != size) {
@@ -266,17 +281,51 @@ pub fn run_calibrate(a: &CalibrateArgs) -> CmdResult {
         eprintln!("skipped {}: {}", s.image.display(), s.reason);
     }
     let views: Vec<ViewFeatures> = detected.into_iter().map(|(d, _)| d.view).collect();
-    let opts = CalibrateOptions {
-        fix_tangential: format == OutFormat::Vic3dXml,
-    };
-    let mut cal = calibrate(&views, size, &opts).map_err(|e| {
+    let cal = calibrate(&views, size, opts).map_err(|e| {
         Failure::Runtime(anyhow!(
             "{}: {e} ({} of {} images skipped: see above)",
-            a.images_dir.display(),
+            dir.display(),
             skipped.len(),
             2 * pairs.len()
         ))
     })?;
+    Ok(Calibrated {
+        cal,
+        pairs: pairs.len(),
+        skipped,
+    })
+}
+
+/// The pointwise z uncertainty `calibrate` predicts for `cal` (its working distance,
+/// baseline, mean focal length and reprojection error; the default interpolation error).
+pub fn predicted_z_error_um(cal: &Calibration) -> f64 {
+    let [l, r] = &cal.pair.cameras;
+    let focal = [l, r].map(|c| (c.intrinsics.fx + c.intrinsics.fy) / 2.0);
+    StereoSetup {
+        working_distance_mm: cal.working_distance_mm,
+        baseline_mm: cal.pair.baseline_mm(),
+        focal_length_px: (focal[0] + focal[1]) / 2.0,
+        reprojection_error_px: cal.rms_px,
+        interpolation_error_px: DEFAULT_INTERPOLATION_ERROR_PX,
+    }
+    .z_error_um()
+}
+
+pub fn run_calibrate(a: &CalibrateArgs) -> CmdResult {
+    let format = out_format(&a.out)?;
+    let spec = TargetSpec::read(&a.target)?;
+    let platform = a.platform.as_deref().map(platform_pair).transpose()?;
+    let opts = CalibrateOptions {
+        fix_tangential: format == OutFormat::Vic3dXml,
+        fix_k3: a.fix_k3,
+    };
+    // The platform's pair may sit among the target images; it shows no target.
+    let exclude = platform.as_ref().map(|(l, _)| l.as_path());
+    let Calibrated {
+        mut cal,
+        pairs,
+        skipped,
+    } = calibrate_dir(&a.images_dir, &spec, exclude, &opts)?;
     let levelled = match &platform {
         Some((l, r)) => {
             let (pair, fit) = platform_levelling(&cal, l, r)?;
@@ -290,7 +339,7 @@ pub fn run_calibrate(a: &CalibrateArgs) -> CmdResult {
         OutFormat::Vic3dXml => to_vic3d_xml(&cal.pair)?,
     };
     write_atomically(&a.out, &text)?;
-    let mut report = report(a, &cal, pairs.len(), skipped);
+    let mut report = report(a, &cal, pairs, skipped);
     report.platform = levelled;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -311,13 +360,6 @@ fn report<'a>(
 ) -> Report<'a> {
     let [l, r] = &cal.pair.cameras;
     let focal = [l, r].map(|c| (c.intrinsics.fx + c.intrinsics.fy) / 2.0);
-    let setup = StereoSetup {
-        working_distance_mm: cal.working_distance_mm,
-        baseline_mm: cal.pair.baseline_mm(),
-        focal_length_px: (focal[0] + focal[1]) / 2.0,
-        reprojection_error_px: cal.rms_px,
-        interpolation_error_px: DEFAULT_INTERPOLATION_ERROR_PX,
-    };
     Report {
         out: &a.out,
         pairs,
@@ -330,7 +372,7 @@ fn report<'a>(
         working_distance_mm: cal.working_distance_mm,
         focal_length_px: focal,
         coverage: cal.coverage,
-        z_uncertainty_um: setup.z_error_um(),
+        z_uncertainty_um: predicted_z_error_um(cal),
         interpolation_error_px: DEFAULT_INTERPOLATION_ERROR_PX,
         warnings: cal.warnings(),
         platform: None,

@@ -164,6 +164,9 @@ pub struct SynthArgs {
     subset: Option<u32>,
     #[arg(long, requires = "stereo")]
     step: Option<u32>,
+    /// With --stereo: no calibration-target image set (calibration/) beside the build
+    #[arg(long, requires = "stereo")]
+    no_target: bool,
 }
 
 impl SynthArgs {
@@ -269,6 +272,7 @@ fn run_synth_stereo(args: &SynthArgs, params: &SynthParams) -> CmdResult {
         bits: args.bits.unwrap_or(d.bits),
         subset_px: args.subset.unwrap_or(d.subset_px),
         step_px: args.step.unwrap_or(d.step_px),
+        target: !args.no_target,
     };
     let bar = progress(params.layers as u64, "synth");
     let summary = synth::stereo::synth_stereo(&args.out, params, &sp, &|| bar.inc(1))?;
@@ -288,6 +292,17 @@ fn run_synth_stereo(args: &SynthArgs, params: &SynthParams) -> CmdResult {
             summary.grid[1],
             summary.calibration
         );
+        if let Some(t) = &summary.target {
+            println!(
+                "wrote {} stereo pairs of a {} mm dot grid to {} for `stereoct calibrate`; its first pose lies flat with the target's origin at ({:.3}, {:.3}, {:.3}) mm of the build",
+                t.poses,
+                t.pitch_mm,
+                t.dir.display(),
+                t.origin_mm[0],
+                t.origin_mm[1],
+                t.origin_mm[2]
+            );
+        }
     }
     Ok(())
 }

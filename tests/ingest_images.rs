@@ -38,6 +38,7 @@ fn built() -> &'static Built {
         };
         let sp = StereoParams {
             size: Some(SIZE),
+            target: false,
             ..StereoParams::default()
         };
         synth_stereo(&build, &params, &sp, &|| {}).unwrap();
@@ -376,6 +377,7 @@ fn bench_ingest_from_images() {
     };
     let sp = StereoParams {
         size: Some([1400, 1000]),
+        target: false,
         ..StereoParams::default()
     };
     synth_stereo(&build, &params, &sp, &|| {}).unwrap();
@@ -428,6 +430,9 @@ fn synth_stereo_is_deterministic_and_refuses_bad_options() {
         "images/0001-unfused_1.tif",
         "images/0001-fused_0.tif",
         "images/0001-fused_1.tif",
+        "calibration/pose_01_0.tif",
+        "calibration/pose_14_1.tif",
+        "calibration/target.toml",
     ] {
         let (x, y) = (
             std::fs::read(a.join(rel)).unwrap(),
@@ -509,4 +514,284 @@ fn a_watched_image_build_equals_the_batch_ingest() {
     for ((name, x), (_, y)) in a.iter().zip(&z) {
         assert!(x == y, "{name} differs from the batch ingest's");
     }
+}
+
+/// `correlate --json` of layer 1's pair of `state` in the shared build, with `extra` flags.
+fn correlate_json(state: &str, extra: &[&str]) -> serde_json::Value {
+    let b = built();
+    let tmp = tempfile::tempdir().unwrap();
+    let image = |side: &str| {
+        b.build
+            .join(format!("images/0001-{state}_{side}.tif"))
+            .display()
+            .to_string()
+    };
+    let (l, r) = (image("0"), image("1"));
+    let cal = b.build.join("cal.xml").display().to_string();
+    let out = tmp.path().join("p.csv").display().to_string();
+    let mut args = vec![
+        "correlate",
+        "--calibration",
+        &cal,
+        "--left",
+        &l,
+        "--right",
+        &r,
+        "--out",
+        &out,
+        "--json",
+    ];
+    args.extend_from_slice(extra);
+    let (c, o, e) = run(&args);
+    assert_eq!(c, 0, "{e}");
+    serde_json::from_str(&o).unwrap()
+}
+
+/// The `<tr>` of `layer`'s `state` in the report's stereo table: (matched, failed, sigma).
+fn stereo_row(html: &str, layer: u32, state: &str) -> Option<(u64, u64, String)> {
+    let at = html.find("id=\"stereo-table\"")?;
+    let key = format!("<tr><td class=\"n\">{layer}</td><td>{state}</td>");
+    let row = &html[at..][html[at..].find(&key)? + key.len()..];
+    let row = &row[..row.find("</tr>")?];
+    let cells: Vec<&str> = row
+        .split("<td class=\"n\">")
+        .skip(1)
+        .map(|c| c.trim_end_matches("</td>"))
+        .collect();
+    // Subset / step, matched, failed, failed %, median sigma.
+    Some((
+        cells[1].parse().ok()?,
+        cells[2].parse().ok()?,
+        cells[4].to_string(),
+    ))
+}
+
+#[test]
+fn the_report_of_an_image_build_shows_its_calibration_and_matching() {
+    let b = built();
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("report");
+    let (c, _, e) = run(&[
+        "report",
+        b.images.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-renders",
+    ]);
+    assert_eq!(c, 0, "{e}");
+    let html = std::fs::read_to_string(out.join("index.html")).unwrap();
+    assert!(
+        html.contains("<section id=\"stereo\">"),
+        "no stereo section"
+    );
+    assert!(html.contains("href=\"#stereo\""));
+    for state in ["unfused", "fused"] {
+        let j = correlate_json(state, &[]);
+        let (matched, failed, sigma) = stereo_row(&html, 1, state).unwrap();
+        assert_eq!(matched, j["matched"].as_u64().unwrap(), "{state}");
+        assert_eq!(failed, j["failed"].as_u64().unwrap(), "{state}");
+        assert_eq!(
+            sigma,
+            format!("{:.4}", j["median_sigma_px"].as_f64().unwrap()),
+            "{state}"
+        );
+        assert!(matched > 5000 && failed > 0, "{matched} {failed}");
+    }
+    assert!(stereo_row(&html, 2, "fused").is_some());
+    // The true cameras: 676 mm apart, each 600 mm from the middle of what they see, so
+    // 2 asin(338 / 600) = 68.57 degrees between them; the cal.xml gives no reprojection
+    // error, so the uncertainty takes the manifest's 0.064 px: 600^2 (0.063 + 0.064) /
+    // (676 x 11328 x ~1.0015) = 5.96 um.
+    let cal = &html[html.find("<section id=\"stereo\">").unwrap()..];
+    let cal = &cal[..cal.find("stereo-table").unwrap()];
+    for want in [
+        "676.00 mm",
+        "68.57\u{b0}",
+        "not in the file",
+        "\u{b1}5.96 \u{b5}m",
+        "cal.xml",
+    ] {
+        assert!(cal.contains(want), "{want} not in {cal}");
+    }
+
+    // A build of point clouds has no such section.
+    let pc = tmp.path().join("pc");
+    let (c, _, e) = run(&["synth", "--out", pc.to_str().unwrap(), "--layers", "1"]);
+    assert_eq!(c, 0, "{e}");
+    let store = tmp.path().join("pc.zarr");
+    let (c, _, e) = run(&[
+        "ingest",
+        pc.to_str().unwrap(),
+        "--out",
+        store.to_str().unwrap(),
+    ]);
+    assert_eq!(c, 0, "{e}");
+    let out = tmp.path().join("pc-report");
+    let (c, _, e) = run(&[
+        "report",
+        store.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--no-renders",
+    ]);
+    assert_eq!(c, 0, "{e}");
+    let html = std::fs::read_to_string(out.join("index.html")).unwrap();
+    assert!(!html.contains("id=\"stereo\"") && !html.contains("#stereo"));
+}
+
+#[test]
+fn a_correlation_area_in_the_manifest_selects_what_correlate_selects() {
+    let (c, e, dir) = ingest_edited(|d, m| {
+        // Zero on the left half of the area, so the mask and the ROI both cut.
+        let mut mask = stereoct_stereo::image::GrayImage::filled(SIZE[0], SIZE[1], 0.0);
+        for (k, v) in mask.data.iter_mut().enumerate() {
+            if k % SIZE[0] >= 200 {
+                *v = 255.0;
+            }
+        }
+        stereoct_stereo::render::write_tiff(&d.join("aoi.tif"), &mask, 8).unwrap();
+        format!("{m}\n[correlation]\nroi = [100, 120, 330, 300]\nmask = \"aoi.tif\"\n")
+    });
+    assert_eq!(c, 0, "{e}");
+    let store = Store::open(&dir.parent().unwrap().join("s.zarr")).unwrap();
+    let rec = &store.record(1).unwrap().provenance["files"];
+    let mask = dir.join("aoi.tif").display().to_string();
+    for state in ["unfused", "fused"] {
+        let j = correlate_json(state, &["--roi", "100,120,330,300", "--mask", &mask]);
+        let got = &rec[state]["correlation"];
+        for k in ["matched", "failed", "masked", "lattice", "median_sigma_px"] {
+            assert_eq!(got[k], j[k], "{state} {k}: {got} vs {j}");
+        }
+        // The ROI holds 47 x 37 lattice points, the mask keeps those at x >= 200.
+        assert_eq!(j["lattice"], serde_json::json!([47, 37]));
+        assert_eq!(j["masked"], 20 * 37);
+        assert_eq!(got["roi"], serde_json::json!([100, 120, 330, 300]));
+        assert_eq!(got["mask"]["file"], "aoi.tif");
+    }
+}
+
+#[test]
+fn a_bad_correlation_area_fails_naming_the_manifest_or_the_mask() {
+    let with =
+        |area: &'static str| move |_: &Path, m: String| format!("{m}\n[correlation]\n{area}\n");
+    // A ROI reaching outside the 640 x 480 image: only the images tell.
+    let (c, e, _) = ingest_edited(with("roi = [10, 10, 640, 200]"));
+    assert_eq!(c, 1, "{e}");
+    let line = |e: &str| {
+        let at = e.find("build.toml:").unwrap() + "build.toml:".len();
+        e[at..]
+            .split(':')
+            .take(2)
+            .map(str::to_string)
+            .collect::<Vec<_>>()
+    };
+    assert!(
+        e.contains("640 x 480") && e.contains("correlation.roi"),
+        "{e}"
+    );
+    let text = |dir: &Path| std::fs::read_to_string(dir.join("build.toml")).unwrap();
+    let (_, _, dir) = ingest_edited(with("roi = [10, 10, 640, 200]"));
+    let roi_line = text(&dir)
+        .lines()
+        .position(|l| l.starts_with("roi ="))
+        .unwrap()
+        + 1;
+    assert_eq!(line(&e), vec![roi_line.to_string(), "1".to_string()], "{e}");
+    // x0 > x1: refused when the manifest is read.
+    let (c, e, _) = ingest_edited(with("roi = [300, 10, 200, 200]"));
+    assert_eq!(c, 1, "{e}");
+    assert_eq!(line(&e), vec![roi_line.to_string(), "1".to_string()], "{e}");
+    // A negative or short ROI is not one.
+    let (c, e, _) = ingest_edited(with("roi = [10, -1, 20, 20]"));
+    assert_eq!(c, 1, "{e}");
+    assert!(e.contains("build.toml:"), "{e}");
+    // A missing mask, a mask of another size, a mask outside the build.
+    let (c, e, _) = ingest_edited(with("mask = \"aoi.png\""));
+    assert_eq!(c, 1, "{e}");
+    assert!(e.contains("aoi.png") && !e.contains("build.toml:"), "{e}");
+    let (c, e, _) = ingest_edited(|d: &Path, m: String| {
+        let mask = stereoct_stereo::image::GrayImage::filled(320, 240, 255.0);
+        stereoct_stereo::render::write_tiff(&d.join("aoi.tif"), &mask, 8).unwrap();
+        format!("{m}\n[correlation]\nmask = \"aoi.tif\"\n")
+    });
+    assert_eq!(c, 1, "{e}");
+    assert!(
+        e.contains("aoi.tif") && e.contains("320 x 240") && e.contains("640 x 480"),
+        "{e}"
+    );
+    let (c, e, _) = ingest_edited(with("mask = \"../aoi.png\""));
+    assert_eq!(c, 1, "{e}");
+    assert!(
+        e.contains("build.toml:") && e.contains("correlation.mask"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_correlation_area_in_a_build_of_point_clouds_is_refused_with_its_line() {
+    let m = format!(
+        "{}\n[correlation]\nroi = [0, 0, 10, 10]\n",
+        common::manifest(1, 10, 10, 60.0, common::CSV_FILES)
+    );
+    let e = stereoct_ingest::Manifest::parse(&m, Path::new("build.toml"))
+        .unwrap_err()
+        .to_string();
+    let at = m.lines().position(|l| l == "[correlation]").unwrap() + 1;
+    assert!(
+        e.contains(&format!("build.toml:{at}:1")) && e.contains("camera images"),
+        "{e}"
+    );
+}
+
+/// The main job from camera images: the calibration made from the target images synth
+/// writes beside the build (not the true cal.xml), the build ingested with it.
+#[test]
+fn demo_stereo_calibrates_from_the_target_images_and_ingests_the_images() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("demo");
+    let (c, o, e) = run(&[
+        "demo",
+        "--stereo",
+        "--layers",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(c, 0, "{o}\n{e}");
+    let build = out.join("build");
+    // The manifest correlates with the calibration made, and carries its figures.
+    let m = stereoct_ingest::Manifest::load(&build.join("build.toml")).unwrap();
+    assert_eq!(m.calibration.file.as_deref(), Some("calibrated.toml"));
+    let made =
+        stereoct_stereo::calib_file::read_calibration(&build.join("calibrated.toml")).unwrap();
+    let truth = stereoct_stereo::calib_file::read_calibration(&build.join("cal.xml")).unwrap();
+    let eps = made.reprojection_error_px.unwrap();
+    assert!(eps > 0.0 && eps < 0.05, "reprojection {eps} px");
+    assert_eq!(m.calibration.reprojection_error_px, eps);
+    let db = made.baseline_mm() - truth.baseline_mm();
+    assert!(
+        db.abs() < 0.01 * truth.baseline_mm(),
+        "baseline off by {db} mm"
+    );
+    // In the build's frame: the middle of the view projects where the truth puts it.
+    let mid = nalgebra::Vector3::new(51.0, 38.0, 0.1);
+    for k in 0..2 {
+        let (a, b) = (
+            made.cameras[k].project(&mid).unwrap(),
+            truth.cameras[k].project(&mid).unwrap(),
+        );
+        assert!((a - b).norm() < 1.0, "camera {k}: {a} vs {b}");
+    }
+    assert!(
+        o.contains("calibrate:") && o.contains("reprojection error"),
+        "{o}"
+    );
+    assert!(
+        o.contains("layer 1 unfused: ") && o.contains("points matched"),
+        "{o}"
+    );
+    let store = Store::open(&out.join("build.zarr")).unwrap();
+    assert_eq!(store.layers(), &[1]);
+    let html = std::fs::read_to_string(out.join("report/index.html")).unwrap();
+    assert!(html.contains("<section id=\"stereo\">") && html.contains("calibrated.toml"));
 }

@@ -22,7 +22,9 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use stereoct_ingest::Manifest;
+use stereoct_ingest::matching::LayerMatching;
 use stereoct_ingest::store::{Channel, Store, StoreError};
+use stereoct_ingest::uncertainty::DEFAULT_INTERPOLATION_ERROR_PX;
 
 use crate::analysis::detect::{self, DetectParams, Detection, Kind};
 use crate::analysis::stats::{self, BuildStats, Summary};
@@ -690,6 +692,7 @@ fn page(p: &PageInput<'_>) -> String {
     page_head(&mut s, p, &names);
     summary_cards(&mut s, p, &names);
     build_section(&mut s, p, &names);
+    stereo_section(&mut s, p);
     anomalies_section(&mut s, p);
     renders_section(&mut s, p);
     layer_maps_section(&mut s, p);
@@ -721,7 +724,15 @@ fn page_head(s: &mut String, p: &PageInput<'_>, n: &Names) {
         esc(material),
         esc(&store.path().display().to_string())
     );
-    s.push_str("<nav><div class=\"wrap\"><a href=\"#build\">Build</a><a href=\"#anomalies\">Anomalies</a><a href=\"#renders\">Volume renders</a><a href=\"#maps\">Flagged layers</a><a href=\"#plots\">Statistics plots</a><a href=\"#table\">Per-layer table</a></div></nav>\n<main><div class=\"wrap\">\n");
+    let stereo = if stereo_layers(store).is_empty() {
+        ""
+    } else {
+        "<a href=\"#stereo\">Stereo matching</a>"
+    };
+    let _ = write!(
+        s,
+        "<nav><div class=\"wrap\"><a href=\"#build\">Build</a>{stereo}<a href=\"#anomalies\">Anomalies</a><a href=\"#renders\">Volume renders</a><a href=\"#maps\">Flagged layers</a><a href=\"#plots\">Statistics plots</a><a href=\"#table\">Per-layer table</a></div></nav>\n<main><div class=\"wrap\">\n"
+    );
 }
 
 /// The five numbers at the top: layers, grid, height drift, thickness outside the
@@ -889,6 +900,120 @@ fn build_section(s: &mut String, p: &PageInput<'_>, n: &Names) {
         kv(&build_rows),
         kv(&cal_rows)
     );
+}
+
+/// The layers correlated from camera images, with what their records say about it.
+fn stereo_layers(store: &Store) -> Vec<(u32, LayerMatching)> {
+    store
+        .layers()
+        .iter()
+        .filter_map(|&l| {
+            Some((
+                l,
+                LayerMatching::from_provenance(&store.record(l)?.provenance)?,
+            ))
+        })
+        .collect()
+}
+
+/// For a build ingested from camera images: the calibration it was correlated with and,
+/// per layer and state, how the pair matched. Nothing for a build of point clouds.
+fn stereo_section(s: &mut String, p: &PageInput<'_>) {
+    let layers = stereo_layers(p.store);
+    let Some(cal) = layers
+        .iter()
+        .rev()
+        .find_map(|(_, m)| m.calibration.as_ref())
+    else {
+        return;
+    };
+    let files: std::collections::BTreeSet<&str> = layers
+        .iter()
+        .filter_map(|(_, m)| m.calibration.as_ref().map(|c| c.sha256.as_str()))
+        .collect();
+    let h = &p.store.header().calibration;
+    let stated = |k: &str| h.get(k).and_then(|v| v.as_f64());
+    let dash = || "\u{2013}".to_string();
+    let mut rows = vec![(
+        "Calibration file",
+        format!(
+            "<code>{}</code> (sha256 {}\u{2026}){}",
+            esc(&cal.file),
+            esc(cal.sha256.get(..12).unwrap_or(&cal.sha256)),
+            if files.len() > 1 {
+                format!(
+                    "; {} different files over the layers, the last shown",
+                    files.len()
+                )
+            } else {
+                String::new()
+            }
+        ),
+    )];
+    if let Some(g) = &cal.cameras {
+        let reproj = stated("reprojection_error_px");
+        let setup = g.setup(
+            reproj.unwrap_or(0.0),
+            stated("interpolation_error_px").unwrap_or(DEFAULT_INTERPOLATION_ERROR_PX),
+        );
+        let eps = match (g.reprojection_error_px, reproj) {
+            (Some(_), _) => "the calibration's",
+            (None, Some(_)) => "the manifest's (the file gives none)",
+            (None, None) => "none known",
+        };
+        rows.extend([
+            ("Baseline B", format!("{:.2} mm", g.baseline_mm)),
+            (
+                "Angle between the cameras",
+                format!("{:.2}\u{b0}", g.camera_angle_deg),
+            ),
+            (
+                "Focal length f (left / right)",
+                format!(
+                    "{:.1} / {:.1} px",
+                    g.focal_length_px[0], g.focal_length_px[1]
+                ),
+            ),
+            (
+                "Working distance Z (to the region's middle)",
+                format!("{:.1} mm", g.working_distance_mm),
+            ),
+            (
+                "Reprojection error \u{3b5}",
+                g.reprojection_error_px.map_or_else(
+                    || format!("{} (not in the file)", dash()),
+                    |e| format!("{e:.4} px"),
+                ),
+            ),
+            (
+                "Predicted pointwise Z uncertainty",
+                format!("\u{b1}{:.2} \u{b5}m (\u{3b5} {eps})", setup.z_error_um()),
+            ),
+        ]);
+    }
+    let _ = write!(
+        s,
+        "<section id=\"stereo\"><h2>Stereo calibration and matching</h2><div class=\"cols\"><div>{}</div><div><p class=\"note\">This build was correlated from its camera images by stereoct: control points every step px of the left image, subsets matched into the right image (ZNSSD, IC-GN), triangulated with this calibration. Failed points (sigma -1) are those that could not be matched: low texture, no convergence, poor correlation, or outside the right image. Sigma: the matching confidence in px. The Z uncertainty is the model of chapter 2 with this calibration's geometry.</p></div></div>",
+        kv(&rows)
+    );
+    s.push_str("<div class=\"scroll\"><table id=\"stereo-table\"><thead><tr><th class=\"n\">Layer</th><th>Surface</th><th class=\"n\">Subset / step px</th><th class=\"n\">Matched</th><th class=\"n\">Failed</th><th class=\"n\">Failed %</th><th class=\"n\">Median \u{3c3} px</th></tr></thead><tbody>");
+    for (layer, m) in &layers {
+        for (state, pm) in &m.pairs {
+            let total = pm.matched + pm.failed;
+            let _ = write!(
+                s,
+                "<tr><td class=\"n\">{layer}</td><td>{}</td><td class=\"n\">{} / {}</td><td class=\"n\">{}</td><td class=\"n\">{}</td><td class=\"n\">{:.1}</td><td class=\"n\">{}</td></tr>",
+                state.name(),
+                pm.subset_px,
+                pm.step_px,
+                pm.matched,
+                pm.failed,
+                100.0 * pm.failed as f64 / total.max(1) as f64,
+                num(pm.median_sigma_px, 4)
+            );
+        }
+    }
+    s.push_str("</tbody></table></div></section>\n");
 }
 
 /// The anomaly table and the overview map.

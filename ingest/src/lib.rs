@@ -3,6 +3,7 @@
 //! - [`manifest`]: the build description (`build.toml`): grid, files, calibration.
 //! - [`formats`]: readers of point clouds (Vic-3D, DICe, ARAMIS), height maps and images.
 //! - [`surface`]: the grid, resampling scattered points onto it, the build variance metrics.
+//! - [`matching`]: what a layer's record keeps of its correlation from camera images.
 //! - [`pipeline`]: one ingest run, input files to stored layers.
 //! - [`store`]: the OME-Zarr store: one writer, crash-safe appends, checked chunks.
 //! - [`synth`]: synthetic builds with their truth (and [`synth::stereo`], the same as
@@ -16,6 +17,7 @@
 pub mod error;
 pub mod formats;
 pub mod manifest;
+pub mod matching;
 pub mod pipeline;
 pub mod store;
 pub mod surface;

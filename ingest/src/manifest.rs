@@ -38,6 +38,9 @@ pub struct Manifest {
     pub last_layer: u32,
     pub region: Region,
     pub calibration: Calibration,
+    /// The area of the camera images that is correlated (`correlate --roi / --mask`).
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub correlation: CorrelationArea,
     pub spread: Spread,
     pub files: Files,
 }
@@ -96,6 +99,26 @@ impl Calibration {
         z * z * (self.interpolation_error_px + self.reprojection_error_px)
             / (self.baseline_mm * self.focal_length_px)
             * 1000.0
+    }
+}
+
+/// Where in the left camera image control points are placed, for a build of camera
+/// images: what `stereoct correlate --roi` and `--mask` select.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CorrelationArea {
+    /// Left-image rectangle `[x0, y0, x1, y1]`, px, inclusive.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub roi: Option<[usize; 4]>,
+    /// An image of the left image's size, relative to the build directory, whose non-zero
+    /// pixels select the control points.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mask: Option<String>,
+}
+
+impl CorrelationArea {
+    fn is_given(&self) -> bool {
+        self.roi.is_some() || self.mask.is_some()
     }
 }
 
@@ -441,7 +464,40 @@ impl Manifest {
                 );
             }
         }
+        let area = &self.correlation;
+        if let Some(r @ [x0, y0, x1, y1]) = area.roi
+            && (x0 > x1 || y0 > y1)
+        {
+            return at(
+                "correlation",
+                Some("roi"),
+                format!(
+                    "correlation.roi = {r:?}: [x0, y0, x1, y1] with x0 <= x1 and y0 <= y1 is required (left-image px, inclusive)"
+                ),
+            );
+        }
+        if let Some(mask) = &area.mask {
+            let msg = if mask.contains('{') {
+                Err("one image for the whole build, not a per-layer pattern".to_string())
+            } else {
+                check_pattern(mask)
+            };
+            if let Err(msg) = msg {
+                return at(
+                    "correlation",
+                    Some("mask"),
+                    format!("correlation.mask = {mask:?}: {msg}"),
+                );
+            }
+        }
         if !self.files.has_images() {
+            if area.is_given() {
+                return at(
+                    "correlation",
+                    None,
+                    "[correlation] selects control points in camera images, and [files] gives none (point clouds come correlated)".into(),
+                );
+            }
             return Ok(());
         }
         if self.calibration.file.is_none() {
@@ -467,7 +523,7 @@ impl Manifest {
     }
 
     /// How camera images are correlated: `calibration.subset_px` and `step_px`, else the
-    /// defaults of `stereoct correlate`.
+    /// defaults of `stereoct correlate`, within `correlation.roi`.
     pub fn correlate_params(&self) -> stereoct_stereo::correlate::CorrelateParams {
         let d = stereoct_stereo::correlate::CorrelateParams::default();
         stereoct_stereo::correlate::CorrelateParams {
@@ -476,8 +532,14 @@ impl Manifest {
                 .subset_px
                 .map_or(d.subset_px, |v| v as usize),
             step_px: self.calibration.step_px.map_or(d.step_px, |v| v as usize),
+            roi: self.correlation.roi,
             ..d
         }
+    }
+
+    /// The correlation mask under `build_dir`, when the manifest names one.
+    pub fn correlation_mask_path(&self, build_dir: &Path) -> Option<PathBuf> {
+        self.correlation.mask.as_deref().map(|f| build_dir.join(f))
     }
 
     /// The calibration file under `build_dir`, when the manifest names one.
@@ -553,7 +615,11 @@ impl Manifest {
                 return bad(format!("{key} must be positive, got {v}"));
             }
         }
+        // correlation.mask is checked with its line and column in `check_sources`.
         for (key, pattern) in self.patterns() {
+            if key == "correlation.mask" {
+                continue;
+            }
             if let Err(msg) = check_pattern(pattern) {
                 return bad(format!("{key} = {pattern:?}: {msg}"));
             }
@@ -633,6 +699,7 @@ impl Manifest {
             ("files.thickness", &f.thickness),
             ("files.platform", &f.platform),
             ("calibration.file", &self.calibration.file),
+            ("correlation.mask", &self.correlation.mask),
         ] {
             if let Some(p) = p {
                 v.push((k, p.as_str()));
@@ -760,6 +827,21 @@ fn check_pattern(pattern: &str) -> std::result::Result<(), String> {
         rest = &rest[start + end + 1..];
     }
     Ok(())
+}
+
+/// An error at `table.key` of the manifest at `path` (its line and column, read again from
+/// the file; 1, 1 when it cannot be read), for checks that need more than the manifest,
+/// such as the size of the images it names.
+pub fn key_error(path: &Path, table: &str, key: &str, msg: String) -> IngestError {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let text = text.strip_prefix('\u{feff}').unwrap_or(&text);
+    let (line, column) = key_position(text, table, Some(key));
+    IngestError::Text {
+        path: path.to_path_buf(),
+        line,
+        column,
+        msg,
+    }
 }
 
 /// 1-based line and column of `key` in the manifest's `[table]`, or of the table's header

@@ -16,6 +16,7 @@ use crate::formats::outliers;
 use crate::formats::tiffio;
 use crate::formats::vic3d::{self, PointRules, ReadOptions, ZRange};
 use crate::manifest::{Manifest, OutlierPolicy, Source, SpikePolicy, State};
+use crate::matching::{CameraGeometry, PairMatch};
 use crate::store::{
     self, Channel, LayerData, Presence, Rewrite, Store, StoreError, StoreHeader, WriteLock,
 };
@@ -132,6 +133,12 @@ enum Input {
 struct Stereo<'a> {
     pair: Option<StereoPair>,
     params: CorrelateParams,
+    /// `correlation.mask`: its path and image.
+    mask: Option<(PathBuf, GrayImage)>,
+    /// The calibration's geometry over the middle of the region, for the record.
+    cameras: Option<CameraGeometry>,
+    /// The manifest, which errors about `correlation.roi` point into.
+    manifest_path: PathBuf,
     keep_points: Option<&'a Path>,
 }
 
@@ -173,13 +180,26 @@ fn correlate_pair(
         "left": file_record(left, build_dir, &limits.read_file(left)?),
         "right": file_record(right, build_dir, &limits.read_file(right)?),
     });
-    let c = correlate::correlate(pair, &l, &r, &stereo.params).map_err(err)?;
+    check_area(stereo, left, &l)?;
+    let mask = stereo.mask.as_ref().map(|(_, m)| m);
+    let c = correlate::correlate_masked(pair, &l, &r, &stereo.params, mask).map_err(err)?;
     let mut csv = Vec::with_capacity(c.points.len() * 64 + 64);
     correlate::write_vic3d_csv(&mut csv, &c.points).map_err(|e| IngestError::io(left, e))?;
-    record["correlation"] = json!({
-        "subset_px": stereo.params.subset_px, "step_px": stereo.params.step_px,
-        "lattice": c.lattice, "matched": c.matched, "failed": c.failed,
-        "seeds": c.seeds, "median_sigma_px": c.median_sigma_px,
+    let area = stereo.params.roi.is_some() || stereo.mask.is_some();
+    record["correlation"] = json!(PairMatch {
+        subset_px: stereo.params.subset_px,
+        step_px: stereo.params.step_px,
+        lattice: c.lattice,
+        matched: c.matched,
+        failed: c.failed,
+        seeds: c.seeds,
+        median_sigma_px: Some(c.median_sigma_px).filter(|v| v.is_finite()),
+        roi: stereo.params.roi,
+        mask: match &stereo.mask {
+            Some((p, _)) => Some(file_record(p, build_dir, &limits.read_file(p)?)),
+            None => None,
+        },
+        masked: area.then_some(c.masked),
     });
     let path = match stereo.keep_points {
         Some(dir) => {
@@ -196,6 +216,41 @@ fn correlate_pair(
         )),
     };
     Ok((path, csv, record))
+}
+
+/// Refuses an area of interest that does not fit the left image `img` (read from `left`):
+/// a ROI reaching outside it names the manifest's key, a mask of another size the mask.
+fn check_area(stereo: &Stereo, left: &Path, img: &GrayImage) -> Result<()> {
+    let (w, h) = (img.width, img.height);
+    if let Some(r @ [_, _, x1, y1]) = stereo.params.roi
+        && (x1 >= w || y1 >= h)
+    {
+        return Err(crate::manifest::key_error(
+            &stereo.manifest_path,
+            "correlation",
+            "roi",
+            format!(
+                "correlation.roi = {r:?} is not inside the {w} x {h} px left image {} (pixels 0..={} and 0..={})",
+                left.display(),
+                w - 1,
+                h - 1
+            ),
+        ));
+    }
+    if let Some((p, m)) = &stereo.mask
+        && (m.width, m.height) != (w, h)
+    {
+        return Err(IngestError::format(
+            p,
+            format!(
+                "the correlation mask is {} x {} px, the left image {} is {w} x {h} px; it must be the left image's size",
+                m.width,
+                m.height,
+                left.display()
+            ),
+        ));
+    }
+    Ok(())
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -448,6 +503,7 @@ fn read_layer(
         && stereo.pair.is_some()
     {
         files["calibration"] = file_record(&p, build_dir, &limits.read_file(&p)?);
+        files["calibration"]["cameras"] = json!(stereo.cameras);
     }
     let geometry = if let Some(p) = &mask_path {
         let mask = tiffio::read_mask(p, &grid, limits)?;
@@ -853,15 +909,27 @@ pub fn prepare_layer(
 }
 
 fn stereo_of<'a>(m: &Manifest, build_dir: &Path, opts: &'a IngestOptions) -> Result<Stereo<'a>> {
+    let pair = match m.calibration_path(build_dir) {
+        Some(p) if m.files.has_images() => Some(
+            stereoct_stereo::calib_file::read_calibration(&p).map_err(|e| stereo_err(e, &p, &p))?,
+        ),
+        _ => None,
+    };
+    let [x0, x1, y0, y1] = m.grid().node_bounds_mm();
     Ok(Stereo {
-        pair: match m.calibration_path(build_dir) {
-            Some(p) if m.files.has_images() => Some(
-                stereoct_stereo::calib_file::read_calibration(&p)
-                    .map_err(|e| stereo_err(e, &p, &p))?,
-            ),
+        cameras: pair
+            .as_ref()
+            .map(|p| CameraGeometry::of(p, [(x0 + x1) / 2.0, (y0 + y1) / 2.0])),
+        pair,
+        params: m.correlate_params(),
+        mask: match m.correlation_mask_path(build_dir) {
+            Some(p) if m.files.has_images() => {
+                let img = GrayImage::read_any(&p).map_err(|e| stereo_err(e, &p, &p))?;
+                Some((p, img))
+            }
             _ => None,
         },
-        params: m.correlate_params(),
+        manifest_path: build_dir.join("build.toml"),
         keep_points: opts.keep_points.as_deref(),
     })
 }

@@ -926,6 +926,7 @@ pub fn manifest_for(params: &SynthParams) -> Manifest {
             step_px: Some(STEP_PX as u32),
             file: None,
         },
+        correlation: Default::default(),
         spread: Spread {
             axis: Axis::X,
             first_direction: Sign::Plus,

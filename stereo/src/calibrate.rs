@@ -26,6 +26,9 @@ pub struct ViewFeatures {
 pub struct CalibrateOptions {
     /// Hold p1 = p2 = 0 (Vic-3D's cal.xml has no tangential terms).
     pub fix_tangential: bool,
+    /// Hold k3 = 0: over a narrow field r^6 is too small to be measured, and a k3 fitted
+    /// to noise grows without bound outside the image, where searches project.
+    pub fix_k3: bool,
 }
 
 /// Per-pose result.
@@ -59,9 +62,7 @@ pub struct Calibration {
 impl Calibration {
     /// The angle between the two optical axes, degrees.
     pub fn camera_angle_deg(&self) -> f64 {
-        let axis = |c: &Camera| c.rotation.transpose() * Vector3::z();
-        let [l, r] = &self.pair.cameras;
-        axis(l).dot(&axis(r)).clamp(-1.0, 1.0).acos().to_degrees()
+        self.pair.camera_angle_deg()
     }
 
     /// Warnings about a calibration too weak to trust.
@@ -493,7 +494,10 @@ pub fn calibrate(
             }
         }
     }
-    let fixed = |k: usize| opts.fix_tangential && k < STEREO && matches!(k % CAM, 8 | 9);
+    let fixed = |k: usize| {
+        k < STEREO
+            && ((opts.fix_tangential && matches!(k % CAM, 8 | 9)) || (opts.fix_k3 && k % CAM == 7))
+    };
     let free: Vec<usize> = (0..base.len()).filter(|&k| !fixed(k)).collect();
     let mut slot = vec![None; base.len()];
     for (i, &k) in free.iter().enumerate() {

@@ -199,6 +199,13 @@ impl StereoPair {
         (self.cameras[0].centre() - self.cameras[1].centre()).norm()
     }
 
+    /// The angle between the two optical axes, degrees.
+    pub fn camera_angle_deg(&self) -> f64 {
+        let axis = |c: &Camera| c.rotation.transpose() * Vector3::z();
+        let [l, r] = &self.cameras;
+        axis(l).dot(&axis(r)).clamp(-1.0, 1.0).acos().to_degrees()
+    }
+
     /// Right camera pose relative to the left: `x_right = R x_left + t`.
     pub fn right_from_left(&self) -> (Matrix3<f64>, Vector3<f64>) {
         let [l, r] = &self.cameras;

@@ -367,6 +367,16 @@ pub struct TargetSet {
 
 /// Renders the set `p` describes.
 pub fn synth_target_set(p: &TargetSetParams) -> Result<TargetSet> {
+    synth_target_set_with(p, &p.world_pair(), p.poses())
+}
+
+/// Renders the target of `p` at `poses` (target to world) through the cameras of `world`
+/// (of `p.size`), e.g. a build's own cameras, whose first pose then fixes the truth's frame.
+pub fn synth_target_set_with(
+    p: &TargetSetParams,
+    world: &StereoPair,
+    poses: Vec<Pose>,
+) -> Result<TargetSet> {
     p.spec.check().map_err(StereoError::Usage)?;
     if p.size[0] < 16 || p.size[1] < 16 || p.size[0] * p.size[1] > 50_000_000 || p.views == 0 {
         return Err(StereoError::Usage(format!(
@@ -374,8 +384,12 @@ pub fn synth_target_set(p: &TargetSetParams) -> Result<TargetSet> {
             p.size[0], p.size[1], p.views
         )));
     }
-    let world = p.world_pair();
-    let poses = p.poses();
+    if poses.is_empty() {
+        return Err(StereoError::Usage(
+            "a target set needs at least one pose".into(),
+        ));
+    }
+    let world = *world;
     let rays = world.cameras.map(|c| CornerRays::new(&c, p.size));
     let images = poses
         .iter()

@@ -8,11 +8,13 @@
 
 use std::path::Path;
 
-use nalgebra::{Point2, Vector3};
+use nalgebra::{Matrix3, Point2, Vector3};
 use serde::Serialize;
 use stereoct_stereo::calib_file;
 use stereoct_stereo::camera::{Distortion, StereoPair};
 use stereoct_stereo::render::{self, HeightGrid, Material, RenderParams, Texture};
+use stereoct_stereo::target::TargetSpec;
+use stereoct_stereo::target_set::{Pose, TargetSetParams, synth_target_set_with, write_target_set};
 
 use super::{
     IMAGE_MARGIN_MM, LayerRaster, PIXEL_MM, SynthParams, hash, make_layer, manifest_for,
@@ -38,6 +40,8 @@ pub struct StereoParams {
     /// The correlation the manifest asks ingest for.
     pub subset_px: u32,
     pub step_px: u32,
+    /// Also a calibration-target image set through the same cameras, in [`TARGET_DIR`].
+    pub target: bool,
 }
 
 impl Default for StereoParams {
@@ -47,8 +51,25 @@ impl Default for StereoParams {
             bits: 8,
             subset_px: 29,
             step_px: 5,
+            target: true,
         }
     }
+}
+
+/// Where the calibration-target images of a stereo build go, beside `build.toml`.
+pub const TARGET_DIR: &str = "calibration";
+
+/// What the calibration-target set of a stereo build holds.
+#[derive(Debug, Clone, Serialize)]
+pub struct TargetSetSummary {
+    pub dir: std::path::PathBuf,
+    pub poses: usize,
+    pub pitch_mm: f64,
+    /// Where the target's origin lies in the build's frame in the first pose, which lies
+    /// flat on the bed (Z = 0) with the target's X and Y along the build's: the frame a
+    /// calibration from these images is in (Vic-3D's convention) is the build's frame
+    /// less this offset.
+    pub origin_mm: [f64; 3],
 }
 
 /// What `synth --stereo` wrote.
@@ -62,6 +83,8 @@ pub struct StereoSummary {
     pub points_per_pair: usize,
     pub grid: [usize; 2],
     pub calibration: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target: Option<TargetSetSummary>,
 }
 
 /// The image patterns (Vic-3D's `_0` left, `_1` right) and the calibration file's name.
@@ -147,6 +170,75 @@ fn cover(pair: &StereoPair, region: [f64; 4], subset_px: u32) -> [u32; 2] {
         (2.0 * (du + pad)).ceil() as u32,
         (2.0 * (dv + pad)).ceil() as u32,
     ]
+}
+
+impl TargetSetSummary {
+    /// A calibration from this set's images, which is in the target's frame of the first
+    /// pose, moved into the build's frame.
+    pub fn to_build_frame(&self, calibrated: &StereoPair) -> StereoPair {
+        calibrated.moved_by(Vector3::from(self.origin_mm))
+    }
+}
+
+/// A dot grid for the build's cameras: 10 x 14 dots over about 60 % of the field's width,
+/// the pitch rounded to 0.1 mm.
+fn target_spec(size: [usize; 2]) -> TargetSpec {
+    let field_mm = size[0] as f64 * DISTANCE_MM / FOCAL_PX;
+    let pitch_mm = (0.6 * field_mm / 13.0 * 10.0).round().max(1.0) / 10.0;
+    TargetSpec {
+        pitch_mm,
+        dot_diameter_mm: Some(pitch_mm / 2.0),
+        marker_diameter_mm: Some(0.75 * pitch_mm),
+        ..TargetSpec::standard_dot_grid()
+    }
+}
+
+/// Renders the calibration-target set through `pair` (the build's cameras, aimed at
+/// `centre` on Z = 0) into `dir`: the standard poses about `centre`, the first replaced by
+/// the target lying flat on the bed with its middle at `centre`.
+fn write_target(
+    dir: &Path,
+    pair: &StereoPair,
+    size: [usize; 2],
+    centre: Vector3<f64>,
+    seed: u64,
+) -> Result<TargetSetSummary> {
+    let spec = target_spec(size);
+    let mut p = TargetSetParams::standard(spec.clone());
+    p.size = size;
+    p.focal_px = FOCAL_PX;
+    p.distance_mm = DISTANCE_MM;
+    p.baseline_mm = BASELINE_MM;
+    p.seed = seed;
+    // Edges are anti-aliased analytically; 2 x 2 samples keep a full sensor's set quick.
+    p.render.supersample = 2;
+    let [nr, nc] = spec.feature_dims();
+    let middle = spec.xy_of((nr as f64 - 1.0) / 2.0, (nc as f64 - 1.0) / 2.0);
+    let mut poses: Vec<Pose> = p
+        .poses()
+        .into_iter()
+        .map(|q| Pose {
+            rotation: q.rotation,
+            translation_mm: q.translation_mm + centre,
+        })
+        .collect();
+    let origin = centre - Vector3::new(middle.x, middle.y, 0.0);
+    poses[0] = Pose {
+        rotation: Matrix3::identity(),
+        translation_mm: origin,
+    };
+    let stereo_err = |e: stereoct_stereo::StereoError| IngestError::Usage(e.to_string());
+    let set = synth_target_set_with(&p, pair, poses).map_err(stereo_err)?;
+    write_target_set(dir, &set, &spec, p.render.bits).map_err(|e| match e {
+        stereoct_stereo::StereoError::Io { path, source } => IngestError::io(path, source),
+        e => stereo_err(e),
+    })?;
+    Ok(TargetSetSummary {
+        dir: dir.to_path_buf(),
+        poses: p.views,
+        pitch_mm: spec.pitch_mm,
+        origin_mm: [origin.x, origin.y, origin.z],
+    })
 }
 
 /// A surface of the layer's raster as the height field the renderer casts rays onto (the
@@ -282,6 +374,19 @@ pub fn synth_stereo(
         }
         tick();
     }
+    let target = if sp.target {
+        let [x0, x1, y0, y1] = world.region;
+        let centre = Vector3::new(0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.0);
+        Some(write_target(
+            &out.join(TARGET_DIR),
+            &pair,
+            size,
+            centre,
+            hash(&[seed, 114]),
+        )?)
+    } else {
+        None
+    };
     let lattice = |len: usize| {
         let half = sp.subset_px as usize / 2;
         let step = sp.step_px as usize;
@@ -296,6 +401,7 @@ pub fn synth_stereo(
         points_per_pair: lattice(size[0]) * lattice(size[1]),
         grid: [grid.nx, grid.ny],
         calibration: CALIBRATION.into(),
+        target,
     })
 }
 
