@@ -451,12 +451,7 @@ impl Manifest {
             }
         }
         if let Some(file) = &self.calibration.file {
-            let msg = if file.contains('{') {
-                Err("one file for the whole build, not a per-layer pattern".to_string())
-            } else {
-                check_pattern(file)
-            };
-            if let Err(msg) = msg {
+            if let Err(msg) = check_single(file, "file") {
                 return at(
                     "calibration",
                     Some("file"),
@@ -477,12 +472,7 @@ impl Manifest {
             );
         }
         if let Some(mask) = &area.mask {
-            let msg = if mask.contains('{') {
-                Err("one image for the whole build, not a per-layer pattern".to_string())
-            } else {
-                check_pattern(mask)
-            };
-            if let Err(msg) = msg {
+            if let Err(msg) = check_single(mask, "image") {
                 return at(
                     "correlation",
                     Some("mask"),
@@ -791,6 +781,17 @@ pub fn expand_pattern(pattern: &str, layer: u32) -> String {
     }
     out.push_str(rest);
     out
+}
+
+/// A path naming one `what` (file, image) for the whole build: a pattern's checks, and no
+/// per-layer placeholder.
+fn check_single(path: &str, what: &str) -> std::result::Result<(), String> {
+    if path.contains('{') {
+        return Err(format!(
+            "one {what} for the whole build, not a per-layer pattern"
+        ));
+    }
+    check_pattern(path)
 }
 
 fn check_pattern(pattern: &str) -> std::result::Result<(), String> {
