@@ -450,14 +450,14 @@ impl Manifest {
                 }
             }
         }
-        if let Some(file) = &self.calibration.file {
-            if let Err(msg) = check_single(file, "file") {
-                return at(
-                    "calibration",
-                    Some("file"),
-                    format!("calibration.file = {file:?}: {msg}"),
-                );
-            }
+        if let Some(file) = &self.calibration.file
+            && let Err(msg) = check_single(file, "file")
+        {
+            return at(
+                "calibration",
+                Some("file"),
+                format!("calibration.file = {file:?}: {msg}"),
+            );
         }
         let area = &self.correlation;
         if let Some(r @ [x0, y0, x1, y1]) = area.roi
@@ -471,14 +471,14 @@ impl Manifest {
                 ),
             );
         }
-        if let Some(mask) = &area.mask {
-            if let Err(msg) = check_single(mask, "image") {
-                return at(
-                    "correlation",
-                    Some("mask"),
-                    format!("correlation.mask = {mask:?}: {msg}"),
-                );
-            }
+        if let Some(mask) = &area.mask
+            && let Err(msg) = check_single(mask, "image")
+        {
+            return at(
+                "correlation",
+                Some("mask"),
+                format!("correlation.mask = {mask:?}: {msg}"),
+            );
         }
         if !self.files.has_images() {
             if area.is_given() {
