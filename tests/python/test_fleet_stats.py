@@ -11,11 +11,9 @@ import csv
 import importlib.util
 import io
 import json
-import logging
 import math
 import os
 import re
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -399,24 +397,6 @@ def test_usage_errors_exit_2(stores):
         assert "usage:" in r.stderr
     r = run_script("--help")
     assert "STORE_OR_URL" in r.stdout and "AWS_ENDPOINT_URL" in r.stdout
-
-
-@pytest.fixture(scope="module")
-def s3_server():
-    """A moto S3 server on 127.0.0.1 on a free port; its endpoint URL."""
-    try:
-        from moto.server import ThreadedMotoServer
-    except ImportError as e:
-        pytest.fail(f"no S3 server to test against: {e} (tests/python/requirements.txt "
-                    "lists moto[s3], flask and flask-cors)")
-    logging.getLogger("werkzeug").setLevel(logging.ERROR)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    yield f"http://127.0.0.1:{port}"
-    server.stop()
 
 
 def test_s3_stores_give_the_local_numbers(s3_server, fleet, result):

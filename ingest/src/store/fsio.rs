@@ -69,13 +69,22 @@ pub(crate) fn sync_dir(_dir: &Path) -> std::io::Result<()> {
 #[derive(Debug)]
 pub(crate) struct AtomicFsStore {
     inner: FilesystemStore,
+    base: PathBuf,
 }
 
 impl AtomicFsStore {
     pub(crate) fn new(base: &Path) -> Result<AtomicFsStore, String> {
         FilesystemStore::new(base)
-            .map(|inner| AtomicFsStore { inner })
+            .map(|inner| AtomicFsStore {
+                inner,
+                base: base.to_path_buf(),
+            })
             .map_err(|e| e.to_string())
+    }
+
+    /// The store's directory.
+    pub(crate) fn base(&self) -> &Path {
+        &self.base
     }
 
     /// The file that holds `key`.

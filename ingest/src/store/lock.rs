@@ -6,6 +6,12 @@
 //! the operating system drops the lock when its holder dies, so a lock file that still names
 //! a holder but is not locked was left by a killed writer (a stale lock), which the next
 //! writer takes over and reports.
+//!
+//! A store in object storage has its lock object beside it (`s3://B/DIR/.NAME.lock`),
+//! created only where none is (a conditional PUT) and deleted on release. Nothing drops it
+//! when its holder dies: a lock naming a process of this host that no longer runs is taken
+//! over, one naming another host is reported with the object to delete if that writer is
+//! gone.
 
 use std::fs::{self, File, OpenOptions, TryLockError};
 use std::io::{Read, Seek, SeekFrom, Write};
@@ -38,12 +44,22 @@ impl std::fmt::Display for LockHolder {
 /// A held write lock; released when dropped.
 #[derive(Debug)]
 pub struct WriteLock {
-    file: File,
+    held: Held,
     path: PathBuf,
     /// The holder of a stale lock that this one took over, for the caller to report.
     pub took_over: Option<LockHolder>,
-    /// False for a lock on a file that a releasing holder already removed from the path.
-    owns_path: bool,
+}
+
+#[derive(Debug)]
+enum Held {
+    File {
+        file: File,
+        /// False for a lock on a file that a releasing holder already removed from the path.
+        owns_path: bool,
+    },
+    /// The lock object at the lock's path, which this process created.
+    #[cfg(feature = "s3")]
+    Object,
 }
 
 impl WriteLock {
@@ -54,10 +70,20 @@ impl WriteLock {
 
 impl Drop for WriteLock {
     fn drop(&mut self) {
-        // Removed while still locked: a clean release leaves no file, so a file that names
-        // a holder is always a killed writer's. The flock goes with the descriptor.
-        if self.owns_path && fs::remove_file(&self.path).is_err() {
-            let _ = self.file.set_len(0);
+        match &mut self.held {
+            // Removed while still locked: a clean release leaves no file, so a file that
+            // names a holder is always a killed writer's. The flock goes with the descriptor.
+            Held::File { file, owns_path } => {
+                if *owns_path && fs::remove_file(&self.path).is_err() {
+                    let _ = file.set_len(0);
+                }
+            }
+            #[cfg(feature = "s3")]
+            Held::Object => {
+                if let Ok((dir, name)) = super::s3::parent_and_name(&self.path) {
+                    let _ = dir.delete(&name);
+                }
+            }
         }
     }
 }
@@ -81,14 +107,22 @@ pub(crate) fn parent_dir(store: &Path) -> PathBuf {
 
 /// Takes the write lock of `store` for `command`, or fails at once naming the holder.
 pub fn acquire(store: &Path, command: &str) -> Result<WriteLock, StoreError> {
+    if super::is_remote(store) {
+        return acquire_object(store, command);
+    }
     // A releasing holder removes the file: a lock taken on a file that is no longer at the
     // path locks nothing, so it is taken again on the file that is.
     for _ in 0..16 {
-        let mut lock = acquire_once(store, command)?;
-        if same_file(&lock.file, &lock.path) {
+        let (file, path, took_over) = acquire_once(store, command)?;
+        let owns_path = same_file(&file, &path);
+        let lock = WriteLock {
+            held: Held::File { file, owns_path },
+            path,
+            took_over,
+        };
+        if owns_path {
             return Ok(lock);
         }
-        lock.owns_path = false;
     }
     Err(StoreError::Locked {
         path: store.to_path_buf(),
@@ -110,7 +144,11 @@ fn same_file(_file: &File, path: &Path) -> bool {
     path.exists()
 }
 
-fn acquire_once(store: &Path, command: &str) -> Result<WriteLock, StoreError> {
+/// The flock on the lock file at its path, with the stale holder it names if any.
+fn acquire_once(
+    store: &Path,
+    command: &str,
+) -> Result<(File, PathBuf, Option<LockHolder>), StoreError> {
     let path = lock_path(store);
     let io = |source| StoreError::Io {
         path: path.clone(),
@@ -137,6 +175,16 @@ fn acquire_once(store: &Path, command: &str) -> Result<WriteLock, StoreError> {
         Err(TryLockError::Error(e)) => return Err(io(e)),
     }
     let took_over = read_holder(&mut file);
+    let bytes = me(command);
+    file.set_len(0).map_err(io)?;
+    file.seek(SeekFrom::Start(0)).map_err(io)?;
+    file.write_all(&bytes).map_err(io)?;
+    file.sync_all().map_err(io)?;
+    Ok((file, path, took_over))
+}
+
+/// This process as a lock holder, serialised.
+fn me(command: &str) -> Vec<u8> {
     let me = LockHolder {
         pid: std::process::id(),
         host: host_name(),
@@ -145,29 +193,85 @@ fn acquire_once(store: &Path, command: &str) -> Result<WriteLock, StoreError> {
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_secs()),
     };
-    let bytes = serde_json::to_vec(&me).unwrap_or_default();
-    file.set_len(0).map_err(io)?;
-    file.seek(SeekFrom::Start(0)).map_err(io)?;
-    file.write_all(&bytes).map_err(io)?;
-    file.sync_all().map_err(io)?;
-    Ok(WriteLock {
-        file,
-        path,
-        took_over,
-        owns_path: true,
+    serde_json::to_vec(&me).unwrap_or_default()
+}
+
+/// The lock of a store in object storage: its lock object, created if none is there, or
+/// taken over from a holder of this host that is gone.
+#[cfg(feature = "s3")]
+fn acquire_object(store: &Path, command: &str) -> Result<WriteLock, StoreError> {
+    let path = lock_path(store);
+    let (dir, name) = super::s3::parent_and_name(&path)?;
+    let mut took_over = None;
+    // Two tries: the second after deleting a stale holder's object.
+    for _ in 0..2 {
+        if dir.create(&name, me(command))? {
+            return Ok(WriteLock {
+                held: Held::Object,
+                path,
+                took_over,
+            });
+        }
+        let holder = dir
+            .get(&name)?
+            .and_then(|b| serde_json::from_slice::<LockHolder>(&b).ok());
+        match holder {
+            Some(h) if h.host == host_name() && !process_alive(h.pid) => {
+                dir.delete(&name)?;
+                took_over = Some(h);
+            }
+            // Released between the two requests: try again.
+            None if dir.get(&name)?.is_none() => {}
+            other => {
+                let who = other.map_or_else(
+                    || "a writer whose lock object names no holder".to_string(),
+                    |h| h.to_string(),
+                );
+                return Err(StoreError::Locked {
+                    path: store.to_path_buf(),
+                    holder: format!(
+                        "{who} (if that writer is gone, delete {} to release it)",
+                        path.display()
+                    ),
+                });
+            }
+        }
+    }
+    Err(StoreError::Locked {
+        path: store.to_path_buf(),
+        holder: "writers that keep taking its lock object".to_string(),
     })
+}
+
+#[cfg(not(feature = "s3"))]
+fn acquire_object(store: &Path, _command: &str) -> Result<WriteLock, StoreError> {
+    Err(super::backend::no_object_storage(store))
 }
 
 /// The live writer of `store`, if any, without touching the lock (a reader's probe must
 /// never make a starting writer fail). Live means the lock file names a process of this
 /// host that still runs; holders on other hosts are reported as live.
 pub fn live_writer(store: &Path) -> Option<LockHolder> {
-    let mut file = File::open(lock_path(store)).ok()?;
-    let holder = read_holder(&mut file)?;
+    let holder = if super::is_remote(store) {
+        remote_holder(store)?
+    } else {
+        read_holder(&mut File::open(lock_path(store)).ok()?)?
+    };
     if holder.host == host_name() && !process_alive(holder.pid) {
         return None;
     }
     Some(holder)
+}
+
+#[cfg(feature = "s3")]
+fn remote_holder(store: &Path) -> Option<LockHolder> {
+    let (dir, name) = super::s3::parent_and_name(&lock_path(store)).ok()?;
+    serde_json::from_slice(&dir.get(&name).ok()??).ok()
+}
+
+#[cfg(not(feature = "s3"))]
+fn remote_holder(_store: &Path) -> Option<LockHolder> {
+    None
 }
 
 fn read_holder(file: &mut File) -> Option<LockHolder> {
@@ -177,7 +281,7 @@ fn read_holder(file: &mut File) -> Option<LockHolder> {
     serde_json::from_str(&text).ok()
 }
 
-fn process_alive(pid: u32) -> bool {
+pub(crate) fn process_alive(pid: u32) -> bool {
     if cfg!(target_os = "linux") {
         Path::new(&format!("/proc/{pid}")).exists()
     } else {

@@ -59,11 +59,18 @@
 //!   into place complete ([`Store::create_staged`], [`Store::commit`]).
 //! - Every chunk carries Zarr's `crc32c` codec: a flipped bit is an error, not a value. A
 //!   listed layer's missing chunk is an error naming the file, never "no data".
+//! - A store in object storage (an `s3://` path, [`backend`]) keeps these rules with
+//!   object semantics in place of renames: a PUT replaces an object whole, the lock is an
+//!   object created only where none is, and a new store is written in place with its root
+//!   last (deleted if the creation fails); a store there is never replaced whole.
 
+pub mod backend;
 mod fsio;
 pub(crate) use fsio::write_atomic;
 pub mod levels;
 pub mod lock;
+#[cfg(feature = "s3")]
+mod s3;
 pub mod upgrade;
 pub mod verify;
 
@@ -80,7 +87,8 @@ use zarrs::array::{Array, ArrayBuilder, CodecOptions, Element, data_type};
 use zarrs::config::global_config;
 
 use crate::surface::grid::{Grid, Map2, Mask2};
-use fsio::AtomicFsStore;
+use backend::Backend;
+pub use backend::is_remote;
 pub use lock::{LockHolder, WriteLock};
 
 /// The `format_version` this build writes for new stores. It also reads and appends to
@@ -400,6 +408,9 @@ pub enum StoreError {
         level: usize,
         count: usize,
     },
+    /// Object storage refused a request or could not be reached.
+    #[error("{}: object storage: {message}", path.display())]
+    Remote { path: PathBuf, message: String },
     /// Another process is writing the store.
     #[error("{}: the store is being written by {holder}; one writer per store", path.display())]
     Locked { path: PathBuf, holder: String },
@@ -443,8 +454,18 @@ pub enum Presence {
     Foreign,
 }
 
-/// What is at `path`, without opening it as a store.
+/// What is at `path`, without opening it as a store. In object storage there are no
+/// empty directories: a prefix with no objects is [`Presence::Absent`], and one that cannot
+/// be listed [`Presence::Foreign`] (so nothing replaces it).
 pub fn presence(path: &Path) -> Presence {
+    if is_remote(path) {
+        let names = Backend::open(path).and_then(|b| b.child_names(""));
+        return match names {
+            Ok(names) if names.is_empty() => Presence::Absent,
+            Ok(names) => presence_of(&names),
+            Err(_) => Presence::Foreign,
+        };
+    }
     let Ok(meta) = fs::symlink_metadata(path) else {
         return Presence::Absent;
     };
@@ -463,6 +484,14 @@ pub fn presence(path: &Path) -> Presence {
         .collect();
     if names.is_empty() {
         return Presence::Empty;
+    }
+    presence_of(&names)
+}
+
+/// What a directory (or prefix) holding `names`, not empty, is.
+fn presence_of(names: &[String]) -> Presence {
+    if names.iter().any(|n| n == "zarr.json") {
+        return Presence::Store;
     }
     let partial = |n: &String| {
         n == RECORDS
@@ -491,9 +520,13 @@ pub struct Store {
     rewrite: Option<Rewrite>,
     /// False for a format-1 store until its records are written out as files.
     records_on_disk: bool,
-    storage: Arc<AtomicFsStore>,
+    /// A store in object storage that is being created: its root `zarr.json` (which makes
+    /// it a store for readers) is written by [`Store::commit`]; dropped before that, its
+    /// objects are deleted. Object storage has no rename to stage a whole store with.
+    unpublished: bool,
+    storage: Arc<Backend>,
     /// Per channel, in [`Channel::ALL`] order, one array per level.
-    arrays: Vec<Vec<Array<AtomicFsStore>>>,
+    arrays: Vec<Vec<Array<Backend>>>,
     /// Held by a store opened for writing; taken on the first write otherwise.
     lock: Option<WriteLock>,
 }
@@ -513,6 +546,10 @@ impl Drop for Store {
     fn drop(&mut self) {
         if self.root != self.path {
             let _ = fs::remove_dir_all(&self.root);
+        }
+        #[cfg(feature = "s3")]
+        if let (true, Backend::S3(s3)) = (self.unpublished, self.storage.as_ref()) {
+            let _ = s3.delete_all();
         }
     }
 }
@@ -581,9 +618,19 @@ impl Store {
             });
         }
         remove_stale_siblings(path)?;
-        let root = staging_dir(path);
-        fs::create_dir_all(&root).map_err(io_err(&root))?;
-        let storage = Arc::new(AtomicFsStore::new(&root).map_err(|e| zarr_err(path, e))?);
+        let remote = is_remote(path);
+        let root = if remote {
+            path.to_path_buf()
+        } else {
+            staging_dir(path)
+        };
+        if !remote {
+            fs::create_dir_all(&root).map_err(io_err(&root))?;
+        }
+        let storage = Arc::new(Backend::open(&root)?);
+        if remote {
+            clear_remote_target(path, &storage)?;
+        }
         let mut arrays = Vec::with_capacity(Channel::ALL.len());
         for channel in Channel::ALL {
             let mut channel_arrays = Vec::with_capacity(level_count);
@@ -607,12 +654,12 @@ impl Store {
                 let array = builder
                     .build(storage.clone(), &array_node_path(channel, level))
                     .map_err(|e| zarr_err(path, e.to_string()))?;
-                write_array_json(&root, &array)?;
+                write_array_json(&storage, &array)?;
                 channel_arrays.push(array);
             }
             write_group_json(
-                &root,
-                &root.join(channel.name()),
+                &storage,
+                channel.name(),
                 ome_image_attrs(channel, &header, level_count),
             )?;
             arrays.push(channel_arrays);
@@ -626,15 +673,12 @@ impl Store {
             records: BTreeMap::new(),
             rewrite: None,
             records_on_disk: true,
+            unpublished: remote,
             storage,
             arrays,
             lock: Some(lock),
         };
-        write_group_json(
-            &store.root,
-            &store.root.join(RECORDS),
-            records_group_attrs(),
-        )?;
+        write_group_json(&store.storage, RECORDS, records_group_attrs())?;
         store.write_root()?;
         Ok(store)
     }
@@ -644,6 +688,12 @@ impl Store {
     /// atomic exchange where the platform has one; anything else there is never touched.
     /// A no-op for a store that is not staged.
     pub fn commit(&mut self, overwrite: bool) -> Result<(), StoreError> {
+        if self.unpublished {
+            self.unpublished = false;
+            let written = self.write_root();
+            self.unpublished = written.is_err();
+            return written;
+        }
         if self.root == self.path {
             return Ok(());
         }
@@ -673,7 +723,7 @@ impl Store {
         }
         fsio::sync_dir(&lock::parent_dir(&path)).map_err(io_err(&path))?;
         self.root = path.clone();
-        self.storage = Arc::new(AtomicFsStore::new(&path).map_err(|e| zarr_err(&path, e))?);
+        self.storage = Arc::new(Backend::open(&path)?);
         for (channel_arrays, channel) in self.arrays.iter_mut().zip(Channel::ALL) {
             for (level, array) in channel_arrays.iter_mut().enumerate() {
                 *array = Array::open(self.storage.clone(), &array_node_path(channel, level))
@@ -690,18 +740,14 @@ impl Store {
             path: path.to_path_buf(),
             reason,
         };
-        let root_json = path.join("zarr.json");
-        let bytes = match fs::read(&root_json) {
-            Ok(bytes) => bytes,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                if presence(path) == Presence::Unfinished {
-                    return Err(StoreError::Unfinished {
-                        path: path.to_path_buf(),
-                    });
-                }
-                return Err(not_a_store("no zarr.json".to_string()));
+        let storage = Arc::new(Backend::open(path)?);
+        let Some(bytes) = storage.get_bytes("zarr.json")? else {
+            if presence(path) == Presence::Unfinished {
+                return Err(StoreError::Unfinished {
+                    path: path.to_path_buf(),
+                });
             }
-            Err(e) => return Err(io_err(&root_json)(e)),
+            return Err(not_a_store("no zarr.json".to_string()));
         };
         let root: Value = serde_json::from_slice(&bytes)
             .map_err(|e| not_a_store(format!("zarr.json is not JSON: {e}")))?;
@@ -730,10 +776,9 @@ impl Store {
             }
         };
 
-        let storage = Arc::new(AtomicFsStore::new(path).map_err(|e| zarr_err(path, e))?);
         let mut arrays = Vec::with_capacity(Channel::ALL.len());
         for channel in Channel::ALL {
-            check_channel_group(path, channel, level_count).map_err(&not_a_store)?;
+            check_channel_group(&storage, channel, level_count).map_err(&not_a_store)?;
             let mut channel_arrays = Vec::with_capacity(level_count);
             for level in 0..level_count {
                 let array = Array::open(storage.clone(), &array_node_path(channel, level))
@@ -775,7 +820,7 @@ impl Store {
         records.retain(|layer, _| layers.binary_search(layer).is_ok());
         for &layer in &layers {
             if records_on_disk {
-                records.insert(layer, read_record(path, layer)?);
+                records.insert(layer, read_record(&storage, path, layer)?);
             } else if !records.contains_key(&layer) {
                 return Err(not_a_store(format!(
                     "layer {layer} is listed without a record"
@@ -800,6 +845,7 @@ impl Store {
             records,
             rewrite: attrs.rewrite,
             records_on_disk,
+            unpublished: false,
             storage,
             arrays,
             lock: None,
@@ -919,8 +965,8 @@ impl Store {
         let value = serde_json::to_value(record)
             .map_err(|e| zarr_err(&self.path, format!("serialising layer {layer}: {e}")))?;
         write_group_json(
-            &self.root,
-            &record_dir(&self.root, layer),
+            &self.storage,
+            &record_key(layer),
             json!({ "stereoct": value }),
         )
     }
@@ -1098,7 +1144,7 @@ impl Store {
             let Some((channel, found, want)) = bad else {
                 return Ok(slices);
             };
-            let fresh = sums_of(&read_record(&self.root, layer)?);
+            let fresh = sums_of(&read_record(&self.storage, &self.path, layer)?);
             if fresh != expected {
                 expected = fresh;
                 continue;
@@ -1136,7 +1182,7 @@ impl Store {
     ) -> Result<Slice, StoreError> {
         let array = &self.arrays[channel.index()][level];
         let grid = levels::level_grid(&self.header.grid, level);
-        let file_of = |indices: &[u64]| self.storage.file_of(&array.chunk_key(indices));
+        let file_of = |indices: &[u64]| self.storage.describe(array.chunk_key(indices).as_str());
         let chunk_err = |indices: &[u64], message: String| StoreError::DamagedChunk {
             path: self.path.clone(),
             layer,
@@ -1210,7 +1256,7 @@ impl Store {
         };
         // One thread per array, not a rayon task: every file is fsynced, so the time goes
         // to waiting on the disk, and overlapping syncs beat two at a time.
-        let (path, root) = (&self.path, &self.root);
+        let (path, storage) = (&self.path, &self.storage);
         let results: Vec<Result<String, StoreError>> = std::thread::scope(|scope| {
             let handles: Vec<_> = self
                 .arrays
@@ -1221,7 +1267,7 @@ impl Store {
                         let v = values(channel, level);
                         scope.spawn(move || {
                             let g = levels::level_grid(&grid, level);
-                            store_level(array, root, z, v, g).map_err(|e| {
+                            store_level(array, storage, z, v, g).map_err(|e| {
                                 zarr_err(
                                     path,
                                     format!(
@@ -1296,9 +1342,12 @@ impl Store {
     /// Replaces the root `zarr.json` atomically with the current layers.
     fn write_root(&mut self) -> Result<(), StoreError> {
         self.ensure_lock()?;
+        if self.unpublished {
+            return Ok(());
+        }
         if !self.records_on_disk {
             // A format-1 store: its records move out of the root before the root drops them.
-            write_group_json(&self.root, &self.root.join(RECORDS), records_group_attrs())?;
+            write_group_json(&self.storage, RECORDS, records_group_attrs())?;
             for (&layer, record) in &self.records {
                 self.write_record(layer, record)?;
             }
@@ -1322,7 +1371,7 @@ impl Store {
         };
         let attrs = serde_json::to_value(&attrs)
             .map_err(|e| zarr_err(&self.path, format!("serialising attributes: {e}")))?;
-        write_group_json(&self.root, &self.root, json!({ "stereoct": attrs }))
+        write_group_json(&self.storage, "", json!({ "stereoct": attrs }))
     }
 }
 
@@ -1499,7 +1548,7 @@ impl ChunkRect {
 
 /// Calls `f` with the indices, rectangle and full size of every chunk of slice `z`.
 fn for_each_chunk(
-    array: &Array<AtomicFsStore>,
+    array: &Array<Backend>,
     z: u64,
     grid: Grid,
     mut f: impl FnMut(&[u64], &ChunkRect) -> Result<(), StoreError>,
@@ -1530,7 +1579,7 @@ fn for_each_chunk(
 /// Writes one layer of a channel as whole chunks, padding edge chunks with the fill value,
 /// so no chunk is read back and the bytes depend on the input only.
 fn store_slice<T: Element + Copy>(
-    array: &Array<AtomicFsStore>,
+    array: &Array<Backend>,
     z: u64,
     values: &[T],
     grid: Grid,
@@ -1566,8 +1615,8 @@ impl Slice {
 /// Grows `array` (one level of one channel) to hold slice `z` if it does not yet, writes
 /// the slice, and returns the crc32c of its values.
 fn store_level(
-    array: &mut Array<AtomicFsStore>,
-    root: &Path,
+    array: &mut Array<Backend>,
+    storage: &Backend,
     z: u64,
     values: Values<'_>,
     grid: Grid,
@@ -1577,8 +1626,8 @@ fn store_level(
         shape[0] = z + 1;
         array
             .set_shape(shape)
-            .map_err(|e| zarr_err(root, e.to_string()))?;
-        write_array_json(root, array)?;
+            .map_err(|e| zarr_err(&storage.describe(""), e.to_string()))?;
+        write_array_json(storage, array)?;
     }
     match values {
         Values::F32(v) => store_slice(array, z, v, grid, f32::NAN).map(|()| crc_f32(v)),
@@ -1613,10 +1662,19 @@ fn check_group(doc: &Value) -> Result<(), String> {
 
 /// Validates a channel's image group: a Zarr v3 group whose NGFF `multiscales` names
 /// levels `0` to `level_count - 1` in order, as this store writes it.
-fn check_channel_group(store: &Path, channel: Channel, level_count: usize) -> Result<(), String> {
-    let file = store.join(channel.name()).join("zarr.json");
+fn check_channel_group(
+    storage: &Backend,
+    channel: Channel,
+    level_count: usize,
+) -> Result<(), String> {
+    let key = format!("{}/zarr.json", channel.name());
+    let file = storage.describe(&key);
     let bad = |why: String| format!("{}: {why}", file.display());
-    let bytes = fs::read(&file).map_err(|e| bad(e.to_string()))?;
+    let bytes = match storage.get_bytes(&key) {
+        Ok(Some(bytes)) => bytes,
+        Ok(None) => return Err(bad("No such file or directory (os error 2)".to_string())),
+        Err(e) => return Err(bad(e.to_string())),
+    };
     let doc: Value = serde_json::from_slice(&bytes).map_err(|e| bad(format!("not JSON: {e}")))?;
     check_group(&doc).map_err(&bad)?;
     let datasets = &doc["attributes"]["ome"]["multiscales"][0]["datasets"];
@@ -1656,6 +1714,9 @@ fn sibling(path: &Path, suffix: &str) -> PathBuf {
 
 /// Staging directories of killed writers beside `path`.
 pub(crate) fn stale_siblings(path: &Path) -> Vec<PathBuf> {
+    if is_remote(path) {
+        return Vec::new();
+    }
     let prefix = sibling(path, "partial-");
     let prefix = prefix.file_name().map(|n| n.to_string_lossy().into_owned());
     let Some(prefix) = prefix else {
@@ -1674,10 +1735,39 @@ pub(crate) fn stale_siblings(path: &Path) -> Vec<PathBuf> {
     found
 }
 
+/// Makes the prefix of a store in object storage ready to be created in place: nothing
+/// there, or what an interrupted creation left (no root, so no reader ever saw it), which
+/// is deleted. A store there is never replaced: without a rename it would be gone for the
+/// time the new one takes to write.
+fn clear_remote_target(path: &Path, storage: &Backend) -> Result<(), StoreError> {
+    match presence(path) {
+        Presence::Absent | Presence::Empty => Ok(()),
+        Presence::Unfinished => {
+            #[cfg(feature = "s3")]
+            if let Backend::S3(s3) = storage {
+                s3.delete_all()?;
+            }
+            let _ = storage;
+            Ok(())
+        }
+        Presence::Store => Err(StoreError::Remote {
+            path: path.to_path_buf(),
+            message: "a store is already there, and a store in object storage is never replaced in place (no rename to swap it by): delete it first, or write to a new path".into(),
+        }),
+        Presence::Foreign => Err(StoreError::NotAStore {
+            path: path.to_path_buf(),
+            reason: "refusing to overwrite: objects there that are not a stereoct store".into(),
+        }),
+    }
+}
+
 /// Removes the staging directories killed writers left beside `path`, and the temporary
 /// files they left inside it. Only called by a writer holding the lock, so none of them can
-/// belong to a live writer.
+/// belong to a live writer. Object storage has neither.
 fn remove_stale_siblings(path: &Path) -> Result<(), StoreError> {
+    if is_remote(path) {
+        return Ok(());
+    }
     for dir in stale_siblings(path) {
         eprintln!(
             "note: removing {}, left by an interrupted write of {}",
@@ -1698,25 +1788,27 @@ const RECORDS: &str = "records";
 /// Where the record of `layer` lives in the store at `store` (a group whose `zarr.json` is
 /// rewritten each time the layer is).
 pub fn record_dir(store: &Path, layer: u32) -> PathBuf {
-    store.join(RECORDS).join(layer.to_string())
+    store.join(record_key(layer))
+}
+
+/// The key of [`record_dir`] inside the store.
+fn record_key(layer: u32) -> String {
+    format!("{RECORDS}/{layer}")
 }
 
 fn records_group_attrs() -> Value {
     json!({ "stereoct": { "about": "one child group per layer, named by its number: provenance, statistics and checksums in attributes[\"stereoct\"]" } })
 }
 
-fn read_record(store: &Path, layer: u32) -> Result<LayerRecord, StoreError> {
-    let file = record_dir(store, layer).join("zarr.json");
+fn read_record(storage: &Backend, store: &Path, layer: u32) -> Result<LayerRecord, StoreError> {
+    let key = format!("{}/zarr.json", record_key(layer));
+    let file = storage.describe(&key);
     let bad = |reason: String| StoreError::NotAStore {
         path: store.to_path_buf(),
         reason,
     };
-    let bytes = match fs::read(&file) {
-        Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(bad(format!("layer {layer} is listed without a record")));
-        }
-        Err(e) => return Err(io_err(&file)(e)),
+    let Some(bytes) = storage.get_bytes(&key)? else {
+        return Err(bad(format!("layer {layer} is listed without a record")));
     };
     let doc: Value = serde_json::from_slice(&bytes)
         .map_err(|e| bad(format!("{}: not JSON: {e}", file.display())))?;
@@ -1728,20 +1820,32 @@ fn read_record(store: &Path, layer: u32) -> Result<LayerRecord, StoreError> {
         .map_err(|e| bad(format!("{}: layer {layer} record: {e}", file.display())))
 }
 
-/// Writes a Zarr v3 group `zarr.json` in `dir`.
-fn write_group_json(store: &Path, dir: &Path, attributes: Value) -> Result<(), StoreError> {
+/// Writes a Zarr v3 group `zarr.json` in the node `dir` ("" for the root).
+fn write_group_json(storage: &Backend, dir: &str, attributes: Value) -> Result<(), StoreError> {
     let doc = json!({"zarr_format": 3, "node_type": "group", "attributes": attributes});
-    write_json_atomic(store, &dir.join("zarr.json"), &doc)
+    write_json(storage, &node_json_key(dir), &doc)
+}
+
+fn node_json_key(dir: &str) -> String {
+    if dir.is_empty() {
+        "zarr.json".to_string()
+    } else {
+        format!("{dir}/zarr.json")
+    }
 }
 
 /// Writes an array's `zarr.json`. Done here rather than by zarrs so that it is atomic and
 /// carries no zarrs version stamp (which would change the bytes across upgrades).
-fn write_array_json(store: &Path, array: &Array<AtomicFsStore>) -> Result<(), StoreError> {
+fn write_array_json(storage: &Backend, array: &Array<Backend>) -> Result<(), StoreError> {
     let options = global_config()
         .array_metadata_options()
         .with_include_zarrs_metadata(false);
-    let mut doc = serde_json::to_value(array.metadata_opt(&options))
-        .map_err(|e| zarr_err(store, format!("serialising array metadata: {e}")))?;
+    let mut doc = serde_json::to_value(array.metadata_opt(&options)).map_err(|e| {
+        zarr_err(
+            &storage.describe(""),
+            format!("serialising array metadata: {e}"),
+        )
+    })?;
     // zarrs writes a codec without configuration as {"name": ..} when it builds the array
     // and as a bare name after reading it back; one form keeps the bytes stable.
     if let Some(codecs) = doc.get_mut("codecs").and_then(Value::as_array_mut) {
@@ -1750,14 +1854,16 @@ fn write_array_json(store: &Path, array: &Array<AtomicFsStore>) -> Result<(), St
         }
     }
     let key = array.path().as_str().trim_start_matches('/');
-    write_json_atomic(store, &store.join(key).join("zarr.json"), &doc)
+    write_json(storage, &node_json_key(key), &doc)
 }
 
-fn write_json_atomic(store: &Path, target: &Path, doc: &Value) -> Result<(), StoreError> {
+/// Replaces the JSON document at `key` whole (see [`Backend::put`]).
+fn write_json(storage: &Backend, key: &str, doc: &Value) -> Result<(), StoreError> {
+    let target = storage.describe(key);
     let mut bytes = serde_json::to_vec_pretty(doc)
-        .map_err(|e| zarr_err(store, format!("serialising {}: {e}", target.display())))?;
+        .map_err(|e| zarr_err(&target, format!("serialising {}: {e}", target.display())))?;
     bytes.push(b'\n');
-    fsio::write_atomic(target, &bytes).map_err(io_err(target))
+    storage.put(key, bytes)
 }
 
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> StoreError + '_ {

@@ -25,6 +25,12 @@ pub struct Upgraded {
 /// already at it is left untouched. A store with an unfinished rewrite is refused: the
 /// next `ingest --append` resumes that first, from the build's files.
 pub fn upgrade(path: &Path) -> Result<Upgraded, StoreError> {
+    if super::is_remote(path) {
+        return Err(StoreError::Remote {
+            path: path.to_path_buf(),
+            message: "upgrade swaps a rewritten store in by a rename, which object storage lacks: upgrade a local copy and upload it".into(),
+        });
+    }
     let lock = lock::acquire(path, "upgrade")?;
     let old = Store::open(path)?;
     let from = old.format_version();

@@ -198,11 +198,13 @@ fn problem_of(e: &StoreError) -> Problem {
 /// Layers whose chunks are on disk but which the store does not list.
 fn unlisted_chunk_layers(store: &Store) -> Vec<u32> {
     let first = store.header().first_layer;
-    let chunks = store.root.join(Channel::Unfused.name()).join("0").join("c");
-    let mut layers: Vec<u32> = fs::read_dir(chunks)
-        .into_iter()
-        .flatten()
-        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<u32>().ok())
+    let chunks = format!("{}/0/c", Channel::Unfused.name());
+    let mut layers: Vec<u32> = store
+        .storage
+        .child_names(&chunks)
+        .unwrap_or_default()
+        .iter()
+        .filter_map(|name| name.parse::<u32>().ok())
         .filter_map(|z| first.checked_add(z))
         .filter(|l| store.layers().binary_search(l).is_err())
         .collect();
@@ -229,7 +231,9 @@ pub(crate) fn temp_files(path: &Path) -> Vec<PathBuf> {
         }
     }
     let mut out = Vec::new();
-    walk(path, &mut out);
+    if !super::is_remote(path) {
+        walk(path, &mut out);
+    }
     out.sort();
     out
 }
