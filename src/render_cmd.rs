@@ -6,6 +6,7 @@ use std::time::Instant;
 
 use clap::ValueEnum;
 use serde_json::json;
+use stereoct_engine::render::lod::LevelChoice;
 use stereoct_engine::render::scene::{Projection, Skipping};
 use stereoct_engine::render::tf::Mode;
 use stereoct_engine::render::{self, Backend, Marcher, Preset, RenderSpec, query};
@@ -115,6 +116,14 @@ pub struct RenderArgs {
     /// XY crop X0,X1,Y0,Y1 in mm
     #[arg(long, value_parser = parse_box, allow_hyphen_values = true)]
     crop_mm: Option<[f64; 4]>,
+    /// Resolution level of the store: fit (the finest within --gpu-memory-mb), auto (also
+    /// no finer than the image shows) or a level number
+    #[arg(long, value_parser = parse_level)]
+    level: Option<LevelChoice>,
+    /// Memory budget of the marched volume in MB (default 1024; also capped by the
+    /// adapter's largest buffer)
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=1_048_576))]
+    gpu_memory_mb: Option<u64>,
     /// Frames around the build (azimuth steps of 360/N degrees)
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..=3600))]
     turntable: Option<u32>,
@@ -188,7 +197,19 @@ fn build_spec(a: &RenderArgs) -> Result<RenderSpec, Failure> {
         title: a.title.clone(),
         annotate: a.no_annotate.then_some(false),
     };
-    Ok(flags.over(url).spec(file)?)
+    let mut spec = flags.over(url).spec(file)?;
+    if let Some(level) = a.level {
+        spec.level = level;
+    }
+    if let Some(mb) = a.gpu_memory_mb {
+        spec.gpu_memory_mb = mb;
+    }
+    Ok(spec)
+}
+
+fn parse_level(s: &str) -> Result<LevelChoice, String> {
+    LevelChoice::parse(s)
+        .ok_or_else(|| format!("expected fit, auto or a level number, got \"{s}\""))
 }
 
 pub use stereoct_engine::render::frame_info;
@@ -245,17 +266,23 @@ pub fn run_render(a: &RenderArgs) -> CmdResult {
     let t0 = Instant::now();
     let written = render_to(&store, &spec, &marcher, &out, a.turntable)?;
     let secs = t0.elapsed().as_secs_f64();
+    let level = render::level_for(&store, &marcher.within_limits(&spec)).map_err(render_err)?;
     if a.json {
         let files: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
         println!(
             "{}",
             serde_json::to_string_pretty(
-                &json!({"files": files, "backend": marcher.describe(), "seconds": secs, "spec": spec})
+                &json!({"files": files, "backend": marcher.describe(), "level": level, "seconds": secs, "spec": spec})
             )?
         );
     } else {
+        let at = if level == 0 {
+            String::new()
+        } else {
+            format!(" from level {level}")
+        };
         println!(
-            "rendered {} frame(s) with the {} in {secs:.2} s -> {}",
+            "rendered {} frame(s){at} with the {} in {secs:.2} s -> {}",
             written.len(),
             marcher.describe(),
             out.display()

@@ -9,8 +9,11 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use stereoct_engine::figures::compare;
+use stereoct_engine::render::lod::LevelChoice;
+use stereoct_engine::render::volume::Volume;
 use stereoct_engine::render::{self, Backend, FrameInfo, Marcher, Preset, RenderSpec};
 use stereoct_ingest::pipeline::{IngestOptions, ingest};
+use stereoct_ingest::store::Channel;
 use stereoct_ingest::store::Store;
 use stereoct_ingest::synth::{self, SynthParams};
 
@@ -130,6 +133,156 @@ fn gpu_matches_cpu_on_every_preset() {
             r.unwrap_err()
         );
     }
+}
+
+/// A level's volume is the store's level: values as stored, voxels 2^l grid spacings wide,
+/// and the same lower corner as level 0 (a coarse node is centred on its block).
+#[test]
+fn a_volume_read_at_a_level_is_that_level_of_the_store() {
+    let store = Store::open(sample()).unwrap();
+    let c = Channel::Thickness;
+    let full = Volume::from_store(&store, c, (1, 6), None, false, 0).unwrap();
+    for level in [1, 2] {
+        let v = Volume::from_store(&store, c, (1, 6), None, true, level).unwrap();
+        let stored = store.read_volume_level(c, level, (1, 6)).unwrap();
+        let g = store.level_grid(level).unwrap();
+        assert_eq!(v.dims, [g.nx, g.ny, 6]);
+        assert_eq!(v.level, level);
+        assert_eq!(v.values.len(), stored.values.len());
+        let same = v.values.iter().zip(&stored.values);
+        assert!(same.clone().all(|(a, b)| a.to_bits() == b.to_bits()));
+        assert_eq!(v.voxel_mm[0], full.voxel_mm[0] * f64::from(1 << level));
+        assert_eq!(v.voxel_mm[2], full.voxel_mm[2]);
+        for axis in 0..3 {
+            assert!((v.box_min_mm[axis] - full.box_min_mm[axis]).abs() < 1e-9);
+        }
+        assert_eq!(v.geometry.len(), v.values.len());
+    }
+}
+
+/// Over its memory budget a volume is marched at the finest level within it: the frame is
+/// the one `level = 1` gives, not the full-resolution one; `auto` goes no finer than the
+/// image shows (425 nodes across: level 0 at 320 px, level 1 at 200 px, as 213 >= 200).
+#[test]
+fn a_volume_over_the_budget_renders_from_a_coarser_level() {
+    let store = Store::open(sample()).unwrap();
+    let full = RenderSpec {
+        geometry: render::GeometrySpec {
+            overlay: false,
+            ..Preset::Enhanced.spec().geometry
+        },
+        ..spec(Preset::Enhanced, Backend::Cpu)
+    };
+    // Level 0 is 425 x 316 x 6 x 2 bytes = 1.54 MiB, level 1 213 x 158 x 6 x 2 = 0.39 MiB.
+    let with = |f: &dyn Fn(&mut RenderSpec)| {
+        let mut s = full.clone();
+        f(&mut s);
+        s
+    };
+    let tight = with(&|s| s.gpu_memory_mb = 1);
+    let level = |s: &RenderSpec| render::level_for(&store, s).unwrap();
+    assert_eq!(level(&full), 0);
+    assert_eq!(level(&with(&|s| s.gpu_memory_mb = 2)), 0);
+    assert_eq!(level(&tight), 1);
+    assert_eq!(level(&with(&|s| s.level = LevelChoice::Auto)), 0);
+    let small = with(&|s| {
+        s.level = LevelChoice::Auto;
+        s.size = [200, 150];
+    });
+    assert_eq!(level(&small), 1);
+    assert_eq!(level(&with(&|s| s.size = [200, 150])), 0);
+    let at1 = with(&|s| s.level = LevelChoice::At(1));
+    let coarse = frame(&store, &tight, &Marcher::Cpu);
+    assert_eq!(coarse, frame(&store, &at1, &Marcher::Cpu));
+    assert_ne!(coarse, frame(&store, &full, &Marcher::Cpu));
+    // A level over the budget, or past the last, is refused.
+    let err = |s: &RenderSpec| render::level_for(&store, s).unwrap_err().to_string();
+    let over = err(&with(&|s| {
+        s.level = LevelChoice::At(0);
+        s.gpu_memory_mb = 1;
+    }));
+    assert!(
+        over.contains("level 0") && over.contains("2 MB") && over.contains("1 MB"),
+        "{over}"
+    );
+    assert!(err(&with(&|s| s.level = LevelChoice::At(3))).contains("levels 0 to 2"));
+    assert!(err(&with(&|s| s.gpu_memory_mb = 0)).contains("gpu_memory_mb"));
+}
+
+#[test]
+fn render_level_flags_choose_and_report_the_level() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("a.png");
+    let store = sample().to_str().unwrap();
+    let args = |extra: &[&str]| {
+        let mut v = vec!["render", store, "--out", out.to_str().unwrap()];
+        v.extend_from_slice(&["--size", "64x48", "--backend", "cpu", "--json"]);
+        v.extend_from_slice(extra);
+        run(&v)
+    };
+    let level = |extra: &[&str]| {
+        let (code, stdout, stderr) = args(extra);
+        assert_eq!(code, 0, "{extra:?}: {stderr}");
+        serde_json::from_str::<serde_json::Value>(&stdout).unwrap()["level"].clone()
+    };
+    assert_eq!(level(&[]), 0);
+    assert_eq!(level(&["--gpu-memory-mb", "1"]), 1);
+    assert_eq!(level(&["--level", "2"]), 2);
+    assert_eq!(level(&["--level", "auto"]), 2);
+    for (bad, want) in [
+        (&["--level", "3"][..], "levels 0 to 2"),
+        (
+            &["--level", "0", "--gpu-memory-mb", "1"],
+            "over the render's memory budget",
+        ),
+        (
+            &["--level", "coarse"],
+            "expected fit, auto or a level number",
+        ),
+        (&["--gpu-memory-mb", "0"], "--gpu-memory-mb"),
+    ] {
+        let (code, _, stderr) = args(bad);
+        assert_eq!(code, 2, "{bad:?}: {stderr}");
+        assert!(stderr.contains(want), "{bad:?}: {stderr}");
+    }
+}
+
+#[test]
+#[ignore = "needs a GPU adapter: STEREOCT_REQUIRE_GPU=1 bash tests/run.sh runs it"]
+fn gpu_matches_cpu_at_a_coarser_level_and_caps_the_budget_at_its_buffer() {
+    let gpu = require_gpu();
+    let store = Store::open(sample()).unwrap();
+    let at = |backend| RenderSpec {
+        level: LevelChoice::At(1),
+        ..spec(Preset::Enhanced, backend)
+    };
+    let cpu = frame(&store, &at(Backend::Cpu), &Marcher::Cpu);
+    let g = frame(&store, &at(Backend::Gpu), &gpu);
+    let r = compare::check(
+        &cpu,
+        &g,
+        320,
+        240,
+        3,
+        0.002,
+        &failures().join("gpu-level1.png"),
+    );
+    assert!(
+        r.is_ok(),
+        "level 1 on {}: {}",
+        gpu.describe(),
+        r.unwrap_err()
+    );
+    let Marcher::Gpu(ctx) = &gpu else {
+        unreachable!("require_gpu opens a GPU")
+    };
+    let huge = RenderSpec {
+        gpu_memory_mb: 1 << 20,
+        ..at(Backend::Gpu)
+    };
+    let capped = gpu.within_limits(&huge).gpu_memory_mb;
+    assert_eq!(capped, (ctx.max_buffer_bytes() >> 20).min(1 << 20));
+    assert_eq!(Marcher::Cpu.within_limits(&huge).gpu_memory_mb, 1 << 20);
 }
 
 #[test]

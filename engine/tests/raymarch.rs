@@ -30,6 +30,7 @@ fn volume(dims: [usize; 3], f: impl Fn(usize, usize, usize) -> f32) -> Volume {
         geometry: Vec::new(),
         first_layer: 1,
         channel: "unfused".into(),
+        level: 0,
     }
 }
 

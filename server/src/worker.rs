@@ -204,7 +204,8 @@ fn render_one(
         }
         _ => {
             // The old volume goes before the new one is read: two need not fit at once.
-            let (volume, prepared) = render::load(store, spec).map_err(refusal)?;
+            let (volume, prepared) =
+                render::load(store, &marcher.within_limits(spec)).map_err(refusal)?;
             Resident {
                 key,
                 volume,

@@ -226,6 +226,11 @@ impl GpuContext {
         })
     }
 
+    /// The largest buffer a volume (or an image) may take on this adapter, bytes.
+    pub fn max_buffer_bytes(&self) -> u64 {
+        self.max_buffer
+    }
+
     /// The pipeline for a frame's constants, compiled on first use.
     fn pipeline(&self, v: Variant) -> wgpu::ComputePipeline {
         let mut cache = self.pipelines.lock().unwrap_or_else(|e| e.into_inner());

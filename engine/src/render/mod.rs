@@ -4,6 +4,7 @@
 pub mod budget;
 pub mod cpu;
 pub mod gpu;
+pub mod lod;
 pub mod query;
 pub mod scene;
 pub mod tf;
@@ -17,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use stereoct_ingest::store::{Channel, Store, StoreError};
 
 use self::gpu::{GpuContext, GpuError};
+use self::lod::LevelChoice;
 use self::scene::{CameraSpec, Scene, SceneSpec, Skipping};
 use self::tf::{Mode, TransferSpec, lut_index};
 use self::volume::{Packed, Quantizer, Volume, VolumeCache};
@@ -186,6 +188,12 @@ pub struct RenderSpec {
     pub layers: Option<[u32; 2]>,
     /// XY crop `[x0, x1, y0, y1]` in world mm.
     pub crop_mm: Option<[f64; 4]>,
+    /// The store's resolution level: "fit" (the finest within `gpu_memory_mb`), "auto"
+    /// (also no finer than the image shows) or a level number (see [`lod`]).
+    pub level: LevelChoice,
+    /// Memory budget of the marched volume, MB (also capped by the adapter's largest
+    /// buffer).
+    pub gpu_memory_mb: u64,
     pub clip_plane: Option<ClipPlane>,
     /// Vertical exaggeration; 1 is true proportions.
     pub z_exaggeration: f64,
@@ -216,6 +224,8 @@ impl Default for RenderSpec {
             camera: CameraSpec::default(),
             layers: None,
             crop_mm: None,
+            level: LevelChoice::Fit,
+            gpu_memory_mb: lod::DEFAULT_GPU_MEMORY_MB,
             clip_plane: None,
             z_exaggeration: 1.0,
             quant_range_um: None,
@@ -306,6 +316,12 @@ impl RenderSpec {
         if !(16..=8192).contains(&w) || !(16..=8192).contains(&h) {
             return Err(RenderError::Usage(format!(
                 "image size {w} x {h} (size, --size) must be 16-8192 a side"
+            )));
+        }
+        if !(1..=1 << 20).contains(&self.gpu_memory_mb) {
+            return Err(RenderError::Usage(format!(
+                "gpu_memory_mb (--gpu-memory-mb) {} must be 1-1048576",
+                self.gpu_memory_mb
             )));
         }
         let c = &self.camera;
@@ -588,6 +604,21 @@ impl Marcher {
         }
     }
 
+    /// `spec` with its memory budget lowered to the adapter's largest buffer, so a volume
+    /// over the GPU's limits is read at a coarser level instead of failing.
+    pub fn within_limits<'s>(&self, spec: &'s RenderSpec) -> Cow<'s, RenderSpec> {
+        let limit_mb = match self {
+            Marcher::Gpu(g) => g.max_buffer_bytes() >> 20,
+            Marcher::Cpu => u64::MAX,
+        };
+        if spec.gpu_memory_mb <= limit_mb {
+            return Cow::Borrowed(spec);
+        }
+        let mut s = spec.clone();
+        s.gpu_memory_mb = limit_mb.max(1);
+        Cow::Owned(s)
+    }
+
     pub fn describe(&self) -> String {
         match self {
             Marcher::Gpu(g) => format!("gpu: {} ({})", g.adapter_name, g.backend),
@@ -787,6 +818,7 @@ pub fn render_store_cached(
     info: &FrameInfo,
     cache: Option<&mut VolumeCache>,
 ) -> Result<Frame, RenderError> {
+    let spec = &*marcher.within_limits(spec);
     let volume = load_volume_cached(store, spec, cache)?;
     let prepared = prepare(&volume, spec, camera_of(spec)?);
     finish(marcher, &volume, spec, &prepared, info)
@@ -822,6 +854,7 @@ pub fn render_turntable(
     n: u32,
     mut each: impl FnMut(u32, Frame) -> Result<(), RenderError> + Send,
 ) -> Result<(), RenderError> {
+    let spec = &*marcher.within_limits(spec);
     let (volume, mut prepared) = load(store, spec)?;
     // The named view is resolved once: each frame turns the camera it gives.
     let start = camera_of(spec)?;
@@ -889,6 +922,56 @@ pub fn load_volume_cached<'c>(
 ) -> Result<Cow<'c, Volume>, RenderError> {
     let channel = spec.channel()?;
     spec.validate()?;
+    let (a, b) = layer_range(store, spec)?;
+    let with_geometry = spec.geometry.overlay;
+    let level = level_in(store, spec, (a, b))?;
+    if let Some(cache) = cache
+        && level == 0
+        && spec.crop_mm.is_none()
+        && store.layers().first() == Some(&a)
+        && store.layers().last() == Some(&b)
+        && let Some(v) = cache.get(store, channel, (a, b), with_geometry)?
+    {
+        return Ok(Cow::Borrowed(v));
+    }
+    let volume = Volume::from_store(store, channel, (a, b), spec.crop_mm, with_geometry, level)?;
+    if let (Some([x0, x1, y0, y1]), true) =
+        (spec.crop_mm, volume.dims[0] == 0 || volume.dims[1] == 0)
+    {
+        let g = store.header().grid;
+        let end = |o: f64, n: usize| o + n as f64 * g.spacing_mm;
+        return Err(RenderError::Usage(format!(
+            "--crop-mm x {x0}..{x1}, y {y0}..{y1} mm holds no grid node: the grid spans x \
+             {:.2}..{:.2} mm, y {:.2}..{:.2} mm",
+            g.origin_mm[0],
+            end(g.origin_mm[0], g.nx),
+            g.origin_mm[1],
+            end(g.origin_mm[1], g.ny),
+        )));
+    }
+    Ok(Cow::Owned(volume))
+}
+
+/// The resolution level a render of `spec` reads from `store` (see [`lod`]).
+pub fn level_for(store: &Store, spec: &RenderSpec) -> Result<usize, RenderError> {
+    spec.validate()?;
+    level_in(store, spec, layer_range(store, spec)?)
+}
+
+fn level_in(store: &Store, spec: &RenderSpec, (a, b): (u32, u32)) -> Result<usize, RenderError> {
+    lod::choose_level(
+        store,
+        spec.level,
+        (b - a + 1) as usize,
+        volume::crop_nodes(&store.header().grid, spec.crop_mm),
+        spec.geometry.overlay,
+        spec.gpu_memory_mb << 20,
+        f64::from(spec.size[0].max(spec.size[1])) * spec.camera.zoom,
+    )
+}
+
+/// The spec's layers (all complete layers without a range), each checked to be in the store.
+fn layer_range(store: &Store, spec: &RenderSpec) -> Result<(u32, u32), RenderError> {
     let layers = store.layers();
     let (first, last) = match (layers.first(), layers.last()) {
         (Some(&a), Some(&b)) => (a, b),
@@ -913,30 +996,7 @@ pub fn load_volume_cached<'c>(
             }
         )));
     }
-    let with_geometry = spec.geometry.overlay;
-    if let Some(cache) = cache
-        && spec.crop_mm.is_none()
-        && (a, b) == (first, last)
-        && let Some(v) = cache.get(store, channel, (a, b), with_geometry)?
-    {
-        return Ok(Cow::Borrowed(v));
-    }
-    let volume = Volume::from_store(store, channel, (a, b), spec.crop_mm, with_geometry)?;
-    if let (Some([x0, x1, y0, y1]), true) =
-        (spec.crop_mm, volume.dims[0] == 0 || volume.dims[1] == 0)
-    {
-        let g = store.header().grid;
-        let end = |o: f64, n: usize| o + n as f64 * g.spacing_mm;
-        return Err(RenderError::Usage(format!(
-            "--crop-mm x {x0}..{x1}, y {y0}..{y1} mm holds no grid node: the grid spans x \
-             {:.2}..{:.2} mm, y {:.2}..{:.2} mm",
-            g.origin_mm[0],
-            end(g.origin_mm[0], g.nx),
-            g.origin_mm[1],
-            end(g.origin_mm[1], g.ny),
-        )));
-    }
-    Ok(Cow::Owned(volume))
+    Ok((a, b))
 }
 
 /// Writes a frame as PNG via a temporary name, so a failed write leaves no partial file.
@@ -1002,6 +1062,7 @@ mod tests {
             geometry: (0..n).map(|i| u8::from(i % 7 == 0)).collect(),
             first_layer: 1,
             channel: "unfused".into(),
+            level: 0,
         };
         let spec = |size: [u32; 2]| RenderSpec {
             size,
@@ -1100,6 +1161,7 @@ mod tests {
             geometry: vec![0; 4 * 3 * 12],
             first_layer: 1,
             channel: "fused".into(),
+            level: 0,
         };
         let info = FrameInfo {
             build_name: "b".into(),

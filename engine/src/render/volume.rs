@@ -64,6 +64,8 @@ pub struct Volume {
     /// Layer number of z index 0.
     pub first_layer: u32,
     pub channel: String,
+    /// The store's resolution level it was read at (0 = full resolution).
+    pub level: usize,
 }
 
 impl Volume {
@@ -91,31 +93,26 @@ impl Volume {
         Some(it.fold((first, first), |(lo, hi), v| (lo.min(v), hi.max(v))))
     }
 
-    /// Loads `channel` for `layers` (inclusive) from the store, optionally cropped to
-    /// `crop_mm = [x0, x1, y0, y1]`, with the geometry mask when `with_geometry`.
+    /// Loads `channel` for `layers` (inclusive) from the store at resolution `level`,
+    /// optionally cropped to `crop_mm = [x0, x1, y0, y1]`, with the geometry mask when
+    /// `with_geometry`.
     pub fn from_store(
         store: &Store,
         channel: Channel,
         layers: (u32, u32),
         crop_mm: Option<[f64; 4]>,
         with_geometry: bool,
+        level: usize,
     ) -> Result<Volume, StoreError> {
         let h = store.header();
-        let g = h.grid;
-        let (i0, i1, j0, j1) = match crop_mm {
-            Some([x0, x1, y0, y1]) => {
-                let idx = |v: f64, o: f64, n: usize| {
-                    (((v - o) / g.spacing_mm).round().max(0.0) as usize).min(n)
-                };
-                (
-                    idx(x0, g.origin_mm[0], g.nx),
-                    idx(x1, g.origin_mm[0], g.nx),
-                    idx(y0, g.origin_mm[1], g.ny),
-                    idx(y1, g.origin_mm[1], g.ny),
-                )
-            }
-            None => (0, g.nx, 0, g.ny),
-        };
+        let g = store
+            .level_grid(level)
+            .ok_or_else(|| StoreError::NoSuchLevel {
+                path: store.path().to_path_buf(),
+                level,
+                count: store.level_count(),
+            })?;
+        let [i0, i1, j0, j1] = crop_nodes(&g, crop_mm);
         let (nx, ny) = (i1.saturating_sub(i0), j1.saturating_sub(j0));
         let nz = (layers.1 - layers.0 + 1) as usize;
         let plane = nx * ny;
@@ -135,12 +132,12 @@ impl Volume {
                 .enumerate()
                 .map(|(k, (slab, geo))| {
                     let layer = layers.0 + k as u32;
-                    let m = store.read_map(channel, layer)?;
+                    let m = store.read_map_level(channel, layer, level)?;
                     for (row, j) in slab.chunks_mut(nx).zip(j0..j1) {
                         row.copy_from_slice(&m.data[j * g.nx + i0..j * g.nx + i1]);
                     }
                     if let Some(geo) = geo {
-                        let gm = store.read_geometry(layer)?;
+                        let gm = store.read_geometry_level(layer, level)?;
                         for (row, j) in geo.chunks_mut(nx).zip(j0..j1) {
                             row.copy_from_slice(&gm.data[j * g.nx + i0..j * g.nx + i1]);
                         }
@@ -163,7 +160,28 @@ impl Volume {
             geometry,
             first_layer: layers.0,
             channel: channel.name().to_string(),
+            level,
         })
+    }
+}
+
+/// The node ranges `[i0, i1, j0, j1]` (ends exclusive) of `grid` inside `crop_mm`
+/// (`[x0, x1, y0, y1]`), the whole grid without one.
+pub fn crop_nodes(grid: &stereoct_ingest::Grid, crop_mm: Option<[f64; 4]>) -> [usize; 4] {
+    let g = grid;
+    match crop_mm {
+        Some([x0, x1, y0, y1]) => {
+            let idx = |v: f64, o: f64, n: usize| {
+                (((v - o) / g.spacing_mm).round().max(0.0) as usize).min(n)
+            };
+            [
+                idx(x0, g.origin_mm[0], g.nx),
+                idx(x1, g.origin_mm[0], g.nx),
+                idx(y0, g.origin_mm[1], g.ny),
+                idx(y1, g.origin_mm[1], g.ny),
+            ]
+        }
+        None => [0, g.nx, 0, g.ny],
     }
 }
 
@@ -232,7 +250,7 @@ impl VolumeCache {
             Some(i) => self.kept.swap_remove(i),
             None => {
                 self.kept.retain(|k| k.volume.channel != name);
-                let volume = Volume::from_store(store, channel, layers, None, with_geometry)?;
+                let volume = Volume::from_store(store, channel, layers, None, with_geometry, 0)?;
                 Kept {
                     volume,
                     stamps: stamps.clone(),
@@ -242,7 +260,8 @@ impl VolumeCache {
         let have = kept.stamps.len() as u32;
         if layers.0 + have <= layers.1 {
             let geo = kept.volume.has_geometry();
-            let above = Volume::from_store(store, channel, (layers.0 + have, layers.1), None, geo)?;
+            let above =
+                Volume::from_store(store, channel, (layers.0 + have, layers.1), None, geo, 0)?;
             kept.volume.values.extend_from_slice(&above.values);
             kept.volume.geometry.extend_from_slice(&above.geometry);
             kept.volume.dims[2] += above.dims[2];
@@ -358,6 +377,7 @@ mod tests {
             geometry: vec![0, 7, 0],
             first_layer: 1,
             channel: "unfused".into(),
+            level: 0,
         };
         let p = Packed::new(&v, Quantizer::HEIGHTS);
         assert_eq!(p.value(1), NO_DATA);
@@ -443,7 +463,7 @@ mod tests {
                     let kept = cache.get(&store, c, (1, l), geo).unwrap().unwrap().clone();
                     same(
                         &kept,
-                        &Volume::from_store(&store, c, (1, l), None, geo).unwrap(),
+                        &Volume::from_store(&store, c, (1, l), None, geo, 0).unwrap(),
                     );
                 }
             }
@@ -453,7 +473,7 @@ mod tests {
                 .unwrap()
                 .unwrap()
                 .clone();
-            let fresh = Volume::from_store(&store, c, (1, 4), None, false).unwrap();
+            let fresh = Volume::from_store(&store, c, (1, 4), None, false, 0).unwrap();
             assert!(
                 fresh.values[GRID.len() + 1] > 0.5,
                 "layer 2 was not rewritten"
@@ -468,7 +488,7 @@ mod tests {
                 .clone();
             same(
                 &kept,
-                &Volume::from_store(&store, t, (1, 4), None, false).unwrap(),
+                &Volume::from_store(&store, t, (1, 4), None, false, 0).unwrap(),
             );
             let mut small = VolumeCache::new(4 * GRID.len() * 4 - 1);
             assert!(small.get(&store, c, (1, 4), false).unwrap().is_none());
