@@ -123,6 +123,11 @@ def test_readers_give_the_local_results(binary, remote, local, s3, tmp_path):
         run(binary, "render", store, "--out", out, "--size", "160x120", "--backend", "cpu",
             env=s3.env)
     assert a.read_bytes() == b.read_bytes()
+    for store, out in ((remote, tmp_path / "maps-s3"), (local, tmp_path / "maps-local")):
+        run(binary, "maps", store, "--layer", "2", "--channel", "thickness", "--out", out,
+            "--width", "400", env=s3.env)
+    assert ((tmp_path / "maps-s3" / "layer-0002-thickness.png").read_bytes()
+            == (tmp_path / "maps-local" / "layer-0002-thickness.png").read_bytes())
     report = tmp_path / "report"
     run(binary, "report", remote, "--out", report, "--backend", "cpu", env=s3.env)
     assert remote in (report / "index.html").read_text()

@@ -118,7 +118,7 @@ pub fn choose_level(
     let mb = |b: u64| b.div_ceil(1 << 20);
     let over = |l: usize| {
         RenderError::Usage(format!(
-            "level {l} of {} needs {} MB, over the render's memory budget of {} MB (raise --gpu-memory-mb, or choose a coarser --level; the store has levels 0 to {})",
+            "level {l} of {} needs {} MB, over the render's memory budget of {} MB (--gpu-memory-mb, at most the GPU's largest buffer): choose a coarser --level (the store has levels 0 to {}), or raise --gpu-memory-mb where the GPU allows",
             store.path().display(),
             mb(bytes[l]),
             budget >> 20,

@@ -709,8 +709,13 @@ pub fn frame_titles(volume: &Volume, spec: &RenderSpec, info: &FrameInfo) -> (St
         Some([c, w]) if !mask_only => format!(" · hidden {c:.0} +- {w:.0} um"),
         _ => String::new(),
     };
+    // A coarse level is said, so a reviewer never takes its voxels for the measurement's.
+    let level = match volume.level {
+        0 => String::new(),
+        l => format!(" (level {l})"),
+    };
     let subtitle = format!(
-        "layers {}-{} · z x{} · {:.0} x {:.0} x {:.0} um voxels{hidden}{mode}",
+        "layers {}-{} · z x{} · {:.0} x {:.0} x {:.0} um voxels{level}{hidden}{mode}",
         volume.first_layer,
         last,
         spec.z_exaggeration,
@@ -1149,6 +1154,27 @@ mod tests {
         ] {
             spec.validate().unwrap();
         }
+    }
+
+    #[test]
+    fn a_coarse_level_is_named_in_the_subtitle() {
+        let mut volume = Volume {
+            dims: [4, 3, 2],
+            voxel_mm: [0.96, 0.96, 0.06],
+            box_min_mm: [0.0; 3],
+            values: vec![0.0; 24],
+            geometry: Vec::new(),
+            first_layer: 1,
+            channel: "thickness".into(),
+            level: 2,
+        };
+        let info = FrameInfo::default();
+        let spec = Preset::Thickness.spec();
+        let (_, sub) = frame_titles(&volume, &spec, &info);
+        assert!(sub.contains("960 x 960 x 60 um voxels (level 2)"), "{sub}");
+        volume.level = 0;
+        let (_, sub) = frame_titles(&volume, &spec, &info);
+        assert!(!sub.contains("level"), "{sub}");
     }
 
     #[test]
