@@ -43,7 +43,7 @@ import google_crc32c
 import numpy as np
 import zarr
 
-FORMAT_VERSIONS = range(1, 6)
+FORMAT_VERSIONS = range(1, 7)
 CHANNELS = ("thickness", "densification", "fused_thickness", "height", "geometry")
 SPLIT_METRICS = ("thickness", "densification", "fused_thickness")
 SUMMARY_STATS = ("count", "mean", "std", "p1", "p99")

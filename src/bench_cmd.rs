@@ -5,6 +5,7 @@ use std::time::Instant;
 
 use stereoct_ingest::formats::vic3d::{self, ReadOptions};
 use stereoct_ingest::pipeline::{self, IngestOptions};
+use stereoct_ingest::store::Channel;
 use stereoct_ingest::surface::resample::{self, Interp, ResampleParams};
 use stereoct_ingest::synth::{self, SurfaceFormat, SynthParams};
 use stereoct_ingest::{Limits, Manifest};
@@ -50,6 +51,23 @@ pub struct BenchArgs {
     /// Backend of the server for --serve
     #[arg(long, value_enum, default_value_t = crate::render_cmd::BackendArg::Auto, requires = "serve")]
     backend: crate::render_cmd::BackendArg,
+    /// Instead: the read speed of a layer and of a 64^3 brick of STORE, and zstd against
+    /// gzip on its data (uses --runs)
+    #[arg(long, value_name = "STORE", conflicts_with_all = ["watch", "correlate", "serve"])]
+    store: Option<PathBuf>,
+    /// Channel for --store
+    #[arg(long, default_value = "thickness", value_parser = parse_channel, requires = "store")]
+    channel: Channel,
+}
+
+fn parse_channel(s: &str) -> Result<Channel, String> {
+    Channel::parse(s).ok_or_else(|| {
+        let valid: Vec<&str> = Channel::ALL.iter().map(|c| c.name()).collect();
+        format!(
+            "unknown channel \"{s}\"; valid channels: {}",
+            valid.join(", ")
+        )
+    })
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -71,6 +89,9 @@ pub fn peak_rss_mb_of(pid: &str) -> Option<f64> {
 }
 
 pub fn run_bench(a: &BenchArgs) -> CmdResult {
+    if let Some(store) = &a.store {
+        return Ok(crate::store_bench::run(store, a.channel, a.runs)?);
+    }
     if a.correlate {
         let [w, h] = a.size.map(|v| v as usize);
         if w < 200 || h < 200 {

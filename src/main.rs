@@ -22,6 +22,7 @@ mod report_cmd;
 mod runtime_dir;
 mod serve_cmd;
 mod stats_cmd;
+mod store_bench;
 mod uncertainty_cmd;
 mod upgrade_cmd;
 mod verify_cmd;

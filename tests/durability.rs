@@ -611,7 +611,7 @@ fn a_killed_upgrade_leaves_the_old_store_or_the_new_one() {
     let store = fx.root.join("upgrade.zarr");
     let (code, out, err) = run(&["upgrade", store.to_str().unwrap()]);
     assert_eq!(code, 0, "{err}");
-    assert!(out.contains("already format 5"), "{out}");
+    assert!(out.contains("already format 6"), "{out}");
     assert!(all_bytes(&store) == fx.ref_old);
     // A damaged layer stops it before anything changes, naming the chunk.
     copy_dir(&v4, &store);

@@ -78,7 +78,7 @@ fn info_lists_the_levels() {
     let (code, text, err) = run(&["info", s, "--json"]);
     assert_eq!(code, 0, "{err}");
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    assert_eq!(v["format_version"], 5);
+    assert_eq!(v["format_version"], 6);
     let levels = v["levels"].as_array().unwrap();
     assert_eq!(levels.len(), 2);
     assert_eq!(levels[0]["grid"], serde_json::json!([2, NY, NX]));
@@ -98,7 +98,7 @@ fn info_lists_the_levels() {
     let (code, text, err) = run(&["info", s]);
     assert_eq!(code, 0, "{err}");
     assert!(
-        text.contains("levels      2: 140 x 70 at 0.240 mm, 70 x 35 at 0.480 mm (format 5)"),
+        text.contains("levels      2: 140 x 70 at 0.240 mm, 70 x 35 at 0.480 mm (format 6)"),
         "{text}"
     );
 }
@@ -168,7 +168,7 @@ fn ingest_levels_sets_the_pyramid_of_a_new_store() {
         "1",
     ]);
     let store = Store::open(&one).unwrap();
-    assert_eq!((store.format_version(), store.level_count()), (5, 1));
+    assert_eq!((store.format_version(), store.level_count()), (6, 1));
     assert!(!one.join("fused/1").exists());
     let four = dir.path().join("four.zarr");
     ingest(&[

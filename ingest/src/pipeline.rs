@@ -696,7 +696,7 @@ fn store_header(m: &Manifest) -> StoreHeader {
 /// `overwrite` flag its commit needs.
 fn open_target(m: &Manifest, opts: &IngestOptions, lock: WriteLock) -> Result<(Store, bool)> {
     let out = &opts.out;
-    let overwrite = match store::presence(out) {
+    let overwrite = match store::presence_checked(out).map_err(store_err)? {
         Presence::Store if opts.append => {
             let s = Store::open_writer(out, lock).map_err(store_err)?;
             check_same_grid(&s, m, out)?;

@@ -1,5 +1,6 @@
-//! The store's arrays read straight from their files (zarr.json and zstd chunks), not
-//! through `Store`: slice z holds layer `first_layer + z`, whatever order layers arrive in.
+//! The store's arrays read straight from their files (zarr.json and sharded zstd chunks),
+//! not through `Store`: slice z holds layer `first_layer + z`, whatever order layers arrive
+//! in.
 
 #![allow(clippy::unwrap_used)]
 
@@ -56,19 +57,31 @@ fn json_at(path: &Path) -> Value {
     serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
 }
 
-/// The decompressed bytes of chunk (z, 0, 0) of a channel's array.
+/// Splits off the crc32c codec's last 4 bytes, checking they are the checksum of the rest.
+fn checked<'a>(bytes: &'a [u8], what: &str) -> &'a [u8] {
+    let (body, crc) = bytes.split_at(bytes.len() - 4);
+    assert_eq!(crc, crc32c::crc32c(body).to_le_bytes(), "{what}");
+    body
+}
+
+/// The decompressed bytes of shard (z, 0, 0) of a channel's array, whose one tile is the
+/// whole layer (the grid is smaller than a tile).
 fn chunk(store: &Path, channel: Channel, z: u64) -> Vec<u8> {
     let path = store.join(format!("{}/0/c/{z}/0/0", channel.name()));
-    let file = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    // A zstd frame, then the crc32c codec's 4 bytes: the checksum of that frame.
-    let (frame, crc) = file.split_at(file.len() - 4);
+    let what = path.display().to_string();
+    let file = std::fs::read(&path).unwrap_or_else(|e| panic!("{what}: {e}"));
+    // The shard index ends the file: one (offset, size) pair of little-endian u64s per
+    // tile, then its own crc32c.
+    let index = checked(&file[file.len() - 20..], &what);
+    let word = |b: &[u8]| u64::from_le_bytes(b.try_into().unwrap()) as usize;
+    let (offset, size) = (word(&index[..8]), word(&index[8..]));
     assert_eq!(
-        crc,
-        crc32c::crc32c(frame).to_le_bytes(),
-        "{}",
-        path.display()
+        offset + size,
+        file.len() - 20,
+        "{what}: one tile, then the index"
     );
-    zstd::stream::decode_all(frame).unwrap()
+    // The tile: a zstd frame, then the crc32c of that frame.
+    zstd::stream::decode_all(checked(&file[offset..offset + size], &what)).unwrap()
 }
 
 #[test]
@@ -102,8 +115,21 @@ fn slice_zero_holds_the_first_layer() {
             json!([1, g.ny, g.nx]),
             "{channel}"
         );
-        // What the raw decoding below assumes: little-endian elements, zstd, crc32c.
-        let codecs = &meta["codecs"];
+        // What the raw decoding below assumes: one shard per layer of 256 x 256 tiles (so
+        // one tile here), its index at the end, tiles of little-endian elements, zstd, crc32c.
+        let sharding = &meta["codecs"][0];
+        assert_eq!(sharding["name"], "sharding_indexed", "{channel}");
+        let config = &sharding["configuration"];
+        assert_eq!(config["chunk_shape"], json!([1, g.ny, g.nx]), "{channel}");
+        assert_eq!(config["index_location"], "end", "{channel}");
+        let index: Vec<&str> = config["index_codecs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| c["name"].as_str().unwrap())
+            .collect();
+        assert_eq!(index, ["bytes", "crc32c"], "{channel}");
+        let codecs = &config["codecs"];
         assert_eq!(codecs[0]["name"], "bytes", "{channel}");
         assert_eq!(codecs[1]["name"], "zstd", "{channel}");
         assert_eq!(codecs[2]["name"], "crc32c", "{channel}");

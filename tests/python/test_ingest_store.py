@@ -122,3 +122,26 @@ def test_cubic_resampling_at_least_as_accurate_as_scipy(build, store):
             counts = np.array([len(c) for c in tree.query_ball_point(pts, 0.5)])
             assert counts.max() <= 10, counts.max()
         assert np.mean(~np.isfinite(ours)) < 0.02
+
+
+def test_zarr_python_sees_one_shard_of_tiles_per_layer_and_reads_across_tiles(store):
+    root = zarr.open_group(store, mode="r")
+    arr = root["thickness/0"]
+    # A layer is one shard of whole 256-node tiles; zarr-python's own sharding reader.
+    assert arr.shards == (1, 512, 512)
+    assert arr.chunks == (1, 256, 256)
+    assert sorted(p.name for p in (store / "thickness/0/c/1").rglob("*") if p.is_file()) == ["0"]
+    whole = arr[1]
+    # Windows across the tile edges at 256 read as the same nodes of the whole layer.
+    np.testing.assert_array_equal(arr[1, 250:262, 250:262], whole[250:262, 250:262])
+    np.testing.assert_array_equal(arr[0:3, 255:257, 0:NX], root["thickness/0"][:][:, 255:257, :])
+    # Each tile's crc32c in the layer's record is that of the values zarr-python reads.
+    import google_crc32c
+
+    rec = root["records/2"].attrs["stereoct"]["tiles"]
+    assert rec["edge"] == 256
+    sums = rec["levels"]["0"]["thickness"]
+    assert len(sums) == 4
+    for k, (j, i) in enumerate([(0, 0), (0, 256), (256, 0), (256, 256)]):
+        tile = np.ascontiguousarray(whole[j : j + 256, i : i + 256]).astype("<f4")
+        assert sums[k] == f"{google_crc32c.value(tile.tobytes()):08x}", k

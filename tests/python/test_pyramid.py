@@ -123,7 +123,7 @@ def test_ngff_models_validate_the_pyramid(store):
 def test_levels_in_the_root_and_the_records(store):
     root = zarr.open_group(store, mode="r")
     attrs = root.attrs["stereoct"]
-    assert attrs["format_version"] == 5
+    assert attrs["format_version"] == 6
     assert attrs["levels"] == len(SHAPES)
     import google_crc32c
 

@@ -233,7 +233,9 @@ def test_bad_urls_and_missing_stores_name_the_url(binary, build, s3):
     assert "s3://no-such-bucket/build.zarr" in r.stderr
     r = run(binary, "ingest", build, "--out", "s3://no-such-bucket/build.zarr", env=s3.env,
             code=1)
-    assert "s3://no-such-bucket" in r.stderr
+    # The listing's own reason, not a guess that something else is there.
+    assert "s3://no-such-bucket" in r.stderr and "NoSuchBucket" in r.stderr, r.stderr
+    assert "not a stereoct store" not in r.stderr, r.stderr
     r = run(binary, "upgrade", f"s3://{BUCKET}/site-a/build.zarr", env=s3.env, code=1)
     assert "local copy" in r.stderr
     plain = {k: v for k, v in s3.env.items() if k != "AWS_ALLOW_HTTP"}

@@ -80,7 +80,7 @@ def expected(channel: str) -> np.ndarray:
 
 def test_root_attributes(root):
     attrs = root.attrs["stereoct"]
-    assert attrs["format_version"] == 5
+    assert attrs["format_version"] == 6
     # 40 x 30 nodes is already at most 128 a side: level 0 only.
     assert attrs["levels"] == 1
     assert attrs["first_layer"] == 1
@@ -141,8 +141,12 @@ def test_every_chunk_is_written_and_checksummed(store_path, root):
     assert np.isnan(root["height/0"][0]).all()
     for channel in ALL_CHANNELS:
         meta = json.loads((store_path / channel / "0" / "zarr.json").read_text())
-        names = [c["name"] for c in meta["codecs"]]
-        assert names[-1] == "crc32c", names
+        # One shard per layer; its tiles and its index each end in a crc32c.
+        (sharding,) = meta["codecs"]
+        assert sharding["name"] == "sharding_indexed"
+        config = sharding["configuration"]
+        for codecs in (config["codecs"], config["index_codecs"]):
+            assert codecs[-1]["name"] == "crc32c", codecs
 
 
 def test_zarr_python_refuses_a_flipped_bit(store_path, tmp_path):

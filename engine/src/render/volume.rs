@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use rayon::prelude::*;
-use stereoct_ingest::store::{Channel, Store, StoreError};
+use stereoct_ingest::store::{Channel, NodeRect, Store, StoreError};
 
 /// Stored integer reserved for "no data" (NaN): fully transparent in every transfer function.
 pub const NO_DATA: u16 = 0;
@@ -113,7 +113,8 @@ impl Volume {
                 count: store.level_count(),
             })?;
         let [i0, i1, j0, j1] = crop_nodes(&g, crop_mm);
-        let (nx, ny) = (i1.saturating_sub(i0), j1.saturating_sub(j0));
+        let rect = NodeRect { i0, i1, j0, j1 };
+        let (nx, ny) = (rect.width(), rect.height());
         let nz = (layers.1 - layers.0 + 1) as usize;
         let plane = nx * ny;
         let mut values = vec![f32::NAN; plane * nz];
@@ -131,16 +132,11 @@ impl Volume {
                 .zip(geo_slabs.par_iter_mut())
                 .enumerate()
                 .map(|(k, (slab, geo))| {
+                    // A crop decodes only the store's tiles it touches.
                     let layer = layers.0 + k as u32;
-                    let m = store.read_map_level(channel, layer, level)?;
-                    for (row, j) in slab.chunks_mut(nx).zip(j0..j1) {
-                        row.copy_from_slice(&m.data[j * g.nx + i0..j * g.nx + i1]);
-                    }
+                    slab.copy_from_slice(&store.read_map_region(channel, layer, level, rect)?.data);
                     if let Some(geo) = geo {
-                        let gm = store.read_geometry_level(layer, level)?;
-                        for (row, j) in geo.chunks_mut(nx).zip(j0..j1) {
-                            row.copy_from_slice(&gm.data[j * g.nx + i0..j * g.nx + i1]);
-                        }
+                        geo.copy_from_slice(&store.read_geometry_region(layer, level, rect)?.data);
                     }
                     Ok(())
                 })

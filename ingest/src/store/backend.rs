@@ -74,6 +74,20 @@ impl Backend {
         }
     }
 
+    /// Whether an object (a file) is at `key`, without reading it.
+    pub(crate) fn exists(&self, key: &str) -> Result<bool, StoreError> {
+        let store_key = StoreKey::new(key).map_err(|e| StoreError::Zarr {
+            path: self.describe(key),
+            message: e.to_string(),
+        })?;
+        self.size_key(&store_key)
+            .map(|size| size.is_some())
+            .map_err(|e| StoreError::Zarr {
+                path: self.describe(key),
+                message: e.to_string(),
+            })
+    }
+
     /// Replaces the bytes at `key` whole: readers see the old bytes or the new.
     pub(crate) fn put(&self, key: &str, bytes: Vec<u8>) -> Result<(), StoreError> {
         match self {

@@ -8,9 +8,14 @@
 //!                                     provenance, statistics and content checksums
 //! STORE.zarr/<channel>/zarr.json      one NGFF 0.5 image per channel: attributes["ome"]
 //! STORE.zarr/<channel>/0/zarr.json    that image's level 0: a (nz, ny, nx) array
-//! STORE.zarr/<channel>/0/c/<z>/<j>/<i>  chunks of shape (1, min(ny, 512), min(nx, 512)),
-//!                                     zstd then a crc32c checksum (gzip before
-//!                                     format 4)
+//! STORE.zarr/<channel>/0/c/<z>/<j>/<i>  from format 6, shards of (1, ny, nx) rounded up to
+//!                                     whole tiles (up to 4096 a side): one file per
+//!                                     layer, holding tiles
+//!                                     of (1, 256, 256) nodes, each zstd then a crc32c
+//!                                     checksum, and an index with its own crc32c
+//!                                     ([`tiles`]); before, unsharded chunks of
+//!                                     (1, min(ny, 512), min(nx, 512)), zstd (gzip
+//!                                     before format 4) then a crc32c checksum
 //! STORE.zarr/<channel>/<l>/...        from format 5, levels l = 1, 2, ...: x and y
 //!                                     halved l times, (nz, ceil(ny / 2^l), ceil(nx / 2^l)),
 //!                                     chunked and encoded as level 0
@@ -71,6 +76,7 @@ pub mod levels;
 pub mod lock;
 #[cfg(feature = "s3")]
 mod s3;
+pub mod tiles;
 pub mod upgrade;
 pub mod verify;
 
@@ -90,13 +96,16 @@ use crate::surface::grid::{Grid, Map2, Mask2};
 use backend::Backend;
 pub use backend::is_remote;
 pub use lock::{LockHolder, WriteLock};
+use tiles::Check;
+pub use tiles::{NodeRect, TILE_EDGE, TileSums};
 
 /// The `format_version` this build writes for new stores. It also reads and appends to
 /// versions 1 (records in the root, converted to 2 when next written), 2 (no crc32c
 /// codec on the chunks; its layers written by this build carry content checksums) and 3
 /// (gzip chunks, which appends keep: an array's codecs are part of its metadata) and 4
-/// (level 0 only, which appends keep: a level must hold every layer or none).
-pub const FORMAT_VERSION: u32 = 5;
+/// (level 0 only, which appends keep: a level must hold every layer or none) and 5
+/// (unsharded chunks of up to 512 x 512 nodes, which appends keep).
+pub const FORMAT_VERSION: u32 = 6;
 
 /// The first format version with levels above 0.
 const LEVELS_VERSION: u32 = 5;
@@ -105,8 +114,10 @@ const LEVELS_VERSION: u32 = 5;
 /// root can make a reader open.
 const MAX_LEVELS: usize = 40;
 
-/// Largest chunk edge in y and x: one layer of the 425 x 316 sample grid is one chunk.
-const MAX_CHUNK_EDGE: usize = 512;
+/// Largest shard edge in y and x: a layer of any grid up to 4096 nodes a side (the full
+/// platform at 144 um is 1410 x 938) is one file per channel and level; a float shard is
+/// then at most 64 MiB.
+const MAX_SHARD_EDGE: usize = 4096;
 
 /// zstd's default level. Float heights barely compress (gzip 5 kept 91 % of the bytes at
 /// about 17 MB/s); zstd keeps about as much at several times the speed either way.
@@ -279,6 +290,9 @@ pub struct LayerRecord {
     /// The same for each level above 0 (keyed by level): absent in stores without levels.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub level_checksums: Option<BTreeMap<u32, BTreeMap<Channel, String>>>,
+    /// The same per tile, for region reads ([`tiles`]): absent before format 6.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tiles: Option<TileSums>,
 }
 
 impl LayerRecord {
@@ -458,14 +472,24 @@ pub enum Presence {
 /// empty directories: a prefix with no objects is [`Presence::Absent`], and one that cannot
 /// be listed [`Presence::Foreign`] (so nothing replaces it).
 pub fn presence(path: &Path) -> Presence {
+    presence_checked(path).unwrap_or(Presence::Foreign)
+}
+
+/// [`presence`], with the reason a prefix in object storage could not be listed (no such
+/// bucket, refused credentials) instead of calling it foreign.
+pub fn presence_checked(path: &Path) -> Result<Presence, StoreError> {
     if is_remote(path) {
-        let names = Backend::open(path).and_then(|b| b.child_names(""));
-        return match names {
-            Ok(names) if names.is_empty() => Presence::Absent,
-            Ok(names) => presence_of(&names),
-            Err(_) => Presence::Foreign,
-        };
+        let names = Backend::open(path)?.child_names("")?;
+        return Ok(if names.is_empty() {
+            Presence::Absent
+        } else {
+            presence_of(&names)
+        });
     }
+    Ok(local_presence(path))
+}
+
+fn local_presence(path: &Path) -> Presence {
     let Ok(meta) = fs::symlink_metadata(path) else {
         return Presence::Absent;
     };
@@ -636,24 +660,28 @@ impl Store {
             let mut channel_arrays = Vec::with_capacity(level_count);
             for level in 0..level_count {
                 let grid = levels::level_grid(&header.grid, level);
-                let chunk = vec![
-                    1,
-                    grid.ny.min(MAX_CHUNK_EDGE) as u64,
-                    grid.nx.min(MAX_CHUNK_EDGE) as u64,
-                ];
+                // A shard holds whole tiles: past the grid's edge, tiles are padded (and
+                // tiles of nothing but fill are not written).
+                let tile = |n: usize| n.clamp(1, TILE_EDGE);
+                let shard =
+                    |n: usize| n.max(1).next_multiple_of(tile(n)).min(MAX_SHARD_EDGE) as u64;
+                let tiles = vec![1, tile(grid.ny) as u64, tile(grid.nx) as u64];
+                let shard = vec![1, shard(grid.ny), shard(grid.nx)];
                 let shape = vec![0, grid.ny as u64, grid.nx as u64];
                 let mut builder = if channel == Channel::Geometry {
-                    ArrayBuilder::new(shape, chunk, data_type::uint8(), 0u8)
+                    ArrayBuilder::new(shape, shard, data_type::uint8(), 0u8)
                 } else {
-                    ArrayBuilder::new(shape, chunk, data_type::float32(), f32::NAN)
+                    ArrayBuilder::new(shape, shard, data_type::float32(), f32::NAN)
                 };
                 let zstd = ZstdCodec::new(ZSTD_LEVEL, false);
                 builder
+                    .subchunk_shape(tiles)
                     .bytes_to_bytes_codecs(vec![Arc::new(zstd), Arc::new(Crc32cCodec::new())])
                     .dimension_names(Some(["z", "y", "x"]));
                 let array = builder
                     .build(storage.clone(), &array_node_path(channel, level))
                     .map_err(|e| zarr_err(path, e.to_string()))?;
+                let array = in_tile_order(array);
                 write_array_json(&storage, &array)?;
                 channel_arrays.push(array);
             }
@@ -726,7 +754,7 @@ impl Store {
         self.storage = Arc::new(Backend::open(&path)?);
         for (channel_arrays, channel) in self.arrays.iter_mut().zip(Channel::ALL) {
             for (level, array) in channel_arrays.iter_mut().enumerate() {
-                *array = Array::open(self.storage.clone(), &array_node_path(channel, level))
+                *array = open_array(&self.storage, channel, level)
                     .map_err(|e| zarr_err(&path, e.to_string()))?;
             }
         }
@@ -781,7 +809,7 @@ impl Store {
             check_channel_group(&storage, channel, level_count).map_err(&not_a_store)?;
             let mut channel_arrays = Vec::with_capacity(level_count);
             for level in 0..level_count {
-                let array = Array::open(storage.clone(), &array_node_path(channel, level))
+                let array = open_array(&storage, channel, level)
                     .map_err(|e| not_a_store(format!("channel {channel}, level {level}: {e}")))?;
                 let grid = levels::level_grid(&attrs.grid, level);
                 let shape = array.shape();
@@ -932,9 +960,15 @@ impl Store {
         self.ensure_lock()?;
         let sums = self.write_layer_chunks(data)?;
         let mut by_level = vec![BTreeMap::new(); self.level_count()];
+        let mut tiles = TileSums {
+            edge: TILE_EDGE,
+            levels: BTreeMap::new(),
+        };
         for (&channel, channel_sums) in Channel::ALL.iter().zip(sums) {
-            for (level, crc) in channel_sums.into_iter().enumerate() {
+            for (level, (crc, tile_crcs)) in channel_sums.into_iter().enumerate() {
                 by_level[level].insert(channel, crc);
+                let at = tiles.levels.entry(level as u32).or_default();
+                at.insert(channel, tile_crcs);
             }
         }
         let mut by_level = by_level.into_iter();
@@ -945,6 +979,7 @@ impl Store {
             stats: layer_stats(data),
             checksums,
             level_checksums: (!upper.is_empty()).then_some(upper),
+            tiles: Some(tiles),
         };
         self.write_record(data.layer, &record)?;
         if let Err(i) = self.layers.binary_search(&data.layer) {
@@ -1112,11 +1147,8 @@ impl Store {
         })
     }
 
-    /// Reads `channels` of a listed layer at `level` and checks them against the layer's
-    /// record. A mismatch while a writer runs means the layer was caught between its new
-    /// chunks and its new record (or was replaced since this store was opened): the record
-    /// is read again from disk and the chunks with it, until they agree or [`READ_RETRY`]
-    /// passes.
+    /// Reads `channels` of a listed layer at `level` whole, checked against the layer's
+    /// record ([`Store::consistent_read`]).
     fn read_checked(
         &self,
         layer: u32,
@@ -1125,28 +1157,64 @@ impl Store {
     ) -> Result<Vec<Slice>, StoreError> {
         let z = self.listed_z(layer)?;
         self.checked_level_grid(level)?;
-        let sums_of = |r: &LayerRecord| r.checksums_at(level).cloned();
-        let mut expected = self.records.get(&layer).and_then(sums_of);
-        let deadline = Instant::now() + READ_RETRY;
-        loop {
+        self.consistent_read(layer, level, |record| {
             let slices: Vec<Slice> = channels
                 .iter()
                 .map(|&c| self.read_slice(c, level, layer, z))
                 .collect::<Result<_, _>>()?;
-            let Some(sums) = &expected else {
-                return Ok(slices);
-            };
+            let sums = record.and_then(|r| r.checksums_at(level));
             let bad = channels.iter().zip(&slices).find_map(|(&c, s)| {
-                let want = sums.get(&c)?;
+                let want = sums?.get(&c)?;
                 let got = s.crc();
-                (&got != want).then(|| (c, got, want.clone()))
+                (&got != want).then(|| (c, format!("crc32c {got}, recorded {want}")))
             });
-            let Some((channel, found, want)) = bad else {
-                return Ok(slices);
+            Ok(match bad {
+                None => Check::Agrees(slices),
+                Some((channel, detail)) => Check::Disagrees { channel, detail },
+            })
+        })
+    }
+
+    /// `s` (one channel of a layer at `level`, read whole) checked against `record`.
+    fn check_whole(
+        &self,
+        record: Option<&LayerRecord>,
+        level: usize,
+        channel: Channel,
+        s: Slice,
+    ) -> Check<Slice> {
+        let want = record.and_then(|r| r.checksums_at(level)?.get(&channel));
+        match want {
+            Some(want) if *want != s.crc() => Check::Disagrees {
+                channel,
+                detail: format!("crc32c {}, recorded {want}", s.crc()),
+            },
+            _ => Check::Agrees(s),
+        }
+    }
+
+    /// Runs `attempt` (a read of `layer` at `level`, checked against the record it is
+    /// given) until it agrees with the layer's record. A disagreement while a writer runs
+    /// means the layer was caught between its new chunks and its new record (or was
+    /// replaced since this store was opened): the record is read again and the read with
+    /// it, until they agree or [`READ_RETRY`] passes.
+    fn consistent_read<T>(
+        &self,
+        layer: u32,
+        level: usize,
+        mut attempt: impl FnMut(Option<&LayerRecord>) -> Result<Check<T>, StoreError>,
+    ) -> Result<T, StoreError> {
+        let mut fresh: Option<LayerRecord> = None;
+        let deadline = Instant::now() + READ_RETRY;
+        loop {
+            let expected = fresh.as_ref().or_else(|| self.records.get(&layer));
+            let (channel, detail) = match attempt(expected)? {
+                Check::Agrees(v) => return Ok(v),
+                Check::Disagrees { channel, detail } => (channel, detail),
             };
-            let fresh = sums_of(&read_record(&self.storage, &self.path, layer)?);
-            if fresh != expected {
-                expected = fresh;
+            let on_disk = read_record(&self.storage, &self.path, layer)?;
+            if Some(&on_disk) != expected {
+                fresh = Some(on_disk);
                 continue;
             }
             let writer = lock::live_writer(&self.path);
@@ -1164,7 +1232,7 @@ impl Store {
                     path: self.path.clone(),
                     layer,
                     channel,
-                    detail: format!("{at}crc32c {found}, recorded {want}: {why}"),
+                    detail: format!("{at}{detail}: {why}"),
                 });
             }
             std::thread::sleep(Duration::from_millis(20));
@@ -1224,12 +1292,12 @@ impl Store {
 
     /// Grows the arrays to hold `data.layer` and writes its chunks for every channel at
     /// every level, without touching the record or the root; returns the crc32c of each
-    /// channel's values at each level (`[channel][level]`). Crate-visible so tests can stage
-    /// an interrupted write.
+    /// channel's values at each level, whole and per tile (`[channel][level]`).
+    /// Crate-visible so tests can stage an interrupted write.
     pub(crate) fn write_layer_chunks(
         &mut self,
         data: &LayerData,
-    ) -> Result<Vec<Vec<String>>, StoreError> {
+    ) -> Result<Vec<Vec<LevelSums>>, StoreError> {
         self.check_layer_data(data)?;
         self.ensure_lock()?;
         let z = self.z_of(data.layer)?;
@@ -1257,7 +1325,7 @@ impl Store {
         // One thread per array, not a rayon task: every file is fsynced, so the time goes
         // to waiting on the disk, and overlapping syncs beat two at a time.
         let (path, storage) = (&self.path, &self.storage);
-        let results: Vec<Result<String, StoreError>> = std::thread::scope(|scope| {
+        let results: Vec<Result<LevelSums, StoreError>> = std::thread::scope(|scope| {
             let handles: Vec<_> = self
                 .arrays
                 .iter_mut()
@@ -1292,8 +1360,8 @@ impl Store {
                 })
                 .collect()
         });
-        let sums: Vec<String> = results.into_iter().collect::<Result<_, _>>()?;
-        Ok(sums.chunks(count).map(<[String]>::to_vec).collect())
+        let sums: Vec<LevelSums> = results.into_iter().collect::<Result<_, _>>()?;
+        Ok(sums.chunks(count).map(<[LevelSums]>::to_vec).collect())
     }
 
     fn check_layer_data(&self, data: &LayerData) -> Result<(), StoreError> {
@@ -1612,15 +1680,37 @@ impl Slice {
     }
 }
 
+/// One level of one channel, as [`in_tile_order`].
+fn open_array(
+    storage: &Arc<Backend>,
+    channel: Channel,
+    level: usize,
+) -> Result<Array<Backend>, zarrs::array::ArrayCreateError> {
+    Array::open(storage.clone(), &array_node_path(channel, level)).map(in_tile_order)
+}
+
+/// Tiles go into a shard in row-major order, not in the order the threads finish them:
+/// the same layer gives the same bytes.
+fn in_tile_order(array: Array<Backend>) -> Array<Backend> {
+    use zarrs::array::codec::{ShardingCodecOptions, SubchunkWriteOrder};
+    let order = ShardingCodecOptions::default().with_subchunk_write_order(SubchunkWriteOrder::C);
+    array.with_codec_specific_options(
+        &zarrs::array::CodecSpecificOptions::default().with_option(order),
+    )
+}
+
+/// The crc32c of one level of one channel of a layer: of all its values, and of each tile.
+type LevelSums = (String, Vec<String>);
+
 /// Grows `array` (one level of one channel) to hold slice `z` if it does not yet, writes
-/// the slice, and returns the crc32c of its values.
+/// the slice, and returns the crc32c of its values, whole and per tile.
 fn store_level(
     array: &mut Array<Backend>,
     storage: &Backend,
     z: u64,
     values: Values<'_>,
     grid: Grid,
-) -> Result<String, StoreError> {
+) -> Result<LevelSums, StoreError> {
     if array.shape()[0] <= z {
         let mut shape = array.shape().to_vec();
         shape[0] = z + 1;
@@ -1629,10 +1719,11 @@ fn store_level(
             .map_err(|e| zarr_err(&storage.describe(""), e.to_string()))?;
         write_array_json(storage, array)?;
     }
-    match values {
+    let whole = match values {
         Values::F32(v) => store_slice(array, z, v, grid, f32::NAN).map(|()| crc_f32(v)),
         Values::U8(v) => store_slice(array, z, v, grid, 0u8).map(|()| crc_u8(v)),
-    }
+    }?;
+    Ok((whole, tiles::tile_sums(values, &grid, TILE_EDGE)))
 }
 
 /// crc32c of the values' little-endian bytes. They go through a buffer a few thousand at a
@@ -1740,7 +1831,7 @@ pub(crate) fn stale_siblings(path: &Path) -> Vec<PathBuf> {
 /// is deleted. A store there is never replaced: without a rename it would be gone for the
 /// time the new one takes to write.
 fn clear_remote_target(path: &Path, storage: &Backend) -> Result<(), StoreError> {
-    match presence(path) {
+    match presence_checked(path)? {
         Presence::Absent | Presence::Empty => Ok(()),
         Presence::Unfinished => {
             #[cfg(feature = "s3")]

@@ -80,6 +80,16 @@ fn assert_layer_eq(store: &Store, want: &LayerData) {
 }
 
 /// Every file under `root`, relative path -> bytes.
+/// Asserts two snapshots hold the same files with the same bytes, naming those that differ.
+fn assert_same_files(got: &BTreeMap<PathBuf, Vec<u8>>, want: &BTreeMap<PathBuf, Vec<u8>>) {
+    let differ: Vec<&PathBuf> = got
+        .keys()
+        .chain(want.keys())
+        .filter(|k| got.get(*k) != want.get(*k))
+        .collect();
+    assert!(differ.is_empty(), "files that differ: {differ:?}");
+}
+
 fn snapshot(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<PathBuf, Vec<u8>>) {
         for entry in fs::read_dir(dir).expect("read_dir") {
@@ -295,7 +305,7 @@ fn records_live_beside_the_root_and_format_1_converts() {
         |p: &Path| -> Value { serde_json::from_slice(&fs::read(p).expect("read")).expect("json") };
     let doc = read(&root);
     let attrs = &doc["attributes"]["stereoct"];
-    assert_eq!(attrs["format_version"], json!(5));
+    assert_eq!(attrs["format_version"], json!(6));
     // A grid this small has level 0 only.
     assert_eq!(attrs["levels"], json!(1));
     assert!(attrs.get("layer_records").is_none());
@@ -797,7 +807,9 @@ fn channel_checksums_are_the_crc32c_of_the_little_endian_bytes() {
 }
 
 /// Rewrites `path`'s chunks as format 3 wrote them (gzip then crc32c) and marks it format 3.
-fn as_format_3(path: &Path, layers: u32) {
+/// Rewrites every channel's level 0 (one chunk per layer) unsharded with `compressor` then
+/// crc32c, as stores before format 6 were, and drops the records' tile sums.
+fn unshard_level_0(path: &Path, compressor: Value) {
     use zarrs::array::Array;
     use zarrs::filesystem::FilesystemStore;
     let fs_store = Arc::new(FilesystemStore::new(path).expect("fs store"));
@@ -805,24 +817,39 @@ fn as_format_3(path: &Path, layers: u32) {
         let node = format!("/{}/0", channel.name());
         let meta_path = path.join(channel.name()).join("0/zarr.json");
         let old = Array::open(fs_store.clone(), &node).expect("open array");
-        let chunks: Vec<zarrs::array::ArrayBytes<'static>> = (0..u64::from(layers))
+        let chunks: Vec<zarrs::array::ArrayBytes<'static>> = (0..old.shape()[0])
             .map(|z| old.retrieve_chunk(&[z, 0, 0]).expect("chunk"))
             .collect();
         let mut meta: Value = serde_json::from_slice(&fs::read(&meta_path).unwrap()).unwrap();
-        let codecs = meta["codecs"].as_array_mut().expect("codecs");
-        let zstd = codecs
-            .iter()
-            .position(|c| c["name"] == "zstd")
-            .expect("a zstd codec");
-        codecs[zstd] = json!({"name": "gzip", "configuration": {"level": 5}});
+        let mut bytes = json!({"name": "bytes"});
+        if channel != Channel::Geometry {
+            bytes["configuration"] = json!({"endian": "little"});
+        }
+        meta["codecs"] = json!([bytes, compressor, {"name": "crc32c"}]);
         fs::write(&meta_path, serde_json::to_vec(&meta).unwrap()).unwrap();
-        let gz = Array::open(fs_store.clone(), &node).expect("reopen array");
+        let plain = Array::open(fs_store.clone(), &node).expect("reopen array");
         for (z, bytes) in chunks.into_iter().enumerate() {
             let keep = CodecOptions::default().with_store_empty_chunks(true);
-            gz.store_chunk_opt(&[z as u64, 0, 0], bytes, &keep)
+            plain
+                .store_chunk_opt(&[z as u64, 0, 0], bytes, &keep)
                 .expect("store chunk");
         }
     }
+    for entry in fs::read_dir(path.join("records")).expect("records") {
+        let file = entry.expect("entry").path().join("zarr.json");
+        if file.exists() {
+            let mut doc: Value = serde_json::from_slice(&fs::read(&file).unwrap()).unwrap();
+            doc["attributes"]["stereoct"]
+                .as_object_mut()
+                .expect("record")
+                .remove("tiles");
+            fs::write(&file, serde_json::to_vec(&doc).unwrap()).unwrap();
+        }
+    }
+}
+
+fn as_format_3(path: &Path) {
+    unshard_level_0(path, json!({"name": "gzip", "configuration": {"level": 5}}));
     let root = path.join("zarr.json");
     let mut doc: Value = serde_json::from_slice(&fs::read(&root).unwrap()).unwrap();
     doc["attributes"]["stereoct"]["format_version"] = json!(3);
@@ -845,12 +872,19 @@ fn new_stores_are_zstd_and_format_3_gzip_stores_still_read_and_append() {
         .iter()
         .map(|c| c["name"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["bytes", "zstd", "crc32c"]);
-    // zstd's frame magic, before the 4 checksum bytes' codec ends the chunk.
+    assert_eq!(names, ["sharding_indexed"]);
+    let inner: Vec<&str> = meta["codecs"][0]["configuration"]["codecs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(inner, ["bytes", "zstd", "crc32c"]);
+    // zstd's frame magic: the shard's one tile starts it, its index ends it.
     let chunk = fs::read(chunk_file(&path, Channel::Fused, 0)).unwrap();
     assert_eq!(chunk[..4], [0x28, 0xb5, 0x2f, 0xfd]);
 
-    as_format_3(&path, 3);
+    as_format_3(&path);
     assert_eq!(
         fs::read(chunk_file(&path, Channel::Fused, 0)).unwrap()[..2],
         [0x1f, 0x8b]
@@ -1129,9 +1163,11 @@ fn level_metadata_is_ngff_multiscales_with_doubling_xy_scale() {
             let arr = read(&path.join(format!("{}/{level}/zarr.json", channel.name())));
             let (nx, ny) = (261usize.div_ceil(1 << level), 131usize.div_ceil(1 << level));
             assert_eq!(arr["shape"], json!([2, ny, nx]), "{channel} {level}");
+            // One shard per layer, of whole 256-node tiles where the grid is larger.
+            let shard = |n: usize| if n > 256 { n.next_multiple_of(256) } else { n };
             assert_eq!(
                 arr["chunk_grid"]["configuration"]["chunk_shape"],
-                json!([1, ny, nx])
+                json!([1, shard(ny), shard(nx)])
             );
         }
     }
@@ -1296,12 +1332,14 @@ fn verify_checks_level_chunks_and_that_levels_are_level_0_downsampled() {
     bytes[at] ^= 0x08;
     fs::write(&flipped, &bytes).expect("write");
     // A level that agrees with its record but is not level 0 downsampled: layer 2's
-    // level-1 fused chunk in layer 3's place, and the record's checksum to match it.
+    // level-1 fused chunk in layer 3's place, and the record's checksums to match it.
     fs::copy(path.join("fused/1/c/1/0/0"), path.join("fused/1/c/2/0/0")).expect("cp");
     let rec_path = path.join("records/3/zarr.json");
     let mut rec: Value = serde_json::from_slice(&fs::read(&rec_path).expect("read")).expect("json");
-    rec["attributes"]["stereoct"]["level_checksums"]["1"]["fused"] =
-        json!(crc_f32(&block_means(&level_layer(2).fused, 1).data));
+    let layer_2 = block_means(&level_layer(2).fused, 1).data;
+    rec["attributes"]["stereoct"]["level_checksums"]["1"]["fused"] = json!(crc_f32(&layer_2));
+    // 131 x 66 nodes: one tile.
+    rec["attributes"]["stereoct"]["tiles"]["levels"]["1"]["fused"] = json!([crc_f32(&layer_2)]);
     fs::write(&rec_path, serde_json::to_vec(&rec).expect("ser")).expect("write");
 
     let report = verify::verify(&path);
@@ -1331,6 +1369,10 @@ fn verify_checks_level_chunks_and_that_levels_are_level_0_downsampled() {
 
 /// Turns a format-5 store into what format 4 wrote: level 0 only.
 fn as_format_4(path: &Path) {
+    unshard_level_0(
+        path,
+        json!({"name": "zstd", "configuration": {"level": 3, "checksum": false}}),
+    );
     let read =
         |p: &Path| -> Value { serde_json::from_slice(&fs::read(p).expect("read")).expect("json") };
     for channel in Channel::ALL {
@@ -1415,7 +1457,7 @@ fn a_format_4_store_reads_and_appends_at_level_0_only() {
 }
 
 #[test]
-fn upgrade_rewrites_a_format_4_store_as_a_fresh_format_5_one() {
+fn upgrade_rewrites_a_format_4_store_as_a_fresh_current_one() {
     let dir = tempfile::tempdir().expect("tempdir");
     let (path, store) = level_store(dir.path(), 1..=3);
     drop(store);
@@ -1426,21 +1468,21 @@ fn upgrade_rewrites_a_format_4_store_as_a_fresh_format_5_one() {
         done,
         upgrade::Upgraded {
             from: 4,
-            to: 5,
+            to: FORMAT_VERSION,
             layers: 3,
             levels: 3
         }
     );
-    // Every level, record and checksum as a store written at format 5 from the start.
-    assert_eq!(snapshot(&path), fresh);
+    // Every level, record and checksum as a store written at this format from the start.
+    assert_same_files(&snapshot(&path), &fresh);
     let names: Vec<_> = fs::read_dir(dir.path())
         .expect("ls")
         .map(|e| e.expect("entry").file_name())
         .collect();
     assert_eq!(names, vec![std::ffi::OsString::from("levels.zarr")]);
     let again = upgrade::upgrade(&path).expect("no-op");
-    assert_eq!((again.from, again.to), (5, 5));
-    assert_eq!(snapshot(&path), fresh);
+    assert_eq!((again.from, again.to), (FORMAT_VERSION, FORMAT_VERSION));
+    assert_same_files(&snapshot(&path), &fresh);
 
     // An unfinished rewrite is resumed by ingest, not papered over by an upgrade.
     as_format_4(&path);
@@ -1460,4 +1502,236 @@ fn upgrade_rewrites_a_format_4_store_as_a_fresh_format_5_one() {
         "{err}"
     );
     assert_eq!(snapshot(&path), before);
+}
+
+/// 300 x 270 nodes: 2 x 2 tiles at level 0 (the right and bottom ones 44 and 14 wide),
+/// one at levels 1 (150 x 135) and 2 (75 x 68).
+fn tiled_grid() -> Grid {
+    Grid {
+        origin_mm: [0.0, 0.0],
+        spacing_mm: 0.144,
+        nx: 300,
+        ny: 270,
+    }
+}
+
+fn tiled_store(dir: &Path) -> PathBuf {
+    let path = dir.join("tiled.zarr");
+    let grid = tiled_grid();
+    let mut store = Store::create(&path, header(grid, 1), false).expect("create");
+    for layer in 1..=2 {
+        store
+            .write_layer(&sample(grid, layer), json!(layer))
+            .expect("write");
+    }
+    path
+}
+
+fn rect(i0: usize, i1: usize, j0: usize, j1: usize) -> NodeRect {
+    NodeRect { i0, i1, j0, j1 }
+}
+
+fn crop_bits(m: &Map2, r: &NodeRect) -> Vec<u32> {
+    (r.j0..r.j1)
+        .flat_map(|j| (r.i0..r.i1).map(move |i| m.data[j * m.nx + i].to_bits()))
+        .collect()
+}
+
+/// The (offset, size) of each tile in a shard file: the index of u64 pairs and its 4-byte
+/// crc32c end the file.
+fn shard_index(bytes: &[u8], tiles: usize) -> Vec<(usize, usize)> {
+    let index = &bytes[bytes.len() - 4 - 16 * tiles..bytes.len() - 4];
+    index
+        .chunks_exact(16)
+        .map(|p| {
+            let word = |b: &[u8]| u64::from_le_bytes(b.try_into().expect("8 bytes")) as usize;
+            (word(&p[..8]), word(&p[8..]))
+        })
+        .collect()
+}
+
+#[test]
+fn region_reads_equal_the_crop_of_a_whole_read_across_tile_edges() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = tiled_store(dir.path());
+    let store = Store::open(&path).expect("open");
+    let meta: Value =
+        serde_json::from_slice(&fs::read(path.join("fused/0/zarr.json")).unwrap()).unwrap();
+    // The shard holds whole tiles, the grid's edge padded.
+    assert_eq!(
+        meta["chunk_grid"]["configuration"]["chunk_shape"],
+        json!([1, 512, 512])
+    );
+    assert_eq!(
+        meta["codecs"][0]["configuration"]["chunk_shape"],
+        json!([1, 256, 256])
+    );
+    let regions = [
+        rect(255, 257, 0, 1),     // the two columns either side of the first tile edge
+        rect(0, 256, 0, 256),     // exactly the first tile
+        rect(256, 300, 256, 270), // the corner tile, cut by both grid edges
+        rect(10, 290, 255, 257),  // rows either side of the tile edge, across all tiles
+        rect(299, 300, 0, 270),   // the last column
+        rect(280, 400, 260, 900), // past the grid: clipped to it
+    ];
+    for layer in 1..=2 {
+        let want = sample(tiled_grid(), layer);
+        for r in regions {
+            let clip = rect(r.i0, r.i1.min(300), r.j0, r.j1.min(270));
+            for c in Channel::FLOAT {
+                let got = store.read_map_region(c, layer, 0, r).expect("region");
+                assert_eq!((got.nx, got.ny), (clip.width(), clip.height()), "{c} {r:?}");
+                assert_eq!(
+                    bits(&got),
+                    crop_bits(want.map(c).unwrap(), &clip),
+                    "{c} {r:?}"
+                );
+            }
+            let g = store.read_geometry_region(layer, 0, r).expect("geometry");
+            let whole = &want.geometry;
+            let wg: Vec<u8> = (clip.j0..clip.j1)
+                .flat_map(|j| (clip.i0..clip.i1).map(move |i| whole.data[j * whole.nx + i]))
+                .collect();
+            assert_eq!(g.data, wg, "geometry {r:?}");
+        }
+        // At a level, a region is on that level's grid.
+        let l1 = store
+            .read_map_level(Channel::Unfused, layer, 1)
+            .expect("level 1");
+        let r = rect(70, 150, 100, 135);
+        let got = store
+            .read_map_region(Channel::Unfused, layer, 1, r)
+            .expect("level region");
+        assert_eq!(bits(&got), crop_bits(&l1, &r));
+    }
+}
+
+#[test]
+fn a_region_read_decodes_only_the_tiles_it_touches() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = tiled_store(dir.path());
+    let file = chunk_file(&path, Channel::Thickness, 1);
+    let mut bytes = fs::read(&file).expect("read");
+    let index = shard_index(&bytes, 4);
+    // Damage the first tile's compressed data.
+    let (offset, size) = index[0];
+    bytes[offset + size / 2] ^= 0x10;
+    fs::write(&file, &bytes).expect("write");
+    let store = Store::open(&path).expect("open");
+    let want = sample(tiled_grid(), 2);
+    let corner = rect(256, 300, 256, 270);
+    let got = store
+        .read_map_region(Channel::Thickness, 2, 0, corner)
+        .expect("the corner tile is intact");
+    assert_eq!(bits(&got), crop_bits(&want.thickness, &corner));
+    for damaged in [rect(0, 1, 0, 1), rect(255, 257, 10, 11)] {
+        let err = store
+            .read_map_region(Channel::Thickness, 2, 0, damaged)
+            .expect_err("a damaged tile");
+        assert!(
+            matches!(err, StoreError::DamagedChunk { layer: 2, .. }),
+            "{err}"
+        );
+        assert!(err.to_string().contains("thickness/0/c/1/0/0"), "{err}");
+    }
+    assert!(store.read_map(Channel::Thickness, 2).is_err());
+}
+
+#[test]
+fn tile_sums_that_disagree_fail_region_reads_of_that_tile_and_verify() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = tiled_store(dir.path());
+    let record = path.join("records/1/zarr.json");
+    let mut doc: Value = serde_json::from_slice(&fs::read(&record).unwrap()).unwrap();
+    let sums = &mut doc["attributes"]["stereoct"]["tiles"]["levels"]["0"]["fused"];
+    assert_eq!(sums.as_array().map(Vec::len), Some(4));
+    // The recorded tile sums are those of the values written.
+    let want = sample(tiled_grid(), 1);
+    let tile3 = rect(256, 300, 256, 270);
+    let values: Vec<f32> = crop_bits(&want.fused, &tile3)
+        .into_iter()
+        .map(f32::from_bits)
+        .collect();
+    assert_eq!(sums[3], json!(crc_f32(&values)));
+    sums[3] = json!("00000000");
+    fs::write(&record, serde_json::to_vec(&doc).unwrap()).unwrap();
+
+    let store = Store::open(&path).expect("open");
+    let err = store
+        .read_map_region(Channel::Fused, 1, 0, rect(260, 270, 260, 261))
+        .expect_err("tile 3 disagrees");
+    assert!(
+        matches!(err, StoreError::ChecksumMismatch { layer: 1, .. }),
+        "{err}"
+    );
+    assert!(err.to_string().contains("tile 3: crc32c"), "{err}");
+    // Other tiles, and the whole layer (checked by its own checksum), still read.
+    let r = rect(0, 10, 0, 10);
+    let got = store
+        .read_map_region(Channel::Fused, 1, 0, r)
+        .expect("tile 0");
+    assert_eq!(bits(&got), crop_bits(&want.fused, &r));
+    assert!(store.read_map(Channel::Fused, 1).is_ok());
+    let report = verify::verify(&path);
+    let found: Vec<&str> = report.problems.iter().map(|p| p.message.as_str()).collect();
+    assert_eq!(found.len(), 1, "{found:?}");
+    assert!(found[0].contains("tile sums: tile 3"), "{found:?}");
+}
+
+#[test]
+fn a_region_of_a_missing_shard_is_an_error_naming_the_file() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = tiled_store(dir.path());
+    let file = chunk_file(&path, Channel::Height, 0);
+    fs::remove_file(&file).expect("rm");
+    let store = Store::open(&path).expect("open");
+    // Height is all NaN, the fill value: only the check for the file tells it from data.
+    let err = store
+        .read_map_region(Channel::Height, 1, 0, rect(0, 5, 0, 5))
+        .expect_err("missing shard");
+    assert!(
+        matches!(err, StoreError::MissingChunk { layer: 1, .. }),
+        "{err}"
+    );
+    assert!(err.to_string().contains("height/0/c/0/0/0"), "{err}");
+}
+
+#[test]
+fn layers_without_tile_sums_are_read_whole_for_a_region() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = tiled_store(dir.path());
+    as_format_4(&path);
+    let store = Store::open(&path).expect("open");
+    assert!(store.record(1).expect("record").tiles.is_none());
+    let want = sample(tiled_grid(), 2);
+    let r = rect(250, 260, 250, 260);
+    let got = store
+        .read_map_region(Channel::Densification, 2, 0, r)
+        .expect("region");
+    assert_eq!(bits(&got), crop_bits(&want.densification, &r));
+    // Checked against the layer's whole checksum: damage anywhere in the layer is found.
+    let file = chunk_file(&path, Channel::Densification, 1);
+    let mut bytes = fs::read(&file).expect("read");
+    bytes[10] ^= 0x01;
+    fs::write(&file, &bytes).expect("write");
+    assert!(
+        store
+            .read_map_region(Channel::Densification, 2, 0, r)
+            .is_err()
+    );
+}
+
+#[test]
+fn shards_of_several_tiles_are_the_same_bytes_every_time() {
+    // Tiles are encoded in parallel: their order in the shard must not follow the threads.
+    let (a, b) = (
+        tempfile::tempdir().expect("a"),
+        tempfile::tempdir().expect("b"),
+    );
+    let first = snapshot(&tiled_store(a.path()));
+    for _ in 0..3 {
+        let again = tempfile::tempdir().expect("again");
+        assert_same_files(&snapshot(&tiled_store(again.path())), &first);
+    }
+    assert_same_files(&snapshot(&tiled_store(b.path())), &first);
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use super::{
-    Channel, Slice, Store, StoreError, describe_layers, fsio, levels, lock, stale_siblings,
+    Channel, Slice, Store, StoreError, describe_layers, fsio, levels, lock, stale_siblings, tiles,
 };
 
 /// One thing wrong with a store: data that is missing, damaged or may be stale.
@@ -135,6 +135,10 @@ fn check_levels(store: &Store, layer: u32, channel: Channel) -> Vec<StoreError> 
         Ok(mut s) => s.pop(),
         Err(e) => return vec![e],
     };
+    let mut errors: Vec<StoreError> = base
+        .iter()
+        .filter_map(|s| tiles::check_tiles(store, layer, 0, channel, s))
+        .collect();
     let count = store.level_count();
     let grid = store.header().grid;
     let want: Vec<String> = match &base {
@@ -148,11 +152,15 @@ fn check_levels(store: &Store, layer: u32, channel: Channel) -> Vec<StoreError> 
             .collect(),
         None => Vec::new(),
     };
-    let mut errors = Vec::new();
     for (level, want) in (1..count).zip(want) {
         match store.read_checked(layer, level, &[channel]) {
             Err(e) => errors.push(e),
             Ok(slices) => {
+                errors.extend(
+                    slices
+                        .first()
+                        .and_then(|s| tiles::check_tiles(store, layer, level, channel, s)),
+                );
                 let got = slices.first().map(Slice::crc).unwrap_or_default();
                 if got != want {
                     errors.push(StoreError::ChecksumMismatch {
