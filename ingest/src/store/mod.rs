@@ -119,6 +119,9 @@ const MAX_LEVELS: usize = 40;
 /// then at most 64 MiB.
 const MAX_SHARD_EDGE: usize = 4096;
 
+/// Arrays a layer write encodes and syncs at once (see [`Store::write_layer_chunks`]).
+const WRITER_THREADS: usize = 8;
+
 /// zstd's default level. Float heights barely compress (gzip 5 kept 91 % of the bytes at
 /// about 17 MB/s); zstd keeps about as much at several times the speed either way.
 const ZSTD_LEVEL: i32 = 3;
@@ -1322,44 +1325,66 @@ impl Store {
             (0, None) => Values::U8(&data.geometry.data),
             _ => upper[channel.index() * (count - 1) + level - 1].values(),
         };
-        // One thread per array, not a rayon task: every file is fsynced, so the time goes
-        // to waiting on the disk, and overlapping syncs beat two at a time.
+        // Threads of their own, not rayon tasks: every file is fsynced, so the time goes
+        // to waiting on the disk, and overlapping syncs beat two at a time. At most
+        // WRITER_THREADS at once: each holds a whole-layer shard while it encodes it, and a
+        // thread per array (35 at the full platform) doubled the peak memory.
         let (path, storage) = (&self.path, &self.storage);
-        let results: Vec<Result<LevelSums, StoreError>> = std::thread::scope(|scope| {
-            let handles: Vec<_> = self
-                .arrays
-                .iter_mut()
-                .zip(Channel::ALL)
-                .flat_map(|(arrays, channel)| {
-                    arrays.iter_mut().enumerate().map(move |(level, array)| {
-                        let v = values(channel, level);
-                        scope.spawn(move || {
-                            let g = levels::level_grid(&grid, level);
-                            store_level(array, storage, z, v, g).map_err(|e| {
-                                zarr_err(
-                                    path,
-                                    format!(
-                                        "channel {channel}, level {level}, layer {}: {e}",
-                                        data.layer
-                                    ),
-                                )
-                            })
-                        })
+        let tasks: Vec<_> = self
+            .arrays
+            .iter_mut()
+            .zip(Channel::ALL)
+            .flat_map(|(arrays, channel)| {
+                arrays
+                    .iter_mut()
+                    .enumerate()
+                    .map(move |(level, array)| (channel, level, array))
+            })
+            .enumerate()
+            .collect();
+        let slots = tasks.len();
+        let queue = std::sync::Mutex::new(tasks.into_iter());
+        let write = |(channel, level, array): (Channel, usize, &mut Array<Backend>)| {
+            let g = levels::level_grid(&grid, level);
+            store_level(array, storage, z, values(channel, level), g).map_err(|e| {
+                zarr_err(
+                    path,
+                    format!(
+                        "channel {channel}, level {level}, layer {}: {e}",
+                        data.layer
+                    ),
+                )
+            })
+        };
+        let done: Vec<Vec<(usize, Result<LevelSums, StoreError>)>> = std::thread::scope(|scope| {
+            let workers: Vec<_> = (0..WRITER_THREADS.min(slots))
+                .map(|_| {
+                    scope.spawn(|| {
+                        let mut out = Vec::new();
+                        loop {
+                            let next = queue.lock().map(|mut q| q.next()).unwrap_or(None);
+                            let Some((k, task)) = next else { break out };
+                            out.push((k, write(task)));
+                        }
                     })
                 })
                 .collect();
-            handles
+            workers
                 .into_iter()
-                .map(|h| {
-                    h.join().unwrap_or_else(|_| {
-                        Err(zarr_err(
-                            path,
-                            "a chunk-writing thread panicked".to_string(),
-                        ))
-                    })
-                })
+                .map(|w| w.join().unwrap_or_default())
                 .collect()
         });
+        let mut results: Vec<Result<LevelSums, StoreError>> = (0..slots)
+            .map(|_| {
+                Err(zarr_err(
+                    path,
+                    "a chunk-writing thread panicked".to_string(),
+                ))
+            })
+            .collect();
+        for (k, r) in done.into_iter().flatten() {
+            results[k] = r;
+        }
         let sums: Vec<LevelSums> = results.into_iter().collect::<Result<_, _>>()?;
         Ok(sums.chunks(count).map(<[LevelSums]>::to_vec).collect())
     }
