@@ -322,7 +322,27 @@ impl Command {
     }
 }
 
+/// A reader that closed the pipe (`stereoct info STORE | head`) ends the command as it
+/// would a C tool, with the status of SIGPIPE (128 + 13) and no message: Rust ignores the
+/// signal, so `println!` panics on the broken pipe instead.
+fn quiet_on_broken_pipe() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let text = info
+            .payload()
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| info.payload().downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if text.starts_with("failed printing to std") && text.contains("Broken pipe") {
+            std::process::exit(141);
+        }
+        default(info);
+    }));
+}
+
 fn main() -> ExitCode {
+    quiet_on_broken_pipe();
     let cli = Cli::parse();
     // Before any thread exists (see runtime_dir::ensure); removed when main returns.
     #[cfg(unix)]

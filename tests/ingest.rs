@@ -664,3 +664,35 @@ fn info_reports_the_store() {
     assert_eq!(c, 1);
     assert!(e.contains("not a stereoct store"), "{e}");
 }
+
+#[test]
+fn a_reader_that_closes_the_pipe_ends_info_quietly_with_sigpipes_status() {
+    let dir = tempfile::tempdir().unwrap();
+    let b = csv_build(
+        dir.path(),
+        2,
+        12,
+        9,
+        |l, _, _| 0.06 * f64::from(l),
+        |l, _, _| 0.06 * f64::from(l) - 0.03,
+    );
+    let store = dir.path().join("s.zarr");
+    let (code, _, err) = run(&[
+        "ingest",
+        b.to_str().unwrap(),
+        "--out",
+        store.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    // The reader is gone before the command starts.
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = common::bin()
+        .args(["info", store.to_str().unwrap()])
+        .stdout(writer)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(141), "{err}");
+    assert!(err.is_empty(), "{err}");
+}
