@@ -1735,3 +1735,43 @@ fn shards_of_several_tiles_are_the_same_bytes_every_time() {
     }
     assert_same_files(&snapshot(&tiled_store(b.path())), &first);
 }
+
+#[test]
+fn a_region_read_during_a_rewrite_sees_the_old_layer_or_the_new_never_a_mix() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let path = dir.path().join("live.zarr");
+    let grid = tiled_grid();
+    let mut writer = Store::create(&path, header(grid, 1), false).expect("create");
+    let old = sample(grid, 2);
+    let mut new = old.clone();
+    new.layer = 2;
+    new.fused.data.iter_mut().for_each(|v| *v += 1.0);
+    for layer in [sample(grid, 1), old.clone()] {
+        writer.write_layer(&layer, json!(1)).expect("write");
+    }
+    // Across all four tiles, so a read spans several parts of the shard. A partial read
+    // takes the shard's index and its tiles in separate reads, which can straddle the
+    // rename of a new version ("incomplete frame"): the reader must read again, not fail.
+    let r = rect(250, 262, 250, 262);
+    let (want_old, want_new) = (crop_bits(&old.fused, &r), crop_bits(&new.fused, &r));
+    let reader = Store::open(&path).expect("open");
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    std::thread::scope(|scope| {
+        scope.spawn(|| {
+            for k in 0..30 {
+                let layer = if k % 2 == 0 { &new } else { &old };
+                writer.write_layer(layer, json!(k)).expect("rewrite");
+            }
+            stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        });
+        let mut reads = 0;
+        while !stop.load(std::sync::atomic::Ordering::SeqCst) || reads < 5 {
+            let got = reader
+                .read_map_region(Channel::Fused, 2, 0, r)
+                .expect("a consistent read");
+            let b = bits(&got);
+            assert!(b == want_old || b == want_new, "a mix of two versions");
+            reads += 1;
+        }
+    });
+}
