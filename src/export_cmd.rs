@@ -94,9 +94,9 @@ fn parse_channel(s: &str) -> Result<ChannelSel, String> {
 /// Export a store for Drishti, ParaView/VTK, NRRD readers (3D Slicer), Fiji or raw.
 #[derive(clap::Args, Debug)]
 #[command(after_help = "\
-Volume: the store's grid in x and y and one layer in z (e.g. 0.24 x 0.24 x 0.06 mm), x \
-fastest, then y, then z; origin = the grid origin, z = (first exported layer - 1) x layer \
-spacing.
+Volume: the store's grid in x and y (the nodes inside --crop-mm) and one layer in z (e.g. \
+0.24 x 0.24 x 0.06 mm), x fastest, then y, then z; origin = the first exported node, z = \
+(first exported layer - 1) x layer spacing.
 
 File names: --out is the file when the export is one file (one channel, or vti). With \
 several channels drishti, nrrd, tiff and raw write one file per channel, STEM-CHANNEL.EXT \
@@ -134,6 +134,10 @@ pub struct ExportArgs {
     /// must be in the store]
     #[arg(long)]
     layers: Option<LayerRange>,
+    /// Only the grid nodes inside X0,X1,Y0,Y1 mm (as `render --crop-mm`); only the store's
+    /// tiles they touch are read
+    #[arg(long, value_parser = stereoct_engine::render::query::parse_box, allow_hyphen_values = true)]
+    crop_mm: Option<[f64; 4]>,
     /// Stored type of the float channels [default: u8 for drishti, f32 otherwise; vti is
     /// always f32, drishti never]
     #[arg(long, value_enum)]
@@ -162,6 +166,7 @@ impl ExportArgs {
         let mut o = ExportOptions::new(self.format.into(), &self.out);
         o.channels = self.channels.iter().flat_map(|c| c.0.clone()).collect();
         o.layers = self.layers.map(|r| (r.0, r.1));
+        o.crop_mm = self.crop_mm;
         o.dtype = self.dtype.map(Dtype::from);
         o.range_um = self.range_um.map(|r| (r.0, r.1));
         o.clip = self.clip;

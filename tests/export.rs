@@ -1502,3 +1502,73 @@ fn bench_export_formats() {
         );
     }
 }
+
+/// The expected voxels of `ch` over the store's layers, nodes x in `xs` and y in `ys` only.
+fn expected_crop(ch: Channel, xs: std::ops::Range<usize>, ys: std::ops::Range<usize>) -> Vec<f32> {
+    let mut v = Vec::new();
+    for l in FIRST..=LAST {
+        for y in ys.clone() {
+            for x in xs.clone() {
+                v.push(expected(ch, l, x, y));
+            }
+        }
+    }
+    v
+}
+
+#[test]
+fn a_crop_exports_the_nodes_inside_it_from_its_first_node() {
+    let fx = fixture();
+    // x 2.0..3.7 mm is nodes 2..9 (1.5 + 2 x 0.24 = 1.98), y -2.0..-1.0 nodes 1..5.
+    let crop = Some([2.0, 3.7, -2.0, -1.0]);
+    let out = fx.out("c.nrrd");
+    let s = fx.export(&with(opts(Format::Nrrd, &out), |o| o.crop_mm = crop));
+    let (fields, _, _, data) = read_nrrd(&fs::read(&out).unwrap());
+    assert_eq!(field(&fields, "sizes"), "7 4 4");
+    assert_eq!(field(&fields, "space origin"), "(1.98,-2.01,0.12)");
+    assert_eq!(s.origin_mm, [1.98, -2.01, 0.12]);
+    assert_same_f32(
+        &f32s(&data),
+        &expected_crop(Channel::Thickness, 2..9, 1..5),
+        "cropped nrrd",
+    );
+    // The mask goes through the same crop.
+    let raw = fx.out("g.raw");
+    fx.export(&with(opts(Format::Raw, &raw), |o| {
+        o.crop_mm = crop;
+        o.channels = vec![Channel::Geometry];
+    }));
+    let want: Vec<u8> = expected_crop(Channel::Geometry, 2..9, 1..5)
+        .iter()
+        .map(|&v| v as u8)
+        .collect();
+    assert_eq!(fs::read(&raw).unwrap(), want);
+    // A crop that holds no node, or is not a box, is a usage error naming the grid.
+    for bad in [
+        [10.0, 11.0, -2.0, -1.0],
+        [3.0, 2.0, -2.0, -1.0],
+        [2.0, f64::NAN, 0.0, 1.0],
+    ] {
+        let err = export::export(
+            &fx.store,
+            &with(opts(Format::Nrrd, &fx.out("bad.nrrd")), |o| {
+                o.crop_mm = Some(bad)
+            }),
+        )
+        .expect_err("a bad crop");
+        assert!(err.is_usage(), "{err}");
+        assert!(err.to_string().contains("--crop-mm"), "{err}");
+    }
+    let err = export::export(
+        &fx.store,
+        &with(opts(Format::Nrrd, &fx.out("bad.nrrd")), |o| {
+            o.crop_mm = Some([10.0, 11.0, -2.0, -1.0])
+        }),
+    )
+    .expect_err("outside");
+    assert!(
+        err.to_string().contains("the grid spans x 1.50..4.62 mm"),
+        "{err}"
+    );
+    assert!(!fx.out("bad.nrrd").exists());
+}

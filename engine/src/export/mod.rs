@@ -9,7 +9,9 @@
 //! then y, with x fastest, exactly as the store keeps its layer maps. The origin is the grid
 //! origin in x and y and `(A - 1) * layer_spacing_mm` in z, so a slice sits at the nominal
 //! height of the bottom of its layer, as in the store's own NGFF coordinates. Every layer of
-//! the range must be in the store; a gap is refused rather than filled.
+//! the range must be in the store; a gap is refused rather than filled. A crop (`crop_mm`,
+//! as `render --crop-mm`) keeps the grid nodes inside it, the origin moving to its first
+//! node; only the store's tiles it touches are read.
 //!
 //! # Values
 //!
@@ -57,7 +59,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 use serde::Serialize;
-use stereoct_ingest::store::{Channel, Store, StoreError};
+use stereoct_ingest::store::{Channel, NodeRect, Store, StoreError};
 
 use stage::Staging;
 
@@ -170,6 +172,8 @@ pub struct ExportOptions {
     pub channels: Vec<Channel>,
     /// Inclusive layer range; `None` means every layer of the store.
     pub layers: Option<(u32, u32)>,
+    /// XY crop `[x0, x1, y0, y1]` in mm; `None` means the whole grid.
+    pub crop_mm: Option<[f64; 4]>,
     /// `None` means [`Format::default_dtype`].
     pub dtype: Option<Dtype>,
     /// `[lo, hi]` in micrometres mapped onto the integer range (u8/u16 only); `None` means
@@ -190,6 +194,7 @@ impl ExportOptions {
             out: out.into(),
             channels: Vec::new(),
             layers: None,
+            crop_mm: None,
             dtype: None,
             range_um: None,
             clip: false,
@@ -511,19 +516,21 @@ pub fn export_with_progress(
     let header = store.header();
     let grid = header.grid;
     let dz = header.layer_spacing_mm;
-    let (nx, ny) = (grid.nx, grid.ny);
+    let rect = crop_rect(&grid, opts.crop_mm).map_err(&usage)?;
+    let (nx, ny) = (rect.width(), rect.height());
     let nz = (last - first) as usize + 1;
     let ctx = Ctx {
         store,
         first,
         last,
+        rect,
         nx,
         ny,
         nz,
         spacing_mm: [grid.spacing_mm, grid.spacing_mm, dz],
         origin_mm: [
-            grid.origin_mm[0],
-            grid.origin_mm[1],
+            grid.origin_mm[0] + rect.i0 as f64 * grid.spacing_mm,
+            grid.origin_mm[1] + rect.j0 as f64 * grid.spacing_mm,
             (f64::from(first) - 1.0) * dz,
         ],
         gzip: opts.gzip,
@@ -947,17 +954,38 @@ enum Slice {
     Mask(Vec<u8>),
 }
 
-/// One layer of `channel` as stored.
+/// The nodes of `grid` inside `crop_mm` (all of them without one), or why that is not a
+/// volume.
+fn crop_rect(grid: &stereoct_ingest::Grid, crop_mm: Option<[f64; 4]>) -> Result<NodeRect, String> {
+    let Some(crop) = crop_mm else {
+        return Ok(NodeRect::whole(grid));
+    };
+    let [x0, x1, y0, y1] = crop;
+    if !(crop.iter().all(|v| v.is_finite()) && x0 < x1 && y0 < y1) {
+        return Err(format!(
+            "--crop-mm needs finite X0 < X1 and Y0 < Y1, got {x0},{x1},{y0},{y1}"
+        ));
+    }
+    let [i0, i1, j0, j1] = crate::render::volume::crop_nodes(grid, crop_mm);
+    let rect = NodeRect { i0, i1, j0, j1 };
+    if rect.width() == 0 || rect.height() == 0 {
+        return Err(crate::render::volume::empty_crop(grid, crop));
+    }
+    Ok(rect)
+}
+
+/// One layer of `channel` as stored, the nodes of `rect` only.
 fn read_layer(
     store: &Store,
     channel: Channel,
     enc: Encoding,
     layer: u32,
+    rect: NodeRect,
 ) -> Result<Slice, StoreError> {
     Ok(match enc {
-        Encoding::Mask => Slice::Mask(store.read_geometry(layer)?.data),
+        Encoding::Mask => Slice::Mask(store.read_geometry_region(layer, 0, rect)?.data),
         Encoding::F32 | Encoding::Quant { .. } => {
-            Slice::Float(store.read_map(channel, layer)?.data)
+            Slice::Float(store.read_map_region(channel, layer, 0, rect)?.data)
         }
     })
 }
@@ -975,6 +1003,8 @@ pub(crate) struct Ctx<'a> {
     pub store: &'a Store,
     pub first: u32,
     pub last: u32,
+    /// The grid nodes exported.
+    pub rect: NodeRect,
     pub nx: usize,
     pub ny: usize,
     pub nz: usize,
@@ -1019,7 +1049,7 @@ impl Ctx<'_> {
         mut sink: impl FnMut(&[u8]) -> Result<(), ExportError>,
     ) -> Result<(), ExportError> {
         let store = self.store;
-        let (channel, enc) = (vol.channel, vol.enc);
+        let (channel, enc, rect) = (vol.channel, vol.enc, self.rect);
         let layers: Vec<u32> = self.layers().collect();
         let batch = rayon::current_num_threads().clamp(1, PREFETCH);
         let mut buf = Vec::with_capacity(self.layer_bytes(vol));
@@ -1032,7 +1062,7 @@ impl Ctx<'_> {
                 for ls in layers.chunks(batch) {
                     let slices: Vec<Result<Slice, StoreError>> = ls
                         .par_iter()
-                        .map(|&l| read_layer(store, channel, enc, l))
+                        .map(|&l| read_layer(store, channel, enc, l, rect))
                         .collect();
                     for slice in slices {
                         let failed = slice.is_err();
@@ -1169,7 +1199,7 @@ impl Ctx<'_> {
             }
             let map = self
                 .store
-                .read_map(vol.channel, layer)
+                .read_map_region(vol.channel, layer, 0, self.rect)
                 .map_err(self.store_err(&vol.file))?;
             outside += map
                 .data

@@ -940,19 +940,9 @@ pub fn load_volume_cached<'c>(
         return Ok(Cow::Borrowed(v));
     }
     let volume = Volume::from_store(store, channel, (a, b), spec.crop_mm, with_geometry, level)?;
-    if let (Some([x0, x1, y0, y1]), true) =
-        (spec.crop_mm, volume.dims[0] == 0 || volume.dims[1] == 0)
-    {
-        let g = store.header().grid;
-        let end = |o: f64, n: usize| o + n as f64 * g.spacing_mm;
-        return Err(RenderError::Usage(format!(
-            "--crop-mm x {x0}..{x1}, y {y0}..{y1} mm holds no grid node: the grid spans x \
-             {:.2}..{:.2} mm, y {:.2}..{:.2} mm",
-            g.origin_mm[0],
-            end(g.origin_mm[0], g.nx),
-            g.origin_mm[1],
-            end(g.origin_mm[1], g.ny),
-        )));
+    if let (Some(crop), true) = (spec.crop_mm, volume.dims[0] == 0 || volume.dims[1] == 0) {
+        let grid = store.header().grid;
+        return Err(RenderError::Usage(volume::empty_crop(&grid, crop)));
     }
     Ok(Cow::Owned(volume))
 }

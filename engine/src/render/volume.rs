@@ -163,6 +163,19 @@ impl Volume {
 
 /// The node ranges `[i0, i1, j0, j1]` (ends exclusive) of `grid` inside `crop_mm`
 /// (`[x0, x1, y0, y1]`), the whole grid without one.
+/// Why a crop holds no node of `grid`: the message names the grid's extent.
+pub fn empty_crop(grid: &stereoct_ingest::Grid, [x0, x1, y0, y1]: [f64; 4]) -> String {
+    let end = |o: f64, n: usize| o + n as f64 * grid.spacing_mm;
+    format!(
+        "--crop-mm x {x0}..{x1}, y {y0}..{y1} mm holds no grid node: the grid spans x \
+         {:.2}..{:.2} mm, y {:.2}..{:.2} mm",
+        grid.origin_mm[0],
+        end(grid.origin_mm[0], grid.nx),
+        grid.origin_mm[1],
+        end(grid.origin_mm[1], grid.ny),
+    )
+}
+
 pub fn crop_nodes(grid: &stereoct_ingest::Grid, crop_mm: Option<[f64; 4]>) -> [usize; 4] {
     let g = grid;
     match crop_mm {
