@@ -402,3 +402,24 @@ def test_usage_errors_exit_2(binary, store, tmp_path):
         assert p.returncode == 2, (args, p.stderr)
         assert needle in p.stderr, (args, p.stderr)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_cropped_nrrd_is_the_stores_window_across_tile_edges(binary, store, root, meta, tmp_path):
+    import nrrd
+
+    out = tmp_path / "crop.nrrd"
+    # x 55..70 mm is nodes 229..292 and y 20..40 mm nodes 83..167: across the tile edge at
+    # node 256 in x, so two of the store's tiles a layer.
+    export(binary, store, "--format", "nrrd", "--channel", "thickness", "--crop-mm", "55,70,20,40",
+           "--out", out)
+    s = meta["spacing"]
+    i0, i1 = round((55 - meta["origin"][0]) / s), round((70 - meta["origin"][0]) / s)
+    j0, j1 = round((20 - meta["origin"][1]) / s), round((40 - meta["origin"][1]) / s)
+    assert i0 < 256 < i1
+    data, header = nrrd.read(str(out), index_order="C")
+    want = volume(root, "thickness")[:, j0:j1, i0:i1]
+    assert data.shape == want.shape
+    np.testing.assert_array_equal(data, want)
+    origin = header["space origin"]
+    assert origin[0] == pytest.approx(meta["origin"][0] + i0 * s)
+    assert origin[1] == pytest.approx(meta["origin"][1] + j0 * s)
