@@ -19,7 +19,7 @@ use stereoct_engine::figures::maps::{self, MapOptions};
 use stereoct_engine::figures::png;
 use stereoct_engine::render::query::Overrides;
 use stereoct_ingest::Manifest;
-use stereoct_ingest::store::{Channel, Store};
+use stereoct_ingest::store::{Channel, NodeRect, Store};
 
 use crate::cache::Entry;
 use crate::worker::Refusal;
@@ -452,17 +452,28 @@ async fn value(State(app): State<Arc<App>>, RawQuery(q): RawQuery) -> ApiResult 
     };
     let v = blocking(move || {
         let store = &snap.store;
+        // The one node: only its tile of each channel is decoded.
+        let at = NodeRect {
+            i0: i,
+            i1: i + 1,
+            j0: j,
+            j1: j + 1,
+        };
         let mut values = serde_json::Map::new();
         for c in Channel::FLOAT {
-            let m = store.read_map(c, layer).map_err(store_error)?;
-            let z = m.get(i, j);
+            let m = store
+                .read_map_region(c, layer, 0, at)
+                .map_err(store_error)?;
+            let z = m.data.first().copied().unwrap_or(f32::NAN);
             values.insert(
                 c.name().to_string(),
                 json!(z.is_finite().then(|| (f64::from(z) * 1e6).round() / 1e3)),
             );
         }
-        let g = store.read_geometry(layer).map_err(store_error)?;
-        let part = g.data.get(j * g.nx + i).is_some_and(|&m| m > 0);
+        let g = store
+            .read_geometry_region(layer, 0, at)
+            .map_err(store_error)?;
+        let part = g.data.first().is_some_and(|&m| m > 0);
         Ok(json!({
             "layer": layer,
             "x_mm": x,
