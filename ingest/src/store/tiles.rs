@@ -32,9 +32,17 @@ pub struct TileSums {
 }
 
 impl TileSums {
-    fn of(&self, level: usize, channel: Channel) -> Option<&[String]> {
-        Some(self.levels.get(&(level as u32))?.get(&channel)?.as_slice())
+    /// The tile edge (at least 1, whatever a damaged record says) and the sums of
+    /// `channel` at `level`.
+    fn at(&self, level: usize, channel: Channel) -> Option<(usize, &[String])> {
+        let sums = self.levels.get(&(level as u32))?.get(&channel)?;
+        Some((self.edge.max(1), sums.as_slice()))
     }
+}
+
+/// The tile sums a record holds for `channel` at `level`: none before format 6.
+fn tiled(rec: &LayerRecord, level: usize, channel: Channel) -> Option<(usize, &[String])> {
+    rec.tiles.as_ref()?.at(level, channel)
 }
 
 /// A rectangle of nodes of a level's grid: x in `i0..i1`, y in `j0..j1`.
@@ -222,12 +230,13 @@ impl Store {
         let grid = self.checked_level_grid(level)?;
         let r = rect.clipped(&grid);
         let z = self.listed_z(layer)?;
-        let tiled = |rec: &LayerRecord| {
-            let t = rec.tiles.as_ref()?;
-            Some((t.edge, t.of(level, channel)?.to_vec()))
-        };
         let whole = r == NodeRect::whole(&grid);
-        if whole || self.records.get(&layer).and_then(tiled).is_none() {
+        let has_tiles = self
+            .records
+            .get(&layer)
+            .and_then(|rec| tiled(rec, level, channel))
+            .is_some();
+        if whole || !has_tiles {
             let slice = self
                 .read_checked(layer, level, &[channel])?
                 .pop()
@@ -239,12 +248,12 @@ impl Store {
             return Ok((r, slice.crop(&r, &all)));
         }
         let slice = self.consistent_read(layer, level, |rec| {
-            let Some((edge, want)) = rec.and_then(tiled) else {
+            let Some((edge, want)) = rec.and_then(|rec| tiled(rec, level, channel)) else {
                 // Rewritten since by a writer without tile sums: read it whole.
                 let s = self.read_slice(channel, level, layer, z)?;
                 return Ok(self.check_whole(rec, level, channel, s));
             };
-            let a = r.aligned(edge.max(1), &grid);
+            let a = r.aligned(edge, &grid);
             let s = match self.read_aligned(channel, level, layer, z, &a) {
                 Ok(s) => s,
                 // A tile index and tiles from two versions of a shard being replaced
@@ -257,12 +266,10 @@ impl Store {
                 }
                 Err(e) => return Err(e),
             };
-            Ok(
-                match first_bad_tile(s.values(), &a, edge.max(1), &grid, &want) {
-                    None => Check::Agrees(s.crop(&r, &a)),
-                    Some(detail) => Check::Disagrees { channel, detail },
-                },
-            )
+            Ok(match first_bad_tile(s.values(), &a, edge, &grid, want) {
+                None => Check::Agrees(s.crop(&r, &a)),
+                Some(detail) => Check::Disagrees { channel, detail },
+            })
         })?;
         Ok((r, slice))
     }
@@ -337,10 +344,11 @@ pub(super) fn check_tiles(
     channel: Channel,
     s: &Slice,
 ) -> Option<StoreError> {
-    let tiles = store.record(layer)?.tiles.as_ref()?;
+    let record = store.record(layer)?;
+    record.tiles.as_ref()?;
     let grid = store.level_grid(level)?;
-    let want = tiles.of(level, channel).unwrap_or_default();
-    let edge = tiles.edge.max(1);
+    // A record with tile sums but none for this channel and level disagrees with every tile.
+    let (edge, want) = tiled(record, level, channel).unwrap_or((TILE_EDGE, &[]));
     let detail = first_bad_tile(s.values(), &NodeRect::whole(&grid), edge, &grid, want)?;
     Some(StoreError::ChecksumMismatch {
         path: store.path().to_path_buf(),
