@@ -10,6 +10,7 @@ override SKIP: u32 = 0u;        // 0 brute force, 1 BVH, 2 brick grid
 override GEOMETRY: bool = false;
 override CLIP: bool = false;
 override JITTER: bool = false;
+override PAGED: bool = false;
 
 // Keep in sync with RayParams in engine/src/render/scene.rs.
 struct Params {
@@ -27,6 +28,8 @@ struct Params {
     geometry: vec4<f32>,
     misc: vec4<f32>,
     grid: vec4<u32>,
+    pages: vec4<u32>,
+    page_offset: vec4<u32>,
 }
 
 // Keep in sync with GpuNode / GpuBox in engine/src/render/scene.rs.
@@ -49,6 +52,8 @@ const BRICK: vec3<u32> = vec3<u32>(2u, 2u, 4u);
 const MAX_SAMPLES: u32 = 1048576u;
 const LUT_LEN: u32 = 1024u;
 const INTERVALS: u32 = 8u;
+const PAGE_Z: u32 = 16u;
+const NO_PAGE: u32 = 0xffffffffu;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> values: array<u32>;
@@ -58,6 +63,7 @@ const INTERVALS: u32 = 8u;
 @group(0) @binding(5) var<storage, read> boxes: array<Box3>;
 @group(0) @binding(6) var<storage, read_write> out_rgb: array<vec4<f32>>;
 @group(0) @binding(7) var<storage, read> cells: array<u32>;
+@group(0) @binding(8) var<storage, read> page_table: array<u32>;
 
 fn pcg(v: u32) -> u32 {
     let state = v * 747796405u + 2891336453u;
@@ -194,6 +200,26 @@ fn geometry_at(idx: u32) -> u32 {
     return (geometry[idx >> 2u] >> ((idx & 3u) * 8u)) & 0xffu;
 }
 
+// Where voxel ijk lies in the packed words; NO_PAGE in a page with no data (see
+// PageTable in engine/src/render/volume.rs).
+fn locate(ijk: vec3<u32>) -> u32 {
+    if (!PAGED) {
+        return (ijk.z * p.dims.y + ijk.y) * p.dims.x + ijk.x;
+    }
+    let side = p.pages.x;
+    let g = ijk.xy + p.page_offset.xy;
+    let pg = g / side;
+    let e = page_table[((ijk.z / PAGE_Z) * p.pages.z + pg.y) * p.pages.y + pg.x];
+    if (e == NO_PAGE) {
+        return NO_PAGE;
+    }
+    let d = e >> 28u;
+    let first = (e & 0x0fffffffu) * 16u;
+    let s = side >> d;
+    let l = (g % side) >> vec2<u32>(d);
+    return first + ((ijk.z % PAGE_Z) * s + l.y) * s + l.x;
+}
+
 struct Acc {
     rgb: vec3<f32>,
     t: f32,
@@ -212,7 +238,10 @@ fn sample(r: Ray, t: f32, ijk: vec3<u32>, acc: ptr<function, Acc>) {
     if (CLIP && dot(p.clip.xyz, r.o + r.d * t) > p.clip.w) {
         return;
     }
-    let idx = (ijk.z * p.dims.y + ijk.y) * p.dims.x + ijk.x;
+    let idx = locate(ijk);
+    if (idx == NO_PAGE) {
+        return;
+    }
     let q = value_at(idx);
     var sigma_v = 0.0;
     var col_v = vec3<f32>(0.0);

@@ -266,20 +266,22 @@ pub fn run_render(a: &RenderArgs) -> CmdResult {
     let t0 = Instant::now();
     let written = render_to(&store, &spec, &marcher, &out, a.turntable)?;
     let secs = t0.elapsed().as_secs_f64();
-    let level = render::level_for(&store, &marcher.within_limits(&spec)).map_err(render_err)?;
+    let [level, coarsest] = render::reading_for(&store, &marcher.within_limits(&spec))
+        .map_err(render_err)?
+        .levels();
     if a.json {
         let files: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
         println!(
             "{}",
             serde_json::to_string_pretty(
-                &json!({"files": files, "backend": marcher.describe(), "level": level, "seconds": secs, "spec": spec})
+                &json!({"files": files, "backend": marcher.describe(), "level": level, "levels": [level, coarsest], "seconds": secs, "spec": spec})
             )?
         );
     } else {
-        let at = if level == 0 {
-            String::new()
-        } else {
-            format!(" from level {level}")
+        let at = match (level, coarsest) {
+            (0, 0) => String::new(),
+            (a, b) if a == b => format!(" from level {a}"),
+            (a, b) => format!(" from levels {a}-{b}"),
         };
         println!(
             "rendered {} frame(s){at} with the {} in {secs:.2} s -> {}",
@@ -376,14 +378,13 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
         }
     };
     // One volume, uploaded once: the cases differ only in their scenes.
-    let (volume, first) =
-        render::load(store, &spec_of(Preset::Raw, Skipping::Off)).map_err(render_err)?;
+    let first = render::load(store, &spec_of(Preset::Raw, Skipping::Off)).map_err(render_err)?;
     let mut cases = Vec::new();
     for preset in [Preset::Raw, Preset::Enhanced] {
         for skipping in [Skipping::Off, Skipping::Bvh, Skipping::Grid] {
             let spec = spec_of(preset, skipping);
             let camera = render::camera_of(&spec).map_err(render_err)?;
-            let scene = render::scene_for(&volume, &first.packed, first.quant, &spec, camera);
+            let scene = render::scene_for(&first.extent, &first.packed, first.quant, &spec, camera);
             cases.push(BenchCase {
                 preset,
                 skipping,
@@ -416,7 +417,7 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
 
     println!(
         "render benchmark: {} x {} px, {} layers, {frames} frames a case, cases interleaved; ms/frame as min / median / max",
-        base.size[0], base.size[1], volume.dims[2]
+        base.size[0], base.size[1], first.extent.dims[2]
     );
     match &gpu {
         Some(g) => println!("gpu adapter: {}", g.describe()),

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use stereoct_engine::figures::compare;
-use stereoct_engine::render::lod::LevelChoice;
+use stereoct_engine::render::lod::{LevelChoice, Reading};
 use stereoct_engine::render::volume::Volume;
 use stereoct_engine::render::{self, Backend, FrameInfo, Marcher, Preset, RenderSpec};
 use stereoct_ingest::pipeline::{IngestOptions, ingest};
@@ -160,11 +160,11 @@ fn a_volume_read_at_a_level_is_that_level_of_the_store() {
     }
 }
 
-/// Over its memory budget a volume is marched at the finest level within it: the frame is
-/// the one `level = 1` gives, not the full-resolution one; `auto` goes no finer than the
-/// image shows (425 nodes across: level 0 at 320 px, level 1 at 200 px, as 213 >= 200).
+/// Over its memory budget a volume is marched in pages at mixed levels (tests/pages.rs
+/// has their frames), the finest that fit; `auto` goes no finer than the image shows: the
+/// coarsest level whose nodes are no larger than a pixel.
 #[test]
-fn a_volume_over_the_budget_renders_from_a_coarser_level() {
+fn a_volume_over_the_budget_renders_from_coarser_levels() {
     let store = Store::open(sample()).unwrap();
     let full = RenderSpec {
         geometry: render::GeometrySpec {
@@ -180,23 +180,38 @@ fn a_volume_over_the_budget_renders_from_a_coarser_level() {
         s
     };
     let tight = with(&|s| s.gpu_memory_mb = 1);
-    let level = |s: &RenderSpec| render::level_for(&store, s).unwrap();
-    assert_eq!(level(&full), 0);
-    assert_eq!(level(&with(&|s| s.gpu_memory_mb = 2)), 0);
-    assert_eq!(level(&tight), 1);
-    assert_eq!(level(&with(&|s| s.level = LevelChoice::Auto)), 0);
-    let small = with(&|s| {
-        s.level = LevelChoice::Auto;
-        s.size = [200, 150];
-    });
-    assert_eq!(level(&small), 1);
-    assert_eq!(level(&with(&|s| s.size = [200, 150])), 0);
-    let at1 = with(&|s| s.level = LevelChoice::At(1));
+    let reading = |s: &RenderSpec| render::reading_for(&store, s).unwrap();
+    assert_eq!(reading(&full), Reading::Whole(0));
+    assert_eq!(reading(&with(&|s| s.gpu_memory_mb = 2)), Reading::Whole(0));
+    assert_eq!(reading(&tight).levels(), [0, 1]);
+    let mut wants = Vec::new();
+    for size in [[1600, 1200], [320, 240], [200, 150], [64, 48]] {
+        let sized = with(&|s| s.size = size);
+        let px = render::load(&store, &sized)
+            .unwrap()
+            .scene
+            .framing
+            .mm_per_px;
+        let want = ((px / 0.24).log2().floor().max(0.0) as usize).min(2);
+        let auto = with(&|s| {
+            s.level = LevelChoice::Auto;
+            s.size = size;
+        });
+        assert_eq!(
+            reading(&auto),
+            Reading::Whole(want),
+            "{size:?}: {px} mm a pixel"
+        );
+        assert_eq!(reading(&sized), Reading::Whole(0));
+        wants.push(want);
+    }
+    assert_eq!((wants[0], wants[3]), (0, 2), "{wants:?}");
     let coarse = frame(&store, &tight, &Marcher::Cpu);
-    assert_eq!(coarse, frame(&store, &at1, &Marcher::Cpu));
+    let at1 = with(&|s| s.level = LevelChoice::At(1));
+    assert_ne!(coarse, frame(&store, &at1, &Marcher::Cpu));
     assert_ne!(coarse, frame(&store, &full, &Marcher::Cpu));
     // A level over the budget, or past the last, is refused.
-    let err = |s: &RenderSpec| render::level_for(&store, s).unwrap_err().to_string();
+    let err = |s: &RenderSpec| render::reading_for(&store, s).unwrap_err().to_string();
     let over = err(&with(&|s| {
         s.level = LevelChoice::At(0);
         s.gpu_memory_mb = 1;
@@ -223,12 +238,12 @@ fn render_level_flags_choose_and_report_the_level() {
     let level = |extra: &[&str]| {
         let (code, stdout, stderr) = args(extra);
         assert_eq!(code, 0, "{extra:?}: {stderr}");
-        serde_json::from_str::<serde_json::Value>(&stdout).unwrap()["level"].clone()
+        serde_json::from_str::<serde_json::Value>(&stdout).unwrap()["levels"].clone()
     };
-    assert_eq!(level(&[]), 0);
-    assert_eq!(level(&["--gpu-memory-mb", "1"]), 1);
-    assert_eq!(level(&["--level", "2"]), 2);
-    assert_eq!(level(&["--level", "auto"]), 2);
+    assert_eq!(level(&[]), serde_json::json!([0, 0]));
+    assert_eq!(level(&["--gpu-memory-mb", "1"]), serde_json::json!([0, 1]));
+    assert_eq!(level(&["--level", "2"]), serde_json::json!([2, 2]));
+    assert_eq!(level(&["--level", "auto"]), serde_json::json!([2, 2]));
     for (bad, want) in [
         (&["--level", "3"][..], "levels 0 to 2"),
         (

@@ -8,7 +8,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use stereoct_engine::figures::png;
-use stereoct_engine::render::volume::Volume;
+use stereoct_engine::render::lod::Reading;
+use stereoct_engine::render::pages::TileCache;
 use stereoct_engine::render::{self, Marcher, Prepared, RenderError, RenderSpec};
 use tokio::sync::oneshot;
 
@@ -100,10 +101,11 @@ pub fn start(marcher: Marcher, queue: usize) -> Queue {
 }
 
 /// What decides whether a resident volume serves a spec: everything [`render::load`] and
-/// the quantiser read.
+/// the quantiser read, and the levels it reads (a paged volume's follow the view).
 #[derive(Debug, Clone, PartialEq)]
 struct VolumeKey {
     generation: u64,
+    reading: Reading,
     channel: String,
     layers: Option<[u32; 2]>,
     crop_mm: Option<[f64; 4]>,
@@ -112,9 +114,10 @@ struct VolumeKey {
 }
 
 impl VolumeKey {
-    fn of(generation: u64, spec: &RenderSpec) -> VolumeKey {
+    fn of(generation: u64, reading: Reading, spec: &RenderSpec) -> VolumeKey {
         VolumeKey {
             generation,
+            reading,
             channel: spec.channel.clone(),
             layers: spec.layers,
             crop_mm: spec.crop_mm,
@@ -126,7 +129,6 @@ impl VolumeKey {
 
 struct Resident {
     key: VolumeKey,
-    volume: Volume,
     prepared: Prepared,
     /// What the scene was built from, less the camera and the image size.
     scene_of: RenderSpec,
@@ -147,6 +149,8 @@ fn scene_part(spec: &RenderSpec) -> RenderSpec {
 
 fn run(marcher: &Marcher, rx: &Receiver<Job>, latest: &Mutex<HashMap<String, u64>>) {
     let mut resident: Option<Resident> = None;
+    // Pages of a new view are cut from the tiles the last views read.
+    let tiles = TileCache::new(TileCache::DEFAULT_BUDGET);
     while let Ok(job) = rx.recv() {
         if let Some((id, n)) = &job.client {
             let newest = latest
@@ -160,7 +164,7 @@ fn run(marcher: &Marcher, rx: &Receiver<Job>, latest: &Mutex<HashMap<String, u64
             }
         }
         let t0 = Instant::now();
-        let out = render_one(marcher, &mut resident, &job).map(|png| Rendered {
+        let out = render_one(marcher, &mut resident, &tiles, &job).map(|png| Rendered {
             png,
             render_ms: t0.elapsed().as_secs_f64() * 1000.0,
         });
@@ -172,15 +176,18 @@ fn run(marcher: &Marcher, rx: &Receiver<Job>, latest: &Mutex<HashMap<String, u64
 fn render_one(
     marcher: &Marcher,
     resident: &mut Option<Resident>,
+    tiles: &TileCache,
     job: &Job,
 ) -> Result<Vec<u8>, Refusal> {
     let store = &job.snapshot.store;
     let spec = &job.spec;
-    let key = VolumeKey::of(job.snapshot.generation, spec);
     let refusal = |e: RenderError| match e {
         RenderError::Usage(m) => Refusal::Spec(m),
         other => Refusal::Failed(other.to_string()),
     };
+    let limited = marcher.within_limits(spec);
+    let reading = render::reading_for(store, &limited).map_err(refusal)?;
+    let key = VolumeKey::of(job.snapshot.generation, reading, spec);
     let r = match resident.take() {
         Some(mut r) if r.key == key => {
             let camera = render::camera_of(spec).map_err(refusal)?;
@@ -192,7 +199,7 @@ fn render_one(
                     .set_view(&camera, spec.size[0], spec.size[1]);
             } else {
                 r.prepared.scene = render::scene_for(
-                    &r.volume,
+                    &r.prepared.extent,
                     &r.prepared.packed,
                     r.prepared.quant,
                     spec,
@@ -204,11 +211,9 @@ fn render_one(
         }
         _ => {
             // The old volume goes before the new one is read: two need not fit at once.
-            let (volume, prepared) =
-                render::load(store, &marcher.within_limits(spec)).map_err(refusal)?;
+            let prepared = render::load_cached(store, &limited, None, tiles).map_err(refusal)?;
             Resident {
                 key,
-                volume,
                 prepared,
                 scene_of: scene_part(spec),
             }
@@ -218,7 +223,7 @@ fn render_one(
         .layers
         .map_or_else(|| store.layers().last().copied().unwrap_or(1), |l| l[1]);
     let info = render::frame_info(store, last);
-    let frame = render::finish(marcher, &r.volume, spec, &r.prepared, &info);
+    let frame = render::finish(marcher, spec, &r.prepared, &info);
     *resident = Some(r);
     let frame = frame.map_err(refusal)?;
     png::encode_rgba(frame.width, frame.height, &frame.rgba).map_err(Refusal::Failed)

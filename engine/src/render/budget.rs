@@ -69,11 +69,13 @@ pub fn measure(
     b.first[QUANTISE] = ms_since(t);
     let t = Instant::now();
     let mut camera = camera_of(spec)?;
-    let scene = scene_for(&volume, &packed, quant, spec, camera);
+    let extent = volume.extent();
+    let scene = scene_for(&extent, &packed, quant, spec, camera);
     let mut prepared = Prepared {
         scene,
         packed,
         quant,
+        extent,
     };
     b.first[SCENE] = ms_since(t);
     let t = Instant::now();
@@ -118,7 +120,7 @@ pub fn measure(
             rgba: to_rgba8(&rgb),
             backend: String::new(),
         };
-        annotate_frame(&mut frame, &volume, &frame_spec, &prepared, &info);
+        annotate_frame(&mut frame, &frame_spec, &prepared, &info);
         row[ANNOTATE] = ms_since(t);
         let t = Instant::now();
         let bytes = png::encode_rgba(frame.width, frame.height, &frame.rgba)

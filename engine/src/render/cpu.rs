@@ -211,7 +211,9 @@ fn sample(
             return;
         }
     }
-    let idx = (ijk[2] * p.dims[1] as usize + ijk[1]) * p.dims[0] as usize + ijk[0];
+    let Some(idx) = vol.locate(ijk[0], ijk[1], ijk[2]) else {
+        return; // a page with no data: transparent, as NO_DATA is
+    };
     let q = vol.value(idx);
     let mut sigma_v = 0.0f32;
     let mut col_v = [0.0f32; 3];

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use wgpu::util::DeviceExt;
 
-use crate::render::scene::{FLAG_GEOMETRY, FLAG_GRID, FLAG_JITTER, FLAG_SKIP, Scene};
+use crate::render::scene::{FLAG_GEOMETRY, FLAG_GRID, FLAG_JITTER, FLAG_PAGED, FLAG_SKIP, Scene};
 use crate::render::volume::Packed;
 
 pub const RAYMARCH_WGSL: &str = include_str!("../../../shaders/raymarch.wgsl");
@@ -50,6 +50,7 @@ struct Variant {
     geometry: bool,
     clip: bool,
     jitter: bool,
+    paged: bool,
 }
 
 impl Variant {
@@ -68,6 +69,7 @@ impl Variant {
             geometry: flags & FLAG_GEOMETRY != 0,
             clip: p.clip[..3] != [0.0; 3],
             jitter: flags & FLAG_JITTER != 0,
+            paged: flags & FLAG_PAGED != 0,
         }
     }
 }
@@ -77,6 +79,7 @@ struct Resident {
     id: u64,
     values: wgpu::Buffer,
     geometry: wgpu::Buffer,
+    pages: wgpu::Buffer,
 }
 
 /// The output and readback buffers, kept while the frame size stays.
@@ -168,7 +171,7 @@ impl GpuContext {
         let required_limits = wgpu::Limits {
             max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
             max_buffer_size: limits.max_buffer_size,
-            max_storage_buffers_per_shader_stage: 7,
+            max_storage_buffers_per_shader_stage: 8,
             ..wgpu::Limits::downlevel_defaults()
         };
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
@@ -204,6 +207,7 @@ impl GpuContext {
                 storage_entry(5, true),
                 storage_entry(6, false),
                 storage_entry(7, true),
+                storage_entry(8, true),
             ],
         });
         let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -244,6 +248,7 @@ impl GpuContext {
                     ("GEOMETRY", flag(v.geometry)),
                     ("CLIP", flag(v.clip)),
                     ("JITTER", flag(v.jitter)),
+                    ("PAGED", flag(v.paged)),
                 ];
                 self.device
                     .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
@@ -310,6 +315,11 @@ impl GpuContext {
                 id: vol.id(),
                 values: init("values", bytemuck::cast_slice(value_words), storage),
                 geometry: init("geometry", bytemuck::cast_slice(geometry_words), storage),
+                pages: init(
+                    "pages",
+                    bytemuck::cast_slice(vol.pages().map_or(&[][..], |t| &t.entries)),
+                    storage,
+                ),
             });
         }
         let Some(res) = resident.as_ref() else {
@@ -354,6 +364,7 @@ impl GpuContext {
             &boxes,
             out,
             &cells,
+            &res.pages,
         ]
         .iter()
         .enumerate()

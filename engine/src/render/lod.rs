@@ -1,13 +1,17 @@
-//! Which resolution level of the store a render marches: the finest whose quantised volume
-//! fits the memory budget (and the adapter's largest buffer), and with `level = "auto"` no
-//! finer than the image can show. A whole-platform build (2.2 G voxels a channel) then
-//! renders from a coarser level instead of failing; both backends take the same level for
-//! the same spec, so the CPU reference stays the GPU's oracle.
+//! Which resolution levels of the store a render marches: level 0 whole where it fits the
+//! memory budget (and the adapter's largest buffer), else pages at mixed levels within it
+//! (see [`pages`]), and with `level = "auto"` no finer than the image can show. A
+//! whole-platform build (2.2 G voxels a channel) then renders instead of failing, finest
+//! where the budget allows; both backends read the same pages for the same spec, so the
+//! CPU reference stays the GPU's oracle.
 
 use serde::{Deserialize, Serialize};
-use stereoct_ingest::store::Store;
+use stereoct_ingest::store::{NodeRect, Store};
 
 use super::RenderError;
+use super::pages::{self, Eye, PagePlan, PlanInput};
+use super::scene::{CameraSpec, camera_frame};
+use super::volume::crop_nodes;
 
 /// The memory budget of a render by default (`gpu_memory_mb`): the quantised volume of the
 /// 100-layer sample is 27 MB, a whole-platform build's level 2 about 280 MB.
@@ -75,10 +79,10 @@ impl<'de> Deserialize<'de> for LevelChoice {
     }
 }
 
-/// Bytes the marchers hold for a volume of `voxels`: 16-bit values, and one bit a voxel of
-/// geometry when it is overlaid.
+/// Bytes the marchers hold for a volume of `voxels`: 16-bit values, and a byte a voxel
+/// of geometry when it is overlaid (the marchers' mask words hold four).
 pub fn packed_bytes(voxels: u64, geometry: bool) -> u64 {
-    voxels * 2 + if geometry { voxels.div_ceil(8) } else { 0 }
+    voxels * 2 + if geometry { voxels } else { 0 }
 }
 
 /// The finest level whose volume (`bytes[l]`, finest first) is at most `budget`.
@@ -86,61 +90,124 @@ pub fn finest_within(bytes: &[u64], budget: u64) -> Option<usize> {
     bytes.iter().position(|&b| b <= budget)
 }
 
-/// The coarsest level whose wider side (`widths[l]` nodes, finest first) still gives every
-/// one of `pixels` a node; level 0 when even it has fewer nodes than pixels.
-pub fn footprint_level(widths: &[usize], pixels: f64) -> usize {
-    widths
-        .iter()
-        .rposition(|&w| w as f64 >= pixels)
-        .unwrap_or(0)
+/// How a render reads its volume.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Reading {
+    /// One level, whole.
+    Whole(usize),
+    /// Pages at mixed levels.
+    Pages(PagePlan),
 }
 
-/// The level of `store` a render of layers `a..=b` over `crop` (node ranges of level 0,
-/// `[i0, i1, j0, j1]`) marches, under `budget` bytes.
-pub fn choose_level(
-    store: &Store,
-    choice: LevelChoice,
-    nz: usize,
-    crop: [usize; 4],
-    geometry: bool,
-    budget: u64,
-    image_px: f64,
-) -> Result<usize, RenderError> {
-    let [i0, i1, j0, j1] = crop;
-    let (nx, ny) = (i1.saturating_sub(i0), j1.saturating_sub(j0));
-    // A level's node range covering the crop: each coarse node spans 2^l level-0 nodes.
-    let side = |n: usize, l: usize| n.div_ceil(1 << l).max(usize::from(n > 0));
-    let levels = store.level_count();
-    let bytes: Vec<u64> = (0..levels)
-        .map(|l| packed_bytes((side(nx, l) * side(ny, l) * nz) as u64, geometry))
-        .collect();
-    let widths: Vec<usize> = (0..levels).map(|l| side(nx.max(ny), l)).collect();
-    let mb = |b: u64| b.div_ceil(1 << 20);
-    let over = |l: usize| {
-        RenderError::Usage(format!(
-            "level {l} of {} needs {} MB, over the render's memory budget of {} MB (--gpu-memory-mb, at most the GPU's largest buffer): choose a coarser --level (the store has levels 0 to {}), or raise --gpu-memory-mb where the GPU allows",
-            store.path().display(),
-            mb(bytes[l]),
-            budget >> 20,
-            levels - 1
-        ))
-    };
-    match choice {
-        LevelChoice::At(l) if l >= levels => Err(RenderError::Usage(format!(
-            "--level {l}: {} has levels 0 to {}",
-            store.path().display(),
-            levels - 1
-        ))),
-        LevelChoice::At(l) if bytes[l] > budget => Err(over(l)),
-        LevelChoice::At(l) => Ok(l),
-        LevelChoice::Fit | LevelChoice::Auto => {
-            let fit = finest_within(&bytes, budget).ok_or_else(|| over(levels - 1))?;
-            Ok(match choice {
-                LevelChoice::Auto => fit.max(footprint_level(&widths, image_px)),
-                _ => fit,
-            })
+impl Reading {
+    /// The finest and the coarsest level read.
+    pub fn levels(&self) -> [usize; 2] {
+        match self {
+            Reading::Whole(l) => [*l; 2],
+            Reading::Pages(p) => [p.base(), p.coarsest()],
         }
     }
+}
+
+/// What [`choose`] needs of a render besides the store.
+#[derive(Debug, Clone, Copy)]
+pub struct Request<'a> {
+    pub choice: LevelChoice,
+    pub layers: (u32, u32),
+    pub crop_mm: Option<[f64; 4]>,
+    pub geometry: bool,
+    pub budget: u64,
+    pub camera: &'a CameraSpec,
+    pub size: [u32; 2],
+    pub z_exaggeration: f64,
+}
+
+/// How `store` is read for `req`: a level asked for, whole; level 0 whole where it fits
+/// the budget (`fit`); otherwise pages at mixed levels ([`pages::plan`]), or the one
+/// level they all came to.
+pub fn choose(store: &Store, req: &Request) -> Result<Reading, RenderError> {
+    let grid = store.header().grid;
+    let [i0, i1, j0, j1] = crop_nodes(&grid, req.crop_mm);
+    let rect0 = NodeRect { i0, i1, j0, j1 };
+    let nz = (req.layers.1 - req.layers.0 + 1) as usize;
+    let levels = store.level_count();
+    let mb = |b: u64| b.div_ceil(1 << 20);
+    let path = store.path().display();
+    let whole = |l: usize| {
+        let g = store.level_grid(l).unwrap_or(grid);
+        let [a, b, c, d] = crop_nodes(&g, req.crop_mm);
+        packed_bytes(((b - a) * (d - c) * nz) as u64, req.geometry)
+    };
+    match req.choice {
+        LevelChoice::At(l) if l >= levels => {
+            return Err(RenderError::Usage(format!(
+                "--level {l}: {path} has levels 0 to {}",
+                levels - 1
+            )));
+        }
+        LevelChoice::At(l) if whole(l) > req.budget => {
+            return Err(RenderError::Usage(format!(
+                "level {l} of {path} needs {} MB, over the render's memory budget of {} MB (--gpu-memory-mb, at most the GPU's largest buffer): choose a coarser --level (the store has levels 0 to {}), or raise --gpu-memory-mb where the GPU allows",
+                mb(whole(l)),
+                req.budget >> 20,
+                levels - 1
+            )));
+        }
+        LevelChoice::At(l) => return Ok(Reading::Whole(l)),
+        LevelChoice::Fit if whole(0) <= req.budget => return Ok(Reading::Whole(0)),
+        _ => {}
+    }
+    let k = req.z_exaggeration.max(1e-6);
+    let h = store.header();
+    let corner = [
+        grid.origin_mm[0] + (i0 as f64 - 0.5) * grid.spacing_mm,
+        grid.origin_mm[1] + (j0 as f64 - 0.5) * grid.spacing_mm,
+        (req.layers.0 - h.first_layer) as f64 * h.layer_spacing_mm * k,
+    ];
+    let extent = [
+        rect0.width() as f64 * grid.spacing_mm,
+        rect0.height() as f64 * grid.spacing_mm,
+        nz as f64 * h.layer_spacing_mm * k,
+    ];
+    let v = |a: [f64; 3]| glam::Vec3::new(a[0] as f32, a[1] as f32, a[2] as f32);
+    let (rows, _) = camera_frame(
+        v(corner),
+        v(std::array::from_fn(|a| corner[a] + extent[a])),
+        req.size[0],
+        req.size[1],
+        req.camera,
+        k,
+    );
+    let row = |r: [f32; 4]| [r[0] as f64, r[1] as f64, r[2] as f64];
+    let eye = Eye {
+        origin: row(rows[0]),
+        forward: row(rows[3]),
+        px_mm: 2.0 * rows[2][3] as f64 / f64::from(req.size[1].max(1)),
+        perspective: rows[0][3] > 0.5,
+    };
+    let input = PlanInput {
+        rect0,
+        layers: req.layers,
+        levels,
+        spacing_mm: grid.spacing_mm,
+        layer_mm: h.layer_spacing_mm * k,
+        corner_mm: corner,
+        footprint: req.choice == LevelChoice::Auto,
+        geometry: req.geometry,
+        budget: req.budget,
+    };
+    let plan = pages::plan(&input, &eye).map_err(|need| {
+        RenderError::Usage(format!(
+            "{path} needs {} MB even from its coarsest levels, over the render's memory budget of {} MB (--gpu-memory-mb, at most the GPU's largest buffer): render fewer layers or a --crop-mm, or raise --gpu-memory-mb where the GPU allows",
+            mb(need),
+            req.budget >> 20
+        ))
+    })?;
+    Ok(if plan.is_uniform() {
+        Reading::Whole(plan.base())
+    } else {
+        Reading::Pages(plan)
+    })
 }
 
 #[cfg(test)]
@@ -158,21 +225,10 @@ mod tests {
     }
 
     #[test]
-    fn the_footprint_level_keeps_a_node_per_pixel() {
-        let widths = [425, 213, 107];
-        assert_eq!(footprint_level(&widths, 1024.0), 0);
-        assert_eq!(footprint_level(&widths, 214.0), 0);
-        assert_eq!(footprint_level(&widths, 213.0), 1);
-        assert_eq!(footprint_level(&widths, 108.0), 1);
-        assert_eq!(footprint_level(&widths, 107.0), 2);
-        assert_eq!(footprint_level(&widths, 10.0), 2);
-    }
-
-    #[test]
-    fn packed_bytes_count_values_and_geometry_bits() {
+    fn packed_bytes_count_values_and_geometry_bytes() {
         assert_eq!(packed_bytes(10, false), 20);
-        assert_eq!(packed_bytes(10, true), 22);
-        assert_eq!(packed_bytes(16, true), 34);
+        assert_eq!(packed_bytes(10, true), 30);
+        assert_eq!(packed_bytes(16, true), 48);
     }
 
     #[test]

@@ -5,6 +5,7 @@ pub mod budget;
 pub mod cpu;
 pub mod gpu;
 pub mod lod;
+pub mod pages;
 pub mod query;
 pub mod scene;
 pub mod tf;
@@ -18,10 +19,11 @@ use serde::{Deserialize, Serialize};
 use stereoct_ingest::store::{Channel, Store, StoreError};
 
 use self::gpu::{GpuContext, GpuError};
-use self::lod::LevelChoice;
+use self::lod::{LevelChoice, Reading};
+use self::pages::TileCache;
 use self::scene::{CameraSpec, Scene, SceneSpec, Skipping};
 use self::tf::{Mode, TransferSpec, lut_index};
-use self::volume::{Packed, Quantizer, Volume, VolumeCache};
+use self::volume::{Extent, Packed, Quantizer, Volume, VolumeCache};
 use crate::figures::annotate::{self, Annotation, Canvas, ColorBar};
 use crate::figures::colormap::Colormap;
 
@@ -494,34 +496,51 @@ fn to_u8(c: f32) -> u8 {
     (whole + u32::from(x - whole as f32 >= 0.5)) as u8
 }
 
-/// A volume and its spec turned into what the marchers need.
+/// A volume and its spec turned into what the marchers need, and what a frame says of
+/// the volume.
 pub struct Prepared {
     pub scene: Scene,
     pub packed: Packed,
     pub quant: Quantizer,
+    pub extent: Extent,
 }
 
 /// Builds the scene for `volume` under `spec` (the spec's layers/crop are already applied).
 pub fn prepare(volume: &Volume, spec: &RenderSpec, camera: CameraSpec) -> Prepared {
     let quant = quantizer(volume, spec);
     let packed = Packed::new(volume, quant);
-    let scene = scene_for(volume, &packed, quant, spec, camera);
+    prepared(packed, volume.extent(), spec, camera)
+}
+
+fn prepared(packed: Packed, extent: Extent, spec: &RenderSpec, camera: CameraSpec) -> Prepared {
+    let quant = packed.quant;
+    let scene = scene_for(&extent, &packed, quant, spec, camera);
     Prepared {
         scene,
         packed,
         quant,
+        extent,
     }
 }
 
 /// How `spec` quantises `volume`'s values to 16 bits.
 pub fn quantizer(volume: &Volume, spec: &RenderSpec) -> Quantizer {
+    quantizer_of(&volume.channel, || volume.finite_range(), spec)
+}
+
+/// How `spec` quantises values of `channel` whose finite range `range` gives.
+fn quantizer_of(
+    channel: &str,
+    range: impl FnOnce() -> Option<(f32, f32)>,
+    spec: &RenderSpec,
+) -> Quantizer {
     match spec.quant_range_um {
         Some([lo, hi]) if hi > lo => Quantizer {
             lo_mm: lo / 1000.0,
             hi_mm: hi / 1000.0,
         },
-        _ if volume.channel == "height" => {
-            let (lo, hi) = volume.finite_range().unwrap_or((0.0, 1.0));
+        _ if channel == "height" => {
+            let (lo, hi) = range().unwrap_or((0.0, 1.0));
             Quantizer {
                 lo_mm: lo as f64,
                 hi_mm: (hi as f64).max(lo as f64 + 1e-3),
@@ -533,7 +552,7 @@ pub fn quantizer(volume: &Volume, spec: &RenderSpec) -> Quantizer {
 
 /// The scene of `spec` over an already packed volume (several scenes can share one upload).
 pub fn scene_for(
-    volume: &Volume,
+    extent: &Extent,
     packed: &Packed,
     quant: Quantizer,
     spec: &RenderSpec,
@@ -544,8 +563,8 @@ pub fn scene_for(
         crate::render::tf::sigma_from_opacity(spec.geometry.opacity, spec.transfer.opacity_ref_mm);
     Scene::build(
         packed,
-        volume.box_min_mm,
-        volume.voxel_mm,
+        extent.box_min_mm,
+        extent.voxel_mm,
         lut,
         &SceneSpec {
             width: spec.size[0],
@@ -556,7 +575,7 @@ pub fn scene_for(
             step_fraction: spec.step_fraction,
             skipping: spec.skipping,
             jitter: spec.jitter,
-            geometry: (spec.geometry.overlay && !volume.geometry.is_empty())
+            geometry: (spec.geometry.overlay && packed.has_geometry())
                 .then_some((spec.geometry.color, geo_sigma)),
             background: spec.background,
             clip_plane: spec.clip_plane.map(|c| (c.normal, c.offset_mm)),
@@ -680,7 +699,7 @@ pub fn frame_info(store: &Store, last_layer: u32) -> FrameInfo {
 }
 
 /// The title and subtitle of a frame of `volume` under `spec`.
-pub fn frame_titles(volume: &Volume, spec: &RenderSpec, info: &FrameInfo) -> (String, String) {
+pub fn frame_titles(volume: &Extent, spec: &RenderSpec, info: &FrameInfo) -> (String, String) {
     let tf = &spec.transfer;
     let mask_only = spec.shows_only_geometry();
     let last = volume.first_layer + volume.dims[2] as u32 - 1;
@@ -710,9 +729,10 @@ pub fn frame_titles(volume: &Volume, spec: &RenderSpec, info: &FrameInfo) -> (St
         _ => String::new(),
     };
     // A coarse level is said, so a reviewer never takes its voxels for the measurement's.
-    let level = match volume.level {
-        0 => String::new(),
-        l => format!(" (level {l})"),
+    let level = match volume.levels {
+        [0, 0] => String::new(),
+        [a, b] if a == b => format!(" (level {a})"),
+        [a, b] => format!(" (levels {a}-{b})"),
     };
     let subtitle = format!(
         "layers {}-{} · z x{} · {:.0} x {:.0} x {:.0} um voxels{level}{hidden}{mode}",
@@ -727,14 +747,8 @@ pub fn frame_titles(volume: &Volume, spec: &RenderSpec, info: &FrameInfo) -> (St
 }
 
 /// Draws the annotations of `spec` onto a marched frame.
-pub fn annotate_frame(
-    frame: &mut Frame,
-    volume: &Volume,
-    spec: &RenderSpec,
-    prepared: &Prepared,
-    info: &FrameInfo,
-) {
-    if let Some(a) = annotation(volume, spec, prepared, info) {
+pub fn annotate_frame(frame: &mut Frame, spec: &RenderSpec, prepared: &Prepared, info: &FrameInfo) {
+    if let Some(a) = annotation(spec, prepared, info) {
         draw_annotation(frame, &a);
     }
 }
@@ -751,12 +765,7 @@ pub fn draw_annotation(frame: &mut Frame, a: &Annotation) {
 }
 
 /// What `spec` annotates a frame of `prepared` with (None without annotations).
-pub fn annotation(
-    volume: &Volume,
-    spec: &RenderSpec,
-    prepared: &Prepared,
-    info: &FrameInfo,
-) -> Option<Annotation> {
+pub fn annotation(spec: &RenderSpec, prepared: &Prepared, info: &FrameInfo) -> Option<Annotation> {
     if !spec.annotate {
         return None;
     }
@@ -778,10 +787,10 @@ pub fn annotation(
             colors,
             lo_um: lo,
             hi_um: hi,
-            label: format!("{} (um)", channel_label(&volume.channel)),
+            label: format!("{} (um)", channel_label(&prepared.extent.channel)),
         }
     });
-    let (title, subtitle) = frame_titles(volume, spec, info);
+    let (title, subtitle) = frame_titles(&prepared.extent, spec, info);
     let axes = prepared.scene.framing.axes;
     let spread = info.spread.as_ref().and_then(|(d, label)| {
         let s = [
@@ -824,15 +833,18 @@ pub fn render_store_cached(
     cache: Option<&mut VolumeCache>,
 ) -> Result<Frame, RenderError> {
     let spec = &*marcher.within_limits(spec);
-    let volume = load_volume_cached(store, spec, cache)?;
-    let prepared = prepare(&volume, spec, camera_of(spec)?);
-    finish(marcher, &volume, spec, &prepared, info)
+    let prepared = load_cached(
+        store,
+        spec,
+        cache,
+        &TileCache::new(TileCache::DEFAULT_BUDGET),
+    )?;
+    finish(marcher, spec, &prepared, info)
 }
 
 /// Marches and annotates a prepared volume (a viewer keeps one resident and swaps its scene).
 pub fn finish(
     marcher: &Marcher,
-    volume: &Volume,
     spec: &RenderSpec,
     prepared: &Prepared,
     info: &FrameInfo,
@@ -844,7 +856,7 @@ pub fn finish(
         rgba: to_rgba8(&rgb),
         backend: marcher.describe(),
     };
-    annotate_frame(&mut frame, volume, spec, prepared, info);
+    annotate_frame(&mut frame, spec, prepared, info);
     Ok(frame)
 }
 
@@ -860,7 +872,7 @@ pub fn render_turntable(
     mut each: impl FnMut(u32, Frame) -> Result<(), RenderError> + Send,
 ) -> Result<(), RenderError> {
     let spec = &*marcher.within_limits(spec);
-    let (volume, mut prepared) = load(store, spec)?;
+    let mut prepared = load(store, spec)?;
     // The named view is resolved once: each frame turns the camera it gives.
     let start = camera_of(spec)?;
     let (width, height) = (spec.size[0], spec.size[1]);
@@ -891,7 +903,7 @@ pub fn render_turntable(
                 s.camera.azimuth_deg += 360.0 * k as f64 / n.max(1) as f64;
                 prepared.scene.set_camera(&s.camera);
                 let rgb = marcher.march(&prepared)?;
-                let a = annotation(&volume, &s, &prepared, info);
+                let a = annotation(&s, &prepared, info);
                 if tx.send((k, rgb, a)).is_err() {
                     break; // the finisher stopped on an error, which it returns
                 }
@@ -907,29 +919,74 @@ pub fn render_turntable(
 }
 
 /// Loads the spec's volume from the store and prepares its scene.
-pub fn load(store: &Store, spec: &RenderSpec) -> Result<(Volume, Prepared), RenderError> {
-    let volume = load_volume(store, spec)?;
-    let camera = camera_of(spec)?;
-    let prepared = prepare(&volume, spec, camera);
-    Ok((volume, prepared))
+pub fn load(store: &Store, spec: &RenderSpec) -> Result<Prepared, RenderError> {
+    load_cached(
+        store,
+        spec,
+        None,
+        &TileCache::new(TileCache::DEFAULT_BUDGET),
+    )
 }
 
-/// Reads the spec's channel, layers and crop from the store (checked against what it holds).
+/// [`load`], taking a whole volume from `cache` where it keeps it and pages' tiles from
+/// `tiles`.
+pub fn load_cached(
+    store: &Store,
+    spec: &RenderSpec,
+    cache: Option<&mut VolumeCache>,
+    tiles: &TileCache,
+) -> Result<Prepared, RenderError> {
+    match reading_for(store, spec)? {
+        Reading::Whole(level) => {
+            let volume = load_volume_at(store, spec, cache, level)?;
+            Ok(prepare(&volume, spec, camera_of(spec)?))
+        }
+        Reading::Pages(plan) => prepare_pages(store, spec, &plan, tiles),
+    }
+}
+
+/// The pages of `plan` read from the store through `tiles` and prepared under `spec`.
+pub fn prepare_pages(
+    store: &Store,
+    spec: &RenderSpec,
+    plan: &pages::PagePlan,
+    tiles: &TileCache,
+) -> Result<Prepared, RenderError> {
+    let read = pages::read(store, spec.channel()?, plan, spec.geometry.overlay, tiles)?;
+    let range = || finite_range(&read.pool);
+    let quant = quantizer_of(&read.extent.channel, range, spec);
+    let packed = Packed::paged(read.dims, &read.pool, &read.geometry, read.table, quant);
+    Ok(prepared(packed, read.extent, spec, camera_of(spec)?))
+}
+
+/// Finite min and max of `values` (None when all NaN).
+fn finite_range(values: &[f32]) -> Option<(f32, f32)> {
+    let mut it = values.iter().copied().filter(|v| v.is_finite());
+    let first = it.next()?;
+    Some(it.fold((first, first), |(lo, hi), v| (lo.min(v), hi.max(v))))
+}
+
+/// Reads the spec's channel, layers and crop from the store (checked against what it
+/// holds) at the level it asks for, whole.
 pub fn load_volume(store: &Store, spec: &RenderSpec) -> Result<Volume, RenderError> {
-    load_volume_cached(store, spec, None).map(Cow::into_owned)
+    let level = match reading_for(store, spec)? {
+        Reading::Whole(l) => l,
+        Reading::Pages(p) => p.base(),
+    };
+    load_volume_at(store, spec, None, level).map(Cow::into_owned)
 }
 
-/// [`load_volume`], from `cache` when the spec asks for the whole store and it keeps it.
-pub fn load_volume_cached<'c>(
+/// The spec's volume at `level`, from `cache` when the spec asks for the whole store at
+/// level 0 and it keeps it.
+fn load_volume_at<'c>(
     store: &Store,
     spec: &RenderSpec,
     cache: Option<&'c mut VolumeCache>,
+    level: usize,
 ) -> Result<Cow<'c, Volume>, RenderError> {
     let channel = spec.channel()?;
-    spec.validate()?;
     let (a, b) = layer_range(store, spec)?;
     let with_geometry = spec.geometry.overlay;
-    let level = level_in(store, spec, (a, b))?;
     if let Some(cache) = cache
         && level == 0
         && spec.crop_mm.is_none()
@@ -947,21 +1004,30 @@ pub fn load_volume_cached<'c>(
     Ok(Cow::Owned(volume))
 }
 
-/// The resolution level a render of `spec` reads from `store` (see [`lod`]).
-pub fn level_for(store: &Store, spec: &RenderSpec) -> Result<usize, RenderError> {
+/// How a render of `spec` reads `store`: one level whole or pages at mixed levels (see
+/// [`lod`]).
+pub fn reading_for(store: &Store, spec: &RenderSpec) -> Result<Reading, RenderError> {
     spec.validate()?;
-    level_in(store, spec, layer_range(store, spec)?)
-}
-
-fn level_in(store: &Store, spec: &RenderSpec, (a, b): (u32, u32)) -> Result<usize, RenderError> {
-    lod::choose_level(
+    let (a, b) = layer_range(store, spec)?;
+    let grid = store.header().grid;
+    if let Some(crop) = spec.crop_mm {
+        let [i0, i1, j0, j1] = volume::crop_nodes(&grid, Some(crop));
+        if i1 <= i0 || j1 <= j0 {
+            return Err(RenderError::Usage(volume::empty_crop(&grid, crop)));
+        }
+    }
+    lod::choose(
         store,
-        spec.level,
-        (b - a + 1) as usize,
-        volume::crop_nodes(&store.header().grid, spec.crop_mm),
-        spec.geometry.overlay,
-        spec.gpu_memory_mb << 20,
-        f64::from(spec.size[0].max(spec.size[1])) * spec.camera.zoom,
+        &lod::Request {
+            choice: spec.level,
+            layers: (a, b),
+            crop_mm: spec.crop_mm,
+            geometry: spec.geometry.overlay,
+            budget: spec.gpu_memory_mb << 20,
+            camera: &camera_of(spec)?,
+            size: spec.size,
+            z_exaggeration: spec.z_exaggeration,
+        },
     )
 }
 
@@ -1160,11 +1226,16 @@ mod tests {
         };
         let info = FrameInfo::default();
         let spec = Preset::Thickness.spec();
-        let (_, sub) = frame_titles(&volume, &spec, &info);
+        let (_, sub) = frame_titles(&volume.extent(), &spec, &info);
         assert!(sub.contains("960 x 960 x 60 um voxels (level 2)"), "{sub}");
         volume.level = 0;
-        let (_, sub) = frame_titles(&volume, &spec, &info);
+        let (_, sub) = frame_titles(&volume.extent(), &spec, &info);
         assert!(!sub.contains("level"), "{sub}");
+        // Pages at mixed levels name both ends.
+        let mut mixed = volume.extent();
+        mixed.levels = [1, 3];
+        let (_, sub) = frame_titles(&mixed, &spec, &info);
+        assert!(sub.contains("um voxels (levels 1-3)"), "{sub}");
     }
 
     #[test]
@@ -1185,7 +1256,7 @@ mod tests {
         };
         let spec = Preset::Geometry.spec();
         assert!(spec.shows_only_geometry());
-        let (title, sub) = frame_titles(&volume, &spec, &info);
+        let (title, sub) = frame_titles(&volume.extent(), &spec, &info);
         assert_eq!(title, "b · as-built geometry (registered mask) · geometry");
         assert!(!title.contains("fused surface"), "{title}");
         assert!(!sub.contains("hidden"), "{sub}");
@@ -1193,7 +1264,7 @@ mod tests {
         // The overlay shows the channel's values over the mask: named by the channel.
         let spec = Preset::Overlay.spec();
         assert!(!spec.shows_only_geometry());
-        let (title, sub) = frame_titles(&volume, &spec, &info);
+        let (title, sub) = frame_titles(&volume.extent(), &spec, &info);
         assert_eq!(title, "b · fused surface Z · overlay");
         assert!(sub.contains("hidden 0 +- 30 um"), "{sub}");
     }

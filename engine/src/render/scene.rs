@@ -31,6 +31,8 @@ pub const FLAG_SKIP: u32 = 1;
 pub const FLAG_JITTER: u32 = 2;
 pub const FLAG_GEOMETRY: u32 = 4;
 pub const FLAG_GRID: u32 = 8;
+/// The volume is paged: voxels are found through its page table.
+pub const FLAG_PAGED: u32 = 16;
 
 /// How a ray skips the space the transfer function hides.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
@@ -112,6 +114,10 @@ pub struct RayParams {
     pub misc: [f32; 4],
     /// Brick grid of [`Scene::cells`]: bricks along x, y, z; w unused.
     pub grid: [u32; 4],
+    /// Page table of a paged volume: page side, pages along x and y; w unused.
+    pub pages: [u32; 4],
+    /// Where voxel (0, 0) lies in its page, x and y; z, w unused.
+    pub page_offset: [u32; 4],
 }
 
 /// A BVH node as the shader reads it (keep in sync with `struct Node`): `count == 0` is an
@@ -321,6 +327,16 @@ impl Scene {
         if s.geometry.is_some() {
             flags |= FLAG_GEOMETRY;
         }
+        let (pages, page_offset) = match packed.pages() {
+            Some(t) => {
+                flags |= FLAG_PAGED;
+                (
+                    [t.side, t.grid[0], t.grid[1], 0],
+                    [t.offset[0], t.offset[1], 0, 0],
+                )
+            }
+            None => ([0; 4], [0; 4]),
+        };
         let clip = match s.clip_plane {
             // The plane is given in real mm; the march runs in exaggerated z.
             Some((n, d)) => [n[0] as f32, n[1] as f32, (n[2] / k) as f32, d as f32],
@@ -363,6 +379,8 @@ impl Scene {
             geometry: [geo_rgb[0], geo_rgb[1], geo_rgb[2], geo_sigma as f32],
             misc: [0.002, LUT_LEN as f32, 0.0, 0.0],
             grid,
+            pages,
+            page_offset,
         };
         Scene {
             params,
@@ -379,7 +397,7 @@ impl Scene {
 
 /// The camera rows of [`RayParams`] (origin, right, up, forward) and the framing that puts
 /// the box `bmin..bmax` (z exaggerated by `k`) in a `width x height` image.
-fn camera_frame(
+pub(crate) fn camera_frame(
     bmin: Vec3,
     bmax: Vec3,
     width: u32,
@@ -490,12 +508,19 @@ fn camera_frame(
     )
 }
 
-/// Whether each voxel can be visible under the transfer function (or the geometry overlay).
-fn visible_voxels(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> impl Fn(usize) -> bool {
+/// Whether each voxel (i, j, k) can be visible under the transfer function (or the
+/// geometry overlay).
+fn visible_voxels(
+    packed: &Packed,
+    lut: &[[f32; 4]],
+    geometry: bool,
+) -> impl Fn(usize, usize, usize) -> bool {
     let visible_q: Vec<bool> = lut.iter().map(|e| e[3] > 0.0).collect();
-    move |idx| {
-        let q = packed.value(idx);
-        (q != NO_DATA && visible_q[lut_index(q)]) || (geometry && packed.geometry(idx) != 0)
+    move |i, j, k| {
+        packed.locate(i, j, k).is_some_and(|idx| {
+            let q = packed.value(idx);
+            (q != NO_DATA && visible_q[lut_index(q)]) || (geometry && packed.geometry(idx) != 0)
+        })
     }
 }
 
@@ -515,10 +540,9 @@ fn occupied_bricks_of(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> Vec<
         .for_each(|(kb, slab)| {
             for k in kb * BRICK[2]..((kb + 1) * BRICK[2]).min(nz) {
                 for j in 0..ny {
-                    let row = (k * ny + j) * nx;
                     let cells = &mut slab[(j / BRICK[1]) * bx..][..bx];
                     for i in 0..nx {
-                        if !cells[i / BRICK[0]] && vis(row + i) {
+                        if !cells[i / BRICK[0]] && vis(i, j, k) {
                             cells[i / BRICK[0]] = true;
                         }
                     }
@@ -637,9 +661,8 @@ pub fn occupied_bvh(
     let mut visible = vec![false; bx * by * bz];
     for k in 0..nz {
         for j in 0..ny {
-            let row = (k * ny + j) * nx;
             for i in 0..nx {
-                if vis(row + i) {
+                if vis(i, j, k) {
                     visible[((k / BVH_BRICK[2]) * by + j / BVH_BRICK[1]) * bx + i / BVH_BRICK[0]] =
                         true;
                 }
@@ -729,7 +752,8 @@ mod tests {
 
     #[test]
     fn layouts_match_the_shader() {
-        assert_eq!(std::mem::size_of::<RayParams>(), 14 * 16);
+        assert_eq!(std::mem::size_of::<RayParams>(), 16 * 16);
+        assert_eq!(std::mem::offset_of!(RayParams, pages), 14 * 16);
         assert_eq!(std::mem::offset_of!(RayParams, grid), 13 * 16);
         assert_eq!(std::mem::size_of::<GpuNode>(), 32);
         assert_eq!(std::mem::offset_of!(GpuNode, max), 16);

@@ -68,6 +68,20 @@ pub struct Volume {
     pub level: usize,
 }
 
+/// What a frame says of the volume it shows (box, voxels, titles): the same for a volume
+/// read whole and for one paged at mixed levels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Extent {
+    pub dims: [usize; 3],
+    /// Voxel size in mm of the finest level shown.
+    pub voxel_mm: [f64; 3],
+    pub box_min_mm: [f64; 3],
+    pub first_layer: u32,
+    pub channel: String,
+    /// The finest and the coarsest level of the store shown.
+    pub levels: [usize; 2],
+}
+
 impl Volume {
     pub fn len(&self) -> usize {
         self.dims[0] * self.dims[1] * self.dims[2]
@@ -75,6 +89,17 @@ impl Volume {
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+
+    pub fn extent(&self) -> Extent {
+        Extent {
+            dims: self.dims,
+            voxel_mm: self.voxel_mm,
+            box_min_mm: self.box_min_mm,
+            first_layer: self.first_layer,
+            channel: self.channel.clone(),
+            levels: [self.level; 2],
+        }
     }
 
     /// Whether the part mask was read with the values.
@@ -285,52 +310,143 @@ impl VolumeCache {
     }
 }
 
+/// Layers a page of a [`PageTable`] spans (levels halve x and y only, so every level's
+/// page is this deep).
+pub const PAGE_Z: usize = 16;
+/// A [`PageTable`] entry for a page with no data in the pool: its voxels read as
+/// [`NO_DATA`].
+pub const NO_PAGE: u32 = u32::MAX;
+/// Bits of a [`PageTable`] entry that hold the page's level above the volume's.
+const SHIFT_BITS: u32 = 28;
+
+/// Where each page of a volume lies in the pool, and at which level: the volume's voxels
+/// are those of its finest level, in pages of `side` x `side` x [`PAGE_Z`]; a page `d`
+/// levels coarser holds `(side >> d)^2 x PAGE_Z` voxels, each covering `2^d x 2^d` of
+/// the volume's. Keep in sync with `locate` in the shader.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PageTable {
+    /// Page side in x and y, voxels of the volume.
+    pub side: u32,
+    /// Pages along x, y and z.
+    pub grid: [u32; 3],
+    /// Where voxel (0, 0) of the volume lies in its page (a crop that does not start on a
+    /// page edge), x and y.
+    pub offset: [u32; 2],
+    /// Per page (x fastest): `d << 28 | first voxel / 16`, or [`NO_PAGE`].
+    pub entries: Vec<u32>,
+}
+
+impl PageTable {
+    /// An entry for a page `d` levels coarser than the volume starting at pool voxel
+    /// `first` (a multiple of 16, as every page's size is).
+    pub fn entry(d: u32, first: usize) -> u32 {
+        debug_assert!(first.is_multiple_of(16) && d < 16);
+        d << SHIFT_BITS | (first / 16) as u32
+    }
+
+    /// The pool voxel of volume voxel (i, j, k), None in a page with no data.
+    #[inline]
+    pub fn locate(&self, i: usize, j: usize, k: usize) -> Option<usize> {
+        let side = self.side as usize;
+        let (gi, gj) = (i + self.offset[0] as usize, j + self.offset[1] as usize);
+        let (pi, pj, pk) = (gi / side, gj / side, k / PAGE_Z);
+        let page = (pk * self.grid[1] as usize + pj) * self.grid[0] as usize + pi;
+        let e = *self.entries.get(page)?;
+        if e == NO_PAGE {
+            return None;
+        }
+        let d = e >> SHIFT_BITS;
+        let first = (e & ((1 << SHIFT_BITS) - 1)) as usize * 16;
+        let s = side >> d;
+        let (li, lj, lk) = ((gi % side) >> d, (gj % side) >> d, k % PAGE_Z);
+        Some(first + (lk * s + lj) * s + li)
+    }
+}
+
 /// The quantised volume as the raymarchers read it (GPU buffers and CPU alike): u16 values
-/// packed two to a u32 (low half first), geometry packed four to a u32. Immutable once
+/// packed two to a u32 (low half first), geometry packed four to a u32; either one block,
+/// x fastest, or pages at mixed levels found through a [`PageTable`]. Immutable once
 /// built: its `id` lets a GPU context keep the uploaded copy across frames.
 #[derive(Debug, Clone)]
 pub struct Packed {
     pub dims: [usize; 3],
     values: Vec<u32>,
     geometry: Vec<u32>,
+    with_geometry: bool,
+    pages: Option<PageTable>,
     pub quant: Quantizer,
     id: u64,
 }
 
-impl Packed {
-    pub fn new(v: &Volume, quant: Quantizer) -> Packed {
-        let n = v.len();
-        let mut values = vec![0u32; n.div_ceil(2)];
-        values
+/// `values` quantised, two to a word.
+fn pack_values(values: &[f32], quant: Quantizer) -> Vec<u32> {
+    let mut words = vec![0u32; values.len().div_ceil(2)];
+    words
+        .par_iter_mut()
+        .zip(values.par_chunks(2))
+        .with_min_len(1 << 14)
+        .for_each(|(w, pair)| {
+            *w = pair
+                .iter()
+                .enumerate()
+                .fold(0, |w, (k, &x)| w | (quant.quantize(x) as u32) << (k * 16));
+        });
+    words
+}
+
+/// A part mask (`n` voxels, empty for none) as bytes of 0 or 255, four to a word.
+fn pack_geometry(mask: &[u8], n: usize) -> Vec<u32> {
+    let mut words = vec![0u32; n.div_ceil(4)];
+    if mask.len() == n {
+        words
             .par_iter_mut()
-            .zip(v.values.par_chunks(2))
+            .zip(mask.par_chunks(4))
             .with_min_len(1 << 14)
-            .for_each(|(w, pair)| {
-                *w = pair
+            .for_each(|(w, quad)| {
+                *w = quad
                     .iter()
                     .enumerate()
-                    .fold(0, |w, (k, &x)| w | (quant.quantize(x) as u32) << (k * 16));
+                    .fold(0, |w, (k, &g)| w | (u32::from(g != 0) * 255) << (k * 8));
             });
-        let mut geometry = vec![0u32; n.div_ceil(4)];
-        if v.geometry.len() == n {
-            geometry
-                .par_iter_mut()
-                .zip(v.geometry.par_chunks(4))
-                .with_min_len(1 << 14)
-                .for_each(|(w, quad)| {
-                    *w = quad
-                        .iter()
-                        .enumerate()
-                        .fold(0, |w, (k, &g)| w | (u32::from(g != 0) * 255) << (k * 8));
-                });
-        }
-        static NEXT_ID: AtomicU64 = AtomicU64::new(1);
+    }
+    words
+}
+
+fn next_id() -> u64 {
+    static NEXT_ID: AtomicU64 = AtomicU64::new(1);
+    NEXT_ID.fetch_add(1, Ordering::Relaxed)
+}
+
+impl Packed {
+    pub fn new(v: &Volume, quant: Quantizer) -> Packed {
         Packed {
             dims: v.dims,
-            values,
-            geometry,
+            values: pack_values(&v.values, quant),
+            geometry: pack_geometry(&v.geometry, v.len()),
+            with_geometry: v.has_geometry(),
+            pages: None,
             quant,
-            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
+            id: next_id(),
+        }
+    }
+
+    /// A paged volume of `dims` voxels: the pool's values (and part mask, or empty) page
+    /// after page as `table` places them.
+    pub fn paged(
+        dims: [usize; 3],
+        pool: &[f32],
+        pool_geometry: &[u8],
+        table: PageTable,
+        quant: Quantizer,
+    ) -> Packed {
+        Packed {
+            dims,
+            values: pack_values(pool, quant),
+            geometry: pack_geometry(pool_geometry, pool.len()),
+            with_geometry: !pool.is_empty() && pool_geometry.len() == pool.len(),
+            pages: Some(table),
+            quant,
+            id: next_id(),
         }
     }
 
@@ -339,11 +455,37 @@ impl Packed {
         (&self.values, &self.geometry)
     }
 
+    /// The page table of a paged volume.
+    pub fn pages(&self) -> Option<&PageTable> {
+        self.pages.as_ref()
+    }
+
+    /// Whether a part mask was packed with the values.
+    pub fn has_geometry(&self) -> bool {
+        self.with_geometry
+    }
+
     /// Unique per built volume (clones share it: their contents are equal).
     pub fn id(&self) -> u64 {
         self.id
     }
 
+    /// Where voxel (i, j, k) lies in the packed words; None where a page holds no data.
+    #[inline]
+    pub fn locate(&self, i: usize, j: usize, k: usize) -> Option<usize> {
+        match &self.pages {
+            None => Some((k * self.dims[1] + j) * self.dims[0] + i),
+            Some(t) => t.locate(i, j, k),
+        }
+    }
+
+    /// The value of voxel (i, j, k) ([`NO_DATA`] in a page with no data).
+    #[inline]
+    pub fn value_at(&self, i: usize, j: usize, k: usize) -> u16 {
+        self.locate(i, j, k).map_or(NO_DATA, |idx| self.value(idx))
+    }
+
+    /// The value at a packed index (see [`Packed::locate`]).
     #[inline]
     pub fn value(&self, idx: usize) -> u16 {
         ((self.values[idx >> 1] >> ((idx & 1) * 16)) & 0xffff) as u16

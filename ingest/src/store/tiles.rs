@@ -220,6 +220,30 @@ impl Store {
         })
     }
 
+    /// A stamp of tile `t` (column, row) of `channel` at `level` of `layer` that changes
+    /// whenever the layer is rewritten: the tile's crc32c from the record, or the layer's
+    /// checksum of the channel where the record has no tile sums; None for a record with
+    /// neither (a cache has nothing to key on).
+    pub fn tile_stamp(
+        &self,
+        layer: u32,
+        level: usize,
+        channel: Channel,
+        t: (usize, usize),
+    ) -> Option<String> {
+        let rec = self.records.get(&layer)?;
+        let grid = self.level_grid(level)?;
+        let per_tile = tiled(rec, level, channel)
+            .and_then(|(edge, sums)| sums.get(t.1 * grid.nx.div_ceil(edge) + t.0));
+        match per_tile {
+            Some(s) => Some(s.clone()),
+            None => Some(format!(
+                "{level}:{}",
+                rec.checksums.as_ref()?.get(&channel)?
+            )),
+        }
+    }
+
     fn read_region(
         &self,
         channel: Channel,
