@@ -510,3 +510,100 @@ fn slabs<'a, T>(mut buf: &'a mut [T], starts: &[usize]) -> Vec<&'a mut [T]> {
     out.push(buf);
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// 4 x 2 pages of 0.25 mm nodes, one slab, four levels.
+    fn input(footprint: bool, budget: u64) -> PlanInput {
+        PlanInput {
+            rect0: NodeRect {
+                i0: 0,
+                i1: 256,
+                j0: 0,
+                j1: 128,
+            },
+            layers: (1, 16),
+            levels: 4,
+            spacing_mm: 0.25,
+            layer_mm: 0.05,
+            corner_mm: [0.0; 3],
+            footprint,
+            geometry: false,
+            budget,
+        }
+    }
+
+    /// Looking along +X from x = -10 mm.
+    fn along_x(px_mm: f64, perspective: bool) -> Eye {
+        Eye {
+            origin: [-10.0, 16.0, 0.4],
+            forward: [1.0, 0.0, 0.0],
+            px_mm,
+            perspective,
+        }
+    }
+
+    const LEVEL_0: u64 = 64 * 64 * 16 * 2;
+
+    #[test]
+    fn a_page_is_as_coarse_as_a_pixel_and_no_coarser() {
+        let level = |px: f64| {
+            plan(&input(true, u64::MAX), &along_x(px, false))
+                .unwrap()
+                .levels
+        };
+        assert_eq!(level(0.1), vec![0; 8]);
+        assert_eq!(level(0.25), vec![0; 8]);
+        assert_eq!(level(0.4999), vec![0; 8]);
+        assert_eq!(level(0.5), vec![1; 8]);
+        assert_eq!(level(1.0), vec![2; 8]);
+        assert_eq!(level(1.999), vec![2; 8]);
+        // Never past the store's last level.
+        assert_eq!(level(100.0), vec![3; 8]);
+        // `fit` ignores the footprint.
+        let fit = plan(&input(false, u64::MAX), &along_x(100.0, false)).unwrap();
+        assert_eq!(fit.levels, vec![0; 8]);
+    }
+
+    #[test]
+    fn in_perspective_far_pages_are_coarser() {
+        // A pixel spans 0.01 mm at 1 mm: 0.25 mm (a level-0 node) at 25 mm.
+        let p = plan(&input(true, u64::MAX), &along_x(0.01, true)).unwrap();
+        // Page centres at x = 8, 24, 40 and 56 mm: 18, 34, 50 and 66 mm from the eye.
+        assert_eq!(p.levels, vec![0, 0, 1, 1, 0, 0, 1, 1]);
+    }
+
+    #[test]
+    fn over_the_budget_the_farthest_pages_go_coarse_first() {
+        let eye = along_x(0.1, false);
+        let one = LEVEL_0 * 3 / 4;
+        // Just over: the farthest page (x column 3; of equal depths the first) goes coarse.
+        let p = plan(&input(false, 8 * LEVEL_0 - 1), &eye).unwrap();
+        assert_eq!(p.levels, vec![0, 0, 0, 1, 0, 0, 0, 0]);
+        assert_eq!(p.bytes(false), 8 * LEVEL_0 - one);
+        let p = plan(&input(false, 8 * LEVEL_0 - 2 * one - 1), &eye).unwrap();
+        assert_eq!(p.levels, vec![0, 0, 1, 1, 0, 0, 0, 1]);
+        // A second pass takes the far pages a level further before the near ones move.
+        let all_one = 8 * (LEVEL_0 / 4);
+        let p = plan(&input(false, all_one - 1), &eye).unwrap();
+        assert_eq!(p.levels, vec![1, 1, 1, 2, 1, 1, 1, 1]);
+        // Below the coarsest pages: the bytes they need.
+        let coarsest = 8 * (LEVEL_0 / 64);
+        assert_eq!(plan(&input(false, coarsest - 1), &eye), Err(coarsest));
+        assert!(plan(&input(false, coarsest), &eye).is_ok());
+    }
+
+    #[test]
+    fn the_last_slab_of_pages_is_only_as_deep_as_the_layers() {
+        let mut i = input(false, u64::MAX);
+        i.layers = (1, 20);
+        let p = plan(&i, &along_x(0.1, false)).unwrap();
+        assert_eq!(p.grid, [4, 2, 2]);
+        assert_eq!(p.bytes(false), 8 * LEVEL_0 + 8 * (LEVEL_0 / 4));
+        assert_eq!(page_voxels(6, 3), 16);
+        assert_eq!(page_voxels(5, 3), 16);
+        assert_eq!(page_voxels(4, 3), 48);
+    }
+}

@@ -518,6 +518,32 @@ mod tests {
         }
     }
 
+    /// Pages of side 4 over a volume starting one voxel into its first page: a level-0
+    /// page, one a level coarser, a missing one and one two levels coarser.
+    #[test]
+    fn the_page_table_finds_each_voxel_in_its_page() {
+        let t = PageTable {
+            side: 4,
+            grid: [2, 1, 2],
+            offset: [1, 0],
+            entries: vec![
+                PageTable::entry(0, 0),
+                PageTable::entry(1, 256),
+                NO_PAGE,
+                PageTable::entry(2, 320),
+            ],
+        };
+        assert_eq!(t.locate(0, 0, 0), Some(1));
+        assert_eq!(t.locate(2, 3, 5), Some((5 * 4 + 3) * 4 + 3));
+        assert_eq!(t.locate(3, 0, 0), Some(256));
+        assert_eq!(t.locate(4, 1, 0), Some(256));
+        assert_eq!(t.locate(6, 3, 15), Some(256 + (15 * 2 + 1) * 2 + 1));
+        assert_eq!(t.locate(0, 0, 16), None);
+        assert_eq!(t.locate(4, 2, 17), Some(321));
+        // Past the table: no page.
+        assert_eq!(t.locate(0, 0, 32), None);
+    }
+
     #[test]
     fn packing_round_trips() {
         let v = Volume {
