@@ -315,3 +315,37 @@ fn gpu_follows_the_cpu_reference_through_the_page_table() {
     );
     assert!(check.is_ok(), "{}", check.unwrap_err());
 }
+
+/// A turntable of a paged volume re-plans its pages for each view: every frame is the one
+/// a render of that view alone gives, and the views do not all read the same pages.
+#[test]
+fn a_paged_turntable_follows_each_view() {
+    let store = Store::open(sample()).unwrap();
+    let s = RenderSpec {
+        gpu_memory_mb: 6,
+        ..spec(CameraSpec::default(), Skipping::Grid)
+    };
+    let info = FrameInfo::default();
+    let mut frames = Vec::new();
+    render::render_turntable(&store, &s, &Marcher::Cpu, &info, 3, |_, f| {
+        frames.push(f.rgba);
+        Ok(())
+    })
+    .unwrap();
+    let mut readings = Vec::new();
+    for (k, got) in frames.iter().enumerate() {
+        let mut one = s.clone();
+        one.camera.azimuth_deg += 120.0 * k as f64;
+        let want = render::render_store(&store, &one, &Marcher::Cpu, &info).unwrap();
+        assert!(
+            *got == want.rgba,
+            "frame {k} differs from its view rendered alone"
+        );
+        readings.push(render::reading_for(&store, &one).unwrap());
+    }
+    assert!(
+        readings.iter().all(|r| r.levels() == [0, 1]),
+        "{readings:?}"
+    );
+    assert!(readings[0] != readings[1] || readings[1] != readings[2]);
+}

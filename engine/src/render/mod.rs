@@ -861,7 +861,8 @@ pub fn finish(
 }
 
 /// Renders `n` frames of `spec` around the build (azimuth + 360 k / n), loading the volume
-/// once, and hands each to `each` as it is done. Frame k is converted, annotated and handed
+/// once (pages at mixed levels follow each view: a frame whose pages differ cuts them
+/// from the tiles the frames before it read), and hands each to `each` as it is done. Frame k is converted, annotated and handed
 /// over on a second thread while frame k + 1 marches; `each` sees the frames in order.
 pub fn render_turntable(
     store: &Store,
@@ -872,7 +873,9 @@ pub fn render_turntable(
     mut each: impl FnMut(u32, Frame) -> Result<(), RenderError> + Send,
 ) -> Result<(), RenderError> {
     let spec = &*marcher.within_limits(spec);
-    let mut prepared = load(store, spec)?;
+    let tiles = TileCache::new(TileCache::DEFAULT_BUDGET);
+    let mut reading = reading_for(store, spec)?;
+    let mut prepared = load_cached(store, spec, None, &tiles)?;
     // The named view is resolved once: each frame turns the camera it gives.
     let start = camera_of(spec)?;
     let (width, height) = (spec.size[0], spec.size[1]);
@@ -901,7 +904,13 @@ pub fn render_turntable(
                 s.view = None;
                 s.camera = start;
                 s.camera.azimuth_deg += 360.0 * k as f64 / n.max(1) as f64;
-                prepared.scene.set_camera(&s.camera);
+                let now = reading_for(store, &s)?;
+                if now == reading {
+                    prepared.scene.set_camera(&s.camera);
+                } else {
+                    prepared = load_cached(store, &s, None, &tiles)?;
+                    reading = now;
+                }
                 let rgb = marcher.march(&prepared)?;
                 let a = annotation(&s, &prepared, info);
                 if tx.send((k, rgb, a)).is_err() {
