@@ -9,10 +9,10 @@ use stereoct_ingest::store::Store;
 
 use crate::figures::png;
 use crate::render::gpu::{GpuContext, GpuStages, ms_since};
-use crate::render::volume::Packed;
+use crate::render::pages::TileCache;
 use crate::render::{
     Backend, Frame, Prepared, RenderError, RenderSpec, annotate_frame, camera_of, cpu, frame_info,
-    load_volume, quantizer, scene_for, to_rgba8,
+    pack, read_volume, reading_for, scene_for, to_rgba8,
 };
 
 /// The stages, in the order a frame goes through them.
@@ -61,15 +61,17 @@ pub fn measure(
 ) -> Result<Budget, RenderError> {
     let mut b = Budget::default();
     let t = Instant::now();
-    let volume = load_volume(store, spec)?;
+    let reading = reading_for(store, spec)?;
+    let tiles = TileCache::new(TileCache::DEFAULT_BUDGET);
+    let loaded = read_volume(store, spec, &reading, None, &tiles)?;
     b.first[LOAD] = ms_since(t);
     let t = Instant::now();
-    let quant = quantizer(&volume, spec);
-    let packed = Packed::new(&volume, quant);
+    let (packed, extent) = pack(&loaded, spec);
+    let quant = packed.quant;
+    drop(loaded);
     b.first[QUANTISE] = ms_since(t);
     let t = Instant::now();
     let mut camera = camera_of(spec)?;
-    let extent = volume.extent();
     let scene = scene_for(&extent, &packed, quant, spec, camera);
     let mut prepared = Prepared {
         scene,
@@ -84,7 +86,10 @@ pub fn measure(
         Backend::Gpu | Backend::Auto => Some(GpuContext::new()?),
     };
     b.first[GPU_START] = ms_since(t);
-    let info = frame_info(store, volume.first_layer + volume.dims[2] as u32 - 1);
+    let info = frame_info(
+        store,
+        prepared.extent.first_layer + prepared.extent.dims[2] as u32 - 1,
+    );
     let mut frame_spec = spec.clone();
     for (k, row) in [&mut b.first, &mut b.next].into_iter().enumerate() {
         if k == 1 {

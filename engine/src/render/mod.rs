@@ -945,13 +945,10 @@ pub fn load_cached(
     cache: Option<&mut VolumeCache>,
     tiles: &TileCache,
 ) -> Result<Prepared, RenderError> {
-    match reading_for(store, spec)? {
-        Reading::Whole(level) => {
-            let volume = load_volume_at(store, spec, cache, level)?;
-            Ok(prepare(&volume, spec, camera_of(spec)?))
-        }
-        Reading::Pages(plan) => prepare_pages(store, spec, &plan, tiles),
-    }
+    let reading = reading_for(store, spec)?;
+    let loaded = read_volume(store, spec, &reading, cache, tiles)?;
+    let (packed, extent) = pack(&loaded, spec);
+    Ok(prepared(packed, extent, spec, camera_of(spec)?))
 }
 
 /// The pages of `plan` read from the store through `tiles` and prepared under `spec`.
@@ -961,11 +958,53 @@ pub fn prepare_pages(
     plan: &pages::PagePlan,
     tiles: &TileCache,
 ) -> Result<Prepared, RenderError> {
-    let read = pages::read(store, spec.channel()?, plan, spec.geometry.overlay, tiles)?;
-    let range = || finite_range(&read.pool);
-    let quant = quantizer_of(&read.extent.channel, range, spec);
-    let packed = Packed::paged(read.dims, &read.pool, &read.geometry, read.table, quant);
-    Ok(prepared(packed, read.extent, spec, camera_of(spec)?))
+    let loaded = Loaded::Pages(pages::read(
+        store,
+        spec.channel()?,
+        plan,
+        spec.geometry.overlay,
+        tiles,
+    )?);
+    let (packed, extent) = pack(&loaded, spec);
+    Ok(prepared(packed, extent, spec, camera_of(spec)?))
+}
+
+/// A volume as read from the store, before quantisation.
+pub enum Loaded<'c> {
+    Whole(Cow<'c, Volume>),
+    Pages(pages::Pages),
+}
+
+/// Reads what `reading` says of the spec's channel, layers and crop.
+pub fn read_volume<'c>(
+    store: &Store,
+    spec: &RenderSpec,
+    reading: &Reading,
+    cache: Option<&'c mut VolumeCache>,
+    tiles: &TileCache,
+) -> Result<Loaded<'c>, RenderError> {
+    Ok(match reading {
+        Reading::Whole(level) => Loaded::Whole(load_volume_at(store, spec, cache, *level)?),
+        Reading::Pages(plan) => Loaded::Pages(pages::read(
+            store,
+            spec.channel()?,
+            plan,
+            spec.geometry.overlay,
+            tiles,
+        )?),
+    })
+}
+
+/// A read volume quantised as `spec` says, in the marchers' layout, and its extent.
+pub fn pack(loaded: &Loaded, spec: &RenderSpec) -> (Packed, Extent) {
+    match loaded {
+        Loaded::Whole(v) => (Packed::new(v, quantizer(v, spec)), v.extent()),
+        Loaded::Pages(p) => {
+            let quant = quantizer_of(&p.extent.channel, || finite_range(&p.pool), spec);
+            let packed = Packed::paged(p.dims, &p.pool, &p.geometry, p.table.clone(), quant);
+            (packed, p.extent.clone())
+        }
+    }
 }
 
 /// Finite min and max of `values` (None when all NaN).
@@ -973,16 +1012,6 @@ fn finite_range(values: &[f32]) -> Option<(f32, f32)> {
     let mut it = values.iter().copied().filter(|v| v.is_finite());
     let first = it.next()?;
     Some(it.fold((first, first), |(lo, hi), v| (lo.min(v), hi.max(v))))
-}
-
-/// Reads the spec's channel, layers and crop from the store (checked against what it
-/// holds) at the level it asks for, whole.
-pub fn load_volume(store: &Store, spec: &RenderSpec) -> Result<Volume, RenderError> {
-    let level = match reading_for(store, spec)? {
-        Reading::Whole(l) => l,
-        Reading::Pages(p) => p.base(),
-    };
-    load_volume_at(store, spec, None, level).map(Cow::into_owned)
 }
 
 /// The spec's volume at `level`, from `cache` when the spec asks for the whole store at
