@@ -206,18 +206,18 @@ fn locate(ijk: vec3<u32>) -> u32 {
     if (!PAGED) {
         return (ijk.z * p.dims.y + ijk.y) * p.dims.x + ijk.x;
     }
-    let side = p.pages.x;
+    // Sides are powers of two (pages.w = log2 side): shifts and masks, no divisions.
     let g = ijk.xy + p.page_offset.xy;
-    let pg = g / side;
-    let e = page_table[((ijk.z / PAGE_Z) * p.pages.z + pg.y) * p.pages.y + pg.x];
+    let pg = g >> vec2<u32>(p.pages.w);
+    let e = page_table[((ijk.z >> 4u) * p.pages.z + pg.y) * p.pages.y + pg.x];
     if (e == NO_PAGE) {
         return NO_PAGE;
     }
     let d = e >> 28u;
     let first = (e & 0x0fffffffu) * 16u;
-    let s = side >> d;
-    let l = (g % side) >> vec2<u32>(d);
-    return first + ((ijk.z % PAGE_Z) * s + l.y) * s + l.x;
+    let s = p.pages.x >> d;
+    let l = (g & vec2<u32>(p.pages.x - 1u)) >> vec2<u32>(d);
+    return first + ((ijk.z & (PAGE_Z - 1u)) * s + l.y) * s + l.x;
 }
 
 struct Acc {

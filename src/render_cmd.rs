@@ -1,6 +1,7 @@
 //! `stereoct render`: a store to PNG (GPU raymarcher, CPU reference fallback), and its
 //! benchmark.
 
+use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -116,8 +117,9 @@ pub struct RenderArgs {
     /// XY crop X0,X1,Y0,Y1 in mm
     #[arg(long, value_parser = parse_box, allow_hyphen_values = true)]
     crop_mm: Option<[f64; 4]>,
-    /// Resolution level of the store: fit (the finest within --gpu-memory-mb), auto (also
-    /// no finer than the image shows) or a level number
+    /// Resolution levels of the store: fit (level 0, or pages at mixed levels as fine as
+    /// --gpu-memory-mb allows), auto (pages no finer than the image shows) or a level
+    /// number
     #[arg(long, value_parser = parse_level)]
     level: Option<LevelChoice>,
     /// Memory budget of the marched volume in MB (default 1024; also capped by the
@@ -364,6 +366,10 @@ struct BenchCase {
 fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
     let gpu = Marcher::open(Backend::Gpu).ok();
     let cpu = Marcher::Cpu;
+    // Both backends read what the GPU can hold, so they march the same volume.
+    let base = &*gpu
+        .as_ref()
+        .map_or(Cow::Borrowed(base), |g| g.within_limits(base));
     let spec_of = |preset: Preset, skipping: Skipping| RenderSpec {
         skipping,
         annotate: false,
@@ -374,6 +380,8 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
             layers: base.layers,
             crop_mm: base.crop_mm,
             z_exaggeration: base.z_exaggeration,
+            level: base.level,
+            gpu_memory_mb: base.gpu_memory_mb,
             ..preset.spec()
         }
     };

@@ -14,18 +14,18 @@ use super::scene::{CameraSpec, camera_frame};
 use super::volume::crop_nodes;
 
 /// The memory budget of a render by default (`gpu_memory_mb`): the quantised volume of the
-/// 100-layer sample is 27 MB, a whole-platform build's level 2 about 280 MB.
+/// 100-layer sample is 27 MB, a whole-platform build's level 1 about 1.1 GB.
 pub const DEFAULT_GPU_MEMORY_MB: u64 = 1024;
 
 /// The level a spec asks for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum LevelChoice {
-    /// The finest level within the memory budget (the default: full resolution wherever
-    /// it fits).
+    /// Level 0 where it fits the memory budget, else pages at mixed levels as fine as
+    /// the budget allows (the default: full resolution wherever it fits).
     #[default]
     Fit,
-    /// As `Fit`, and no finer than the image shows: the coarsest level with at least one
-    /// node per pixel across the volume's wider side at the camera's zoom.
+    /// Pages no finer than the image shows (each from the coarsest level whose nodes are
+    /// no larger than a pixel where it lies), within the budget.
     Auto,
     /// This level; an error if it is over the budget.
     At(usize),

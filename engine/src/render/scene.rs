@@ -11,7 +11,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::render::tf::{LUT_LEN, Mode, lut_index};
-use crate::render::volume::{NO_DATA, Packed};
+use crate::render::volume::{NO_DATA, PAGE_Z, Packed, PageTable};
 
 /// Bricks of the skipping grid, in voxels (x, y, z); keep in sync with `BRICK` in the
 /// shader. 0.48 x 0.48 x 0.24 mm at 240 x 240 x 60 um voxels. With distance jumps, small
@@ -114,7 +114,7 @@ pub struct RayParams {
     pub misc: [f32; 4],
     /// Brick grid of [`Scene::cells`]: bricks along x, y, z; w unused.
     pub grid: [u32; 4],
-    /// Page table of a paged volume: page side, pages along x and y; w unused.
+    /// Page table of a paged volume: page side, pages along x and y, log2 of the side.
     pub pages: [u32; 4],
     /// Where voxel (0, 0) lies in its page, x and y; z, w unused.
     pub page_offset: [u32; 4],
@@ -331,7 +331,7 @@ impl Scene {
             Some(t) => {
                 flags |= FLAG_PAGED;
                 (
-                    [t.side, t.grid[0], t.grid[1], 0],
+                    [t.side, t.grid[0], t.grid[1], t.side.trailing_zeros()],
                     [t.offset[0], t.offset[1], 0, 0],
                 )
             }
@@ -526,6 +526,9 @@ fn visible_voxels(
 
 /// Whether each brick of the skipping grid holds a voxel that can be visible, x fastest.
 fn occupied_bricks_of(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> Vec<bool> {
+    if let Some(t) = packed.pages() {
+        return occupied_bricks_paged(packed, t, lut, geometry);
+    }
     let [nx, ny, nz] = packed.dims;
     let (bx, by, bz) = (
         nx.div_ceil(BRICK[0]),
@@ -544,6 +547,77 @@ fn occupied_bricks_of(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> Vec<
                     for i in 0..nx {
                         if !cells[i / BRICK[0]] && vis(i, j, k) {
                             cells[i / BRICK[0]] = true;
+                        }
+                    }
+                }
+            }
+        });
+    seen
+}
+
+/// [`occupied_bricks_of`] for a paged volume, page by page: each stored voxel marks the
+/// bricks it covers, so a coarse voxel is read once rather than once per volume voxel
+/// under it. A slab of pages spans whole bricks in z, so slabs run on their own threads.
+fn occupied_bricks_paged(
+    packed: &Packed,
+    t: &PageTable,
+    lut: &[[f32; 4]],
+    geometry: bool,
+) -> Vec<bool> {
+    const { assert!(PAGE_Z.is_multiple_of(BRICK[2])) };
+    let [nx, ny, nz] = packed.dims;
+    let (bx, by, bz) = (
+        nx.div_ceil(BRICK[0]),
+        ny.div_ceil(BRICK[1]),
+        nz.div_ceil(BRICK[2]),
+    );
+    let visible_q: Vec<bool> = lut.iter().map(|e| e[3] > 0.0).collect();
+    let vis = |idx: usize| {
+        let q = packed.value(idx);
+        (q != NO_DATA && visible_q[lut_index(q)]) || (geometry && packed.geometry(idx) != 0)
+    };
+    let side = t.side as usize;
+    let [gx, gy, _] = t.grid.map(|g| g as usize);
+    // The volume voxels (end exclusive) under node `l` of a page `page` pages along an
+    // axis, `d` levels coarser than the volume, clipped to its `n` voxels.
+    let under = |page: usize, l: usize, d: u32, offset: u32, n: usize| {
+        let g = page * side + (l << d);
+        let lo = g.saturating_sub(offset as usize).min(n);
+        let hi = (g + (1 << d)).saturating_sub(offset as usize).min(n);
+        (lo, hi)
+    };
+    let mut seen = vec![false; bx * by * bz];
+    let slab_bricks = bx * by * (PAGE_Z / BRICK[2]);
+    seen.par_chunks_mut(slab_bricks.max(1))
+        .enumerate()
+        .for_each(|(pk, slab)| {
+            for pj in 0..gy {
+                for pi in 0..gx {
+                    let Some((d, first)) = PageTable::decode(t.entries[(pk * gy + pj) * gx + pi])
+                    else {
+                        continue;
+                    };
+                    let s = side >> d;
+                    for lk in 0..PAGE_Z.min(nz.saturating_sub(pk * PAGE_Z)) {
+                        let kb = lk / BRICK[2];
+                        for lj in 0..s {
+                            let (j0, j1) = under(pj, lj, d, t.offset[1], ny);
+                            if j0 == j1 {
+                                continue;
+                            }
+                            let row = first + (lk * s + lj) * s;
+                            for li in 0..s {
+                                let (i0, i1) = under(pi, li, d, t.offset[0], nx);
+                                if i0 == i1 || !vis(row + li) {
+                                    continue;
+                                }
+                                for jb in j0 / BRICK[1]..=(j1 - 1) / BRICK[1] {
+                                    let cells = &mut slab[(kb * by + jb) * bx..][..bx];
+                                    for c in &mut cells[i0 / BRICK[0]..=(i1 - 1) / BRICK[0]] {
+                                        *c = true;
+                                    }
+                                }
+                            }
                         }
                     }
                 }
@@ -820,6 +894,55 @@ mod tests {
                 );
                 assert!((corner - row(rows[0])).dot(row(rows[3])) > 0.0);
             }
+        }
+    }
+
+    /// Page by page, the occupied bricks of a paged volume are those its voxels one by one
+    /// give: pages at three levels, a crop offset into the first page, a short last slab.
+    #[test]
+    fn paged_occupancy_matches_a_scan_of_every_voxel() {
+        use crate::render::volume::Quantizer;
+        let dims = [11, 6, 20];
+        let entries = vec![
+            PageTable::entry(0, 0),
+            PageTable::entry(1, 1024),
+            PageTable::entry(2, 1280),
+            PageTable::entry(0, 1296),
+        ];
+        let n = 1296 + 8 * 8 * 4;
+        let table = PageTable {
+            side: 8,
+            grid: [2, 1, 2],
+            offset: [3, 1],
+            entries,
+        };
+        let pool: Vec<f32> = (0..n as u32)
+            .map(|k| match k.wrapping_mul(2_654_435_761) % 7 {
+                0 => f32::NAN,
+                r => -0.2 + 0.05 * r as f32,
+            })
+            .collect();
+        let mask: Vec<u8> = (0..n).map(|k| u8::from(k % 11 == 0)).collect();
+        let packed = Packed::paged(dims, &pool, &mask, table.clone(), Quantizer::HEIGHTS);
+        let lut: Vec<[f32; 4]> = (0..LUT_LEN)
+            .map(|k| [0.0, 0.0, 0.0, if k < LUT_LEN / 3 { 1.0 } else { 0.0 }])
+            .collect();
+        for geometry in [false, true] {
+            let got = occupied_bricks_paged(&packed, &table, &lut, geometry);
+            let vis = visible_voxels(&packed, &lut, geometry);
+            let (bx, by) = (dims[0].div_ceil(BRICK[0]), dims[1].div_ceil(BRICK[1]));
+            let mut want = vec![false; got.len()];
+            for k in 0..dims[2] {
+                for j in 0..dims[1] {
+                    for i in 0..dims[0] {
+                        if vis(i, j, k) {
+                            want[((k / BRICK[2]) * by + j / BRICK[1]) * bx + i / BRICK[0]] = true;
+                        }
+                    }
+                }
+            }
+            assert_eq!(got, want, "geometry {geometry}");
+            assert!(want.iter().any(|&o| o) && !want.iter().all(|&o| o));
         }
     }
 

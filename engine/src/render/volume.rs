@@ -320,7 +320,8 @@ pub const NO_PAGE: u32 = u32::MAX;
 const SHIFT_BITS: u32 = 28;
 
 /// Where each page of a volume lies in the pool, and at which level: the volume's voxels
-/// are those of its finest level, in pages of `side` x `side` x [`PAGE_Z`]; a page `d`
+/// are those of its finest level, in pages of `side` x `side` x [`PAGE_Z`] (`side` a
+/// power of two); a page `d`
 /// levels coarser holds `(side >> d)^2 x PAGE_Z` voxels, each covering `2^d x 2^d` of
 /// the volume's. Keep in sync with `locate` in the shader.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -347,19 +348,21 @@ impl PageTable {
     /// The pool voxel of volume voxel (i, j, k), None in a page with no data.
     #[inline]
     pub fn locate(&self, i: usize, j: usize, k: usize) -> Option<usize> {
-        let side = self.side as usize;
+        // Sides are powers of two: shifts and masks, as in the shader.
+        let (sh, mask) = (self.side.trailing_zeros(), self.side as usize - 1);
         let (gi, gj) = (i + self.offset[0] as usize, j + self.offset[1] as usize);
-        let (pi, pj, pk) = (gi / side, gj / side, k / PAGE_Z);
-        let page = (pk * self.grid[1] as usize + pj) * self.grid[0] as usize + pi;
-        let e = *self.entries.get(page)?;
-        if e == NO_PAGE {
-            return None;
-        }
-        let d = e >> SHIFT_BITS;
-        let first = (e & ((1 << SHIFT_BITS) - 1)) as usize * 16;
-        let s = side >> d;
-        let (li, lj, lk) = ((gi % side) >> d, (gj % side) >> d, k % PAGE_Z);
-        Some(first + (lk * s + lj) * s + li)
+        let page = ((k / PAGE_Z) * self.grid[1] as usize + (gj >> sh)) * self.grid[0] as usize
+            + (gi >> sh);
+        let (d, first) = Self::decode(*self.entries.get(page)?)?;
+        let s = self.side as usize >> d;
+        let (li, lj) = ((gi & mask) >> d, (gj & mask) >> d);
+        Some(first + ((k % PAGE_Z) * s + lj) * s + li)
+    }
+
+    /// A page's level above the volume's and first pool voxel; None for [`NO_PAGE`].
+    #[inline]
+    pub fn decode(e: u32) -> Option<(u32, usize)> {
+        (e != NO_PAGE).then(|| (e >> SHIFT_BITS, (e & ((1 << SHIFT_BITS) - 1)) as usize * 16))
     }
 }
 
