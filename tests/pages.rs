@@ -12,7 +12,7 @@ use std::sync::OnceLock;
 use stereoct_engine::figures::compare;
 use stereoct_engine::render::lod::{LevelChoice, Reading};
 use stereoct_engine::render::pages::{PAGE_XY, PagePlan, TileCache};
-use stereoct_engine::render::scene::{CameraSpec, Skipping};
+use stereoct_engine::render::scene::{CameraSpec, Projection, Skipping};
 use stereoct_engine::render::volume::{Volume, crop_nodes};
 use stereoct_engine::render::{
     self, Backend, FrameInfo, Marcher, Prepared, Preset, RenderSpec, cpu,
@@ -316,15 +316,17 @@ fn gpu_follows_the_cpu_reference_through_the_page_table() {
     assert!(check.is_ok(), "{}", check.unwrap_err());
 }
 
-/// A turntable of a paged volume re-plans its pages for each view: every frame is the one
-/// a render of that view alone gives, and the views do not all read the same pages.
+/// A turntable re-plans its pages when a view's footprint asks for other levels (in
+/// perspective, the near side of the build turns away): every frame is the one a render
+/// of that view alone gives. Turning alone keeps the pages the budget chose for the first
+/// view.
 #[test]
-fn a_paged_turntable_follows_each_view() {
+fn a_paged_turntable_follows_each_views_footprint() {
     let store = Store::open(sample()).unwrap();
-    let s = RenderSpec {
-        gpu_memory_mb: 6,
-        ..spec(CameraSpec::default(), Skipping::Grid)
-    };
+    let mut s = spec(CameraSpec::default(), Skipping::Grid);
+    s.level = LevelChoice::Auto;
+    s.camera.projection = Projection::Perspective;
+    s.camera.zoom = 4.0;
     let info = FrameInfo::default();
     let mut frames = Vec::new();
     render::render_turntable(&store, &s, &Marcher::Cpu, &info, 3, |_, f| {
@@ -344,8 +346,22 @@ fn a_paged_turntable_follows_each_view() {
         readings.push(render::reading_for(&store, &one).unwrap());
     }
     assert!(
-        readings.iter().all(|r| r.levels() == [0, 1]),
-        "{readings:?}"
+        readings.iter().all(|r| matches!(r, Reading::Pages(_))),
+        "{:?}",
+        readings.iter().map(Reading::levels).collect::<Vec<_>>()
     );
-    assert!(readings[0] != readings[1] || readings[1] != readings[2]);
+    assert!(!readings[0].serves(&readings[1]) || !readings[1].serves(&readings[2]));
+    // Over the budget with `fit`, a turn changes which pages the budget would coarsen,
+    // and the pages read for the first view still serve.
+    let fit = RenderSpec {
+        gpu_memory_mb: 6,
+        ..spec(CameraSpec::default(), Skipping::Grid)
+    };
+    let mut turned = fit.clone();
+    turned.camera.azimuth_deg += 120.0;
+    let (a, b) = (
+        render::reading_for(&store, &fit).unwrap(),
+        render::reading_for(&store, &turned).unwrap(),
+    );
+    assert!(a != b && a.serves(&b));
 }

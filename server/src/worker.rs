@@ -101,8 +101,9 @@ pub fn start(marcher: Marcher, queue: usize) -> Queue {
 }
 
 /// What decides whether a resident volume serves a spec: everything [`render::load`] and
-/// the quantiser read, and the levels it reads (a paged volume's follow the view).
-#[derive(Debug, Clone, PartialEq)]
+/// the quantiser read, and the levels it reads (a paged volume's follow the view's
+/// footprint).
+#[derive(Debug, Clone)]
 struct VolumeKey {
     generation: u64,
     reading: Reading,
@@ -114,6 +115,20 @@ struct VolumeKey {
 }
 
 impl VolumeKey {
+    fn serves(&self, other: &VolumeKey) -> bool {
+        let rest = |k: &VolumeKey| {
+            (
+                k.generation,
+                k.channel.clone(),
+                k.layers,
+                k.crop_mm,
+                k.geometry,
+                k.quant_range_um,
+            )
+        };
+        rest(self) == rest(other) && self.reading.serves(&other.reading)
+    }
+
     fn of(generation: u64, reading: Reading, spec: &RenderSpec) -> VolumeKey {
         VolumeKey {
             generation,
@@ -189,7 +204,7 @@ fn render_one(
     let reading = render::reading_for(store, &limited).map_err(refusal)?;
     let key = VolumeKey::of(job.snapshot.generation, reading, spec);
     let r = match resident.take() {
-        Some(mut r) if r.key == key => {
+        Some(mut r) if r.key.serves(&key) => {
             let camera = render::camera_of(spec).map_err(refusal)?;
             let scene_of = scene_part(spec);
             if scene_of == r.scene_of {

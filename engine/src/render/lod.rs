@@ -100,6 +100,16 @@ pub enum Reading {
 }
 
 impl Reading {
+    /// Whether what is read for this serves a view `other` was chosen for (see
+    /// [`PagePlan::serves`]).
+    pub fn serves(&self, other: &Reading) -> bool {
+        match (self, other) {
+            (Reading::Whole(a), Reading::Whole(b)) => a == b,
+            (Reading::Pages(a), Reading::Pages(b)) => a.serves(b),
+            _ => false,
+        }
+    }
+
     /// The finest and the coarsest level read.
     pub fn levels(&self) -> [usize; 2] {
         match self {

@@ -861,8 +861,9 @@ pub fn finish(
 }
 
 /// Renders `n` frames of `spec` around the build (azimuth + 360 k / n), loading the volume
-/// once (pages at mixed levels follow each view: a frame whose pages differ cuts them
-/// from the tiles the frames before it read), and hands each to `each` as it is done. Frame k is converted, annotated and handed
+/// once (pages at mixed levels follow each view's footprint: a frame that asks for other
+/// levels cuts its pages from the tiles the frames before it read), and hands each to
+/// `each` as it is done. Frame k is converted, annotated and handed
 /// over on a second thread while frame k + 1 marches; `each` sees the frames in order.
 pub fn render_turntable(
     store: &Store,
@@ -905,7 +906,7 @@ pub fn render_turntable(
                 s.camera = start;
                 s.camera.azimuth_deg += 360.0 * k as f64 / n.max(1) as f64;
                 let now = reading_for(store, &s)?;
-                if now == reading {
+                if reading.serves(&now) {
                     prepared.scene.set_camera(&s.camera);
                 } else {
                     prepared = load_cached(store, &s, None, &tiles)?;

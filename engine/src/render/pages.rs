@@ -34,6 +34,10 @@ pub struct PagePlan {
     pub grid: [usize; 3],
     /// The level of each page, x fastest.
     pub levels: Vec<u8>,
+    /// What the plan was made for: the levels the view's footprint asked for (before the
+    /// budget coarsened any) and the budget.
+    pub wanted: Vec<u8>,
+    pub budget: u64,
 }
 
 /// Where the eye is, for the screen footprint and the order pages are coarsened in.
@@ -89,11 +93,14 @@ impl PagePlan {
     /// Every page of `rect0` over `layers` at `level`.
     pub fn uniform(rect0: NodeRect, layers: (u32, u32), level: u8) -> PagePlan {
         let grid = page_grid(rect0, layers);
+        let levels = vec![level; grid.iter().product()];
         PagePlan {
             rect0,
             layers,
             grid,
-            levels: vec![level; grid.iter().product()],
+            wanted: levels.clone(),
+            levels,
+            budget: u64::MAX,
         }
     }
 
@@ -115,6 +122,14 @@ impl PagePlan {
             .enumerate()
             .map(|(p, &l)| page_bytes(l as usize, slab_depth(p / per_slab, nz), geometry))
             .sum()
+    }
+
+    /// Whether this plan serves a view that `other` was made for: the same pages, the
+    /// same levels asked for and the same budget. The budget's farthest-first choice is
+    /// the first view's: turning the camera alone does not re-read pages.
+    pub fn serves(&self, other: &PagePlan) -> bool {
+        (self.rect0, self.layers, self.budget) == (other.rect0, other.layers, other.budget)
+            && self.wanted == other.wanted
     }
 
     /// Whether every page is at one level.
@@ -193,6 +208,7 @@ pub fn plan(input: &PlanInput, eye: &Eye) -> Result<PagePlan, u64> {
             l.min(lmax) as u8
         })
         .collect();
+    let wanted = levels.clone();
     let per_slab = grid[0] * grid[1];
     let bytes = |p: usize, l: usize| page_bytes(l, slab_depth(p / per_slab, nz), input.geometry);
     let mut total: u64 = levels
@@ -226,6 +242,8 @@ pub fn plan(input: &PlanInput, eye: &Eye) -> Result<PagePlan, u64> {
         layers: input.layers,
         grid,
         levels,
+        wanted,
+        budget: input.budget,
     })
 }
 
