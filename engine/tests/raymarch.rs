@@ -11,7 +11,7 @@ use stereoct_engine::render::scene::{
     CameraSpec, FLAG_GRID, Projection, Scene, SceneSpec, Skipping,
 };
 use stereoct_engine::render::tf::{Mode, TfPoint, TransferSpec, sigma_from_opacity};
-use stereoct_engine::render::volume::{Packed, Quantizer, Volume};
+use stereoct_engine::render::volume::{NO_PAGE, Packed, PageTable, Quantizer, Volume};
 
 fn volume(dims: [usize; 3], f: impl Fn(usize, usize, usize) -> f32) -> Volume {
     let mut values = Vec::with_capacity(dims[0] * dims[1] * dims[2]);
@@ -134,6 +134,7 @@ on_both_marchers!(
     mip_and_minip_pick_the_extremes,
     clip_plane_cuts_away_its_side,
     slab_transmission_does_not_depend_on_the_step,
+    a_paged_slab_transmits_exp_minus_sigma_l_through_every_page,
 );
 
 fn top() -> CameraSpec {
@@ -605,4 +606,90 @@ fn slab_transmission_does_not_depend_on_the_step(m: &Marcher) {
             "{name}: front view, step {fraction} voxel: {c} vs 1 - exp(-sigma L) = {want}"
         );
     }
+}
+
+/// Pages of side 8 over a 20 x 20 x 10 volume, checkered between full resolution and a
+/// level coarser, one page missing; page p holds a slab 2 + p layers thick (no data
+/// above). Through every page its slab transmits exp(-sigma L), and through the missing
+/// page nothing is drawn.
+fn a_paged_slab_transmits_exp_minus_sigma_l_through_every_page(m: &Marcher) {
+    let opacity = 0.3;
+    let (side, grid) = (8usize, [3usize, 3, 1]);
+    let mut entries = Vec::new();
+    let mut pool = Vec::new();
+    for p in 0..9 {
+        let d = (p % 2) as u32;
+        entries.push(if p == 4 {
+            NO_PAGE
+        } else {
+            PageTable::entry(d, pool.len())
+        });
+        let s = side >> d;
+        for lk in 0..16 {
+            let v = if lk < 2 + p { 0.05 } else { f32::NAN };
+            pool.extend(std::iter::repeat_n(v, s * s));
+        }
+    }
+    let table = PageTable {
+        side: side as u32,
+        grid: grid.map(|g| g as u32),
+        offset: [0, 0],
+        entries,
+    };
+    let packed = Packed::paged([20, 20, 10], &pool, &[], table, Quantizer::HEIGHTS);
+    let tf = white(opacity);
+    let lut = tf.lut(&Quantizer::HEIGHTS);
+    let (w, h) = (64u32, 48u32);
+    let scene = Scene::build(
+        &packed,
+        [0.0; 3],
+        [0.24, 0.24, 0.06],
+        lut,
+        &spec(w, h, top()),
+    );
+    let sigma = sigma_from_opacity(opacity, 0.24);
+    let img = m.render(&scene, &packed);
+    let p = &scene.params;
+    let (mut lit, mut dark) = (0, 0);
+    for py in 0..h {
+        for px in 0..w {
+            // Where the pixel's straight-down ray crosses the slab, in voxels.
+            let u = (px as f32 + 0.5) / w as f32 * 2.0 - 1.0;
+            let v = 1.0 - (py as f32 + 0.5) / h as f32 * 2.0;
+            let x = p.cam_origin[0]
+                + p.cam_right[0] * u * p.cam_right[3]
+                + p.cam_up[0] * v * p.cam_up[3];
+            let y = p.cam_origin[1]
+                + p.cam_right[1] * u * p.cam_right[3]
+                + p.cam_up[1] * v * p.cam_up[3];
+            let (i, j) = (x / 0.24, y / 0.24);
+            let inside = |c: f32| c > 0.5 && c < 19.5;
+            let near_edge = |c: f32| (c / 8.0 - (c / 8.0).round()).abs() * 8.0 < 0.5;
+            if !inside(i) || !inside(j) || near_edge(i) || near_edge(j) {
+                continue;
+            }
+            let c = img[(py * w + px) as usize][0] as f64;
+            let page = (j as usize / 8) * 3 + i as usize / 8;
+            let want = 1.0 - (-sigma * (2 + page) as f64 * 0.06).exp();
+            if page == 4 {
+                assert!(
+                    c.abs() < 1e-6,
+                    "{}: the missing page shows {c} at ({i}, {j})",
+                    m.name()
+                );
+                dark += 1;
+            } else {
+                assert!(
+                    (c - want).abs() < 2e-4,
+                    "{}: {c} vs {want} at ({i}, {j})",
+                    m.name()
+                );
+                lit += 1;
+            }
+        }
+    }
+    assert!(
+        lit > 200 && dark > 20,
+        "{lit} lit and {dark} dark pixels checked"
+    );
 }
