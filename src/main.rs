@@ -132,6 +132,13 @@ pub struct SynthArgs {
     /// 203 x 135 mm platform at 144 um (1410 x 938 nodes)
     #[arg(long, value_enum, default_value_t = PlatformArg::Sample)]
     platform: PlatformArg,
+    /// Region measured instead of --platform, WxH in mm (at least the parts' 102x76), on
+    /// the grid of --grid-um; e.g. --platform-mm 203x135 --grid-um 144 is --platform full
+    #[arg(long, value_parser = parse_mm_pair, requires = "grid_um", conflicts_with = "platform")]
+    platform_mm: Option<[f64; 2]>,
+    /// Grid spacing of --platform-mm, um (a multiple of the synthetic cameras' 48 um pixel)
+    #[arg(long, requires = "platform_mm")]
+    grid_um: Option<f64>,
     /// Skip the left-camera images (the manifest then names the true masks)
     #[arg(long)]
     no_images: bool,
@@ -170,9 +177,23 @@ pub struct SynthArgs {
     no_target: bool,
 }
 
+/// `WxH` in mm, e.g. `203x135`.
+fn parse_mm_pair(s: &str) -> Result<[f64; 2], String> {
+    let bad = || format!("expected WxH in mm, e.g. 203x135, got \"{s}\"");
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    let num = |t: &str| t.trim().parse::<f64>().ok().filter(|v| v.is_finite());
+    Ok([num(w).ok_or_else(bad)?, num(h).ok_or_else(bad)?])
+}
+
 impl SynthArgs {
-    pub fn params(&self) -> SynthParams {
-        SynthParams {
+    /// The parameters the flags give; a usage error for a region synth cannot make.
+    pub fn params(&self) -> Result<SynthParams, Failure> {
+        let platform = match (self.platform_mm, self.grid_um) {
+            (Some(size), Some(grid)) => Platform::custom(size, grid)
+                .map_err(|e| Failure::Usage(format!("--platform-mm/--grid-um: {e}")))?,
+            _ => self.platform.into(),
+        };
+        Ok(SynthParams {
             layers: self.layers,
             seed: self.seed,
             preset: match self.preset {
@@ -185,8 +206,8 @@ impl SynthArgs {
                 SurfacesArg::Tiff => SurfaceFormat::Tiff,
             },
             images: !self.no_images,
-            platform: self.platform.into(),
-        }
+            platform,
+        })
     }
 }
 
@@ -240,7 +261,7 @@ pub fn run_synth(args: &SynthArgs) -> CmdResult {
     if let Some(kind) = args.stereo_target {
         return calibrate_cmd::run_synth_target(&args.out, kind, args.seed, args.json);
     }
-    let params = args.params();
+    let params = args.params()?;
     if args.stereo {
         return run_synth_stereo(args, &params);
     }

@@ -279,3 +279,67 @@ fn left_image_separates_parts_and_surfaces_move() {
             .all(|(a, b)| (a[0] - b[0]).abs() < 0.3)
     );
 }
+
+/// `--platform-mm W x H --grid-um G` sets the region and the grid: 203 x 135 mm at 144 um
+/// writes what `--platform full` writes; another size and grid give their node counts;
+/// what synth cannot make is a usage error that writes nothing.
+#[test]
+fn platform_mm_and_grid_um_set_the_region_and_the_grid() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let synth = |name: &str, extra: &[&str]| {
+        let o = out(name);
+        let mut args = vec!["synth", "--out", o.as_str(), "--layers", "1"];
+        args.extend_from_slice(&["--surfaces", "tiff", "--no-images"]);
+        args.extend_from_slice(extra);
+        common::run(&args)
+    };
+    let (code, _, err) = synth("full", &["--platform", "full"]);
+    assert_eq!(code, 0, "{err}");
+    let (code, _, err) = synth("mm", &["--platform-mm", "203x135", "--grid-um", "144"]);
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(
+        all_bytes(&dir.path().join("full")),
+        all_bytes(&dir.path().join("mm"))
+    );
+    let (code, stdout, err) = synth("other", &["--platform-mm", "150x80", "--grid-um", "96"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(stdout.contains("grid 1563 x 833"), "{stdout}");
+    let m = Manifest::load(&dir.path().join("other/build.toml")).unwrap();
+    assert_eq!(
+        (m.grid_spacing_um, m.region.x_mm),
+        (96.0, [0.0, 1563.0 * 0.096])
+    );
+    for (extra, want) in [
+        (
+            &["--platform-mm", "203x135", "--grid-um", "100"][..],
+            "multiples of",
+        ),
+        (
+            &["--platform-mm", "90x135", "--grid-um", "144"],
+            "102 x 76 mm",
+        ),
+        (
+            &["--platform-mm", "203xa", "--grid-um", "144"],
+            "expected WxH",
+        ),
+        (&["--platform-mm", "203x135"], "--grid-um"),
+        (&["--grid-um", "144"], "--platform-mm"),
+        (
+            &[
+                "--platform",
+                "full",
+                "--platform-mm",
+                "203x135",
+                "--grid-um",
+                "144",
+            ],
+            "cannot be used",
+        ),
+    ] {
+        let (code, _, err) = synth("bad", extra);
+        assert_eq!(code, 2, "{extra:?}: {err}");
+        assert!(err.contains(want), "{extra:?}: {err}");
+        assert!(!dir.path().join("bad").exists(), "{extra:?} wrote output");
+    }
+}

@@ -50,7 +50,7 @@ pub enum Preset {
 }
 
 /// How much of the platform the cameras measure.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Platform {
     /// 102 x 76 mm on a 240 um grid (425 x 316 nodes): the sample build.
@@ -58,15 +58,46 @@ pub enum Platform {
     /// The whole 203 x 135 mm platform on a 144 um grid (1410 x 938 nodes), as the
     /// dissertation's turbine build; the parts stay in one corner of it.
     Full,
+    /// `nodes` (x, y) on a `grid_um` grid from the origin (see [`Platform::custom`]).
+    Custom { nodes: [usize; 2], grid_um: f64 },
 }
 
 impl Platform {
+    /// A region of about `size_mm` (x, y) on a `grid_um` grid: the nearest whole number of
+    /// nodes. The grid is a multiple of the synthetic cameras' 48 um pixel (so each node
+    /// sits on a pixel), and the region holds the parts (at least 102 x 76 mm).
+    pub fn custom(size_mm: [f64; 2], grid_um: f64) -> Result<Platform, String> {
+        let pixel_um = PIXEL_MM * 1000.0;
+        let steps = grid_um / pixel_um;
+        if !(1.0..=40.0).contains(&steps) || (steps - steps.round()).abs() > 1e-9 {
+            return Err(format!(
+                "a grid of {grid_um} um: synth's grids are multiples of its cameras' {pixel_um:.0} um pixel, from {pixel_um:.0} to {:.0} um",
+                40.0 * pixel_um
+            ));
+        }
+        let [w, h] = size_mm;
+        if !(w >= 102.0 && h >= 76.0 && w <= 2000.0 && h <= 2000.0) {
+            return Err(format!(
+                "a region of {w} x {h} mm: it holds the build's parts, 102 x 76 mm, and is at most 2000 mm a side"
+            ));
+        }
+        let n = |len: f64| (len / (grid_um / 1000.0)).round() as usize;
+        Ok(Platform::Custom {
+            nodes: [n(w), n(h)],
+            grid_um,
+        })
+    }
+
     /// The measured region, [x0, x1, y0, y1] in mm.
     pub fn region(self) -> [f64; 4] {
         match self {
             Platform::Sample => [0.0, 102.0, 0.0, 76.0],
             // 1410 x 938 nodes of 144 um.
             Platform::Full => [0.0, 203.04, 0.0, 135.072],
+            Platform::Custom { nodes, grid_um } => {
+                let g = grid_um / 1000.0;
+                [0.0, nodes[0] as f64 * g, 0.0, nodes[1] as f64 * g]
+            }
         }
     }
 
@@ -74,6 +105,7 @@ impl Platform {
         match self {
             Platform::Sample => 240.0,
             Platform::Full => 144.0,
+            Platform::Custom { grid_um, .. } => grid_um,
         }
     }
 }
@@ -1274,9 +1306,13 @@ mod tests {
 
     #[test]
     fn each_platform_grid_node_samples_the_raster_pixel_under_it() {
+        let custom = |size, grid| Platform::custom(size, grid).unwrap();
         for (platform, nodes) in [
             (Platform::Sample, [425, 316]),
             (Platform::Full, [1410, 938]),
+            (custom([203.0, 135.0], 144.0), [1410, 938]),
+            (custom([150.0, 80.0], 96.0), [1563, 833]),
+            (custom([102.0, 76.0], 480.0), [213, 158]),
         ] {
             let params = SynthParams {
                 platform,
@@ -1304,6 +1340,29 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn custom_platforms_are_checked() {
+        assert_eq!(
+            Platform::custom([203.0, 135.0], 144.0).map(Platform::region),
+            Ok([0.0, 1410.0 * 0.144, 0.0, 938.0 * 0.144])
+        );
+        for (size, grid, why) in [
+            ([203.0, 135.0], 100.0, "multiples"),
+            ([203.0, 135.0], 0.0, "multiples"),
+            ([203.0, 135.0], f64::NAN, "multiples"),
+            ([203.0, 135.0], 48.0 * 41.0, "multiples"),
+            ([101.0, 135.0], 144.0, "102 x 76"),
+            ([203.0, 75.0], 144.0, "102 x 76"),
+            ([203.0, f64::NAN], 144.0, "102 x 76"),
+            ([2001.0, 135.0], 144.0, "2000"),
+        ] {
+            let e = Platform::custom(size, grid).unwrap_err();
+            assert!(e.contains(why), "{size:?} at {grid}: {e}");
+        }
+        assert!(Platform::custom([203.0, 135.0], 48.0).is_ok());
+        assert!(Platform::custom([203.0, 135.0], 48.0 * 40.0).is_ok());
     }
 
     #[test]
