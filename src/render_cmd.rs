@@ -268,15 +268,25 @@ pub fn run_render(a: &RenderArgs) -> CmdResult {
     let t0 = Instant::now();
     let written = render_to(&store, &spec, &marcher, &out, a.turntable)?;
     let secs = t0.elapsed().as_secs_f64();
-    let [level, coarsest] = render::reading_for(&store, &marcher.within_limits(&spec))
-        .map_err(render_err)?
-        .levels();
+    let reading = render::reading_for(&store, &marcher.within_limits(&spec)).map_err(render_err)?;
+    let [level, coarsest] = reading.levels();
+    // Pages a level, for a paged frame.
+    let pages = match &reading {
+        render::lod::Reading::Pages(p) => {
+            let mut per = std::collections::BTreeMap::<String, usize>::new();
+            for l in &p.levels {
+                *per.entry(l.to_string()).or_default() += 1;
+            }
+            Some(per)
+        }
+        render::lod::Reading::Whole(_) => None,
+    };
     if a.json {
         let files: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
         println!(
             "{}",
             serde_json::to_string_pretty(
-                &json!({"files": files, "backend": marcher.describe(), "level": level, "levels": [level, coarsest], "seconds": secs, "spec": spec})
+                &json!({"files": files, "backend": marcher.describe(), "level": level, "levels": [level, coarsest], "pages": pages, "seconds": secs, "spec": spec})
             )?
         );
     } else {

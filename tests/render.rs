@@ -242,6 +242,15 @@ fn render_level_flags_choose_and_report_the_level() {
     };
     assert_eq!(level(&[]), serde_json::json!([0, 0]));
     assert_eq!(level(&["--gpu-memory-mb", "1"]), serde_json::json!([0, 1]));
+    // A paged frame counts its pages a level: 7 x 5 pages of one slab.
+    let (code, stdout, stderr) = args(&["--gpu-memory-mb", "1"]);
+    assert_eq!(code, 0, "{stderr}");
+    let pages = &serde_json::from_str::<serde_json::Value>(&stdout).unwrap()["pages"];
+    let count = |l: &str| pages[l].as_u64().unwrap();
+    assert!(
+        count("0") > 0 && count("1") > 0 && count("0") + count("1") == 35,
+        "{pages}"
+    );
     assert_eq!(level(&["--level", "2"]), serde_json::json!([2, 2]));
     assert_eq!(level(&["--level", "auto"]), serde_json::json!([2, 2]));
     for (bad, want) in [
