@@ -504,13 +504,20 @@ fn a_full_queue_answers_503_and_newer_requests_supersede_queued_ones() {
     assert!(codes.iter().all(|c| [200, 503].contains(c)), "{codes:?}");
 
     // One client: a long render runs, two more wait; the older of them is superseded (204,
-    // no image).
+    // no image). The first is a MIP at the largest size, which marches every ray through
+    // the whole volume: it outlasts the 200 ms the other two take to arrive however loaded
+    // the machine is.
     let s = serve(store, &[]);
     let addr = s.addr;
     let client = [("X-Stereoct-Client", "viewer-1")];
     let codes: Vec<u16> = std::thread::scope(|sc| {
         let first = sc.spawn(move || {
-            request(addr, "/api/render.png?size=1600x1200&azimuth=1", &client).status
+            request(
+                addr,
+                "/api/render.png?size=2048x2048&mode=mip&azimuth=1",
+                &client,
+            )
+            .status
         });
         std::thread::sleep(Duration::from_millis(150));
         let second =
