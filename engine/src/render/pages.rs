@@ -11,6 +11,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use rayon::prelude::*;
+use stereoct_ingest::Grid;
 use stereoct_ingest::store::{Channel, NodeRect, Store, StoreError, TILE_EDGE};
 
 use super::lod::packed_bytes;
@@ -413,12 +414,17 @@ pub fn read(
         .chain(slab_ends.iter().take(gz - 1).copied())
         .collect();
     let grid0 = store.header().grid;
-    // A page's node range at its level, within the frame: x from `from` over `n` nodes.
-    let span = |first0: usize, last0: usize, page: usize, first_page: usize, l: usize| {
-        let s = PAGE_XY >> l;
-        let lo = ((first_page + page) * s).max(first0 >> l);
-        let hi = ((first_page + page + 1) * s).min(last0.div_ceil(1 << l));
-        (lo, hi, (first_page + page) * s)
+    let grids: Vec<Grid> = (0..=plan.coarsest())
+        .map(|l| store.level_grid(l).unwrap_or(grid0))
+        .collect();
+    // The nodes of page `page` (counted from the frame's first, `first0 / PAGE_XY`) at
+    // `level` that lie in the frame's level-0 nodes `first0..last0`, and the page's first.
+    let span = |first0: usize, last0: usize, page: usize, level: usize| {
+        let s = PAGE_XY >> level;
+        let start = (first0 / PAGE_XY + page) * s;
+        let lo = start.max(first0 >> level);
+        let hi = (start + s).min(last0.div_ceil(1 << level));
+        (lo, hi, start)
     };
     let fill = |pk: usize, values: &mut [f32], mask: &mut [u8], slab_first: usize| {
         for k in pk * PAGE_Z..((pk + 1) * PAGE_Z).min(nz) {
@@ -427,31 +433,29 @@ pub fn read(
                 for pi in 0..gx {
                     let p = (pk * gy + pj) * gx + pi;
                     let l = plan.levels[p] as usize;
-                    let d = l - base;
-                    let s = side >> d;
-                    let first = (entries[p] & 0x0fff_ffff) as usize * 16 - slab_first;
-                    let (x0, x1, px0) =
-                        span(plan.rect0.i0, plan.rect0.i1, pi, plan.rect0.i0 / PAGE_XY, l);
-                    let (y0, y1, py0) =
-                        span(plan.rect0.j0, plan.rect0.j1, pj, plan.rect0.j0 / PAGE_XY, l);
-                    let dst =
-                        |i: usize, j: usize| first + ((k % PAGE_Z) * s + (j - py0)) * s + (i - px0);
+                    let Some((_, first)) = PageTable::decode(entries[p]) else {
+                        continue;
+                    };
+                    let s = PAGE_XY >> l;
+                    let (x0, x1, px0) = span(plan.rect0.i0, plan.rect0.i1, pi, l);
+                    let (y0, y1, py0) = span(plan.rect0.j0, plan.rect0.j1, pj, l);
+                    // Where node (i, j) of this layer lands in the slab's part of the pool.
+                    let dst = |i: usize, j: usize| {
+                        first - slab_first + ((k % PAGE_Z) * s + (j - py0)) * s + (i - px0)
+                    };
                     for tj in y0 / TILE_EDGE..y1.div_ceil(TILE_EDGE) {
                         for ti in x0 / TILE_EDGE..x1.div_ceil(TILE_EDGE) {
-                            let g = store.level_grid(l).unwrap_or(grid0);
-                            let tw = ((ti + 1) * TILE_EDGE).min(g.nx) - ti * TILE_EDGE;
-                            let (a0, a1) = (x0.max(ti * TILE_EDGE), x1.min((ti + 1) * TILE_EDGE));
-                            let (b0, b1) = (y0.max(tj * TILE_EDGE), y1.min((tj + 1) * TILE_EDGE));
-                            let at =
-                                |i: usize, j: usize| (j - tj * TILE_EDGE) * tw + i - ti * TILE_EDGE;
+                            let tw = ((ti + 1) * TILE_EDGE).min(grids[l].nx) - ti * TILE_EDGE;
+                            let rows = TileRows {
+                                x: (x0.max(ti * TILE_EDGE), x1.min((ti + 1) * TILE_EDGE)),
+                                y: (y0.max(tj * TILE_EDGE), y1.min((tj + 1) * TILE_EDGE)),
+                                at: &|i, j| (j - tj * TILE_EDGE) * tw + i - ti * TILE_EDGE,
+                                to: &dst,
+                            };
                             if let Tile::Values(v) =
                                 &*cache.tile(store, channel, layer, l, (ti, tj))?
                             {
-                                for j in b0..b1 {
-                                    let (src, to) = (at(a0, j), dst(a0, j));
-                                    values[to..to + a1 - a0]
-                                        .copy_from_slice(&v[src..src + a1 - a0]);
-                                }
+                                rows.copy(v, values);
                             }
                             if mask.is_empty() {
                                 continue;
@@ -459,10 +463,7 @@ pub fn read(
                             if let Tile::Mask(m) =
                                 &*cache.tile(store, Channel::Geometry, layer, l, (ti, tj))?
                             {
-                                for j in b0..b1 {
-                                    let (src, to) = (at(a0, j), dst(a0, j));
-                                    mask[to..to + a1 - a0].copy_from_slice(&m[src..src + a1 - a0]);
-                                }
+                                rows.copy(m, mask);
                             }
                         }
                     }
@@ -513,6 +514,25 @@ pub fn read(
             levels: [base, plan.coarsest()],
         },
     })
+}
+
+/// The rows of a tile that a page takes: nodes `x` by `y` (ends exclusive), found in the
+/// tile at `at(i, j)` and put in the pool at `to(i, j)`.
+struct TileRows<'a> {
+    x: (usize, usize),
+    y: (usize, usize),
+    at: &'a dyn Fn(usize, usize) -> usize,
+    to: &'a dyn Fn(usize, usize) -> usize,
+}
+
+impl TileRows<'_> {
+    fn copy<T: Copy>(&self, tile: &[T], pool: &mut [T]) {
+        let n = self.x.1 - self.x.0;
+        for j in self.y.0..self.y.1 {
+            let (src, dst) = ((self.at)(self.x.0, j), (self.to)(self.x.0, j));
+            pool[dst..dst + n].copy_from_slice(&tile[src..src + n]);
+        }
+    }
 }
 
 /// `buf` cut at `starts` (ascending, the first 0) into consecutive slices.
