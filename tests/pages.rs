@@ -17,29 +17,16 @@ use stereoct_engine::render::volume::{Volume, crop_nodes};
 use stereoct_engine::render::{
     self, Backend, FrameInfo, Marcher, Prepared, Preset, RenderSpec, cpu,
 };
-use stereoct_ingest::pipeline::{IngestOptions, ingest};
 use stereoct_ingest::store::{Channel, NodeRect, Store};
-use stereoct_ingest::synth::{self, SynthParams};
+
+mod common;
 
 const LAYERS: u32 = 20;
 
 /// A sample store of 20 layers: two slabs of pages, the second 4 layers deep.
 fn sample() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("stereoct-pages-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let params = SynthParams {
-            layers: LAYERS,
-            seed: 5,
-            ..SynthParams::default()
-        };
-        synth::synth(&dir.join("build"), &params, &|| {}).unwrap();
-        let mut opts = IngestOptions::new(dir.join("s.zarr"));
-        opts.force = true;
-        ingest(&dir.join("build"), &opts, &|| {}).unwrap();
-        dir.join("s.zarr")
-    })
+    DIR.get_or_init(|| common::synth_store("pages", LAYERS, 5))
 }
 
 /// The enhanced preset with the part mask overlaid, so pages carry both.

@@ -12,10 +12,8 @@ use stereoct_engine::figures::compare;
 use stereoct_engine::render::lod::{LevelChoice, Reading};
 use stereoct_engine::render::volume::Volume;
 use stereoct_engine::render::{self, Backend, FrameInfo, Marcher, Preset, RenderSpec};
-use stereoct_ingest::pipeline::{IngestOptions, ingest};
 use stereoct_ingest::store::Channel;
 use stereoct_ingest::store::Store;
-use stereoct_ingest::synth::{self, SynthParams};
 
 mod common;
 use common::run;
@@ -23,21 +21,7 @@ use common::run;
 /// One small sample store shared by the tests of this file.
 fn sample() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir =
-            std::env::temp_dir().join(format!("stereoct-render-sample-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let params = SynthParams {
-            layers: 6,
-            seed: 1,
-            ..SynthParams::default()
-        };
-        synth::synth(&dir.join("build"), &params, &|| {}).unwrap();
-        let mut opts = IngestOptions::new(dir.join("s.zarr"));
-        opts.force = true;
-        ingest(&dir.join("build"), &opts, &|| {}).unwrap();
-        dir.join("s.zarr")
-    })
+    DIR.get_or_init(|| common::synth_store("render-sample", 6, 1))
 }
 
 fn spec(preset: Preset, backend: Backend) -> RenderSpec {

@@ -118,3 +118,22 @@ pub fn all_bytes(dir: &Path) -> Vec<(String, Vec<u8>)> {
     out.sort();
     out
 }
+
+/// A synthetic build of `layers` layers (seed `seed`) ingested into a store under the
+/// temporary directory, named by `tag` and the process; returns the store's path.
+pub fn synth_store(tag: &str, layers: u32, seed: u64) -> PathBuf {
+    use stereoct_ingest::pipeline::{IngestOptions, ingest};
+    use stereoct_ingest::synth::{self, SynthParams};
+    let dir = std::env::temp_dir().join(format!("stereoct-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let params = SynthParams {
+        layers,
+        seed,
+        ..SynthParams::default()
+    };
+    synth::synth(&dir.join("build"), &params, &|| {}).unwrap();
+    let mut opts = IngestOptions::new(dir.join("s.zarr"));
+    opts.force = true;
+    ingest(&dir.join("build"), &opts, &|| {}).unwrap();
+    dir.join("s.zarr")
+}
