@@ -1001,18 +1001,11 @@ pub fn pack(loaded: &Loaded, spec: &RenderSpec) -> (Packed, Extent) {
     match loaded {
         Loaded::Whole(v) => (Packed::new(v, quantizer(v, spec)), v.extent()),
         Loaded::Pages(p) => {
-            let quant = quantizer_of(&p.extent.channel, || finite_range(&p.pool), spec);
+            let quant = quantizer_of(&p.extent.channel, || volume::finite_range(&p.pool), spec);
             let packed = Packed::paged(p.dims, &p.pool, &p.geometry, p.table.clone(), quant);
             (packed, p.extent.clone())
         }
     }
-}
-
-/// Finite min and max of `values` (None when all NaN).
-fn finite_range(values: &[f32]) -> Option<(f32, f32)> {
-    let mut it = values.iter().copied().filter(|v| v.is_finite());
-    let first = it.next()?;
-    Some(it.fold((first, first), |(lo, hi), v| (lo.min(v), hi.max(v))))
 }
 
 /// The spec's volume at `level`, from `cache` when the spec asks for the whole store at

@@ -113,9 +113,7 @@ impl Volume {
 
     /// Finite min and max in mm (None when all NaN).
     pub fn finite_range(&self) -> Option<(f32, f32)> {
-        let mut it = self.values.iter().copied().filter(|v| v.is_finite());
-        let first = it.next()?;
-        Some(it.fold((first, first), |(lo, hi), v| (lo.min(v), hi.max(v))))
+        finite_range(&self.values)
     }
 
     /// Loads `channel` for `layers` (inclusive) from the store at resolution `level`,
@@ -308,6 +306,13 @@ impl VolumeCache {
         self.kept.push(kept);
         Ok(self.kept.last().map(|k| &k.volume))
     }
+}
+
+/// Finite min and max of `values` (None when all NaN).
+pub fn finite_range(values: &[f32]) -> Option<(f32, f32)> {
+    let mut it = values.iter().copied().filter(|v| v.is_finite());
+    let first = it.next()?;
+    Some(it.fold((first, first), |(lo, hi), v| (lo.min(v), hi.max(v))))
 }
 
 /// Layers a page of a [`PageTable`] spans (levels halve x and y only, so every level's
