@@ -30,6 +30,7 @@ struct Params {
     grid: vec4<u32>,
     pages: vec4<u32>,
     page_offset: vec4<u32>,
+    dispatch: vec4<u32>,
 }
 
 // Keep in sync with GpuNode / GpuBox in engine/src/render/scene.rs.
@@ -378,10 +379,21 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
     return bg;
 }
 
+// Workgroup row r marches image row band (r * dispatch.x) mod rows, a permutation
+// (dispatch.x is coprime to rows). A software adapter gives each thread one contiguous run
+// of workgroups; dealt in order, that run is one band of the image, and the thread with the
+// busy band finishes last.
 @compute @workgroup_size(8, 8, 1)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    if (gid.x >= p.image.x || gid.y >= p.image.y) {
+fn main(
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) groups: vec3<u32>,
+    @builtin(local_invocation_id) local: vec3<u32>,
+) {
+    let band = (wg.y * p.dispatch.x) % groups.y;
+    let px = wg.x * 8u + local.x;
+    let py = band * 8u + local.y;
+    if (px >= p.image.x || py >= p.image.y) {
         return;
     }
-    out_rgb[gid.y * p.image.x + gid.x] = vec4<f32>(shade(gid.x, gid.y), 1.0);
+    out_rgb[py * p.image.x + px] = vec4<f32>(shade(px, py), 1.0);
 }

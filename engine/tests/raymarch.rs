@@ -444,6 +444,39 @@ fn gpu_matches_the_cpu_reference() {
     assert!(r.is_ok(), "{}", r.unwrap_err());
 }
 
+/// Dealing workgroup rows out of order changes which thread marches a pixel, never its
+/// value: in-order and dealt dispatches give the same bytes, also for an image whose
+/// height is not a whole number of workgroups, and the CPU reference agrees.
+#[test]
+#[ignore = "needs a GPU adapter: STEREOCT_REQUIRE_GPU=1 bash tests/run.sh runs it"]
+fn gpu_rows_dealt_or_in_order_give_the_same_image() {
+    let Marcher::Gpu(mut g) = Marcher::gpu() else {
+        unreachable!()
+    };
+    let v = volume([60, 50, 30], |i, j, k| {
+        0.05 * ((i as f32 / 7.0).sin() + (j as f32 / 5.0).cos()) + 0.003 * k as f32
+    });
+    let tf = TransferSpec::default();
+    let s = spec(203, 157, CameraSpec::default());
+    let (scene, packed) = scene(&v, &tf, &s);
+    g.set_deal_rows(true);
+    let dealt = g.render(&scene, &packed).unwrap();
+    g.set_deal_rows(false);
+    let in_order = g.render(&scene, &packed).unwrap();
+    let bits =
+        |img: &[[f32; 3]]| -> Vec<u32> { img.iter().flat_map(|p| p.map(f32::to_bits)).collect() };
+    assert_eq!(bits(&dealt), bits(&in_order));
+    let c = cpu::render(&scene, &packed);
+    let worst = c
+        .iter()
+        .zip(&dealt)
+        .flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs()))
+        .fold(0.0f32, f32::max);
+    assert!(worst < 2e-3, "gpu and cpu differ by {worst}");
+    // Some pixels show the volume, or equal images would prove nothing.
+    assert!(c.iter().filter(|p| p[0] > 0.05).count() > 1000);
+}
+
 fn stereoct_engine_rgba(img: &[[f32; 3]]) -> Vec<u8> {
     img.iter()
         .flat_map(|p| [p[0], p[1], p[2], 1.0].map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8))

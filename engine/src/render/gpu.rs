@@ -103,6 +103,9 @@ pub struct GpuContext {
     pub adapter_name: String,
     pub backend: String,
     max_buffer: u64,
+    /// Whether workgroup rows are dealt out of order (software adapters; see
+    /// [`row_stride`]).
+    deal_rows: bool,
 }
 
 fn storage_entry(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
@@ -116,6 +119,35 @@ fn storage_entry(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
         },
         count: None,
     }
+}
+
+/// The stride at which the shader deals `rows` workgroup rows out: row r marches band
+/// (r * stride) mod rows. A software adapter (llvmpipe) splits a dispatch into one
+/// contiguous run of workgroups a thread, so in order each thread gets one band of the
+/// image, and the one with the build in it finishes long after the one with background.
+/// Dealt at a stride near rows / golden ratio (coprime to rows, so every band is marched
+/// once), each run samples the whole image. Hardware adapters schedule workgroups
+/// dynamically and keep neighbours together for their caches: stride 1.
+pub fn row_stride(rows: u32, deal: bool) -> u32 {
+    if !deal || rows < 3 {
+        return 1;
+    }
+    let gcd = |mut a: u32, mut b: u32| {
+        while b != 0 {
+            (a, b) = (b, a % b);
+        }
+        a
+    };
+    // The coprime stride nearest rows / golden ratio (the smaller on a tie).
+    let golden = rows as f64 * 0.618_034;
+    (1..rows)
+        .filter(|&s| gcd(s, rows) == 1)
+        .min_by(|&a, &b| {
+            (a as f64 - golden)
+                .abs()
+                .total_cmp(&(b as f64 - golden).abs())
+        })
+        .unwrap_or(1)
 }
 
 impl GpuContext {
@@ -227,7 +259,14 @@ impl GpuContext {
             adapter_name: info.name.clone(),
             backend: info.backend.to_string(),
             max_buffer: (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size),
+            deal_rows: is_cpu(&info),
         })
+    }
+
+    /// Deals workgroup rows out of order (`true`, the default on software adapters) or in
+    /// order (hardware adapters). Images are the same either way; only the time differs.
+    pub fn set_deal_rows(&mut self, deal: bool) {
+        self.deal_rows = deal;
     }
 
     /// The largest buffer a volume (or an image) may take on this adapter, bytes.
@@ -301,9 +340,11 @@ impl GpuContext {
             })
         };
         let storage = wgpu::BufferUsages::STORAGE;
+        let mut frame = scene.params;
+        frame.dispatch[0] = row_stride(h.div_ceil(8), self.deal_rows);
         let params = init(
             "params",
-            bytemuck::bytes_of(&scene.params),
+            bytemuck::bytes_of(&frame),
             wgpu::BufferUsages::UNIFORM,
         );
         let t_upload = Instant::now();
@@ -430,5 +471,40 @@ impl GpuContext {
             })
             .map(|_| ())
             .map_err(|e| GpuError::Frame(e.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::row_stride;
+
+    /// Every band is marched once, and a thread's half of the rows reaches across the image.
+    #[test]
+    fn dealt_rows_are_a_permutation_that_spreads_each_half() {
+        for rows in 1..=300u32 {
+            let s = row_stride(rows, true);
+            let mut seen = vec![false; rows as usize];
+            for r in 0..rows {
+                seen[((r * s) % rows) as usize] = true;
+            }
+            assert!(seen.iter().all(|&b| b), "rows {rows}, stride {s}");
+            if rows >= 16 {
+                // The first half of the workgroups covers bands in every quarter.
+                let mut quarters = [0u32; 4];
+                for r in 0..rows / 2 {
+                    quarters[(((r * s) % rows) * 4 / rows) as usize] += 1;
+                }
+                let fair = rows as f64 / 8.0;
+                assert!(
+                    quarters.iter().all(|&q| (q as f64 - fair).abs() <= 4.0),
+                    "rows {rows}, stride {s}: {quarters:?}"
+                );
+            }
+        }
+        assert_eq!(row_stride(48, true), 29);
+        assert_eq!(row_stride(96, true), 59);
+        assert_eq!(row_stride(48, false), 1);
+        assert_eq!(row_stride(25, true), 16);
+        assert_eq!(row_stride(2, true), 1);
     }
 }

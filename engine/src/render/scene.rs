@@ -118,6 +118,9 @@ pub struct RayParams {
     pub pages: [u32; 4],
     /// Where voxel (0, 0) lies in its page, x and y; z, w unused.
     pub page_offset: [u32; 4],
+    /// x: the stride at which workgroup rows are dealt out (set by the GPU marcher per
+    /// adapter, see `gpu::row_stride`); y, z, w unused.
+    pub dispatch: [u32; 4],
 }
 
 /// A BVH node as the shader reads it (keep in sync with `struct Node`): `count == 0` is an
@@ -381,6 +384,7 @@ impl Scene {
             grid,
             pages,
             page_offset,
+            dispatch: [1, 0, 0, 0],
         };
         Scene {
             params,
@@ -826,7 +830,8 @@ mod tests {
 
     #[test]
     fn layouts_match_the_shader() {
-        assert_eq!(std::mem::size_of::<RayParams>(), 16 * 16);
+        assert_eq!(std::mem::size_of::<RayParams>(), 17 * 16);
+        assert_eq!(std::mem::offset_of!(RayParams, dispatch), 16 * 16);
         assert_eq!(std::mem::offset_of!(RayParams, pages), 14 * 16);
         assert_eq!(std::mem::offset_of!(RayParams, grid), 13 * 16);
         assert_eq!(std::mem::size_of::<GpuNode>(), 32);
