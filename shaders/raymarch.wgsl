@@ -56,7 +56,11 @@ const INTERVALS: u32 = 8u;
 const PAGE_Z: u32 = 16u;
 const NO_PAGE: u32 = 0xffffffffu;
 
-@group(0) @binding(0) var<uniform> p: Params;
+// A storage buffer, not a uniform one: see STORAGE_BUFFERS in engine/src/render/gpu.rs.
+@group(0) @binding(0) var<storage, read> params: Params;
+// The parameters copied once per invocation: reads of a storage buffer inside the march
+// loops are bounds-checked loads on a software adapter, a private copy is registers.
+var<private> p: Params;
 @group(0) @binding(1) var<storage, read> values: array<u32>;
 @group(0) @binding(2) var<storage, read> geometry: array<u32>;
 @group(0) @binding(3) var<storage, read> lut: array<vec4<f32>>;
@@ -389,6 +393,7 @@ fn main(
     @builtin(num_workgroups) groups: vec3<u32>,
     @builtin(local_invocation_id) local: vec3<u32>,
 ) {
+    p = params;
     let band = (wg.y * p.dispatch.x) % groups.y;
     let px = wg.x * 8u + local.x;
     let py = band * 8u + local.y;

@@ -10,7 +10,7 @@ use std::time::Instant;
 use stereoct_engine::figures::png;
 use stereoct_engine::render::lod::Reading;
 use stereoct_engine::render::pages::TileCache;
-use stereoct_engine::render::{self, Marcher, Prepared, RenderError, RenderSpec};
+use stereoct_engine::render::{self, Marched, Marcher, Prepared, RenderError, RenderSpec};
 use tokio::sync::oneshot;
 
 use crate::Snapshot;
@@ -162,30 +162,63 @@ fn scene_part(spec: &RenderSpec) -> RenderSpec {
     }
 }
 
+/// A marched frame on its way to the finishing thread, with whom to answer and when the
+/// render began.
+type Finishing = (Marched, oneshot::Sender<Result<Rendered, Refusal>>, Instant);
+
 fn run(marcher: &Marcher, rx: &Receiver<Job>, latest: &Mutex<HashMap<String, u64>>) {
     let mut resident: Option<Resident> = None;
     // Pages of a new view are cut from the tiles the last views read.
     let tiles = TileCache::new(TileCache::DEFAULT_BUDGET);
-    while let Ok(job) = rx.recv() {
-        if let Some((id, n)) = &job.client {
-            let newest = latest
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .get(id)
-                .copied();
-            if newest.is_some_and(|m| m > *n) {
-                let _ = job.reply.send(Err(Refusal::Superseded));
-                continue;
+    // Frames are converted, annotated and encoded on a second thread while the next
+    // marches; one waits for it at most, so memory stays at a few frames.
+    let (finish, finishing) = sync_channel::<Finishing>(1);
+    std::thread::scope(|scope| {
+        let finisher = std::thread::Builder::new().name("finish".into());
+        let started = finisher.spawn_scoped(scope, move || {
+            for (marched, reply, t0) in finishing {
+                let frame = marched.into_frame();
+                let out = png::encode_rgba(frame.width, frame.height, &frame.rgba)
+                    .map_err(Refusal::Failed)
+                    .map(|png| Rendered {
+                        png,
+                        render_ms: t0.elapsed().as_secs_f64() * 1000.0,
+                    });
+                // The client may have gone; its image is then simply dropped.
+                let _ = reply.send(out);
+            }
+        });
+        if let Err(e) = started {
+            // Without it no frame is answered: stop, so requests get "stopped" (500).
+            eprintln!("error: cannot start the frame-finishing thread: {e}");
+            return;
+        }
+        while let Ok(job) = rx.recv() {
+            if let Some((id, n)) = &job.client {
+                let newest = latest
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .get(id)
+                    .copied();
+                if newest.is_some_and(|m| m > *n) {
+                    let _ = job.reply.send(Err(Refusal::Superseded));
+                    continue;
+                }
+            }
+            let t0 = Instant::now();
+            match render_one(marcher, &mut resident, &tiles, &job) {
+                Ok(marched) => {
+                    if finish.send((marched, job.reply, t0)).is_err() {
+                        break;
+                    }
+                }
+                Err(refusal) => {
+                    let _ = job.reply.send(Err(refusal));
+                }
             }
         }
-        let t0 = Instant::now();
-        let out = render_one(marcher, &mut resident, &tiles, &job).map(|png| Rendered {
-            png,
-            render_ms: t0.elapsed().as_secs_f64() * 1000.0,
-        });
-        // The client may have gone; its image is then simply dropped.
-        let _ = job.reply.send(out);
-    }
+        drop(finish);
+    });
 }
 
 fn render_one(
@@ -193,7 +226,7 @@ fn render_one(
     resident: &mut Option<Resident>,
     tiles: &TileCache,
     job: &Job,
-) -> Result<Vec<u8>, Refusal> {
+) -> Result<Marched, Refusal> {
     let store = &job.snapshot.store;
     let spec = &job.spec;
     let refusal = |e: RenderError| match e {
@@ -238,8 +271,7 @@ fn render_one(
         .layers
         .map_or_else(|| store.layers().last().copied().unwrap_or(1), |l| l[1]);
     let info = render::frame_info(store, last);
-    let frame = render::finish(marcher, spec, &r.prepared, &info);
+    let marched = render::march_frame(marcher, spec, &r.prepared, &info);
     *resident = Some(r);
-    let frame = frame.map_err(refusal)?;
-    png::encode_rgba(frame.width, frame.height, &frame.rgba).map_err(Refusal::Failed)
+    marched.map_err(refusal)
 }

@@ -42,6 +42,12 @@ pub(crate) fn ms_since(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1000.0
 }
 
+/// Storage buffers the raymarcher binds. The frame's parameters are one of them, not a
+/// uniform buffer: lavapipe inlines uniform values that steer branches into the shader and
+/// compiles a variant for each set of values it sees, which for a camera that moves is an
+/// LLVM compile (about 150 ms here) every frame.
+const STORAGE_BUFFERS: u32 = 9;
+
 /// The pipeline constants of one frame (see the `override`s in the shader).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 struct Variant {
@@ -176,6 +182,7 @@ impl GpuContext {
                     && a.get_downlevel_capabilities()
                         .flags
                         .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
+                    && a.limits().max_storage_buffers_per_shader_stage >= STORAGE_BUFFERS
             })
         };
         let is_cpu = |i: &wgpu::AdapterInfo| i.device_type == wgpu::DeviceType::Cpu;
@@ -195,7 +202,11 @@ impl GpuContext {
             GpuError::NoAdapter(if seen.is_empty() {
                 "none found (install a Vulkan driver, e.g. Debian's mesa-vulkan-drivers)".into()
             } else {
-                format!("none with compute shaders among {}", seen.join(", "))
+                format!(
+                    "none with compute shaders and {STORAGE_BUFFERS} storage buffers a stage \
+                     among {}",
+                    seen.join(", ")
+                )
             })
         })?;
         let info = adapter.get_info();
@@ -203,7 +214,7 @@ impl GpuContext {
         let required_limits = wgpu::Limits {
             max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
             max_buffer_size: limits.max_buffer_size,
-            max_storage_buffers_per_shader_stage: 8,
+            max_storage_buffers_per_shader_stage: STORAGE_BUFFERS,
             ..wgpu::Limits::downlevel_defaults()
         };
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
@@ -222,16 +233,7 @@ impl GpuContext {
         let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: Some("raymarch"),
             entries: &[
-                wgpu::BindGroupLayoutEntry {
-                    binding: 0,
-                    visibility: wgpu::ShaderStages::COMPUTE,
-                    ty: wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Uniform,
-                        has_dynamic_offset: false,
-                        min_binding_size: None,
-                    },
-                    count: None,
-                },
+                storage_entry(0, true),
                 storage_entry(1, true),
                 storage_entry(2, true),
                 storage_entry(3, true),
@@ -342,11 +344,7 @@ impl GpuContext {
         let storage = wgpu::BufferUsages::STORAGE;
         let mut frame = scene.params;
         frame.dispatch[0] = row_stride(h.div_ceil(8), self.deal_rows);
-        let params = init(
-            "params",
-            bytemuck::bytes_of(&frame),
-            wgpu::BufferUsages::UNIFORM,
-        );
+        let params = init("params", bytemuck::bytes_of(&frame), storage);
         let t_upload = Instant::now();
         let mut resident = self.resident.lock().unwrap_or_else(|e| e.into_inner());
         if resident.as_ref().is_none_or(|r| r.id != vol.id()) {

@@ -849,15 +849,49 @@ pub fn finish(
     prepared: &Prepared,
     info: &FrameInfo,
 ) -> Result<Frame, RenderError> {
-    let rgb = marcher.march(prepared)?;
-    let mut frame = Frame {
+    Ok(march_frame(marcher, spec, prepared, info)?.into_frame())
+}
+
+/// A frame marched but not yet converted to RGBA8 or annotated: what needs the volume is
+/// done, so a second thread can finish it while the next frame marches.
+pub struct Marched {
+    pub width: u32,
+    pub height: u32,
+    rgb: Vec<[f32; 3]>,
+    annotation: Option<Annotation>,
+    backend: String,
+}
+
+impl Marched {
+    /// Converts and annotates the frame.
+    pub fn into_frame(self) -> Frame {
+        let mut frame = Frame {
+            width: self.width,
+            height: self.height,
+            rgba: to_rgba8(&self.rgb),
+            backend: self.backend,
+        };
+        if let Some(a) = &self.annotation {
+            draw_annotation(&mut frame, a);
+        }
+        frame
+    }
+}
+
+/// Marches `prepared` under `spec` and works out its annotation (see [`Marched`]).
+pub fn march_frame(
+    marcher: &Marcher,
+    spec: &RenderSpec,
+    prepared: &Prepared,
+    info: &FrameInfo,
+) -> Result<Marched, RenderError> {
+    Ok(Marched {
         width: spec.size[0],
         height: spec.size[1],
-        rgba: to_rgba8(&rgb),
+        rgb: marcher.march(prepared)?,
+        annotation: annotation(spec, prepared, info),
         backend: marcher.describe(),
-    };
-    annotate_frame(&mut frame, spec, prepared, info);
-    Ok(frame)
+    })
 }
 
 /// Renders `n` frames of `spec` around the build (azimuth + 360 k / n), loading the volume
@@ -879,23 +913,12 @@ pub fn render_turntable(
     let mut prepared = load_cached(store, spec, None, &tiles)?;
     // The named view is resolved once: each frame turns the camera it gives.
     let start = camera_of(spec)?;
-    let (width, height) = (spec.size[0], spec.size[1]);
-    let backend = marcher.describe();
     // One frame waits while one is finished: memory stays at about three frames.
-    let (tx, rx) = std::sync::mpsc::sync_channel::<(u32, Vec<[f32; 3]>, Option<Annotation>)>(1);
+    let (tx, rx) = std::sync::mpsc::sync_channel::<(u32, Marched)>(1);
     std::thread::scope(|scope| {
         let finisher = scope.spawn(move || -> Result<(), RenderError> {
-            for (k, rgb, a) in rx {
-                let mut frame = Frame {
-                    width,
-                    height,
-                    rgba: to_rgba8(&rgb),
-                    backend: backend.clone(),
-                };
-                if let Some(a) = &a {
-                    draw_annotation(&mut frame, a);
-                }
-                each(k, frame)?;
+            for (k, marched) in rx {
+                each(k, marched.into_frame())?;
             }
             Ok(())
         });
@@ -912,9 +935,8 @@ pub fn render_turntable(
                     prepared = load_cached(store, &s, None, &tiles)?;
                     reading = now;
                 }
-                let rgb = marcher.march(&prepared)?;
-                let a = annotation(&s, &prepared, info);
-                if tx.send((k, rgb, a)).is_err() {
+                let marched = march_frame(marcher, &s, &prepared, info)?;
+                if tx.send((k, marched)).is_err() {
                     break; // the finisher stopped on an error, which it returns
                 }
             }
