@@ -78,7 +78,7 @@ async fn client(
 }
 
 /// Runs the rounds against the server at `addr`. Every frame asks for a new azimuth, so
-/// none is served from the server's cache.
+/// none is served from the server's cache, and the azimuths differ from run to run.
 pub fn run(addr: SocketAddr, p: &LoadParams) -> Result<LoadTimes, String> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_io()
@@ -87,7 +87,12 @@ pub fn run(addr: SocketAddr, p: &LoadParams) -> Result<LoadTimes, String> {
         .map_err(|e| format!("cannot start the client runtime: {e}"))?;
     rt.block_on(async {
         let mut out = LoadTimes::default();
-        let mut az = 0.5;
+        // A fresh fraction of a degree each run: a cache keyed by view anywhere below
+        // (Mesa keeps compiled shader variants on disk) must not make a rerun look fast.
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos());
+        let mut az = 0.05 + 0.9 * f64::from(nanos) / 1e9;
         let mut next = |n: usize| -> Vec<f64> {
             (0..n)
                 .map(|_| {
