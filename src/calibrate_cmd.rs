@@ -431,6 +431,8 @@ fn print_report(r: &Report) {
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
 pub enum TargetArg {
     DotGrid,
+    /// The dot grid with hollow markers (rings) instead of larger dots.
+    HollowDots,
     Checkerboard,
 }
 
@@ -448,6 +450,10 @@ struct SynthTargetSummary<'a> {
 pub fn run_synth_target(dir: &Path, kind: TargetArg, seed: u64, json: bool) -> CmdResult {
     let (spec, name) = match kind {
         TargetArg::DotGrid => (TargetSpec::standard_dot_grid(), "dot-grid"),
+        TargetArg::HollowDots => (
+            TargetSpec::standard_hollow_dot_grid(),
+            "dot-grid with hollow markers",
+        ),
         TargetArg::Checkerboard => (TargetSpec::standard_checkerboard(), "checkerboard"),
     };
     let mut p = TargetSetParams::standard(spec.clone());

@@ -337,3 +337,38 @@ fn synth_writes_a_stereo_target_set_with_its_truth() {
     }
     assert!(!dir.join("pose_15_0.tif").exists());
 }
+
+/// The hollow-marker set `synth` writes, calibrated through the files alone: its
+/// target.toml says `marker = "hollow"`, and the result matches truth.toml.
+#[test]
+fn a_hollow_marker_target_calibrates_from_its_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("set");
+    let (code, _, err) = run(&["synth", "--out", &s(&dir), "--stereo-target", "hollow-dots"]);
+    assert_eq!(code, 0, "{err}");
+    let text = std::fs::read_to_string(dir.join("target.toml")).unwrap();
+    assert!(text.contains("marker = \"hollow\""), "{text}");
+    let out = tmp.path().join("cal.toml");
+    let (code, report, err) = calibrate(&dir, &dir.join("target.toml"), &out, &["--json"]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&report).unwrap();
+    let rms = v["reprojection_error_px"]
+        .as_f64()
+        .expect("reprojection error");
+    assert!(rms < 0.05, "reprojection {rms} px");
+    assert_eq!(v["poses_used"].as_u64(), Some(14), "{report}");
+    let (got, truth) = (
+        read_calibration(&out).unwrap(),
+        read_calibration(&dir.join("truth.toml")).unwrap(),
+    );
+    for k in 0..2 {
+        let (a, b) = (&got.cameras[k].intrinsics, &truth.cameras[k].intrinsics);
+        assert!(
+            (a.fx - b.fx).abs() / b.fx < 1e-3,
+            "camera {k}: {} vs {}",
+            a.fx,
+            b.fx
+        );
+    }
+    assert!((got.baseline_mm() - truth.baseline_mm()).abs() < 0.5);
+}

@@ -1,7 +1,7 @@
 //! Finding a calibration target in an image, to sub-pixel accuracy.
 //!
 //! - **Dot grid**: blobs from a locally adaptive threshold (uneven light), the three larger
-//!   marker dots fix the origin and orientation, the grid is grown outward from them with a
+//!   (or hollow) marker dots fix the origin and orientation, the grid is grown outward from them with a
 //!   homography refitted as it grows (so partly visible targets work). Each dot's centre is
 //!   then refined in the *target plane*: the image is resampled through the local
 //!   homography of the dot's neighbours, the light is normalised between planes fitted to
@@ -18,7 +18,7 @@ use nalgebra::{Matrix2, Matrix3, Matrix6, Point2, Vector2, Vector6};
 
 use crate::homography;
 use crate::image::GrayImage;
-use crate::target::{DotColour, TargetKind, TargetSpec};
+use crate::target::{DotColour, MarkerStyle, TargetKind, TargetSpec};
 
 /// One target feature found in an image.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -73,11 +73,13 @@ fn percentiles(img: &GrayImage) -> (f64, f64) {
 struct Blob {
     area: f64,
     centre: Vector2<f64>,
+    /// A ring: its centroid lies in a hole.
+    hollow: bool,
 }
 
 /// Bright blobs (8-connected) over a local-mean threshold, that look like filled ellipses
-/// and do not touch the border.
-fn blobs(img: &GrayImage, bright_dots: bool) -> Result<Vec<Blob>, String> {
+/// (or, with `rings`, like elliptical rings) and do not touch the border.
+fn blobs(img: &GrayImage, bright_dots: bool, rings: bool) -> Result<Vec<Blob>, String> {
     let (w, h) = (img.width, img.height);
     let (lo, hi) = percentiles(img);
     let contrast = hi - lo;
@@ -163,16 +165,26 @@ fn blobs(img: &GrayImage, bright_dots: bool) -> Result<Vec<Blob>, String> {
             continue;
         }
         // A filled ellipse of area A has 4 pi sqrt(det cov) = A; its axes' ratio is bounded.
+        // A ring of hole ratio q fills (1 - q^2) / (1 + q^2) of that: 0.34-0.83 for the
+        // 0.3-0.7 holes a target file allows.
         let fill = n / (4.0 * std::f64::consts::PI * det.sqrt());
         let tr = vxx + vyy;
         let disc = (tr * tr / 4.0 - det).max(0.0).sqrt();
         let ratio = ((tr / 2.0 + disc) / (tr / 2.0 - disc).max(1e-12)).sqrt();
-        if !(0.75..=1.3).contains(&fill) || ratio > 6.0 {
+        let (ix, iy) = (cx.round() as usize, cy.round() as usize);
+        let hollow = !fg[iy.min(h - 1) * w + ix.min(w - 1)];
+        let shape_ok = if hollow {
+            rings && (0.25..=0.9).contains(&fill)
+        } else {
+            (0.75..=1.3).contains(&fill)
+        };
+        if !shape_ok || ratio > 6.0 {
             continue;
         }
         out.push(Blob {
             area: n,
             centre: Vector2::new(cx, cy),
+            hollow,
         });
     }
     Ok(out)
@@ -190,16 +202,21 @@ fn affine3(src: &[Vector2<f64>; 3], dst: &[Vector2<f64>; 3]) -> Option<Matrix3<f
 }
 
 fn dot_grid(img: &GrayImage, spec: &TargetSpec) -> Result<Vec<Feature>, String> {
-    let blobs = blobs(img, spec.dots == DotColour::White)?;
+    let hollow = spec.marker == MarkerStyle::Hollow;
+    let blobs = blobs(img, spec.dots == DotColour::White, hollow)?;
     if blobs.len() < 8 {
         return Err(format!("only {} dots found", blobs.len()));
     }
-    // Markers: blobs clearly larger than their neighbours (perspective changes sizes
-    // across the image, so the comparison is local).
+    // Markers: the rings, or blobs clearly larger than their neighbours (perspective
+    // changes sizes across the image, so the comparison is local).
     // The geometric mean of 1 and the expected area ratio, the diameters' ratio.
     let threshold = spec.marker_diameter_mm() / spec.dot_diameter_mm();
     let mut is_marker = vec![false; blobs.len()];
     for (i, b) in blobs.iter().enumerate() {
+        if hollow {
+            is_marker[i] = b.hollow;
+            continue;
+        }
         let mut near: Vec<(f64, f64)> = blobs
             .iter()
             .enumerate()
@@ -215,7 +232,8 @@ fn dot_grid(img: &GrayImage, spec: &TargetSpec) -> Result<Vec<Feature>, String> 
     let markers: Vec<usize> = (0..blobs.len()).filter(|&i| is_marker[i]).collect();
     if markers.len() != 3 {
         return Err(format!(
-            "{} marker dots found, 3 expected (is the target file's marker size right?)",
+            "{} marker dots found, 3 expected (are the target file's marker style and size \
+             right?)",
             markers.len()
         ));
     }
@@ -382,15 +400,22 @@ fn refine_dot(img: &GrayImage, spec: &TargetSpec, f: &Feature, all: &[Feature]) 
     let h = homography::fit(&src, &dst)?;
     let hinv = h.try_inverse()?;
     let r_dot = spec.dot_diameter_mm() / 2.0;
-    let r_self = if spec.is_marker(f.row, f.col) {
-        spec.marker_diameter_mm() / 2.0
+    let (r_self, r_hole) = if spec.is_marker(f.row, f.col) {
+        (spec.marker_diameter_mm() / 2.0, spec.marker_hole_mm() / 2.0)
     } else {
-        r_dot
+        (r_dot, 0.0)
     };
     let gap = spec.pitch_mm - r_dot - r_self;
     let r_win = r_self + gap / 2.0;
     let r_ring = r_self + gap / 4.0;
-    let r_core = 0.6 * r_self;
+    // The dot's level comes from its core; a ring's from the middle of its band (the hole
+    // is plate, weighted about 0 like the plate around it, so the centroid stays centred).
+    let band = r_self - r_hole;
+    let (core_lo, core_hi) = if r_hole > 0.0 {
+        (r_hole + 0.25 * band, r_self - 0.25 * band)
+    } else {
+        (0.0, 0.6 * r_self)
+    };
     let mut centre = homography::apply(&hinv, f.px.coords);
     let j: Matrix2<f64> = homography::jacobian(&h, centre);
     let px_per_mm = j.singular_values().max();
@@ -416,7 +441,7 @@ fn refine_dot(img: &GrayImage, spec: &TargetSpec, f: &Feature, all: &[Feature]) 
             .collect();
         let core: Vec<_> = samples
             .iter()
-            .filter(|s| s.1 <= r_core)
+            .filter(|s| s.1 >= core_lo && s.1 <= core_hi)
             .map(|s| (s.0.x, s.0.y, s.2))
             .collect();
         let bg = plane(&ring)?;

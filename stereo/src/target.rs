@@ -14,6 +14,8 @@
 //! dots = "white"           # white dots on black, or "black" on white
 //! marker_diameter_mm = 9.0 # the three larger dots; default 0.75 pitch
 //! markers = [[5, 6], [5, 9], [3, 6]]  # [row, col]: the origin, one on +X, one on +Y
+//! # marker = "hollow"      # markers as rings instead: the dots' size by default, with
+//! # marker_hole_mm = 3.0   # a hole of half their diameter unless given
 //! ```
 
 use std::path::Path;
@@ -40,6 +42,21 @@ pub enum DotColour {
     Black,
 }
 
+/// How the three marker dots stand out: larger than the others, or hollow (a ring).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MarkerStyle {
+    #[default]
+    Large,
+    Hollow,
+}
+
+impl MarkerStyle {
+    fn is_large(&self) -> bool {
+        *self == MarkerStyle::Large
+    }
+}
+
 /// A planar target as its TOML file describes it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -57,6 +74,11 @@ pub struct TargetSpec {
     /// `[row, col]` of the marker dots: the origin, one on the +X side, one on the +Y side.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub markers: Vec<[u32; 2]>,
+    #[serde(default, skip_serializing_if = "MarkerStyle::is_large")]
+    pub marker: MarkerStyle,
+    /// Hole diameter of hollow markers.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub marker_hole_mm: Option<f64>,
 }
 
 /// A feature of the target: its grid index and its place in the target frame.
@@ -80,6 +102,17 @@ impl TargetSpec {
             dots: DotColour::White,
             marker_diameter_mm: Some(9.0),
             markers: vec![[5, 6], [5, 9], [3, 6]],
+            marker: MarkerStyle::Large,
+            marker_hole_mm: None,
+        }
+    }
+
+    /// [`TargetSpec::standard_dot_grid`] with hollow markers: rings the size of a dot.
+    pub fn standard_hollow_dot_grid() -> TargetSpec {
+        TargetSpec {
+            marker: MarkerStyle::Hollow,
+            marker_diameter_mm: None,
+            ..TargetSpec::standard_dot_grid()
         }
     }
 
@@ -94,6 +127,8 @@ impl TargetSpec {
             dots: DotColour::White,
             marker_diameter_mm: None,
             markers: Vec::new(),
+            marker: MarkerStyle::Large,
+            marker_hole_mm: None,
         }
     }
 
@@ -154,6 +189,8 @@ impl TargetSpec {
                 if self.dot_diameter_mm.is_some()
                     || self.marker_diameter_mm.is_some()
                     || !self.markers.is_empty()
+                    || !self.marker.is_large()
+                    || self.marker_hole_mm.is_some()
                 {
                     return Err("a checkerboard has no dots or markers".into());
                 }
@@ -167,12 +204,38 @@ impl TargetSpec {
                         0.6 * self.pitch_mm
                     ));
                 }
-                if !(m >= 1.2 * d && m / 2.0 + d / 2.0 <= 0.85 * self.pitch_mm) {
-                    return Err(format!(
-                        "marker_diameter_mm must be at least 1.2 times the dots' ({} mm) and \
-                         leave a gap to the next dot, got {m}",
-                        1.2 * d
-                    ));
+                match self.marker {
+                    MarkerStyle::Large => {
+                        if self.marker_hole_mm.is_some() {
+                            return Err("marker_hole_mm is for marker = \"hollow\"".into());
+                        }
+                        if !(m >= 1.2 * d && m / 2.0 + d / 2.0 <= 0.85 * self.pitch_mm) {
+                            return Err(format!(
+                                "marker_diameter_mm must be at least 1.2 times the dots' ({} \
+                                 mm) and leave a gap to the next dot, got {m}",
+                                1.2 * d
+                            ));
+                        }
+                    }
+                    MarkerStyle::Hollow => {
+                        if !(m >= 0.8 * d && m / 2.0 + d / 2.0 <= 0.85 * self.pitch_mm) {
+                            return Err(format!(
+                                "marker_diameter_mm of hollow markers must be at least 0.8 \
+                                 times the dots' ({} mm) and leave a gap to the next dot, got \
+                                 {m}",
+                                0.8 * d
+                            ));
+                        }
+                        let hole = self.marker_hole_mm();
+                        if !(hole >= 0.3 * m && hole <= 0.7 * m) {
+                            return Err(format!(
+                                "marker_hole_mm must be 0.3-0.7 times the marker's diameter \
+                                 ({:.3}-{:.3} mm), got {hole}",
+                                0.3 * m,
+                                0.7 * m
+                            ));
+                        }
+                    }
                 }
                 if self.markers.len() != 3 {
                     return Err(format!(
@@ -200,7 +263,20 @@ impl TargetSpec {
     }
 
     pub fn marker_diameter_mm(&self) -> f64 {
-        self.marker_diameter_mm.unwrap_or(0.75 * self.pitch_mm)
+        self.marker_diameter_mm.unwrap_or(match self.marker {
+            MarkerStyle::Large => 0.75 * self.pitch_mm,
+            MarkerStyle::Hollow => self.dot_diameter_mm(),
+        })
+    }
+
+    /// The hole of a hollow marker (0 for large markers).
+    pub fn marker_hole_mm(&self) -> f64 {
+        match self.marker {
+            MarkerStyle::Large => 0.0,
+            MarkerStyle::Hollow => self
+                .marker_hole_mm
+                .unwrap_or(0.5 * self.marker_diameter_mm()),
+        }
     }
 
     /// Grid index of the origin feature.
@@ -277,13 +353,15 @@ impl TargetSpec {
                 let mut inside = 0.0;
                 if ri >= 0.0 && ci >= 0.0 && ri < nr as f64 && ci < nc as f64 {
                     let centre = self.xy_of(ri, ci);
-                    let radius = if self.is_marker(ri as u32, ci as u32) {
-                        self.marker_diameter_mm() / 2.0
+                    let marker = self.is_marker(ri as u32, ci as u32);
+                    let (radius, hole) = if marker {
+                        (self.marker_diameter_mm() / 2.0, self.marker_hole_mm() / 2.0)
                     } else {
-                        self.dot_diameter_mm() / 2.0
+                        (self.dot_diameter_mm() / 2.0, 0.0)
                     };
-                    let d = (xy - centre).norm() - radius;
-                    inside = (0.5 - d / aa).clamp(0.0, 1.0);
+                    let r = (xy - centre).norm();
+                    let cover = |edge: f64| (0.5 - (r - edge) / aa).clamp(0.0, 1.0);
+                    inside = cover(radius) - if hole > 0.0 { cover(hole) } else { 0.0 };
                 }
                 Some(match self.dots {
                     DotColour::White => inside,
@@ -408,5 +486,67 @@ mod tests {
         assert!(s.check().expect_err("two").contains("3 markers"));
         s.markers = vec![[5, 6], [5, 7], [30, 1]];
         assert!(s.check().expect_err("outside").contains("outside"));
+    }
+
+    fn hollow() -> TargetSpec {
+        TargetSpec::standard_hollow_dot_grid()
+    }
+
+    #[test]
+    fn hollow_markers_are_rings_the_size_of_a_dot() {
+        let s = TargetSpec::parse(
+            Path::new("t.toml"),
+            "kind = \"dot-grid\"\nrows = 10\ncols = 14\npitch_mm = 12.0\n\
+             dot_diameter_mm = 6.0\nmarkers = [[5, 6], [5, 9], [3, 6]]\nmarker = \"hollow\"\n",
+        )
+        .expect("reads");
+        assert_eq!(s, hollow());
+        assert_eq!(s.marker_diameter_mm(), 6.0);
+        assert_eq!(s.marker_hole_mm(), 3.0);
+        let back = TargetSpec::parse(Path::new("t.toml"), &s.to_toml()).expect("reads back");
+        assert_eq!(back, s);
+        let v = |x: f64| s.reflectance(Vector2::new(x, 0.0), 0.01).expect("on plate");
+        // The origin marker: dark inside its 1.5 mm hole, bright out to 3 mm, dark beyond.
+        assert_eq!(v(0.0), 0.0);
+        assert_eq!(v(1.4), 0.0);
+        assert_eq!(v(1.6), 1.0);
+        assert_eq!(v(2.9), 1.0);
+        assert_eq!(v(3.1), 0.0);
+        // A plain dot next to it is solid.
+        assert_eq!(v(12.0), 1.0);
+        assert_eq!(v(12.0 + 1.4), 1.0);
+        // Large markers keep their solid discs.
+        let l = TargetSpec::standard_dot_grid();
+        assert_eq!(l.marker_hole_mm(), 0.0);
+        assert_eq!(l.reflectance(Vector2::new(0.0, 0.0), 0.01), Some(1.0));
+    }
+
+    #[test]
+    fn hollow_marker_sizes_are_checked() {
+        let mut s = hollow();
+        s.marker_hole_mm = Some(4.3);
+        let e = s.check().expect_err("hole too large");
+        assert!(e.contains("0.3-0.7 times") && e.contains("4.3"), "{e}");
+        s.marker_hole_mm = Some(1.7);
+        assert!(s.check().expect_err("hole too small").contains("0.3-0.7"));
+        s.marker_hole_mm = Some(1.8);
+        s.check().expect("0.3 of 6 mm is allowed");
+        s.marker_hole_mm = None;
+        s.marker_diameter_mm = Some(4.7);
+        assert!(s.check().expect_err("ring too small").contains("0.8"));
+        let mut l = TargetSpec::standard_dot_grid();
+        l.marker_hole_mm = Some(3.0);
+        assert!(
+            l.check()
+                .expect_err("hole on a solid marker")
+                .contains("hollow")
+        );
+        let mut c = TargetSpec::standard_checkerboard();
+        c.marker = MarkerStyle::Hollow;
+        assert!(
+            c.check()
+                .expect_err("checkerboard")
+                .contains("no dots or markers")
+        );
     }
 }

@@ -132,6 +132,61 @@ fn dot_grid_truth_round_trip() {
     round_trip(TargetSpec::standard_dot_grid());
 }
 
+/// Hollow markers (rings the size of a dot) instead of larger dots: found, labelled and
+/// centred as accurately, and the calibration as good.
+#[test]
+fn hollow_marker_truth_round_trip() {
+    round_trip(TargetSpec::standard_hollow_dot_grid());
+}
+
+/// The three rings themselves are found and centred (the round trip would pass without
+/// them): each within 0.03 px of its true projection in every image.
+#[test]
+fn hollow_markers_are_centred_like_dots() {
+    let spec = TargetSpec::standard_hollow_dot_grid();
+    let mut p = TargetSetParams::standard(spec.clone());
+    p.views = 4;
+    p.partial_views = 0;
+    let set = synth_target_set(&p).expect("renders");
+    let world = p.world_pair();
+    for (v, imgs) in set.images.iter().enumerate() {
+        for (k, img) in imgs.iter().enumerate() {
+            let feats = detect(img, &spec).expect("found");
+            let markers: Vec<_> = feats
+                .iter()
+                .filter(|f| spec.is_marker(f.row, f.col))
+                .collect();
+            assert_eq!(markers.len(), 3, "pose {v} camera {k}");
+            for f in markers {
+                let w = set.poses[v].apply(&Vector3::new(f.xy_mm.x, f.xy_mm.y, 0.0));
+                let e = (world.cameras[k].project(&w).expect("in front") - f.px).norm();
+                assert!(
+                    e < 0.03,
+                    "pose {v} camera {k} marker {:?}: {e} px",
+                    [f.row, f.col]
+                );
+            }
+        }
+    }
+}
+
+/// A file that says "hollow" for a plate with large markers, and the reverse, finds no
+/// markers: the reason names the marker style.
+#[test]
+fn the_wrong_marker_style_is_refused_with_the_reason() {
+    let large = TargetSpec::standard_dot_grid();
+    let hollow = TargetSpec::standard_hollow_dot_grid();
+    for (drawn, read) in [(&large, &hollow), (&hollow, &large)] {
+        let mut p = TargetSetParams::standard(drawn.clone());
+        p.views = 1;
+        p.partial_views = 0;
+        let set = synth_target_set(&p).expect("renders");
+        detect(&set.images[0][0], drawn).expect("the right style finds it");
+        let e = detect(&set.images[0][0], read).expect_err("wrong style");
+        assert!(e.contains("marker style"), "{e}");
+    }
+}
+
 #[test]
 fn checkerboard_truth_round_trip() {
     round_trip(TargetSpec::standard_checkerboard());
