@@ -55,6 +55,16 @@ fn weights(t: f64) -> [f64; 4] {
     ]
 }
 
+/// `c[at..at + 4]` in lanes (zeros past the end, which callers never reach: their blocks
+/// are inside by [`Spline::block_inside`]).
+#[inline(always)]
+fn load4(c: &[f32], at: usize) -> f32x4 {
+    match c.get(at..at + 4) {
+        Some(&[a, b, cc, d]) => f32x4::new([a, b, cc, d]),
+        _ => f32x4::ZERO,
+    }
+}
+
 /// [`weights`] of four values of `t` at once, one per lane: weight `i` of each.
 #[inline]
 fn cubic_weights(t: f32x4) -> [f32x4; 4] {
@@ -210,12 +220,14 @@ impl Spline {
             let wy = cubic_weights(i32x4::new(ty).round_float() * f32x4::splat(FRACTION));
             let mut acc = f32x4::ZERO;
             for (j, wyj) in wy.iter().enumerate() {
-                let row = |b: usize| {
-                    let r = &self.c[b + j * w..b + j * w + 4];
-                    f32x4::new([r[0], r[1], r[2], r[3]])
-                };
+                let off = j * w;
                 // Column i of the four blocks' row j, one sample per lane.
-                let cols = f32x4::transpose(base.map(row));
+                let cols = f32x4::transpose([
+                    load4(&self.c, base[0] + off),
+                    load4(&self.c, base[1] + off),
+                    load4(&self.c, base[2] + off),
+                    load4(&self.c, base[3] + off),
+                ]);
                 let mut v = wx[0] * cols[0];
                 for i in 1..4 {
                     v = wx[i].mul_add(cols[i], v);

@@ -59,8 +59,8 @@ impl<'a> Texture<'a> {
 #[inline]
 fn lanes(s: &[f32], i: usize) -> f32x4 {
     match s.get(i..i + 4) {
-        Some(v) => f32x4::new([v[0], v[1], v[2], v[3]]),
-        None => {
+        Some(&[a, b, c, d]) => f32x4::new([a, b, c, d]),
+        _ => {
             let mut a = [0f32; 4];
             for (o, v) in a.iter_mut().zip(&s[i..]) {
                 *o = *v;
