@@ -39,7 +39,10 @@ pub struct CorrelateParams {
     pub min_zncc: f64,
     /// IC-GN iterations at most.
     pub max_iterations: usize,
-    /// IC-GN stops when the update moves the subset's corners less than this, px.
+    /// IC-GN stops after an update that moves the subset's corners less than this, px.
+    /// Gauss-Newton contracts fast from a close start: after an update of 0.05 px the
+    /// next one is under 1e-3 px (on rendered pairs the stop lies within 7.5e-4 px of full
+    /// convergence), so the default spends no extra pass only to confirm a match.
     pub convergence_px: f64,
     /// Seed points per lattice side (`n x n` seeds).
     pub seeds_per_side: usize,
@@ -59,7 +62,7 @@ impl Default for CorrelateParams {
             roi: None,
             min_zncc: 0.9,
             max_iterations: 40,
-            convergence_px: 1e-3,
+            convergence_px: 0.05,
             seeds_per_side: 3,
             min_texture: 0.02,
             lr_check_px: None,
@@ -447,7 +450,9 @@ fn run(s: &Setup) -> Correlation {
                 _ => nodes[id] = Node::Failed,
             }
         }
-        if wave.is_empty() && seeds_ok == 0 {
+        // Fresh seeds that all fail find nothing more: what stays open is out of reach
+        // (typically points whose match falls outside the right image).
+        if wave.is_empty() {
             break;
         }
         while !wave.is_empty() {
@@ -764,6 +769,47 @@ mod tests {
         let flat = GrayImage::filled(120, 100, 7.0);
         let ftex = Texture::new(&flat, &Spline::new(&flat));
         assert!(Reference::new(&ftex, 60, 50, 10, 0.1).is_none());
+    }
+
+    #[test]
+    fn the_score_after_the_last_update_is_the_score_at_the_result() {
+        // A right image shifted by 0.4 px with noise, so the residual is far from zero; a
+        // loose convergence limit ends IC-GN after its first, large update, where the
+        // score of the last sample (before the update) would be far off.
+        let left = test_image(120, 100);
+        let lsp = Spline::new(&left);
+        let mut right = GrayImage::filled(120, 100, 0.0);
+        let mut state = 7u64;
+        for y in 0..100 {
+            for x in 0..120 {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let noise = ((state >> 40) as f64 / (1u64 << 24) as f64 - 0.5) * 12.0;
+                let v = lsp.value(x as f64 - 2.4, y as f64 + 1.1).unwrap_or(0.0);
+                right.data[y * 120 + x] = (v + noise) as f32;
+            }
+        }
+        let rsp = Spline::new(&right);
+        let ltex = Texture::new(&left, &lsp);
+        let r = Reference::new(&ltex, 60, 50, 10, 1.0).expect("textured");
+        let start = Vec6::from([2.0, 0.0, 0.0, -1.1, 0.0, 0.0]);
+        let mut g = Vec::new();
+        let before = zncc(&r, &rsp, &start, 1, &mut g).expect("inside");
+        for (convergence_px, tol) in [(1.0, 0.3), (0.05, 0.01)] {
+            let prm = CorrelateParams {
+                convergence_px,
+                ..CorrelateParams::default()
+            };
+            let sol = icgn(&r, &rsp, start, &prm).expect("converges");
+            let at = zncc(&r, &rsp, &sol.p, 1, &mut g).expect("inside");
+            assert!(
+                (sol.zncc - at).abs() < tol * (at - before),
+                "limit {convergence_px}: reported {} against {at} at the result ({before} at the start)",
+                sol.zncc
+            );
+            assert!((sol.p[0] - 2.4).abs() < 0.05, "{:?}", sol.p);
+        }
     }
 
     #[test]

@@ -205,17 +205,26 @@ impl Spline {
         let w = self.width;
         let fixed = |v: f64| (v * ONE).round() as i64;
         let (x, y, sx, sy) = (fixed(x), fixed(y), fixed(sx), fixed(sy));
+        let (mut px0, mut py0) = (x, y);
+        let (sx4, sy4) = (4 * sx, 4 * sy);
         for (c, chunk) in out.chunks_mut(4).enumerate() {
             let mut base = [0usize; 4];
             let (mut tx, mut ty) = ([0i32; 4], [0i32; 4]);
+            let full = 4 * c + 3 <= last;
             for (lane, ((b, fx), fy)) in base.iter_mut().zip(&mut tx).zip(&mut ty).enumerate() {
                 // Lanes past the end repeat the last sample, which is inside.
-                let k = (4 * c + lane).min(last) as i64;
-                let (px, py) = ((x + k * sx) as u64, (y + k * sy) as u64);
+                let (px, py) = if full {
+                    let k = lane as i64;
+                    ((px0 + k * sx) as u64, (py0 + k * sy) as u64)
+                } else {
+                    let k = (4 * c + lane).min(last) as i64;
+                    ((x + k * sx) as u64, (y + k * sy) as u64)
+                };
                 *b = ((py >> 32) as usize - 1) * w + (px >> 32) as usize - 1;
                 // The top 24 bits of the fraction: exact in an f32.
                 (*fx, *fy) = ((px as u32 >> 8) as i32, (py as u32 >> 8) as i32);
             }
+            (px0, py0) = (px0 + sx4, py0 + sy4);
             let wx = cubic_weights(i32x4::new(tx).round_float() * f32x4::splat(FRACTION));
             let wy = cubic_weights(i32x4::new(ty).round_float() * f32x4::splat(FRACTION));
             let mut acc = f32x4::ZERO;

@@ -189,20 +189,25 @@ impl<'t> Reference<'t> {
     }
 
     /// The steepest-descent sum of the residual, `sum sd * (f - scale * g)` over the subset,
-    /// `f` and `g` zero-mean (`g` is the warped subset, row-major, mean `mean_g`).
-    fn descent(&self, g: &[f32], mean_g: f64, scale: f64) -> Vec6 {
+    /// and the residual's sum of squares, `f` and `g` zero-mean (`g` is the warped subset,
+    /// row-major, mean `mean_g`).
+    fn descent(&self, g: &[f32], mean_g: f64, scale: f64) -> (Vec6, f64) {
         let side = self.side();
         let h = self.half as isize;
         let (mf, mg) = (f32x4::splat(self.mean_f), f32x4::splat(mean_g as f32));
         let sc = f32x4::splat(scale as f32);
         let mut b = [0f64; 6];
+        let mut sse = 0.0;
         for (dy, grow) in (-h..=h).zip(g.chunks_exact(side)) {
             let (f, gx, gy) = self.tex.row(self.xi, self.yi, self.half, dy);
             let mut acc = [f32x4::ZERO; 4];
+            let mut ee = f32x4::ZERO;
             let mut dx = first_dx(self.half);
             for i in (0..side).step_by(4) {
-                // Past the row's end the gradients are zero, so those lanes add nothing.
-                let e = (lanes(f, i) - mf) - sc * (lanes(grow, i) - mg);
+                // Past the row's end the gradients are zero, so those lanes add nothing
+                // to the descent sums; the squares need the mask.
+                let e = ((lanes(f, i) - mf) - sc * (lanes(grow, i) - mg)) * inside(side, i);
+                ee = e.mul_add(e, ee);
                 let (tx, ty) = (lanes(gx, i) * e, lanes(gy, i) * e);
                 acc[0] += tx;
                 acc[1] = tx.mul_add(dx, acc[1]);
@@ -218,31 +223,9 @@ impl<'t> Reference<'t> {
             b[3] += y0;
             b[4] += y1;
             b[5] += y0 * dy;
-        }
-        Vec6::from(b)
-    }
-
-    /// Cross products of the zero-mean subsets: `(sum f g, sum (f - scale g)^2)`.
-    fn residual(&self, g: &[f32], mean_g: f64, scale: f64) -> (f64, f64) {
-        let side = self.side();
-        let h = self.half as isize;
-        let (mf, mg) = (f32x4::splat(self.mean_f), f32x4::splat(mean_g as f32));
-        let sc = f32x4::splat(scale as f32);
-        let (mut num, mut sse) = (0.0, 0.0);
-        for (dy, grow) in (-h..=h).zip(g.chunks_exact(side)) {
-            let (f, _, _) = self.tex.row(self.xi, self.yi, self.half, dy);
-            let (mut fg, mut ee) = (f32x4::ZERO, f32x4::ZERO);
-            for i in (0..side).step_by(4) {
-                let m = inside(side, i);
-                let (fz, gz) = ((lanes(f, i) - mf) * m, (lanes(grow, i) - mg) * m);
-                let e = fz - sc * gz;
-                fg = fz.mul_add(gz, fg);
-                ee = e.mul_add(e, ee);
-            }
-            num += sum(fg);
             sse += sum(ee);
         }
-        (num, sse)
+        (Vec6::from(b), sse)
     }
 }
 
@@ -383,8 +366,8 @@ pub(super) fn icgn(
     let side = r.side();
     let mut g = Vec::with_capacity(side * side);
     let half = (r.half as f64).max(1.0);
-    // The last sample, taken at the parameters before the final (sub-convergence) update:
-    // its residual is the match's, to well within the convergence limit.
+    // The residual after the final update, as the Gauss-Newton model predicts it from the
+    // last sample: `sse + b . dp`. So no pass samples the subset only to score it.
     let mut last = None;
     for _ in 0..prm.max_iterations {
         sample(r, right, &w, 1, &mut g)?;
@@ -392,8 +375,7 @@ pub(super) fn icgn(
         if ng <= 0.0 {
             return None;
         }
-        let scale = r.norm_f / ng;
-        let b = r.descent(&g, mean_g, scale);
+        let (b, sse) = r.descent(&g, mean_g, r.norm_f / ng);
         let dp = -(r.hessian_inv * b);
         let dw = warp(&dp).try_inverse()?;
         w *= dw;
@@ -407,14 +389,14 @@ pub(super) fn icgn(
             return None;
         }
         if moved < prm.convergence_px {
-            last = Some((mean_g, ng));
+            last = Some((sse + b.dot(&dp)).max(0.0));
             break;
         }
     }
-    let (mean_g, ng) = last?;
+    let sse = last?;
     let p = params(&w);
-    let (num, sse) = r.residual(&g, mean_g, r.norm_f / ng);
-    let zncc = num / (r.norm_f * ng);
+    // For zero-mean subsets scaled to the same norm, sse = 2 |f|^2 (1 - ZNCC).
+    let zncc = 1.0 - sse / (2.0 * r.norm_f * r.norm_f);
     // Position covariance: residual variance times the inverse Hessian (u and v block).
     let dof = ((side * side) as f64 - 6.0).max(1.0);
     let var = sse / dof;
@@ -526,7 +508,7 @@ mod tests {
                 num += fv * gv;
                 sse += e * e;
             }
-            let got = r.descent(&g, mean_g, scale);
+            let (got, got_sse) = r.descent(&g, mean_g, scale);
             let bnorm = b.iter().map(|v| v * v).sum::<f64>().sqrt();
             for k in 0..6 {
                 assert!(
@@ -536,9 +518,11 @@ mod tests {
                     b[k]
                 );
             }
-            let (gn, gs) = r.residual(&g, mean_g, scale);
-            assert!((gn - num).abs() < 1e-4 * num.abs(), "{gn} vs {num}");
-            assert!((gs - sse).abs() < 1e-4 * sse, "{gs} vs {sse}");
+            assert!((got_sse - sse).abs() < 1e-4 * sse, "{got_sse} vs {sse}");
+            // The ZNCC that IC-GN reports from the sum of squares is the direct one.
+            let zncc = num / (norm_f * want_ng);
+            let from_sse = 1.0 - sse / (2.0 * norm_f * norm_f);
+            assert!((zncc - from_sse).abs() < 1e-9, "{zncc} vs {from_sse}");
         }
     }
 }
