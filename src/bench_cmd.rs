@@ -38,9 +38,14 @@ pub struct BenchArgs {
     /// Image size for --correlate
     #[arg(long, default_value = "1400x1000", value_parser = crate::render_cmd::parse_size, requires = "correlate")]
     size: [u32; 2],
+    /// Instead: fixed against feature-informed subsets on appendix C's comb (a rendered
+    /// 1400 x 1000 pair against its truth: Z error near part edges, track depths, failures
+    /// on metal)
+    #[arg(long, conflicts_with_all = ["watch", "correlate"])]
+    subsets: bool,
     /// Instead: `stereoct serve` under load on a --layers build: one client dragging
     /// (--frame-size frames), then --clients at once, for --runs rounds
-    #[arg(long, conflicts_with_all = ["watch", "correlate"])]
+    #[arg(long, conflicts_with_all = ["watch", "correlate", "subsets"])]
     serve: bool,
     /// Concurrent clients for --serve
     #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..=256), requires = "serve")]
@@ -53,7 +58,7 @@ pub struct BenchArgs {
     backend: crate::render_cmd::BackendArg,
     /// Instead: the read speed of a layer and of a 64^3 brick of STORE, and zstd against
     /// gzip on its data (uses --runs)
-    #[arg(long, value_name = "STORE", conflicts_with_all = ["watch", "correlate", "serve"])]
+    #[arg(long, value_name = "STORE", conflicts_with_all = ["watch", "correlate", "subsets", "serve"])]
     store: Option<PathBuf>,
     /// Channel for --store
     #[arg(long, default_value = "thickness", value_parser = parse_channel, requires = "store")]
@@ -91,6 +96,11 @@ pub fn peak_rss_mb_of(pid: &str) -> Option<f64> {
 pub fn run_bench(a: &BenchArgs) -> CmdResult {
     if let Some(store) = &a.store {
         return Ok(crate::store_bench::run(store, a.channel, a.runs)?);
+    }
+    if a.subsets {
+        let (table, _) = stereoct_stereo::bench::subsets_table([1400, 1000])?;
+        println!("{table}");
+        return Ok(());
     }
     if a.correlate {
         let [w, h] = a.size.map(|v| v as usize);

@@ -8,7 +8,7 @@ use std::time::Instant;
 use anyhow::Context;
 use stereoct_stereo::StereoError;
 use stereoct_stereo::calib_file::read_calibration;
-use stereoct_stereo::correlate::{CorrelateParams, correlate_masked, write_vic3d_csv};
+use stereoct_stereo::correlate::{CorrelateParams, Informed, correlate_regions, write_vic3d_csv};
 use stereoct_stereo::image::GrayImage;
 
 use crate::{CmdResult, Failure};
@@ -27,9 +27,26 @@ pub struct CorrelateArgs {
     /// Output CSV: "x","y","X","Y","Z","sigma","q","r"; failed points have sigma -1
     #[arg(long, value_name = "POINTS.csv")]
     out: PathBuf,
-    /// Subset side in pixels (odd)
+    /// Subset side in pixels (odd); with --informed the largest
     #[arg(long, default_value_t = 29)]
     subset: usize,
+    /// Feature-informed subsets: each point's side the smallest (from --min-subset up to
+    /// --subset) whose predicted matching noise meets --target-sigma, and subsets that
+    /// would cross a region boundary (fused metal against powder) clipped to their own
+    /// side of it
+    #[arg(long)]
+    informed: bool,
+    /// Smallest subset side with --informed, pixels (odd)
+    #[arg(long, value_name = "PX", requires = "informed")]
+    min_subset: Option<usize>,
+    /// Predicted matching noise an informed subset must reach, pixels (1 sigma)
+    #[arg(long, value_name = "PX", requires = "informed")]
+    target_sigma: Option<f64>,
+    /// Regions for --informed: an image the left image's size whose non-zero pixels are
+    /// one region (the parts) and the rest the other; without it the regions come from
+    /// the left image's brightness
+    #[arg(long, value_name = "R.png", requires = "informed")]
+    regions: Option<PathBuf>,
     /// Control point spacing in pixels
     #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=10_000))]
     step: u32,
@@ -74,6 +91,10 @@ struct Summary {
     seeds: usize,
     median_sigma_px: f64,
     subset_px: usize,
+    /// Smallest, median and largest subset side of the matched points.
+    subset_px_used: [usize; 3],
+    /// Matched points whose subset was clipped to its region.
+    clipped: usize,
     step_px: usize,
     seconds: f64,
 }
@@ -91,6 +112,13 @@ pub fn run_correlate(a: &CorrelateArgs) -> CmdResult {
         step_px: a.step as usize,
         roi: a.roi,
         lr_check_px: a.lr_check,
+        informed: a.informed.then(|| {
+            let d = Informed::default();
+            Informed {
+                min_px: a.min_subset.unwrap_or(d.min_px.min(a.subset)),
+                target_sigma_px: a.target_sigma.unwrap_or(d.target_sigma_px),
+            }
+        }),
         ..CorrelateParams::default()
     };
     let start = Instant::now();
@@ -103,7 +131,13 @@ pub fn run_correlate(a: &CorrelateArgs) -> CmdResult {
         .map(GrayImage::read_any)
         .transpose()
         .map_err(usage)?;
-    let c = match correlate_masked(&pair, &left, &right, &prm, mask.as_ref()) {
+    let regions = a
+        .regions
+        .as_deref()
+        .map(GrayImage::read_any)
+        .transpose()
+        .map_err(usage)?;
+    let c = match correlate_regions(&pair, &left, &right, &prm, mask.as_ref(), regions.as_ref()) {
         Ok(c) => c,
         Err(e) if e.is_usage() => return Err(Failure::Usage(e.to_string())),
         Err(e) => {
@@ -112,8 +146,13 @@ pub fn run_correlate(a: &CorrelateArgs) -> CmdResult {
                 .as_ref()
                 .map(|m| format!(" inside the mask {}", m.display()))
                 .unwrap_or_default();
+            let regions = a
+                .regions
+                .as_ref()
+                .map(|m| format!(" and the regions {}", m.display()))
+                .unwrap_or_default();
             return Err(Failure::Runtime(anyhow::Error::new(e).context(format!(
-                "correlating {} and {} with {}{masked}",
+                "correlating {} and {} with {}{masked}{regions}",
                 a.left.display(),
                 a.right.display(),
                 a.calibration.display()
@@ -154,6 +193,8 @@ pub fn run_correlate(a: &CorrelateArgs) -> CmdResult {
         seeds: c.seeds,
         median_sigma_px: c.median_sigma_px,
         subset_px: prm.subset_px,
+        subset_px_used: c.subset_px,
+        clipped: c.clipped,
         step_px: prm.step_px,
         seconds: start.elapsed().as_secs_f64(),
     };
@@ -169,6 +210,13 @@ pub fn run_correlate(a: &CorrelateArgs) -> CmdResult {
             s.median_sigma_px,
             s.seconds
         );
+        if a.informed {
+            let [lo, med, hi] = s.subset_px_used;
+            println!(
+                "informed subsets: {lo} / {med} / {hi} px (smallest / median / largest), {} clipped to their region",
+                s.clipped
+            );
+        }
     }
     Ok(())
 }

@@ -272,3 +272,76 @@ fn a_mask_selects_the_control_points_and_bad_masks_are_named() {
     );
     assert!(!d.join("m.csv.partial").exists());
 }
+
+#[test]
+fn informed_subsets_on_the_command_line_and_their_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    scene(d);
+    let correlate = |extra: &[&str]| {
+        let mut a = vec![
+            "correlate".to_string(),
+            "--calibration".into(),
+            p(d, "cal.toml"),
+            "--left".into(),
+            p(d, "L.tif"),
+            "--right".into(),
+            p(d, "R.tif"),
+            "--out".into(),
+            p(d, "i.csv"),
+            "--step".into(),
+            "8".into(),
+        ];
+        a.extend(extra.iter().map(|s| s.to_string()));
+        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+        run(&refs)
+    };
+    // Rich speckle on one plane: at a loose target the smallest subsets meet it, nothing
+    // is clipped, and the plane comes back.
+    let (code, out, err) = correlate(&[
+        "--informed",
+        "--min-subset",
+        "11",
+        "--target-sigma",
+        "0.05",
+        "--json",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["subset_px_used"][0], 11, "{out}");
+    assert_eq!(v["subset_px"], 29, "{out}");
+    assert_eq!(v["clipped"], 0, "{out}");
+    let opts = ReadOptions {
+        keep_mm: None,
+        need_pixels: true,
+    };
+    let cloud = read_csv(&d.join("i.csv"), &opts, &Limits::default()).unwrap();
+    let worst = cloud.z.iter().map(|z| (z - Z_MM).abs()).fold(0.0, f64::max);
+    assert!(worst < 0.005, "worst |Z - truth| {worst} mm");
+    // Its settings need --informed, and are checked: exit 2.
+    let (code, _, err) = correlate(&["--min-subset", "11"]);
+    assert_eq!(code, 2, "{err}");
+    for bad in [
+        ["--min-subset", "12"],
+        ["--min-subset", "31"],
+        ["--target-sigma", "0"],
+    ] {
+        let mut a = vec!["--informed"];
+        a.extend(bad);
+        let (code, _, err) = correlate(&a);
+        assert_eq!(code, 2, "{bad:?}: {err}");
+        assert!(err.contains("informed"), "{err}");
+    }
+    // A region image of another size: exit 1, naming it, and no CSV.
+    std::fs::remove_file(d.join("i.csv")).unwrap();
+    image::GrayImage::from_pixel(100, 100, image::Luma([255u8]))
+        .save(d.join("regions.png"))
+        .unwrap();
+    let (code, _, err) = correlate(&["--informed", "--regions", &p(d, "regions.png")]);
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("regions.png") && err.contains("100 x 100"),
+        "{err}"
+    );
+    assert!(!d.join("i.csv").exists());
+}

@@ -22,3 +22,10 @@ fn bench_correlate() {
         correlate_table([size[0], size[1]], runs).expect("correlates")
     );
 }
+
+#[test]
+#[ignore = "timing; run in release with --ignored"]
+fn bench_subsets() {
+    let (table, _) = stereoct_stereo::bench::subsets_table([1400, 1000]).expect("correlates");
+    println!("{table}");
+}

@@ -325,3 +325,38 @@ fn regions_cut_off_by_failed_points_are_seeded_again() {
             .all(|p| !p.is_valid())
     );
 }
+
+#[test]
+fn informed_subsets_keep_part_edges_sharp_on_the_comb() {
+    // Appendix C's comb at the dissertation's geometry: fused tracks 100 um below the
+    // powder. Fixed 29 px subsets blur the 2.40 and 1.20 mm tracks (they straddle the
+    // edges); informed subsets, clipped to the metal, recover both depths.
+    let (table, scores) = stereoct_stereo::bench::subsets_table([1400, 1000]).expect("correlates");
+    println!("{table}");
+    let by = |name: &str| {
+        scores
+            .iter()
+            .find(|s| s.name.starts_with(name))
+            .expect(name)
+    };
+    let (fixed, informed) = (by("fixed 29"), by("informed"));
+    let depth = |s: &stereoct_stereo::bench::SubsetScore, k: usize| s.depth_um[k].unwrap_or(0.0);
+    // The scene is one where fixed subsets fail: the 1.20 mm track all but vanishes.
+    assert!(depth(fixed, 1) < 50.0, "{table}");
+    for k in [0, 1, 4] {
+        assert!(
+            (depth(informed, k) - 100.0).abs() < 10.0,
+            "track {k}: {table}"
+        );
+    }
+    assert!(informed.edge_rms_um < 0.6 * fixed.edge_rms_um, "{table}");
+    assert!(
+        informed.powder_rms_um < 1.0 && informed.rms_um < fixed.rms_um,
+        "{table}"
+    );
+    // Smaller subsets on powder, the largest on smooth metal, and clipping at edges.
+    let [lo, med, hi] = informed.subset_px;
+    assert!(lo == 15 && med < 29 && hi == 55, "{table}");
+    assert!(informed.clipped > 1000, "{table}");
+    assert!(informed.fused_failed < 0.1, "{table}");
+}

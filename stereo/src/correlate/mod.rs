@@ -9,6 +9,7 @@
 //! neighbours (each point starts from its best-correlated solved neighbour), wave by wave so
 //! the waves run in parallel and the result does not depend on the thread count.
 
+mod informed;
 mod spline;
 mod subset;
 
@@ -18,6 +19,7 @@ use nalgebra::{Matrix3, Point2, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+pub use self::informed::{Informed, Regions, noise_sigma};
 pub use self::spline::Spline;
 use self::subset::{Reference, Solved, Texture, Vec6, icgn, zncc};
 use crate::camera::StereoPair;
@@ -52,6 +54,8 @@ pub struct CorrelateParams {
     /// Left-right check: each match is matched back from the right image, and fails when
     /// the two disagree by more than this, px. `None`: no check (it doubles the work).
     pub lr_check_px: Option<f64>,
+    /// Feature-informed subsets, `subset_px` the largest; `None`: every subset `subset_px`.
+    pub informed: Option<Informed>,
 }
 
 impl Default for CorrelateParams {
@@ -66,6 +70,7 @@ impl Default for CorrelateParams {
             seeds_per_side: 3,
             min_texture: 0.02,
             lr_check_px: None,
+            informed: None,
         }
     }
 }
@@ -102,6 +107,18 @@ impl CorrelateParams {
             return Err(StereoError::Usage(
                 "the left-right check tolerance must be a positive number of pixels".into(),
             ));
+        }
+        if let Some(i) = self.informed
+            && (i.min_px < 5
+                || i.min_px.is_multiple_of(2)
+                || i.min_px > self.subset_px
+                || !(i.target_sigma_px.is_finite() && i.target_sigma_px > 0.0))
+        {
+            return Err(StereoError::Usage(format!(
+                "informed subsets need an odd smallest side from 5 px to the subset's {} px \
+                 (got {}) and a positive target sigma (got {})",
+                self.subset_px, i.min_px, i.target_sigma_px
+            )));
         }
         Ok(())
     }
@@ -160,6 +177,10 @@ pub struct Correlation {
     pub seeds: usize,
     /// Median sigma of the matched points, px.
     pub median_sigma_px: f64,
+    /// Smallest, median and largest subset side of the matched points, px.
+    pub subset_px: [usize; 3],
+    /// Matched points whose subset was clipped to its region.
+    pub clipped: usize,
 }
 
 /// Everything one pair's matching needs, checked.
@@ -175,6 +196,10 @@ struct Setup<'a> {
     /// Per lattice point, whether the mask selects it (all when there is no mask).
     selected: Vec<bool>,
     min_std: f64,
+    /// What informed subsets need: the regions (if the image has two) and the left
+    /// image's noise, grey levels.
+    regions: Option<Regions>,
+    noise: f64,
 }
 
 /// What matching from the right image back to the left needs.
@@ -186,15 +211,21 @@ struct Back<'a> {
 /// Whether the match `p` of the subset at (x, y) holds when matched back: the right
 /// subset at the nearest pixel to the match, solved against the left image from the
 /// inverse warp, must land where `p` says, within `tol` px.
-fn consistent_back(s: &Setup, back: &Back, x: f64, y: f64, p: &Vec6, tol: f64) -> bool {
+fn consistent_back(
+    s: &Setup,
+    back: &Back,
+    (x, y): (f64, f64),
+    half: usize,
+    p: &Vec6,
+    tol: f64,
+) -> bool {
     let (q, r) = (x + p[0], y + p[3]);
     let (qi, ri) = (q.round(), r.round());
-    let half = s.prm.subset_px / 2;
     let (w, h) = (s.right.width as f64, s.right.height as f64);
     if qi < half as f64 || ri < half as f64 || qi + half as f64 >= w || ri + half as f64 >= h {
         return false;
     }
-    let Some(rref) = Reference::new(&back.right, qi as usize, ri as usize, half, 0.0) else {
+    let Some(rref) = Reference::new(&back.right, qi as usize, ri as usize, half, 0.0, None) else {
         return false;
     };
     // Where the forward warp puts (qi, ri) in the left image, and its local inverse.
@@ -247,6 +278,20 @@ pub fn correlate_masked(
     prm: &CorrelateParams,
     mask: Option<&GrayImage>,
 ) -> Result<Correlation> {
+    correlate_regions(pair, left, right, prm, mask, None)
+}
+
+/// [`correlate_masked`] with the regions that informed subsets keep to (non-zero pixels
+/// of `regions`, an image the left image's size, against the rest); without them the
+/// regions come from the left image. Regions matter only with `prm.informed`.
+pub fn correlate_regions(
+    pair: &StereoPair,
+    left: &GrayImage,
+    right: &GrayImage,
+    prm: &CorrelateParams,
+    mask: Option<&GrayImage>,
+    regions: Option<&GrayImage>,
+) -> Result<Correlation> {
     let CorrelateParams {
         subset_px,
         step_px,
@@ -257,6 +302,7 @@ pub fn correlate_masked(
         seeds_per_side: _,
         min_texture,
         lr_check_px,
+        informed,
     } = *prm;
     prm.check()?;
     if (left.width, left.height) != (right.width, right.height) {
@@ -338,6 +384,24 @@ pub fn correlate_masked(
             "the mask selects no control point (it is zero at every lattice point)".into(),
         ));
     }
+    if let Some(r) = regions
+        && (r.width, r.height) != (w, h)
+    {
+        return Err(StereoError::Input(format!(
+            "the region image is {} x {} px, the images {w} x {h}",
+            r.width, r.height
+        )));
+    }
+    let (regions, noise) = match informed {
+        None => (None, 0.0),
+        Some(_) => (
+            regions.map_or_else(
+                || Regions::from_image(left),
+                |r| Some(Regions::from_mask(r)),
+            ),
+            noise_sigma(left),
+        ),
+    };
     let (lspline, rspline) = rayon::join(|| Spline::new(left), || Spline::new(right));
     let min_std = min_texture * image_std(left);
     let left = Texture::new(left, &lspline);
@@ -357,6 +421,8 @@ pub fn correlate_masked(
         ys,
         selected,
         min_std,
+        regions,
+        noise,
     };
     Ok(run(&setup))
 }
@@ -368,10 +434,24 @@ enum Node {
         p: Vec6,
         zncc: f64,
         sigma: f64,
+        half: usize,
+        clipped: bool,
     },
     Failed,
     /// Outside the mask: never matched, not written.
     Masked,
+}
+
+impl Solved {
+    fn node(&self) -> Node {
+        Node::Solved {
+            p: self.p,
+            zncc: self.zncc,
+            sigma: self.sigma,
+            half: self.half,
+            clipped: self.clipped,
+        }
+    }
 }
 
 /// `want` of `ids`, spread evenly over it.
@@ -382,10 +462,32 @@ fn spread(ids: &[usize], want: usize) -> Vec<usize> {
     out
 }
 
+/// Half the side of the subset at (x, y), and its mask when clipped to its region.
+fn subset_of(s: &Setup, x: usize, y: usize) -> (usize, Option<Vec<f32>>) {
+    let half = s.prm.subset_px / 2;
+    let Some(inf) = s.prm.informed else {
+        return (half, None);
+    };
+    let shape = informed::shape(
+        &s.left.gx,
+        &s.left.gy,
+        s.regions.as_ref(),
+        s.right.width,
+        (x, y),
+        (inf.min_px / 2, half),
+        s.noise,
+        inf.target_sigma_px,
+    );
+    (shape.half, shape.mask)
+}
+
 fn run(s: &Setup) -> Correlation {
     let (nx, ny) = (s.xs.len(), s.ys.len());
-    let half = s.prm.subset_px / 2;
-    let reference = |i: usize| Reference::new(&s.left, s.xs[i % nx], s.ys[i / nx], half, s.min_std);
+    let reference = |i: usize| {
+        let (x, y) = (s.xs[i % nx], s.ys[i / nx]);
+        let (half, mask) = subset_of(s, x, y);
+        Reference::new(&s.left, x, y, half, s.min_std, mask)
+    };
     // Seeds: an n x n spread over the lattice, searched along their epipolar lines.
     let k = s.prm.seeds_per_side.clamp(1, 16);
     let mut seed_ids: Vec<usize> = (0..k)
@@ -439,11 +541,7 @@ fn run(s: &Setup) -> Correlation {
         for (id, sol) in seeds {
             match sol {
                 Some(v) if v.zncc >= s.prm.min_zncc => {
-                    nodes[id] = Node::Solved {
-                        p: v.p,
-                        zncc: v.zncc,
-                        sigma: v.sigma,
-                    };
+                    nodes[id] = v.node();
                     wave.push(id);
                     seeds_ok += 1;
                 }
@@ -492,11 +590,7 @@ fn run(s: &Setup) -> Correlation {
                 nodes[id] = match sol {
                     Some(v) => {
                         wave.push(id);
-                        Node::Solved {
-                            p: v.p,
-                            zncc: v.zncc,
-                            sigma: v.sigma,
-                        }
+                        v.node()
                     }
                     None => Node::Failed,
                 };
@@ -519,11 +613,18 @@ fn run(s: &Setup) -> Correlation {
         .filter(|(_, node)| !matches!(node, Node::Masked))
         .map(|(id, node)| {
             let (x, y) = (s.xs[id % nx] as f64, s.ys[id / nx] as f64);
-            let Node::Solved { p, zncc, sigma } = *node else {
+            let Node::Solved {
+                p,
+                zncc,
+                sigma,
+                half,
+                ..
+            } = *node
+            else {
                 return (MatchPoint::failed(x, y), false);
             };
             if let (Some(back), Some(tol)) = (&s.back, s.prm.lr_check_px)
-                && !consistent_back(s, back, x, y, &p, tol)
+                && !consistent_back(s, back, (x, y), half, &p, tol)
             {
                 return (MatchPoint::failed(x, y), true);
             }
@@ -550,7 +651,24 @@ fn run(s: &Setup) -> Correlation {
         .collect();
     sig.sort_by(f64::total_cmp);
     let matched = sig.len();
+    // Subset sides of the matched points (the points follow the unmasked nodes).
+    let mut sides: Vec<(usize, bool)> = nodes
+        .iter()
+        .filter(|n| !matches!(n, Node::Masked))
+        .zip(&points)
+        .filter_map(|(n, pt)| match *n {
+            Node::Solved { half, clipped, .. } if pt.is_valid() => Some((2 * half + 1, clipped)),
+            _ => None,
+        })
+        .collect();
+    sides.sort_unstable();
+    let subset_px = match (sides.first(), sides.last()) {
+        (Some(lo), Some(hi)) => [lo.0, sides[sides.len() / 2].0, hi.0],
+        _ => [0; 3],
+    };
     Correlation {
+        subset_px,
+        clipped: sides.iter().filter(|v| v.1).count(),
         failed: points.len() - matched,
         matched,
         points,
@@ -711,7 +829,7 @@ mod tests {
         }
         let rsp = Spline::new(&right);
         let ltex = Texture::new(&left, &lsp);
-        let r = Reference::new(&ltex, 60, 50, 10, 1.0).expect("textured");
+        let r = Reference::new(&ltex, 60, 50, 10, 1.0, None).expect("textured");
         let prm = CorrelateParams::default();
         let sol =
             icgn(&r, &rsp, Vec6::from([3.0, 0.0, 0.0, -2.0, 0.0, 0.0]), &prm).expect("converges");
@@ -754,21 +872,30 @@ mod tests {
             ys: Vec::new(),
             selected: Vec::new(),
             min_std: 0.0,
+            regions: None,
+            noise: 0.0,
         };
         let back = Back {
             right: Texture::new(&right, &rsp),
             lspline: lsp.clone(),
         };
-        assert!(consistent_back(&setup, &back, 60.0, 50.0, &sol.p, 0.05));
+        assert!(consistent_back(
+            &setup,
+            &back,
+            (60.0, 50.0),
+            10,
+            &sol.p,
+            0.05
+        ));
         let mut off = sol.p;
         off[0] += 0.3;
-        assert!(!consistent_back(&setup, &back, 60.0, 50.0, &off, 0.2));
-        assert!(consistent_back(&setup, &back, 60.0, 50.0, &off, 0.4));
+        assert!(!consistent_back(&setup, &back, (60.0, 50.0), 10, &off, 0.2));
+        assert!(consistent_back(&setup, &back, (60.0, 50.0), 10, &off, 0.4));
 
         // A flat subset has no texture to match.
         let flat = GrayImage::filled(120, 100, 7.0);
         let ftex = Texture::new(&flat, &Spline::new(&flat));
-        assert!(Reference::new(&ftex, 60, 50, 10, 0.1).is_none());
+        assert!(Reference::new(&ftex, 60, 50, 10, 0.1, None).is_none());
     }
 
     #[test]
@@ -792,7 +919,7 @@ mod tests {
         }
         let rsp = Spline::new(&right);
         let ltex = Texture::new(&left, &lsp);
-        let r = Reference::new(&ltex, 60, 50, 10, 1.0).expect("textured");
+        let r = Reference::new(&ltex, 60, 50, 10, 1.0, None).expect("textured");
         let start = Vec6::from([2.0, 0.0, 0.0, -1.1, 0.0, 0.0]);
         let mut g = Vec::new();
         let before = zncc(&r, &rsp, &start, 1, &mut g).expect("inside");

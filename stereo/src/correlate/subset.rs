@@ -21,8 +21,8 @@ pub(super) type Mat6 = SMatrix<f64, 6, 6>;
 /// reads it. Computed once: neighbouring subsets overlap by all but `step` px.
 pub(super) struct Texture<'a> {
     img: &'a GrayImage,
-    gx: Vec<f32>,
-    gy: Vec<f32>,
+    pub(super) gx: Vec<f32>,
+    pub(super) gy: Vec<f32>,
 }
 
 impl<'a> Texture<'a> {
@@ -77,6 +77,16 @@ fn inside(len: usize, i: usize) -> f32x4 {
     f32x4::new([m(0), m(1), m(2), m(3)])
 }
 
+/// Weights of lanes `i..i + 4` of row `row` of a `side` px subset: the mask's, or 1 up to
+/// the row's end.
+#[inline]
+fn weight(mask: Option<&[f32]>, side: usize, row: usize, i: usize) -> f32x4 {
+    match mask {
+        Some(m) => lanes(&m[row * side..(row + 1) * side], i),
+        None => inside(side, i),
+    }
+}
+
 /// `x` offsets of lanes `0..4` of a row of half side `half`.
 #[inline]
 fn first_dx(half: usize) -> f32x4 {
@@ -111,6 +121,11 @@ pub(super) struct Reference<'t> {
     /// Norm of the zero-mean grey levels.
     norm_f: f64,
     pub(super) hessian_inv: Mat6,
+    /// Which pixels of the square take part (row-major, 1 or 0), for a subset clipped to
+    /// one side of a boundary; `None`: all of them.
+    mask: Option<Vec<f32>>,
+    /// Pixels taking part.
+    pub(super) pixels: f64,
 }
 
 impl<'t> Reference<'t> {
@@ -120,33 +135,45 @@ impl<'t> Reference<'t> {
         y0: usize,
         half: usize,
         min_std: f64,
+        mask: Option<Vec<f32>>,
     ) -> Option<Reference<'t>> {
         let side = 2 * half + 1;
         let h = half as isize;
+        if mask.as_ref().is_some_and(|m| m.len() != side * side) {
+            return None;
+        }
+        let weight = |row: usize, i: usize| weight(mask.as_deref(), side, row, i);
         let rows = || (-h..=h).map(|dy| (dy, tex.row(x0, y0, half, dy)));
-        let mut total = 0.0;
-        for (_, (f, _, _)) in rows() {
-            let mut acc = f32x4::ZERO;
+        let (mut total, mut n) = (0.0, 0.0);
+        for (row, (_, (f, _, _))) in rows().enumerate() {
+            let (mut acc, mut count) = (f32x4::ZERO, f32x4::ZERO);
             for i in (0..side).step_by(4) {
-                acc += lanes(f, i);
+                let m = weight(row, i);
+                acc = lanes(f, i).mul_add(m, acc);
+                count += m;
             }
             total += sum(acc);
+            n += sum(count);
         }
-        let n = (side * side) as f64;
+        if n < 7.0 {
+            return None;
+        }
         let mean_f = (total / n) as f32;
         let mean = f32x4::splat(mean_f);
         let mut ff = 0.0;
         let mut m = [[0f64; 6]; 3];
-        for (dy, (f, gx, gy)) in rows() {
+        for (row, (dy, (f, gx, gy))) in rows().enumerate() {
             let mut fz2 = f32x4::ZERO;
             // Per gradient product: its sums times 1, dx, dx^2 along the row.
             let mut r = [[f32x4::ZERO; 3]; 3];
             let mut dx = first_dx(half);
             for i in (0..side).step_by(4) {
-                let fz = (lanes(f, i) - mean) * inside(side, i);
+                let m = weight(row, i);
+                let fz = (lanes(f, i) - mean) * m;
                 fz2 = fz.mul_add(fz, fz2);
                 let (a, b) = (lanes(gx, i), lanes(gy, i));
-                for (rp, p) in r.iter_mut().zip([a * a, a * b, b * b]) {
+                let am = a * m;
+                for (rp, p) in r.iter_mut().zip([a * am, am * b, b * b * m]) {
                     let t = p * dx;
                     rp[0] += p;
                     rp[1] += t;
@@ -181,11 +208,49 @@ impl<'t> Reference<'t> {
             mean_f,
             norm_f,
             hessian_inv,
+            mask,
+            pixels: n,
         })
     }
 
     fn side(&self) -> usize {
         2 * self.half + 1
+    }
+
+    /// The weights of lanes `i..i + 4` of subset row `row`.
+    #[inline]
+    fn weight(&self, row: usize, i: usize) -> f32x4 {
+        weight(self.mask.as_deref(), self.side(), row, i)
+    }
+
+    /// Mean and zero-mean norm of the sampled subset `g` (every `row_step`-th row) over the
+    /// pixels taking part.
+    fn moments(&self, g: &[f32], row_step: usize) -> (f64, f64) {
+        let side = self.side();
+        let rows = || (0..side).step_by(row_step).zip(g.chunks_exact(side));
+        let (mut total, mut n) = (0.0, 0.0);
+        for (row, grow) in rows() {
+            let (mut acc, mut count) = (f32x4::ZERO, f32x4::ZERO);
+            for i in (0..side).step_by(4) {
+                let m = self.weight(row, i);
+                acc = lanes(grow, i).mul_add(m, acc);
+                count += m;
+            }
+            total += sum(acc);
+            n += sum(count);
+        }
+        let mean = total / n.max(1.0);
+        let mv = f32x4::splat(mean as f32);
+        let mut ss = 0.0;
+        for (row, grow) in rows() {
+            let mut acc = f32x4::ZERO;
+            for i in (0..side).step_by(4) {
+                let d = (lanes(grow, i) - mv) * self.weight(row, i);
+                acc = d.mul_add(d, acc);
+            }
+            ss += sum(acc);
+        }
+        (mean, ss.sqrt())
     }
 
     /// The steepest-descent sum of the residual, `sum sd * (f - scale * g)` over the subset,
@@ -198,15 +263,13 @@ impl<'t> Reference<'t> {
         let sc = f32x4::splat(scale as f32);
         let mut b = [0f64; 6];
         let mut sse = 0.0;
-        for (dy, grow) in (-h..=h).zip(g.chunks_exact(side)) {
+        for (row, (dy, grow)) in (-h..=h).zip(g.chunks_exact(side)).enumerate() {
             let (f, gx, gy) = self.tex.row(self.xi, self.yi, self.half, dy);
             let mut acc = [f32x4::ZERO; 4];
             let mut ee = f32x4::ZERO;
             let mut dx = first_dx(self.half);
             for i in (0..side).step_by(4) {
-                // Past the row's end the gradients are zero, so those lanes add nothing
-                // to the descent sums; the squares need the mask.
-                let e = ((lanes(f, i) - mf) - sc * (lanes(grow, i) - mg)) * inside(side, i);
+                let e = ((lanes(f, i) - mf) - sc * (lanes(grow, i) - mg)) * self.weight(row, i);
                 ee = e.mul_add(e, ee);
                 let (tx, ty) = (lanes(gx, i) * e, lanes(gy, i) * e);
                 acc[0] += tx;
@@ -292,31 +355,6 @@ fn sample(
     Some(())
 }
 
-/// Mean and zero-mean norm of the sampled subset.
-fn moments(g: &[f32], side: usize) -> (f64, f64) {
-    let n = g.len() as f64;
-    let mut total = 0.0;
-    for row in g.chunks_exact(side) {
-        let mut acc = f32x4::ZERO;
-        for i in (0..side).step_by(4) {
-            acc += lanes(row, i);
-        }
-        total += sum(acc);
-    }
-    let mean = total / n;
-    let mv = f32x4::splat(mean as f32);
-    let mut ss = 0.0;
-    for row in g.chunks_exact(side) {
-        let mut acc = f32x4::ZERO;
-        for i in (0..side).step_by(4) {
-            let d = (lanes(row, i) - mv) * inside(side, i);
-            acc = d.mul_add(d, acc);
-        }
-        ss += sum(acc);
-    }
-    (mean, ss.sqrt())
-}
-
 /// ZNCC of the subset warped by `p`, on every `row_step`-th row of it: the coarse score
 /// of the seed search.
 pub(super) fn zncc(
@@ -328,7 +366,7 @@ pub(super) fn zncc(
 ) -> Option<f64> {
     let side = r.side();
     sample(r, right, &warp(p), row_step, g)?;
-    let (mean_g, _) = moments(g, side);
+    let (mean_g, _) = r.moments(g, row_step);
     let h = r.half as isize;
     let (mf, mg) = (f32x4::splat(r.mean_f), f32x4::splat(mean_g as f32));
     let (mut num, mut nf, mut ng) = (0.0, 0.0, 0.0);
@@ -336,7 +374,7 @@ pub(super) fn zncc(
         let (f, _, _) = r.tex.row(r.xi, r.yi, r.half, j as isize - h);
         let (mut fg, mut ff, mut gg) = (f32x4::ZERO, f32x4::ZERO, f32x4::ZERO);
         for i in (0..side).step_by(4) {
-            let m = inside(side, i);
+            let m = r.weight(j, i);
             let (fz, gz) = ((lanes(f, i) - mf) * m, (lanes(grow, i) - mg) * m);
             fg = fz.mul_add(gz, fg);
             ff = fz.mul_add(fz, ff);
@@ -354,6 +392,9 @@ pub(super) struct Solved {
     pub(super) p: Vec6,
     pub(super) zncc: f64,
     pub(super) sigma: f64,
+    /// Half the subset's side, and whether it was clipped to its region.
+    pub(super) half: usize,
+    pub(super) clipped: bool,
 }
 
 pub(super) fn icgn(
@@ -371,7 +412,7 @@ pub(super) fn icgn(
     let mut last = None;
     for _ in 0..prm.max_iterations {
         sample(r, right, &w, 1, &mut g)?;
-        let (mean_g, ng) = moments(&g, side);
+        let (mean_g, ng) = r.moments(&g, 1);
         if ng <= 0.0 {
             return None;
         }
@@ -398,7 +439,7 @@ pub(super) fn icgn(
     // For zero-mean subsets scaled to the same norm, sse = 2 |f|^2 (1 - ZNCC).
     let zncc = 1.0 - sse / (2.0 * r.norm_f * r.norm_f);
     // Position covariance: residual variance times the inverse Hessian (u and v block).
-    let dof = ((side * side) as f64 - 6.0).max(1.0);
+    let dof = (r.pixels - 6.0).max(1.0);
     let var = sse / dof;
     let (a, bb, d) = (
         r.hessian_inv[(0, 0)] * var,
@@ -410,6 +451,8 @@ pub(super) fn icgn(
         p,
         zncc,
         sigma: lmax.max(0.0).sqrt(),
+        half: r.half,
+        clipped: r.mask.is_some(),
     })
 }
 
@@ -462,7 +505,7 @@ mod tests {
             (45, 35, 13),
             (40, 30, 4),
         ] {
-            let r = Reference::new(&tex, x0, y0, half, 0.0).expect("textured");
+            let r = Reference::new(&tex, x0, y0, half, 0.0, None).expect("textured");
             let (sd, f) = direct(&tex, x0, y0, half);
             let mut hess = Mat6::zeros();
             for s in &sd {
@@ -493,7 +536,7 @@ mod tests {
                 .enumerate()
                 .map(|(k, v)| (1.3 * v + 40.0 + 0.5 * (k % side) as f64) as f32)
                 .collect();
-            let (mean_g, ng) = moments(&g, side);
+            let (mean_g, ng) = r.moments(&g, 1);
             let gz: Vec<f64> = g.iter().map(|&v| v as f64 - mean_g).collect();
             let want_ng = gz.iter().map(|v| v * v).sum::<f64>().sqrt();
             assert!((ng - want_ng).abs() < 1e-5 * want_ng, "{ng} vs {want_ng}");
