@@ -795,3 +795,39 @@ fn demo_stereo_calibrates_from_the_target_images_and_ingests_the_images() {
     let html = std::fs::read_to_string(out.join("report/index.html")).unwrap();
     assert!(html.contains("<section id=\"stereo\">") && html.contains("calibrated.toml"));
 }
+
+#[test]
+fn informed_subsets_in_the_manifest_are_those_of_correlate() {
+    let (c, e, dir) = ingest_edited(|_, m| {
+        format!("{m}\n[correlation.informed]\nmin_px = 15\ntarget_sigma_px = 0.02\n")
+    });
+    assert_eq!(c, 0, "{e}");
+    let store = Store::open(&dir.parent().unwrap().join("s.zarr")).unwrap();
+    let rec = &store.record(1).unwrap().provenance["files"];
+    for state in ["unfused", "fused"] {
+        let j = correlate_json(
+            state,
+            &["--informed", "--min-subset", "15", "--target-sigma", "0.02"],
+        );
+        let got = &rec[state]["correlation"];
+        for k in ["matched", "failed", "median_sigma_px"] {
+            assert_eq!(got[k], j[k], "{state} {k}: {got} vs {j}");
+        }
+        assert_eq!(
+            got["informed"]["subset_px_used"], j["subset_px_used"],
+            "{state}"
+        );
+        assert_eq!(got["informed"]["clipped"], j["clipped"], "{state}");
+        assert_eq!(got["informed"]["min_px"], 15);
+    }
+    // Settings correlate would refuse are refused with their line.
+    let (c, e, _) = ingest_edited(|_, m| format!("{m}\n[correlation.informed]\nmin_px = 14\n"));
+    assert_eq!(c, 1, "{e}");
+    assert!(
+        e.contains("build.toml:") && e.contains("correlation.informed") && e.contains("odd"),
+        "{e}"
+    );
+    let (c, e, _) = ingest_edited(|_, m| format!("{m}\n[correlation.informed]\nmin = 15\n"));
+    assert_eq!(c, 1, "{e}");
+    assert!(e.contains("build.toml:") && e.contains("min"), "{e}");
+}

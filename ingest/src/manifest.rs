@@ -104,7 +104,7 @@ impl Calibration {
 
 /// Where in the left camera image control points are placed, for a build of camera
 /// images: what `stereoct correlate --roi` and `--mask` select.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CorrelationArea {
     /// Left-image rectangle `[x0, y0, x1, y1]`, px, inclusive.
@@ -114,11 +114,16 @@ pub struct CorrelationArea {
     /// pixels select the control points.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mask: Option<String>,
+    /// Feature-informed subsets (`correlate --informed`, `subset_px` the largest), from a
+    /// `[correlation.informed]` table with optional `min_px` and `target_sigma_px`; the
+    /// regions come from each left image.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub informed: Option<stereoct_stereo::correlate::Informed>,
 }
 
 impl CorrelationArea {
     fn is_given(&self) -> bool {
-        self.roi.is_some() || self.mask.is_some()
+        self.roi.is_some() || self.mask.is_some() || self.informed.is_some()
     }
 }
 
@@ -480,6 +485,15 @@ impl Manifest {
                 format!("correlation.mask = {mask:?}: {msg}"),
             );
         }
+        if area.informed.is_some()
+            && let Err(e) = self.correlate_params().check()
+        {
+            return at(
+                "correlation",
+                Some("informed"),
+                format!("correlation.informed: {e}"),
+            );
+        }
         if !self.files.has_images() {
             if area.is_given() {
                 return at(
@@ -523,6 +537,7 @@ impl Manifest {
                 .map_or(d.subset_px, |v| v as usize),
             step_px: self.calibration.step_px.map_or(d.step_px, |v| v as usize),
             roi: self.correlation.roi,
+            informed: self.correlation.informed,
             ..d
         }
     }

@@ -34,6 +34,10 @@ pub struct PairMatch {
     /// Lattice points outside the ROI or mask, when either is given.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub masked: Option<usize>,
+    /// With feature-informed subsets: the settings, the smallest, median and largest
+    /// subset side of the matched points, and how many were clipped to their region.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub informed: Option<Value>,
 }
 
 /// The calibration's geometry, as the uncertainty model needs it.
@@ -145,6 +149,7 @@ mod tests {
             roi: None,
             mask: None,
             masked: None,
+            informed: None,
         };
         let pair = StereoPair::looking_down(11328.0, [640, 480], 600.0, 676.0, Default::default());
         let cams = CameraGeometry::of(&pair, [0.0, 0.0]);

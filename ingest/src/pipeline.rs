@@ -200,6 +200,12 @@ fn correlate_pair(
             None => None,
         },
         masked: area.then_some(c.masked),
+        informed: stereo.params.informed.map(|i| json!({
+            "min_px": i.min_px,
+            "target_sigma_px": i.target_sigma_px,
+            "subset_px_used": c.subset_px,
+            "clipped": c.clipped,
+        })),
     });
     let path = match stereo.keep_points {
         Some(dir) => {

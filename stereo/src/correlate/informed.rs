@@ -24,7 +24,7 @@ use crate::image::GrayImage;
 /// Settings of feature-informed subsets; the largest subset is the correlation's
 /// `subset_px`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct Informed {
     /// The smallest subset side, px (odd).
     pub min_px: usize,
