@@ -430,28 +430,10 @@ pub fn correlate_regions(
 #[derive(Clone, Copy)]
 enum Node {
     Open,
-    Solved {
-        p: Vec6,
-        zncc: f64,
-        sigma: f64,
-        half: usize,
-        clipped: bool,
-    },
+    Solved(Solved),
     Failed,
     /// Outside the mask: never matched, not written.
     Masked,
-}
-
-impl Solved {
-    fn node(&self) -> Node {
-        Node::Solved {
-            p: self.p,
-            zncc: self.zncc,
-            sigma: self.sigma,
-            half: self.half,
-            clipped: self.clipped,
-        }
-    }
 }
 
 /// `want` of `ids`, spread evenly over it.
@@ -541,7 +523,7 @@ fn run(s: &Setup) -> Correlation {
         for (id, sol) in seeds {
             match sol {
                 Some(v) if v.zncc >= s.prm.min_zncc => {
-                    nodes[id] = v.node();
+                    nodes[id] = Node::Solved(v);
                     wave.push(id);
                     seeds_ok += 1;
                 }
@@ -567,7 +549,7 @@ fn run(s: &Setup) -> Correlation {
                     // Start from the best-correlated solved neighbour, moved to this point.
                     let best = neighbours(id)
                         .filter_map(|n| match nodes[n] {
-                            Node::Solved { p, zncc, .. } => Some((n, p, zncc)),
+                            Node::Solved(v) => Some((n, v.p, v.zncc)),
                             _ => None,
                         })
                         .max_by(|a, b| a.2.total_cmp(&b.2).then(b.0.cmp(&a.0)));
@@ -590,7 +572,7 @@ fn run(s: &Setup) -> Correlation {
                 nodes[id] = match sol {
                     Some(v) => {
                         wave.push(id);
-                        v.node()
+                        Node::Solved(v)
                     }
                     None => Node::Failed,
                 };
@@ -613,13 +595,13 @@ fn run(s: &Setup) -> Correlation {
         .filter(|(_, node)| !matches!(node, Node::Masked))
         .map(|(id, node)| {
             let (x, y) = (s.xs[id % nx] as f64, s.ys[id / nx] as f64);
-            let Node::Solved {
+            let Node::Solved(Solved {
                 p,
                 zncc,
                 sigma,
                 half,
                 ..
-            } = *node
+            }) = *node
             else {
                 return (MatchPoint::failed(x, y), false);
             };
@@ -657,7 +639,7 @@ fn run(s: &Setup) -> Correlation {
         .filter(|n| !matches!(n, Node::Masked))
         .zip(&points)
         .filter_map(|(n, pt)| match *n {
-            Node::Solved { half, clipped, .. } if pt.is_valid() => Some((2 * half + 1, clipped)),
+            Node::Solved(v) if pt.is_valid() => Some((2 * v.half + 1, v.clipped)),
             _ => None,
         })
         .collect();

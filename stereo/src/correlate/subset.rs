@@ -388,6 +388,7 @@ pub(super) fn zncc(
 }
 
 /// Result of one IC-GN solve.
+#[derive(Debug, Clone, Copy)]
 pub(super) struct Solved {
     pub(super) p: Vec6,
     pub(super) zncc: f64,
