@@ -12,16 +12,22 @@ use crate::render::{RenderParams, render_pair};
 /// Points of the dissertation's analysis region (4240 x 2824 px, step 5).
 const REGION_POINTS: f64 = 142_000.0;
 
-/// The timing table, as Markdown, for a `size` px pair and `runs` runs per case.
-pub fn correlate_table(size: [usize; 2], runs: usize) -> Result<String> {
-    let [w, h] = size;
-    let pair = StereoPair::looking_down(
+/// The dissertation's cameras (35 mm lenses, 600 mm from the bed, 676 mm apart), no
+/// distortion, for a `size` px sensor.
+fn dissertation_pair([w, h]: [usize; 2]) -> StereoPair {
+    StereoPair::looking_down(
         11328.0,
         [w as u32, h as u32],
         600.0,
         676.0,
         Distortion::default(),
-    );
+    )
+}
+
+/// The timing table, as Markdown, for a `size` px pair and `runs` runs per case.
+pub fn correlate_table(size: [usize; 2], runs: usize) -> Result<String> {
+    let [w, h] = size;
+    let pair = dissertation_pair(size);
     // A gentle slope with a bump: disparities vary, as over a real bed.
     let surface = |x: f64, y: f64| 0.01 * x + 0.05 * (-(x * x + y * y) / 50.0).exp();
     let [l, r] = render_pair(&pair, [w, h], &surface, &RenderParams::speckle(1, 0.053))?;
@@ -130,13 +136,7 @@ pub fn subsets_table(size: [usize; 2]) -> Result<(String, Vec<SubsetScore>)> {
     use crate::correlate::Informed;
     use crate::render::{Material, Texture, render_pair_with, surface_point};
     let [w, h] = size;
-    let pair = StereoPair::looking_down(
-        11328.0,
-        [w as u32, h as u32],
-        600.0,
-        676.0,
-        Distortion::default(),
-    );
+    let pair = dissertation_pair(size);
     let mm_per_px = 600.0 / 11328.0;
     let surface = |x: f64, y: f64| {
         if track_at(x, y).is_some() {
