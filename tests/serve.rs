@@ -505,8 +505,9 @@ fn a_full_queue_answers_503_and_newer_requests_supersede_queued_ones() {
 
     // One client: a long render runs, two more wait; the older of them is superseded (204,
     // no image). The first is a MIP at the largest size, which marches every ray through
-    // the whole volume: it outlasts the 200 ms the other two take to arrive however loaded
-    // the machine is.
+    // the whole volume. The next frame starts marching as soon as the first's march ends
+    // (its PNG is encoded on another thread), so the other two arrive within 40 ms: well
+    // inside that march, and long after the idle server took the first.
     let s = serve(store, &[]);
     let addr = s.addr;
     let client = [("X-Stereoct-Client", "viewer-1")];
@@ -519,10 +520,10 @@ fn a_full_queue_answers_503_and_newer_requests_supersede_queued_ones() {
             )
             .status
         });
-        std::thread::sleep(Duration::from_millis(150));
+        std::thread::sleep(Duration::from_millis(30));
         let second =
             sc.spawn(move || request(addr, "/api/render.png?size=64x64&azimuth=2", &client).status);
-        std::thread::sleep(Duration::from_millis(50));
+        std::thread::sleep(Duration::from_millis(10));
         let third =
             sc.spawn(move || request(addr, "/api/render.png?size=64x64&azimuth=3", &client).status);
         [first, second, third]
