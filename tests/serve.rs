@@ -34,11 +34,7 @@ fn make_store(dir: &Path, layers: u32) -> PathBuf {
 /// One store shared by the tests that only read.
 fn sample() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let dir = std::env::temp_dir().join(format!("stereoct-serve-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        make_store(&dir, 6)
-    })
+    DIR.get_or_init(|| make_store(&common::fixture_dir("serve"), 6))
 }
 
 /// A running `stereoct serve`, killed when dropped.

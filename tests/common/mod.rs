@@ -119,13 +119,21 @@ pub fn all_bytes(dir: &Path) -> Vec<(String, Vec<u8>)> {
     out
 }
 
-/// A synthetic build of `layers` layers (seed `seed`) ingested into a store under the
-/// temporary directory, named by `tag` and the process; returns the store's path.
+/// A fixture directory named `tag` under cargo's per-target scratch folder, emptied first.
+/// A fixed name (not one per process) so that a shared fixture, which no test can remove
+/// when its binary ends, is replaced by the next run instead of piling up.
+pub fn fixture_dir(tag: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("stereoct-{tag}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+/// A synthetic build of `layers` layers (seed `seed`) ingested into a store in
+/// `fixture_dir(tag)`; returns the store's path.
 pub fn synth_store(tag: &str, layers: u32, seed: u64) -> PathBuf {
     use stereoct_ingest::pipeline::{IngestOptions, ingest};
     use stereoct_ingest::synth::{self, SynthParams};
-    let dir = std::env::temp_dir().join(format!("stereoct-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = fixture_dir(tag);
     let params = SynthParams {
         layers,
         seed,
