@@ -249,6 +249,21 @@ impl Spline {
         }
     }
 
+    /// The gradient at pixel (x, y): [`Spline::value_grad`] at a whole position, where the
+    /// cubic B-spline weights are (1, 4, 1) / 6 and its derivative's (-1, 0, 1) / 2, so
+    /// each component is a 3 x 2 stencil of coefficients.
+    pub(super) fn grad_at_pixel(&self, x: usize, y: usize) -> (f64, f64) {
+        let w = self.width;
+        if x == 0 || y == 0 || x + 1 >= w || y + 1 >= self.height {
+            let (_, gx, gy) = self.value_grad(x as f64, y as f64);
+            return (gx, gy);
+        }
+        let c = |dx: usize, dy: usize| self.c[(y + dy - 1) * w + x + dx - 1] as f64;
+        let gx = (c(2, 0) - c(0, 0) + 4.0 * (c(2, 1) - c(0, 1)) + c(2, 2) - c(0, 2)) / 12.0;
+        let gy = (c(0, 2) - c(0, 0) + 4.0 * (c(1, 2) - c(1, 0)) + c(2, 2) - c(2, 0)) / 12.0;
+        (gx, gy)
+    }
+
     /// Value and gradient at (x, y), clamped to the image.
     pub fn value_grad(&self, x: f64, y: f64) -> (f64, f64, f64) {
         let (fx, fy) = (x.floor(), y.floor());
@@ -272,6 +287,22 @@ impl Spline {
 mod tests {
     use super::*;
     use crate::correlate::tests::test_image;
+
+    #[test]
+    fn the_pixel_stencil_gradient_is_the_spline_gradient_everywhere() {
+        let img = test_image(23, 17);
+        let sp = Spline::new(&img);
+        for y in 0..17 {
+            for x in 0..23 {
+                let (_, ex, ey) = sp.value_grad(x as f64, y as f64);
+                let (gx, gy) = sp.grad_at_pixel(x, y);
+                assert!(
+                    (gx - ex).abs() < 1e-9 && (gy - ey).abs() < 1e-9,
+                    "({x},{y}): {gx},{gy} vs {ex},{ey}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn spline_reproduces_pixels_and_is_smooth() {

@@ -35,7 +35,7 @@ impl<'a> Texture<'a> {
             .enumerate()
             .for_each(|(y, (rx, ry))| {
                 for (x, (ox, oy)) in rx.iter_mut().zip(ry.iter_mut()).enumerate() {
-                    let (_, dx, dy) = spline.value_grad(x as f64, y as f64);
+                    let (dx, dy) = spline.grad_at_pixel(x, y);
                     (*ox, *oy) = (dx as f32, dy as f32);
                 }
             });
@@ -118,9 +118,16 @@ pub(super) struct Reference<'t> {
     pub(super) half: usize,
     /// Mean grey level.
     mean_f: f32,
+    /// The centre pixel's grey level: sums run over grey levels less this, so that a
+    /// bright, flat subset loses no precision to cancellation in f32.
+    shift_f: f32,
+    /// `mean_f - shift_f`, exactly.
+    mean_shifted: f64,
     /// Norm of the zero-mean grey levels.
     norm_f: f64,
     pub(super) hessian_inv: Mat6,
+    /// Sum of the steepest-descent images over the subset.
+    sd_sum: [f64; 6],
     /// Which pixels of the square take part (row-major, 1 or 0), for a subset clipped to
     /// one side of a boundary; `None`: all of them.
     mask: Option<Vec<f32>>,
@@ -128,7 +135,21 @@ pub(super) struct Reference<'t> {
     pub(super) pixels: f64,
 }
 
+/// Adds the four row sums `[x, x dx, y, y dx]` of a gradient-weighted quantity to its
+/// subset sums over the steepest-descent images `(gx, gx dx, gx dy, gy, gy dx, gy dy)`.
+#[inline]
+fn add_row(out: &mut [f64; 6], row: [f32x4; 4], dy: f64) {
+    let [x0, x1, y0, y1] = row.map(sum);
+    out[0] += x0;
+    out[1] += x1;
+    out[2] += x0 * dy;
+    out[3] += y0;
+    out[4] += y1;
+    out[5] += y0 * dy;
+}
+
 impl<'t> Reference<'t> {
+    /// One pass over the subset: its grey-level moments, Hessian and steepest-descent sums.
     pub(super) fn new(
         tex: &'t Texture<'t>,
         x0: usize,
@@ -142,38 +163,37 @@ impl<'t> Reference<'t> {
         if mask.as_ref().is_some_and(|m| m.len() != side * side) {
             return None;
         }
-        let weight = |row: usize, i: usize| weight(mask.as_deref(), side, row, i);
-        let rows = || (-h..=h).map(|dy| (dy, tex.row(x0, y0, half, dy)));
-        let (mut total, mut n) = (0.0, 0.0);
-        for (row, (_, (f, _, _))) in rows().enumerate() {
-            let (mut acc, mut count) = (f32x4::ZERO, f32x4::ZERO);
-            for i in (0..side).step_by(4) {
-                let m = weight(row, i);
-                acc = lanes(f, i).mul_add(m, acc);
-                count += m;
-            }
-            total += sum(acc);
-            n += sum(count);
-        }
+        let n = match &mask {
+            Some(m) => m.iter().map(|&v| v as f64).sum(),
+            None => (side * side) as f64,
+        };
         if n < 7.0 {
             return None;
         }
-        let mean_f = (total / n) as f32;
-        let mean = f32x4::splat(mean_f);
-        let mut ff = 0.0;
+        let shift_f = tex.row(x0, y0, half, 0).0[half];
+        let shift = f32x4::splat(shift_f);
+        let (mut total, mut ff_shifted) = (0.0, 0.0);
         let mut m = [[0f64; 6]; 3];
-        for (row, (dy, (f, gx, gy))) in rows().enumerate() {
-            let mut fz2 = f32x4::ZERO;
+        let mut sd_sum = [0f64; 6];
+        for (row, dy) in (-h..=h).enumerate() {
+            let (f, gx, gy) = tex.row(x0, y0, half, dy);
+            let (mut ft, mut ff) = (f32x4::ZERO, f32x4::ZERO);
             // Per gradient product: its sums times 1, dx, dx^2 along the row.
             let mut r = [[f32x4::ZERO; 3]; 3];
+            let mut sd = [f32x4::ZERO; 4];
             let mut dx = first_dx(half);
             for i in (0..side).step_by(4) {
-                let m = weight(row, i);
-                let fz = (lanes(f, i) - mean) * m;
-                fz2 = fz.mul_add(fz, fz2);
-                let (a, b) = (lanes(gx, i), lanes(gy, i));
-                let am = a * m;
-                for (rp, p) in r.iter_mut().zip([a * am, am * b, b * b * m]) {
+                let w = weight(mask.as_deref(), side, row, i);
+                let fz = (lanes(f, i) - shift) * w;
+                ft += fz;
+                ff = fz.mul_add(fz, ff);
+                let (a, b) = (lanes(gx, i) * w, lanes(gy, i) * w);
+                sd[0] += a;
+                sd[1] = a.mul_add(dx, sd[1]);
+                sd[2] += b;
+                sd[3] = b.mul_add(dx, sd[3]);
+                // The weight is 0 or 1, so it needs to appear once per product.
+                for (rp, p) in r.iter_mut().zip([a * a, a * b, b * b]) {
                     let t = p * dx;
                     rp[0] += p;
                     rp[1] += t;
@@ -181,8 +201,10 @@ impl<'t> Reference<'t> {
                 }
                 dx += f32x4::splat(4.0);
             }
-            ff += sum(fz2);
+            total += sum(ft);
+            ff_shifted += sum(ff);
             let dy = dy as f64;
+            add_row(&mut sd_sum, sd, dy);
             for (mp, rp) in m.iter_mut().zip(&r) {
                 let [r0, r1, r2] = rp.map(sum);
                 mp[0] += r0;
@@ -193,7 +215,8 @@ impl<'t> Reference<'t> {
                 mp[5] += r0 * dy * dy;
             }
         }
-        let norm_f = ff.sqrt();
+        let mean = total / n;
+        let norm_f = (ff_shifted - n * mean * mean).max(0.0).sqrt();
         if norm_f / n.sqrt() < min_std {
             return None;
         }
@@ -205,9 +228,12 @@ impl<'t> Reference<'t> {
             x0: x0 as f64,
             y0: y0 as f64,
             half,
-            mean_f,
+            mean_f: (shift_f as f64 + mean) as f32,
+            shift_f,
+            mean_shifted: mean,
             norm_f,
             hessian_inv,
+            sd_sum,
             mask,
             pixels: n,
         })
@@ -253,42 +279,60 @@ impl<'t> Reference<'t> {
         (mean, ss.sqrt())
     }
 
-    /// The steepest-descent sum of the residual, `sum sd * (f - scale * g)` over the subset,
-    /// and the residual's sum of squares, `f` and `g` zero-mean (`g` is the warped subset,
-    /// row-major, mean `mean_g`).
-    fn descent(&self, g: &[f32], mean_g: f64, scale: f64) -> (Vec6, f64) {
+    /// For the warped subset `g` (row-major): the steepest-descent sum of the ZNSSD
+    /// residual, `sum sd * (f - s g)` with `f`, `g` zero-mean and `s = |f| / |g|`, and the
+    /// residual's sum of squares; `None` when `g` is flat. One pass: the means enter
+    /// afterwards through the sums of `sd`, `sd f` and `sd g`, all of grey levels less a
+    /// shift (the centre pixel's) so that nothing cancels in f32.
+    fn descent(&self, g: &[f32]) -> Option<(Vec6, f64)> {
         let side = self.side();
         let h = self.half as isize;
-        let (mf, mg) = (f32x4::splat(self.mean_f), f32x4::splat(mean_g as f32));
-        let sc = f32x4::splat(scale as f32);
-        let mut b = [0f64; 6];
-        let mut sse = 0.0;
+        let shift_g = g[g.len() / 2];
+        let (sf, sg) = (f32x4::splat(self.shift_f), f32x4::splat(shift_g));
+        let (mut sum_g, mut sum_gg, mut sum_fg) = (0.0, 0.0, 0.0);
+        let (mut sdf, mut sdg) = ([0f64; 6], [0f64; 6]);
         for (row, (dy, grow)) in (-h..=h).zip(g.chunks_exact(side)).enumerate() {
             let (f, gx, gy) = self.tex.row(self.xi, self.yi, self.half, dy);
-            let mut acc = [f32x4::ZERO; 4];
-            let mut ee = f32x4::ZERO;
+            let (mut ag, mut agg, mut afg) = (f32x4::ZERO, f32x4::ZERO, f32x4::ZERO);
+            let (mut rf, mut rg) = ([f32x4::ZERO; 4], [f32x4::ZERO; 4]);
             let mut dx = first_dx(self.half);
             for i in (0..side).step_by(4) {
-                let e = ((lanes(f, i) - mf) - sc * (lanes(grow, i) - mg)) * self.weight(row, i);
-                ee = e.mul_add(e, ee);
-                let (tx, ty) = (lanes(gx, i) * e, lanes(gy, i) * e);
-                acc[0] += tx;
-                acc[1] = tx.mul_add(dx, acc[1]);
-                acc[2] += ty;
-                acc[3] = ty.mul_add(dx, acc[3]);
+                let w = self.weight(row, i);
+                let (ft, gt) = (lanes(f, i) - sf, (lanes(grow, i) - sg) * w);
+                ag += gt;
+                agg = gt.mul_add(gt, agg);
+                afg = ft.mul_add(gt, afg);
+                let (a, b) = (lanes(gx, i) * w, lanes(gy, i) * w);
+                for (acc, v) in [(&mut rf, ft), (&mut rg, gt)] {
+                    let (tx, ty) = (a * v, b * v);
+                    acc[0] += tx;
+                    acc[1] = tx.mul_add(dx, acc[1]);
+                    acc[2] += ty;
+                    acc[3] = ty.mul_add(dx, acc[3]);
+                }
                 dx += f32x4::splat(4.0);
             }
-            let [x0, x1, y0, y1] = acc.map(sum);
-            let dy = dy as f64;
-            b[0] += x0;
-            b[1] += x1;
-            b[2] += x0 * dy;
-            b[3] += y0;
-            b[4] += y1;
-            b[5] += y0 * dy;
-            sse += sum(ee);
+            sum_g += sum(ag);
+            sum_gg += sum(agg);
+            sum_fg += sum(afg);
+            add_row(&mut sdf, rf, dy as f64);
+            add_row(&mut sdg, rg, dy as f64);
         }
-        (Vec6::from(b), sse)
+        let n = self.pixels;
+        let (mf, mg) = (self.mean_shifted, sum_g / n);
+        let ng = (sum_gg - n * mg * mg).sqrt();
+        if !(ng > 0.0) {
+            return None;
+        }
+        let scale = self.norm_f / ng;
+        // sum sd (f - mf) - s sum sd (g - mg): the zero-mean sums from the shifted ones.
+        let b = Vec6::from_fn(|k, _| {
+            (sdf[k] - mf * self.sd_sum[k]) - scale * (sdg[k] - mg * self.sd_sum[k])
+        });
+        // |f - s g|^2 = 2 |f|^2 - 2 s sum (f - mf)(g - mg), and sum (f - mf) = 0.
+        let fg = sum_fg - mf * sum_g;
+        let sse = 2.0 * (self.norm_f * self.norm_f - scale * fg);
+        Some((b, sse.max(0.0)))
     }
 }
 
@@ -413,11 +457,7 @@ pub(super) fn icgn(
     let mut last = None;
     for _ in 0..prm.max_iterations {
         sample(r, right, &w, 1, &mut g)?;
-        let (mean_g, ng) = r.moments(&g, 1);
-        if ng <= 0.0 {
-            return None;
-        }
-        let (b, sse) = r.descent(&g, mean_g, r.norm_f / ng);
+        let (b, sse) = r.descent(&g)?;
         let dp = -(r.hessian_inv * b);
         let dw = warp(&dp).try_inverse()?;
         w *= dw;
@@ -494,18 +534,27 @@ mod tests {
 
     #[test]
     fn row_sums_equal_the_per_pixel_sums_at_the_border_and_inside() {
-        let img = random_image(90, 70);
-        let sp = Spline::new(&img);
-        let tex = Texture::new(&img, &sp);
-        // Corner subsets touching the image edge, an interior one, sides 5 to 31 (lane tails
-        // of 1, 3 and 0 past the last full four).
-        for &(x0, y0, half) in &[
-            (2usize, 2usize, 2usize),
-            (87, 67, 2),
-            (15, 15, 15),
-            (45, 35, 13),
-            (40, 30, 4),
-        ] {
+        // Full-range texture, and a bright 12-bit bed with a few grey levels of texture,
+        // where sums of raw grey levels in f32 would cancel to nothing.
+        let full = random_image(90, 70);
+        let mut bright = full.clone();
+        for v in bright.data.iter_mut() {
+            *v = 4000.0 + *v / 25.0;
+        }
+        for (img, x0, y0, half) in [&full, &bright].into_iter().flat_map(|img| {
+            // Corner subsets touching the image edge, an interior one, sides 5 to 31 (lane
+            // tails of 1, 3 and 0 past the last full four).
+            [
+                (2usize, 2usize, 2usize),
+                (87, 67, 2),
+                (15, 15, 15),
+                (45, 35, 13),
+                (40, 30, 4),
+            ]
+            .map(|(x, y, h)| (img, x, y, h))
+        }) {
+            let sp = Spline::new(img);
+            let tex = Texture::new(img, &sp);
             let r = Reference::new(&tex, x0, y0, half, 0.0, None).expect("textured");
             let (sd, f) = direct(&tex, x0, y0, half);
             let mut hess = Mat6::zeros();
@@ -530,18 +579,21 @@ mod tests {
             );
 
             // The descent sum and residual for a "right subset" g that is f scaled and
-            // offset plus a ramp, so the residual is far from zero.
+            // offset plus a ramp and a ripple, so the residual is far from zero (ZNCC about
+            // 0.997, as a good real match).
             let side = 2 * half + 1;
             let g: Vec<f32> = f
                 .iter()
                 .enumerate()
-                .map(|(k, v)| (1.3 * v + 40.0 + 0.5 * (k % side) as f64) as f32)
+                .map(|(k, v)| {
+                    (1.3 * v + 40.0 + 0.5 * (k % side) as f64 + 8.0 * (k as f64).sin()) as f32
+                })
                 .collect();
             let (mean_g, ng) = r.moments(&g, 1);
             let gz: Vec<f64> = g.iter().map(|&v| v as f64 - mean_g).collect();
             let want_ng = gz.iter().map(|v| v * v).sum::<f64>().sqrt();
             assert!((ng - want_ng).abs() < 1e-5 * want_ng, "{ng} vs {want_ng}");
-            let scale = r.norm_f / ng;
+            let scale = norm_f / want_ng;
             let mut b = [0f64; 6];
             let (mut num, mut sse) = (0.0, 0.0);
             for ((s, fv), gv) in sd.iter().zip(&f).zip(&gz) {
@@ -552,7 +604,7 @@ mod tests {
                 num += fv * gv;
                 sse += e * e;
             }
-            let (got, got_sse) = r.descent(&g, mean_g, scale);
+            let (got, got_sse) = r.descent(&g).expect("textured");
             let bnorm = b.iter().map(|v| v * v).sum::<f64>().sqrt();
             for k in 0..6 {
                 assert!(
