@@ -321,7 +321,8 @@ impl<'t> Reference<'t> {
         let n = self.pixels;
         let (mf, mg) = (self.mean_shifted, sum_g / n);
         let ng = (sum_gg - n * mg * mg).sqrt();
-        if !(ng > 0.0) {
+        // Also catches NaN.
+        if ng.is_nan() || ng <= 0.0 {
             return None;
         }
         let scale = self.norm_f / ng;
