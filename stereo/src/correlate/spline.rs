@@ -193,10 +193,28 @@ impl Spline {
 
     /// Values at `out.len()` points from (x, y) in steps of (sx, sy), every one of them
     /// inside by [`Spline::block_inside`]. Four samples at a time, one per f32 lane: the
-    /// weights are four polynomial evaluations for all of them, and the 4 x 4 coefficient
-    /// blocks are transposed into lanes row by row. Positions step in 32.32 fixed point, so
-    /// the k-th sample is where `x + k sx` is to 1e-7 px with no rounding drift.
+    /// weights are four polynomial evaluations for all of them. Where the four fall in
+    /// consecutive cells of one row of cells (a subset row under a near-identity warp:
+    /// almost always), column `i` of their blocks' row `j` is one contiguous load; else the
+    /// blocks are gathered and transposed into lanes row by row. Both sum in the same order,
+    /// so they give the same bits. Positions step in 32.32 fixed point, so the k-th sample
+    /// is where `x + k sx` is to 1e-7 px with no rounding drift.
     pub(super) fn line_inside(&self, x: f64, y: f64, sx: f64, sy: f64, out: &mut [f32]) {
+        self.line_inside_with(x, y, sx, sy, out, true);
+    }
+
+    /// [`Spline::line_inside`], with the contiguous loads or (`contiguous` false) always
+    /// the gather, so tests can hold one against the other.
+    #[inline(always)]
+    fn line_inside_with(
+        &self,
+        x: f64,
+        y: f64,
+        sx: f64,
+        sy: f64,
+        out: &mut [f32],
+        contiguous: bool,
+    ) {
         const ONE: f64 = (1u64 << 32) as f64;
         const FRACTION: f32 = 1.0 / (1u32 << 24) as f32;
         let Some(last) = out.len().checked_sub(1) else {
@@ -205,46 +223,90 @@ impl Spline {
         let w = self.width;
         let fixed = |v: f64| (v * ONE).round() as i64;
         let (x, y, sx, sy) = (fixed(x), fixed(y), fixed(sx), fixed(sy));
+        // Cells advance by exactly one per sample across x and stay in one row when the
+        // first and fourth sample of a chunk say so, provided a step moves at most one cell
+        // (x: steps of 0 or 1 cells, or 1 or 2, never both; y: all of one sign).
+        let contiguous = contiguous && sx > 0 && sx < 2 << 32 && sy.abs() < 1 << 32;
+        let int = |p: i64| (p as u64 >> 32) as usize;
+        // The fraction's top 24 bits (exact in an f32) from the position's low 32 bits,
+        // which step by wrapping u32 adds: all four lanes at once.
+        let lanes_of =
+            |p: i64, s: i64| i32x4::new([0i64, 1, 2, 3].map(|k| (p + k * s) as u32 as i32));
+        let frac = |v: i32x4| {
+            let top: i32x4 = (v >> 8) & i32x4::splat(0x00ff_ffff);
+            top.round_float() * f32x4::splat(FRACTION)
+        };
         let (mut px0, mut py0) = (x, y);
+        let (mut fxv, mut fyv) = (lanes_of(x, sx), lanes_of(y, sy));
         let (sx4, sy4) = (4 * sx, 4 * sy);
+        let (fsx4, fsy4) = (
+            i32x4::splat(sx4 as u32 as i32),
+            i32x4::splat(sy4 as u32 as i32),
+        );
         for (c, chunk) in out.chunks_mut(4).enumerate() {
-            let mut base = [0usize; 4];
-            let (mut tx, mut ty) = ([0i32; 4], [0i32; 4]);
             let full = 4 * c + 3 <= last;
-            for (lane, ((b, fx), fy)) in base.iter_mut().zip(&mut tx).zip(&mut ty).enumerate() {
+            let (wx, wy) = if full {
+                (cubic_weights(frac(fxv)), cubic_weights(frac(fyv)))
+            } else {
                 // Lanes past the end repeat the last sample, which is inside.
-                let (px, py) = if full {
-                    let k = lane as i64;
-                    ((px0 + k * sx) as u64, (py0 + k * sy) as u64)
-                } else {
-                    let k = (4 * c + lane).min(last) as i64;
-                    ((x + k * sx) as u64, (y + k * sy) as u64)
+                let at = |p: i64, s: i64| {
+                    [0, 1, 2, 3].map(|l| (p + (4 * c + l).min(last) as i64 * s) as u32 as i32)
                 };
-                *b = ((py >> 32) as usize - 1) * w + (px >> 32) as usize - 1;
-                // The top 24 bits of the fraction: exact in an f32.
-                (*fx, *fy) = ((px as u32 >> 8) as i32, (py as u32 >> 8) as i32);
+                (
+                    cubic_weights(frac(i32x4::new(at(x, sx)))),
+                    cubic_weights(frac(i32x4::new(at(y, sy)))),
+                )
+            };
+            let in_a_row = contiguous
+                && full
+                && int(px0 + 3 * sx) == int(px0) + 3
+                && int(py0 + 3 * sy) == int(py0);
+            let mut acc = f32x4::ZERO;
+            if in_a_row {
+                let corner = (int(py0) - 1) * w + int(px0) - 1;
+                for (j, wyj) in wy.iter().enumerate() {
+                    let at = corner + j * w;
+                    let mut v = wx[0] * load4(&self.c, at);
+                    for (i, wxi) in wx.iter().enumerate().skip(1) {
+                        v = wxi.mul_add(load4(&self.c, at + i), v);
+                    }
+                    acc = wyj.mul_add(v, acc);
+                }
+            } else {
+                let mut base = [0usize; 4];
+                for (l, b) in base.iter_mut().enumerate() {
+                    let k = if full {
+                        l
+                    } else {
+                        (4 * c + l).min(last) - 4 * c
+                    } as i64;
+                    *b = (int(py0 + k * sy) - 1) * w + int(px0 + k * sx) - 1;
+                }
+                for (j, wyj) in wy.iter().enumerate() {
+                    let off = j * w;
+                    // Column i of the four blocks' row j, one sample per lane (explicit
+                    // loads: an array `map` here is not inlined).
+                    let cols = f32x4::transpose([
+                        load4(&self.c, base[0] + off),
+                        load4(&self.c, base[1] + off),
+                        load4(&self.c, base[2] + off),
+                        load4(&self.c, base[3] + off),
+                    ]);
+                    let mut v = wx[0] * cols[0];
+                    for i in 1..4 {
+                        v = wx[i].mul_add(cols[i], v);
+                    }
+                    acc = wyj.mul_add(v, acc);
+                }
             }
             (px0, py0) = (px0 + sx4, py0 + sy4);
-            let wx = cubic_weights(i32x4::new(tx).round_float() * f32x4::splat(FRACTION));
-            let wy = cubic_weights(i32x4::new(ty).round_float() * f32x4::splat(FRACTION));
-            let mut acc = f32x4::ZERO;
-            for (j, wyj) in wy.iter().enumerate() {
-                let off = j * w;
-                // Column i of the four blocks' row j, one sample per lane.
-                let cols = f32x4::transpose([
-                    load4(&self.c, base[0] + off),
-                    load4(&self.c, base[1] + off),
-                    load4(&self.c, base[2] + off),
-                    load4(&self.c, base[3] + off),
-                ]);
-                let mut v = wx[0] * cols[0];
-                for i in 1..4 {
-                    v = wx[i].mul_add(cols[i], v);
+            (fxv, fyv) = (fxv + fsx4, fyv + fsy4);
+            if full {
+                chunk.copy_from_slice(&acc.to_array());
+            } else {
+                for (o, v) in chunk.iter_mut().zip(acc.to_array()) {
+                    *o = v;
                 }
-                acc = wyj.mul_add(v, acc);
-            }
-            for (o, v) in chunk.iter_mut().zip(acc.to_array()) {
-                *o = v;
             }
         }
     }
@@ -361,6 +423,26 @@ mod tests {
                     "({px}, {py}): {v} vs {want}"
                 );
             }
+        }
+        // The contiguous loads give the gather's bits, on lines that stay in one row of
+        // cells, that cross rows (sy), that skip or repeat a cell (sx off 1), and at
+        // positions just below and above a cell edge.
+        for &(x, y, sx, sy, n) in &[
+            (1.0, 1.0, 1.0, 0.0, 30),
+            (2.3, 4.7, 1.0, 0.0, 29),
+            (2.3, 4.7, 0.93, 0.041, 25),
+            (5.5, 26.9, 1.07, -0.013, 30),
+            (3.0 - 1e-9, 10.999_999, 1.0, 1e-7, 33),
+            (7.9, 3.5, 1.25, 0.5, 20),
+        ] {
+            let (mut fast, mut gather) = (vec![0f32; n], vec![0f32; n]);
+            sp.line_inside_with(x, y, sx, sy, &mut fast, true);
+            sp.line_inside_with(x, y, sx, sy, &mut gather, false);
+            assert_eq!(
+                fast.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                gather.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                "({x}, {y}) step ({sx}, {sy})"
+            );
         }
         // One pixel short of the border on each side is outside the fast path.
         assert!(!sp.block_inside(0.99, 5.0, 10.0, 5.0));

@@ -321,7 +321,6 @@ impl<'t> Reference<'t> {
         let n = self.pixels;
         let (mf, mg) = (self.mean_shifted, sum_g / n);
         let ng = (sum_gg - n * mg * mg).sqrt();
-        // Also catches NaN.
         if ng.is_nan() || ng <= 0.0 {
             return None;
         }
