@@ -38,6 +38,10 @@ pub struct BenchArgs {
     /// Image size for --correlate
     #[arg(long, default_value = "1400x1000", value_parser = crate::render_cmd::parse_size, requires = "correlate")]
     size: [u32; 2],
+    /// With --correlate: also each subset with its propagation waves on the GPU
+    /// (`correlate --backend gpu`), interleaved with the CPU runs
+    #[arg(long, requires = "correlate")]
+    gpu: bool,
     /// Instead: fixed against feature-informed subsets on appendix C's comb (a rendered
     /// 1400 x 1000 pair against its truth: Z error near part edges, track depths, failures
     /// on metal)
@@ -109,7 +113,11 @@ pub fn run_bench(a: &BenchArgs) -> CmdResult {
                 "--size must be at least 200x200 for --correlate, got {w}x{h}"
             )));
         }
-        let table = stereoct_stereo::bench::correlate_table([w, h], a.runs as usize)?;
+        let gpu = a.gpu.then_some(
+            &stereoct_engine::correlate_gpu::GpuWaves
+                as &dyn stereoct_stereo::correlate::WaveSolverFactory,
+        );
+        let table = stereoct_stereo::bench::correlate_table([w, h], a.runs as usize, gpu)?;
         println!("{table}");
         return Ok(());
     }

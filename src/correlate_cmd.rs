@@ -6,9 +6,12 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
+use stereoct_engine::correlate_gpu::GpuWaves;
 use stereoct_stereo::StereoError;
 use stereoct_stereo::calib_file::read_calibration;
-use stereoct_stereo::correlate::{CorrelateParams, Informed, correlate_regions, write_vic3d_csv};
+use stereoct_stereo::correlate::{
+    CorrelateParams, Informed, WaveSolverFactory, correlate_with, write_vic3d_csv,
+};
 use stereoct_stereo::image::GrayImage;
 
 use crate::{CmdResult, Failure};
@@ -61,9 +64,20 @@ pub struct CorrelateArgs {
     /// from where they started (doubles the work)
     #[arg(long, value_name = "PX")]
     lr_check: Option<f64>,
+    /// Where the propagation waves are matched: `cpu` (the reference) or `gpu` (wgpu, one
+    /// workgroup a point; the seeds stay on the CPU; fixed subsets only)
+    #[arg(long, value_enum, default_value_t = CorrelateBackend::Cpu)]
+    backend: CorrelateBackend,
     /// Print the summary as JSON
     #[arg(long)]
     json: bool,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CorrelateBackend {
+    Cpu,
+    Gpu,
 }
 
 fn parse_roi(s: &str) -> Result<[usize; 4], String> {
@@ -96,6 +110,7 @@ struct Summary {
     /// Matched points whose subset was clipped to its region.
     clipped: usize,
     step_px: usize,
+    backend: CorrelateBackend,
     seconds: f64,
 }
 
@@ -137,7 +152,17 @@ pub fn run_correlate(a: &CorrelateArgs) -> CmdResult {
         .map(GrayImage::read_any)
         .transpose()
         .map_err(usage)?;
-    let c = match correlate_regions(&pair, &left, &right, &prm, mask.as_ref(), regions.as_ref()) {
+    let solver =
+        (a.backend == CorrelateBackend::Gpu).then_some(&GpuWaves as &dyn WaveSolverFactory);
+    let c = match correlate_with(
+        &pair,
+        &left,
+        &right,
+        &prm,
+        mask.as_ref(),
+        regions.as_ref(),
+        solver,
+    ) {
         Ok(c) => c,
         Err(e) if e.is_usage() => return Err(Failure::Usage(e.to_string())),
         Err(e) => {
@@ -196,6 +221,7 @@ pub fn run_correlate(a: &CorrelateArgs) -> CmdResult {
         subset_px_used: c.subset_px,
         clipped: c.clipped,
         step_px: prm.step_px,
+        backend: a.backend,
         seconds: start.elapsed().as_secs_f64(),
     };
     if a.json {

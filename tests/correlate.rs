@@ -345,3 +345,68 @@ fn informed_subsets_on_the_command_line_and_their_bad_input() {
     );
     assert!(!d.join("i.csv").exists());
 }
+
+#[test]
+#[ignore = "needs a GPU adapter: STEREOCT_REQUIRE_GPU=1 bash tests/run.sh runs it"]
+fn gpu_backend_writes_the_cpu_points_and_refuses_informed_subsets() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    scene(d);
+    let (cal, l, r) = (p(d, "cal.toml"), p(d, "L.tif"), p(d, "R.tif"));
+    let mut rows = Vec::new();
+    for backend in ["cpu", "gpu"] {
+        let o = p(d, &format!("{backend}.csv"));
+        let a = [
+            "correlate",
+            "--calibration",
+            &cal,
+            "--left",
+            &l,
+            "--right",
+            &r,
+            "--out",
+            &o,
+            "--backend",
+            backend,
+            "--json",
+        ];
+        let (code, out, err) = run(&a);
+        assert_eq!(code, 0, "{backend}: {err}");
+        let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+        assert_eq!(v["backend"], backend, "{out}");
+        let opts = ReadOptions {
+            keep_mm: None,
+            need_pixels: true,
+        };
+        rows.push(read_csv(&d.join(format!("{backend}.csv")), &opts, &Limits::default()).unwrap());
+    }
+    let (c, g) = (&rows[0], &rows[1]);
+    assert!(c.z.len() > 400, "{} matched", c.z.len());
+    assert_eq!(c.z.len(), g.z.len());
+    let worst =
+        c.z.iter()
+            .zip(&g.z)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+    // 1e-3 px of disparity is about 0.1 um of Z here.
+    assert!(worst < 1e-3, "worst |Z cpu - Z gpu| {worst} mm");
+    let o = p(d, "informed.csv");
+    let a = [
+        "correlate",
+        "--calibration",
+        &cal,
+        "--left",
+        &l,
+        "--right",
+        &r,
+        "--out",
+        &o,
+        "--backend",
+        "gpu",
+        "--informed",
+    ];
+    let (code, _, err) = run(&a);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("CPU only"), "{err}");
+    assert!(!d.join("informed.csv").exists());
+}

@@ -11,6 +11,7 @@
 //! dependency (wgpu) lives here and nowhere else; analysis, figures and exports do not use it.
 
 pub mod analysis;
+pub mod correlate_gpu;
 pub mod export;
 pub mod figures;
 pub mod render;

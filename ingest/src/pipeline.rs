@@ -150,7 +150,7 @@ fn stereo_err(e: StereoError, left: &Path, right: &Path) -> IngestError {
         StereoError::Calibration { path, msg }
         | StereoError::Image { path, msg }
         | StereoError::Target { path, msg } => IngestError::format(path, msg),
-        StereoError::Input(msg) | StereoError::Usage(msg) => {
+        StereoError::Input(msg) | StereoError::Usage(msg) | StereoError::Solver(msg) => {
             IngestError::format(left, format!("{msg} (with {})", right.display()))
         }
     }

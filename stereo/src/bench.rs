@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use crate::Result;
 use crate::camera::{Distortion, StereoPair};
-use crate::correlate::{CorrelateParams, correlate};
+use crate::correlate::{CorrelateParams, WaveSolverFactory, correlate, correlate_with};
 use crate::render::{RenderParams, render_pair};
 
 /// Points of the dissertation's analysis region (4240 x 2824 px, step 5).
@@ -24,25 +24,37 @@ fn dissertation_pair([w, h]: [usize; 2]) -> StereoPair {
     )
 }
 
-/// The timing table, as Markdown, for a `size` px pair and `runs` runs per case.
-pub fn correlate_table(size: [usize; 2], runs: usize) -> Result<String> {
+/// The timing table, as Markdown, for a `size` px pair and `runs` runs per case; with
+/// `gpu`, each subset also with its propagation waves on that solver, interleaved.
+pub fn correlate_table(
+    size: [usize; 2],
+    runs: usize,
+    gpu: Option<&dyn WaveSolverFactory>,
+) -> Result<String> {
     let [w, h] = size;
     let pair = dissertation_pair(size);
     // A gentle slope with a bump: disparities vary, as over a real bed.
     let surface = |x: f64, y: f64| 0.01 * x + 0.05 * (-(x * x + y * y) / 50.0).exp();
     let [l, r] = render_pair(&pair, [w, h], &surface, &RenderParams::speckle(1, 0.053))?;
-    let subsets = [55usize, 29];
-    let mut secs = vec![Vec::new(); subsets.len()];
-    let mut points = vec![0usize; subsets.len()];
+    let backends: Vec<(&str, Option<&dyn WaveSolverFactory>)> = match gpu {
+        Some(g) => vec![("CPU", None), ("GPU", Some(g))],
+        None => vec![("CPU", None)],
+    };
+    let cases: Vec<(usize, &str, Option<&dyn WaveSolverFactory>)> = [55usize, 29]
+        .into_iter()
+        .flat_map(|s| backends.iter().map(move |&(name, b)| (s, name, b)))
+        .collect();
+    let mut secs = vec![Vec::new(); cases.len()];
+    let mut points = vec![0usize; cases.len()];
     for _ in 0..runs.max(1) {
-        for (i, &s) in subsets.iter().enumerate() {
+        for (i, &(s, _, solver)) in cases.iter().enumerate() {
             let prm = CorrelateParams {
                 subset_px: s,
                 step_px: 5,
                 ..CorrelateParams::default()
             };
             let t = Instant::now();
-            let c = correlate(&pair, &l, &r, &prm)?;
+            let c = correlate_with(&pair, &l, &r, &prm, None, None, solver)?;
             secs[i].push(t.elapsed().as_secs_f64());
             points[i] = c.matched;
         }
@@ -53,16 +65,16 @@ pub fn correlate_table(size: [usize; 2], runs: usize) -> Result<String> {
         rayon::current_num_threads()
     );
     out.push_str(
-        "| subset | points | points/s | s per pair min / median / max | s per 142,000 points |\n",
+        "| subset | waves on | points | points/s | s per pair min / median / max | s per 142,000 points |\n",
     );
-    out.push_str("| --- | --- | --- | --- | --- |\n");
-    for (i, s) in subsets.iter().enumerate() {
+    out.push_str("| --- | --- | --- | --- | --- | --- |\n");
+    for (i, &(s, name, _)) in cases.iter().enumerate() {
         let v = &mut secs[i];
         v.sort_by(f64::total_cmp);
         let med = v[v.len() / 2];
         let rate = points[i] as f64 / med;
         out.push_str(&format!(
-            "| {s} px | {} | {rate:.0} | {:.2} / {med:.2} / {:.2} | {:.1} |\n",
+            "| {s} px | {name} | {} | {rate:.0} | {:.2} / {med:.2} / {:.2} | {:.1} |\n",
             points[i],
             v[0],
             v[v.len() - 1],

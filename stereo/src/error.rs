@@ -23,6 +23,9 @@ pub enum StereoError {
     /// Inputs that do not fit together (image sizes, a region outside the image).
     #[error("{0}")]
     Input(String),
+    /// The accelerator solving the propagation waves failed (no adapter, a device error).
+    #[error("{0}")]
+    Solver(String),
     /// Options that make no sense whatever the files hold.
     #[error("{0}")]
     Usage(String),

@@ -8,8 +8,9 @@
 //! ([`target_set`]), feature detection ([`detect`]), Zhang's initialisation and the bundle
 //! adjustment ([`calibrate`], on the small solver in [`lm`]).
 //!
-//! Dependency rule: this crate depends on neither the GPU nor the store; `ingest` and the
-//! binary use it, never the other way round.
+//! Dependency rule: this crate depends on neither the GPU nor the store; `ingest`, the
+//! engine (its GPU [`correlate::WaveSolver`]) and the binary use it, never the other way
+//! round.
 
 pub mod bench;
 pub mod calib_file;

@@ -19,7 +19,7 @@ fn bench_correlate() {
         .unwrap_or(3);
     println!(
         "{}",
-        correlate_table([size[0], size[1]], runs).expect("correlates")
+        correlate_table([size[0], size[1]], runs, None).expect("correlates")
     );
 }
 

@@ -114,7 +114,7 @@ pub struct GpuContext {
     deal_rows: bool,
 }
 
-fn storage_entry(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
+pub(crate) fn storage_entry(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
     wgpu::BindGroupLayoutEntry {
         binding,
         visibility: wgpu::ShaderStages::COMPUTE,
@@ -156,76 +156,84 @@ pub fn row_stride(rows: u32, deal: bool) -> u32 {
         .unwrap_or(1)
 }
 
+/// Opens a device with compute shaders and `storage_buffers` storage buffers a stage, and
+/// the adapter's largest buffers: a hardware Vulkan adapter first, or a software one with
+/// `STEREOCT_ADAPTER=cpu` (lavapipe/llvmpipe). Shared by the raymarcher and the correlation.
+pub fn open_device(
+    storage_buffers: u32,
+) -> Result<(wgpu::Device, wgpu::Queue, wgpu::AdapterInfo, wgpu::Limits), GpuError> {
+    // Vulkan first (lavapipe in CI); GL only when there is no Vulkan adapter, since
+    // probing it is noisy on headless machines. WGPU_BACKEND overrides both.
+    let make = |backends: wgpu::Backends| {
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
+        desc.backends = backends;
+        wgpu::Instance::new(desc.with_env())
+    };
+    let mut adapters =
+        pollster::block_on(make(wgpu::Backends::VULKAN).enumerate_adapters(wgpu::Backends::all()));
+    if adapters.is_empty() {
+        adapters = pollster::block_on(
+            make(wgpu::Backends::all()).enumerate_adapters(wgpu::Backends::all()),
+        );
+    }
+    let prefer_cpu = std::env::var("STEREOCT_ADAPTER").is_ok_and(|v| v.eq_ignore_ascii_case("cpu"));
+    let pick = |want: &dyn Fn(&wgpu::AdapterInfo) -> bool| {
+        adapters.iter().find(|a| {
+            want(&a.get_info())
+                && a.get_downlevel_capabilities()
+                    .flags
+                    .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
+                && a.limits().max_storage_buffers_per_shader_stage >= storage_buffers
+        })
+    };
+    let is_cpu = |i: &wgpu::AdapterInfo| i.device_type == wgpu::DeviceType::Cpu;
+    let adapter = if prefer_cpu {
+        pick(&|i| is_cpu(i) && i.backend == wgpu::Backend::Vulkan).or_else(|| pick(&is_cpu))
+    } else {
+        None
+    }
+    .or_else(|| pick(&|i| !is_cpu(i) && i.backend == wgpu::Backend::Vulkan))
+    .or_else(|| pick(&|i| i.backend == wgpu::Backend::Vulkan))
+    .or_else(|| pick(&|_| true))
+    .ok_or_else(|| {
+        let seen: Vec<String> = adapters
+            .iter()
+            .map(|a| format!("{} ({})", a.get_info().name, a.get_info().backend))
+            .collect();
+        GpuError::NoAdapter(if seen.is_empty() {
+            "none found (install a Vulkan driver, e.g. Debian's mesa-vulkan-drivers)".into()
+        } else {
+            format!(
+                "none with compute shaders and {storage_buffers} storage buffers a stage \
+                 among {}",
+                seen.join(", ")
+            )
+        })
+    })?;
+    let info = adapter.get_info();
+    let limits = adapter.limits();
+    let required_limits = wgpu::Limits {
+        max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
+        max_buffer_size: limits.max_buffer_size,
+        max_storage_buffers_per_shader_stage: storage_buffers,
+        ..wgpu::Limits::downlevel_defaults()
+    };
+    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+        label: Some("stereoct"),
+        required_features: wgpu::Features::empty(),
+        required_limits,
+        experimental_features: wgpu::ExperimentalFeatures::disabled(),
+        memory_hints: wgpu::MemoryHints::Performance,
+        trace: wgpu::Trace::Off,
+    }))
+    .map_err(|e| GpuError::Device(e.to_string()))?;
+    Ok((device, queue, info, limits))
+}
+
 impl GpuContext {
     /// Opens an adapter: `STEREOCT_ADAPTER=cpu` prefers a software one (lavapipe/llvmpipe).
     pub fn new() -> Result<GpuContext, GpuError> {
-        // Vulkan first (lavapipe in CI); GL only when there is no Vulkan adapter, since
-        // probing it is noisy on headless machines. WGPU_BACKEND overrides both.
-        let make = |backends: wgpu::Backends| {
-            let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
-            desc.backends = backends;
-            wgpu::Instance::new(desc.with_env())
-        };
-        let mut adapters = pollster::block_on(
-            make(wgpu::Backends::VULKAN).enumerate_adapters(wgpu::Backends::all()),
-        );
-        if adapters.is_empty() {
-            adapters = pollster::block_on(
-                make(wgpu::Backends::all()).enumerate_adapters(wgpu::Backends::all()),
-            );
-        }
-        let prefer_cpu =
-            std::env::var("STEREOCT_ADAPTER").is_ok_and(|v| v.eq_ignore_ascii_case("cpu"));
-        let pick = |want: &dyn Fn(&wgpu::AdapterInfo) -> bool| {
-            adapters.iter().find(|a| {
-                want(&a.get_info())
-                    && a.get_downlevel_capabilities()
-                        .flags
-                        .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
-                    && a.limits().max_storage_buffers_per_shader_stage >= STORAGE_BUFFERS
-            })
-        };
-        let is_cpu = |i: &wgpu::AdapterInfo| i.device_type == wgpu::DeviceType::Cpu;
-        let adapter = if prefer_cpu {
-            pick(&|i| is_cpu(i) && i.backend == wgpu::Backend::Vulkan).or_else(|| pick(&is_cpu))
-        } else {
-            None
-        }
-        .or_else(|| pick(&|i| !is_cpu(i) && i.backend == wgpu::Backend::Vulkan))
-        .or_else(|| pick(&|i| i.backend == wgpu::Backend::Vulkan))
-        .or_else(|| pick(&|_| true))
-        .ok_or_else(|| {
-            let seen: Vec<String> = adapters
-                .iter()
-                .map(|a| format!("{} ({})", a.get_info().name, a.get_info().backend))
-                .collect();
-            GpuError::NoAdapter(if seen.is_empty() {
-                "none found (install a Vulkan driver, e.g. Debian's mesa-vulkan-drivers)".into()
-            } else {
-                format!(
-                    "none with compute shaders and {STORAGE_BUFFERS} storage buffers a stage \
-                     among {}",
-                    seen.join(", ")
-                )
-            })
-        })?;
-        let info = adapter.get_info();
-        let limits = adapter.limits();
-        let required_limits = wgpu::Limits {
-            max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
-            max_buffer_size: limits.max_buffer_size,
-            max_storage_buffers_per_shader_stage: STORAGE_BUFFERS,
-            ..wgpu::Limits::downlevel_defaults()
-        };
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("stereoct"),
-            required_features: wgpu::Features::empty(),
-            required_limits,
-            experimental_features: wgpu::ExperimentalFeatures::disabled(),
-            memory_hints: wgpu::MemoryHints::Performance,
-            trace: wgpu::Trace::Off,
-        }))
-        .map_err(|e| GpuError::Device(e.to_string()))?;
+        let (device, queue, info, limits) = open_device(STORAGE_BUFFERS)?;
         let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("raymarch.wgsl"),
             source: wgpu::ShaderSource::Wgsl(RAYMARCH_WGSL.into()),
@@ -260,8 +268,8 @@ impl GpuContext {
             layout,
             adapter_name: info.name.clone(),
             backend: info.backend.to_string(),
-            max_buffer: (limits.max_storage_buffer_binding_size as u64).min(limits.max_buffer_size),
-            deal_rows: is_cpu(&info),
+            max_buffer: limits.max_storage_buffer_binding_size.min(limits.max_buffer_size),
+            deal_rows: info.device_type == wgpu::DeviceType::Cpu,
         })
     }
 

@@ -183,6 +183,57 @@ pub struct Correlation {
     pub clipped: usize,
 }
 
+/// One control point of a propagation wave for a [`WaveSolver`]: its left-image pixel
+/// and the shape parameters `(u, ux, uy, v, vx, vy)` IC-GN starts from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SubsetTask {
+    pub x: u32,
+    pub y: u32,
+    pub p0: [f64; 6],
+}
+
+/// A [`WaveSolver`]'s IC-GN result for one task: the shape parameters it converged to,
+/// the ZNCC and the 1-sigma position uncertainty, px.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SubsetMatch {
+    pub p: [f64; 6],
+    pub zncc: f64,
+    pub sigma: f64,
+}
+
+/// What matching fixed square subsets needs, for a [`WaveSolver`] that does it elsewhere
+/// (a GPU): the left image with its spline gradients and the right image's cubic B-spline
+/// coefficients (mirrored at the border), all row-major `width x height`, and the IC-GN
+/// settings. A solver must do what [`correlate`] does on the CPU: the reference subset's
+/// texture test (grey-level standard deviation at least `min_std`), IC-GN with an affine
+/// shape function on the ZNSSD criterion from the task's start, stopping after an update
+/// that moves the subset's corners less than `convergence_px`, and the failures (a sample
+/// outside the right image, a flat subset, no convergence).
+pub struct Prepared<'a> {
+    pub width: usize,
+    pub height: usize,
+    pub left: &'a [f32],
+    pub left_gx: &'a [f32],
+    pub left_gy: &'a [f32],
+    pub right_coefficients: &'a [f32],
+    /// Half the subset side, px.
+    pub half: usize,
+    pub min_std: f64,
+    pub max_iterations: usize,
+    pub convergence_px: f64,
+}
+
+/// Solves the propagation waves of a correlation: one IC-GN match per task, `None` where
+/// it fails. The seeds stay on the CPU, so the result follows the same waves.
+pub trait WaveSolver {
+    fn solve(&mut self, tasks: &[SubsetTask]) -> Result<Vec<Option<SubsetMatch>>>;
+}
+
+/// Opens a [`WaveSolver`] for one pair.
+pub trait WaveSolverFactory {
+    fn open(&self, prepared: &Prepared) -> Result<Box<dyn WaveSolver>>;
+}
+
 /// Everything one pair's matching needs, checked.
 struct Setup<'a> {
     pair: &'a StereoPair,
@@ -292,6 +343,20 @@ pub fn correlate_regions(
     mask: Option<&GrayImage>,
     regions: Option<&GrayImage>,
 ) -> Result<Correlation> {
+    correlate_with(pair, left, right, prm, mask, regions, None)
+}
+
+/// [`correlate_regions`], the propagation waves solved by `solver` when one is given (fixed
+/// subsets only: informed ones have no solver path).
+pub fn correlate_with(
+    pair: &StereoPair,
+    left: &GrayImage,
+    right: &GrayImage,
+    prm: &CorrelateParams,
+    mask: Option<&GrayImage>,
+    regions: Option<&GrayImage>,
+    solver: Option<&dyn WaveSolverFactory>,
+) -> Result<Correlation> {
     let CorrelateParams {
         subset_px,
         step_px,
@@ -305,6 +370,12 @@ pub fn correlate_regions(
         informed,
     } = *prm;
     prm.check()?;
+    if solver.is_some() && informed.is_some() {
+        return Err(StereoError::Usage(
+            "informed subsets are matched on the CPU only; drop the GPU backend or --informed"
+                .into(),
+        ));
+    }
     if (left.width, left.height) != (right.width, right.height) {
         return Err(StereoError::Input(format!(
             "left image is {} x {} px, right image {} x {}",
@@ -424,7 +495,22 @@ pub fn correlate_regions(
         regions,
         noise,
     };
-    Ok(run(&setup))
+    let mut waves = match solver {
+        Some(f) => Some(f.open(&Prepared {
+            width: w,
+            height: h,
+            left: &setup.left.img().data,
+            left_gx: &setup.left.gx,
+            left_gy: &setup.left.gy,
+            right_coefficients: setup.rspline.coefficients(),
+            half,
+            min_std,
+            max_iterations: prm.max_iterations,
+            convergence_px: prm.convergence_px,
+        })?),
+        None => None,
+    };
+    run(&setup, waves.as_deref_mut())
 }
 
 #[derive(Clone, Copy)]
@@ -463,7 +549,7 @@ fn subset_of(s: &Setup, x: usize, y: usize) -> (usize, Option<Vec<f32>>) {
     (shape.half, shape.mask)
 }
 
-fn run(s: &Setup) -> Correlation {
+fn run(s: &Setup, mut waves: Option<&mut (dyn WaveSolver + 'static)>) -> Result<Correlation> {
     let (nx, ny) = (s.xs.len(), s.ys.len());
     let reference = |i: usize| {
         let (x, y) = (s.xs[i % nx], s.ys[i / nx]);
@@ -543,30 +629,39 @@ fn run(s: &Setup) -> Correlation {
                 .collect();
             frontier.sort_unstable();
             frontier.dedup();
-            let results: Vec<(usize, Option<Solved>)> = frontier
-                .par_iter()
-                .map(|&id| {
-                    // Start from the best-correlated solved neighbour, moved to this point.
-                    let best = neighbours(id)
-                        .filter_map(|n| match nodes[n] {
-                            Node::Solved(v) => Some((n, v.p, v.zncc)),
-                            _ => None,
-                        })
-                        .max_by(|a, b| a.2.total_cmp(&b.2).then(b.0.cmp(&a.0)));
-                    let Some((n, p, _)) = best else {
-                        return (id, None);
-                    };
+            // Start from the best-correlated solved neighbour, moved to this point.
+            let start = |id: usize| {
+                let best = neighbours(id)
+                    .filter_map(|n| match nodes[n] {
+                        Node::Solved(v) => Some((n, v.p, v.zncc)),
+                        _ => None,
+                    })
+                    .max_by(|a, b| a.2.total_cmp(&b.2).then(b.0.cmp(&a.0)));
+                best.map(|(n, p, _)| {
                     let dx = s.xs[id % nx] as f64 - s.xs[n % nx] as f64;
                     let dy = s.ys[id / nx] as f64 - s.ys[n / nx] as f64;
                     let mut p0 = p;
                     p0[0] += p[1] * dx + p[2] * dy;
                     p0[3] += p[4] * dx + p[5] * dy;
-                    let sol = reference(id)
-                        .and_then(|r| icgn(&r, &s.rspline, p0, &s.prm))
-                        .filter(|v| v.zncc >= s.prm.min_zncc);
-                    (id, sol)
+                    p0
                 })
-                .collect();
+            };
+            let good = |v: &Solved| v.zncc >= s.prm.min_zncc;
+            let results: Vec<(usize, Option<Solved>)> = match waves.as_deref_mut() {
+                Some(solver) => solve_wave(s, solver, &frontier, &start)?
+                    .into_iter()
+                    .map(|(id, v)| (id, v.filter(good)))
+                    .collect(),
+                None => frontier
+                    .par_iter()
+                    .map(|&id| {
+                        let sol = start(id).and_then(|p0| {
+                            reference(id).and_then(|r| icgn(&r, &s.rspline, p0, &s.prm))
+                        });
+                        (id, sol.filter(good))
+                    })
+                    .collect(),
+            };
             wave.clear();
             for (id, sol) in results {
                 nodes[id] = match sol {
@@ -648,7 +743,7 @@ fn run(s: &Setup) -> Correlation {
         (Some(lo), Some(hi)) => [lo.0, sides[sides.len() / 2].0, hi.0],
         _ => [0; 3],
     };
-    Correlation {
+    Ok(Correlation {
         subset_px,
         clipped: sides.iter().filter(|v| v.1).count(),
         failed: points.len() - matched,
@@ -659,7 +754,52 @@ fn run(s: &Setup) -> Correlation {
         lr_rejected: rejected.iter().filter(|&&r| r).count(),
         seeds: seeds_ok,
         median_sigma_px: sig.get(matched / 2).copied().unwrap_or(f64::NAN),
+    })
+}
+
+/// One propagation wave on a [`WaveSolver`]: the frontier points with a solved neighbour
+/// to start from, as tasks; results as the CPU's.
+fn solve_wave(
+    s: &Setup,
+    solver: &mut dyn WaveSolver,
+    frontier: &[usize],
+    start: &(dyn Fn(usize) -> Option<Vec6> + Sync),
+) -> Result<Vec<(usize, Option<Solved>)>> {
+    let nx = s.xs.len();
+    let starts: Vec<(usize, Option<Vec6>)> = frontier.iter().map(|&id| (id, start(id))).collect();
+    let tasks: Vec<SubsetTask> = starts
+        .iter()
+        .filter_map(|&(id, p0)| {
+            p0.map(|p0| SubsetTask {
+                x: s.xs[id % nx] as u32,
+                y: s.ys[id / nx] as u32,
+                p0: p0.into(),
+            })
+        })
+        .collect();
+    let solved = solver.solve(&tasks)?;
+    if solved.len() != tasks.len() {
+        return Err(StereoError::Input(format!(
+            "the wave solver answered {} of {} tasks",
+            solved.len(),
+            tasks.len()
+        )));
     }
+    let mut answers = solved.into_iter();
+    let half = s.prm.subset_px / 2;
+    Ok(starts
+        .into_iter()
+        .map(|(id, p0)| {
+            let sol = p0.and_then(|_| answers.next().flatten()).map(|m| Solved {
+                p: Vec6::from(m.p),
+                zncc: m.zncc,
+                sigma: m.sigma,
+                half,
+                clipped: false,
+            });
+            (id, sol)
+        })
+        .collect())
 }
 
 /// The shape parameters that a plane through `world` with normal `normal` induces at the

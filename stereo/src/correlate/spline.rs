@@ -129,6 +129,11 @@ impl Spline {
         }
     }
 
+    /// The coefficients, row-major `width x height`.
+    pub fn coefficients(&self) -> &[f32] {
+        &self.c
+    }
+
     #[inline]
     fn coef(&self, x: isize, y: isize) -> f64 {
         // Mirrored at the border, as the prefilter assumes.

@@ -42,6 +42,11 @@ impl<'a> Texture<'a> {
         Texture { img, gx, gy }
     }
 
+    /// The image the gradients are of.
+    pub(super) fn img(&self) -> &'a GrayImage {
+        self.img
+    }
+
     /// Row `dy` of the subset of half side `half` at (x, y): grey levels, x and y gradient.
     #[inline]
     fn row(&self, x: usize, y: usize, half: usize, dy: isize) -> (&[f32], &[f32], &[f32]) {
