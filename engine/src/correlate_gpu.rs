@@ -70,7 +70,9 @@ impl GpuWaveSolver {
     fn new(p: &Prepared) -> Result<GpuWaveSolver, GpuError> {
         let (device, queue, _, limits) = open_device(STORAGE_BUFFERS)?;
         let bytes = (p.width * p.height * 4) as u64;
-        let allowed = limits.max_storage_buffer_binding_size.min(limits.max_buffer_size);
+        let allowed = limits
+            .max_storage_buffer_binding_size
+            .min(limits.max_buffer_size);
         if bytes > allowed {
             return Err(GpuError::TooLarge {
                 needed: bytes,

@@ -268,7 +268,9 @@ impl GpuContext {
             layout,
             adapter_name: info.name.clone(),
             backend: info.backend.to_string(),
-            max_buffer: limits.max_storage_buffer_binding_size.min(limits.max_buffer_size),
+            max_buffer: limits
+                .max_storage_buffer_binding_size
+                .min(limits.max_buffer_size),
             deal_rows: info.device_type == wgpu::DeviceType::Cpu,
         })
     }
