@@ -410,3 +410,41 @@ fn gpu_backend_writes_the_cpu_points_and_refuses_informed_subsets() {
     assert!(err.contains("CPU only"), "{err}");
     assert!(!d.join("informed.csv").exists());
 }
+
+/// With no adapter (Vulkan only, and no driver for it), `--backend gpu` is a runtime error
+/// that says so, and writes nothing.
+#[test]
+fn gpu_backend_without_an_adapter_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    scene(d);
+    let (cal, l, r, o) = (
+        p(d, "cal.toml"),
+        p(d, "L.tif"),
+        p(d, "R.tif"),
+        p(d, "out.csv"),
+    );
+    let out = common::bin()
+        .args([
+            "correlate",
+            "--calibration",
+            &cal,
+            "--left",
+            &l,
+            "--right",
+            &r,
+            "--out",
+            &o,
+            "--backend",
+            "gpu",
+        ])
+        .env("WGPU_BACKEND", "vulkan")
+        .env("VK_ICD_FILENAMES", d.join("no-driver.json"))
+        .env("VK_DRIVER_FILES", d.join("no-driver.json"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("no GPU adapter"), "{err}");
+    assert!(!d.join("out.csv").exists());
+}
