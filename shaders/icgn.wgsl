@@ -94,6 +94,16 @@ fn sample(x: f32, y: f32) -> f32 {
     let ix = i32(fx) - 1;
     let iy = i32(fy) - 1;
     var acc = 0.0;
+    if (ix >= 0 && iy >= 0 && ix + 3 < i32(prm.width) && iy + 3 < i32(prm.height)) {
+        // The block is inside: no mirroring.
+        var at = u32(iy) * prm.width + u32(ix);
+        for (var j = 0; j < 4; j++) {
+            let row = vec4<f32>(coef[at], coef[at + 1u], coef[at + 2u], coef[at + 3u]);
+            acc += wy[j] * dot(wx, row);
+            at += prm.width;
+        }
+        return acc;
+    }
     for (var j = 0; j < 4; j++) {
         let row = vec4<f32>(
             coef_at(ix, iy + j),
@@ -188,13 +198,21 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         let sd = array<f32, 6>(gx, gx * xi, gx * eta, gy, gy * xi, gy * eta);
         s[0] += f;
         s[1] += f * f;
-        for (var a = 0u; a < 6u; a++) {
-            for (var b = a; b < 6u; b++) {
-                s[2u + packed(a, b)] += sd[a] * sd[b];
-            }
-            s[23u + a] += sd[a];
-            s[29u + a] += sd[a] * f;
-        }
+        // Unrolled (constant indices keep the sums in registers): row a of the packed
+        // upper triangle starts at packed(a, a).
+        s[2] += sd[0] * sd[0]; s[3] += sd[0] * sd[1]; s[4] += sd[0] * sd[2];
+        s[5] += sd[0] * sd[3]; s[6] += sd[0] * sd[4]; s[7] += sd[0] * sd[5];
+        s[8] += sd[1] * sd[1]; s[9] += sd[1] * sd[2]; s[10] += sd[1] * sd[3];
+        s[11] += sd[1] * sd[4]; s[12] += sd[1] * sd[5];
+        s[13] += sd[2] * sd[2]; s[14] += sd[2] * sd[3]; s[15] += sd[2] * sd[4];
+        s[16] += sd[2] * sd[5];
+        s[17] += sd[3] * sd[3]; s[18] += sd[3] * sd[4]; s[19] += sd[3] * sd[5];
+        s[20] += sd[4] * sd[4]; s[21] += sd[4] * sd[5];
+        s[22] += sd[5] * sd[5];
+        s[23] += sd[0]; s[24] += sd[1]; s[25] += sd[2];
+        s[26] += sd[3]; s[27] += sd[4]; s[28] += sd[5];
+        s[29] += sd[0] * f; s[30] += sd[1] * f; s[31] += sd[2] * f;
+        s[32] += sd[3] * f; s[33] += sd[4] * f; s[34] += sd[5] * f;
     }
     for (var k = 0u; k < NREF; k++) { red[lid][k] = s[k]; }
     reduce(lid, NREF);
