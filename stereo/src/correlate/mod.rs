@@ -7,7 +7,8 @@
 //! interpolation of the right image from prefiltered coefficients. Initial guesses come from
 //! an epipolar-constrained ZNCC search at a few seed points, then spread to the lattice
 //! neighbours (each point starts from its best-correlated solved neighbour), wave by wave so
-//! the waves run in parallel and the result does not depend on the thread count.
+//! the waves run in parallel and the result does not depend on the thread count. A
+//! [`WaveSolver`] (the engine's GPU one) can match the waves instead of the CPU.
 
 mod informed;
 mod spline;
@@ -779,7 +780,7 @@ fn solve_wave(
         .collect();
     let solved = solver.solve(&tasks)?;
     if solved.len() != tasks.len() {
-        return Err(StereoError::Input(format!(
+        return Err(StereoError::Solver(format!(
             "the wave solver answered {} of {} tasks",
             solved.len(),
             tasks.len()
