@@ -346,31 +346,31 @@ fn informed_subsets_on_the_command_line_and_their_bad_input() {
     assert!(!d.join("i.csv").exists());
 }
 
+/// `correlate` of the scene in `d` into `out`, with `extra` arguments.
+fn correlate_args(d: &Path, out: &str, extra: &[&str]) -> Vec<String> {
+    let mut a: Vec<String> = ["correlate", "--calibration"].map(String::from).to_vec();
+    a.push(p(d, "cal.toml"));
+    for (flag, file) in [("--left", "L.tif"), ("--right", "R.tif"), ("--out", out)] {
+        a.extend([flag.to_string(), p(d, file)]);
+    }
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a
+}
+
 #[test]
 #[ignore = "needs a GPU adapter: STEREOCT_REQUIRE_GPU=1 bash tests/run.sh runs it"]
 fn gpu_backend_writes_the_cpu_points_and_refuses_informed_subsets() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     scene(d);
-    let (cal, l, r) = (p(d, "cal.toml"), p(d, "L.tif"), p(d, "R.tif"));
     let mut rows = Vec::new();
     for backend in ["cpu", "gpu"] {
-        let o = p(d, &format!("{backend}.csv"));
-        let a = [
-            "correlate",
-            "--calibration",
-            &cal,
-            "--left",
-            &l,
-            "--right",
-            &r,
-            "--out",
-            &o,
-            "--backend",
-            backend,
-            "--json",
-        ];
-        let (code, out, err) = run(&a);
+        let a = correlate_args(
+            d,
+            &format!("{backend}.csv"),
+            &["--backend", backend, "--json"],
+        );
+        let (code, out, err) = run(&a.iter().map(String::as_str).collect::<Vec<_>>());
         assert_eq!(code, 0, "{backend}: {err}");
         let v: serde_json::Value = serde_json::from_str(&out).unwrap();
         assert_eq!(v["backend"], backend, "{out}");
@@ -388,24 +388,10 @@ fn gpu_backend_writes_the_cpu_points_and_refuses_informed_subsets() {
             .zip(&g.z)
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f64::max);
-    // 1e-3 px of disparity is about 0.1 um of Z here.
+    // 1 um of Z is about 0.02 px of disparity here; the two paths agree to 1e-5 px.
     assert!(worst < 1e-3, "worst |Z cpu - Z gpu| {worst} mm");
-    let o = p(d, "informed.csv");
-    let a = [
-        "correlate",
-        "--calibration",
-        &cal,
-        "--left",
-        &l,
-        "--right",
-        &r,
-        "--out",
-        &o,
-        "--backend",
-        "gpu",
-        "--informed",
-    ];
-    let (code, _, err) = run(&a);
+    let a = correlate_args(d, "informed.csv", &["--backend", "gpu", "--informed"]);
+    let (code, _, err) = run(&a.iter().map(String::as_str).collect::<Vec<_>>());
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("CPU only"), "{err}");
     assert!(!d.join("informed.csv").exists());
@@ -418,26 +404,8 @@ fn gpu_backend_without_an_adapter_says_so() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     scene(d);
-    let (cal, l, r, o) = (
-        p(d, "cal.toml"),
-        p(d, "L.tif"),
-        p(d, "R.tif"),
-        p(d, "out.csv"),
-    );
     let out = common::bin()
-        .args([
-            "correlate",
-            "--calibration",
-            &cal,
-            "--left",
-            &l,
-            "--right",
-            &r,
-            "--out",
-            &o,
-            "--backend",
-            "gpu",
-        ])
+        .args(correlate_args(d, "out.csv", &["--backend", "gpu"]))
         .env("WGPU_BACKEND", "vulkan")
         .env("VK_ICD_FILENAMES", d.join("no-driver.json"))
         .env("VK_DRIVER_FILES", d.join("no-driver.json"))
