@@ -115,6 +115,23 @@ impl Camera {
         Some(self.pixel_of(self.distortion.apply(xn)))
     }
 
+    /// [`Camera::project`] with its derivative by the world point (2 x 3, px per mm).
+    fn project_with_jacobian(
+        &self,
+        world: &Vector3<f64>,
+    ) -> Option<(Point2<f64>, nalgebra::Matrix2x3<f64>)> {
+        let c = self.to_camera(world);
+        if c.z <= 1e-9 {
+            return None;
+        }
+        let xn = Vector2::new(c.x / c.z, c.y / c.z);
+        let k = &self.intrinsics;
+        let pixel = Matrix2::new(k.fx, k.skew, 0.0, k.fy);
+        let normalise = nalgebra::Matrix2x3::new(1.0, 0.0, -xn.x, 0.0, 1.0, -xn.y) / c.z;
+        let j = pixel * self.distortion.jacobian(xn) * normalise * self.rotation;
+        Some((self.pixel_of(self.distortion.apply(xn)), j))
+    }
+
     /// Ideal normalised coordinates (distortion removed) of a pixel.
     pub fn undistort(&self, pixel: Point2<f64>) -> Vector2<f64> {
         let k = &self.intrinsics;
@@ -130,7 +147,7 @@ impl Camera {
         (self.centre(), d.normalize())
     }
 
-    /// `P = K [R | t]` without distortion, for the linear triangulation.
+    /// `[R | t]`: the projection to normalised coordinates, for the linear triangulation.
     fn projection_matrix(&self) -> Matrix3x4<f64> {
         let mut rt = Matrix3x4::zeros();
         rt.fixed_view_mut::<3, 3>(0, 0).copy_from(&self.rotation);
@@ -244,54 +261,44 @@ impl StereoPair {
     /// reprojection error with distortion. `None` when the rays are (nearly) parallel or
     /// the point lands behind a camera.
     pub fn triangulate(&self, left: Point2<f64>, right: Point2<f64>) -> Option<Triangulated> {
-        let mut a = nalgebra::Matrix4::zeros();
+        // Linear start: each ray's two DLT rows, X solved by least squares on the
+        // undistorted points. Rows scaled to unit norm so neither camera dominates.
+        let mut a = nalgebra::Matrix4x3::zeros();
+        let mut b = Vector4::zeros();
         for (i, (cam, px)) in self.cameras.iter().zip([left, right]).enumerate() {
             let n = cam.undistort(px);
             let p = cam.projection_matrix();
-            let r0 = p.row(2) * n.x - p.row(0);
-            let r1 = p.row(2) * n.y - p.row(1);
-            // Rows scaled to unit norm so neither camera dominates.
-            a.set_row(2 * i, &(r0 / r0.norm().max(1e-300)));
-            a.set_row(2 * i + 1, &(r1 / r1.norm().max(1e-300)));
-        }
-        let svd = a.svd(false, true);
-        let vt = svd.v_t?;
-        let (imin, _) = svd.singular_values.argmin();
-        let h: Vector4<f64> = vt.row(imin).transpose();
-        if h.w.abs() < 1e-12 {
-            return None;
-        }
-        let mut x = Vector3::new(h.x / h.w, h.y / h.w, h.z / h.w);
-        let residuals = |x: &Vector3<f64>| -> Option<Vector4<f64>> {
-            let pl = self.cameras[0].project(x)?;
-            let pr = self.cameras[1].project(x)?;
-            Some(Vector4::new(
-                pl.x - left.x,
-                pl.y - left.y,
-                pr.x - right.x,
-                pr.y - right.y,
-            ))
-        };
-        let mut r = residuals(&x)?;
-        for _ in 0..10 {
-            // Central-difference Jacobian: the step is tiny against any DIC scene (mm).
-            let mut j = nalgebra::Matrix4x3::zeros();
-            let step = 1e-4 * (1.0 + x.norm());
-            for k in 0..3 {
-                let mut xp = x;
-                let mut xm = x;
-                xp[k] += step;
-                xm[k] -= step;
-                let d = (residuals(&xp)? - residuals(&xm)?) / (2.0 * step);
-                j.set_column(k, &d);
+            for (k, row) in [p.row(2) * n.x - p.row(0), p.row(2) * n.y - p.row(1)]
+                .iter()
+                .enumerate()
+            {
+                let row = row / row.norm().max(1e-300);
+                a.set_row(2 * i + k, &row.fixed_columns::<3>(0));
+                b[2 * i + k] = -row[3];
             }
-            let jtj = j.transpose() * j;
-            let delta = jtj.cholesky()?.solve(&(j.transpose() * r));
+        }
+        let mut x = (a.transpose() * a).cholesky()?.solve(&(a.transpose() * b));
+        // Then Gauss-Newton on the reprojection error in pixels, with the exact Jacobian.
+        let residuals = |x: &Vector3<f64>| {
+            let (pl, jl) = self.cameras[0].project_with_jacobian(x)?;
+            let (pr, jr) = self.cameras[1].project_with_jacobian(x)?;
+            let r = Vector4::new(pl.x - left.x, pl.y - left.y, pr.x - right.x, pr.y - right.y);
+            let mut j = nalgebra::Matrix4x3::zeros();
+            j.fixed_rows_mut::<2>(0).copy_from(&jl);
+            j.fixed_rows_mut::<2>(2).copy_from(&jr);
+            Some((r, j))
+        };
+        let (mut r, mut j) = residuals(&x)?;
+        for _ in 0..10 {
+            let delta = (j.transpose() * j).cholesky()?.solve(&(j.transpose() * r));
             x -= delta;
-            r = residuals(&x)?;
+            (r, j) = residuals(&x)?;
             if delta.norm() < 1e-10 * (1.0 + x.norm()) {
                 break;
             }
+        }
+        if !x.iter().all(|v| v.is_finite()) {
+            return None;
         }
         Some(Triangulated {
             world_mm: x,
@@ -443,6 +450,51 @@ mod tests {
         let dz = (t.world_mm - w).norm();
         let expect = 600.0 * 600.0 / (676.0 * 11328.0);
         assert!(dz > 0.5 * expect && dz < 2.0 * expect, "{dz} vs {expect}");
+    }
+
+    /// With noisy pixels the result minimises the reprojection error: no small step in
+    /// any direction lowers it, and the exact Jacobian agrees with central differences.
+    #[test]
+    fn triangulation_is_the_least_reprojection_error_point() {
+        let p = pair();
+        let w = Vector3::new(4.0, -2.0, 0.3);
+        let l = p.cameras[0].project(&w).expect("left") + Vector2::new(0.3, -0.2);
+        let r = p.cameras[1].project(&w).expect("right") + Vector2::new(-0.4, 0.25);
+        let t = p.triangulate(l, r).expect("triangulates");
+        let err = |x: &Vector3<f64>| {
+            let a = p.cameras[0].project(x).expect("left") - l;
+            let b = p.cameras[1].project(x).expect("right") - r;
+            a.norm_squared() + b.norm_squared()
+        };
+        let e0 = err(&t.world_mm);
+        assert!((t.reprojection_px - (e0 / 4.0).sqrt()).abs() < 1e-12);
+        assert!(t.reprojection_px > 0.1, "{}", t.reprojection_px);
+        for k in 0..3 {
+            for h in [1e-4, -1e-4] {
+                let mut x = t.world_mm;
+                x[k] += h;
+                assert!(
+                    err(&x) >= e0 - 1e-12,
+                    "axis {k} step {h}: {} < {e0}",
+                    err(&x)
+                );
+            }
+        }
+        let (_, j) = p.cameras[1].project_with_jacobian(&w).expect("right");
+        for k in 0..3 {
+            let mut xp = w;
+            let mut xm = w;
+            xp[k] += 1e-5;
+            xm[k] -= 1e-5;
+            let d = (p.cameras[1].project(&xp).expect("in")
+                - p.cameras[1].project(&xm).expect("in"))
+                / 2e-5;
+            assert!(
+                (d - j.column(k)).norm() < 1e-4 * d.norm().max(1.0),
+                "{d} vs {}",
+                j.column(k)
+            );
+        }
     }
 
     #[test]
