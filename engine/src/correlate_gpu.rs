@@ -33,7 +33,8 @@ fn to_stereo(e: GpuError) -> StereoError {
     StereoError::Solver(e.to_string())
 }
 
-/// `[width, height, half, max_iterations]`, `[min_std, convergence]` bits, count, groups_x.
+/// The shader's `Params`, field for field: the images' size, the subset, the IC-GN settings,
+/// and the wave's task count and dispatch width.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct Params {
