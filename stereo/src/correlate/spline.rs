@@ -15,8 +15,15 @@ pub struct Spline {
     c: Vec<f32>,
 }
 
-fn prefilter_line(s: &mut [f64]) {
-    let n = s.len();
+/// Lines filtered together: a strip of columns (or a band of rows) in f64 fits in L2.
+const STRIP: usize = 16;
+
+/// The prefilter of `lanes` interleaved lines at once: element `k` of line `i` is
+/// `s[k * lanes + i]`, so each step of the recursion is one multiply-add across all lines
+/// (vectorised, and not waiting on the step before). Each line sees the
+/// same operations in the same order whatever `lanes` is, so the result does not depend on it.
+fn prefilter_lanes(s: &mut [f64], lanes: usize) {
+    let n = s.len() / lanes;
     if n < 2 {
         return;
     }
@@ -26,19 +33,30 @@ fn prefilter_line(s: &mut [f64]) {
     }
     // Initial causal coefficient, truncated where z^k is below 1e-12.
     let horizon = (((1e-12f64).ln() / z.abs().ln()).ceil() as usize).min(n);
+    let (first, rest) = s.split_at_mut(lanes);
     let mut zn = z;
-    let mut sum = s[0];
-    for v in s.iter().take(horizon).skip(1) {
-        sum += zn * v;
+    for k in 1..horizon {
+        let row = &rest[(k - 1) * lanes..k * lanes];
+        for (a, v) in first.iter_mut().zip(row) {
+            *a += zn * v;
+        }
         zn *= z;
     }
-    s[0] = sum;
     for k in 1..n {
-        s[k] += z * s[k - 1];
+        let (prev, cur) = s[(k - 1) * lanes..(k + 1) * lanes].split_at_mut(lanes);
+        for (c, p) in cur.iter_mut().zip(prev.iter()) {
+            *c += z * p;
+        }
     }
-    s[n - 1] = (z / (z * z - 1.0)) * (z * s[n - 2] + s[n - 1]);
+    let (prev, last) = s[(n - 2) * lanes..].split_at_mut(lanes);
+    for (l, p) in last.iter_mut().zip(prev.iter()) {
+        *l = (z / (z * z - 1.0)) * (z * p + *l);
+    }
     for k in (0..n - 1).rev() {
-        s[k] = z * (s[k + 1] - s[k]);
+        let (cur, next) = s[k * lanes..(k + 2) * lanes].split_at_mut(lanes);
+        for (c, nx) in cur.iter_mut().zip(next.iter()) {
+            *c = z * (nx - *c);
+        }
     }
 }
 
@@ -96,30 +114,43 @@ fn dweights(t: f64) -> [f64; 4] {
 impl Spline {
     pub fn new(img: &GrayImage) -> Spline {
         let (w, h) = (img.width, img.height);
-        let mut rows: Vec<f32> = vec![0.0; w * h];
-        rows.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
-            let mut line: Vec<f64> = img.data[y * w..(y + 1) * w]
-                .iter()
-                .map(|&v| v as f64)
-                .collect();
-            prefilter_line(&mut line);
-            for (o, v) in out.iter_mut().zip(line) {
-                *o = v as f32;
-            }
-        });
-        // Columns: filter the transposed image row by row.
-        let mut cols: Vec<f32> = vec![0.0; w * h];
-        cols.par_chunks_mut(h).enumerate().for_each(|(x, out)| {
-            let mut line: Vec<f64> = (0..h).map(|y| rows[y * w + x] as f64).collect();
-            prefilter_line(&mut line);
-            for (o, v) in out.iter_mut().zip(line) {
-                *o = v as f32;
-            }
-        });
-        let mut c = rows;
+        let mut c: Vec<f32> = vec![0.0; w * h];
+        // Rows, a band of STRIP at a time, interleaved so that the recursion steps along
+        // all of them together: one row alone waits on each step's multiply-add.
+        c.par_chunks_mut(w * STRIP)
+            .zip(img.data.par_chunks(w * STRIP))
+            .for_each(|(out, rows)| {
+                let lanes = rows.len() / w;
+                let mut buf = vec![0f64; rows.len()];
+                for (i, row) in rows.chunks_exact(w).enumerate() {
+                    for (x, &v) in row.iter().enumerate() {
+                        buf[x * lanes + i] = v as f64;
+                    }
+                }
+                prefilter_lanes(&mut buf, lanes);
+                for (i, row) in out.chunks_exact_mut(w).enumerate() {
+                    for (x, o) in row.iter_mut().enumerate() {
+                        *o = buf[x * lanes + i] as f32;
+                    }
+                }
+            });
+        // Columns, a strip at a time: reading a column alone would touch a cache line
+        // per pixel, and transposing the image costs two such passes.
+        let strips: Vec<Vec<f32>> = (0..w.div_ceil(STRIP))
+            .into_par_iter()
+            .map(|k| {
+                let (x0, x1) = (k * STRIP, ((k + 1) * STRIP).min(w));
+                let mut buf: Vec<f64> = (0..h)
+                    .flat_map(|y| c[y * w + x0..y * w + x1].iter().map(|&v| v as f64))
+                    .collect();
+                prefilter_lanes(&mut buf, x1 - x0);
+                buf.into_iter().map(|v| v as f32).collect()
+            })
+            .collect();
         c.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
-            for (x, o) in out.iter_mut().enumerate() {
-                *o = cols[x * h + y];
+            for (k, strip) in strips.iter().enumerate() {
+                let sw = strip.len() / h;
+                out[k * STRIP..k * STRIP + sw].copy_from_slice(&strip[y * sw..(y + 1) * sw]);
             }
         });
         Spline {
@@ -354,6 +385,64 @@ impl Spline {
 mod tests {
     use super::*;
     use crate::correlate::tests::test_image;
+
+    /// The 1-D prefilter of one line, written out plainly: the oracle of the strip pass.
+    fn prefilter_one(line: &mut [f64]) {
+        let n = line.len();
+        if n < 2 {
+            return;
+        }
+        let z = 3f64.sqrt() - 2.0;
+        line.iter_mut().for_each(|v| *v *= 6.0);
+        let horizon = (((1e-12f64).ln() / z.abs().ln()).ceil() as usize).min(n);
+        let mut zn = z;
+        let mut sum = line[0];
+        for v in line.iter().take(horizon).skip(1) {
+            sum += zn * v;
+            zn *= z;
+        }
+        line[0] = sum;
+        for k in 1..n {
+            line[k] += z * line[k - 1];
+        }
+        line[n - 1] = (z / (z * z - 1.0)) * (z * line[n - 2] + line[n - 1]);
+        for k in (0..n - 1).rev() {
+            line[k] = z * (line[k + 1] - line[k]);
+        }
+    }
+
+    #[test]
+    fn the_banded_prefilter_gives_each_lines_own_filter_bit_for_bit() {
+        // Widths below, at and across the strip width, a last strip of one column, and
+        // heights of one and two rows (no filter, the shortest filter).
+        for &(w, h) in &[
+            (37usize, 23usize),
+            (16, 30),
+            (17, 5),
+            (5, 2),
+            (9, 1),
+            (1, 12),
+        ] {
+            let img = test_image(w, h);
+            let sp = Spline::new(&img);
+            let mut rows: Vec<f64> = img.data.iter().map(|&v| v as f64).collect();
+            for r in rows.chunks_mut(w) {
+                prefilter_one(r);
+                r.iter_mut().for_each(|v| *v = *v as f32 as f64);
+            }
+            for x in 0..w {
+                let mut col: Vec<f64> = (0..h).map(|y| rows[y * w + x]).collect();
+                prefilter_one(&mut col);
+                for (y, v) in col.iter().enumerate() {
+                    assert_eq!(
+                        sp.coefficients()[y * w + x].to_bits(),
+                        (*v as f32).to_bits(),
+                        "{w} x {h} at ({x}, {y})"
+                    );
+                }
+            }
+        }
+    }
 
     #[test]
     fn the_pixel_stencil_gradient_is_the_spline_gradient_everywhere() {
