@@ -273,7 +273,10 @@ fn sample(r: Ray, t: f32, ijk: vec3<u32>, acc: ptr<function, Acc>) {
     let sigma = sigma_v + sigma_g;
     if (sigma > 0.0) {
         let alpha = 1.0 - exp(-sigma * r.step);
-        let col = (col_v * sigma_v + p.geometry.xyz * sigma_g) / sigma;
+        var col = col_v;
+        if (sigma_g != 0.0) {
+            col = (col_v * sigma_v + p.geometry.xyz * sigma_g) / sigma;
+        }
         (*acc).rgb = (*acc).rgb + (*acc).t * alpha * col;
         (*acc).t = (*acc).t * (1.0 - alpha);
     }

@@ -171,6 +171,17 @@ struct Acc {
     t: f32,
     best: u32,
     found: bool,
+    /// The last sample's extinction and opacity: neighbouring samples mostly read the
+    /// same voxel, and the exp() of the same product is the same opacity (the shader, whose
+    /// lanes would run both sides of the test, recomputes it).
+    last: [f32; 2],
+}
+
+/// `x.ceil()` for |x| < 2^31 (NaN gives 0): without SSE4.1, `ceil` is a libm call.
+#[inline]
+fn ceil(x: f32) -> f32 {
+    let i = x as i32 as f32;
+    if i < x { i + 1.0 } else { i }
 }
 
 /// The voxel a sample at `t` reads (clamped into the volume).
@@ -179,7 +190,7 @@ fn voxel(p: &RayParams, r: &Ray, t: f32) -> [usize; 3] {
     // Truncating a non-negative value is its floor (and NaN maxes to 0): no floorf call,
     // which x86-64 without SSE4.1 makes a libm call per sample.
     std::array::from_fn(|c| {
-        (((r.ov[c] + r.dv[c] * t).max(0.0)) as usize).min(p.dims[c] as usize - 1)
+        (((r.ov[c] + r.dv[c] * t).max(0.0)) as i32).min(p.dims[c] as i32 - 1) as usize
     })
 }
 
@@ -244,9 +255,16 @@ fn sample(
     };
     let sigma = sigma_v + sigma_g;
     if sigma > 0.0 {
-        let alpha = 1.0 - (-sigma * r.step).exp();
+        if sigma != acc.last[0] {
+            acc.last = [sigma, 1.0 - (-sigma * r.step).exp()];
+        }
+        let alpha = acc.last[1];
         for (c, rgb) in acc.rgb.iter_mut().enumerate() {
-            let col = (col_v[c] * sigma_v + p.geometry[c] * sigma_g) / sigma;
+            let col = if sigma_g != 0.0 {
+                (col_v[c] * sigma_v + p.geometry[c] * sigma_g) / sigma
+            } else {
+                col_v[c]
+            };
             *rgb += acc.t * alpha * col;
         }
         acc.t *= 1.0 - alpha;
@@ -278,6 +296,7 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
         t: 1.0,
         best: 0,
         found: false,
+        last: [0.0; 2],
     };
     let stop = p.misc[0];
     let composite = p.image[2] == 0;
@@ -319,7 +338,7 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
                     };
                     t_out = t_out.min((far as f32 - r.ov[c]) * idv[c]);
                 }
-                k = (k + 1.0).max(((t_out - t_enter) / step - jit).ceil());
+                k = (k + 1.0).max(ceil(((t_out - t_enter) / step - jit).min(1e9)));
             }
         }
     } else if p.dims[3] & FLAG_SKIP != 0 {
@@ -407,6 +426,18 @@ pub fn render(scene: &Scene, vol: &Packed) -> Vec<[f32; 3]> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ceil_is_the_library_ceil_where_the_march_uses_it() {
+        for x in [
+            0.0f32, -0.0, 1.0, -1.0, 0.25, -0.25, 2.999_999_8, 3.000_000_2, -7.5, 1e6, 1e9,
+            -1e9, 12_345.5,
+        ] {
+            assert_eq!(ceil(x), x.ceil(), "{x}");
+        }
+        // NaN (a ray that never leaves a clear brick) gives 0, which max() then ignores.
+        assert_eq!(ceil(f32::NAN), 0.0);
+    }
 
     #[test]
     fn jitter_is_deterministic_and_spread() {
