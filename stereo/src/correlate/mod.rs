@@ -523,12 +523,18 @@ enum Node {
     Masked,
 }
 
-/// `want` of `ids`, spread evenly over it.
-fn spread(ids: &[usize], want: usize) -> Vec<usize> {
+/// `want` of `ids` spread evenly over it: in each of `want` equal runs of `ids`, the first
+/// for which `ok` holds (none where no point of the run passes). `ok` is asked only until
+/// it holds, so an expensive test runs on a few points, not on all of them.
+fn spread(ids: &[usize], want: usize, ok: impl Fn(usize) -> bool + Sync) -> Vec<usize> {
     let want = want.min(ids.len());
-    let mut out: Vec<usize> = (0..want).map(|i| ids[i * ids.len() / want]).collect();
-    out.dedup();
-    out
+    (0..want)
+        .into_par_iter()
+        .filter_map(|i| {
+            let run = &ids[i * ids.len() / want..(i + 1) * ids.len() / want];
+            run.iter().copied().find(|&id| ok(id))
+        })
+        .collect()
 }
 
 /// Half the side of the subset at (x, y), and its mask when clipped to its region.
@@ -578,7 +584,7 @@ fn run(s: &Setup, mut waves: Option<&mut (dyn WaveSolver + 'static)>) -> Result<
     seed_ids.retain(|&id| s.selected[id]);
     if seed_ids.is_empty() {
         let open: Vec<usize> = (0..nodes.len()).filter(|&i| s.selected[i]).collect();
-        seed_ids = spread(&open, k * k);
+        seed_ids = spread(&open, k * k, |_| true);
     }
     let neighbours = |id: usize| {
         let (i, j) = (id % nx, id / nx);
@@ -676,13 +682,12 @@ fn run(s: &Setup, mut waves: Option<&mut (dyn WaveSolver + 'static)>) -> Result<
         }
         // Only points with texture can seed; the others stay open for the propagation.
         let open: Vec<usize> = (0..nodes.len())
-            .into_par_iter()
-            .filter(|&i| matches!(nodes[i], Node::Open) && reference(i).is_some())
+            .filter(|&i| matches!(nodes[i], Node::Open))
             .collect();
-        if open.is_empty() {
+        candidates = spread(&open, (k * k).max(9), |i| reference(i).is_some());
+        if candidates.is_empty() {
             break;
         }
-        candidates = spread(&open, (k * k).max(9));
     }
     let masked = nodes.iter().filter(|n| matches!(n, Node::Masked)).count();
     let (points, rejected): (Vec<MatchPoint>, Vec<bool>) = nodes
@@ -1060,6 +1065,29 @@ mod tests {
             );
             assert!((sol.p[0] - 2.4).abs() < 0.05, "{:?}", sol.p);
         }
+    }
+
+    #[test]
+    fn spread_takes_the_first_passing_point_of_each_run_and_tests_few() {
+        use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
+        let ids: Vec<usize> = (100..130).collect();
+        // Everything passes: the first of each of 6 runs of 5, asking 6 times.
+        let asked = AtomicUsize::new(0);
+        let got = spread(&ids, 6, |_| asked.fetch_add(1, Relaxed) < usize::MAX);
+        assert_eq!(got, vec![100, 105, 110, 115, 120, 125]);
+        assert_eq!(asked.swap(0, Relaxed), 6);
+        // Multiples of 4 pass, in runs of 3: the first passing point of each run that has
+        // one (109-111 and 121-123 have none), asking each run only up to it.
+        let got = spread(&ids, 10, |id| {
+            asked.fetch_add(1, Relaxed);
+            id % 4 == 0
+        });
+        assert_eq!(got, vec![100, 104, 108, 112, 116, 120, 124, 128]);
+        assert_eq!(asked.into_inner(), 1 + 2 + 3 + 3 + 1 + 2 + 3 + 3 + 1 + 2);
+        // A run with no passing point gives none; more wanted than there are gives each.
+        assert_eq!(spread(&ids, 3, |id| id >= 125), vec![125]);
+        assert_eq!(spread(&ids[..2], 9, |_| true), vec![100, 101]);
+        assert!(spread(&ids, 4, |_| false).is_empty());
     }
 
     #[test]
