@@ -808,37 +808,59 @@ fn solve_wave(
         .collect())
 }
 
-/// The shape parameters that a plane through `world` with normal `normal` induces at the
-/// control point: the right-image position and the local affine map left -> right.
-fn plane_guess(
-    s: &Setup,
-    r: &Reference,
-    world: &Vector3<f64>,
-    normal: &Vector3<f64>,
-) -> Option<Vec6> {
-    let [lc, rc] = &s.pair.cameras;
-    let q = rc.project(world)?;
-    let h = (s.prm.subset_px as f64 / 4.0).max(1.0);
-    let map = |dx: f64, dy: f64| -> Option<Point2<f64>> {
-        let (o, d) = lc.ray(Point2::new(r.x0 + dx, r.y0 + dy));
-        let den = d.dot(normal);
-        if den.abs() < 1e-12 {
-            return None;
+/// The left-image rays a control point's plane guesses go through: the point's four
+/// neighbours a quarter subset away, whatever the plane (undistorting them is the costly
+/// part of a guess, and the epipolar search makes thousands).
+struct GuessRays {
+    h: f64,
+    /// Rays through (x + h, y), (x - h, y), (x, y + h), (x, y - h).
+    rays: [(Vector3<f64>, Vector3<f64>); 4],
+}
+
+impl GuessRays {
+    fn new(s: &Setup, r: &Reference) -> GuessRays {
+        let lc = &s.pair.cameras[0];
+        let h = (s.prm.subset_px as f64 / 4.0).max(1.0);
+        let at = |dx: f64, dy: f64| lc.ray(Point2::new(r.x0 + dx, r.y0 + dy));
+        GuessRays {
+            h,
+            rays: [at(h, 0.0), at(-h, 0.0), at(0.0, h), at(0.0, -h)],
         }
-        let t = (world - o).dot(normal) / den;
-        rc.project(&(o + d * t))
-    };
-    let (xp, xm, yp, ym) = (map(h, 0.0)?, map(-h, 0.0)?, map(0.0, h)?, map(0.0, -h)?);
-    let ax = (xp - xm) / (2.0 * h);
-    let ay = (yp - ym) / (2.0 * h);
-    Some(Vec6::from([
-        q.x - r.x0,
-        ax.x - 1.0,
-        ay.x,
-        q.y - r.y0,
-        ax.y,
-        ay.y - 1.0,
-    ]))
+    }
+
+    /// The shape parameters that a plane through `world` with normal `normal` induces at
+    /// the control point: the right-image position and the local affine map left -> right.
+    fn guess(
+        &self,
+        s: &Setup,
+        r: &Reference,
+        world: &Vector3<f64>,
+        normal: &Vector3<f64>,
+    ) -> Option<Vec6> {
+        let rc = &s.pair.cameras[1];
+        let q = rc.project(world)?;
+        let map = |(o, d): &(Vector3<f64>, Vector3<f64>)| -> Option<Point2<f64>> {
+            let den = d.dot(normal);
+            if den.abs() < 1e-12 {
+                return None;
+            }
+            let t = (world - o).dot(normal) / den;
+            rc.project(&(o + d * t))
+        };
+        let [xp, xm, yp, ym] = &self.rays;
+        let (xp, xm, yp, ym) = (map(xp)?, map(xm)?, map(yp)?, map(ym)?);
+        let h = self.h;
+        let ax = (xp - xm) / (2.0 * h);
+        let ay = (yp - ym) / (2.0 * h);
+        Some(Vec6::from([
+            q.x - r.x0,
+            ax.x - 1.0,
+            ay.x,
+            q.y - r.y0,
+            ax.y,
+            ay.y - 1.0,
+        ]))
+    }
 }
 
 /// Epipolar search of one seed: along the left pixel's ray, one candidate per ~0.7 px of
@@ -866,6 +888,7 @@ fn seed_search(s: &Setup, r: &Reference) -> Option<Solved> {
     let (t_lo, t_hi) = (0.5 * t_mid, 2.0 * t_mid);
     let (wd, hd) = (s.rspline.width as f64, s.rspline.height as f64);
     let margin = s.prm.subset_px as f64;
+    let rays = GuessRays::new(s, r);
     let mut g = Vec::new();
     let mut best: Option<(f64, Vec6)> = None;
     let mut t = t_lo;
@@ -891,7 +914,7 @@ fn seed_search(s: &Setup, r: &Reference) -> Option<Solved> {
             && q.y >= margin
             && q.x <= wd - 1.0 - margin
             && q.y <= hd - 1.0 - margin
-            && let Some(p) = plane_guess(s, r, &pt, &normal)
+            && let Some(p) = rays.guess(s, r, &pt, &normal)
             && let Some(c) = zncc(r, &s.rspline, &p, 3, &mut g)
             && best.as_ref().is_none_or(|b| c > b.0)
         {
