@@ -3,6 +3,7 @@
 
     .venv/bin/python samples/render_vs_vtk.py STORE [--stereoct target/release/stereoct]
         [--channel fused] [--preset enhanced] [--size 1024x768] [--frames 10] [--runs 5]
+        [--backend auto|gpu|cpu ...]
 
 stereoct is timed as a user runs it: `stereoct render STORE --turntable N`, from process
 start to exit (store read, quantisation, GPU start-up, N marches, annotation, PNG files).
@@ -42,9 +43,9 @@ def stereoct_spec(exe, store, args, out_dir):
     return json.loads(out.stdout)["spec"]
 
 
-def time_stereoct(exe, store, args, out_dir):
+def time_stereoct(exe, store, args, backend, out_dir):
     cmd = [exe, "render", store, "--channel", args.channel, "--preset", args.preset,
-           "--size", args.size, "--turntable", str(args.frames),
+           "--size", args.size, "--turntable", str(args.frames), "--backend", backend,
            "--out", os.path.join(out_dir, "turn.png")]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, capture_output=True)
@@ -168,7 +169,10 @@ def main():
     ap.add_argument("--frames", type=int, default=10)
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--png", help="also write VTK's first turntable frame here, to compare")
+    ap.add_argument("--backend", action="append", choices=["auto", "gpu", "cpu"],
+                    help="stereoct's backend; repeat to time several, interleaved (default auto)")
     args = ap.parse_args()
+    backends = args.backend or ["auto"]
     with tempfile.TemporaryDirectory() as out_dir:
         spec = stereoct_spec(args.stereoct, args.store, args, out_dir)
         win, ren = vtk_scene(args.store, spec, args.size)
@@ -179,19 +183,21 @@ def main():
             writer.SetFileName(args.png)
             writer.SetInputConnection(grab.GetOutputPort())
             writer.Write()
-        ours, theirs = [], []
+        ours, theirs = {b: [] for b in backends}, []
         for _ in range(args.runs):
-            ours.append(time_stereoct(args.stereoct, args.store, args, out_dir) * 1000.0)
+            for b in backends:
+                ours[b].append(time_stereoct(args.stereoct, args.store, args, b, out_dir) * 1000.0)
             theirs.extend(t * 1000.0 for t in time_vtk(win, ren, args.frames))
-    per_frame = [t / args.frames for t in ours]
     print(f"{args.frames}-frame turntable, {args.channel} {args.preset}, {args.size}, "
           f"{args.runs} runs interleaved; ms as min / median / max")
     print(f"VTK {vtk.vtkVersion.GetVTKVersion()} vtkSmartVolumeMapper, one frame in process: "
           f"{spread(theirs)}")
-    print(f"stereoct turntable, whole process: {spread(ours)}")
-    print(f"stereoct turntable / {args.frames} frames: {spread(per_frame)}")
-    ratio = statistics.median(theirs) / statistics.median(per_frame)
-    print(f"VTK frame / stereoct frame (medians): {ratio:.2f}x")
+    for b in backends:
+        per_frame = [t / args.frames for t in ours[b]]
+        print(f"stereoct --backend {b} turntable, whole process: {spread(ours[b])}")
+        print(f"stereoct --backend {b} turntable / {args.frames} frames: {spread(per_frame)}")
+        ratio = statistics.median(theirs) / statistics.median(per_frame)
+        print(f"VTK frame / stereoct --backend {b} frame (medians): {ratio:.2f}x")
     return 0
 
 

@@ -136,19 +136,23 @@ impl Spline {
             });
         // Columns, a strip at a time: reading a column alone would touch a cache line
         // per pixel, and transposing the image costs two such passes.
-        let strips: Vec<Vec<f32>> = (0..w.div_ceil(STRIP))
-            .into_par_iter()
-            .map(|k| {
+        // Strip k is `strips[k * STRIP * h..]`, row-major, STRIP wide (the last one less).
+        let mut strips = vec![0f32; w * h];
+        strips
+            .par_chunks_mut((h * STRIP).max(1))
+            .enumerate()
+            .for_each(|(k, out)| {
                 let (x0, x1) = (k * STRIP, ((k + 1) * STRIP).min(w));
                 let mut buf: Vec<f64> = (0..h)
                     .flat_map(|y| c[y * w + x0..y * w + x1].iter().map(|&v| v as f64))
                     .collect();
                 prefilter_lanes(&mut buf, x1 - x0);
-                buf.into_iter().map(|v| v as f32).collect()
-            })
-            .collect();
+                for (o, v) in out.iter_mut().zip(buf) {
+                    *o = v as f32;
+                }
+            });
         c.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
-            for (k, strip) in strips.iter().enumerate() {
+            for (k, strip) in strips.chunks((h * STRIP).max(1)).enumerate() {
                 let sw = strip.len() / h;
                 out[k * STRIP..k * STRIP + sw].copy_from_slice(&strip[y * sw..(y + 1) * sw]);
             }
