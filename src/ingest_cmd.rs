@@ -4,9 +4,11 @@ use std::path::PathBuf;
 
 use clap::ValueEnum;
 use serde_json::{Value, json};
-use stereoct_ingest::pipeline::{self, IngestOptions};
+use stereoct_engine::correlate_gpu::GpuWaves;
+use stereoct_ingest::pipeline::{self, IngestOptions, Waves};
 use stereoct_ingest::surface::resample::Interp;
 
+use crate::correlate_cmd::CorrelateBackend;
 use crate::{CmdResult, Failure, progress};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -78,6 +80,10 @@ pub struct IngestArgs {
     /// default: x and y halved down to the first level at most 128 nodes a side)
     #[arg(long, conflicts_with = "append", value_parser = clap::value_parser!(u32).range(1..=40))]
     levels: Option<u32>,
+    /// Where a build from camera images matches its propagation waves: `cpu` (the
+    /// reference) or `gpu` (as `correlate --backend gpu`; fixed subsets only)
+    #[arg(long, value_enum, default_value_t = CorrelateBackend::Cpu)]
+    backend: CorrelateBackend,
     /// Print the summary as JSON
     #[arg(long)]
     json: bool,
@@ -104,6 +110,7 @@ pub fn run_ingest(a: &IngestArgs) -> CmdResult {
     opts.batch = a.batch as usize;
     opts.keep_points = a.keep_points.clone();
     opts.levels = a.levels.map(|n| n as usize);
+    opts.waves = (a.backend == CorrelateBackend::Gpu).then_some(Waves(&GpuWaves));
     let total = a.layers.map_or(0, |r| (r.1 - r.0 + 1) as u64);
     let bar = progress(total, "ingest");
     let t0 = std::time::Instant::now();

@@ -249,6 +249,15 @@ fn kept_points_reingest_to_the_same_values() {
 /// Runs `ingest` on a copy of the build with `edit` applied to its manifest and returns
 /// (exit code, stderr); the store must not appear on failure.
 fn ingest_edited(edit: impl Fn(&Path, String) -> String) -> (i32, String, PathBuf) {
+    ingest_edited_with(edit, &[], &[])
+}
+
+/// [`ingest_edited`] with more arguments and environment variables.
+fn ingest_edited_with(
+    edit: impl Fn(&Path, String) -> String,
+    extra: &[&str],
+    env: &[(&str, &Path)],
+) -> (i32, String, PathBuf) {
     let b = built();
     let tmp = tempfile::tempdir().unwrap().keep();
     let dir = tmp.join("build");
@@ -268,12 +277,21 @@ fn ingest_edited(edit: impl Fn(&Path, String) -> String) -> (i32, String, PathBu
     )
     .unwrap();
     let out = tmp.join("s.zarr");
-    let (c, _, e) = run(&[
-        "ingest",
-        dir.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let got = common::bin()
+        .args([
+            "ingest",
+            dir.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .args(extra)
+        .envs(env.iter().copied())
+        .output()
+        .unwrap();
+    let (c, e) = (
+        got.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&got.stderr).into_owned(),
+    );
     if c != 0 {
         assert!(!out.exists(), "a failed ingest left {}", out.display());
     }
@@ -830,4 +848,68 @@ fn informed_subsets_in_the_manifest_are_those_of_correlate() {
     let (c, e, _) = ingest_edited(|_, m| format!("{m}\n[correlation.informed]\nmin = 15\n"));
     assert_eq!(c, 1, "{e}");
     assert!(e.contains("build.toml:") && e.contains("min"), "{e}");
+}
+
+#[test]
+#[ignore = "needs a GPU adapter: STEREOCT_REQUIRE_GPU=1 bash tests/run.sh runs it"]
+fn gpu_backend_ingests_what_the_cpu_ingests() {
+    let (c, e, dir) = ingest_edited_with(|_, m| m, &["--backend", "gpu"], &[]);
+    assert_eq!(c, 0, "{e}");
+    let gpu = Store::open(&dir.parent().unwrap().join("s.zarr")).unwrap();
+    let cpu = Store::open(&built().images).unwrap();
+    for (ch, name) in CHANNELS {
+        let (g, c) = (gpu.read_map(ch, 1).unwrap(), cpu.read_map(ch, 1).unwrap());
+        // The same points match, so the same nodes have data.
+        let holes = |m: &Map2| m.data.iter().filter(|v| !v.is_finite()).count();
+        assert_eq!(holes(&g), holes(&c), "{name}");
+        let (rms, n) = rms_um(&g, &c);
+        let max = g
+            .data
+            .iter()
+            .zip(&c.data)
+            .filter(|(a, b)| a.is_finite() && b.is_finite())
+            .map(|(a, b)| (a - b).abs() * 1000.0)
+            .fold(0f32, f32::max);
+        assert!(
+            n > 1000 && rms < 0.05 && max < 0.5,
+            "{name}: {rms} um rms, {max} um at most over {n}"
+        );
+    }
+    let (g, c) = (gpu.record(1).unwrap(), cpu.record(1).unwrap());
+    for state in ["unfused", "fused"] {
+        let (g, c) = (
+            &g.provenance["files"][state]["correlation"],
+            &c.provenance["files"][state]["correlation"],
+        );
+        assert_eq!(g["matched"], c["matched"], "{state}");
+        assert_eq!(g["failed"], c["failed"], "{state}");
+    }
+}
+
+#[test]
+fn gpu_backend_without_an_adapter_or_with_informed_subsets_writes_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let none = tmp.path().join("no-driver.json");
+    let env = [
+        ("WGPU_BACKEND", Path::new("vulkan")),
+        ("VK_ICD_FILENAMES", none.as_path()),
+        ("VK_DRIVER_FILES", none.as_path()),
+    ];
+    let (c, e, _) = ingest_edited_with(|_, m| m, &["--backend", "gpu"], &env);
+    assert_eq!(c, 1, "{e}");
+    assert!(
+        e.contains("no GPU adapter") && e.contains("correlating") && e.contains("0001-"),
+        "{e}"
+    );
+    // Informed subsets have no GPU path: a usage error before any image is read.
+    let (c, e, _) = ingest_edited_with(
+        |_, m| format!("{m}\n[correlation.informed]\nmin_px = 15\n"),
+        &["--backend", "gpu"],
+        &env,
+    );
+    assert_eq!(c, 2, "{e}");
+    assert!(
+        e.contains("correlation.informed") && e.contains("--backend gpu"),
+        "{e}"
+    );
 }

@@ -36,6 +36,9 @@ pub enum IngestError {
     /// The request itself makes no sense (not the files).
     #[error("{0}")]
     Usage(String),
+    /// The GPU asked for could not do the work (none there, out of memory, lost).
+    #[error("{0}")]
+    Device(String),
 }
 
 impl IngestError {
@@ -53,7 +56,7 @@ impl IngestError {
         }
     }
 
-    /// The input file the error is about (`None` for store and usage errors).
+    /// The input file the error is about (`None` for store, usage and device errors).
     pub fn input_path(&self) -> Option<&std::path::Path> {
         match self {
             IngestError::Io { path, .. }
@@ -61,7 +64,7 @@ impl IngestError {
             | IngestError::Format { path, .. }
             | IngestError::Limits { path, .. }
             | IngestError::MissingFile { path, .. } => Some(path),
-            IngestError::Store(_) | IngestError::Usage(_) => None,
+            IngestError::Store(_) | IngestError::Usage(_) | IngestError::Device(_) => None,
         }
     }
 

@@ -25,7 +25,7 @@ use crate::surface::resample::{self, Interp, ResampleParams};
 use crate::{Map2, Mask2};
 use stereoct_stereo::StereoError;
 use stereoct_stereo::camera::StereoPair;
-use stereoct_stereo::correlate::{self, CorrelateParams};
+use stereoct_stereo::correlate::{self, CorrelateParams, WaveSolverFactory};
 use stereoct_stereo::image::GrayImage;
 
 /// How to ingest.
@@ -51,6 +51,19 @@ pub struct IngestOptions {
     /// Resolution levels of a new store, level 0 included; the store's default when
     /// `None` (an existing store keeps its own).
     pub levels: Option<usize>,
+    /// Where the propagation waves of each pair's correlation are matched (`ingest
+    /// --backend gpu`); on the CPU when `None`.
+    pub waves: Option<Waves>,
+}
+
+/// A [`WaveSolverFactory`] shared by the layers correlated at once.
+#[derive(Clone, Copy)]
+pub struct Waves(pub &'static (dyn WaveSolverFactory + Sync));
+
+impl std::fmt::Debug for Waves {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Waves")
+    }
 }
 
 impl IngestOptions {
@@ -66,6 +79,7 @@ impl IngestOptions {
             keep_points: None,
             levels: None,
             limits: Limits::default(),
+            waves: None,
         }
     }
 }
@@ -140,6 +154,7 @@ struct Stereo<'a> {
     /// The manifest, which errors about `correlation.roi` point into.
     manifest_path: PathBuf,
     keep_points: Option<&'a Path>,
+    waves: Option<Waves>,
 }
 
 /// A stereo library error as an ingest error naming the file (`left` for what concerns
@@ -150,9 +165,15 @@ fn stereo_err(e: StereoError, left: &Path, right: &Path) -> IngestError {
         StereoError::Calibration { path, msg }
         | StereoError::Image { path, msg }
         | StereoError::Target { path, msg } => IngestError::format(path, msg),
-        StereoError::Input(msg) | StereoError::Usage(msg) | StereoError::Solver(msg) => {
+        StereoError::Input(msg) | StereoError::Usage(msg) => {
             IngestError::format(left, format!("{msg} (with {})", right.display()))
         }
+        // The GPU, not the pair: which pair it was on is context only.
+        StereoError::Solver(msg) => IngestError::Device(format!(
+            "{msg} (correlating {} with {})",
+            left.display(),
+            right.display()
+        )),
     }
 }
 
@@ -182,7 +203,9 @@ fn correlate_pair(
     });
     check_area(stereo, left, &l)?;
     let mask = stereo.mask.as_ref().map(|(_, m)| m);
-    let c = correlate::correlate_masked(pair, &l, &r, &stereo.params, mask).map_err(err)?;
+    let waves = stereo.waves.map(|w| w.0 as &dyn WaveSolverFactory);
+    let c =
+        correlate::correlate_with(pair, &l, &r, &stereo.params, mask, None, waves).map_err(err)?;
     let mut csv = Vec::with_capacity(c.points.len() * 64 + 64);
     correlate::write_vic3d_csv(&mut csv, &c.points).map_err(|e| IngestError::io(left, e))?;
     let area = stereo.params.roi.is_some() || stereo.mask.is_some();
@@ -921,6 +944,11 @@ fn stereo_of<'a>(m: &Manifest, build_dir: &Path, opts: &'a IngestOptions) -> Res
         ),
         _ => None,
     };
+    if opts.waves.is_some() && m.files.has_images() && m.correlate_params().informed.is_some() {
+        return Err(IngestError::Usage(
+            "[correlation.informed] subsets are matched on the CPU only: ingest this build without --backend gpu".into(),
+        ));
+    }
     let [x0, x1, y0, y1] = m.grid().node_bounds_mm();
     Ok(Stereo {
         cameras: pair
@@ -937,6 +965,7 @@ fn stereo_of<'a>(m: &Manifest, build_dir: &Path, opts: &'a IngestOptions) -> Res
         },
         manifest_path: build_dir.join("build.toml"),
         keep_points: opts.keep_points.as_deref(),
+        waves: opts.waves,
     })
 }
 
