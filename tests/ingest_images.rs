@@ -871,7 +871,7 @@ fn gpu_backend_ingests_what_the_cpu_ingests() {
             .map(|(a, b)| (a - b).abs() * 1000.0)
             .fold(0f32, f32::max);
         assert!(
-            n > 1000 && rms < 0.05 && max < 0.5,
+            n > 1000 && rms < 0.01 && max < 0.25,
             "{name}: {rms} um rms, {max} um at most over {n}"
         );
     }
