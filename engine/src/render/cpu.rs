@@ -177,7 +177,8 @@ struct Acc {
     last: [f32; 2],
 }
 
-/// `x.ceil()` for |x| < 2^31 (NaN gives 0): without SSE4.1, `ceil` is a libm call.
+/// `x.ceil()` for |x| < 2^31, beyond it at least 2^31 with the sign of `x` (a jump past
+/// any ray's end either way), and 0 for NaN: without SSE4.1, `ceil` is a libm call.
 #[inline]
 fn ceil(x: f32) -> f32 {
     let i = x as i32 as f32;
@@ -338,7 +339,7 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
                     };
                     t_out = t_out.min((far as f32 - r.ov[c]) * idv[c]);
                 }
-                k = (k + 1.0).max(ceil(((t_out - t_enter) / step - jit).min(1e9)));
+                k = (k + 1.0).max(ceil((t_out - t_enter) / step - jit));
             }
         }
     } else if p.dims[3] & FLAG_SKIP != 0 {
@@ -446,7 +447,9 @@ mod tests {
         ] {
             assert_eq!(ceil(x), x.ceil(), "{x}");
         }
-        // NaN (a ray that never leaves a clear brick) gives 0, which max() then ignores.
+        // Out of i32's range the jump still lands past the ray's end; NaN gives 0, which
+        // max() then ignores, as it ignores NaN.
+        assert!(ceil(3e9) >= 2.147e9 && ceil(-3e9) <= -2.147e9);
         assert_eq!(ceil(f32::NAN), 0.0);
     }
 
