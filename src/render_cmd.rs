@@ -10,7 +10,7 @@ use serde_json::json;
 use stereoct_engine::render::lod::LevelChoice;
 use stereoct_engine::render::scene::{Projection, Skipping};
 use stereoct_engine::render::tf::Mode;
-use stereoct_engine::render::{self, Backend, Marcher, Preset, RenderSpec, query};
+use stereoct_engine::render::{self, Backend, Marcher, Preset, RenderSpec, cpu, query};
 use stereoct_ingest::store::Store;
 
 use crate::ingest_cmd::LayerRange;
@@ -459,16 +459,99 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
         println!(
             "{:<10} {:<10} {:>26} {:>26}  {structure}",
             case.preset.name(),
-            if case.skipping == Skipping::Off {
-                "brute"
-            } else {
-                case.skipping.name()
-            },
+            skipping_name(case.skipping),
             Spread::text(gpu.as_ref().and_then(|g| spread(c, g))),
             Spread::text(spread(c, &cpu)),
         );
     }
+    let median = |c: usize, m: &Marcher| spread(c, m).map(|s| s.median);
+    let counts: Vec<cpu::Counts> = cases
+        .iter()
+        .map(|case| cpu::count(&case.scene, &first.packed))
+        .collect();
+    print_floor(&cases, &counts, |c, b| match b {
+        Backend::Gpu => gpu.as_ref().and_then(|g| median(c, g)),
+        _ => median(c, &cpu),
+    });
     print_budget(store, base, frames, gpu.is_some())
+}
+
+/// The march's floor on each backend: a frame's visible samples (what no skipping saves)
+/// at the rate the backend samples in a brute-force march of the raw preset, where every
+/// step is a sample and nearly every sample is composited. `median(case, backend)` is a
+/// case's median ms a frame.
+fn print_floor(
+    cases: &[BenchCase],
+    counts: &[cpu::Counts],
+    median: impl Fn(usize, Backend) -> Option<f64>,
+) {
+    println!("\nsteps a frame (counted by the CPU reference; the GPU marches the same samples)");
+    println!(
+        "{:<10} {:<10} {:>12} {:>12} {:>12}",
+        "preset", "skipping", "samples", "visible", "jumps"
+    );
+    for (case, n) in cases.iter().zip(counts) {
+        println!(
+            "{:<10} {:<10} {:>12} {:>12} {:>12}",
+            case.preset.name(),
+            skipping_name(case.skipping),
+            n.samples,
+            n.visible,
+            n.jumps
+        );
+    }
+    let Some(rate_case) = cases
+        .iter()
+        .position(|c| c.preset == Preset::Raw && c.skipping == Skipping::Off)
+    else {
+        return;
+    };
+    println!(
+        "floor: a preset's visible samples at the rate of the raw brute-force march ({} samples, {} visible)",
+        counts[rate_case].samples, counts[rate_case].visible
+    );
+    println!(
+        "{:<8} {:>14} {:<10} {:>10} {:>16} {:>14}",
+        "backend", "M samples/s", "preset", "floor ms", "fastest march ms", "march / floor"
+    );
+    for backend in [Backend::Gpu, Backend::Cpu] {
+        let Some(brute_ms) = median(rate_case, backend) else {
+            continue;
+        };
+        let rate = counts[rate_case].samples as f64 / brute_ms; // samples per ms
+        for preset in [Preset::Raw, Preset::Enhanced] {
+            let of_preset = || (0..cases.len()).filter(|&c| cases[c].preset == preset);
+            // Brute force takes every sample, so its visible ones are the frame's.
+            let visible = of_preset()
+                .find(|&c| cases[c].skipping == Skipping::Off)
+                .map_or(0, |c| counts[c].visible);
+            let fastest = of_preset()
+                .filter_map(|c| median(c, backend))
+                .min_by(f64::total_cmp);
+            let floor = visible as f64 / rate;
+            println!(
+                "{:<8} {:>14.1} {:<10} {:>10.2} {:>16} {:>14}",
+                if backend == Backend::Gpu {
+                    "gpu"
+                } else {
+                    "cpu"
+                },
+                rate / 1000.0,
+                preset.name(),
+                floor,
+                fastest.map_or("-".into(), |f| format!("{f:.2}")),
+                fastest.map_or("-".into(), |f| format!("{:.2}", f / floor)),
+            );
+        }
+    }
+}
+
+fn skipping_name(s: Skipping) -> &'static str {
+    if s == Skipping::Off {
+        "brute"
+    } else {
+        s.name()
+    }
 }
 
 /// The frame budget of `spec` (its own preset and channel): every stage of a first frame

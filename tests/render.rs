@@ -582,12 +582,64 @@ fn a_turntable_frame_that_cannot_be_written_stops_it() {
     image::open(dir.path().join("t-000.png")).unwrap();
 }
 
+/// The bench's steps a frame and the floor made of them (see `render --bench`).
+fn check_floor(text: &str) {
+    let section = |head: &str| -> Vec<Vec<String>> {
+        text.lines()
+            .skip_while(|l| !l.starts_with(head))
+            .skip(2)
+            .take_while(|l| !l.is_empty() && !l.starts_with("floor"))
+            .map(|l| l.split_whitespace().map(str::to_string).collect())
+            .collect()
+    };
+    let steps = section("steps a frame");
+    assert_eq!(steps.len(), 6, "{text}");
+    let num = |s: &str| -> f64 { s.parse().unwrap_or_else(|_| panic!("{s:?} in {text}")) };
+    let of = |preset: &str, skipping: &str| -> [f64; 3] {
+        let r = steps
+            .iter()
+            .find(|r| r[0] == preset && r[1] == skipping)
+            .unwrap_or_else(|| panic!("no {preset} {skipping} in {text}"));
+        [num(&r[2]), num(&r[3]), num(&r[4])]
+    };
+    for preset in ["raw", "enhanced"] {
+        let brute = of(preset, "brute");
+        assert!(
+            brute[1] > 0.0 && brute[1] <= brute[0] && brute[2] == 0.0,
+            "{text}"
+        );
+        for skipping in ["bvh", "grid"] {
+            let s = of(preset, skipping);
+            // Skipping takes no more samples and loses no visible one.
+            assert!(
+                s[0] <= brute[0] && s[1] == brute[1],
+                "{preset} {skipping}: {text}"
+            );
+        }
+    }
+    // The floor: the brute raw march's rate applied to each preset's visible samples.
+    let floor = section("floor:");
+    let cpu: Vec<&Vec<String>> = floor.iter().filter(|r| r[0] == "cpu").collect();
+    assert_eq!(cpu.len(), 2, "{text}");
+    for r in cpu {
+        let [rate, floor_ms, fastest, ratio] = [1, 3, 4, 5].map(|i| num(&r[i]));
+        let visible = of(&r[2], "brute")[1];
+        // Each printed figure is rounded: the rate to 0.05, the times to 0.005 ms.
+        let want = visible / (rate * 1000.0);
+        assert!(
+            (floor_ms - want).abs() <= 0.005 + want * 0.06 / rate,
+            "{r:?}: {visible} visible at {rate} M/s: {text}"
+        );
+        let q = fastest / floor_ms;
+        let slack = q * (0.005 / fastest + 0.005 / floor_ms) + 0.005;
+        assert!((ratio - q).abs() <= slack, "{r:?}: {text}");
+    }
+}
+
 #[test]
 fn render_bench_interleaves_cases_and_reports_their_spread() {
     let s = sample().to_str().unwrap();
-    let (c, text, e) = run(&[
-        "render", s, "--bench", "--frames", "3", "--size", "48x32", "--layers", "1..2",
-    ]);
+    let (c, text, e) = run(&["render", s, "--bench", "--frames", "3", "--size", "320x240"]);
     assert_eq!(c, 0, "{e}");
     assert!(
         text.contains("3 frames a case, cases interleaved; ms/frame as min / median / max"),
@@ -595,9 +647,11 @@ fn render_bench_interleaves_cases_and_reports_their_spread() {
     );
     let rows: Vec<&str> = text
         .lines()
+        .take_while(|l| !l.is_empty())
         .filter(|l| l.starts_with("raw ") || l.starts_with("enhanced "))
         .collect();
     assert_eq!(rows.len(), 6, "{text}");
+    check_floor(&text);
     for r in rows {
         // The CPU column: three numbers, in order.
         let cells: Vec<&str> = r.split("  ").filter(|c| c.contains(" / ")).collect();

@@ -726,3 +726,51 @@ fn a_paged_slab_transmits_exp_minus_sigma_l_through_every_page(m: &Marcher) {
         "{lit} lit and {dark} dark pixels checked"
     );
 }
+
+#[test]
+fn the_march_counts_its_samples_visible_samples_and_jumps() {
+    // Straight down through a uniform slab 10 voxels deep at half a voxel a step: 20
+    // samples a ray that enters it, all visible, nothing to jump.
+    let v = volume([20, 20, 10], |_, _, _| 0.05);
+    let (slab, packed) = scene(&v, &white(0.3), &spec(64, 48, top()));
+    let lit = cpu::render(&slab, &packed)
+        .iter()
+        .filter(|c| c[0] > 0.0)
+        .count() as u64;
+    assert!(lit > 100, "{lit} rays enter the slab");
+    let n = cpu::count(&slab, &packed);
+    assert_eq!(
+        n,
+        cpu::Counts {
+            samples: 20 * lit,
+            visible: 20 * lit,
+            jumps: 0
+        }
+    );
+    // Half of it hidden: the skipping grid jumps the hidden half and loses no visible
+    // sample; brute force samples all of it.
+    let v = volume([20, 20, 10], |i, _, _| if i < 10 { 0.0 } else { 0.05 });
+    let tf = TransferSpec {
+        hidden_band_um: Some([0.0, 30.0]),
+        opacity: 0.3,
+        ..TransferSpec::default()
+    };
+    let mut s = spec(64, 48, top());
+    s.skipping = Skipping::Off;
+    let (brute, packed) = scene(&v, &tf, &s);
+    s.skipping = Skipping::Grid;
+    let (grid, _) = scene(&v, &tf, &s);
+    let (b, g) = (cpu::count(&brute, &packed), cpu::count(&grid, &packed));
+    assert_eq!((b.samples, b.visible, b.jumps), (20 * lit, 10 * lit, 0));
+    assert_eq!(g.visible, b.visible);
+    assert_eq!(g.samples, g.visible, "a sample in a hidden brick");
+    // Rays over the hidden half cross it in 1 to 3 jumps: one from the 3 brick columns
+    // 3 to 5 bricks from the visible half (each clears the slab's 3 bricks of depth), 2
+    // and 3 from the columns 2 and 1 brick away, 1.6 on average.
+    let hidden = lit / 2;
+    assert!(
+        g.jumps * 10 >= hidden * 15 && g.jumps * 10 <= hidden * 17,
+        "{} jumps for {hidden} rays",
+        g.jumps
+    );
+}

@@ -202,7 +202,8 @@ fn jump(p: &RayParams, cells: &[u32], b: [usize; 3]) -> u32 {
     (cells[i >> 2] >> ((i & 3) * 8)) & 0xff
 }
 
-#[inline]
+/// One sample at `t` in voxel `ijk`; true when it has extinction (it is visible).
+#[inline(always)]
 fn sample(
     p: &RayParams,
     vol: &Packed,
@@ -211,7 +212,7 @@ fn sample(
     t: f32,
     ijk: [usize; 3],
     acc: &mut Acc,
-) {
+) -> bool {
     let cn = [p.clip[0], p.clip[1], p.clip[2]];
     if cn != [0.0; 3] {
         let pos = [
@@ -220,11 +221,11 @@ fn sample(
             r.o[2] + r.d[2] * t,
         ];
         if cn[0] * pos[0] + cn[1] * pos[1] + cn[2] * pos[2] > p.clip[3] {
-            return;
+            return false;
         }
     }
     let Some(idx) = vol.locate(ijk[0], ijk[1], ijk[2]) else {
-        return; // a page with no data: transparent, as NO_DATA is
+        return false; // a page with no data: transparent, as NO_DATA is
     };
     let q = vol.value(idx);
     let mut sigma_v = 0.0f32;
@@ -247,7 +248,7 @@ fn sample(
                 acc.found = true;
             }
         }
-        return;
+        return sigma_v > 0.0;
     }
     let sigma_g = if p.dims[3] & FLAG_GEOMETRY != 0 && vol.geometry(idx) != 0 {
         p.geometry[3]
@@ -270,10 +271,56 @@ fn sample(
         }
         acc.t *= 1.0 - alpha;
     }
+    sigma > 0.0
+}
+
+/// What a march counts, for the benchmark's floor; `()` counts nothing and compiles away.
+pub trait Probe {
+    /// A sample taken; `visible` when it has extinction.
+    fn sampled(&mut self, _visible: bool) {}
+    /// A jump over clear bricks.
+    fn jumped(&mut self) {}
+}
+
+impl Probe for () {}
+
+/// The steps of a frame's march.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Counts {
+    pub samples: u64,
+    /// Samples with extinction: what no skipping can save.
+    pub visible: u64,
+    pub jumps: u64,
+}
+
+impl Probe for Counts {
+    fn sampled(&mut self, visible: bool) {
+        self.samples += 1;
+        self.visible += visible as u64;
+    }
+    fn jumped(&mut self) {
+        self.jumps += 1;
+    }
+}
+
+impl std::ops::Add for Counts {
+    type Output = Counts;
+    fn add(self, o: Counts) -> Counts {
+        Counts {
+            samples: self.samples + o.samples,
+            visible: self.visible + o.visible,
+            jumps: self.jumps + o.jumps,
+        }
+    }
 }
 
 /// Colour of one pixel, [r, g, b] in 0-1 over the background.
 pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
+    march(scene, vol, px, py, &mut ())
+}
+
+/// [`pixel`], telling `probe` of every step.
+fn march<P: Probe>(scene: &Scene, vol: &Packed, px: u32, py: u32, probe: &mut P) -> [f32; 3] {
     let p = &scene.params;
     let bg = [p.background[0], p.background[1], p.background[2]];
     let r = camera_ray(p, px, py);
@@ -324,12 +371,13 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
             let b = [ijk[0] / BRICK[0], ijk[1] / BRICK[1], ijk[2] / BRICK[2]];
             let d = jump(p, &scene.cells, b);
             if d == 0 {
-                sample(p, vol, &scene.lut, &r, tk, ijk, &mut acc);
+                probe.sampled(sample(p, vol, &scene.lut, &r, tk, ijk, &mut acc));
                 k += 1.0;
                 if composite && acc.t < stop {
                     break;
                 }
             } else {
+                probe.jumped();
                 let mut t_out = f32::INFINITY;
                 for c in 0..3 {
                     let far = if r.dv[c] >= 0.0 {
@@ -362,7 +410,8 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
                             break;
                         }
                         if tk >= t_enter {
-                            sample(p, vol, &scene.lut, &r, tk, voxel(p, &r, tk), &mut acc);
+                            let ijk = voxel(p, &r, tk);
+                            probe.sampled(sample(p, vol, &scene.lut, &r, tk, ijk, &mut acc));
                             taken += 1;
                         }
                         k += 1.0;
@@ -388,7 +437,8 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
             if tk >= t_exit || taken >= MAX_SAMPLES {
                 break;
             }
-            sample(p, vol, &scene.lut, &r, tk, voxel(p, &r, tk), &mut acc);
+            let ijk = voxel(p, &r, tk);
+            probe.sampled(sample(p, vol, &scene.lut, &r, tk, ijk, &mut acc));
             taken += 1;
             k += 1.0;
             if composite && acc.t < stop {
@@ -422,6 +472,21 @@ pub fn render(scene: &Scene, vol: &Packed) -> Vec<[f32; 3]> {
             }
         });
     out
+}
+
+/// The steps a march of the frame takes (the same march as [`render`]).
+pub fn count(scene: &Scene, vol: &Packed) -> Counts {
+    let [w, h, ..] = scene.params.image;
+    (0..h)
+        .into_par_iter()
+        .map(|py| {
+            let mut c = Counts::default();
+            for px in 0..w {
+                march(scene, vol, px, py, &mut c);
+            }
+            c
+        })
+        .reduce(Counts::default, |a, b| a + b)
 }
 
 #[cfg(test)]
