@@ -230,6 +230,11 @@ struct Acc {
     t: f32,
     best: u32,
     found: bool,
+    // The voxel the last sample read (packed index), its value, LUT entry and geometry.
+    seen: u32,
+    q: u32,
+    e: vec4<f32>,
+    g: bool,
 }
 
 // The voxel a sample at t reads (clamped into the volume).
@@ -247,14 +252,22 @@ fn sample(r: Ray, t: f32, ijk: vec3<u32>, acc: ptr<function, Acc>) {
     if (idx == NO_PAGE) {
         return;
     }
-    let q = value_at(idx);
-    var sigma_v = 0.0;
-    var col_v = vec3<f32>(0.0);
-    if (q != 0u) {
-        let e = lut[lut_index(q)];
-        sigma_v = e.w;
-        col_v = e.xyz;
+    // A software adapter loads lane by lane, skipping lanes that do not load: a lane
+    // whose sample reads the voxel before it again (about every other one) reuses it.
+    if (idx != (*acc).seen) {
+        (*acc).seen = idx;
+        (*acc).q = value_at(idx);
+        (*acc).e = vec4<f32>(0.0);
+        if ((*acc).q != 0u) {
+            (*acc).e = lut[lut_index((*acc).q)];
+        }
+        if (GEOMETRY) {
+            (*acc).g = geometry_at(idx) != 0u;
+        }
     }
+    let q = (*acc).q;
+    let sigma_v = (*acc).e.w;
+    let col_v = (*acc).e.xyz;
     if (MODE != 0u) {
         if (sigma_v > 0.0) {
             var better = q < (*acc).best;
@@ -267,7 +280,7 @@ fn sample(r: Ray, t: f32, ijk: vec3<u32>, acc: ptr<function, Acc>) {
         return;
     }
     var sigma_g = 0.0;
-    if (GEOMETRY && geometry_at(idx) != 0u) {
+    if (GEOMETRY && (*acc).g) {
         sigma_g = p.geometry.w;
     }
     let sigma = sigma_v + sigma_g;
@@ -301,6 +314,7 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
     acc.t = 1.0;
     acc.best = 0u;
     acc.found = false;
+    acc.seen = NO_PAGE;
     let stop = p.misc.x;
     let composite = MODE == 0u;
     var taken = 0u;
