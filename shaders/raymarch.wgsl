@@ -11,6 +11,7 @@ override GEOMETRY: bool = false;
 override CLIP: bool = false;
 override JITTER: bool = false;
 override PAGED: bool = false;
+override WORD_SHIFT: u32 = 12u;
 
 // Keep in sync with RayParams in engine/src/render/scene.rs.
 struct Params {
@@ -61,14 +62,23 @@ const NO_PAGE: u32 = 0xffffffffu;
 // The parameters copied once per invocation: reads of a storage buffer inside the march
 // loops are bounds-checked loads on a software adapter, a private copy is registers.
 var<private> p: Params;
-@group(0) @binding(1) var<storage, read> values: array<u32>;
-@group(0) @binding(2) var<storage, read> geometry: array<u32>;
-@group(0) @binding(3) var<storage, read> lut: array<vec4<f32>>;
+// What the march reads at every step is in textures, word arrays as rows of 2^WORD_SHIFT
+// texels (see WordTexture in engine/src/render/gpu.rs): a software adapter fetches texels
+// for all lanes at once, and loads storage lane by lane.
+@group(0) @binding(1) var values: texture_2d<u32>;
+@group(0) @binding(2) var geometry: texture_2d<u32>;
+@group(0) @binding(3) var lut: texture_1d<f32>;
 @group(0) @binding(4) var<storage, read> nodes: array<Node>;
 @group(0) @binding(5) var<storage, read> boxes: array<Box3>;
 @group(0) @binding(6) var<storage, read_write> out_rgb: array<vec4<f32>>;
-@group(0) @binding(7) var<storage, read> cells: array<u32>;
-@group(0) @binding(8) var<storage, read> page_table: array<u32>;
+@group(0) @binding(7) var cells: texture_2d<u32>;
+@group(0) @binding(8) var page_table: texture_2d<u32>;
+
+// Word i of a word texture.
+fn word(t: texture_2d<u32>, i: u32) -> u32 {
+    let row = 1u << WORD_SHIFT;
+    return textureLoad(t, vec2<u32>(i & (row - 1u), i >> WORD_SHIFT), 0).x;
+}
 
 fn pcg(v: u32) -> u32 {
     let state = v * 747796405u + 2891336453u;
@@ -190,7 +200,7 @@ fn collect(r: Ray, t: f32, list: ptr<function, array<vec2<f32>, 8>>) -> u32 {
 // The brick distance of `cells` at brick c (0: occupied; see Scene::cells).
 fn jump(c: vec3<u32>) -> u32 {
     let i = (c.z * p.grid.y + c.y) * p.grid.x + c.x;
-    return (cells[i >> 2u] >> ((i & 3u) * 8u)) & 0xffu;
+    return (word(cells, i >> 2u) >> ((i & 3u) * 8u)) & 0xffu;
 }
 
 fn lut_index(q: u32) -> u32 {
@@ -198,11 +208,11 @@ fn lut_index(q: u32) -> u32 {
 }
 
 fn value_at(idx: u32) -> u32 {
-    return (values[idx >> 1u] >> ((idx & 1u) * 16u)) & 0xffffu;
+    return (word(values, idx >> 1u) >> ((idx & 1u) * 16u)) & 0xffffu;
 }
 
 fn geometry_at(idx: u32) -> u32 {
-    return (geometry[idx >> 2u] >> ((idx & 3u) * 8u)) & 0xffu;
+    return (word(geometry, idx >> 2u) >> ((idx & 3u) * 8u)) & 0xffu;
 }
 
 // Where voxel ijk lies in the packed words; NO_PAGE in a page with no data (see
@@ -214,7 +224,7 @@ fn locate(ijk: vec3<u32>) -> u32 {
     // Sides are powers of two (pages.w = log2 side): shifts and masks, no divisions.
     let g = ijk.xy + p.page_offset.xy;
     let pg = g >> vec2<u32>(p.pages.w);
-    let e = page_table[((ijk.z >> 4u) * p.pages.z + pg.y) * p.pages.y + pg.x];
+    let e = word(page_table, ((ijk.z >> 4u) * p.pages.z + pg.y) * p.pages.y + pg.x);
     if (e == NO_PAGE) {
         return NO_PAGE;
     }
@@ -252,14 +262,15 @@ fn sample(r: Ray, t: f32, ijk: vec3<u32>, acc: ptr<function, Acc>) {
     if (idx == NO_PAGE) {
         return;
     }
-    // A software adapter loads lane by lane, skipping lanes that do not load: a lane
-    // whose sample reads the voxel before it again (about every other one) reuses it.
+    // A sample that reads the voxel of the sample before it (about every other one)
+    // reuses its value, LUT entry and geometry: on lavapipe the enhanced preset marches 5 %
+    // faster so, the raw one 2 % slower.
     if (idx != (*acc).seen) {
         (*acc).seen = idx;
         (*acc).q = value_at(idx);
         (*acc).e = vec4<f32>(0.0);
         if ((*acc).q != 0u) {
-            (*acc).e = lut[lut_index((*acc).q)];
+            (*acc).e = textureLoad(lut, lut_index((*acc).q), 0);
         }
         if (GEOMETRY) {
             (*acc).g = geometry_at(idx) != 0u;
@@ -395,7 +406,7 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
         return acc.rgb + acc.t * bg;
     }
     if (acc.found) {
-        return lut[lut_index(acc.best)].xyz;
+        return textureLoad(lut, lut_index(acc.best), 0).xyz;
     }
     return bg;
 }

@@ -203,8 +203,8 @@ fn jump(p: &RayParams, cells: &[u32], b: [usize; 3]) -> u32 {
 }
 
 /// One sample at `t` in voxel `ijk`; true when it has extinction (it is visible). The
-/// shader keeps the last voxel's value and LUT entry for the next sample, since a software
-/// adapter's loads are lane by lane; here the test costs more than the loads it saves.
+/// shader keeps the last voxel's value and LUT entry for the next sample; here the test
+/// costs more than the loads it saves.
 #[inline(always)]
 fn sample(
     p: &RayParams,

@@ -42,11 +42,136 @@ pub(crate) fn ms_since(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1000.0
 }
 
-/// Storage buffers the raymarcher binds. The frame's parameters are one of them, not a
-/// uniform buffer: lavapipe inlines uniform values that steer branches into the shader and
-/// compiles a variant for each set of values it sees, which for a camera that moves is an
-/// LLVM compile (about 150 ms here) every frame.
-const STORAGE_BUFFERS: u32 = 9;
+/// Storage buffers the raymarcher binds: the frame's parameters, the BVH's nodes and boxes
+/// and the image. The parameters are one, not a uniform buffer: lavapipe inlines uniform
+/// values that steer branches into the shader and compiles a variant for each set of values
+/// it sees, which for a camera that moves is an LLVM compile (about 150 ms here) every
+/// frame. What the march reads at every step is in textures (see [`WordTexture`]).
+const STORAGE_BUFFERS: u32 = 4;
+
+/// The widest rows of a [`WordTexture`]: 2^14 texels, which every adapter with a 16384
+/// texel 2-D limit (most) takes, and 2^28 words (1 GiB) in all.
+const MAX_WORD_SHIFT: u32 = 14;
+
+/// A word array (u32) as a 2-D `R32Uint` texture, `2^shift` words a row, the last row
+/// padded: word i is texel (i mod 2^shift, i / 2^shift). llvmpipe fetches texels for all of
+/// a vector's lanes at once and loads storage buffers lane by lane: the enhanced march of
+/// the sample measured 1.5x faster from textures, and the raw one over 2x.
+struct WordTexture {
+    view: wgpu::TextureView,
+}
+
+impl WordTexture {
+    fn new(
+        device: &wgpu::Device,
+        queue: &wgpu::Queue,
+        label: &str,
+        words: &[u32],
+        shift: u32,
+    ) -> WordTexture {
+        let row = 1usize << shift;
+        let rows = words.len().div_ceil(row).max(1);
+        let texture = device.create_texture(&wgpu::TextureDescriptor {
+            label: Some(label),
+            size: wgpu::Extent3d {
+                width: row as u32,
+                height: rows as u32,
+                depth_or_array_layers: 1,
+            },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::R32Uint,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            view_formats: &[],
+        });
+        // Whole rows straight from the words, the last one through a padded copy.
+        let full = words.len() / row;
+        let write = |y: usize, data: &[u32], height: usize| {
+            queue.write_texture(
+                wgpu::TexelCopyTextureInfo {
+                    origin: wgpu::Origin3d {
+                        x: 0,
+                        y: y as u32,
+                        z: 0,
+                    },
+                    ..texture.as_image_copy()
+                },
+                bytemuck::cast_slice(data),
+                wgpu::TexelCopyBufferLayout {
+                    offset: 0,
+                    bytes_per_row: Some(row as u32 * 4),
+                    rows_per_image: None,
+                },
+                wgpu::Extent3d {
+                    width: row as u32,
+                    height: height as u32,
+                    depth_or_array_layers: 1,
+                },
+            );
+        };
+        if full > 0 {
+            write(0, &words[..full * row], full);
+        }
+        if full < rows {
+            let mut last = vec![0u32; row];
+            last[..words.len() - full * row].copy_from_slice(&words[full * row..]);
+            write(full, &last, 1);
+        }
+        WordTexture {
+            view: texture.create_view(&wgpu::TextureViewDescriptor::default()),
+        }
+    }
+}
+
+/// The transfer function's LUT as a 1-D `Rgba32Float` texture (fetched, never filtered).
+fn lut_texture(device: &wgpu::Device, queue: &wgpu::Queue, lut: &[[f32; 4]]) -> wgpu::TextureView {
+    let size = wgpu::Extent3d {
+        width: lut.len().max(1) as u32,
+        height: 1,
+        depth_or_array_layers: 1,
+    };
+    let texture = device.create_texture(&wgpu::TextureDescriptor {
+        label: Some("lut"),
+        size,
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D1,
+        format: wgpu::TextureFormat::Rgba32Float,
+        usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+        view_formats: &[],
+    });
+    if !lut.is_empty() {
+        queue.write_texture(
+            texture.as_image_copy(),
+            bytemuck::cast_slice(lut),
+            wgpu::TexelCopyBufferLayout {
+                offset: 0,
+                bytes_per_row: Some(size.width * 16),
+                rows_per_image: None,
+            },
+            size,
+        );
+    }
+    texture.create_view(&wgpu::TextureViewDescriptor::default())
+}
+
+fn texture_entry(
+    binding: u32,
+    sample_type: wgpu::TextureSampleType,
+    view_dimension: wgpu::TextureViewDimension,
+) -> wgpu::BindGroupLayoutEntry {
+    wgpu::BindGroupLayoutEntry {
+        binding,
+        visibility: wgpu::ShaderStages::COMPUTE,
+        ty: wgpu::BindingType::Texture {
+            sample_type,
+            view_dimension,
+            multisampled: false,
+        },
+        count: None,
+    }
+}
 
 /// The pipeline constants of one frame (see the `override`s in the shader).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -80,12 +205,12 @@ impl Variant {
     }
 }
 
-/// The volume's buffers, kept while frames of the same [`Packed`] follow.
+/// The volume's textures, kept while frames of the same [`Packed`] follow.
 struct Resident {
     id: u64,
-    values: wgpu::Buffer,
-    geometry: wgpu::Buffer,
-    pages: wgpu::Buffer,
+    values: WordTexture,
+    geometry: WordTexture,
+    pages: WordTexture,
 }
 
 /// The output and readback buffers, kept while the frame size stays.
@@ -109,6 +234,8 @@ pub struct GpuContext {
     pub adapter_name: String,
     pub backend: String,
     max_buffer: u64,
+    /// log2 of a [`WordTexture`]'s row.
+    word_shift: u32,
     /// Whether workgroup rows are dealt out of order (software adapters; see
     /// [`row_stride`]).
     deal_rows: bool,
@@ -216,6 +343,7 @@ pub fn open_device(
         max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
         max_buffer_size: limits.max_buffer_size,
         max_storage_buffers_per_shader_stage: storage_buffers,
+        max_texture_dimension_2d: limits.max_texture_dimension_2d,
         ..wgpu::Limits::downlevel_defaults()
     };
     let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
@@ -234,6 +362,20 @@ impl GpuContext {
     /// Opens an adapter: `STEREOCT_ADAPTER=cpu` prefers a software one (lavapipe/llvmpipe).
     pub fn new() -> Result<GpuContext, GpuError> {
         let (device, queue, info, limits) = open_device(STORAGE_BUFFERS)?;
+        let words = |binding| {
+            texture_entry(
+                binding,
+                wgpu::TextureSampleType::Uint,
+                wgpu::TextureViewDimension::D2,
+            )
+        };
+        // The widest power-of-two rows the adapter takes, up to 2^14 texels.
+        let word_shift = limits
+            .max_texture_dimension_2d
+            .max(1)
+            .ilog2()
+            .min(MAX_WORD_SHIFT);
+        let texture_bytes = (1u64 << word_shift) * u64::from(limits.max_texture_dimension_2d) * 4;
         let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some("raymarch.wgsl"),
             source: wgpu::ShaderSource::Wgsl(RAYMARCH_WGSL.into()),
@@ -242,14 +384,18 @@ impl GpuContext {
             label: Some("raymarch"),
             entries: &[
                 storage_entry(0, true),
-                storage_entry(1, true),
-                storage_entry(2, true),
-                storage_entry(3, true),
+                words(1),
+                words(2),
+                texture_entry(
+                    3,
+                    wgpu::TextureSampleType::Float { filterable: false },
+                    wgpu::TextureViewDimension::D1,
+                ),
                 storage_entry(4, true),
                 storage_entry(5, true),
                 storage_entry(6, false),
-                storage_entry(7, true),
-                storage_entry(8, true),
+                words(7),
+                words(8),
             ],
         });
         let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -270,7 +416,9 @@ impl GpuContext {
             backend: info.backend.to_string(),
             max_buffer: limits
                 .max_storage_buffer_binding_size
-                .min(limits.max_buffer_size),
+                .min(limits.max_buffer_size)
+                .min(texture_bytes),
+            word_shift,
             deal_rows: info.device_type == wgpu::DeviceType::Cpu,
         })
     }
@@ -300,6 +448,7 @@ impl GpuContext {
                     ("CLIP", flag(v.clip)),
                     ("JITTER", flag(v.jitter)),
                     ("PAGED", flag(v.paged)),
+                    ("WORD_SHIFT", f64::from(self.word_shift)),
                 ];
                 self.device
                     .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
@@ -360,24 +509,22 @@ impl GpuContext {
         if resident.as_ref().is_none_or(|r| r.id != vol.id()) {
             // Drop the old volume first: two large volumes need not fit at once.
             *resident = None;
+            let words =
+                |label, w: &[u32]| WordTexture::new(d, &self.queue, label, w, self.word_shift);
             *resident = Some(Resident {
                 id: vol.id(),
-                values: init("values", bytemuck::cast_slice(value_words), storage),
-                geometry: init("geometry", bytemuck::cast_slice(geometry_words), storage),
-                pages: init(
-                    "pages",
-                    bytemuck::cast_slice(vol.pages().map_or(&[][..], |t| &t.entries)),
-                    storage,
-                ),
+                values: words("values", value_words),
+                geometry: words("geometry", geometry_words),
+                pages: words("pages", vol.pages().map_or(&[][..], |t| &t.entries)),
             });
         }
         let Some(res) = resident.as_ref() else {
             return Err(GpuError::Frame("volume upload failed".into()));
         };
-        let lut = init("lut", bytemuck::cast_slice(&scene.lut), storage);
+        let lut = lut_texture(d, &self.queue, &scene.lut);
         let nodes = init("nodes", bytemuck::cast_slice(&scene.nodes), storage);
         let boxes = init("boxes", bytemuck::cast_slice(&scene.boxes), storage);
-        let cells = init("cells", bytemuck::cast_slice(&scene.cells), storage);
+        let cells = WordTexture::new(d, &self.queue, "cells", &scene.cells, self.word_shift);
         let mut target = self.target.lock().unwrap_or_else(|e| e.into_inner());
         if target.as_ref().is_none_or(|t| t.bytes != out_bytes) {
             *target = None;
@@ -404,22 +551,23 @@ impl GpuContext {
         let t_pipeline = Instant::now();
         let pipeline = self.pipeline(Variant::of(scene));
         t.pipeline_ms += ms_since(t_pipeline);
+        let view = wgpu::BindingResource::TextureView;
         let entries: Vec<wgpu::BindGroupEntry> = [
-            &params,
-            &res.values,
-            &res.geometry,
-            &lut,
-            &nodes,
-            &boxes,
-            out,
-            &cells,
-            &res.pages,
+            params.as_entire_binding(),
+            view(&res.values.view),
+            view(&res.geometry.view),
+            view(&lut),
+            nodes.as_entire_binding(),
+            boxes.as_entire_binding(),
+            out.as_entire_binding(),
+            view(&cells.view),
+            view(&res.pages.view),
         ]
-        .iter()
+        .into_iter()
         .enumerate()
-        .map(|(k, b)| wgpu::BindGroupEntry {
+        .map(|(k, resource)| wgpu::BindGroupEntry {
             binding: k as u32,
-            resource: b.as_entire_binding(),
+            resource,
         })
         .collect();
         let bind = d.create_bind_group(&wgpu::BindGroupDescriptor {
