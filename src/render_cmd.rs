@@ -473,7 +473,33 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
         Backend::Gpu => gpu.as_ref().and_then(|g| median(c, g)),
         _ => median(c, &cpu),
     });
-    print_budget(store, base, frames, gpu.is_some())
+    print_budget(store, base, frames, gpu.is_some())?;
+    print_cache_read(store, base, frames)
+}
+
+/// The volume read, quantised and made a scene, from the store and from the packed-volume
+/// cache (what a further `render` of the same store pays), interleaved.
+fn print_cache_read(store: &Store, spec: &RenderSpec, runs: u32) -> CmdResult {
+    use stereoct_engine::render::packed_cache::PackedCache;
+    use stereoct_engine::render::pages::TileCache;
+    let dir = tempfile::tempdir()?;
+    let disk = PackedCache::new(dir.path(), u64::MAX);
+    let load = |disk: Option<&PackedCache>| {
+        let tiles = TileCache::new(TileCache::DEFAULT_BUDGET);
+        render::load_with(store, spec, None, &tiles, disk).map_err(render_err)
+    };
+    load(Some(&disk))?;
+    let samples = round_robin(2, runs, |k| {
+        let t0 = Instant::now();
+        load([None, Some(&disk)][k])?;
+        Ok::<f64, Failure>(t0.elapsed().as_secs_f64() * 1000.0)
+    })?;
+    println!(
+        "\nvolume read, quantised and made a scene, ms as min / median / max: from the store {}, from the packed-volume cache {}",
+        Spread::text(Spread::of(&samples[0])),
+        Spread::text(Spread::of(&samples[1]))
+    );
+    Ok(())
 }
 
 /// The march's floor on each backend: a frame's visible samples (what no skipping saves)

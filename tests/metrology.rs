@@ -19,6 +19,7 @@ use stereoct_ingest::{Grid, Manifest, Map2, Mask2};
 
 fn run(args: &[&str]) -> (i32, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_stereoct"))
+        .env("STEREOCT_CACHE", "off")
         .args(args)
         .output()
         .unwrap();

@@ -652,6 +652,24 @@ fn render_bench_interleaves_cases_and_reports_their_spread() {
         .collect();
     assert_eq!(rows.len(), 6, "{text}");
     check_floor(&text);
+    let cached = text
+        .lines()
+        .find(|l| l.starts_with("volume read, quantised and made a scene"))
+        .unwrap_or_else(|| panic!("no cache line in {text}"));
+    let spreads: Vec<Vec<f64>> = cached
+        .split(": from the store ")
+        .nth(1)
+        .unwrap_or_else(|| panic!("{cached}"))
+        .split(", from the packed-volume cache ")
+        .map(|c| c.split(" / ").map(|x| x.trim().parse().unwrap()).collect())
+        .collect();
+    assert!(
+        spreads.len() == 2
+            && spreads
+                .iter()
+                .all(|v| v.len() == 3 && v[0] <= v[1] && v[1] <= v[2]),
+        "{cached}"
+    );
     for r in rows {
         // The CPU column: three numbers, in order.
         let cells: Vec<&str> = r.split("  ").filter(|c| c.contains(" / ")).collect();
@@ -669,6 +687,7 @@ fn render_bench_interleaves_cases_and_reports_their_spread() {
         .lines()
         .skip_while(|l| !l.starts_with("frame budget"))
         .skip(2)
+        .take_while(|l| !l.is_empty())
         .collect();
     let stages = [
         "load",
@@ -747,4 +766,85 @@ fn gpu_render_without_xdg_runtime_dir_is_quiet() {
         assert!(out.status.success(), "{xdg:?}: {stderr}");
         assert!(!stderr.contains("XDG_RUNTIME_DIR"), "{xdg:?}: {stderr}");
     }
+}
+
+/// `render` with the packed-volume cache in `cache` (or as `env` says), to `out`.
+fn render_cached(cache: &Path, out: &Path, env: &[(&str, &str)]) -> std::process::Command {
+    let mut c = common::bin();
+    c.env_remove("STEREOCT_CACHE")
+        .env("STEREOCT_CACHE_DIR", cache)
+        .envs(env.iter().copied())
+        .args(["render", sample().to_str().unwrap(), "--size", "160x120"])
+        .args(["--backend", "cpu", "--preset", "enhanced", "--out"])
+        .arg(out);
+    c
+}
+
+fn files_in(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+#[test]
+fn a_render_keeps_its_volume_on_disk_and_the_next_one_gives_the_same_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (cache, png) = (dir.path().join("cache"), |k: &str| {
+        dir.path().join(format!("{k}.png"))
+    });
+    let ok = |mut c: std::process::Command| {
+        let out = c.output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    ok(render_cached(&cache, &png("a"), &[]));
+    let kept = files_in(&cache);
+    assert!(kept.len() == 1 && kept[0].ends_with(".vol"), "{kept:?}");
+    ok(render_cached(&cache, &png("b"), &[]));
+    let bytes = |k: &str| std::fs::read(png(k)).unwrap();
+    assert_eq!(bytes("a"), bytes("b"), "a render from the cache differs");
+    assert_eq!(files_in(&cache), kept);
+    // Turned off, nothing is read or written there, and the image is the same.
+    std::fs::remove_dir_all(&cache).unwrap();
+    ok(render_cached(
+        &cache,
+        &png("c"),
+        &[("STEREOCT_CACHE", "off")],
+    ));
+    assert!(!cache.exists());
+    assert_eq!(bytes("a"), bytes("c"));
+    // Renders at once into an empty cache: the same image each, one whole entry.
+    let children: Vec<_> = (0..4)
+        .map(|k| {
+            render_cached(&cache, &png(&format!("p{k}")), &[])
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    for c in children {
+        let out = c.wait_with_output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    for k in 0..4 {
+        assert_eq!(bytes(&format!("p{k}")), bytes("a"), "concurrent render {k}");
+    }
+    assert_eq!(files_in(&cache), kept, "left behind by concurrent renders");
+    // A cache that cannot be written (a file where its directory would be) is passed by.
+    let blocked = dir.path().join("blocked");
+    std::fs::write(&blocked, b"not a directory").unwrap();
+    ok(render_cached(&blocked.join("cache"), &png("d"), &[]));
+    assert_eq!(bytes("a"), bytes("d"));
 }

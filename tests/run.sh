@@ -26,6 +26,10 @@ if [ -z "${XDG_RUNTIME_DIR:-}" ]; then
   mkdir -m 700 "$XDG_RUNTIME_DIR"
 fi
 
+# Renders in the test processes keep their packed volumes here, not in ~/.cache (the CLI
+# runs of the suites turn the cache off, but for the tests of the cache itself).
+export STEREOCT_CACHE_DIR="$work/volume-cache"
+
 cargo test --workspace --release 2>&1 | tee "$log"
 # The opted-in ignored tests, by name; --tests leaves out doc tests.
 opted=()

@@ -4,8 +4,12 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+/// The CLI, with no packed-volume cache: a test sees its own store read (tests of the
+/// cache turn it on).
 pub fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_stereoct"))
+    let mut c = Command::new(env!("CARGO_BIN_EXE_stereoct"));
+    c.env("STEREOCT_CACHE", "off");
+    c
 }
 
 /// Runs the CLI and returns (exit code, stdout, stderr).

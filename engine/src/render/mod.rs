@@ -5,6 +5,7 @@ pub mod budget;
 pub mod cpu;
 pub mod gpu;
 pub mod lod;
+pub mod packed_cache;
 pub mod pages;
 pub mod query;
 pub mod scene;
@@ -20,6 +21,7 @@ use stereoct_ingest::store::{Channel, Store, StoreError};
 
 use self::gpu::{GpuContext, GpuError};
 use self::lod::{LevelChoice, Reading};
+use self::packed_cache::PackedCache;
 use self::pages::TileCache;
 use self::scene::{CameraSpec, Scene, SceneSpec, Skipping};
 use self::tf::{Mode, TransferSpec, lut_index};
@@ -968,9 +970,47 @@ pub fn load_cached(
     cache: Option<&mut VolumeCache>,
     tiles: &TileCache,
 ) -> Result<Prepared, RenderError> {
+    // A process with its own volume cache (a viewer, a watch, a report) keeps volumes in
+    // memory; a one-shot render keeps them on disk for the next.
+    let disk = if cache.is_none() {
+        PackedCache::global()
+    } else {
+        None
+    };
+    load_with(store, spec, cache, tiles, disk)
+}
+
+/// [`load_cached`], with `disk` as the packed-volume cache of whole-volume reads.
+pub fn load_with(
+    store: &Store,
+    spec: &RenderSpec,
+    cache: Option<&mut VolumeCache>,
+    tiles: &TileCache,
+    disk: Option<&PackedCache>,
+) -> Result<Prepared, RenderError> {
     let reading = reading_for(store, spec)?;
+    let key_of = |s: &Store, level| -> Result<Option<String>, RenderError> {
+        Ok(PackedCache::key(s, spec, layer_range(s, spec)?, level))
+    };
+    let disk = match (&reading, disk) {
+        (Reading::Whole(level), Some(d)) => key_of(store, *level)?.map(|k| (d, k, *level)),
+        _ => None,
+    };
+    if let Some((packed, extent)) = disk.as_ref().and_then(|(d, key, _)| d.get(key)) {
+        return Ok(prepared(packed, extent, spec, camera_of(spec)?));
+    }
     let loaded = read_volume(store, spec, &reading, cache, tiles)?;
     let (packed, extent) = pack(&loaded, spec);
+    if let Some((d, key, level)) = &disk {
+        // Kept only if no layer changed while it was read: then it is what the records
+        // it is keyed by describe.
+        let now = Store::open(store.path()).ok().map(|s| key_of(&s, *level));
+        if let Some(Ok(Some(now))) = now
+            && now == *key
+        {
+            d.put(key, &packed, &extent);
+        }
+    }
     Ok(prepared(packed, extent, spec, camera_of(spec)?))
 }
 

@@ -438,6 +438,31 @@ impl Packed {
         }
     }
 
+    /// A whole volume from its packed words (as [`Packed::words`] gives them; the
+    /// geometry's may be empty without a part mask); None when their counts do not fit
+    /// `dims`.
+    pub fn from_words(
+        dims: [usize; 3],
+        values: Vec<u32>,
+        mut geometry: Vec<u32>,
+        with_geometry: bool,
+        quant: Quantizer,
+    ) -> Option<Packed> {
+        let n = dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d))?;
+        if geometry.is_empty() && !with_geometry {
+            geometry = vec![0; n.div_ceil(4)];
+        }
+        (values.len() == n.div_ceil(2) && geometry.len() == n.div_ceil(4)).then(|| Packed {
+            dims,
+            values,
+            geometry,
+            with_geometry,
+            pages: None,
+            quant,
+            id: next_id(),
+        })
+    }
+
     /// A paged volume of `dims` voxels: the pool's values (and part mask, or empty) page
     /// after page as `table` places them.
     pub fn paged(

@@ -1,0 +1,509 @@
+//! Quantised volumes kept on disk between processes, so that a render of a store already
+//! rendered skips the store read and the quantisation (the larger part of a one-frame
+//! render's fixed cost; see `render --bench`).
+//!
+//! An entry is keyed by what decides its contents: the store (its path and header), the
+//! channel, layers, level, crop, overlay and quantisation range asked for, and the record
+//! checksums of every layer read. A layer rewritten gets new checksums, so a stale entry is
+//! never found; a store without checksums is not cached, and an entry is written only if no
+//! layer changed while it was read. A hit shows the layers as their records describe them
+//! without reading the store's chunks: `stereoct verify` checks those. Each file holds its whole key (compared on read:
+//! the file name is only a hash of it) and a crc32c of its payload; one that does not match
+//! is a miss and is removed. Files are written whole under a temporary name and renamed,
+//! so a reader sees a complete file or none, whatever runs at once or is killed. The
+//! oldest entries go when the directory grows past its budget. Nothing here can fail a
+//! render: a cache that cannot be read or written is passed by.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use serde::{Deserialize, Serialize};
+use stereoct_ingest::store::Store;
+
+use crate::render::RenderSpec;
+use crate::render::volume::{Extent, Packed, Quantizer};
+
+const MAGIC: &[u8] = b"stereoct packed volume 1\n";
+/// The default budget of the directory: a few volumes of a large build.
+pub const DEFAULT_BUDGET_BYTES: u64 = 4 << 30;
+
+/// A directory of packed volumes.
+#[derive(Debug, Clone)]
+pub struct PackedCache {
+    dir: PathBuf,
+    budget_bytes: u64,
+}
+
+/// What a file says of its payload.
+#[derive(Serialize, Deserialize)]
+struct Header {
+    key: String,
+    dims: [usize; 3],
+    quant: Quantizer,
+    with_geometry: bool,
+    values: usize,
+    geometry: usize,
+    crc: u32,
+    extent: ExtentFields,
+}
+
+#[derive(Serialize, Deserialize)]
+struct ExtentFields {
+    dims: [usize; 3],
+    voxel_mm: [f64; 3],
+    box_min_mm: [f64; 3],
+    first_layer: u32,
+    channel: String,
+    levels: [usize; 2],
+}
+
+impl PackedCache {
+    pub fn new(dir: impl Into<PathBuf>, budget_bytes: u64) -> PackedCache {
+        PackedCache {
+            dir: dir.into(),
+            budget_bytes,
+        }
+    }
+
+    /// The cache the environment names: `STEREOCT_CACHE=off` for none, else
+    /// `STEREOCT_CACHE_DIR`, else `$XDG_CACHE_HOME/stereoct/volumes`, else
+    /// `~/.cache/stereoct/volumes`; `STEREOCT_CACHE_MB` sets the budget.
+    pub fn from_env() -> Option<PackedCache> {
+        let var = |k| std::env::var_os(k).filter(|v| !v.is_empty());
+        if var("STEREOCT_CACHE").is_some_and(|v| v.eq_ignore_ascii_case("off")) {
+            return None;
+        }
+        let dir = var("STEREOCT_CACHE_DIR").map(PathBuf::from).or_else(|| {
+            let base = var("XDG_CACHE_HOME")
+                .map(PathBuf::from)
+                .or_else(|| var("HOME").map(|h| Path::new(&h).join(".cache")))?;
+            Some(base.join("stereoct").join("volumes"))
+        })?;
+        let budget = var("STEREOCT_CACHE_MB")
+            .and_then(|v| v.to_str()?.parse::<u64>().ok())
+            .map_or(DEFAULT_BUDGET_BYTES, |mb| mb << 20);
+        Some(PackedCache::new(dir, budget))
+    }
+
+    /// [`PackedCache::from_env`], read once a process.
+    pub fn global() -> Option<&'static PackedCache> {
+        static CACHE: OnceLock<Option<PackedCache>> = OnceLock::new();
+        CACHE.get_or_init(PackedCache::from_env).as_ref()
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// The key of the whole-volume read of `spec` from `store` at `level`; None when a
+    /// layer has no record checksums (nothing would notice it change).
+    pub fn key(
+        store: &Store,
+        spec: &RenderSpec,
+        layers: (u32, u32),
+        level: usize,
+    ) -> Option<String> {
+        let sums = (layers.0..=layers.1)
+            .map(|l| {
+                let r = store.record(l)?;
+                let sums = if level == 0 {
+                    r.checksums.as_ref()?
+                } else {
+                    r.level_checksums.as_ref()?.get(&(level as u32))?
+                };
+                Some(format!("{l}:{sums:?}"))
+            })
+            .collect::<Option<Vec<_>>>()?;
+        Some(format!(
+            "stereoct {}\nstore {}\nheader {:?}\nlevel grid {:?}\nchannel {} layers {}..{} level {level} crop {:?} geometry {} quant {:?}\n{}",
+            env!("CARGO_PKG_VERSION"),
+            store.path().display(),
+            store.header(),
+            store.level_grid(level),
+            spec.channel,
+            layers.0,
+            layers.1,
+            spec.crop_mm,
+            spec.geometry.overlay,
+            spec.quant_range_um,
+            sums.join("\n"),
+        ))
+    }
+
+    fn path_of(&self, key: &str) -> PathBuf {
+        let a = crc32c::crc32c(key.as_bytes());
+        let b = crc32c::crc32c_append(0x9e37_79b9, key.as_bytes());
+        self.dir.join(format!("{a:08x}{b:08x}.vol"))
+    }
+
+    /// The volume kept under `key`, if a whole and matching one is.
+    pub fn get(&self, key: &str) -> Option<(Packed, Extent)> {
+        let path = self.path_of(key);
+        let bytes = std::fs::read(&path).ok()?;
+        match decode(&bytes, key) {
+            Decoded::Hit(packed, extent) => {
+                // Recently used entries are the last to go.
+                if let Ok(f) = std::fs::File::options().append(true).open(&path) {
+                    let _ = f.set_modified(std::time::SystemTime::now());
+                }
+                Some((*packed, extent))
+            }
+            Decoded::OtherKey => None,
+            Decoded::Damaged => {
+                let _ = std::fs::remove_file(&path);
+                None
+            }
+        }
+    }
+
+    /// Keeps `packed` (a whole volume) under `key`; a cache that cannot be written is left
+    /// as it is.
+    pub fn put(&self, key: &str, packed: &Packed, extent: &Extent) {
+        if packed.pages().is_some() {
+            return;
+        }
+        let _ = self.write(key, packed, extent);
+        self.evict();
+    }
+
+    fn write(&self, key: &str, packed: &Packed, extent: &Extent) -> std::io::Result<()> {
+        std::fs::create_dir_all(&self.dir)?;
+        let (values, mut geometry) = packed.words();
+        if !packed.has_geometry() {
+            geometry = &[]; // zeros, made again on reading
+        }
+        let crc = crc32c::crc32c_append(crc32c::crc32c(&le_bytes(values)), &le_bytes(geometry));
+        let header = Header {
+            key: key.to_string(),
+            dims: packed.dims,
+            quant: packed.quant,
+            with_geometry: packed.has_geometry(),
+            values: values.len(),
+            geometry: geometry.len(),
+            crc,
+            extent: ExtentFields {
+                dims: extent.dims,
+                voxel_mm: extent.voxel_mm,
+                box_min_mm: extent.box_min_mm,
+                first_layer: extent.first_layer,
+                channel: extent.channel.clone(),
+                levels: extent.levels,
+            },
+        };
+        let head = serde_json::to_vec(&header).map_err(std::io::Error::other)?;
+        let mut tmp = tempfile::NamedTempFile::new_in(&self.dir)?;
+        tmp.write_all(MAGIC)?;
+        tmp.write_all(&(head.len() as u64).to_le_bytes())?;
+        tmp.write_all(&head)?;
+        tmp.write_all(&le_bytes(values))?;
+        tmp.write_all(&le_bytes(geometry))?;
+        tmp.persist(self.path_of(key)).map_err(|e| e.error)?;
+        Ok(())
+    }
+
+    /// Removes the least recently used entries while the directory is over its budget.
+    fn evict(&self) {
+        let Ok(rd) = std::fs::read_dir(&self.dir) else {
+            return;
+        };
+        let mut entries: Vec<(std::time::SystemTime, u64, PathBuf)> = rd
+            .flatten()
+            .filter(|e| e.path().extension().is_some_and(|x| x == "vol"))
+            .filter_map(|e| {
+                let m = e.metadata().ok()?;
+                Some((m.modified().ok()?, m.len(), e.path()))
+            })
+            .collect();
+        entries.sort();
+        let mut total: u64 = entries.iter().map(|e| e.1).sum();
+        for (_, len, path) in entries {
+            if total <= self.budget_bytes {
+                break;
+            }
+            if std::fs::remove_file(&path).is_ok() {
+                total -= len;
+            }
+        }
+    }
+}
+
+/// Words as little-endian bytes (the file's order), without a copy where that is the
+/// machine's.
+fn le_bytes(words: &[u32]) -> std::borrow::Cow<'_, [u8]> {
+    if cfg!(target_endian = "little") {
+        std::borrow::Cow::Borrowed(bytemuck::cast_slice(words))
+    } else {
+        std::borrow::Cow::Owned(words.iter().flat_map(|w| w.to_le_bytes()).collect())
+    }
+}
+
+enum Decoded {
+    Hit(Box<Packed>, Extent),
+    /// A whole entry of another key under the same name (a hash collision).
+    OtherKey,
+    /// Not an entry this build wrote whole.
+    Damaged,
+}
+
+fn decode(bytes: &[u8], key: &str) -> Decoded {
+    let Some(rest) = bytes.strip_prefix(MAGIC) else {
+        return Decoded::Damaged;
+    };
+    let Some((len, rest)) = rest.split_first_chunk::<8>() else {
+        return Decoded::Damaged;
+    };
+    let len = u64::from_le_bytes(*len);
+    let Some((head, payload)) = usize::try_from(len)
+        .ok()
+        .filter(|&l| l <= rest.len())
+        .map(|l| rest.split_at(l))
+    else {
+        return Decoded::Damaged;
+    };
+    let Ok(h) = serde_json::from_slice::<Header>(head) else {
+        return Decoded::Damaged;
+    };
+    let words = h
+        .values
+        .checked_add(h.geometry)
+        .and_then(|n| n.checked_mul(4));
+    if words != Some(payload.len()) || crc32c::crc32c(payload) != h.crc {
+        return Decoded::Damaged;
+    }
+    if h.key != key {
+        return Decoded::OtherKey;
+    }
+    let word = |c: &[u8]| u32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+    let (v, g) = payload.split_at(h.values * 4);
+    let Some(packed) = Packed::from_words(
+        h.dims,
+        v.chunks_exact(4).map(word).collect(),
+        g.chunks_exact(4).map(word).collect(),
+        h.with_geometry,
+        h.quant,
+    ) else {
+        return Decoded::Damaged;
+    };
+    let e = h.extent;
+    Decoded::Hit(
+        Box::new(packed),
+        Extent {
+            dims: e.dims,
+            voxel_mm: e.voxel_mm,
+            box_min_mm: e.box_min_mm,
+            first_layer: e.first_layer,
+            channel: e.channel,
+            levels: e.levels,
+        },
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::render::pages::TileCache;
+    use crate::render::{Prepared, load_with};
+    use serde_json::json;
+    use stereoct_ingest::store::{LayerData, StoreHeader};
+    use stereoct_ingest::{Grid, Map2, Mask2};
+
+    const GRID: Grid = Grid {
+        origin_mm: [0.0, 0.0],
+        spacing_mm: 0.24,
+        nx: 9,
+        ny: 6,
+    };
+
+    /// Layer `layer` at offset `v`: heights with a NaN in every fifth node, a part mask.
+    fn layer(layer: u32, v: f32) -> LayerData {
+        let mut m = Map2::nan(&GRID);
+        for j in 0..GRID.ny {
+            for i in 0..GRID.nx {
+                if !(i + j + layer as usize).is_multiple_of(5) {
+                    m.set(i, j, v + 0.01 * layer as f32 + 0.002 * (i * j) as f32);
+                }
+            }
+        }
+        LayerData {
+            layer,
+            fused: m.clone(),
+            thickness: m.clone(),
+            densification: m.clone(),
+            fused_thickness: m.clone(),
+            height: m.clone(),
+            unfused: m,
+            geometry: Mask2 {
+                nx: GRID.nx,
+                ny: GRID.ny,
+                data: (0..GRID.len())
+                    .map(|k| u8::from(k.is_multiple_of(3)) * 255)
+                    .collect(),
+            },
+        }
+    }
+
+    fn store(dir: &Path, layers: u32) -> Store {
+        let header = StoreHeader {
+            grid: GRID,
+            layer_spacing_mm: 0.06,
+            first_layer: 1,
+            manifest: json!({}),
+            calibration: json!({}),
+        };
+        let mut s = Store::create(&dir.join("s.zarr"), header, false).unwrap();
+        for l in 1..=layers {
+            s.write_layer(&layer(l, 0.0), json!(null)).unwrap();
+        }
+        s
+    }
+
+    fn spec(geometry: bool) -> RenderSpec {
+        let mut s = RenderSpec {
+            channel: "unfused".into(),
+            ..RenderSpec::default()
+        };
+        s.geometry.overlay = geometry;
+        s
+    }
+
+    fn load(store: &Store, spec: &RenderSpec, disk: Option<&PackedCache>) -> Prepared {
+        load_with(store, spec, None, &TileCache::new(1 << 20), disk).unwrap()
+    }
+
+    fn entries(dir: &Path) -> Vec<PathBuf> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+            .map(|rd| rd.flatten().map(|e| e.path()).collect())
+            .unwrap_or_default();
+        v.sort();
+        v
+    }
+
+    /// The same words, quantisation and extent.
+    fn same(a: &Prepared, b: &Prepared) {
+        assert_eq!(a.packed.words(), b.packed.words());
+        assert_eq!(
+            (a.packed.dims, a.packed.quant),
+            (b.packed.dims, b.packed.quant)
+        );
+        assert_eq!(a.packed.has_geometry(), b.packed.has_geometry());
+        assert_eq!(a.extent, b.extent);
+    }
+
+    #[test]
+    fn a_kept_volume_is_the_one_read_and_a_rewritten_layer_is_read_again() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = store(dir.path(), 3);
+        let disk = PackedCache::new(dir.path().join("cache"), 1 << 30);
+        for geometry in [false, true] {
+            let fresh = load(&s, &spec(geometry), None);
+            let first = load(&s, &spec(geometry), Some(&disk));
+            same(&first, &fresh);
+            let kept = load(&s, &spec(geometry), Some(&disk));
+            same(&kept, &fresh);
+        }
+        // One entry a spec, whole files only.
+        let files = entries(disk.dir());
+        assert_eq!(files.len(), 2, "{files:?}");
+        assert!(
+            files
+                .iter()
+                .all(|f| f.extension().is_some_and(|x| x == "vol"))
+        );
+        // A rewritten layer changes its record: the next render reads it again.
+        let before = load(&s, &spec(false), Some(&disk));
+        s.write_layer(&layer(2, 0.05), json!(null)).unwrap();
+        let s = Store::open(s.path()).unwrap();
+        let after = load(&s, &spec(false), Some(&disk));
+        same(&after, &load(&s, &spec(false), None));
+        assert_ne!(after.packed.words().0, before.packed.words().0);
+        // The entry is found by its key, which holds the layers and the quantisation.
+        let key = PackedCache::key(&s, &spec(false), (1, 3), 0).unwrap();
+        assert!(disk.get(&key).is_some());
+        assert_ne!(
+            PackedCache::key(&s, &spec(false), (1, 2), 0),
+            Some(key.clone()),
+            "the layers are in the key"
+        );
+        let mut q = spec(false);
+        q.quant_range_um = Some([-50.0, 50.0]);
+        assert_ne!(PackedCache::key(&s, &q, (1, 3), 0), Some(key));
+    }
+
+    #[test]
+    fn a_damaged_entry_is_a_miss_and_goes() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = store(dir.path(), 2);
+        let disk = PackedCache::new(dir.path().join("cache"), 1 << 30);
+        let fresh = load(&s, &spec(true), Some(&disk));
+        let key = PackedCache::key(&s, &spec(true), (1, 2), 0).unwrap();
+        let path = disk.path_of(&key);
+        let whole = std::fs::read(&path).unwrap();
+        type Damage = Box<dyn Fn(&mut Vec<u8>)>;
+        let damages: [(&str, Damage); 4] = [
+            (
+                "a flipped payload bit",
+                Box::new(|b| *b.last_mut().unwrap() ^= 4),
+            ),
+            ("a truncated file", Box::new(|b| b.truncate(b.len() - 3))),
+            ("a flipped magic byte", Box::new(|b| b[0] ^= 1)),
+            ("an empty file", Box::new(|b| b.clear())),
+        ];
+        for (what, damage) in damages {
+            let mut b = whole.clone();
+            damage(&mut b);
+            std::fs::write(&path, &b).unwrap();
+            assert!(disk.get(&key).is_none(), "{what} was served");
+            assert!(!path.exists(), "{what} was kept");
+            // The next render reads the store and keeps a whole entry again.
+            same(&load(&s, &spec(true), Some(&disk)), &fresh);
+            assert_eq!(std::fs::read(&path).unwrap(), whole, "{what}");
+        }
+        // A whole entry of another key under this name: a miss, and it stays.
+        let other = key.replace("layers 1..2", "layers 1..1");
+        assert!(disk.get(&other).is_none());
+        assert!(path.exists());
+    }
+
+    #[test]
+    fn the_least_recently_used_entries_go_past_the_budget() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = store(dir.path(), 2);
+        let probe = PackedCache::new(dir.path().join("probe"), 1 << 30);
+        load(&s, &spec(false), Some(&probe));
+        let size = std::fs::metadata(&entries(probe.dir())[0]).unwrap().len();
+        // Room for two entries of about this size (the keys differ by a few bytes).
+        let disk = PackedCache::new(dir.path().join("cache"), 2 * size + size / 2);
+        let spec_at = |lo: f64| RenderSpec {
+            quant_range_um: Some([lo, 100.0]),
+            ..spec(false)
+        };
+        let key = |lo| PackedCache::key(&s, &spec_at(lo), (1, 2), 0).unwrap();
+        let tick = || std::thread::sleep(std::time::Duration::from_millis(20));
+        for lo in [-100.0, -90.0] {
+            load(&s, &spec_at(lo), Some(&disk));
+            tick();
+        }
+        assert!(disk.get(&key(-100.0)).is_some()); // now the most recently used
+        tick();
+        load(&s, &spec_at(-80.0), Some(&disk));
+        assert_eq!(entries(disk.dir()).len(), 2);
+        assert!(
+            disk.get(&key(-90.0)).is_none(),
+            "the least recently used stayed"
+        );
+        assert!(disk.get(&key(-100.0)).is_some() && disk.get(&key(-80.0)).is_some());
+    }
+
+    #[test]
+    fn words_that_do_not_fit_the_dims_are_refused() {
+        let q = Quantizer::HEIGHTS;
+        // 5 voxels: 3 value words, 2 geometry words.
+        assert!(Packed::from_words([5, 1, 1], vec![0; 3], vec![0; 2], true, q).is_some());
+        assert!(Packed::from_words([5, 1, 1], vec![0; 3], vec![], false, q).is_some());
+        assert!(Packed::from_words([5, 1, 1], vec![0; 2], vec![0; 2], true, q).is_none());
+        assert!(Packed::from_words([5, 1, 1], vec![0; 3], vec![0; 1], true, q).is_none());
+        assert!(Packed::from_words([5, 1, 1], vec![0; 3], vec![], true, q).is_none());
+        assert!(Packed::from_words([usize::MAX, 2, 1], vec![], vec![], false, q).is_none());
+    }
+}
