@@ -53,6 +53,10 @@ enum Command {
     /// Summarise a store: grid, layers, channels, calibration, per-layer means
     Info(ingest_cmd::InfoArgs),
     /// Render a store to PNG (GPU raymarcher with a CPU reference)
+    ///
+    /// The quantised volume is kept on disk for the next render of the same store and
+    /// request: in STEREOCT_CACHE_DIR, else ~/.cache/stereoct/volumes (STEREOCT_CACHE=off
+    /// for none, STEREOCT_CACHE_MB for its budget, 4096 by default).
     Render(Box<render_cmd::RenderArgs>),
     /// Export a store for Drishti, ParaView/VTK, NRRD readers, Fiji or raw
     Export(export_cmd::ExportArgs),

@@ -274,15 +274,16 @@ fn decode(bytes: &[u8], key: &str) -> Decoded {
     if h.key != key {
         return Decoded::OtherKey;
     }
-    let word = |c: &[u8]| u32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+    let words = |b: &[u8]| -> Vec<u32> {
+        let mut w: Vec<u32> = bytemuck::pod_collect_to_vec(b);
+        if cfg!(target_endian = "big") {
+            w.iter_mut().for_each(|x| *x = u32::from_le(*x));
+        }
+        w
+    };
     let (v, g) = payload.split_at(h.values * 4);
-    let Some(packed) = Packed::from_words(
-        h.dims,
-        v.chunks_exact(4).map(word).collect(),
-        g.chunks_exact(4).map(word).collect(),
-        h.with_geometry,
-        h.quant,
-    ) else {
+    let Some(packed) = Packed::from_words(h.dims, words(v), words(g), h.with_geometry, h.quant)
+    else {
         return Decoded::Damaged;
     };
     let e = h.extent;
