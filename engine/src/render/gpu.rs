@@ -185,7 +185,9 @@ struct Variant {
 }
 
 impl Variant {
-    fn of(scene: &Scene) -> Variant {
+    /// A volume without a part mask marches without the overlay (as the CPU reads its
+    /// zeros), and its mask's texture is left empty.
+    fn of(scene: &Scene, vol: &Packed) -> Variant {
         let p = &scene.params;
         let flags = p.dims[3];
         Variant {
@@ -197,7 +199,7 @@ impl Variant {
             } else {
                 0
             },
-            geometry: flags & FLAG_GEOMETRY != 0,
+            geometry: flags & FLAG_GEOMETRY != 0 && vol.has_geometry(),
             clip: p.clip[..3] != [0.0; 3],
             jitter: flags & FLAG_JITTER != 0,
             paged: flags & FLAG_PAGED != 0,
@@ -514,7 +516,14 @@ impl GpuContext {
             *resident = Some(Resident {
                 id: vol.id(),
                 values: words("values", value_words),
-                geometry: words("geometry", geometry_words),
+                geometry: words(
+                    "geometry",
+                    if vol.has_geometry() {
+                        geometry_words
+                    } else {
+                        &[]
+                    },
+                ),
                 pages: words("pages", vol.pages().map_or(&[][..], |t| &t.entries)),
             });
         }
@@ -549,7 +558,7 @@ impl GpuContext {
         };
         t.upload_ms += ms_since(t_upload);
         let t_pipeline = Instant::now();
-        let pipeline = self.pipeline(Variant::of(scene));
+        let pipeline = self.pipeline(Variant::of(scene, vol));
         t.pipeline_ms += ms_since(t_pipeline);
         let view = wgpu::BindingResource::TextureView;
         let entries: Vec<wgpu::BindGroupEntry> = [
