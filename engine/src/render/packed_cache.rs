@@ -304,55 +304,12 @@ fn decode(bytes: &[u8], key: &str) -> Decoded {
 mod tests {
     use super::*;
     use crate::render::pages::TileCache;
+    use crate::render::volume::tests::cache::{header, layer};
     use crate::render::{Prepared, load_with};
     use serde_json::json;
-    use stereoct_ingest::store::{LayerData, StoreHeader};
-    use stereoct_ingest::{Grid, Map2, Mask2};
-
-    const GRID: Grid = Grid {
-        origin_mm: [0.0, 0.0],
-        spacing_mm: 0.24,
-        nx: 9,
-        ny: 6,
-    };
-
-    /// Layer `layer` at offset `v`: heights with a NaN in every fifth node, a part mask.
-    fn layer(layer: u32, v: f32) -> LayerData {
-        let mut m = Map2::nan(&GRID);
-        for j in 0..GRID.ny {
-            for i in 0..GRID.nx {
-                if !(i + j + layer as usize).is_multiple_of(5) {
-                    m.set(i, j, v + 0.01 * layer as f32 + 0.002 * (i * j) as f32);
-                }
-            }
-        }
-        LayerData {
-            layer,
-            fused: m.clone(),
-            thickness: m.clone(),
-            densification: m.clone(),
-            fused_thickness: m.clone(),
-            height: m.clone(),
-            unfused: m,
-            geometry: Mask2 {
-                nx: GRID.nx,
-                ny: GRID.ny,
-                data: (0..GRID.len())
-                    .map(|k| u8::from(k.is_multiple_of(3)) * 255)
-                    .collect(),
-            },
-        }
-    }
 
     fn store(dir: &Path, layers: u32) -> Store {
-        let header = StoreHeader {
-            grid: GRID,
-            layer_spacing_mm: 0.06,
-            first_layer: 1,
-            manifest: json!({}),
-            calibration: json!({}),
-        };
-        let mut s = Store::create(&dir.join("s.zarr"), header, false).unwrap();
+        let mut s = Store::create(&dir.join("s.zarr"), header(), false).unwrap();
         for l in 1..=layers {
             s.write_layer(&layer(l, 0.0), json!(null)).unwrap();
         }
@@ -413,7 +370,7 @@ mod tests {
         );
         // A rewritten layer changes its record: the next render reads it again.
         let before = load(&s, &spec(false), Some(&disk));
-        s.write_layer(&layer(2, 0.05), json!(null)).unwrap();
+        s.write_layer(&layer(2, 0.5), json!(null)).unwrap();
         let s = Store::open(s.path()).unwrap();
         let after = load(&s, &spec(false), Some(&disk));
         same(&after, &load(&s, &spec(false), None));

@@ -531,7 +531,7 @@ impl Packed {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     #[test]
@@ -596,21 +596,33 @@ mod tests {
         assert_eq!((p.geometry(0), p.geometry(1), p.geometry(2)), (0, 255, 0));
     }
 
-    mod cache {
+    /// A small store's layers, shared with the tests of the packed-volume cache.
+    pub(crate) mod cache {
         use super::super::*;
         use serde_json::json;
         use stereoct_ingest::store::{LayerData, StoreHeader};
         use stereoct_ingest::{Grid, Map2, Mask2};
 
-        const GRID: Grid = Grid {
+        pub(crate) const GRID: Grid = Grid {
             origin_mm: [0.0, 0.0],
             spacing_mm: 0.24,
             nx: 7,
             ny: 5,
         };
 
+        /// The header of a store on [`GRID`].
+        pub(crate) fn header() -> StoreHeader {
+            StoreHeader {
+                grid: GRID,
+                layer_spacing_mm: 0.06,
+                first_layer: 1,
+                manifest: json!({}),
+                calibration: json!({}),
+            }
+        }
+
         /// Layer `layer` of version `v`: unfused heights with a NaN, a part mask.
-        fn layer(layer: u32, v: f32) -> LayerData {
+        pub(crate) fn layer(layer: u32, v: f32) -> LayerData {
             let mut unfused = Map2::nan(&GRID);
             for j in 0..GRID.ny {
                 for i in 0..GRID.nx {
@@ -657,14 +669,7 @@ mod tests {
         #[test]
         fn a_kept_volume_is_what_a_fresh_read_gives() {
             let dir = tempfile::tempdir().unwrap();
-            let header = StoreHeader {
-                grid: GRID,
-                layer_spacing_mm: 0.06,
-                first_layer: 1,
-                manifest: json!({}),
-                calibration: json!({}),
-            };
-            let mut store = Store::create(&dir.path().join("s.zarr"), header, false).unwrap();
+            let mut store = Store::create(&dir.path().join("s.zarr"), header(), false).unwrap();
             let mut cache = VolumeCache::new(1 << 20);
             let c = Channel::Unfused;
             for l in 1..=4 {
