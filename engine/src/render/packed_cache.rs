@@ -10,9 +10,10 @@
 //! without reading the store's chunks: `stereoct verify` checks those. Each file holds its whole key (compared on read:
 //! the file name is only a hash of it) and a crc32c of its payload; one that does not match
 //! is a miss and is removed. Files are written whole under a temporary name and renamed,
-//! so a reader sees a complete file or none, whatever runs at once or is killed. The
-//! oldest entries go when the directory grows past its budget. Nothing here can fail a
-//! render: a cache that cannot be read or written is passed by.
+//! so a reader sees a complete file or none, whatever runs at once or is killed (what a
+//! killed writer leaves goes later). The oldest entries go when the directory grows past
+//! its budget. Nothing here can fail a render: a cache that cannot be read or written is
+//! passed by.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -25,6 +26,9 @@ use crate::render::RenderSpec;
 use crate::render::volume::{Extent, Packed, Quantizer};
 
 const MAGIC: &[u8] = b"stereoct packed volume 1\n";
+/// A partial entry (a temporary file) untouched this long was left by a killed writer: a
+/// live one writes a volume in seconds.
+const STALE_PARTIAL: std::time::Duration = std::time::Duration::from_secs(600);
 /// The default budget of the directory: a few volumes of a large build.
 pub const DEFAULT_BUDGET_BYTES: u64 = 4 << 30;
 
@@ -203,18 +207,28 @@ impl PackedCache {
     }
 
     /// Removes the least recently used entries while the directory is over its budget.
+    /// Also removes what a writer killed mid-entry left ([`STALE_PARTIAL`] untouched).
     fn evict(&self) {
         let Ok(rd) = std::fs::read_dir(&self.dir) else {
             return;
         };
-        let mut entries: Vec<(std::time::SystemTime, u64, PathBuf)> = rd
-            .flatten()
-            .filter(|e| e.path().extension().is_some_and(|x| x == "vol"))
-            .filter_map(|e| {
-                let m = e.metadata().ok()?;
-                Some((m.modified().ok()?, m.len(), e.path()))
-            })
-            .collect();
+        let now = std::time::SystemTime::now();
+        let mut entries: Vec<(std::time::SystemTime, u64, PathBuf)> = Vec::new();
+        for e in rd.flatten() {
+            let (path, Ok(m)) = (e.path(), e.metadata()) else {
+                continue;
+            };
+            let Ok(modified) = m.modified() else {
+                continue;
+            };
+            if path.extension().is_some_and(|x| x == "vol") {
+                entries.push((modified, m.len(), path));
+            } else if e.file_name().to_string_lossy().starts_with(".tmp")
+                && now.duration_since(modified).unwrap_or_default() > STALE_PARTIAL
+            {
+                let _ = std::fs::remove_file(&path);
+            }
+        }
         entries.sort();
         let mut total: u64 = entries.iter().map(|e| e.1).sum();
         for (_, len, path) in entries {
@@ -451,6 +465,28 @@ mod tests {
             "the least recently used stayed"
         );
         assert!(disk.get(&key(-100.0)).is_some() && disk.get(&key(-80.0)).is_some());
+    }
+
+    #[test]
+    fn what_a_killed_writer_left_goes_once_stale() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = store(dir.path(), 2);
+        let disk = PackedCache::new(dir.path().join("cache"), 1 << 30);
+        std::fs::create_dir_all(disk.dir()).unwrap();
+        let partial = |name: &str, age_s: u64| {
+            let p = disk.dir().join(name);
+            let f = std::fs::File::create(&p).unwrap();
+            let t = std::time::SystemTime::now() - std::time::Duration::from_secs(age_s);
+            f.set_modified(t).unwrap();
+            p
+        };
+        let (stale, live) = (partial(".tmpStale", 601), partial(".tmpLive", 599));
+        let other = partial("notes.txt", 3600);
+        load(&s, &spec(false), Some(&disk));
+        assert!(!stale.exists(), "a stale partial entry stayed");
+        assert!(live.exists(), "a partial entry still being written went");
+        assert!(other.exists(), "a file the cache did not write went");
+        assert_eq!(entries(disk.dir()).len(), 3);
     }
 
     #[test]
