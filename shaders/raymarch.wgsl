@@ -32,6 +32,7 @@ struct Params {
     pages: vec4<u32>,
     page_offset: vec4<u32>,
     dispatch: vec4<u32>,
+    rect: vec4<u32>,
 }
 
 // Keep in sync with GpuNode / GpuBox in engine/src/render/scene.rs.
@@ -411,10 +412,11 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
     return bg;
 }
 
-// Workgroup row r marches image row band (r * dispatch.x) mod rows, a permutation
-// (dispatch.x is coprime to rows). A software adapter gives each thread one contiguous run
-// of workgroups; dealt in order, that run is one band of the image, and the thread with the
-// busy band finishes last.
+// The dispatch covers rect (x0, y0, width, height), the pixels whose rays can enter the
+// box; out_rgb holds its rows. Workgroup row r marches the rect's row band
+// (r * dispatch.x) mod rows, a permutation (dispatch.x is coprime to rows). A software
+// adapter gives each thread one contiguous run of workgroups; dealt in order, that run is
+// one band of the image, and the thread with the busy band finishes last.
 @compute @workgroup_size(8, 8, 1)
 fn main(
     @builtin(workgroup_id) wg: vec3<u32>,
@@ -423,10 +425,10 @@ fn main(
 ) {
     p = params;
     let band = (wg.y * p.dispatch.x) % groups.y;
-    let px = wg.x * 8u + local.x;
-    let py = band * 8u + local.y;
-    if (px >= p.image.x || py >= p.image.y) {
+    let x = wg.x * 8u + local.x;
+    let y = band * 8u + local.y;
+    if (x >= p.rect.z || y >= p.rect.w) {
         return;
     }
-    out_rgb[py * p.image.x + px] = vec4<f32>(shade(px, py), 1.0);
+    out_rgb[y * p.rect.z + x] = vec4<f32>(shade(p.rect.x + x, p.rect.y + y), 1.0);
 }

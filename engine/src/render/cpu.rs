@@ -462,14 +462,25 @@ fn march<P: Probe>(scene: &Scene, vol: &Packed, px: u32, py: u32, probe: &mut P)
     }
 }
 
-/// Renders the whole frame: RGB floats, row-major, top row first.
+/// Renders the whole frame: RGB floats, row-major, top row first. Only the rays of the
+/// volume's [`Scene::footprint`] are cast; the other pixels are background.
 pub fn render(scene: &Scene, vol: &Packed) -> Vec<[f32; 3]> {
-    let [w, h, ..] = scene.params.image;
-    let mut out = vec![[0.0f32; 3]; (w * h) as usize];
+    let p = &scene.params;
+    let [w, h, ..] = p.image;
+    let [x0, y0, x1, y1] = scene.footprint();
+    let bg = [p.background[0], p.background[1], p.background[2]];
+    let mut out = vec![bg; (w * h) as usize];
     out.par_chunks_mut(w as usize)
         .enumerate()
+        .skip(y0 as usize)
+        .take((y1 - y0) as usize)
         .for_each(|(py, row)| {
-            for (px, o) in row.iter_mut().enumerate() {
+            for (px, o) in row
+                .iter_mut()
+                .enumerate()
+                .take(x1 as usize)
+                .skip(x0 as usize)
+            {
                 *o = pixel(scene, vol, px as u32, py as u32);
             }
         });
@@ -478,12 +489,12 @@ pub fn render(scene: &Scene, vol: &Packed) -> Vec<[f32; 3]> {
 
 /// The steps a march of the frame takes (the same march as [`render`]).
 pub fn count(scene: &Scene, vol: &Packed) -> Counts {
-    let [w, h, ..] = scene.params.image;
-    (0..h)
+    let [x0, y0, x1, y1] = scene.footprint();
+    (y0..y1)
         .into_par_iter()
         .map(|py| {
             let mut c = Counts::default();
-            for px in 0..w {
+            for px in x0..x1 {
                 march(scene, vol, px, py, &mut c);
             }
             c
@@ -518,6 +529,103 @@ mod tests {
         // max() then ignores, as it ignores NaN.
         assert!(ceil(3e9) >= 2.147e9 && ceil(-3e9) <= -2.147e9);
         assert_eq!(ceil(f32::NAN), 0.0);
+    }
+
+    /// Every pixel whose ray enters the box is in the footprint, which is at most three
+    /// pixels wider each side than those pixels' bounds; an eye inside the box gets the
+    /// whole image, a box out of view none of it.
+    #[test]
+    fn the_footprint_holds_every_ray_that_enters_the_box_and_little_else() {
+        use crate::render::scene::{CameraSpec, Projection, SceneSpec, Skipping};
+        use crate::render::tf::{Mode, TransferSpec};
+        use crate::render::volume::{Quantizer, Volume};
+        let vol = Volume {
+            dims: [30, 20, 10],
+            voxel_mm: [0.24, 0.24, 0.06],
+            box_min_mm: [1.0, -2.0, 0.5],
+            values: vec![0.01; 6000],
+            geometry: Vec::new(),
+            first_layer: 1,
+            channel: "fused".into(),
+            level: 0,
+        };
+        let packed = Packed::new(&vol, Quantizer::HEIGHTS);
+        let lut = TransferSpec::default().lut(&Quantizer::HEIGHTS);
+        let (w, h) = (97u32, 61u32);
+        let (ortho, persp) = (Projection::Orthographic, Projection::Perspective);
+        // (projection, azimuth, elevation, zoom, target, eye inside the box)
+        let cases = [
+            (ortho, -60.0, 30.0, 1.0, None, false),
+            (ortho, 10.0, 90.0, 1.0, None, false),
+            (ortho, -90.0, 0.0, 1.0, None, false),
+            (ortho, 30.0, 45.0, 3.0, None, false),
+            (persp, -60.0, 30.0, 1.0, None, false),
+            (persp, 135.0, 60.0, 2.5, Some([2.0, -1.0, 0.5]), false),
+            (ortho, -60.0, 30.0, 1.0, Some([400.0, 0.0, 0.0]), false),
+            (persp, -60.0, 30.0, 1.0, None, true),
+        ];
+        for (k, (projection, az, el, zoom, target, inside)) in cases.into_iter().enumerate() {
+            let camera = CameraSpec {
+                projection,
+                azimuth_deg: az,
+                elevation_deg: el,
+                zoom,
+                target_mm: target,
+                ..CameraSpec::default()
+            };
+            let spec = SceneSpec {
+                width: w,
+                height: h,
+                camera,
+                z_exaggeration: 1.0,
+                mode: Mode::Composite,
+                step_fraction: 0.5,
+                skipping: Skipping::Off,
+                jitter: false,
+                geometry: None,
+                background: [0.0; 3],
+                clip_plane: None,
+            };
+            let mut scene = Scene::build(&packed, vol.box_min_mm, vol.voxel_mm, lut.clone(), &spec);
+            let p = &mut scene.params;
+            let (bmin, bmax) = (p.box_min, p.box_max);
+            if inside {
+                p.cam_origin = [2.0, -1.0, 0.7, 1.0];
+            }
+            let [x0, y0, x1, y1] = scene.footprint();
+            let mut hit = [u32::MAX, u32::MAX, 0, 0];
+            for py in 0..h {
+                for px in 0..w {
+                    let r = camera_ray(&scene.params, px, py);
+                    let (a, b) = slab(&r, [bmin[0], bmin[1], bmin[2]], [bmax[0], bmax[1], bmax[2]]);
+                    if a.max(0.0) < b {
+                        assert!(
+                            (x0..x1).contains(&px) && (y0..y1).contains(&py),
+                            "case {k}: pixel ({px}, {py}) sees the box, footprint {:?}",
+                            [x0, y0, x1, y1]
+                        );
+                        hit = [
+                            hit[0].min(px),
+                            hit[1].min(py),
+                            hit[2].max(px + 1),
+                            hit[3].max(py + 1),
+                        ];
+                    }
+                }
+            }
+            if inside {
+                assert_eq!([x0, y0, x1, y1], [0, 0, w, h], "case {k}");
+            } else if hit[2] == 0 {
+                assert!(
+                    x0 == x1 || y0 == y1,
+                    "case {k}: {:?} of no ray",
+                    [x0, y0, x1, y1]
+                );
+            } else {
+                let slack = [hit[0] - x0, hit[1] - y0, x1 - hit[2], y1 - hit[3]];
+                assert!(slack.iter().all(|&s| s <= 3), "case {k}: slack {slack:?}");
+            }
+        }
     }
 
     #[test]

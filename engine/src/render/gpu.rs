@@ -503,8 +503,12 @@ impl GpuContext {
             })
         };
         let storage = wgpu::BufferUsages::STORAGE;
+        let [x0, y0, x1, y1] = scene.footprint();
+        let (rect_w, rect_h) = (x1 - x0, y1 - y0);
+        let rect_bytes = rect_w as u64 * rect_h as u64 * 16;
         let mut frame = scene.params;
-        frame.dispatch[0] = row_stride(h.div_ceil(8), self.deal_rows);
+        frame.rect = [x0, y0, rect_w, rect_h];
+        frame.dispatch[0] = row_stride(rect_h.div_ceil(8), self.deal_rows);
         let params = init("params", bytemuck::bytes_of(&frame), storage);
         let t_upload = Instant::now();
         let mut resident = self.resident.lock().unwrap_or_else(|e| e.into_inner());
@@ -595,7 +599,9 @@ impl GpuContext {
             });
             pass.set_pipeline(&pipeline);
             pass.set_bind_group(0, &bind, &[]);
-            pass.dispatch_workgroups(w.div_ceil(8), h.div_ceil(8), 1);
+            if rect_bytes > 0 {
+                pass.dispatch_workgroups(rect_w.div_ceil(8), rect_h.div_ceil(8), 1);
+            }
         }
         // The march and the copy are two submissions, so the budget can tell them apart.
         self.queue.submit([enc.finish()]);
@@ -605,9 +611,16 @@ impl GpuContext {
         let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor {
             label: Some("readback"),
         });
-        enc.copy_buffer_to_buffer(out, 0, readback, 0, out_bytes);
+        let p = &scene.params;
+        let mut rgb = vec![[p.background[0], p.background[1], p.background[2]]; n_px as usize];
+        if rect_bytes == 0 {
+            // The box is out of view: nothing was marched.
+            t.readback_ms += ms_since(t_read);
+            return Ok(rgb);
+        }
+        enc.copy_buffer_to_buffer(out, 0, readback, 0, rect_bytes);
         self.queue.submit([enc.finish()]);
-        let slice = readback.slice(..);
+        let slice = readback.slice(..rect_bytes);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
@@ -620,7 +633,12 @@ impl GpuContext {
             .get_mapped_range()
             .map_err(|e| GpuError::Frame(e.to_string()))?;
         let px: &[[f32; 4]] = bytemuck::cast_slice(&data);
-        let rgb = px.iter().map(|p| [p[0], p[1], p[2]]).collect();
+        for (row, src) in px.chunks_exact(rect_w as usize).enumerate() {
+            let at = (y0 as usize + row) * w as usize + x0 as usize;
+            for (o, s) in rgb[at..at + rect_w as usize].iter_mut().zip(src) {
+                *o = [s[0], s[1], s[2]];
+            }
+        }
         drop(data);
         readback.unmap();
         t.readback_ms += ms_since(t_read);

@@ -121,6 +121,9 @@ pub struct RayParams {
     /// x: the stride at which workgroup rows are dealt out (set by the GPU marcher per
     /// adapter, see `gpu::row_stride`); y, z, w unused.
     pub dispatch: [u32; 4],
+    /// The pixels the GPU marcher casts, x0, y0, width, height (its [`Scene::footprint`],
+    /// set per frame); the image buffer holds this rectangle's rows.
+    pub rect: [u32; 4],
 }
 
 /// A BVH node as the shader reads it (keep in sync with `struct Node`): `count == 0` is an
@@ -267,6 +270,44 @@ impl Scene {
         self.occupied
     }
 
+    /// The pixels whose rays can enter the volume's box, `[x0, y0, x1, y1)`: the bounds of
+    /// its projected corners, a pixel wider each side for rounding. Every other pixel is
+    /// background, so neither marcher casts it (a 1024 x 768 iso view of the sample casts
+    /// 46 % of its rays). The whole image when a corner is not in front of a perspective eye.
+    pub fn footprint(&self) -> [u32; 4] {
+        let p = &self.params;
+        let [w, h] = [p.image[0], p.image[1]];
+        let rows = [p.cam_origin, p.cam_right, p.cam_up, p.cam_forward];
+        let (mut lo, mut hi) = ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]);
+        for c in 0..8 {
+            let pick = |a: usize| {
+                if c >> a & 1 == 0 {
+                    p.box_min[a]
+                } else {
+                    p.box_max[a]
+                }
+            };
+            let (at, depth) = project(
+                &rows,
+                Vec3::new(pick(0), pick(1), pick(2)),
+                w as f32,
+                h as f32,
+            );
+            // Pixel x's ray passes through x + 0.5.
+            if !(depth > 1e-6 && at[0].is_finite() && at[1].is_finite()) {
+                return [0, 0, w, h];
+            }
+            for a in 0..2 {
+                lo[a] = lo[a].min(at[a] - 0.5);
+                hi[a] = hi[a].max(at[a] - 0.5);
+            }
+        }
+        let clamp = |x: f32, n: u32| x.clamp(0.0, n as f32) as u32;
+        let [x0, y0] = [clamp(lo[0].floor() - 1.0, w), clamp(lo[1].floor() - 1.0, h)];
+        let [x1, y1] = [clamp(hi[0].ceil() + 2.0, w), clamp(hi[1].ceil() + 2.0, h)];
+        [x0, y0, x1.max(x0), y1.max(y0)]
+    }
+
     /// Another camera and image size over the same volume, transfer function and skipping
     /// structure (a viewer's drag frames and the full frame after them).
     pub fn set_view(&mut self, camera: &CameraSpec, width: u32, height: u32) {
@@ -385,6 +426,7 @@ impl Scene {
             pages,
             page_offset,
             dispatch: [1, 0, 0, 0],
+            rect: [0, 0, s.width, s.height],
         };
         Scene {
             params,
@@ -401,6 +443,18 @@ impl Scene {
 
 /// The camera rows of [`RayParams`] (origin, right, up, forward) and the framing that puts
 /// the box `bmin..bmax` (z exaggerated by `k`) in a `width x height` image.
+/// Where a scene point lands in the image (px from the left and top edges, so pixel `x`
+/// has its centre at `x + 0.5`), as the marchers' rays see it, and its depth along the view
+/// direction (1 for an orthographic camera).
+pub(crate) fn project(rows: &[[f32; 4]; 4], p: Vec3, w: f32, h: f32) -> ([f32; 2], f32) {
+    let row = |r: [f32; 4]| Vec3::new(r[0], r[1], r[2]);
+    let (o, right, up, fwd) = (row(rows[0]), row(rows[1]), row(rows[2]), row(rows[3]));
+    let d = p - o;
+    let z = if rows[0][3] > 0.5 { d.dot(fwd) } else { 1.0 };
+    let (u, v) = (d.dot(right) / z / rows[1][3], d.dot(up) / z / rows[2][3]);
+    ([(u + 1.0) / 2.0 * w, (1.0 - v) / 2.0 * h], z)
+}
+
 pub(crate) fn camera_frame(
     bmin: Vec3,
     bmax: Vec3,
@@ -830,7 +884,8 @@ mod tests {
 
     #[test]
     fn layouts_match_the_shader() {
-        assert_eq!(std::mem::size_of::<RayParams>(), 17 * 16);
+        assert_eq!(std::mem::size_of::<RayParams>(), 18 * 16);
+        assert_eq!(std::mem::offset_of!(RayParams, rect), 17 * 16);
         assert_eq!(std::mem::offset_of!(RayParams, dispatch), 16 * 16);
         assert_eq!(std::mem::offset_of!(RayParams, pages), 14 * 16);
         assert_eq!(std::mem::offset_of!(RayParams, grid), 13 * 16);
@@ -839,16 +894,6 @@ mod tests {
         assert_eq!(std::mem::offset_of!(GpuNode, first), 28);
         assert_eq!(std::mem::size_of::<GpuBox>(), 32);
         assert_eq!(std::mem::offset_of!(RayParams, misc), 12 * 16);
-    }
-
-    /// Where a scene point lands in the image (px, y down), as the marchers' rays see it.
-    fn project(rows: &[[f32; 4]; 4], p: Vec3, w: f32, h: f32) -> [f32; 2] {
-        let row = |r: [f32; 4]| Vec3::new(r[0], r[1], r[2]);
-        let (o, right, up, fwd) = (row(rows[0]), row(rows[1]), row(rows[2]), row(rows[3]));
-        let d = p - o;
-        let z = if rows[0][3] > 0.5 { d.dot(fwd) } else { 1.0 };
-        let (u, v) = (d.dot(right) / z / rows[1][3], d.dot(up) / z / rows[2][3]);
-        [(u + 1.0) / 2.0 * w, (1.0 - v) / 2.0 * h]
     }
 
     #[test]
@@ -869,7 +914,7 @@ mod tests {
                 ..CameraSpec::default()
             };
             let (rows, plain) = camera_frame(bmin, bmax, w, h, &cam, k);
-            let at = project(&rows, 0.5 * (bmin + bmax), w as f32, h as f32);
+            let (at, _) = project(&rows, 0.5 * (bmin + bmax), w as f32, h as f32);
             assert!(
                 (at[0] - want[0]).abs() < 0.01 && (at[1] - want[1]).abs() < 0.01,
                 "{at:?}"
@@ -879,7 +924,7 @@ mod tests {
             cam.target_mm = Some([100.0, 30.0, 3.0]);
             let (rows, framing) = camera_frame(bmin, bmax, w, h, &cam, k);
             let t = Vec3::new(100.0, 30.0, 6.0);
-            let at = project(&rows, t, w as f32, h as f32);
+            let (at, _) = project(&rows, t, w as f32, h as f32);
             assert!(
                 (at[0] - want[0]).abs() < 0.01 && (at[1] - want[1]).abs() < 0.01,
                 "{projection:?}: the target lands at {at:?}, not {want:?}"
