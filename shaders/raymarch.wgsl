@@ -1,6 +1,10 @@
 // Front-to-back emission-absorption ray marching through a quantised build volume, with
 // empty-space skipping on a grid of occupied bricks (3-D DDA) or over a BVH of occupied
-// boxes. Mirrors engine/src/render/cpu.rs line by line; change both together.
+// boxes. Mirrors engine/src/render/cpu.rs line by line; change both together. One
+// difference: the samples in a row that read one voxel are composited here in one step (a
+// run, see `run`), there one by one; the sums are the same up to rounding. A GPU lane
+// waits on its slowest neighbour, so fewer steps pay; a CPU core overlaps independent
+// samples, and the run's end, which the next step waits on, costs it more than it saves.
 
 // Pipeline constants, set from the frame's flags (engine/src/render/gpu.rs). Software adapters run
 // both sides of a branch under a lane mask, so features a frame does not use are compiled
@@ -102,6 +106,7 @@ struct Ray {
     // Sample spacing (mm): the step fraction of a voxel along the axis the ray crosses
     // fastest, so no axis advances more than that fraction of a voxel per sample.
     step: f32,
+    inv_step: f32,
 }
 
 fn safe_inv(d: f32) -> f32 {
@@ -139,6 +144,7 @@ fn camera_ray(px: u32, py: u32) -> Ray {
     ray.dv = ray.d / p.voxel.xyz;
     let a = abs(ray.dv);
     ray.step = p.voxel.w / max(max(a.x, a.y), a.z);
+    ray.inv_step = 1.0 / ray.step;
     return ray;
 }
 
@@ -255,7 +261,22 @@ fn voxel(r: Ray, t: f32) -> vec3<u32> {
     return min(vec3<u32>(max(r.ov + r.dv * t, vec3<f32>(0.0))), hi);
 }
 
-fn sample(r: Ray, t: f32, ijk: vec3<u32>, acc: ptr<function, Acc>) {
+// How many samples from sample k on read voxel ijk: the grid points before the ray leaves
+// the voxel or reaches t_end, at least 1 (always 1 under a clip plane, which may cut
+// through the voxel). t0 is where sample 0 lies, idv the ray's mm per voxel on each axis.
+fn run(r: Ray, ijk: vec3<u32>, k: f32, t0: f32, t_end: f32, idv: vec3<f32>) -> f32 {
+    if (CLIP) {
+        return 1.0;
+    }
+    let face = vec3<f32>(ijk) + select(vec3<f32>(0.0), vec3<f32>(1.0), r.dv >= vec3<f32>(0.0));
+    let te = (face - r.ov) * idv;
+    let t_out = min(min(min(te.x, te.y), te.z), t_end);
+    return max(ceil((t_out - t0) * r.inv_step), k + 1.0) - k;
+}
+
+// n samples from t on, all in voxel ijk, composited at once (the same colour and
+// extinction: one exp of n steps' optical depth).
+fn sample(r: Ray, t: f32, ijk: vec3<u32>, n: f32, acc: ptr<function, Acc>) {
     if (CLIP && dot(p.clip.xyz, r.o + r.d * t) > p.clip.w) {
         return;
     }
@@ -297,7 +318,7 @@ fn sample(r: Ray, t: f32, ijk: vec3<u32>, acc: ptr<function, Acc>) {
     }
     let sigma = sigma_v + sigma_g;
     if (sigma > 0.0) {
-        let alpha = 1.0 - exp(-sigma * r.step);
+        let alpha = 1.0 - exp(-sigma * n * r.step);
         var col = col_v;
         if (sigma_g != 0.0) {
             col = (col_v * sigma_v + p.geometry.xyz * sigma_g) / sigma;
@@ -330,12 +351,14 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
     let stop = p.misc.x;
     let composite = MODE == 0u;
     var taken = 0u;
+    // The ray's mm per voxel along each axis, and where sample 0 lies.
+    let idv = p.voxel.xyz * r.inv;
+    let t0 = t_enter + jit * step;
     if (SKIP == 2u) {
         // Samples stay on the brute-force grid t_enter + (k + jit) * step. One whose voxel
         // lies in a clear brick at distance d from the nearest occupied one is skipped along
         // with the rest of the ray's path through the clear cube of bricks within d - 1 of
         // it (which, up to rounding at its faces, reads only clear voxels).
-        let idv = p.voxel.xyz * r.inv;
         var k = 0.0;
         var steps = 0u;
         loop {
@@ -346,8 +369,9 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
             let b = ijk / BRICK;
             let d = jump(b);
             if (d == 0u) {
-                sample(r, tk, ijk, &acc);
-                k = k + 1.0;
+                let n = run(r, ijk, k, t0, t_exit, idv);
+                sample(r, tk, ijk, n, &acc);
+                k = k + n;
                 if (composite && acc.t < stop) { break; }
             } else {
                 let dd = vec3<u32>(d);
@@ -378,11 +402,14 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
                     loop {
                         let tk = t_enter + (k + jit) * step;
                         if (tk >= b || taken >= MAX_SAMPLES) { break; }
+                        var n = 1.0;
                         if (tk >= t_enter) {
-                            sample(r, tk, voxel(r, tk), &acc);
+                            let ijk = voxel(r, tk);
+                            n = run(r, ijk, k, t0, b, idv);
+                            sample(r, tk, ijk, n, &acc);
                             taken = taken + 1u;
                         }
-                        k = k + 1.0;
+                        k = k + n;
                         if (composite && acc.t < stop) { break; }
                     }
                     k_next = k;
@@ -397,9 +424,11 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
         loop {
             let tk = t_enter + (k + jit) * step;
             if (tk >= t_exit || taken >= MAX_SAMPLES) { break; }
-            sample(r, tk, voxel(r, tk), &acc);
+            let ijk = voxel(r, tk);
+            let n = run(r, ijk, k, t0, t_exit, idv);
+            sample(r, tk, ijk, n, &acc);
             taken = taken + 1u;
-            k = k + 1.0;
+            k = k + n;
             if (composite && acc.t < stop) { break; }
         }
     }

@@ -511,18 +511,22 @@ fn print_floor(
     counts: &[cpu::Counts],
     median: impl Fn(usize, Backend) -> Option<f64>,
 ) {
-    println!("\nsteps a frame (counted by the CPU reference; the GPU marches the same samples)");
     println!(
-        "{:<10} {:<10} {:>12} {:>12} {:>12}",
-        "preset", "skipping", "samples", "visible", "jumps"
+        "\nsteps a frame (counted by the CPU reference; the GPU takes the same samples, each run of them in one voxel in one step)"
+    );
+    println!(
+        "{:<10} {:<10} {:>12} {:>12} {:>12} {:>12} {:>12}",
+        "preset", "skipping", "samples", "visible", "runs", "visible runs", "jumps"
     );
     for (case, n) in cases.iter().zip(counts) {
         println!(
-            "{:<10} {:<10} {:>12} {:>12} {:>12}",
+            "{:<10} {:<10} {:>12} {:>12} {:>12} {:>12} {:>12}",
             case.preset.name(),
             skipping_name(case.skipping),
             n.samples,
             n.visible,
+            n.runs,
+            n.visible_runs,
             n.jumps
         );
     }

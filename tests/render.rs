@@ -595,24 +595,31 @@ fn check_floor(text: &str) {
     let steps = section("steps a frame");
     assert_eq!(steps.len(), 6, "{text}");
     let num = |s: &str| -> f64 { s.parse().unwrap_or_else(|_| panic!("{s:?} in {text}")) };
-    let of = |preset: &str, skipping: &str| -> [f64; 3] {
+    // samples, visible, runs, visible runs, jumps
+    let of = |preset: &str, skipping: &str| -> [f64; 5] {
         let r = steps
             .iter()
             .find(|r| r[0] == preset && r[1] == skipping)
             .unwrap_or_else(|| panic!("no {preset} {skipping} in {text}"));
-        [num(&r[2]), num(&r[3]), num(&r[4])]
+        [2, 3, 4, 5, 6].map(|i| num(&r[i]))
     };
     for preset in ["raw", "enhanced"] {
         let brute = of(preset, "brute");
         assert!(
-            brute[1] > 0.0 && brute[1] <= brute[0] && brute[2] == 0.0,
+            brute[1] > 0.0 && brute[1] <= brute[0] && brute[4] == 0.0,
             "{text}"
+        );
+        // At half a voxel a step, runs hold 1 to 2 samples or so (more where the ray
+        // runs near a voxel's face).
+        assert!(
+            brute[2] < brute[0] && brute[2] * 3.0 > brute[0] && brute[3] <= brute[1],
+            "{preset}: {text}"
         );
         for skipping in ["bvh", "grid"] {
             let s = of(preset, skipping);
             // Skipping takes no more samples and loses no visible one.
             assert!(
-                s[0] <= brute[0] && s[1] == brute[1],
+                s[0] <= brute[0] && s[1] == brute[1] && s[3] == brute[3],
                 "{preset} {skipping}: {text}"
             );
         }

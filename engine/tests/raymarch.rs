@@ -581,8 +581,8 @@ fn clip_plane_cuts_away_its_side(m: &Marcher) {
     let v = volume([40, 20, 6], |_, _, _| 0.05);
     let mut s = spec(200, 100, top());
     s.clip_plane = Some(([1.0, 0.0, 0.0], 4.8));
-    let (scene, packed) = scene(&v, &white(0.9), &s);
-    let (name, img) = (m.name(), m.render(&scene, &packed));
+    let (half, packed) = scene(&v, &white(0.9), &s);
+    let (name, img) = (m.name(), m.render(&half, &packed));
     let row = &img[50 * 200..51 * 200];
     let lit: Vec<usize> = (0..200).filter(|&x| row[x][0] > 0.5).collect();
     assert!(!lit.is_empty(), "{name}: nothing left");
@@ -592,6 +592,22 @@ fn clip_plane_cuts_away_its_side(m: &Marcher) {
     assert!(
         ((last + 1)..200).all(|x| row[x][0] == 0.0),
         "{name}: the cut half shows"
+    );
+    // A plane through the middle of a voxel, across the rays: of the 12 samples a ray
+    // takes down the 6-voxel slab (2 a voxel, jitter off), the 5 below z = 0.15 mm remain,
+    // one of them in the voxel the plane cuts. Opacity is white's 0.9 per 0.24 mm.
+    let mut s = spec(64, 48, top());
+    (s.jitter, s.clip_plane) = (false, Some(([0.0, 0.0, 1.0], 0.15)));
+    let (cut, packed) = scene(&v, &white(0.9), &s);
+    let img = m.render(&cut, &packed);
+    let sigma = sigma_from_opacity(0.9, 0.24);
+    let want = |samples: f64| 1.0 - (-sigma * 0.03 * samples).exp();
+    let got = img[24 * 64 + 32][0] as f64;
+    assert!(
+        (got - want(5.0)).abs() < 2e-3,
+        "{name}: {got}, not {} (4 samples give {})",
+        want(5.0),
+        want(4.0)
     );
 }
 
@@ -730,7 +746,8 @@ fn a_paged_slab_transmits_exp_minus_sigma_l_through_every_page(m: &Marcher) {
 #[test]
 fn the_march_counts_its_samples_visible_samples_and_jumps() {
     // Straight down through a uniform slab 10 voxels deep at half a voxel a step: 20
-    // samples a ray that enters it, all visible, nothing to jump.
+    // samples a ray that enters it, all visible, in 10 runs of 2 in one voxel, nothing to
+    // jump.
     let v = volume([20, 20, 10], |_, _, _| 0.05);
     let (slab, packed) = scene(&v, &white(0.3), &spec(64, 48, top()));
     let lit = cpu::render(&slab, &packed)
@@ -740,12 +757,8 @@ fn the_march_counts_its_samples_visible_samples_and_jumps() {
     assert!(lit > 100, "{lit} rays enter the slab");
     let n = cpu::count(&slab, &packed);
     assert_eq!(
-        n,
-        cpu::Counts {
-            samples: 20 * lit,
-            visible: 20 * lit,
-            jumps: 0
-        }
+        (n.samples, n.visible, n.runs, n.visible_runs, n.jumps),
+        (20 * lit, 20 * lit, 10 * lit, 10 * lit, 0)
     );
     // Half of it hidden: the skipping grid jumps the hidden half and loses no visible
     // sample; brute force samples all of it.
@@ -762,6 +775,7 @@ fn the_march_counts_its_samples_visible_samples_and_jumps() {
     let (grid, _) = scene(&v, &tf, &s);
     let (b, g) = (cpu::count(&brute, &packed), cpu::count(&grid, &packed));
     assert_eq!((b.samples, b.visible, b.jumps), (20 * lit, 10 * lit, 0));
+    assert_eq!((b.runs, b.visible_runs), (10 * lit, 5 * lit));
     assert_eq!(g.visible, b.visible);
     assert_eq!(g.samples, g.visible, "a sample in a hidden brick");
     // Rays over the hidden half cross it in 1 to 3 jumps: one from the 3 brick columns

@@ -1,6 +1,11 @@
 //! The CPU reference raymarcher: the same integration as `shaders/raymarch.wgsl`, written
 //! to be read side by side with it (same names, same order, f32 arithmetic). It is the
 //! oracle the GPU images are tested against and the fallback when no adapter exists.
+//!
+//! It composites sample by sample, where the shader takes the samples in a row that read
+//! one voxel in one step (the sums agree up to rounding): here a core overlaps independent
+//! samples, and finding where a run ends puts a chain of conversions between one step and
+//! the next (the enhanced frame measured 53 ms so, 62 ms in runs).
 
 use rayon::prelude::*;
 
@@ -278,8 +283,10 @@ fn sample(
 
 /// What a march counts, for the benchmark's floor; `()` counts nothing and compiles away.
 pub trait Probe {
-    /// A sample taken; `visible` when it has extinction.
-    fn sampled(&mut self, _visible: bool) {}
+    /// A ray begins.
+    fn ray(&mut self) {}
+    /// A sample of voxel `ijk` taken; `visible` when it has extinction.
+    fn sampled(&mut self, _ijk: [usize; 3], _visible: bool) {}
     /// A jump over clear bricks.
     fn jumped(&mut self) {}
 }
@@ -292,13 +299,28 @@ pub struct Counts {
     pub samples: u64,
     /// Samples with extinction: what no skipping can save.
     pub visible: u64,
+    /// Runs of samples that read one voxel, one after the other: the GPU takes each run in
+    /// one step.
+    pub runs: u64,
+    /// Runs with extinction.
+    pub visible_runs: u64,
     pub jumps: u64,
+    /// The voxel of the ray's last sample.
+    last: Option<[usize; 3]>,
 }
 
 impl Probe for Counts {
-    fn sampled(&mut self, visible: bool) {
+    fn ray(&mut self) {
+        self.last = None;
+    }
+    fn sampled(&mut self, ijk: [usize; 3], visible: bool) {
         self.samples += 1;
         self.visible += visible as u64;
+        if self.last != Some(ijk) {
+            self.runs += 1;
+            self.visible_runs += visible as u64;
+        }
+        self.last = Some(ijk);
     }
     fn jumped(&mut self) {
         self.jumps += 1;
@@ -311,7 +333,10 @@ impl std::ops::Add for Counts {
         Counts {
             samples: self.samples + o.samples,
             visible: self.visible + o.visible,
+            runs: self.runs + o.runs,
+            visible_runs: self.visible_runs + o.visible_runs,
             jumps: self.jumps + o.jumps,
+            last: None,
         }
     }
 }
@@ -323,6 +348,7 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
 
 /// [`pixel`], telling `probe` of every step.
 fn march<P: Probe>(scene: &Scene, vol: &Packed, px: u32, py: u32, probe: &mut P) -> [f32; 3] {
+    probe.ray();
     let p = &scene.params;
     let bg = [p.background[0], p.background[1], p.background[2]];
     let r = camera_ray(p, px, py);
@@ -373,7 +399,7 @@ fn march<P: Probe>(scene: &Scene, vol: &Packed, px: u32, py: u32, probe: &mut P)
             let b = [ijk[0] / BRICK[0], ijk[1] / BRICK[1], ijk[2] / BRICK[2]];
             let d = jump(p, &scene.cells, b);
             if d == 0 {
-                probe.sampled(sample(p, vol, &scene.lut, &r, tk, ijk, &mut acc));
+                probe.sampled(ijk, sample(p, vol, &scene.lut, &r, tk, ijk, &mut acc));
                 k += 1.0;
                 if composite && acc.t < stop {
                     break;
@@ -413,7 +439,7 @@ fn march<P: Probe>(scene: &Scene, vol: &Packed, px: u32, py: u32, probe: &mut P)
                         }
                         if tk >= t_enter {
                             let ijk = voxel(p, &r, tk);
-                            probe.sampled(sample(p, vol, &scene.lut, &r, tk, ijk, &mut acc));
+                            probe.sampled(ijk, sample(p, vol, &scene.lut, &r, tk, ijk, &mut acc));
                             taken += 1;
                         }
                         k += 1.0;
@@ -440,7 +466,7 @@ fn march<P: Probe>(scene: &Scene, vol: &Packed, px: u32, py: u32, probe: &mut P)
                 break;
             }
             let ijk = voxel(p, &r, tk);
-            probe.sampled(sample(p, vol, &scene.lut, &r, tk, ijk, &mut acc));
+            probe.sampled(ijk, sample(p, vol, &scene.lut, &r, tk, ijk, &mut acc));
             taken += 1;
             k += 1.0;
             if composite && acc.t < stop {

@@ -426,7 +426,7 @@ impl Scene {
             pages,
             page_offset,
             dispatch: [1, 0, 0, 0],
-            rect: [0, 0, s.width, s.height],
+            rect: [0; 4],
         };
         Scene {
             params,
