@@ -761,30 +761,55 @@ fn the_march_counts_its_samples_visible_samples_and_jumps() {
         (20 * lit, 20 * lit, 10 * lit, 10 * lit, 0)
     );
     // Half of it hidden: the skipping grid jumps the hidden half and loses no visible
-    // sample; brute force samples all of it.
+    // sample; brute force samples all of it. The rays lean a tenth of a degree towards +x
+    // or -x, so that every ray runs one way along x (straight down, rounding picks it).
+    let full = v;
     let v = volume([20, 20, 10], |i, _, _| if i < 10 { 0.0 } else { 0.05 });
     let tf = TransferSpec {
         hidden_band_um: Some([0.0, 30.0]),
         opacity: 0.3,
         ..TransferSpec::default()
     };
-    let mut s = spec(64, 48, top());
-    s.skipping = Skipping::Off;
-    let (brute, packed) = scene(&v, &tf, &s);
-    s.skipping = Skipping::Grid;
-    let (grid, _) = scene(&v, &tf, &s);
-    let (b, g) = (cpu::count(&brute, &packed), cpu::count(&grid, &packed));
-    assert_eq!((b.samples, b.visible, b.jumps), (20 * lit, 10 * lit, 0));
-    assert_eq!((b.runs, b.visible_runs), (10 * lit, 5 * lit));
-    assert_eq!(g.visible, b.visible);
-    assert_eq!(g.samples, g.visible, "a sample in a hidden brick");
-    // Rays over the hidden half cross it in 1 to 3 jumps: one from the 3 brick columns
-    // 3 to 5 bricks from the visible half (each clears the slab's 3 bricks of depth), 2
-    // and 3 from the columns 2 and 1 brick away, 1.6 on average.
-    let hidden = lit / 2;
-    assert!(
-        g.jumps * 10 >= hidden * 15 && g.jumps * 10 <= hidden * 17,
-        "{} jumps for {hidden} rays",
-        g.jumps
-    );
+    for (azimuth, toward_x) in [(180.0, 1), (0.0, -1)] {
+        let camera = CameraSpec {
+            azimuth_deg: azimuth,
+            elevation_deg: 89.9,
+            ..top()
+        };
+        let (uniform, packed) = scene(&full, &white(0.3), &spec(64, 48, camera));
+        let lit = cpu::render(&uniform, &packed)
+            .iter()
+            .filter(|c| c[0] > 0.0)
+            .count() as u64;
+        let mut s = spec(64, 48, camera);
+        s.skipping = Skipping::Off;
+        let (brute, packed) = scene(&v, &tf, &s);
+        s.skipping = Skipping::Grid;
+        let (grid, _) = scene(&v, &tf, &s);
+        assert_eq!((grid.toward[0], grid.toward[2]), (toward_x, -1));
+        let (b, g) = (cpu::count(&brute, &packed), cpu::count(&grid, &packed));
+        assert_eq!(g.visible, b.visible);
+        assert!(b.visible * 2 >= b.samples - 2 * lit && b.visible * 2 <= b.samples + 2 * lit);
+        assert_eq!(g.samples, g.visible, "a sample in a hidden brick");
+        let hidden = lit as f64 / 2.0;
+        let per_ray = g.jumps as f64 / hidden;
+        if toward_x == 1 {
+            // Towards the visible half, rays cross the hidden one in 1 to 3 jumps: one
+            // from the 3 brick columns 3 to 5 bricks from the visible half (each clears
+            // the slab's 3 bricks of depth), 2 and 3 from the columns 2 and 1 brick away,
+            // 1.6 on average.
+            assert!(
+                (1.5..=1.7).contains(&per_ray),
+                "{} jumps for {hidden} rays",
+                g.jumps
+            );
+        } else {
+            // Away from it, nothing occupied lies ahead: one jump each.
+            assert!(
+                (0.97..=1.03).contains(&per_ray),
+                "{} jumps for {hidden} rays",
+                g.jumps
+            );
+        }
+    }
 }

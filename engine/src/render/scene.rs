@@ -230,12 +230,17 @@ pub struct Scene {
     pub boxes: Vec<GpuBox>,
     /// One byte per [`BRICK`] (x fastest, four to a u32, low byte first): 0 where the brick
     /// holds a voxel the transfer function (or the geometry overlay) can make visible, else
-    /// the chessboard distance in bricks to the nearest such brick (see [`brick_distances`]),
-    /// so a ray in a clear brick leaves the whole clear cube around it in one jump. Empty
-    /// unless the scene skips on the grid.
+    /// the chessboard distance in bricks to the nearest such brick ahead of the camera's
+    /// rays (see [`brick_distances`] and [`Scene::toward`]), so a ray in a clear brick leaves
+    /// the whole clear cube ahead of it in one jump. Empty unless the scene skips on the grid.
     pub cells: Vec<u32>,
     /// Bricks of [`Scene::cells`] that are occupied.
     pub occupied: u32,
+    /// Which bricks are occupied (x fastest), to measure `cells` again for a new camera.
+    bricks: Vec<bool>,
+    /// The side of each brick axis that `cells` looks ahead to: +1 or -1 where all the
+    /// camera's rays run that way, 0 (both sides) where they do not.
+    pub toward: [i8; 3],
     pub framing: Framing,
     /// The vertical exaggeration the box was built with (a camera target's z follows it).
     pub z_exaggeration: f64,
@@ -331,6 +336,11 @@ impl Scene {
         );
         [p.cam_origin, p.cam_right, p.cam_up, p.cam_forward] = rows;
         self.framing = framing;
+        let toward = toward(&self.params);
+        if !self.cells.is_empty() && toward != self.toward {
+            self.cells = cells_of(&self.bricks, self.params.grid, toward);
+            self.toward = toward;
+        }
     }
 
     pub fn build(
@@ -397,15 +407,16 @@ impl Scene {
             nz.div_ceil(BRICK[2]) as u32,
             0,
         ];
-        let (mut cells, mut occupied) = if s.skipping == Skipping::Grid {
-            occupied_cells(packed, &lut, s.geometry.is_some())
+        let mut bricks = if s.skipping == Skipping::Grid {
+            occupied_bricks_of(packed, &lut, s.geometry.is_some())
         } else {
-            (Vec::new(), 0)
+            Vec::new()
         };
+        let mut occupied = bricks.iter().filter(|&&o| o).count() as u32;
         let total = (grid[0] * grid[1] * grid[2]) as f64;
-        if !cells.is_empty() && occupied as f64 > DENSE_GRID * total {
+        if occupied as f64 > DENSE_GRID * total {
             flags &= !FLAG_GRID;
-            cells.clear();
+            bricks.clear();
             occupied = 0;
         }
         let params = RayParams {
@@ -428,6 +439,12 @@ impl Scene {
             dispatch: [1, 0, 0, 0],
             rect: [0; 4],
         };
+        let toward = toward(&params);
+        let cells = if bricks.is_empty() {
+            Vec::new()
+        } else {
+            cells_of(&bricks, grid, toward)
+        };
         Scene {
             params,
             lut,
@@ -435,6 +452,8 @@ impl Scene {
             boxes,
             cells,
             occupied,
+            bricks,
+            toward,
             framing,
             z_exaggeration: k,
         }
@@ -688,90 +707,101 @@ fn occupied_bricks_paged(
 /// of rays through large empty regions and cost the transform more than they save.
 pub const MAX_JUMP: u8 = 8;
 
-/// Chessboard distance (in bricks, at most [`MAX_JUMP`]) from each brick of a `dims` grid
-/// (x fastest) to the nearest occupied one; 0 for an occupied brick. The metric separates:
-/// the distance along x first, then for y and z in turn
-/// `d(p) = min over q on p's line of max(|p - q|, d_before(q))`, each line on its own thread.
-pub fn brick_distances(occupied: &[bool], dims: [usize; 3]) -> Vec<u8> {
-    let [bx, by, bz] = dims;
-    let mut d = vec![MAX_JUMP; occupied.len()];
-    // Along x: two sweeps over each row.
-    d.par_chunks_mut(bx.max(1))
-        .zip(occupied.par_chunks(bx.max(1)))
-        .for_each(|(row, occ)| {
-            let mut run = MAX_JUMP;
-            for (v, &o) in row.iter_mut().zip(occ) {
-                run = if o { 0 } else { (run + 1).min(MAX_JUMP) };
-                *v = run;
-            }
-            let mut run = MAX_JUMP;
-            for (v, &o) in row.iter_mut().zip(occ).rev() {
-                run = if o { 0 } else { (run + 1).min(MAX_JUMP) };
-                *v = (*v).min(run);
-            }
-        });
-    // Along y, then z: lines of `n` bricks `stride` apart.
-    for (n, stride) in [(by, bx), (bz, bx * by)] {
-        let before = d.clone();
-        let lines = d.len() / n.max(1);
-        let line_start = |l: usize| (l / stride) * stride * n + l % stride;
-        let out: Vec<(usize, Vec<u8>)> = (0..lines)
-            .into_par_iter()
-            .map(|l| {
-                let s0 = line_start(l);
-                let g: Vec<u8> = (0..n).map(|m| before[s0 + m * stride]).collect();
-                let best = (0..n)
-                    .map(|m| {
-                        let mut best = g[m];
-                        // Points r away can only win while r < best, and the line ends
-                        // r_end away on its longer side.
-                        let r_end = (m + 1).max(n - m);
-                        let mut r = 1;
-                        while r < (best as usize).min(r_end) {
-                            if r <= m {
-                                best = best.min(g[m - r].max(r as u8));
-                            }
-                            if m + r < n {
-                                best = best.min(g[m + r].max(r as u8));
-                            }
-                            r += 1;
-                        }
-                        best
-                    })
-                    .collect();
-                (s0, best)
-            })
-            .collect();
-        for (s0, best) in out {
-            for (m, v) in best.into_iter().enumerate() {
-                d[s0 + m * stride] = v;
-            }
+/// The side of each axis that all the rays of `p`'s camera run to: +1 where the march's
+/// `dv >= 0` holds for every ray, -1 where `dv < 0` does, 0 where rays go both ways (or
+/// nearly along the axis's plane, where rounding could turn a ray).
+pub fn toward(p: &RayParams) -> [i8; 3] {
+    let (f, r, u) = (p.cam_forward, p.cam_right, p.cam_up);
+    std::array::from_fn(|c| {
+        if p.cam_origin[3] <= 0.5 {
+            // Orthographic: every ray runs along the forward vector.
+            return if f[c] >= 0.0 { 1 } else { -1 };
         }
-    }
-    d
+        // A perspective ray's direction f + u r + v up is linear in (u, v) over the image
+        // (u, v in -1..1), so each component has the sign of the four corners' where they
+        // agree.
+        let corners = [-1.0f32, 1.0]
+            .map(|a| [-1.0f32, 1.0].map(|b| f[c] + a * r[3] * r[c] + b * u[3] * u[c]));
+        let corners = corners.as_flattened();
+        let margin = 1e-4 * (1.0 + r[3] + u[3]);
+        if corners.iter().all(|&x| x > margin) {
+            1
+        } else if corners.iter().all(|&x| x < -margin) {
+            -1
+        } else {
+            0
+        }
+    })
 }
 
-/// [`Scene::cells`]: the brick distances of the visible voxels, four to a u32 (low byte
-/// first), and how many bricks are occupied.
-pub fn occupied_cells(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> (Vec<u32>, u32) {
-    let [nx, ny, nz] = packed.dims;
-    let dims = [
-        nx.div_ceil(BRICK[0]),
-        ny.div_ceil(BRICK[1]),
-        nz.div_ceil(BRICK[2]),
-    ];
-    let occupied = occupied_bricks_of(packed, lut, geometry);
-    let on = occupied.iter().filter(|&&o| o).count() as u32;
-    let d = brick_distances(&occupied, dims);
-    let words = d
+/// [`Scene::cells`] of occupied bricks on `grid`, looking `toward` (see [`brick_distances`]).
+fn cells_of(bricks: &[bool], grid: [u32; 4], toward: [i8; 3]) -> Vec<u32> {
+    let dims = [grid[0] as usize, grid[1] as usize, grid[2] as usize];
+    brick_distances(bricks, dims, toward)
         .chunks(4)
         .map(|q| {
             q.iter()
                 .enumerate()
                 .fold(0u32, |w, (k, &v)| w | u32::from(v) << (8 * k))
         })
-        .collect();
-    (words, on)
+        .collect()
+}
+
+/// Chessboard distance (in bricks, at most [`MAX_JUMP`]) from each brick of a `dims` grid
+/// (x fastest) to the nearest occupied one ahead of it; 0 for an occupied brick. Ahead on
+/// axis c means at a higher index for `toward[c] = 1`, a lower one for -1, and either for 0:
+/// a ray running that way never meets a brick behind it, and leaves the clear cube ahead
+/// through the same faces as the cube around it. The metric separates: the distance along
+/// x first, then for y and z in turn `d(p) = min over q ahead on p's line of
+/// max(|p - q|, d_before(q))`, each row of x on its own thread.
+pub fn brick_distances(occupied: &[bool], dims: [usize; 3], toward: [i8; 3]) -> Vec<u8> {
+    let [bx, by, bz] = dims;
+    let mut d = vec![MAX_JUMP; occupied.len()];
+    // Along x: a sweep over each row from each side ahead.
+    d.par_chunks_mut(bx.max(1))
+        .zip(occupied.par_chunks(bx.max(1)))
+        .for_each(|(row, occ)| {
+            let step = |run: &mut u8, v: &mut u8, o: bool| {
+                *run = if o { 0 } else { (*run + 1).min(MAX_JUMP) };
+                *v = (*v).min(*run);
+            };
+            if toward[0] <= 0 {
+                let mut run = MAX_JUMP;
+                for (v, &o) in row.iter_mut().zip(occ) {
+                    step(&mut run, v, o);
+                }
+            }
+            if toward[0] >= 0 {
+                let mut run = MAX_JUMP;
+                for (v, &o) in row.iter_mut().zip(occ).rev() {
+                    step(&mut run, v, o);
+                }
+            }
+        });
+    // Along y, then z, a row of x at a time (so the min and max vectorise): the rows r
+    // bricks ahead improve a row's distances while r is below the cap.
+    for (n, rows_apart, ahead) in [(by, 1, toward[1]), (bz, by, toward[2])] {
+        let before = d.clone();
+        d.par_chunks_mut(bx.max(1))
+            .enumerate()
+            .for_each(|(row_index, row)| {
+                let m = (row_index / rows_apart) % n.max(1);
+                let mut take = |q: usize, r: u8| {
+                    for (v, &g) in row.iter_mut().zip(&before[q * bx..(q + 1) * bx]) {
+                        *v = (*v).min(g.max(r));
+                    }
+                };
+                for r in 1..MAX_JUMP as usize {
+                    if ahead >= 0 && m + r < n {
+                        take(row_index + r * rows_apart, r as u8);
+                    }
+                    if ahead <= 0 && m >= r {
+                        take(row_index - r * rows_apart, r as u8);
+                    }
+                }
+            });
+    }
+    d
 }
 
 /// Bricks the transfer function can make visible, merged into runs along x, and a BVH over
@@ -996,6 +1026,54 @@ mod tests {
         }
     }
 
+    /// The side each axis's rays run to: an orthographic camera's forward vector's signs;
+    /// a perspective camera's where its four image corners agree, 0 where they do not.
+    #[test]
+    fn toward_is_where_every_ray_runs() {
+        let (bmin, bmax) = (Vec3::new(0.0, 0.0, 0.0), Vec3::new(100.0, 70.0, 6.0));
+        let params = |camera: CameraSpec| {
+            let (rows, _) = camera_frame(bmin, bmax, 320, 240, &camera, 1.0);
+            let mut p = RayParams::zeroed();
+            [p.cam_origin, p.cam_right, p.cam_up, p.cam_forward] = rows;
+            p
+        };
+        let view = |name: &str, projection| CameraSpec {
+            projection,
+            ..CameraSpec::view(name).unwrap()
+        };
+        let (ortho, persp) = (Projection::Orthographic, Projection::Perspective);
+        // From +X, 30 degrees up: every ray runs to -x and -z, and along y only rounding's way.
+        let side = CameraSpec {
+            azimuth_deg: 0.0,
+            elevation_deg: 30.0,
+            ..CameraSpec::default()
+        };
+        let side_p = CameraSpec {
+            projection: persp,
+            ..side
+        };
+        let iso = view("iso", ortho);
+        let f = params(iso).cam_forward;
+        let signs = [0, 1, 2].map(|c| if f[c] >= 0.0 { 1 } else { -1 });
+        assert_eq!(toward(&params(iso)), signs);
+        assert_eq!(toward(&params(view("top", persp))), [0, 0, -1]);
+        assert_eq!(toward(&params(side_p))[0], -1);
+        assert_eq!(
+            toward(&params(side_p))[1],
+            0,
+            "the view spans both sides of y"
+        );
+        assert_eq!(toward(&params(side_p))[2], -1, "every ray looks down");
+        let low = CameraSpec {
+            elevation_deg: 5.0,
+            fov_deg: 40.0,
+            ..side_p
+        };
+        assert_eq!(toward(&params(low))[2], 0, "the top of the image looks up");
+        assert_eq!(toward(&params(side))[0], -1);
+        assert_eq!(toward(&params(side))[2], -1);
+    }
+
     /// The two-pass transform against the definition (the nearest occupied brick by brute
     /// force) on a sparse pseudo-random grid, an empty one and a single occupied corner.
     #[test]
@@ -1009,10 +1087,15 @@ mod tests {
                 (c / (dims[0] * dims[1])) as i64,
             ]
         };
-        let brute = |occ: &[bool], c: usize| {
+        // The nearest occupied brick ahead (toward) by brute force.
+        let brute = |occ: &[bool], c: usize, toward: [i8; 3]| {
             let a = coords(c);
             (0..n)
                 .filter(|&o| occ[o])
+                .filter(|&o| {
+                    let b = coords(o);
+                    (0..3).all(|k| (b[k] - a[k]) * i64::from(toward[k]) >= 0)
+                })
                 .map(|o| {
                     let b = coords(o);
                     (0..3).map(|k| (a[k] - b[k]).abs()).max().unwrap_or(0)
@@ -1025,17 +1108,30 @@ mod tests {
             .collect();
         let mut corner = vec![false; n];
         corner[n - 1] = true;
+        let octants = [[0, 0, 0], [1, 1, -1], [-1, 1, 1], [1, -1, 0], [0, 0, -1]];
         for occ in [sparse, vec![false; n], corner.clone()] {
-            let d = brick_distances(&occ, dims);
-            assert_eq!(d.len(), n);
-            for (c, &got) in d.iter().enumerate() {
-                assert_eq!(got, brute(&occ, c), "brick {:?}", coords(c));
+            for toward in octants {
+                let d = brick_distances(&occ, dims, toward);
+                assert_eq!(d.len(), n);
+                for (c, &got) in d.iter().enumerate() {
+                    assert_eq!(
+                        got,
+                        brute(&occ, c, toward),
+                        "brick {:?} toward {toward:?}",
+                        coords(c)
+                    );
+                }
             }
         }
         // The corner's far end is 12 bricks away along x, beyond the cap; 5 bricks from
-        // it along x is 5.
-        let d = brick_distances(&corner, dims);
+        // it along x is 5, unless the rays run away from it.
+        let d = brick_distances(&corner, dims, [0; 3]);
         assert_eq!(d[0], MAX_JUMP);
         assert_eq!(d[n - 1 - 5], 5);
+        assert_eq!(brick_distances(&corner, dims, [1, 1, 1])[n - 1 - 5], 5);
+        assert_eq!(
+            brick_distances(&corner, dims, [-1, 1, 1])[n - 1 - 5],
+            MAX_JUMP
+        );
     }
 }
