@@ -11,6 +11,9 @@
 //! so an integer-aligned rectangle covers whole pixels exactly. Colours are straight
 //! (non-premultiplied) RGBA8 and are alpha-blended "over" what is there.
 
+use std::collections::HashMap;
+use std::sync::{Arc, LazyLock, Mutex};
+
 use ab_glyph::{Font, FontRef, GlyphId, OutlineCurve, PxScale, ScaleFont, point};
 use tiny_skia::{
     FillRule, LineCap, LineJoin, Mask, Path, PathBuilder, Stroke, StrokeDash, Transform,
@@ -63,43 +66,52 @@ impl Canvas<'_> {
 }
 
 impl Canvas<'_> {
-    /// Blends `rgba` over the union of `paths`, with tiny-skia's anti-aliased coverage. The
-    /// coverage goes through a mask over the paths' bounds, not a tiny-skia pixmap, because
-    /// canvases hold straight (not premultiplied) RGBA and blend by [`Canvas::blend`].
+    /// Blends `rgba` over the union of `paths`, with tiny-skia's anti-aliased coverage.
     fn fill_paths<'p>(&mut self, paths: impl IntoIterator<Item = &'p Path>, rgba: [u8; 4]) {
-        let paths: Vec<&Path> = paths.into_iter().collect();
-        let (mut l, mut t, mut r, mut b) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
-        for p in &paths {
-            let bb = p.bounds();
-            (l, t, r, b) = (
-                l.min(bb.left()),
-                t.min(bb.top()),
-                r.max(bb.right()),
-                b.max(bb.bottom()),
-            );
-        }
-        if !(l.is_finite() && t.is_finite() && r.is_finite() && b.is_finite()) {
-            return;
-        }
-        let x0 = (l.floor() as i64 - 1).clamp(0, self.width as i64);
-        let y0 = (t.floor() as i64 - 1).clamp(0, self.height as i64);
-        let x1 = (r.ceil() as i64 + 1).clamp(0, self.width as i64);
-        let y1 = (b.ceil() as i64 + 1).clamp(0, self.height as i64);
-        let Some(mut mask) = Mask::new((x1 - x0) as u32, (y1 - y0) as u32) else {
-            return;
-        };
-        let shift = Transform::from_translate(-x0 as f32, -y0 as f32);
-        for p in &paths {
-            mask.fill_path(p, FillRule::Winding, true, shift);
-        }
-        let mw = mask.width() as usize;
-        for (k, &a) in mask.data().iter().enumerate() {
-            if a > 0 {
-                let (i, j) = ((k % mw) as i64, (k / mw) as i64);
-                self.blend(x0 + i, y0 + j, rgba, a as f32 / 255.0);
-            }
+        if let Some(cov) = path_coverage(paths, self.width, self.height) {
+            blit(self, &cov, rgba);
         }
     }
+}
+
+/// The coverage of the union of `paths` on a `width x height` canvas. It goes through a
+/// mask over the paths' bounds, not a tiny-skia pixmap, because canvases hold straight (not
+/// premultiplied) RGBA and blend by [`Canvas::blend`].
+fn path_coverage<'p>(
+    paths: impl IntoIterator<Item = &'p Path>,
+    width: u32,
+    height: u32,
+) -> Option<Coverage> {
+    let paths: Vec<&Path> = paths.into_iter().collect();
+    let (mut l, mut t, mut r, mut b) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
+    for p in &paths {
+        let bb = p.bounds();
+        (l, t, r, b) = (
+            l.min(bb.left()),
+            t.min(bb.top()),
+            r.max(bb.right()),
+            b.max(bb.bottom()),
+        );
+    }
+    if !(l.is_finite() && t.is_finite() && r.is_finite() && b.is_finite()) {
+        return None;
+    }
+    let x0 = (l.floor() as i64 - 1).clamp(0, width as i64);
+    let y0 = (t.floor() as i64 - 1).clamp(0, height as i64);
+    let x1 = (r.ceil() as i64 + 1).clamp(0, width as i64);
+    let y1 = (b.ceil() as i64 + 1).clamp(0, height as i64);
+    let mut mask = Mask::new((x1 - x0) as u32, (y1 - y0) as u32)?;
+    let shift = Transform::from_translate(-x0 as f32, -y0 as f32);
+    for p in &paths {
+        mask.fill_path(p, FillRule::Winding, true, shift);
+    }
+    Some(Coverage {
+        x0,
+        y0,
+        w: mask.width() as usize,
+        h: mask.height() as usize,
+        a: mask.data().iter().map(|&a| a as f32 / 255.0).collect(),
+    })
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -234,23 +246,69 @@ pub fn text(c: &mut Canvas<'_>, x: f32, y: f32, px: f32, rgba: [u8; 4], s: &str)
     }
 }
 
+/// A line of text's halo and glyph coverage, by all they depend on: the string, where and
+/// how large (x, y, size and halo radius as bits) and the canvas size.
+type TextKey = (String, [u32; 4], [u32; 2]);
+
+/// Lines of text already rasterised: a turntable's frames draw the same title, colour-bar
+/// labels and scale label, and rasterising them was most of a frame's annotation time
+/// (6.8 ms of it, 4.4 ms the title's two lines).
+static TEXT_DRAWN: LazyLock<Mutex<HashMap<TextKey, Arc<[Option<Coverage>; 2]>>>> =
+    LazyLock::new(|| Mutex::new(HashMap::new()));
+
+/// Lines [`TEXT_DRAWN`] keeps before it starts again.
+const TEXT_DRAWN_MAX: usize = 256;
+
 /// Text with a soft contrasting halo underneath, so it stays legible over rendered content.
 /// The halo is the glyph outlines filled and stroked `2 * radius` wide (round joins), which
 /// is the glyphs grown by a disc of `radius`.
 fn text_halo(c: &mut Canvas<'_>, x: f32, y: f32, px: f32, rgba: [u8; 4], halo: Halo, s: &str) {
-    if halo.rgba[3] > 0
-        && halo.radius > 0.0
-        && let Some(outline) = glyph_path(x, y, px, s)
-    {
-        let stroke = Stroke {
-            width: 2.0 * halo.radius,
-            line_join: LineJoin::Round,
-            ..Stroke::default()
-        };
-        let grown = outline.stroke(&stroke, 1.0);
-        c.fill_paths(std::iter::once(&outline).chain(grown.as_ref()), halo.rgba);
+    let radius = if halo.rgba[3] > 0 && halo.radius > 0.0 {
+        halo.radius
+    } else {
+        0.0
+    };
+    let key = (
+        s.to_string(),
+        [x, y, px, radius].map(f32::to_bits),
+        [c.width, c.height],
+    );
+    let hit = TEXT_DRAWN
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .get(&key)
+        .cloned();
+    let drawn = hit.unwrap_or_else(|| {
+        let halo_cov = (radius > 0.0)
+            .then(|| glyph_path(x, y, px, s))
+            .flatten()
+            .and_then(|outline| {
+                let stroke = Stroke {
+                    width: 2.0 * radius,
+                    line_join: LineJoin::Round,
+                    ..Stroke::default()
+                };
+                let grown = outline.stroke(&stroke, 1.0);
+                path_coverage(
+                    std::iter::once(&outline).chain(grown.as_ref()),
+                    c.width,
+                    c.height,
+                )
+            });
+        let drawn = Arc::new([halo_cov, rasterize(x, y, px, s)]);
+        let mut cache = TEXT_DRAWN.lock().unwrap_or_else(|e| e.into_inner());
+        if cache.len() >= TEXT_DRAWN_MAX {
+            cache.clear();
+        }
+        cache.insert(key, Arc::clone(&drawn));
+        drawn
+    });
+    if let Some(h) = &drawn[0] {
+        blit(c, h, halo.rgba);
     }
-    text(c, x, y, px, rgba, s);
+    if let Some(g) = &drawn[1] {
+        blit(c, g, rgba);
+    }
 }
 
 /// The outlines of one line of text (baseline at `(x, y)`) as a tiny-skia path.
@@ -1244,6 +1302,38 @@ mod tests {
             spread: Some(([1.0, 0.0], "spread +X".into())),
             dark_background: true,
         }
+    }
+
+    /// A line drawn from the text cache is the line drawn afresh, and a canvas of another
+    /// size gets its own.
+    #[test]
+    fn annotate_draws_the_same_bytes_from_its_text_cache() {
+        let a = sample_annotation();
+        let draw = |w: u32, h: u32| {
+            let mut b = canvas_bytes(w, h, 30);
+            annotate(
+                &mut Canvas {
+                    width: w,
+                    height: h,
+                    rgba: &mut b,
+                },
+                &a,
+            );
+            b
+        };
+        let clear = || TEXT_DRAWN.lock().unwrap_or_else(|e| e.into_inner()).clear();
+        clear();
+        let first = draw(640, 480);
+        let kept = TEXT_DRAWN.lock().unwrap_or_else(|e| e.into_inner()).len();
+        assert!(kept >= 4, "{kept} lines kept");
+        assert!(
+            draw(640, 480) == first,
+            "drawn from the cache, the bytes differ"
+        );
+        let other = draw(800, 600);
+        assert!(other != first);
+        clear();
+        assert!(draw(800, 600) == other, "drawn afresh, the bytes differ");
     }
 
     #[test]
