@@ -253,8 +253,11 @@ type TextKey = (String, [u32; 4], [u32; 2]);
 /// Lines of text already rasterised: a turntable's frames draw the same title, colour-bar
 /// labels and scale label, and rasterising them was most of a frame's annotation time
 /// (6.8 ms of it, 4.4 ms the title's two lines).
-static TEXT_DRAWN: LazyLock<Mutex<HashMap<TextKey, Arc<[Option<Coverage>; 2]>>>> =
+static TEXT_DRAWN: LazyLock<Mutex<HashMap<TextKey, Arc<Drawn>>>> =
     LazyLock::new(|| Mutex::new(HashMap::new()));
+
+/// A line's halo coverage (None without a halo) and its glyphs' coverage.
+type Drawn = [Option<Coverage>; 2];
 
 /// Lines [`TEXT_DRAWN`] keeps before it starts again.
 const TEXT_DRAWN_MAX: usize = 256;
