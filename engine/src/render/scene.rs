@@ -592,13 +592,21 @@ fn visible_voxels(
     lut: &[[f32; 4]],
     geometry: bool,
 ) -> impl Fn(usize, usize, usize) -> bool {
-    let visible_q: Vec<bool> = lut.iter().map(|e| e[3] > 0.0).collect();
+    let visible_q = visible_values(lut);
     move |i, j, k| {
         packed.locate(i, j, k).is_some_and(|idx| {
-            let q = packed.value(idx);
-            (q != NO_DATA && visible_q[lut_index(q)]) || (geometry && packed.geometry(idx) != 0)
+            visible_q[packed.value(idx) as usize] || (geometry && packed.geometry(idx) != 0)
         })
     }
+}
+
+/// Whether each stored value (0 is no data) has extinction under `lut`: one table lookup a
+/// voxel, where the LUT index costs a division (the occupancy scan of the sample took 2x
+/// as long so).
+fn visible_values(lut: &[[f32; 4]]) -> Vec<bool> {
+    (0..=u16::MAX)
+        .map(|q| q != NO_DATA && lut[lut_index(q)][3] > 0.0)
+        .collect()
 }
 
 /// Whether each brick of the skipping grid holds a voxel that can be visible, x fastest.
@@ -648,10 +656,9 @@ fn occupied_bricks_paged(
         ny.div_ceil(BRICK[1]),
         nz.div_ceil(BRICK[2]),
     );
-    let visible_q: Vec<bool> = lut.iter().map(|e| e[3] > 0.0).collect();
+    let visible_q = visible_values(lut);
     let vis = |idx: usize| {
-        let q = packed.value(idx);
-        (q != NO_DATA && visible_q[lut_index(q)]) || (geometry && packed.geometry(idx) != 0)
+        visible_q[packed.value(idx) as usize] || (geometry && packed.geometry(idx) != 0)
     };
     let side = t.side as usize;
     let [gx, gy, _] = t.grid.map(|g| g as usize);
