@@ -711,8 +711,9 @@ fn occupied_bricks_paged(
 }
 
 /// The largest jump [`Scene::cells`] stores (bricks): further jumps would save a few steps
-/// of rays through large empty regions and cost the transform more than they save.
-pub const MAX_JUMP: u8 = 8;
+/// of rays through large empty regions and cost the transform more than they save (the
+/// enhanced frame of the sample: 0.74 M jumps at 8, 0.64 M at 16, 0.63 M at 32).
+pub const MAX_JUMP: u8 = 16;
 
 /// The side of each axis that all the rays of `p`'s camera run to: +1 where the march's
 /// `dv >= 0` holds for every ray, -1 where `dv < 0` does, 0 where rays go both ways (or
@@ -1130,11 +1131,17 @@ mod tests {
                 }
             }
         }
-        // The corner's far end is 12 bricks away along x, beyond the cap; 5 bricks from
-        // it along x is 5, unless the rays run away from it.
+        // The corner's far end is 12 bricks away along x; 5 bricks from it along x is 5,
+        // unless the rays run away from it.
         let d = brick_distances(&corner, dims, [0; 3]);
-        assert_eq!(d[0], MAX_JUMP);
+        assert_eq!(d[0], 12);
         assert_eq!(d[n - 1 - 5], 5);
+        // Beyond the cap, the cap.
+        let far = MAX_JUMP as usize + 3;
+        let mut row = vec![false; far + 1];
+        row[far] = true;
+        let d = brick_distances(&row, [far + 1, 1, 1], [0; 3]);
+        assert_eq!((d[0], d[3], d[4]), (MAX_JUMP, MAX_JUMP, MAX_JUMP - 1));
         assert_eq!(brick_distances(&corner, dims, [1, 1, 1])[n - 1 - 5], 5);
         assert_eq!(
             brick_distances(&corner, dims, [-1, 1, 1])[n - 1 - 5],
