@@ -368,20 +368,22 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
             let ijk = voxel(r, tk);
             let b = ijk / BRICK;
             let d = jump(b);
-            if (d == 0u) {
-                let n = run(r, ijk, k, t0, t_exit, idv);
-                sample(r, tk, ijk, n, &acc);
-                k = k + n;
+            // Either way the ray steps to where it leaves a box: the voxel (a run) or the
+            // clear cube of bricks (a jump).
+            let occupied = d == 0u;
+            let dd = vec3<u32>(d);
+            let lo = select((b + 1u - min(dd, b + 1u)) * BRICK, ijk, occupied);
+            let hi = select((b + dd) * BRICK, ijk + 1u, occupied);
+            let far = vec3<f32>(select(lo, hi, r.dv >= vec3<f32>(0.0)));
+            let te = (far - r.ov) * idv;
+            let t_out = min(min(min(te.x, te.y), te.z), t_exit);
+            var next = max(k + 1.0, ceil((t_out - t0) * r.inv_step));
+            if (occupied) {
+                if (CLIP) { next = k + 1.0; }
+                sample(r, tk, ijk, next - k, &acc);
                 if (composite && acc.t < stop) { break; }
-            } else {
-                let dd = vec3<u32>(d);
-                let lo = vec3<f32>((b + 1u - min(dd, b + 1u)) * BRICK);
-                let hi = vec3<f32>((b + dd) * BRICK);
-                let far = select(lo, hi, r.dv >= vec3<f32>(0.0));
-                let te = (far - r.ov) * idv;
-                let t_out = min(min(te.x, te.y), te.z);
-                k = max(k + 1.0, ceil((t_out - t_enter) / step - jit));
             }
+            k = next;
         }
     } else if (SKIP == 1u) {
         if (p.image.w > 0u) {

@@ -44,6 +44,7 @@ struct Ray {
     /// Sample spacing (mm): the step fraction of a voxel along the axis the ray crosses
     /// fastest, so no axis advances more than that fraction of a voxel per sample.
     step: f32,
+    inv_step: f32,
 }
 
 fn safe_inv(d: f32) -> f32 {
@@ -95,6 +96,7 @@ fn camera_ray(p: &RayParams, px: u32, py: u32) -> Ray {
     };
     let (b, v) = (p.box_min, p.voxel);
     let dv = [d[0] / v[0], d[1] / v[1], d[2] / v[2]];
+    let step = v[3] / dv[0].abs().max(dv[1].abs()).max(dv[2].abs());
     Ray {
         o,
         d,
@@ -105,7 +107,8 @@ fn camera_ray(p: &RayParams, px: u32, py: u32) -> Ray {
             (o[2] - b[2]) / v[2],
         ],
         dv,
-        step: v[3] / dv[0].abs().max(dv[1].abs()).max(dv[2].abs()),
+        step,
+        inv_step: 1.0 / step,
     }
 }
 
@@ -305,6 +308,9 @@ pub struct Counts {
     /// Runs with extinction.
     pub visible_runs: u64,
     pub jumps: u64,
+    /// GPU steps (runs and jumps) of the slowest ray in each row of 8 pixels of a
+    /// workgroup, summed: what a software adapter's 8-lane vectors step.
+    pub lane_steps: u64,
     /// The voxel of the ray's last sample.
     last: Option<[usize; 3]>,
 }
@@ -336,6 +342,7 @@ impl std::ops::Add for Counts {
             runs: self.runs + o.runs,
             visible_runs: self.visible_runs + o.visible_runs,
             jumps: self.jumps + o.jumps,
+            lane_steps: self.lane_steps + o.lane_steps,
             last: None,
         }
     }
@@ -415,7 +422,9 @@ fn march<P: Probe>(scene: &Scene, vol: &Packed, px: u32, py: u32, probe: &mut P)
                     };
                     t_out = t_out.min((far as f32 - r.ov[c]) * idv[c]);
                 }
-                k = (k + 1.0).max(ceil((t_out - t_enter) / step - jit));
+                // The GPU's arithmetic, which steps runs and jumps alike (raymarch.wgsl).
+                let t0 = t_enter + jit * step;
+                k = (k + 1.0).max(ceil((t_out.min(t_exit) - t0) * r.inv_step));
             }
         }
     } else if p.dims[3] & FLAG_SKIP != 0 {
@@ -513,17 +522,31 @@ pub fn render(scene: &Scene, vol: &Packed) -> Vec<[f32; 3]> {
     out
 }
 
+/// The pixels of one 8-lane vector of a software adapter's workgroup: a block of
+/// `LANES[0]` x `LANES[1]` (see `main` in raymarch.wgsl).
+pub const LANES: [u32; 2] = [8, 1];
+
 /// The steps a march of the frame takes (the same march as [`render`]).
 pub fn count(scene: &Scene, vol: &Packed) -> Counts {
     let [x0, y0, x1, y1] = scene.footprint();
-    (y0..y1)
+    let [lw, lh] = LANES;
+    (0..(y1 - y0).div_ceil(lh))
         .into_par_iter()
-        .map(|py| {
-            let mut c = Counts::default();
-            for px in x0..x1 {
-                march(scene, vol, px, py, &mut c);
+        .map(|band| {
+            let mut row = Counts::default();
+            for bx in (x0..x1).step_by(lw as usize) {
+                let mut slowest = 0;
+                for py in (y0 + band * lh..y1).take(lh as usize) {
+                    for px in bx..(bx + lw).min(x1) {
+                        let mut c = Counts::default();
+                        march(scene, vol, px, py, &mut c);
+                        slowest = slowest.max(c.runs + c.jumps);
+                        row = row + c;
+                    }
+                }
+                row.lane_steps += slowest;
             }
-            c
+            row
         })
         .reduce(Counts::default, |a, b| a + b)
 }
