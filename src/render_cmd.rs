@@ -8,6 +8,7 @@ use std::time::Instant;
 use clap::ValueEnum;
 use serde_json::json;
 use stereoct_engine::render::lod::LevelChoice;
+use stereoct_engine::render::pages::TileCache;
 use stereoct_engine::render::scene::{Projection, Skipping};
 use stereoct_engine::render::tf::Mode;
 use stereoct_engine::render::{self, Backend, Marcher, Preset, RenderSpec, cpu, query};
@@ -231,6 +232,23 @@ pub fn render_to(
     out: &Path,
     turntable: Option<u32>,
 ) -> Result<Vec<PathBuf>, Failure> {
+    let spec = marcher.within_limits(spec);
+    let tiles = TileCache::new(TileCache::DEFAULT_BUDGET);
+    let prepared = render::load_cached(store, &spec, None, &tiles).map_err(render_err)?;
+    render_prepared(store, &spec, marcher, prepared, &tiles, out, turntable)
+}
+
+/// [`render_to`] from `prepared`, the volume of `spec` (within `marcher`'s limits) with
+/// its pages' tiles in `tiles`.
+fn render_prepared(
+    store: &Store,
+    spec: &RenderSpec,
+    marcher: &Marcher,
+    prepared: render::Prepared,
+    tiles: &TileCache,
+    out: &Path,
+    turntable: Option<u32>,
+) -> Result<Vec<PathBuf>, Failure> {
     let last = spec
         .layers
         .map_or_else(|| store.layers().last().copied().unwrap_or(1), |l| l[1]);
@@ -238,18 +256,27 @@ pub fn render_to(
     let mut written = Vec::new();
     match turntable {
         None => {
-            let frame = render::render_store(store, spec, marcher, &info).map_err(render_err)?;
+            let frame = render::finish(marcher, spec, &prepared, &info).map_err(render_err)?;
             render::save_png(&frame, out).map_err(render_err)?;
             written.push(out.to_path_buf());
         }
         Some(n) => {
             let stem = out.with_extension("");
-            render::render_turntable(store, spec, marcher, &info, n, |k, frame| {
-                let path = PathBuf::from(format!("{}-{k:03}.png", stem.display()));
-                render::save_png(&frame, &path)?;
-                written.push(path);
-                Ok(())
-            })
+            render::turntable_of(
+                store,
+                spec,
+                marcher,
+                prepared,
+                tiles,
+                &info,
+                n,
+                |k, frame| {
+                    let path = PathBuf::from(format!("{}-{k:03}.png", stem.display()));
+                    render::save_png(&frame, &path)?;
+                    written.push(path);
+                    Ok(())
+                },
+            )
             .map_err(render_err)?;
         }
     }
@@ -263,12 +290,23 @@ pub fn run_render(a: &RenderArgs) -> CmdResult {
         return bench(&store, &spec, a.frames);
     }
     warn_below_uncertainty(&store, &spec);
-    let marcher = Marcher::open(spec.backend).map_err(render_err)?;
     let out = a.out.clone().ok_or_else(|| usage("--out is required"))?;
     let t0 = Instant::now();
-    let written = render_to(&store, &spec, &marcher, &out, a.turntable)?;
+    let tiles = TileCache::new(TileCache::DEFAULT_BUDGET);
+    let (marcher, prepared) =
+        Marcher::open_loading(spec.backend, &store, &spec, &tiles).map_err(render_err)?;
+    let limited = marcher.within_limits(&spec);
+    let written = render_prepared(
+        &store,
+        &limited,
+        &marcher,
+        prepared,
+        &tiles,
+        &out,
+        a.turntable,
+    )?;
     let secs = t0.elapsed().as_secs_f64();
-    let reading = render::reading_for(&store, &marcher.within_limits(&spec)).map_err(render_err)?;
+    let reading = render::reading_for(&store, &limited).map_err(render_err)?;
     let [level, coarsest] = reading.levels();
     // Pages a level, for a paged frame.
     let pages = match &reading {
@@ -515,19 +553,20 @@ fn print_floor(
         "\nsteps a frame (counted by the CPU reference; the GPU takes the same samples, each run of them in one voxel in one step)"
     );
     println!(
-        "{:<10} {:<10} {:>12} {:>12} {:>12} {:>12} {:>12}",
-        "preset", "skipping", "samples", "visible", "runs", "visible runs", "jumps"
+        "{:<10} {:<10} {:>12} {:>12} {:>12} {:>12} {:>12} {:>12}",
+        "preset", "skipping", "samples", "visible", "runs", "visible runs", "jumps", "lane steps"
     );
     for (case, n) in cases.iter().zip(counts) {
         println!(
-            "{:<10} {:<10} {:>12} {:>12} {:>12} {:>12} {:>12}",
+            "{:<10} {:<10} {:>12} {:>12} {:>12} {:>12} {:>12} {:>12}",
             case.preset.name(),
             skipping_name(case.skipping),
             n.samples,
             n.visible,
             n.runs,
             n.visible_runs,
-            n.jumps
+            n.jumps,
+            n.lane_steps * 8
         );
     }
     let Some(rate_case) = cases

@@ -208,6 +208,42 @@ fn a_volume_over_the_budget_renders_from_coarser_levels() {
     assert!(err(&with(&|s| s.gpu_memory_mb = 0)).contains("gpu_memory_mb"));
 }
 
+/// The frame of `spec` from a volume loaded while `backend` opened.
+fn frame_opening(store: &Store, spec: &RenderSpec, backend: Backend) -> Vec<u8> {
+    let tiles = render::pages::TileCache::new(render::pages::TileCache::DEFAULT_BUDGET);
+    let (m, prepared) = Marcher::open_loading(backend, store, spec, &tiles).unwrap();
+    let info = FrameInfo {
+        build_name: "sample".into(),
+        spread: Some(([1.0, 0.0], "+X".into())),
+    };
+    render::finish(&m, spec, &prepared, &info).unwrap().rgba
+}
+
+/// The volume loaded while the backend opens is the spec's: its level and its pages.
+#[test]
+fn a_volume_loaded_while_the_backend_opens_is_the_one_the_spec_reads() {
+    let store = Store::open(sample()).unwrap();
+    for s in [
+        spec(Preset::Enhanced, Backend::Cpu),
+        RenderSpec {
+            level: LevelChoice::At(1),
+            ..spec(Preset::Enhanced, Backend::Cpu)
+        },
+        RenderSpec {
+            gpu_memory_mb: 1,
+            ..spec(Preset::Enhanced, Backend::Cpu)
+        },
+    ] {
+        let want = frame(&store, &s, &Marcher::Cpu);
+        assert_eq!(
+            frame_opening(&store, &s, Backend::Cpu),
+            want,
+            "{:?}",
+            s.level
+        );
+    }
+}
+
 #[test]
 fn render_level_flags_choose_and_report_the_level() {
     let dir = tempfile::tempdir().unwrap();
@@ -290,6 +326,11 @@ fn gpu_matches_cpu_at_a_coarser_level_and_caps_the_budget_at_its_buffer() {
     };
     let capped = gpu.within_limits(&huge).gpu_memory_mb;
     assert_eq!(capped, (ctx.max_buffer_bytes() >> 20).min(1 << 20));
+    // The same frame when the volume loads while the GPU opens, at the capped budget.
+    assert_eq!(
+        frame_opening(&store, &huge, Backend::Gpu),
+        frame(&store, &huge, &gpu)
+    );
     assert_eq!(Marcher::Cpu.within_limits(&huge).gpu_memory_mb, 1 << 20);
 }
 
@@ -595,13 +636,13 @@ fn check_floor(text: &str) {
     let steps = section("steps a frame");
     assert_eq!(steps.len(), 6, "{text}");
     let num = |s: &str| -> f64 { s.parse().unwrap_or_else(|_| panic!("{s:?} in {text}")) };
-    // samples, visible, runs, visible runs, jumps
-    let of = |preset: &str, skipping: &str| -> [f64; 5] {
+    // samples, visible, runs, visible runs, jumps, lane steps
+    let of = |preset: &str, skipping: &str| -> [f64; 6] {
         let r = steps
             .iter()
             .find(|r| r[0] == preset && r[1] == skipping)
             .unwrap_or_else(|| panic!("no {preset} {skipping} in {text}"));
-        [2, 3, 4, 5, 6].map(|i| num(&r[i]))
+        [2, 3, 4, 5, 6, 7].map(|i| num(&r[i]))
     };
     for preset in ["raw", "enhanced"] {
         let brute = of(preset, "brute");
@@ -621,6 +662,16 @@ fn check_floor(text: &str) {
             assert!(
                 s[0] <= brute[0] && s[1] == brute[1] && s[3] == brute[3],
                 "{preset} {skipping}: {text}"
+            );
+        }
+        for skipping in ["brute", "bvh", "grid"] {
+            // A vector steps as often as its slowest lane: at least the mean, and on
+            // neighbouring rays not much more.
+            let [.., runs, _, jumps, lanes] = of(preset, skipping);
+            let ratio = lanes / (runs + jumps);
+            assert!(
+                (1.0..1.5).contains(&ratio),
+                "{preset} {skipping}: {ratio}: {text}"
             );
         }
     }

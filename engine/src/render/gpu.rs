@@ -511,59 +511,77 @@ impl GpuContext {
         frame.dispatch[0] = row_stride(rect_h.div_ceil(8), self.deal_rows);
         let params = init("params", bytemuck::bytes_of(&frame), storage);
         let t_upload = Instant::now();
+        let variant = Variant::of(scene, vol);
+        let compiled = self
+            .pipelines
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(&variant)
+            .cloned();
         let mut resident = self.resident.lock().unwrap_or_else(|e| e.into_inner());
-        if resident.as_ref().is_none_or(|r| r.id != vol.id()) {
-            // Drop the old volume first: two large volumes need not fit at once.
-            *resident = None;
-            let words =
-                |label, w: &[u32]| WordTexture::new(d, &self.queue, label, w, self.word_shift);
-            *resident = Some(Resident {
-                id: vol.id(),
-                values: words("values", value_words),
-                geometry: words(
-                    "geometry",
-                    if vol.has_geometry() {
-                        geometry_words
-                    } else {
-                        &[]
-                    },
-                ),
-                pages: words("pages", vol.pages().map_or(&[][..], |t| &t.entries)),
-            });
-        }
+        let mut target = self.target.lock().unwrap_or_else(|e| e.into_inner());
+        // A new pipeline (an LLVM compile on a software adapter) is compiled on a second
+        // thread while the volume uploads; the pipeline stage is the wait beyond the upload.
+        let (lut, nodes, boxes, cells, pipeline) = std::thread::scope(|scope| {
+            let compiling = compiled
+                .is_none()
+                .then(|| scope.spawn(move || self.pipeline(variant)));
+            if resident.as_ref().is_none_or(|r| r.id != vol.id()) {
+                // Drop the old volume first: two large volumes need not fit at once.
+                *resident = None;
+                let words =
+                    |label, w: &[u32]| WordTexture::new(d, &self.queue, label, w, self.word_shift);
+                *resident = Some(Resident {
+                    id: vol.id(),
+                    values: words("values", value_words),
+                    geometry: words(
+                        "geometry",
+                        if vol.has_geometry() {
+                            geometry_words
+                        } else {
+                            &[]
+                        },
+                    ),
+                    pages: words("pages", vol.pages().map_or(&[][..], |t| &t.entries)),
+                });
+            }
+            let lut = lut_texture(d, &self.queue, &scene.lut);
+            let nodes = init("nodes", bytemuck::cast_slice(&scene.nodes), storage);
+            let boxes = init("boxes", bytemuck::cast_slice(&scene.boxes), storage);
+            let cells = WordTexture::new(d, &self.queue, "cells", &scene.cells, self.word_shift);
+            if target.as_ref().is_none_or(|t| t.bytes != out_bytes) {
+                *target = None;
+                *target = Some(Target {
+                    bytes: out_bytes,
+                    out: d.create_buffer(&wgpu::BufferDescriptor {
+                        label: Some("out"),
+                        size: out_bytes,
+                        usage: storage | wgpu::BufferUsages::COPY_SRC,
+                        mapped_at_creation: false,
+                    }),
+                    readback: d.create_buffer(&wgpu::BufferDescriptor {
+                        label: Some("readback"),
+                        size: out_bytes,
+                        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                        mapped_at_creation: false,
+                    }),
+                });
+            }
+            t.upload_ms += ms_since(t_upload);
+            let t_pipeline = Instant::now();
+            let pipeline = match compiling {
+                Some(c) => c.join().unwrap_or_else(|p| std::panic::resume_unwind(p)),
+                None => compiled.unwrap_or_else(|| self.pipeline(variant)),
+            };
+            t.pipeline_ms += ms_since(t_pipeline);
+            (lut, nodes, boxes, cells, pipeline)
+        });
         let Some(res) = resident.as_ref() else {
             return Err(GpuError::Frame("volume upload failed".into()));
         };
-        let lut = lut_texture(d, &self.queue, &scene.lut);
-        let nodes = init("nodes", bytemuck::cast_slice(&scene.nodes), storage);
-        let boxes = init("boxes", bytemuck::cast_slice(&scene.boxes), storage);
-        let cells = WordTexture::new(d, &self.queue, "cells", &scene.cells, self.word_shift);
-        let mut target = self.target.lock().unwrap_or_else(|e| e.into_inner());
-        if target.as_ref().is_none_or(|t| t.bytes != out_bytes) {
-            *target = None;
-            *target = Some(Target {
-                bytes: out_bytes,
-                out: d.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some("out"),
-                    size: out_bytes,
-                    usage: storage | wgpu::BufferUsages::COPY_SRC,
-                    mapped_at_creation: false,
-                }),
-                readback: d.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some("readback"),
-                    size: out_bytes,
-                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                    mapped_at_creation: false,
-                }),
-            });
-        }
         let Some(Target { out, readback, .. }) = target.as_ref() else {
             return Err(GpuError::Frame("output buffers failed".into()));
         };
-        t.upload_ms += ms_since(t_upload);
-        let t_pipeline = Instant::now();
-        let pipeline = self.pipeline(Variant::of(scene, vol));
-        t.pipeline_ms += ms_since(t_pipeline);
         let view = wgpu::BindingResource::TextureView;
         let entries: Vec<wgpu::BindGroupEntry> = [
             params.as_entire_binding(),

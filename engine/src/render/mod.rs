@@ -625,6 +625,35 @@ impl Marcher {
         }
     }
 
+    /// Opens `backend` on a second thread while the volume of `spec` loads on this one (a
+    /// GPU's start, mostly its driver's load, and a volume from the packed-volume cache
+    /// take about 30 ms each on lavapipe). The load assumes the volume fits the adapter;
+    /// where its limits choose another reading, the volume is loaded again for them. The
+    /// volume is [`Marcher::within_limits`]'s for `spec`; pages' tiles go to `tiles`.
+    pub fn open_loading(
+        backend: Backend,
+        store: &Store,
+        spec: &RenderSpec,
+        tiles: &TileCache,
+    ) -> Result<(Marcher, Prepared), RenderError> {
+        let (opened, loaded) = std::thread::scope(|scope| {
+            let opening = scope.spawn(|| Marcher::open(backend));
+            let loaded = load_cached(store, spec, None, tiles);
+            let opened = opening
+                .join()
+                .unwrap_or_else(|p| std::panic::resume_unwind(p));
+            (opened, loaded)
+        });
+        // A backend that cannot open is the first thing to report, as when it opens first.
+        let marcher = opened?;
+        let limited = marcher.within_limits(spec);
+        if reading_for(store, spec)?.serves(&reading_for(store, &limited)?) {
+            return Ok((marcher, loaded?));
+        }
+        let prepared = load_cached(store, &limited, None, tiles)?;
+        Ok((marcher, prepared))
+    }
+
     /// `spec` with its memory budget lowered to the adapter's largest buffer, so a volume
     /// over the GPU's limits is read at a coarser level instead of failing.
     pub fn within_limits<'s>(&self, spec: &'s RenderSpec) -> Cow<'s, RenderSpec> {
@@ -907,12 +936,28 @@ pub fn render_turntable(
     marcher: &Marcher,
     info: &FrameInfo,
     n: u32,
-    mut each: impl FnMut(u32, Frame) -> Result<(), RenderError> + Send,
+    each: impl FnMut(u32, Frame) -> Result<(), RenderError> + Send,
 ) -> Result<(), RenderError> {
     let spec = &*marcher.within_limits(spec);
     let tiles = TileCache::new(TileCache::DEFAULT_BUDGET);
+    let prepared = load_cached(store, spec, None, &tiles)?;
+    turntable_of(store, spec, marcher, prepared, &tiles, info, n, each)
+}
+
+/// [`render_turntable`] from `prepared`, loaded for `spec` (already within `marcher`'s
+/// limits) with its pages' tiles in `tiles`.
+#[allow(clippy::too_many_arguments)]
+pub fn turntable_of(
+    store: &Store,
+    spec: &RenderSpec,
+    marcher: &Marcher,
+    mut prepared: Prepared,
+    tiles: &TileCache,
+    info: &FrameInfo,
+    n: u32,
+    mut each: impl FnMut(u32, Frame) -> Result<(), RenderError> + Send,
+) -> Result<(), RenderError> {
     let mut reading = reading_for(store, spec)?;
-    let mut prepared = load_cached(store, spec, None, &tiles)?;
     // The named view is resolved once: each frame turns the camera it gives.
     let start = camera_of(spec)?;
     // One frame waits while one is finished: memory stays at about three frames.
@@ -934,7 +979,7 @@ pub fn render_turntable(
                 if reading.serves(&now) {
                     prepared.scene.set_camera(&s.camera);
                 } else {
-                    prepared = load_cached(store, &s, None, &tiles)?;
+                    prepared = load_cached(store, &s, None, tiles)?;
                     reading = now;
                 }
                 let marched = march_frame(marcher, &s, &prepared, info)?;
