@@ -15,7 +15,7 @@
 //! its budget. Nothing here can fail a render: a cache that cannot be read or written is
 //! passed by.
 
-use std::io::Write;
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -144,8 +144,9 @@ impl PackedCache {
     /// The volume kept under `key`, if a whole and matching one is.
     pub fn get(&self, key: &str) -> Option<(Packed, Extent)> {
         let path = self.path_of(key);
-        let bytes = std::fs::read(&path).ok()?;
-        match decode(&bytes, key) {
+        let mut file = std::fs::File::open(&path).ok()?;
+        let len = file.metadata().ok()?.len();
+        match decode(&mut file, len, key) {
             Decoded::Hit(packed, extent) => {
                 // Recently used entries are the last to go.
                 if let Ok(f) = std::fs::File::options().append(true).open(&path) {
@@ -260,44 +261,63 @@ enum Decoded {
     Damaged,
 }
 
-fn decode(bytes: &[u8], key: &str) -> Decoded {
-    let Some(rest) = bytes.strip_prefix(MAGIC) else {
+/// Reads an entry of `len` bytes. The words go straight from the file into the volume's
+/// arrays: a copy through one buffer of the whole file took 14 ms of a one-frame render's
+/// 30 ms load.
+fn decode(file: &mut impl Read, len: u64, key: &str) -> Decoded {
+    let mut magic = [0u8; MAGIC.len()];
+    let mut head_len = [0u8; 8];
+    if file.read_exact(&mut magic).is_err()
+        || magic != MAGIC
+        || file.read_exact(&mut head_len).is_err()
+    {
         return Decoded::Damaged;
-    };
-    let Some((len, rest)) = rest.split_first_chunk::<8>() else {
-        return Decoded::Damaged;
-    };
-    let len = u64::from_le_bytes(*len);
-    let Some((head, payload)) = usize::try_from(len)
-        .ok()
-        .filter(|&l| l <= rest.len())
-        .map(|l| rest.split_at(l))
+    }
+    let head_len = u64::from_le_bytes(head_len);
+    let Some(payload_len) = len
+        .checked_sub(MAGIC.len() as u64 + 8)
+        .and_then(|rest| rest.checked_sub(head_len))
     else {
         return Decoded::Damaged;
     };
-    let Ok(h) = serde_json::from_slice::<Header>(head) else {
+    let mut head = vec![0u8; head_len as usize];
+    if file.read_exact(&mut head).is_err() {
+        return Decoded::Damaged;
+    }
+    let Ok(h) = serde_json::from_slice::<Header>(&head) else {
         return Decoded::Damaged;
     };
     let words = h
         .values
         .checked_add(h.geometry)
         .and_then(|n| n.checked_mul(4));
-    if words != Some(payload.len()) || crc32c::crc32c(payload) != h.crc {
+    if words.is_none_or(|w| w as u64 != payload_len) {
+        return Decoded::Damaged;
+    }
+    let mut read_words = |n: usize| -> Option<Vec<u32>> {
+        let mut w = vec![0u32; n];
+        file.read_exact(bytemuck::cast_slice_mut(&mut w)).ok()?;
+        Some(w)
+    };
+    let (Some(mut v), Some(mut g)) = (read_words(h.values), read_words(h.geometry)) else {
+        return Decoded::Damaged;
+    };
+    let crc = crc32c::crc32c_append(
+        crc32c::crc32c(bytemuck::cast_slice(&v)),
+        bytemuck::cast_slice(&g),
+    );
+    if crc != h.crc {
         return Decoded::Damaged;
     }
     if h.key != key {
         return Decoded::OtherKey;
     }
-    let words = |b: &[u8]| -> Vec<u32> {
-        let mut w: Vec<u32> = bytemuck::pod_collect_to_vec(b);
-        if cfg!(target_endian = "big") {
-            w.iter_mut().for_each(|x| *x = u32::from_le(*x));
+    if cfg!(target_endian = "big") {
+        for w in v.iter_mut().chain(g.iter_mut()) {
+            *w = u32::from_le(*w);
         }
-        w
-    };
-    let (v, g) = payload.split_at(h.values * 4);
-    let Some(packed) = Packed::from_words(h.dims, words(v), words(g), h.with_geometry, h.quant)
-    else {
+    }
+    let Some(packed) = Packed::from_words(h.dims, v, g, h.with_geometry, h.quant) else {
         return Decoded::Damaged;
     };
     let e = h.extent;
@@ -412,12 +432,17 @@ mod tests {
         let path = disk.path_of(&key);
         let whole = std::fs::read(&path).unwrap();
         type Damage = Box<dyn Fn(&mut Vec<u8>)>;
-        let damages: [(&str, Damage); 4] = [
+        let damages: [(&str, Damage); 6] = [
             (
                 "a flipped payload bit",
                 Box::new(|b| *b.last_mut().unwrap() ^= 4),
             ),
             ("a truncated file", Box::new(|b| b.truncate(b.len() - 3))),
+            ("a word appended", Box::new(|b| b.extend([0; 4]))),
+            (
+                "a header length past the end",
+                Box::new(|b| b[MAGIC.len()..][..8].copy_from_slice(&u64::MAX.to_le_bytes())),
+            ),
             ("a flipped magic byte", Box::new(|b| b[0] ^= 1)),
             ("an empty file", Box::new(|b| b.clear())),
         ];
