@@ -340,6 +340,9 @@ pub fn run_render(a: &RenderArgs) -> CmdResult {
             out.display()
         );
     }
+    // The process ends here: the OS frees the device faster than its teardown (about 7 ms
+    // on lavapipe, joining its threads and freeing the volume's textures).
+    std::mem::forget(marcher);
     Ok(())
 }
 
