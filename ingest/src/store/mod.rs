@@ -86,6 +86,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use zarrs::array::codec::{Crc32cCodec, ZstdCodec};
@@ -807,12 +808,23 @@ impl Store {
             }
         };
 
+        // The arrays' and the records' metadata are read in parallel (an object store
+        // answers each in a round trip); errors are reported in order all the same.
+        let opened: Vec<Vec<_>> = Channel::ALL
+            .par_iter()
+            .map(|&channel| {
+                (0..level_count)
+                    .into_par_iter()
+                    .map(|level| open_array(&storage, channel, level))
+                    .collect()
+            })
+            .collect();
         let mut arrays = Vec::with_capacity(Channel::ALL.len());
-        for channel in Channel::ALL {
+        for (channel, opened) in Channel::ALL.into_iter().zip(opened) {
             check_channel_group(&storage, channel, level_count).map_err(&not_a_store)?;
             let mut channel_arrays = Vec::with_capacity(level_count);
-            for level in 0..level_count {
-                let array = open_array(&storage, channel, level)
+            for (level, array) in opened.into_iter().enumerate() {
+                let array = array
                     .map_err(|e| not_a_store(format!("channel {channel}, level {level}: {e}")))?;
                 let grid = levels::level_grid(&attrs.grid, level);
                 let shape = array.shape();
@@ -849,10 +861,19 @@ impl Store {
         let records_on_disk = attrs.layer_records.is_none();
         let mut records = attrs.layer_records.unwrap_or_default();
         records.retain(|layer, _| layers.binary_search(layer).is_ok());
+        let read: Vec<_> = if records_on_disk {
+            layers
+                .par_iter()
+                .map(|&layer| read_record(&storage, path, layer))
+                .collect()
+        } else {
+            Vec::new()
+        };
+        for (k, read) in read.into_iter().enumerate() {
+            records.insert(layers[k], read?);
+        }
         for &layer in &layers {
-            if records_on_disk {
-                records.insert(layer, read_record(&storage, path, layer)?);
-            } else if !records.contains_key(&layer) {
+            if !records.contains_key(&layer) {
                 return Err(not_a_store(format!(
                     "layer {layer} is listed without a record"
                 )));
