@@ -620,21 +620,76 @@ fn occupied_bricks_of(packed: &Packed, lut: &[[f32; 4]], geometry: bool) -> Vec<
         ny.div_ceil(BRICK[1]),
         nz.div_ceil(BRICK[2]),
     );
+    let visible = visible_values(lut);
+    // visible_below[q]: how many stored values under q are visible.
+    let mut visible_below = vec![0u32; visible.len() + 1];
+    for (q, &v) in visible.iter().enumerate() {
+        visible_below[q + 1] = visible_below[q] + u32::from(v);
+    }
     let vis = visible_voxels(packed, lut, geometry);
-    // Each slab of brick layers is scanned on its own thread.
+    // Each slab of brick layers is scanned on its own thread: first each brick's range of
+    // stored values (no data aside) and whether it holds a part, which vectorises; a brick
+    // is clear where no value in its range is visible and occupied where an end of it is.
+    // Only the bricks whose range holds visible values strictly inside it are scanned
+    // voxel by voxel.
     let mut seen = vec![false; bx * by * bz];
     seen.par_chunks_mut(bx * by)
         .enumerate()
         .for_each(|(kb, slab)| {
-            for k in kb * BRICK[2]..((kb + 1) * BRICK[2]).min(nz) {
+            let ks = kb * BRICK[2]..((kb + 1) * BRICK[2]).min(nz);
+            let n = bx * by;
+            // Values less one, so that no data (0) wraps to the top and drops out of a
+            // minimum.
+            let mut lo = vec![u16::MAX; n];
+            let mut hi = vec![0u16; n];
+            let mut part = vec![false; n];
+            let mut row = vec![0u16; nx];
+            for k in ks.clone() {
                 for j in 0..ny {
-                    let cells = &mut slab[(j / BRICK[1]) * bx..][..bx];
-                    for i in 0..nx {
-                        if !cells[i / BRICK[0]] && vis(i, j, k) {
-                            cells[i / BRICK[0]] = true;
+                    let at = (k * ny + j) * nx;
+                    let row: &[u16] = if cfg!(target_endian = "little") {
+                        &bytemuck::cast_slice(packed.words().0)[at..at + nx]
+                    } else {
+                        for (i, v) in row.iter_mut().enumerate() {
+                            *v = packed.value(at + i);
+                        }
+                        &row
+                    };
+                    let cells = (j / BRICK[1]) * bx..(j / BRICK[1] + 1) * bx;
+                    let (lo, hi) = (&mut lo[cells.clone()], &mut hi[cells.clone()]);
+                    const { assert!(BRICK[0] == 2) };
+                    let pairs = row.chunks_exact(2);
+                    if let [v] = pairs.remainder() {
+                        lo[bx - 1] = lo[bx - 1].min(v.wrapping_sub(1));
+                        hi[bx - 1] = hi[bx - 1].max(*v);
+                    }
+                    for ((p, lo), hi) in pairs.zip(lo.iter_mut()).zip(hi.iter_mut()) {
+                        *lo = (*lo).min(p[0].wrapping_sub(1)).min(p[1].wrapping_sub(1));
+                        *hi = (*hi).max(p[0]).max(p[1]);
+                    }
+                    if geometry {
+                        for (i, p) in part[cells].iter_mut().enumerate() {
+                            let i0 = i * BRICK[0];
+                            *p |=
+                                (i0..(i0 + BRICK[0]).min(nx)).any(|i| packed.geometry(at + i) != 0);
                         }
                     }
                 }
+            }
+            for (c, o) in slab.iter_mut().enumerate() {
+                let (lo, hi) = (lo[c].wrapping_add(1) as usize, hi[c] as usize);
+                *o = if part[c] || (lo != 0 && (visible[lo] || visible[hi])) {
+                    true
+                } else if lo == 0 || visible_below[hi + 1] == visible_below[lo] {
+                    false // no data only, or no visible value between its ends
+                } else {
+                    let (bi, bj) = (c % bx, c / bx);
+                    ks.clone().any(|k| {
+                        (bj * BRICK[1]..((bj + 1) * BRICK[1]).min(ny)).any(|j| {
+                            (bi * BRICK[0]..((bi + 1) * BRICK[0]).min(nx)).any(|i| vis(i, j, k))
+                        })
+                    })
+                };
             }
         });
     seen
@@ -1031,6 +1086,71 @@ mod tests {
             }
             assert_eq!(got, want, "geometry {geometry}");
             assert!(want.iter().any(|&o| o) && !want.iter().all(|&o| o));
+        }
+    }
+
+    /// The occupied bricks of a whole volume are those its voxels one by one give: odd
+    /// sides, holes, bricks whose values lie in one hidden band, bricks whose ends are
+    /// hidden but hold a visible value between them, and part masks.
+    #[test]
+    fn whole_occupancy_matches_a_scan_of_every_voxel() {
+        use crate::render::volume::{Quantizer, Volume};
+        let dims = [11, 7, 9];
+        let n = dims[0] * dims[1] * dims[2];
+        let hash = |k: usize| (k as u32).wrapping_mul(2_654_435_761) >> 8;
+        // Each brick row of the volume draws from its own narrow range of heights.
+        let values: Vec<f32> = (0..n)
+            .map(|k| {
+                let (i, j, z) = (
+                    k % dims[0],
+                    (k / dims[0]) % dims[1],
+                    k / (dims[0] * dims[1]),
+                );
+                if hash(k) % 13 == 0 {
+                    return f32::NAN;
+                }
+                let base = -0.18 + 0.02 * ((i / 2 + 3 * (j / 2) + 5 * (z / 4)) % 18) as f32;
+                base + 0.012 * (hash(k) % 5) as f32 / 4.0
+            })
+            .collect();
+        let geometry: Vec<u8> = (0..n).map(|k| u8::from(hash(k) % 17 == 0)).collect();
+        let v = Volume {
+            dims,
+            voxel_mm: [1.0; 3],
+            box_min_mm: [0.0; 3],
+            values,
+            geometry,
+            first_layer: 1,
+            channel: "fused".into(),
+            level: 0,
+        };
+        let packed = Packed::new(&v, Quantizer::HEIGHTS);
+        // Visible in narrow bands, so a brick's range can hold visible values between
+        // hidden ends.
+        let lut: Vec<[f32; 4]> = (0..LUT_LEN)
+            .map(|k| [0.0, 0.0, 0.0, if k % 40 < 3 { 1.0 } else { 0.0 }])
+            .collect();
+        let (bx, by) = (dims[0].div_ceil(BRICK[0]), dims[1].div_ceil(BRICK[1]));
+        for geometry in [false, true] {
+            let got = occupied_bricks_of(&packed, &lut, geometry);
+            let vis = visible_voxels(&packed, &lut, geometry);
+            let mut want = vec![false; got.len()];
+            for k in 0..dims[2] {
+                for j in 0..dims[1] {
+                    for i in 0..dims[0] {
+                        if vis(i, j, k) {
+                            want[((k / BRICK[2]) * by + j / BRICK[1]) * bx + i / BRICK[0]] = true;
+                        }
+                    }
+                }
+            }
+            assert_eq!(got, want, "geometry {geometry}");
+            let occupied = want.iter().filter(|&&o| o).count();
+            assert!(
+                occupied > want.len() / 5 && occupied < want.len() * 4 / 5,
+                "{occupied} of {}",
+                want.len()
+            );
         }
     }
 
