@@ -1040,6 +1040,22 @@ mod tests {
         }
     }
 
+    /// The occupied bricks a voxel-by-voxel scan of `vis` gives, x fastest.
+    fn bricks_of_voxels(dims: [usize; 3], vis: impl Fn(usize, usize, usize) -> bool) -> Vec<bool> {
+        let [bx, by, bz] = [0, 1, 2].map(|a| dims[a].div_ceil(BRICK[a]));
+        let mut want = vec![false; bx * by * bz];
+        for k in 0..dims[2] {
+            for j in 0..dims[1] {
+                for i in 0..dims[0] {
+                    if vis(i, j, k) {
+                        want[((k / BRICK[2]) * by + j / BRICK[1]) * bx + i / BRICK[0]] = true;
+                    }
+                }
+            }
+        }
+        want
+    }
+
     /// Page by page, the occupied bricks of a paged volume are those its voxels one by one
     /// give: pages at three levels, a crop offset into the first page, a short last slab.
     #[test]
@@ -1073,17 +1089,7 @@ mod tests {
         for geometry in [false, true] {
             let got = occupied_bricks_paged(&packed, &table, &lut, geometry);
             let vis = visible_voxels(&packed, &lut, geometry);
-            let (bx, by) = (dims[0].div_ceil(BRICK[0]), dims[1].div_ceil(BRICK[1]));
-            let mut want = vec![false; got.len()];
-            for k in 0..dims[2] {
-                for j in 0..dims[1] {
-                    for i in 0..dims[0] {
-                        if vis(i, j, k) {
-                            want[((k / BRICK[2]) * by + j / BRICK[1]) * bx + i / BRICK[0]] = true;
-                        }
-                    }
-                }
-            }
+            let want = bricks_of_voxels(dims, vis);
             assert_eq!(got, want, "geometry {geometry}");
             assert!(want.iter().any(|&o| o) && !want.iter().all(|&o| o));
         }
@@ -1130,20 +1136,10 @@ mod tests {
         let lut: Vec<[f32; 4]> = (0..LUT_LEN)
             .map(|k| [0.0, 0.0, 0.0, if k % 40 < 3 { 1.0 } else { 0.0 }])
             .collect();
-        let (bx, by) = (dims[0].div_ceil(BRICK[0]), dims[1].div_ceil(BRICK[1]));
         for geometry in [false, true] {
             let got = occupied_bricks_of(&packed, &lut, geometry);
             let vis = visible_voxels(&packed, &lut, geometry);
-            let mut want = vec![false; got.len()];
-            for k in 0..dims[2] {
-                for j in 0..dims[1] {
-                    for i in 0..dims[0] {
-                        if vis(i, j, k) {
-                            want[((k / BRICK[2]) * by + j / BRICK[1]) * bx + i / BRICK[0]] = true;
-                        }
-                    }
-                }
-            }
+            let want = bricks_of_voxels(dims, vis);
             assert_eq!(got, want, "geometry {geometry}");
             let occupied = want.iter().filter(|&&o| o).count();
             assert!(
