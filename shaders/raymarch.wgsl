@@ -16,6 +16,8 @@ override CLIP: bool = false;
 override JITTER: bool = false;
 override PAGED: bool = false;
 override WORD_SHIFT: u32 = 12u;
+// Pixels as RGBA8 words (frames), else as four f32 words (the tests' exact colours).
+override RGBA8: bool = false;
 
 // Keep in sync with RayParams in engine/src/render/scene.rs.
 struct Params {
@@ -75,7 +77,7 @@ var<private> p: Params;
 @group(0) @binding(3) var lut: texture_1d<f32>;
 @group(0) @binding(4) var<storage, read> nodes: array<Node>;
 @group(0) @binding(5) var<storage, read> boxes: array<Box3>;
-@group(0) @binding(6) var<storage, read_write> out_rgb: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read_write> out_px: array<u32>;
 @group(0) @binding(7) var cells: texture_2d<u32>;
 @group(0) @binding(8) var page_table: texture_2d<u32>;
 
@@ -444,7 +446,7 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
 }
 
 // The dispatch covers rect (x0, y0, width, height), the pixels whose rays can enter the
-// box; out_rgb holds its rows. Workgroup row r marches the rect's row band
+// box; out_px holds its rows. Workgroup row r marches the rect's row band
 // (r * dispatch.x) mod rows, a permutation (dispatch.x is coprime to rows). A software
 // adapter gives each thread one contiguous run of workgroups; dealt in order, that run is
 // one band of the image, and the thread with the busy band finishes last.
@@ -461,5 +463,22 @@ fn main(
     if (x >= p.rect.z || y >= p.rect.w) {
         return;
     }
-    out_rgb[y * p.rect.z + x] = vec4<f32>(shade(p.rect.x + x, p.rect.y + y), 1.0);
+    let c = shade(p.rect.x + x, p.rect.y + y);
+    let i = y * p.rect.z + x;
+    if (RGBA8) {
+        out_px[i] = to_u8(c.x) | (to_u8(c.y) << 8u) | (to_u8(c.z) << 16u) | 0xff000000u;
+    } else {
+        out_px[4u * i] = bitcast<u32>(c.x);
+        out_px[4u * i + 1u] = bitcast<u32>(c.y);
+        out_px[4u * i + 2u] = bitcast<u32>(c.z);
+    }
+}
+
+// An 8-bit channel, rounded half away from zero: to_u8 in engine/src/render/mod.rs, whose
+// arithmetic it repeats so both backends give the same bytes (lavapipe's pack4x8unorm
+// gives others).
+fn to_u8(c: f32) -> u32 {
+    let x = clamp(c, 0.0, 1.0) * 255.0;
+    let whole = floor(x);
+    return u32(whole) + select(0u, 1u, x - whole >= 0.5);
 }

@@ -460,7 +460,7 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
     let time = |k: usize| -> Result<f64, Failure> {
         let (c, m) = pairs[k];
         let t0 = Instant::now();
-        m.march_scene(&cases[c].scene, &first.packed)
+        m.march_rgba8(&cases[c].scene, &first.packed)
             .map_err(render_err)?;
         Ok(t0.elapsed().as_secs_f64() * 1000.0)
     };

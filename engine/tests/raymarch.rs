@@ -477,6 +477,67 @@ fn gpu_rows_dealt_or_in_order_give_the_same_image() {
     assert!(c.iter().filter(|p| p[0] > 0.05).count() > 1000);
 }
 
+/// The shader's RGBA8 output is the float output converted as the CPU converts it, byte
+/// for byte: halves round away from zero (a background channel lands on one exactly, where
+/// rounding halves to even gives one less), pixels outside the footprint are the
+/// background, and a box out of view gives the background alone.
+#[test]
+#[ignore = "needs a GPU adapter: STEREOCT_REQUIRE_GPU=1 bash tests/run.sh runs it"]
+fn gpu_rgba8_frames_are_its_float_frames_converted() {
+    let Marcher::Gpu(g) = Marcher::gpu() else {
+        unreachable!()
+    };
+    // A channel whose value times 255 is an even number and a half, exactly in f32.
+    let k = (0..255u8)
+        .step_by(2)
+        .find(|&k| ((f32::from(k) + 0.5) / 255.0) * 255.0 == f32::from(k) + 0.5)
+        .unwrap();
+    let half = (f32::from(k) + 0.5) / 255.0;
+    let v = volume([60, 50, 30], |i, j, k| {
+        0.05 * ((i as f32 / 7.0).sin() + (j as f32 / 5.0).cos()) + 0.003 * k as f32
+    });
+    let tf = TransferSpec::default();
+    let far = CameraSpec {
+        target_mm: Some([1000.0, 1000.0, 0.0]),
+        ..CameraSpec::default()
+    };
+    for (camera, w, h) in [(CameraSpec::default(), 203, 157), (far, 64, 48)] {
+        let mut s = spec(w, h, camera);
+        s.background = [half, 0.5, 0.9];
+        let (scene, packed) = scene(&v, &tf, &s);
+        let bytes = g
+            .render_rgba8(&scene, &packed, &mut Default::default())
+            .unwrap();
+        let floats = g.render(&scene, &packed).unwrap();
+        let want = stereoct_engine::render::to_rgba8(&floats);
+        assert_eq!(bytes.len(), want.len());
+        let differ = bytes.iter().zip(&want).filter(|(a, b)| a != b).count();
+        assert_eq!(differ, 0, "{w} x {h}: {differ} bytes differ");
+        let bg = [k + 1, 128, 230, 255];
+        let at_bg = bytes.chunks_exact(4).filter(|p| *p == bg).count();
+        let [x0, y0, x1, y1] = scene.footprint();
+        if w == 64 {
+            assert!(x1 == x0 || y1 == y0, "out of view: empty footprint");
+            assert_eq!(at_bg, (w * h) as usize);
+        } else {
+            // Rays inside the footprint that miss the box, converted by the shader.
+            let inside = (y0..y1)
+                .flat_map(|y| (x0..x1).map(move |x| (x, y)))
+                .filter(|&(x, y)| {
+                    let i = ((y * w + x) * 4) as usize;
+                    bytes[i..i + 4] == bg
+                })
+                .count();
+            assert!(
+                inside > 100,
+                "{inside} background pixels inside the footprint"
+            );
+            let shown = (w * h) as usize - at_bg;
+            assert!(shown > 3000, "the volume shows in {shown} pixels");
+        }
+    }
+}
+
 fn stereoct_engine_rgba(img: &[[f32; 3]]) -> Vec<u8> {
     img.iter()
         .flat_map(|p| [p[0], p[1], p[2], 1.0].map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8))

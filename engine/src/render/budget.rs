@@ -99,30 +99,31 @@ pub fn measure(
             frame_spec.camera = camera;
         }
         let (scene, packed) = (&prepared.scene, &prepared.packed);
-        let rgb = match &gpu {
+        // The march ends with RGBA8 pixels, as a frame's does (a GPU converts as it writes).
+        let rgba = match &gpu {
             Some(g) => {
                 let mut s = GpuStages::default();
-                let rgb = g.render_timed(scene, packed, &mut s)?;
+                let rgba = g.render_rgba8(scene, packed, &mut s)?;
                 row[UPLOAD..=READBACK].copy_from_slice(&[
                     s.upload_ms,
                     s.pipeline_ms,
                     s.march_ms,
                     s.readback_ms,
                 ]);
-                rgb
+                rgba
             }
             None => {
                 let t = Instant::now();
-                let rgb = cpu::render(scene, packed);
+                let rgba = to_rgba8(&cpu::render(scene, packed));
                 row[MARCH] = ms_since(t);
-                rgb
+                rgba
             }
         };
         let t = Instant::now();
         let mut frame = Frame {
             width: spec.size[0],
             height: spec.size[1],
-            rgba: to_rgba8(&rgb),
+            rgba,
             backend: String::new(),
         };
         annotate_frame(&mut frame, &frame_spec, &prepared, &info);

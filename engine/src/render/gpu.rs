@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 use wgpu::util::DeviceExt;
 
 use crate::render::scene::{FLAG_GEOMETRY, FLAG_GRID, FLAG_JITTER, FLAG_PAGED, FLAG_SKIP, Scene};
+use crate::render::to_u8;
 use crate::render::volume::Packed;
 
 pub const RAYMARCH_WGSL: &str = include_str!("../../../shaders/raymarch.wgsl");
@@ -182,12 +183,13 @@ struct Variant {
     clip: bool,
     jitter: bool,
     paged: bool,
+    rgba8: bool,
 }
 
 impl Variant {
     /// A volume without a part mask marches without the overlay (as the CPU reads its
     /// zeros), and its mask's texture is left empty.
-    fn of(scene: &Scene, vol: &Packed) -> Variant {
+    fn of(scene: &Scene, vol: &Packed, rgba8: bool) -> Variant {
         let p = &scene.params;
         let flags = p.dims[3];
         Variant {
@@ -203,6 +205,7 @@ impl Variant {
             clip: p.clip[..3] != [0.0; 3],
             jitter: flags & FLAG_JITTER != 0,
             paged: flags & FLAG_PAGED != 0,
+            rgba8,
         }
     }
 }
@@ -451,6 +454,7 @@ impl GpuContext {
                     ("JITTER", flag(v.jitter)),
                     ("PAGED", flag(v.paged)),
                     ("WORD_SHIFT", f64::from(self.word_shift)),
+                    ("RGBA8", flag(v.rgba8)),
                 ];
                 self.device
                     .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
@@ -470,19 +474,44 @@ impl GpuContext {
 
     /// Renders one frame; RGB floats row-major, top row first (as [`crate::render::cpu::render`]).
     pub fn render(&self, scene: &Scene, vol: &Packed) -> Result<Vec<[f32; 3]>, GpuError> {
-        self.render_timed(scene, vol, &mut GpuStages::default())
+        let p = &scene.params;
+        let bg = [p.background[0], p.background[1], p.background[2]];
+        self.march(scene, vol, false, &mut GpuStages::default(), |rect| {
+            place(scene, bg, rect, |s: &[f32; 4]| [s[0], s[1], s[2]])
+        })
     }
 
-    /// [`GpuContext::render`], adding the time of each stage to `t` (the frame budget).
-    pub fn render_timed(
+    /// The frame as [`crate::render::to_rgba8`] makes it of [`GpuContext::render`]'s floats, converted by
+    /// the shader (a quarter of the bytes to write and read back), adding the time of each
+    /// stage to `t` (the frame budget).
+    pub fn render_rgba8(
         &self,
         scene: &Scene,
         vol: &Packed,
         t: &mut GpuStages,
-    ) -> Result<Vec<[f32; 3]>, GpuError> {
+    ) -> Result<Vec<u8>, GpuError> {
+        let p = &scene.params;
+        let bg = [p.background[0], p.background[1], p.background[2]];
+        let bg = [to_u8(bg[0]), to_u8(bg[1]), to_u8(bg[2]), 255];
+        self.march(scene, vol, true, t, |rect| {
+            place(scene, bg, rect, |&s: &[u8; 4]| s).into_flattened()
+        })
+    }
+
+    /// Marches the frame's footprint and hands its rows, as the shader wrote them (RGBA8
+    /// words or four f32 words a pixel), to `read`.
+    fn march<T>(
+        &self,
+        scene: &Scene,
+        vol: &Packed,
+        rgba8: bool,
+        t: &mut GpuStages,
+        read: impl FnOnce(&[u8]) -> T,
+    ) -> Result<T, GpuError> {
         let [w, h, ..] = scene.params.image;
         let n_px = (w as u64) * (h as u64);
-        let out_bytes = n_px * 16;
+        let px_bytes = if rgba8 { 4 } else { 16 };
+        let out_bytes = n_px * px_bytes;
         let (value_words, geometry_words) = vol.words();
         let needed = (value_words.len() as u64 * 4).max(out_bytes);
         if needed > self.max_buffer {
@@ -505,13 +534,13 @@ impl GpuContext {
         let storage = wgpu::BufferUsages::STORAGE;
         let [x0, y0, x1, y1] = scene.footprint();
         let (rect_w, rect_h) = (x1 - x0, y1 - y0);
-        let rect_bytes = rect_w as u64 * rect_h as u64 * 16;
+        let rect_bytes = rect_w as u64 * rect_h as u64 * px_bytes;
         let mut frame = scene.params;
         frame.rect = [x0, y0, rect_w, rect_h];
         frame.dispatch[0] = row_stride(rect_h.div_ceil(8), self.deal_rows);
         let params = init("params", bytemuck::bytes_of(&frame), storage);
         let t_upload = Instant::now();
-        let variant = Variant::of(scene, vol);
+        let variant = Variant::of(scene, vol, rgba8);
         let compiled = self
             .pipelines
             .lock()
@@ -629,12 +658,11 @@ impl GpuContext {
         let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor {
             label: Some("readback"),
         });
-        let p = &scene.params;
-        let mut rgb = vec![[p.background[0], p.background[1], p.background[2]]; n_px as usize];
         if rect_bytes == 0 {
             // The box is out of view: nothing was marched.
+            let pixels = read(&[]);
             t.readback_ms += ms_since(t_read);
-            return Ok(rgb);
+            return Ok(pixels);
         }
         enc.copy_buffer_to_buffer(out, 0, readback, 0, rect_bytes);
         self.queue.submit([enc.finish()]);
@@ -650,17 +678,11 @@ impl GpuContext {
         let data = slice
             .get_mapped_range()
             .map_err(|e| GpuError::Frame(e.to_string()))?;
-        let px: &[[f32; 4]] = bytemuck::cast_slice(&data);
-        for (row, src) in px.chunks_exact(rect_w as usize).enumerate() {
-            let at = (y0 as usize + row) * w as usize + x0 as usize;
-            for (o, s) in rgb[at..at + rect_w as usize].iter_mut().zip(src) {
-                *o = [s[0], s[1], s[2]];
-            }
-        }
+        let pixels = read(&data);
         drop(data);
         readback.unmap();
         t.readback_ms += ms_since(t_read);
-        Ok(rgb)
+        Ok(pixels)
     }
 
     /// Waits for everything submitted (software adapters can take a while on big frames).
@@ -673,6 +695,32 @@ impl GpuContext {
             .map(|_| ())
             .map_err(|e| GpuError::Frame(e.to_string()))
     }
+}
+
+/// The whole frame: `bg`, with the footprint's rows `rect` (the bytes the shader wrote,
+/// each pixel converted by `px`) in place.
+fn place<S: bytemuck::Pod, T: Copy>(
+    scene: &Scene,
+    bg: T,
+    rect: &[u8],
+    px: impl Fn(&S) -> T,
+) -> Vec<T> {
+    let [w, h, ..] = scene.params.image;
+    let [x0, y0, x1, _] = scene.footprint();
+    let mut out = vec![bg; w as usize * h as usize];
+    let rect_w = (x1 - x0) as usize;
+    // An empty footprint has no bytes, whose address need not suit S.
+    if rect_w == 0 || rect.is_empty() {
+        return out;
+    }
+    let rect: &[S] = bytemuck::cast_slice(rect);
+    for (row, src) in rect.chunks_exact(rect_w).enumerate() {
+        let at = (y0 as usize + row) * w as usize + x0 as usize;
+        for (o, s) in out[at..at + rect_w].iter_mut().zip(src) {
+            *o = px(s);
+        }
+    }
+    out
 }
 
 #[cfg(test)]

@@ -19,7 +19,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use stereoct_ingest::store::{Channel, Store, StoreError};
 
-use self::gpu::{GpuContext, GpuError};
+use self::gpu::{GpuContext, GpuError, GpuStages};
 use self::lod::{LevelChoice, Reading};
 use self::packed_cache::PackedCache;
 use self::pages::TileCache;
@@ -474,8 +474,9 @@ pub struct Frame {
     pub backend: String,
 }
 
-/// Converts the marchers' float output to 8-bit (the one conversion both backends share),
-/// rounding half away from zero like `f32::round`, without its libm call per channel.
+/// Converts the marchers' float output to 8-bit, rounding half away from zero like
+/// `f32::round`, without its libm call per channel. The GPU's frames are converted by the
+/// shader, in the same arithmetic.
 pub fn to_rgba8(rgb: &[[f32; 3]]) -> Vec<u8> {
     let mut out = vec![255u8; rgb.len() * 4];
     out.par_chunks_mut(4 * 4096)
@@ -490,7 +491,8 @@ pub fn to_rgba8(rgb: &[[f32; 3]]) -> Vec<u8> {
     out
 }
 
-fn to_u8(c: f32) -> u8 {
+/// One channel of [`to_rgba8`]; the shader's `to_u8` repeats its arithmetic.
+pub(crate) fn to_u8(c: f32) -> u8 {
     // NaN clamps to NaN and converts to 0, as `round() as u8` does.
     let x = c.clamp(0.0, 1.0) * 255.0;
     let whole = x as u32;
@@ -678,6 +680,15 @@ impl Marcher {
 
     pub fn march(&self, p: &Prepared) -> Result<Vec<[f32; 3]>, RenderError> {
         self.march_scene(&p.scene, &p.packed)
+    }
+
+    /// [`Marcher::march_scene`]'s frame as [`to_rgba8`] converts it (the frames' path; a GPU
+    /// converts as it writes).
+    pub fn march_rgba8(&self, scene: &Scene, packed: &Packed) -> Result<Vec<u8>, RenderError> {
+        match self {
+            Marcher::Gpu(g) => Ok(g.render_rgba8(scene, packed, &mut GpuStages::default())?),
+            Marcher::Cpu => Ok(to_rgba8(&cpu::render(scene, packed))),
+        }
     }
 
     /// Marches `scene` over `packed` (built for it, or for a scene of the same volume).
@@ -883,23 +894,23 @@ pub fn finish(
     Ok(march_frame(marcher, spec, prepared, info)?.into_frame())
 }
 
-/// A frame marched but not yet converted to RGBA8 or annotated: what needs the volume is
+/// A frame marched but not yet annotated: what needs the volume is
 /// done, so a second thread can finish it while the next frame marches.
 pub struct Marched {
     pub width: u32,
     pub height: u32,
-    rgb: Vec<[f32; 3]>,
+    rgba: Vec<u8>,
     annotation: Option<Annotation>,
     backend: String,
 }
 
 impl Marched {
-    /// Converts and annotates the frame.
+    /// Annotates the frame.
     pub fn into_frame(self) -> Frame {
         let mut frame = Frame {
             width: self.width,
             height: self.height,
-            rgba: to_rgba8(&self.rgb),
+            rgba: self.rgba,
             backend: self.backend,
         };
         if let Some(a) = &self.annotation {
@@ -919,7 +930,7 @@ pub fn march_frame(
     Ok(Marched {
         width: spec.size[0],
         height: spec.size[1],
-        rgb: marcher.march(prepared)?,
+        rgba: marcher.march_rgba8(&prepared.scene, &prepared.packed)?,
         annotation: annotation(spec, prepared, info),
         backend: marcher.describe(),
     })
