@@ -258,9 +258,11 @@ struct Acc {
 
 // The voxel a sample at t reads (clamped into the volume).
 fn voxel(r: Ray, t: f32) -> vec3<u32> {
-    // Converting a non-negative value to u32 truncates, which is its floor.
+    // Converting a non-negative value truncates, which is its floor. Through i32, which
+    // saturates below u32's range and above the volume's: one instruction on x86, where a
+    // conversion to u32 takes six.
     let hi = vec3<u32>(p.dims.x - 1u, p.dims.y - 1u, p.dims.z - 1u);
-    return min(vec3<u32>(max(r.ov + r.dv * t, vec3<f32>(0.0))), hi);
+    return min(vec3<u32>(vec3<i32>(max(r.ov + r.dv * t, vec3<f32>(0.0)))), hi);
 }
 
 // How many samples from sample k on read voxel ijk: the grid points before the ray leaves
