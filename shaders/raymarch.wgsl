@@ -71,20 +71,21 @@ const NO_PAGE: u32 = 0xffffffffu;
 var<private> p: Params;
 // What the march reads at every step is in textures, word arrays as rows of 2^WORD_SHIFT
 // texels (see WordTexture in engine/src/render/gpu.rs): a software adapter fetches texels
-// for all lanes at once, and loads storage lane by lane.
-@group(0) @binding(1) var values: texture_2d<u32>;
-@group(0) @binding(2) var geometry: texture_2d<u32>;
+// for all lanes at once, and loads storage buffers lane by lane. Storage textures, which
+// it loads inline, where it fetches a sampled texel in a call.
+@group(0) @binding(1) var values: texture_storage_2d<r32uint, read>;
+@group(0) @binding(2) var geometry: texture_storage_2d<r32uint, read>;
 @group(0) @binding(3) var lut: texture_1d<f32>;
 @group(0) @binding(4) var<storage, read> nodes: array<Node>;
 @group(0) @binding(5) var<storage, read> boxes: array<Box3>;
 @group(0) @binding(6) var<storage, read_write> out_px: array<u32>;
-@group(0) @binding(7) var cells: texture_2d<u32>;
-@group(0) @binding(8) var page_table: texture_2d<u32>;
+@group(0) @binding(7) var cells: texture_storage_2d<r32uint, read>;
+@group(0) @binding(8) var page_table: texture_storage_2d<r32uint, read>;
 
 // Word i of a word texture.
-fn word(t: texture_2d<u32>, i: u32) -> u32 {
+fn word(t: texture_storage_2d<r32uint, read>, i: u32) -> u32 {
     let row = 1u << WORD_SHIFT;
-    return textureLoad(t, vec2<u32>(i & (row - 1u), i >> WORD_SHIFT), 0).x;
+    return textureLoad(t, vec2<u32>(i & (row - 1u), i >> WORD_SHIFT)).x;
 }
 
 fn pcg(v: u32) -> u32 {

@@ -69,7 +69,7 @@ struct GpuWaveSolver {
 
 impl GpuWaveSolver {
     fn new(p: &Prepared) -> Result<GpuWaveSolver, GpuError> {
-        let (device, queue, _, limits) = open_device(STORAGE_BUFFERS)?;
+        let (device, queue, _, limits) = open_device(STORAGE_BUFFERS, 0)?;
         let bytes = (p.width * p.height * 4) as u64;
         let allowed = limits
             .max_storage_buffer_binding_size

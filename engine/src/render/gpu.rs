@@ -50,14 +50,21 @@ pub(crate) fn ms_since(t: Instant) -> f64 {
 /// frame. What the march reads at every step is in textures (see [`WordTexture`]).
 const STORAGE_BUFFERS: u32 = 4;
 
+/// The raymarcher's read-only storage textures: the volume's values, its part mask, the
+/// brick distances and the page table (the downlevel default is 4).
+const STORAGE_TEXTURES: u32 = 4;
+
 /// The widest rows of a [`WordTexture`]: 2^14 texels, which every adapter with a 16384
 /// texel 2-D limit (most) takes, and 2^28 words (1 GiB) in all.
 const MAX_WORD_SHIFT: u32 = 14;
 
-/// A word array (u32) as a 2-D `R32Uint` texture, `2^shift` words a row, the last row
-/// padded: word i is texel (i mod 2^shift, i / 2^shift). llvmpipe fetches texels for all of
-/// a vector's lanes at once and loads storage buffers lane by lane: the enhanced march of
-/// the sample measured 1.5x faster from textures, and the raw one over 2x.
+/// A word array (u32) as a 2-D `R32Uint` read-only storage texture, `2^shift` words a row,
+/// the last row padded: word i is texel (i mod 2^shift, i / 2^shift). llvmpipe loads a
+/// texel for all of a vector's lanes at once and a storage buffer's words lane by lane: the
+/// enhanced march of the sample measured 1.5x faster from textures, and the raw one over
+/// 2x. A storage texture rather than a sampled one: llvmpipe fetches a sampled texel in a
+/// function call that works out each lane's mip level, and loads a storage texel inline
+/// (the enhanced march 17 % faster, the raw one 13 %).
 struct WordTexture {
     view: wgpu::TextureView,
 }
@@ -83,7 +90,7 @@ impl WordTexture {
             sample_count: 1,
             dimension: wgpu::TextureDimension::D2,
             format: wgpu::TextureFormat::R32Uint,
-            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            usage: wgpu::TextureUsages::STORAGE_BINDING | wgpu::TextureUsages::COPY_DST,
             view_formats: &[],
         });
         // Whole rows straight from the words, the last one through a padded copy.
@@ -246,6 +253,20 @@ pub struct GpuContext {
     deal_rows: bool,
 }
 
+/// A [`WordTexture`]'s binding.
+fn word_entry(binding: u32) -> wgpu::BindGroupLayoutEntry {
+    wgpu::BindGroupLayoutEntry {
+        binding,
+        visibility: wgpu::ShaderStages::COMPUTE,
+        ty: wgpu::BindingType::StorageTexture {
+            access: wgpu::StorageTextureAccess::ReadOnly,
+            format: wgpu::TextureFormat::R32Uint,
+            view_dimension: wgpu::TextureViewDimension::D2,
+        },
+        count: None,
+    }
+}
+
 pub(crate) fn storage_entry(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
     wgpu::BindGroupLayoutEntry {
         binding,
@@ -288,11 +309,13 @@ pub fn row_stride(rows: u32, deal: bool) -> u32 {
         .unwrap_or(1)
 }
 
-/// Opens a device with compute shaders and `storage_buffers` storage buffers a stage, and
-/// the adapter's largest buffers: a hardware Vulkan adapter first, or a software one with
-/// `STEREOCT_ADAPTER=cpu` (lavapipe/llvmpipe). Shared by the raymarcher and the correlation.
+/// Opens a device with compute shaders, `storage_buffers` storage buffers and
+/// `storage_textures` storage textures a stage, and the adapter's largest buffers: a
+/// hardware Vulkan adapter first, or a software one with `STEREOCT_ADAPTER=cpu`
+/// (lavapipe/llvmpipe). Shared by the raymarcher and the correlation.
 pub fn open_device(
     storage_buffers: u32,
+    storage_textures: u32,
 ) -> Result<(wgpu::Device, wgpu::Queue, wgpu::AdapterInfo, wgpu::Limits), GpuError> {
     // Vulkan first (lavapipe in CI); GL only when there is no Vulkan adapter, since
     // probing it is noisy on headless machines. WGPU_BACKEND overrides both.
@@ -316,6 +339,7 @@ pub fn open_device(
                     .flags
                     .contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
                 && a.limits().max_storage_buffers_per_shader_stage >= storage_buffers
+                && a.limits().max_storage_textures_per_shader_stage >= storage_textures
         })
     };
     let is_cpu = |i: &wgpu::AdapterInfo| i.device_type == wgpu::DeviceType::Cpu;
@@ -336,8 +360,8 @@ pub fn open_device(
             "none found (install a Vulkan driver, e.g. Debian's mesa-vulkan-drivers)".into()
         } else {
             format!(
-                "none with compute shaders and {storage_buffers} storage buffers a stage \
-                 among {}",
+                "none with compute shaders, {storage_buffers} storage buffers and \
+                 {storage_textures} storage textures a stage among {}",
                 seen.join(", ")
             )
         })
@@ -348,6 +372,7 @@ pub fn open_device(
         max_storage_buffer_binding_size: limits.max_storage_buffer_binding_size,
         max_buffer_size: limits.max_buffer_size,
         max_storage_buffers_per_shader_stage: storage_buffers,
+        max_storage_textures_per_shader_stage: storage_textures,
         max_texture_dimension_2d: limits.max_texture_dimension_2d,
         ..wgpu::Limits::downlevel_defaults()
     };
@@ -366,14 +391,7 @@ pub fn open_device(
 impl GpuContext {
     /// Opens an adapter: `STEREOCT_ADAPTER=cpu` prefers a software one (lavapipe/llvmpipe).
     pub fn new() -> Result<GpuContext, GpuError> {
-        let (device, queue, info, limits) = open_device(STORAGE_BUFFERS)?;
-        let words = |binding| {
-            texture_entry(
-                binding,
-                wgpu::TextureSampleType::Uint,
-                wgpu::TextureViewDimension::D2,
-            )
-        };
+        let (device, queue, info, limits) = open_device(STORAGE_BUFFERS, STORAGE_TEXTURES)?;
         // The widest power-of-two rows the adapter takes, up to 2^14 texels.
         let word_shift = limits
             .max_texture_dimension_2d
@@ -389,8 +407,8 @@ impl GpuContext {
             label: Some("raymarch"),
             entries: &[
                 storage_entry(0, true),
-                words(1),
-                words(2),
+                word_entry(1),
+                word_entry(2),
                 texture_entry(
                     3,
                     wgpu::TextureSampleType::Float { filterable: false },
@@ -399,8 +417,8 @@ impl GpuContext {
                 storage_entry(4, true),
                 storage_entry(5, true),
                 storage_entry(6, false),
-                words(7),
-                words(8),
+                word_entry(7),
+                word_entry(8),
             ],
         });
         let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
