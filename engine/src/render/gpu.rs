@@ -499,9 +499,9 @@ impl GpuContext {
         })
     }
 
-    /// The frame as [`crate::render::to_rgba8`] makes it of [`GpuContext::render`]'s floats, converted by
-    /// the shader (a quarter of the bytes to write and read back), adding the time of each
-    /// stage to `t` (the frame budget).
+    /// The frame as [`crate::render::to_rgba8`] makes it of [`GpuContext::render`]'s
+    /// floats, converted by the shader (a quarter of the bytes to write and read back),
+    /// adding the time of each stage to `t` (the frame budget).
     pub fn render_rgba8(
         &self,
         scene: &Scene,
