@@ -379,7 +379,8 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
             let dd = vec3<u32>(d);
             let lo = select((b + 1u - min(dd, b + 1u)) * BRICK, ijk, occupied);
             let hi = select((b + dd) * BRICK, ijk + 1u, occupied);
-            let far = vec3<f32>(select(lo, hi, r.dv >= vec3<f32>(0.0)));
+            // Through i32, one instruction a lane where u32 takes five (see `voxel`).
+            let far = vec3<f32>(vec3<i32>(select(lo, hi, r.dv >= vec3<f32>(0.0))));
             let te = (far - r.ov) * idv;
             let t_out = min(min(min(te.x, te.y), te.z), t_exit);
             var next = max(k + 1.0, ceil((t_out - t0) * r.inv_step));

@@ -444,6 +444,38 @@ fn gpu_matches_the_cpu_reference() {
     assert!(r.is_ok(), "{}", r.unwrap_err());
 }
 
+/// A volume larger than one upload slab (4 MiB, see `UPLOAD_SLAB_BYTES` in gpu.rs) reaches
+/// the GPU whole: 320 x 300 x 40 voxels are 7.7 MB of words, two slabs or more on any
+/// adapter's row width, and the frame (looking down, where the top layers, last in the
+/// words, lie in front) matches the CPU reference's.
+#[test]
+#[ignore = "needs a GPU adapter: STEREOCT_REQUIRE_GPU=1 bash tests/run.sh runs it"]
+fn gpu_volumes_of_several_upload_slabs_match_the_cpu_reference() {
+    let g = Marcher::gpu();
+    let v = volume([320, 300, 40], |i, j, k| {
+        let (x, y) = (i as f32 * 0.24, j as f32 * 0.24);
+        0.06 * (x / 5.0).sin() * (y / 7.0).cos() + 0.004 * k as f32 - 0.08
+    });
+    let tf = TransferSpec {
+        opacity: 0.3,
+        ..TransferSpec::default()
+    };
+    let (scene, packed) = scene(&v, &tf, &spec(256, 192, top()));
+    assert!(packed.words().0.len() * 4 > 4 << 20, "one slab holds it");
+    let (c, gp) = (cpu::render(&scene, &packed), g.render(&scene, &packed));
+    let dir = std::env::temp_dir().join("stereoct-test-failures");
+    let r = stereoct_engine::figures::compare::check(
+        &stereoct_engine_rgba(&c),
+        &stereoct_engine_rgba(&gp),
+        256,
+        192,
+        3,
+        0.002,
+        &dir.join("gpu_vs_cpu_slabs.png"),
+    );
+    assert!(r.is_ok(), "{}", r.unwrap_err());
+}
+
 /// Dealing workgroup rows out of order changes which thread marches a pixel, never its
 /// value: in-order and dealt dispatches give the same bytes, also for an image whose
 /// height is not a whole number of workgroups, and the CPU reference agrees.

@@ -69,6 +69,11 @@ struct WordTexture {
     view: wgpu::TextureView,
 }
 
+/// The most bytes of a word texture staged at once (see [`WordTexture::new`]): the
+/// sample's 27 MB volume in seven slabs took its one-frame render 135 -> 124 ms on
+/// lavapipe (medians of 20, interleaved); more, smaller slabs measured the same.
+const UPLOAD_SLAB_BYTES: usize = 4 << 20;
+
 impl WordTexture {
     fn new(
         device: &wgpu::Device,
@@ -118,8 +123,16 @@ impl WordTexture {
                 },
             );
         };
-        if full > 0 {
-            write(0, &words[..full * row], full);
+        // In slabs of UPLOAD_SLAB_BYTES, each submitted at once: the queue copies one slab
+        // into the texture while this thread stages the next (on lavapipe both are
+        // memcpys into fresh pages, and a volume's upload leads to its first frame).
+        let slab = (UPLOAD_SLAB_BYTES / (row * 4)).max(1);
+        for y in (0..full).step_by(slab) {
+            let h = slab.min(full - y);
+            write(y, &words[y * row..(y + h) * row], h);
+            if full > slab {
+                queue.submit([]);
+            }
         }
         if full < rows {
             let mut last = vec![0u32; row];
