@@ -1198,11 +1198,39 @@ mod tests {
         assert_eq!(toward(&params(side))[2], -1);
     }
 
-    /// The two-pass transform against the definition (the nearest occupied brick by brute
-    /// force) on a sparse pseudo-random grid, an empty one and a single occupied corner.
+    /// The transform against the definition (the nearest occupied brick by brute force) on
+    /// sparse pseudo-random grids, an empty one and a single occupied corner; the second
+    /// grid is longer than the cap along y and z, so their passes stop at the cap.
     #[test]
     fn brick_distances_are_chessboard_distances() {
+        for (dims, one_in) in [([13, 9, 7], 97), ([5, 21, 19], 400)] {
+            chessboard_distances_by_brute_force(dims, one_in);
+        }
         let dims = [13, 9, 7];
+        let n = dims[0] * dims[1] * dims[2];
+        let mut corner = vec![false; n];
+        corner[n - 1] = true;
+        // The corner's far end is 12 bricks away along x; 5 bricks from it along x is 5,
+        // unless the rays run away from it.
+        let d = brick_distances(&corner, dims, [0; 3]);
+        assert_eq!(d[0], 12);
+        assert_eq!(d[n - 1 - 5], 5);
+        // Beyond the cap, the cap.
+        let far = MAX_JUMP as usize + 3;
+        let mut row = vec![false; far + 1];
+        row[far] = true;
+        let d = brick_distances(&row, [far + 1, 1, 1], [0; 3]);
+        assert_eq!((d[0], d[3], d[4]), (MAX_JUMP, MAX_JUMP, MAX_JUMP - 1));
+        assert_eq!(brick_distances(&corner, dims, [1, 1, 1])[n - 1 - 5], 5);
+        assert_eq!(
+            brick_distances(&corner, dims, [-1, 1, 1])[n - 1 - 5],
+            MAX_JUMP
+        );
+    }
+
+    /// `brick_distances` on a `dims` grid with about 3 bricks in `one_in` occupied, none,
+    /// and the last corner alone, equal the nearest occupied brick ahead found by brute force.
+    fn chessboard_distances_by_brute_force(dims: [usize; 3], one_in: u32) {
         let n = dims[0] * dims[1] * dims[2];
         let coords = |c: usize| {
             [
@@ -1228,12 +1256,12 @@ mod tests {
                 .map_or(MAX_JUMP, |d| d.min(MAX_JUMP as i64) as u8)
         };
         let sparse: Vec<bool> = (0..n as u32)
-            .map(|c| c.wrapping_mul(2_654_435_761) % 97 < 3)
+            .map(|c| c.wrapping_mul(2_654_435_761) % one_in < 3)
             .collect();
         let mut corner = vec![false; n];
         corner[n - 1] = true;
         let octants = [[0, 0, 0], [1, 1, -1], [-1, 1, 1], [1, -1, 0], [0, 0, -1]];
-        for occ in [sparse, vec![false; n], corner.clone()] {
+        for occ in [sparse, vec![false; n], corner] {
             for toward in octants {
                 let d = brick_distances(&occ, dims, toward);
                 assert_eq!(d.len(), n);
@@ -1241,27 +1269,11 @@ mod tests {
                     assert_eq!(
                         got,
                         brute(&occ, c, toward),
-                        "brick {:?} toward {toward:?}",
+                        "{dims:?}: brick {:?} toward {toward:?}",
                         coords(c)
                     );
                 }
             }
         }
-        // The corner's far end is 12 bricks away along x; 5 bricks from it along x is 5,
-        // unless the rays run away from it.
-        let d = brick_distances(&corner, dims, [0; 3]);
-        assert_eq!(d[0], 12);
-        assert_eq!(d[n - 1 - 5], 5);
-        // Beyond the cap, the cap.
-        let far = MAX_JUMP as usize + 3;
-        let mut row = vec![false; far + 1];
-        row[far] = true;
-        let d = brick_distances(&row, [far + 1, 1, 1], [0; 3]);
-        assert_eq!((d[0], d[3], d[4]), (MAX_JUMP, MAX_JUMP, MAX_JUMP - 1));
-        assert_eq!(brick_distances(&corner, dims, [1, 1, 1])[n - 1 - 5], 5);
-        assert_eq!(
-            brick_distances(&corner, dims, [-1, 1, 1])[n - 1 - 5],
-            MAX_JUMP
-        );
     }
 }
