@@ -303,37 +303,6 @@ fn gpu_follows_the_cpu_reference_through_the_page_table() {
     assert!(check.is_ok(), "{}", check.unwrap_err());
 }
 
-/// A turntable's frames are finished on a thread of the least priority (see
-/// `yield_to_march`), and the thread that marches keeps its own.
-#[cfg(target_os = "linux")]
-#[test]
-fn a_turntable_finishes_frames_at_the_least_priority() {
-    let nice = || {
-        let stat = std::fs::read_to_string("/proc/thread-self/stat").unwrap();
-        // Fields after the command name's closing parenthesis; nice is the 19th field.
-        let after = &stat[stat.rfind(')').unwrap() + 2..];
-        after.split(' ').nth(16).unwrap().parse::<i32>().unwrap()
-    };
-    let store = Store::open(sample()).unwrap();
-    let s = spec(CameraSpec::default(), Skipping::Grid);
-    let before = nice();
-    let mut seen = Vec::new();
-    render::render_turntable(
-        &store,
-        &s,
-        &Marcher::Cpu,
-        &FrameInfo::default(),
-        2,
-        |k, _| {
-            seen.push((k, nice()));
-            Ok(())
-        },
-    )
-    .unwrap();
-    assert_eq!(seen, [(0, 19), (1, 19)]);
-    assert_eq!(nice(), before);
-}
-
 /// A turntable re-plans its pages when a view's footprint asks for other levels (in
 /// perspective, the near side of the build turns away): every frame is the one a render
 /// of that view alone gives. Turning alone keeps the pages the budget chose for the first

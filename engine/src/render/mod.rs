@@ -975,7 +975,6 @@ pub fn turntable_of(
     let (tx, rx) = std::sync::mpsc::sync_channel::<(u32, Marched)>(1);
     std::thread::scope(|scope| {
         let finisher = scope.spawn(move || -> Result<(), RenderError> {
-            yield_to_march();
             for (k, marched) in rx {
                 each(k, marched.into_frame())?;
             }
@@ -1007,17 +1006,6 @@ pub fn turntable_of(
             .unwrap_or_else(|p| std::panic::resume_unwind(p));
         marched.and(finished)
     })
-}
-
-/// Lowers the calling thread's priority to the least (nice 19), so a turntable's finishing
-/// (annotation, encoding, writing) runs on what CPU time the march leaves: where the
-/// march takes every core (a software adapter's threads), a finisher of equal priority
-/// holds one of them up and the march waits on it, while at the least it fills the march's
-/// tail and the gaps between marches. The bounded channel keeps it from falling behind
-/// by more than a frame. Linux only; a failure leaves the priority as it was.
-fn yield_to_march() {
-    #[cfg(target_os = "linux")]
-    let _ = rustix::process::setpriority_process(Some(rustix::thread::gettid()), 19);
 }
 
 /// Loads the spec's volume from the store and prepares its scene.
