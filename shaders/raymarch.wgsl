@@ -10,7 +10,7 @@
 // both sides of a branch under a lane mask, so features a frame does not use are compiled
 // out rather than branched around.
 override MODE: u32 = 0u;        // 0 composite, 1 MIP, 2 MinIP
-override SKIP: u32 = 0u;        // 0 brute force, 1 BVH, 2 brick grid
+override SKIP: u32 = 0u;        // 0 brute force, 1 BVH, 2 brick grid, 3 given spans
 override GEOMETRY: bool = false;
 override CLIP: bool = false;
 override JITTER: bool = false;
@@ -390,6 +390,26 @@ fn shade(px: u32, py: u32) -> vec3<f32> {
                 if (composite && acc.t < stop) { break; }
             }
             k = next;
+        }
+    } else if (SKIP == 3u) {
+        // The benchmark's measured floor: the samples of the ray's spans, given in `cells`
+        // (see spans_scene in engine/src/render/cpu.rs), and no others.
+        let n_px = p.rect.z * p.rect.w;
+        let pixel = (py - p.rect.y) * p.rect.z + (px - p.rect.x);
+        var done = false;
+        for (var s = word(cells, pixel); s < word(cells, pixel + 1u); s = s + 1u) {
+            var k = f32(word(cells, n_px + 1u + 2u * s));
+            let kb = f32(word(cells, n_px + 2u + 2u * s));
+            loop {
+                if (k >= kb) { break; }
+                let tk = t_enter + (k + jit) * step;
+                let ijk = voxel(r, tk);
+                let n = min(run(r, ijk, k, t0, t_exit, idv), kb - k);
+                sample(r, tk, ijk, n, &acc);
+                k = k + n;
+                if (composite && acc.t < stop) { done = true; break; }
+            }
+            if (done) { break; }
         }
     } else if (SKIP == 1u) {
         if (p.image.w > 0u) {

@@ -411,7 +411,20 @@ fn round_robin<E>(
 struct BenchCase {
     preset: Preset,
     skipping: Skipping,
+    /// The measured floor: the grid scene's samples in occupied bricks, given beforehand
+    /// (`cpu::spans_scene`).
+    spans: bool,
     scene: stereoct_engine::render::scene::Scene,
+}
+
+impl BenchCase {
+    fn name(&self) -> &'static str {
+        if self.spans {
+            "spans"
+        } else {
+            skipping_name(self.skipping)
+        }
+    }
 }
 
 fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
@@ -444,11 +457,21 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
             let spec = spec_of(preset, skipping);
             let camera = render::camera_of(&spec).map_err(render_err)?;
             let scene = render::scene_for(&first.extent, &first.packed, first.quant, &spec, camera);
+            let spans = render::cpu::spans_scene(&scene);
             cases.push(BenchCase {
                 preset,
                 skipping,
+                spans: false,
                 scene,
             });
+            if let Some(scene) = spans {
+                cases.push(BenchCase {
+                    preset,
+                    skipping,
+                    spans: true,
+                    scene,
+                });
+            }
         }
     }
     let mut marchers: Vec<&Marcher> = gpu.iter().collect();
@@ -489,6 +512,7 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
     for (c, case) in cases.iter().enumerate() {
         let sc = &case.scene;
         let structure = match case.skipping {
+            _ if case.spans => "each ray's samples in occupied bricks, given".into(),
             Skipping::Off => "-".to_string(),
             Skipping::Bvh => format!("{} boxes", sc.boxes.len()),
             Skipping::Grid if sc.cells.is_empty() => "dense: marched brute force".into(),
@@ -500,7 +524,7 @@ fn bench(store: &Store, base: &RenderSpec, frames: u32) -> CmdResult {
         println!(
             "{:<10} {:<10} {:>26} {:>26}  {structure}",
             case.preset.name(),
-            skipping_name(case.skipping),
+            case.name(),
             Spread::text(gpu.as_ref().and_then(|g| spread(c, g))),
             Spread::text(spread(c, &cpu)),
         );
@@ -563,7 +587,7 @@ fn print_floor(
         println!(
             "{:<10} {:<10} {:>12} {:>12} {:>12} {:>12} {:>12} {:>12}",
             case.preset.name(),
-            skipping_name(case.skipping),
+            case.name(),
             n.samples,
             n.visible,
             n.runs,
@@ -592,7 +616,8 @@ fn print_floor(
         };
         let rate = counts[rate_case].samples as f64 / brute_ms; // samples per ms
         for preset in [Preset::Raw, Preset::Enhanced] {
-            let of_preset = || (0..cases.len()).filter(|&c| cases[c].preset == preset);
+            let of_preset =
+                || (0..cases.len()).filter(|&c| cases[c].preset == preset && !cases[c].spans);
             // Brute force takes every sample, so its visible ones are the frame's.
             let visible = of_preset()
                 .find(|&c| cases[c].skipping == Skipping::Off)
@@ -613,6 +638,36 @@ fn print_floor(
                 floor,
                 fastest.map_or("-".into(), |f| format!("{f:.2}")),
                 fastest.map_or("-".into(), |f| format!("{:.2}", f / floor)),
+            );
+        }
+    }
+    print_measured_floor(cases, &median);
+}
+
+/// The floor as marched: each spans case (a grid scene's samples in occupied bricks, given,
+/// so no time goes to finding them) against its grid march, on each backend.
+fn print_measured_floor(cases: &[BenchCase], median: impl Fn(usize, Backend) -> Option<f64>) {
+    println!(
+        "\nmeasured floor: each ray's samples in occupied bricks marched from spans given beforehand (what a skipping that costs nothing would march)"
+    );
+    println!(
+        "{:<8} {:<10} {:>10} {:>10} {:>14}",
+        "backend", "preset", "floor ms", "grid ms", "grid / floor"
+    );
+    for (c, case) in cases.iter().enumerate().filter(|(_, c)| c.spans) {
+        let grid = cases
+            .iter()
+            .position(|g| g.preset == case.preset && g.skipping == Skipping::Grid && !g.spans);
+        for (backend, name) in [(Backend::Gpu, "gpu"), (Backend::Cpu, "cpu")] {
+            let (Some(floor), Some(march)) =
+                (median(c, backend), grid.and_then(|g| median(g, backend)))
+            else {
+                continue;
+            };
+            println!(
+                "{name:<8} {:<10} {floor:>10.2} {march:>10.2} {:>14.2}",
+                case.preset.name(),
+                march / floor
             );
         }
     }

@@ -634,7 +634,7 @@ fn check_floor(text: &str) {
             .collect()
     };
     let steps = section("steps a frame");
-    assert_eq!(steps.len(), 6, "{text}");
+    assert_eq!(steps.len(), 7, "{text}");
     let num = |s: &str| -> f64 { s.parse().unwrap_or_else(|_| panic!("{s:?} in {text}")) };
     // samples, visible, runs, visible runs, jumps, lane steps
     let of = |preset: &str, skipping: &str| -> [f64; 6] {
@@ -664,7 +664,20 @@ fn check_floor(text: &str) {
                 "{preset} {skipping}: {text}"
             );
         }
-        for skipping in ["brute", "bvh", "grid"] {
+        if preset == "enhanced" {
+            // The measured floor's spans are the grid's samples, and nothing to jump.
+            let [grid, spans] = [of(preset, "grid"), of(preset, "spans")];
+            assert!(
+                spans[..4] == grid[..4] && spans[4] == 0.0 && grid[4] > 0.0,
+                "{text}"
+            );
+        }
+        let skippings: &[&str] = if preset == "raw" {
+            &["brute", "bvh", "grid"]
+        } else {
+            &["brute", "bvh", "grid", "spans"]
+        };
+        for skipping in skippings {
             // A vector steps as often as its slowest lane: at least the mean, and on
             // neighbouring rays not much more.
             let [.., runs, _, jumps, lanes] = of(preset, skipping);
@@ -692,6 +705,43 @@ fn check_floor(text: &str) {
         let slack = q * (0.005 / fastest + 0.005 / floor_ms) + 0.005;
         assert!((ratio - q).abs() <= slack, "{r:?}: {text}");
     }
+    // The measured floor: the spans' march, and the grid's against it, from the first
+    // table's medians (printed there to 0.1 ms).
+    let measured: Vec<Vec<String>> = text
+        .lines()
+        .skip_while(|l| !l.starts_with("measured floor:"))
+        .skip(2)
+        .take_while(|l| !l.is_empty())
+        .map(|l| l.split_whitespace().map(str::to_string).collect())
+        .collect();
+    let median_of = |skipping: &str, backend: &str| -> f64 {
+        let row = text
+            .lines()
+            .find(|l| l.split_whitespace().take(2).eq(["enhanced", skipping]))
+            .unwrap_or_else(|| panic!("no enhanced {skipping} in {text}"));
+        let cells: Vec<&str> = row.split("  ").filter(|c| c.contains(" / ")).collect();
+        let cell = if backend == "cpu" {
+            cells.last()
+        } else {
+            cells.first()
+        };
+        num(cell.unwrap().split(" / ").nth(1).unwrap().trim())
+    };
+    assert!(measured.iter().any(|r| r[0] == "cpu"), "{text}");
+    for r in &measured {
+        assert_eq!(r[1], "enhanced", "{text}");
+        let [floor_ms, grid_ms, ratio] = [2, 3, 4].map(|i| num(&r[i]));
+        assert!(
+            (floor_ms - median_of("spans", &r[0])).abs() <= 0.055,
+            "{r:?}: {text}"
+        );
+        assert!(
+            (grid_ms - median_of("grid", &r[0])).abs() <= 0.055,
+            "{r:?}: {text}"
+        );
+        let q = grid_ms / floor_ms;
+        assert!((ratio - q).abs() <= q * 0.01 + 0.005, "{r:?}: {text}");
+    }
 }
 
 #[test]
@@ -708,7 +758,7 @@ fn render_bench_interleaves_cases_and_reports_their_spread() {
         .take_while(|l| !l.is_empty())
         .filter(|l| l.starts_with("raw ") || l.starts_with("enhanced "))
         .collect();
-    assert_eq!(rows.len(), 6, "{text}");
+    assert_eq!(rows.len(), 7, "{text}");
     check_floor(&text);
     let cached = text
         .lines()

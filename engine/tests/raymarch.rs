@@ -320,6 +320,10 @@ fn skipping_matches_brute_force(m: &Marcher) {
         let mut s = spec(160, 120, camera);
         s.skipping = Skipping::Off;
         let (without, packed) = scene(&v, &tf, &s);
+        assert!(
+            cpu::spans_scene(&without).is_none(),
+            "spans of a brute-force scene"
+        );
         let b = m.render(&without, &packed);
         // f32 on both; the GPU's fused multiply-adds move the last bits.
         let tolerance = if m.name() == "gpu" { 1e-4 } else { 1e-5 };
@@ -342,19 +346,39 @@ fn skipping_matches_brute_force(m: &Marcher) {
                 }
             }
             let a = m.render(&with, &packed);
-            let worst = a
-                .iter()
-                .zip(&b)
-                .flat_map(|(x, y)| (0..3).map(move |c| (x[c] - y[c]).abs()))
-                .fold(0.0f32, f32::max);
+            let worst = worst_difference(&a, &b);
             assert!(
                 worst < tolerance,
                 "{}: {camera:?}: {skipping:?} differs from brute force by {worst}",
                 m.name()
             );
             assert!(a.iter().any(|c| c[0] > 0.3), "nothing drawn");
+            if skipping == Skipping::Grid {
+                // The benchmark's measured floor: the grid's samples, given as spans.
+                let spans = cpu::spans_scene(&with).expect("a grid scene has spans");
+                let worst = worst_difference(&m.render(&spans, &packed), &b);
+                assert!(
+                    worst < tolerance,
+                    "{}: {camera:?}: the spans differ from brute force by {worst}",
+                    m.name()
+                );
+                let (g, sp) = (cpu::count(&with, &packed), cpu::count(&spans, &packed));
+                assert_eq!(
+                    (sp.samples, sp.visible, sp.jumps),
+                    (g.samples, g.visible, 0)
+                );
+            }
         }
     }
+}
+
+/// The largest difference of any channel of any pixel between two frames.
+fn worst_difference(a: &[[f32; 3]], b: &[[f32; 3]]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .flat_map(|(x, y)| (0..3).map(move |c| (x[c] - y[c]).abs()))
+        .fold(0.0f32, f32::max)
 }
 
 #[test]
@@ -499,11 +523,7 @@ fn gpu_rows_dealt_or_in_order_give_the_same_image() {
         |img: &[[f32; 3]]| -> Vec<u32> { img.iter().flat_map(|p| p.map(f32::to_bits)).collect() };
     assert_eq!(bits(&dealt), bits(&in_order));
     let c = cpu::render(&scene, &packed);
-    let worst = c
-        .iter()
-        .zip(&dealt)
-        .flat_map(|(a, b)| (0..3).map(move |k| (a[k] - b[k]).abs()))
-        .fold(0.0f32, f32::max);
+    let worst = worst_difference(&c, &dealt);
     assert!(worst < 2e-3, "gpu and cpu differ by {worst}");
     // Some pixels show the volume, or equal images would prove nothing.
     assert!(c.iter().filter(|p| p[0] > 0.05).count() > 1000);

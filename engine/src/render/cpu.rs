@@ -10,7 +10,8 @@
 use rayon::prelude::*;
 
 use crate::render::scene::{
-    BRICK, FLAG_GEOMETRY, FLAG_GRID, FLAG_JITTER, FLAG_SKIP, GpuBox, GpuNode, RayParams, Scene,
+    BRICK, FLAG_GEOMETRY, FLAG_GRID, FLAG_JITTER, FLAG_SKIP, FLAG_SPANS, GpuBox, GpuNode,
+    RayParams, Scene,
 };
 use crate::render::tf::lut_index;
 use crate::render::volume::Packed;
@@ -353,11 +354,17 @@ pub fn pixel(scene: &Scene, vol: &Packed, px: u32, py: u32) -> [f32; 3] {
     march(scene, vol, px, py, &mut ())
 }
 
-/// [`pixel`], telling `probe` of every step.
-fn march<P: Probe>(scene: &Scene, vol: &Packed, px: u32, py: u32, probe: &mut P) -> [f32; 3] {
-    probe.ray();
-    let p = &scene.params;
-    let bg = [p.background[0], p.background[1], p.background[2]];
+/// A pixel's ray where it enters the volume's box.
+struct Entry {
+    r: Ray,
+    t_enter: f32,
+    t_exit: f32,
+    /// Where in the first step the first sample lies, in steps.
+    jit: f32,
+}
+
+/// Pixel (px, py)'s ray, if it meets the box.
+fn entry(p: &RayParams, px: u32, py: u32) -> Option<Entry> {
     let r = camera_ray(p, px, py);
     let (t_enter, t_exit) = slab(
         &r,
@@ -365,15 +372,34 @@ fn march<P: Probe>(scene: &Scene, vol: &Packed, px: u32, py: u32, probe: &mut P)
         [p.box_max[0], p.box_max[1], p.box_max[2]],
     );
     let t_enter = t_enter.max(0.0);
-    if t_enter >= t_exit {
-        return bg;
-    }
-    let step = r.step;
     let jit = if p.dims[3] & FLAG_JITTER != 0 {
         jitter(px, py)
     } else {
         0.5
     };
+    (t_enter < t_exit).then_some(Entry {
+        r,
+        t_enter,
+        t_exit,
+        jit,
+    })
+}
+
+/// [`pixel`], telling `probe` of every step.
+fn march<P: Probe>(scene: &Scene, vol: &Packed, px: u32, py: u32, probe: &mut P) -> [f32; 3] {
+    probe.ray();
+    let p = &scene.params;
+    let bg = [p.background[0], p.background[1], p.background[2]];
+    let Some(Entry {
+        r,
+        t_enter,
+        t_exit,
+        jit,
+    }) = entry(p, px, py)
+    else {
+        return bg;
+    };
+    let step = r.step;
     let mut acc = Acc {
         rgb: [0.0; 3],
         t: 1.0,
@@ -425,6 +451,27 @@ fn march<P: Probe>(scene: &Scene, vol: &Packed, px: u32, py: u32, probe: &mut P)
                 // The GPU's arithmetic, which steps runs and jumps alike (raymarch.wgsl).
                 let t0 = t_enter + jit * step;
                 k = (k + 1.0).max(ceil((t_out.min(t_exit) - t0) * r.inv_step));
+            }
+        }
+    } else if p.dims[3] & FLAG_SPANS != 0 {
+        // The samples of the ray's spans, and no others (see `spans_scene`).
+        let [x0, y0, w, h] = p.rect;
+        if let (Some(i), Some(j)) = (px.checked_sub(x0), py.checked_sub(y0))
+            && i < w
+            && j < h
+        {
+            let pixel = (j * w + i) as usize;
+            let spans = &scene.cells[(w * h + 1) as usize..];
+            'spans: for s in scene.cells[pixel]..scene.cells[pixel + 1] {
+                let [ka, kb] = [spans[2 * s as usize], spans[2 * s as usize + 1]];
+                for k in ka..kb {
+                    let tk = t_enter + (k as f32 + jit) * step;
+                    let ijk = voxel(p, &r, tk);
+                    probe.sampled(ijk, sample(p, vol, &scene.lut, &r, tk, ijk, &mut acc));
+                    if composite && acc.t < stop {
+                        break 'spans;
+                    }
+                }
             }
         }
     } else if p.dims[3] & FLAG_SKIP != 0 {
@@ -495,6 +542,68 @@ fn march<P: Probe>(scene: &Scene, vol: &Packed, px: u32, py: u32, probe: &mut P)
     } else {
         bg
     }
+}
+
+/// The benchmark's measured floor: a grid scene whose rays take the samples in occupied
+/// bricks and no others, as a skipping that costs nothing would. Each footprint ray's
+/// spans of such samples (the grid march's sample positions, worked out here one by one)
+/// take the place of the brick distances in [`Scene::cells`]: first each pixel's first
+/// span (the footprint row by row, and one past the last span at the end), then the
+/// spans, two words each (first sample, one past the last). Its image is the grid march's,
+/// up to rounding where a jump lands. None for a scene that does not skip on the grid.
+pub fn spans_scene(scene: &Scene) -> Option<Scene> {
+    let p = &scene.params;
+    if p.dims[3] & FLAG_GRID == 0 {
+        return None;
+    }
+    let [x0, y0, x1, y1] = scene.footprint();
+    let rows: Vec<Vec<Vec<[u32; 2]>>> = (y0..y1)
+        .into_par_iter()
+        .map(|py| (x0..x1).map(|px| ray_spans(scene, px, py)).collect())
+        .collect();
+    let mut cells: Vec<u32> = Vec::new();
+    let mut spans: Vec<u32> = Vec::new();
+    for ray in rows.iter().flatten() {
+        cells.push((spans.len() / 2) as u32);
+        spans.extend(ray.iter().flatten());
+    }
+    cells.push((spans.len() / 2) as u32);
+    cells.extend(spans);
+    let mut out = scene.clone();
+    out.params.dims[3] = (p.dims[3] & !FLAG_GRID) | FLAG_SPANS;
+    out.params.rect = [x0, y0, x1 - x0, y1 - y0];
+    out.cells = cells;
+    Some(out)
+}
+
+/// The spans of pixel (px, py)'s samples whose voxels lie in occupied bricks.
+fn ray_spans(scene: &Scene, px: u32, py: u32) -> Vec<[u32; 2]> {
+    let p = &scene.params;
+    let mut out: Vec<[u32; 2]> = Vec::new();
+    let Some(Entry {
+        r,
+        t_enter,
+        t_exit,
+        jit,
+    }) = entry(p, px, py)
+    else {
+        return out;
+    };
+    for k in 0..MAX_SAMPLES {
+        let tk = t_enter + (k as f32 + jit) * r.step;
+        if tk >= t_exit {
+            break;
+        }
+        let ijk = voxel(p, &r, tk);
+        let b = [ijk[0] / BRICK[0], ijk[1] / BRICK[1], ijk[2] / BRICK[2]];
+        if jump(p, &scene.cells, b) == 0 {
+            match out.last_mut() {
+                Some(s) if s[1] == k => s[1] = k + 1,
+                _ => out.push([k, k + 1]),
+            }
+        }
+    }
+    out
 }
 
 /// Renders the whole frame: RGB floats, row-major, top row first. Only the rays of the

@@ -7,7 +7,9 @@ use std::time::{Duration, Instant};
 
 use wgpu::util::DeviceExt;
 
-use crate::render::scene::{FLAG_GEOMETRY, FLAG_GRID, FLAG_JITTER, FLAG_PAGED, FLAG_SKIP, Scene};
+use crate::render::scene::{
+    FLAG_GEOMETRY, FLAG_GRID, FLAG_JITTER, FLAG_PAGED, FLAG_SKIP, FLAG_SPANS, Scene,
+};
 use crate::render::to_u8;
 use crate::render::volume::Packed;
 
@@ -214,7 +216,9 @@ impl Variant {
         let flags = p.dims[3];
         Variant {
             mode: p.image[2],
-            skip: if flags & FLAG_GRID != 0 {
+            skip: if flags & FLAG_SPANS != 0 {
+                3
+            } else if flags & FLAG_GRID != 0 {
                 2
             } else if flags & FLAG_SKIP != 0 {
                 1

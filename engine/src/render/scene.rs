@@ -33,6 +33,9 @@ pub const FLAG_GEOMETRY: u32 = 4;
 pub const FLAG_GRID: u32 = 8;
 /// The volume is paged: voxels are found through its page table.
 pub const FLAG_PAGED: u32 = 16;
+/// The benchmark's measured floor: [`Scene::cells`] holds each ray's spans of samples in
+/// occupied bricks, worked out beforehand (see `cpu::spans_scene`).
+pub const FLAG_SPANS: u32 = 32;
 
 /// How a ray skips the space the transfer function hides.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
@@ -223,6 +226,7 @@ const FILL_H: f64 = 0.72;
 /// Where the volume's centre lands, as a fraction of the image (x right, y down).
 const CENTER_AT: [f64; 2] = [0.45, 0.53];
 
+#[derive(Clone)]
 pub struct Scene {
     pub params: RayParams,
     pub lut: Vec<[f32; 4]>,
@@ -233,6 +237,7 @@ pub struct Scene {
     /// the chessboard distance in bricks to the nearest such brick ahead of the camera's
     /// rays (see [`brick_distances`] and [`Scene::toward`]), so a ray in a clear brick leaves
     /// the whole clear cube ahead of it in one jump. Empty unless the scene skips on the grid.
+    /// Under [`FLAG_SPANS`], the rays' spans instead.
     pub cells: Vec<u32>,
     /// Bricks of [`Scene::cells`] that are occupied.
     pub occupied: u32,
