@@ -453,17 +453,23 @@ fn gpu_matches_the_cpu_reference() {
     let mut s = spec(256, 192, CameraSpec::default());
     s.background = [0.97, 0.97, 0.98];
     let (scene, packed) = scene(&v, &tf, &s);
-    let (c, gp) = (cpu::render(&scene, &packed), g.render(&scene, &packed));
-    let to8 = |img: &[[f32; 3]]| stereoct_engine_rgba(img);
+    assert_gpu_matches_cpu(&g, &scene, &packed, "gpu_vs_cpu.png");
+}
+
+/// The GPU's frame of `scene` is the CPU reference's, as 8-bit pixels, to within the
+/// tolerance of the golden images (a failure leaves a diff image named `failure`).
+fn assert_gpu_matches_cpu(g: &Marcher, scene: &Scene, packed: &Packed, failure: &str) {
+    let (c, gp) = (cpu::render(scene, packed), g.render(scene, packed));
+    let [w, h, ..] = scene.params.image;
     let dir = std::env::temp_dir().join("stereoct-test-failures");
     let r = stereoct_engine::figures::compare::check(
-        &to8(&c),
-        &to8(&gp),
-        256,
-        192,
+        &stereoct_engine_rgba(&c),
+        &stereoct_engine_rgba(&gp),
+        w,
+        h,
         3,
         0.002,
-        &dir.join("gpu_vs_cpu.png"),
+        &dir.join(failure),
     );
     assert!(r.is_ok(), "{}", r.unwrap_err());
 }
@@ -486,18 +492,7 @@ fn gpu_volumes_of_several_upload_slabs_match_the_cpu_reference() {
     };
     let (scene, packed) = scene(&v, &tf, &spec(256, 192, top()));
     assert!(packed.words().0.len() * 4 > 4 << 20, "one slab holds it");
-    let (c, gp) = (cpu::render(&scene, &packed), g.render(&scene, &packed));
-    let dir = std::env::temp_dir().join("stereoct-test-failures");
-    let r = stereoct_engine::figures::compare::check(
-        &stereoct_engine_rgba(&c),
-        &stereoct_engine_rgba(&gp),
-        256,
-        192,
-        3,
-        0.002,
-        &dir.join("gpu_vs_cpu_slabs.png"),
-    );
-    assert!(r.is_ok(), "{}", r.unwrap_err());
+    assert_gpu_matches_cpu(&g, &scene, &packed, "gpu_vs_cpu_slabs.png");
 }
 
 /// Dealing workgroup rows out of order changes which thread marches a pixel, never its
