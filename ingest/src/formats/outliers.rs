@@ -120,8 +120,10 @@ impl<'a> Neighbours<'a> {
             ];
         }
         let area = ((bounds[1] - bounds[0]) * (bounds[3] - bounds[2])).max(f64::MIN_POSITIVE);
-        // about one point a cell when the points fill their bounding box
-        let cell = (area / xy.len() as f64).sqrt();
+        let side = (bounds[1] - bounds[0]).max(bounds[3] - bounds[2]);
+        // about one point a cell when the points fill their bounding box; at most about three
+        // cells a point when they do not (points on a line have no area)
+        let cell = (area / xy.len() as f64).sqrt().max(side / xy.len() as f64);
         if !(cell.is_finite() && cell > 0.0) {
             return None;
         }
@@ -507,6 +509,100 @@ mod tests {
             dropped(&spikes(&xy, &z), nx),
             vec![(10, 20), (11, 20), (12, 20)]
         );
+    }
+
+    /// An `nx` x `ny` lattice exactly 0.24 mm apart, heights `f(i, j)` without noise.
+    fn exact(nx: usize, ny: usize, f: impl Fn(usize, usize) -> f64) -> (Vec<[f64; 2]>, Vec<f64>) {
+        (0..ny)
+            .flat_map(|j| (0..nx).map(move |i| (i, j)))
+            .map(|(i, j)| ([i as f64 * 0.24, j as f64 * 0.24], f(i, j)))
+            .unzip()
+    }
+
+    fn block(i0: usize, j0: usize, w: usize, h: usize) -> Vec<(usize, usize)> {
+        (j0..j0 + h)
+            .flat_map(|j| (i0..i0 + w).map(move |i| (i, j)))
+            .collect()
+    }
+
+    fn raised(nx: usize, ny: usize, group: &[(usize, usize)]) -> (Vec<[f64; 2]>, Vec<f64>) {
+        exact(
+            nx,
+            ny,
+            |i, j| if group.contains(&(i, j)) { 1.0 } else { 0.0 },
+        )
+    }
+
+    #[test]
+    fn the_jump_is_ten_scaled_median_differences() {
+        // Heights rising 2^-10 mm a pitch in X and in Y: of the neighbour pairs, the
+        // anti-diagonals differ by 0, the rows and columns (half the pairs) by 2^-10 and the
+        // diagonals by 2^-9, so the median difference is 2^-10.
+        let step = 1.0 / 1024.0;
+        let (xy, z) = exact(40, 40, |i, j| (i + j) as f64 * step);
+        let nb = Neighbours::new(&xy).unwrap();
+        assert!((nb.spacing - 0.24).abs() < 1e-9, "{}", nb.spacing);
+        let want = 10.0 * 1.4826 * step;
+        let jump = nb.jump(&z);
+        assert!((jump - want).abs() < 1e-12, "{jump} vs {want}");
+    }
+
+    #[test]
+    fn a_step_of_exactly_the_threshold_is_no_jump() {
+        // Exact heights: the threshold is its 5 um floor.
+        for (h, want) in [(0.005, vec![]), (0.0051, vec![(10, 10)])] {
+            let (xy, z) = exact(20, 20, |i, j| if (i, j) == (10, 10) { h } else { 0.0 });
+            assert_eq!(dropped(&spikes(&xy, &z), 20), want, "{h}");
+        }
+    }
+
+    #[test]
+    fn a_spike_group_is_at_most_nine_points_and_one_percent() {
+        // 900 points: a 3 x 3 block, nine points two spacings across, is a spike.
+        let g = block(10, 12, 3, 3);
+        let (xy, z) = raised(30, 30, &g);
+        assert_eq!(dropped(&spikes(&xy, &z), 30), g);
+        // 400 points: four are 1 %, six are more.
+        let g = block(10, 12, 2, 2);
+        let (xy, z) = raised(20, 20, &g);
+        assert_eq!(dropped(&spikes(&xy, &z), 20), g);
+        let (xy, z) = raised(20, 20, &block(10, 12, 3, 2));
+        assert_eq!(dropped(&spikes(&xy, &z), 20), vec![]);
+        // Four in a row span three spacings: wider than a spike's box.
+        let (xy, z) = raised(30, 30, &block(10, 12, 4, 1));
+        assert_eq!(dropped(&spikes(&xy, &z), 30), vec![]);
+    }
+
+    #[test]
+    fn a_spike_must_jump_to_three_neighbours() {
+        // A raised corner point has three neighbours: a spike.
+        let (xy, z) = raised(20, 20, &[(0, 0)]);
+        assert_eq!(dropped(&spikes(&xy, &z), 20), vec![(0, 0)]);
+        // Without its diagonal neighbour (1, 1) it has two: too few to contradict it.
+        let (xy, z): (Vec<[f64; 2]>, Vec<f64>) = xy
+            .into_iter()
+            .zip(z)
+            .enumerate()
+            .filter(|&(k, _)| k != 21)
+            .map(|(_, p)| p)
+            .unzip();
+        assert!(spikes(&xy, &z).iter().all(|d| !d));
+    }
+
+    #[test]
+    fn a_cloud_of_exactly_100_points_is_checked() {
+        let (xy, z) = raised(10, 10, &[(5, 5)]);
+        assert_eq!(dropped(&spikes(&xy, &z), 10), vec![(5, 5)]);
+    }
+
+    #[test]
+    fn points_on_one_line_are_left_alone() {
+        // A profile along X or along Y: each point has two neighbours, too few to call one a
+        // spike.
+        for (nx, ny) in [(150, 1), (1, 150)] {
+            let (xy, z) = exact(nx, ny, |i, j| if i + j == 75 { 1.0 } else { 0.0 });
+            assert!(spikes(&xy, &z).iter().all(|d| !d), "{nx} x {ny}");
+        }
     }
 
     /// Times the filter on a full surface (436 x 327 points) against the cubic resampling of

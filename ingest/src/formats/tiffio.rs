@@ -413,4 +413,122 @@ mod tests {
             "{e}"
         );
     }
+
+    #[test]
+    fn size_limits_include_their_values() {
+        let dir = tempfile::tempdir().unwrap();
+        let wide = dir.path().join("wide.tif");
+        write_gray8(&wide, 50, 40, &[7; 2000]).unwrap();
+        let tall = dir.path().join("tall.tif");
+        write_gray8(&tall, 40, 50, &[7; 2000]).unwrap();
+        let limits = |max_side, max_samples| Limits {
+            max_side,
+            max_samples,
+            ..Limits::default()
+        };
+        for p in [&wide, &tall] {
+            let g = read_gray8(p, &limits(50, 2000)).unwrap();
+            assert_eq!((g.width * g.height, g.data.len()), (2000, 2000));
+            // one sample too many, the side of 50 over 49
+            for l in [limits(50, 1999), limits(49, 2000)] {
+                let e = read_gray8(p, &l).unwrap_err();
+                assert!(matches!(e, IngestError::Limits { .. }), "{e}");
+            }
+        }
+        let e = read_gray8(&wide, &limits(49, 2000)).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            format!(
+                "{}: image of 50 x 40 samples is larger than allowed (limit exceeded)",
+                wide.display()
+            )
+        );
+    }
+
+    #[test]
+    fn gray8_round_trip_into_a_new_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a/b/g.tif");
+        write_gray8(&p, 3, 2, &[1, 2, 3, 4, 5, 6]).unwrap();
+        let want = Gray8 {
+            width: 3,
+            height: 2,
+            data: vec![1, 2, 3, 4, 5, 6],
+        };
+        assert_eq!(read_gray8(&p, &Limits::default()).unwrap(), want);
+        let m = dir.path().join("c/m.tif");
+        write_f32_map(&m, &Map2::filled(2, 3, 0.25)).unwrap();
+        let back = read_f32_map(&m, &grid(2, 3), &Limits::default()).unwrap();
+        assert_eq!((back.nx, back.ny, back.data), (2, 3, vec![0.25; 6]));
+    }
+
+    #[test]
+    fn png_by_extension_in_any_case_and_other_samples_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        // Windows tools write upper-case extensions
+        let p = dir.path().join("MASK.PNG");
+        image::GrayImage::from_raw(2, 2, vec![0, 1, 2, 255])
+            .unwrap()
+            .save_with_format(&p, image::ImageFormat::Png)
+            .unwrap();
+        assert_eq!(
+            read_gray8(&p, &Limits::default()).unwrap().data,
+            vec![0, 1, 2, 255]
+        );
+        let rgb = dir.path().join("rgb.png");
+        image::RgbImage::from_raw(1, 1, vec![1, 2, 3])
+            .unwrap()
+            .save_with_format(&rgb, image::ImageFormat::Png)
+            .unwrap();
+        let e = read_gray8(&rgb, &Limits::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("expected an 8-bit grayscale PNG, found Rgb8"),
+            "{e}"
+        );
+        let rgba = dir.path().join("rgba.tif");
+        let mut f = File::create(&rgba).unwrap();
+        TiffEncoder::new(&mut f)
+            .unwrap()
+            .write_image::<colortype::RGBA8>(2, 1, &[0; 8])
+            .unwrap();
+        drop(f);
+        let e = read_gray8(&rgba, &Limits::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("expected one band of 8-bit gray, found 4 bands"),
+            "{e}"
+        );
+        let map = dir.path().join("map.tif");
+        write_f32_map(&map, &Map2::filled(2, 2, 0.5)).unwrap();
+        let e = read_gray8(&map, &Limits::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("expected 8-bit unsigned samples, found 32-bit float"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_truncated_tiff_says_so() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.tif");
+        write_f32_map(&p, &Map2::filled(16, 16, 0.5)).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        let e = parse_f32_map(
+            &p,
+            &bytes[..bytes.len() / 2],
+            &grid(16, 16),
+            &Limits::default(),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.ends_with("m.tif: not a readable TIFF: the file is truncated"),
+            "{e}"
+        );
+    }
 }

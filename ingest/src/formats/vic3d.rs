@@ -1294,4 +1294,292 @@ mod tests {
         let e = err(&text);
         assert!(e.starts_with("s.csv:40002:"), "{e}");
     }
+
+    fn parse_with(text: &str, opts: &ReadOptions, rules: PointRules) -> Result<PointCloud> {
+        parse_points(Path::new("s.csv"), text.as_bytes(), opts, &rules)
+    }
+
+    fn err_with(text: &str, opts: &ReadOptions, rules: PointRules) -> String {
+        parse_with(text, opts, rules).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn excerpts_keep_48_characters() {
+        // characters, not bytes: each of these is two bytes
+        let e48 = "é".repeat(48);
+        assert_eq!(excerpt(&e48), e48);
+        assert_eq!(excerpt(&"é".repeat(49)), format!("{e48}…"));
+        assert_eq!(excerpt(""), "");
+    }
+
+    #[test]
+    fn the_most_frequent_separator_wins() {
+        // a German header whose last name holds a comma
+        assert_eq!(
+            Delim::detect("X [mm];Y [mm];Z [mm];Note, 1"),
+            Delim::Char(';')
+        );
+        assert_eq!(Delim::detect("X\tY\tZ\tNote, 1"), Delim::Char('\t'));
+        assert_eq!(Delim::detect("X,Y,Z,a;b"), Delim::Char(','));
+        // quotes around the name only, the unit after them
+        assert_eq!(split_name("\"X\" [mm]"), ("X", Some("mm")));
+        assert_eq!(split_name("Z [ um ]"), ("Z", Some("um")));
+    }
+
+    #[test]
+    fn lengths_are_converted_to_mm() {
+        let c =
+            parse("X [cm],Y [m],Z [um],sigma\n1.25,0.5,62.5,0\n2.5,0.5,125,0\n1.25,0.25,-62.5,0\n")
+                .unwrap();
+        assert_eq!(c.xy, vec![[12.5, 500.0], [25.0, 500.0], [12.5, 250.0]]);
+        assert_eq!(c.z, vec![0.0625, 0.125, -0.0625]);
+        let c = parse("\"X [in]\",\"Y [MM]\",\"Z [µm]\"\n2,1,250\n1,1,250\n2,2,500\n").unwrap();
+        assert_eq!(c.xy, vec![[50.8, 1.0], [25.4, 1.0], [50.8, 2.0]]);
+        assert_eq!(c.z, vec![0.25, 0.25, 0.5]);
+        assert_eq!(
+            err("X,Y,Z [pixel]\n1,1,0\n"),
+            "s.csv:1:5: column \"Z\" is in \"pixel\", not a length unit this reader converts to mm (mm, cm, m, um, in)"
+        );
+    }
+
+    #[test]
+    fn decimal_commas_with_every_other_separator() {
+        for sep in [";", "\t", " "] {
+            let text = "X;Y;Z;sigma\n1,5;2,25;0,125;0,01\n1,75;2,25;0,25;0,02\n1,5;2,5;-0,0625;0\n"
+                .replace(';', sep);
+            let c = parse(&text).unwrap();
+            assert_eq!(c.xy, vec![[1.5, 2.25], [1.75, 2.25], [1.5, 2.5]], "{sep:?}");
+            assert_eq!(c.z, vec![0.125, 0.25, -0.0625], "{sep:?}");
+            assert_eq!(c.sigma, vec![0.01, 0.02, 0.0], "{sep:?}");
+        }
+    }
+
+    #[test]
+    fn the_header_may_be_on_line_200_but_not_201() {
+        let rows = "1,1,0\n2,1,0\n1,2,oops\n";
+        let text = format!("{}X,Y,Z\n{rows}", "Object 1\n".repeat(199));
+        assert_eq!(
+            err(&text),
+            "s.csv:203:5: column \"Z\": expected a number, found \"oops\""
+        );
+        let text = format!("{}X,Y,Z\n{rows}", "Object 1\n".repeat(200));
+        assert_eq!(
+            err(&text),
+            "s.csv:1:1: no header row in the first 200 lines: expected the columns of a Vic-3D (X, Y, Z) or DICe (MODEL_COORDINATES_X, MODEL_COORDINATES_Y, MODEL_COORDINATES_Z) or ARAMIS (x_undef, y_undef, z_undef) export; the file starts \"Object 1\""
+        );
+        // the closest line is the one named
+        assert_eq!(
+            err("Object 1\nX,Y,sigma\n1,2,3\n"),
+            "s.csv:2:1: missing required column \"Z\" of a Vic-3D export; the header has: X, Y, sigma"
+        );
+        let dice = PointRules {
+            format: PointFormat::Dice,
+            ..PointRules::default()
+        };
+        assert_eq!(
+            err_with("X,Y,Z\n1,1,0\n", &OPTS, dice),
+            "s.csv:1:1: no header row in the first 200 lines: expected the columns of a DICe (MODEL_COORDINATES_X, MODEL_COORDINATES_Y, MODEL_COORDINATES_Z) export as files.format = \"dice\" says; the file starts \"X,Y,Z\""
+        );
+    }
+
+    #[test]
+    fn header_errors_point_at_the_field() {
+        // the byte-order mark is no column; the second "Y" is the one at fault
+        assert_eq!(
+            err("\u{feff}X,Y,Z,Y\n1,1,1,1\n"),
+            "s.csv:1:7: column \"Y\" appears twice in the header"
+        );
+        // the ARAMIS '#' counts: the field starts right after the third ';'
+        assert_eq!(
+            err("# ID; x_undef [mm]; y_undef [mm]; z_undef [km]\n1; 1; 1; 1\n"),
+            "s.csv:1:34: column \"z_undef\" is in \"km\", not a length unit this reader converts to mm (mm, cm, m, um, in)"
+        );
+        // a coordinate written in lower case is most likely the pixel column
+        assert_eq!(
+            err("\"X\",\"Y\",\"z\"\n1,2,0\n"),
+            "s.csv:1:1: missing required column \"Z\" of a Vic-3D export (found \"z\": names are case-sensitive, x/y are pixels); the header has: X, Y, z"
+        );
+    }
+
+    #[test]
+    fn deformed_coordinates_add_the_displacements() {
+        let deformed = PointRules {
+            coordinates: Coordinates::Deformed,
+            ..PointRules::default()
+        };
+        let text = "X,Y,Z,U [um],V,W,sigma\n\
+                    10,20,0.5,250,-0.5,0.0625,0.01\n\
+                    11,20,0.5,-250,0.5,-0.125,0.01\n\
+                    10,21,0.75,0,0,0.25,0.02\n\
+                    0,0,0,NaN,NaN,NaN,-1\n";
+        let c = parse_with(text, &OPTS, deformed).unwrap();
+        assert_eq!(c.xy, vec![[10.25, 19.5], [10.75, 20.5], [10.0, 21.0]]);
+        assert_eq!(c.z, vec![0.5625, 0.375, 1.0]);
+        assert_eq!((c.rows, c.uncorrelated), (4, 1));
+        // as exported: the reference shape
+        assert_eq!(parse(text).unwrap().z, vec![0.5, 0.5, 0.75]);
+        assert_eq!(
+            err_with(
+                "X,Y,Z,U,V,W,sigma\n1,1,0,0,0,0,0\n1,2,3,4,5,inf,0.01\n",
+                &OPTS,
+                deformed
+            ),
+            "s.csv:3:11: column \"W\" is inf on a point whose sigma (0.01) says it correlated"
+        );
+        assert_eq!(
+            err_with("X,Y,Z,U,sigma\n1,1,0,0,0\n", &OPTS, deformed),
+            "s.csv:1:1: files.coordinates = \"deformed\" adds the displacements U, V, W to X, Y, Z, but the header has no \"V\", \"W\"; the header has: X, Y, Z, U, sigma"
+        );
+        let e = err_with("x_undef;y_undef;z_undef\n1;1;0\n", &OPTS, deformed);
+        assert!(
+            e.starts_with("s.csv:1:1: files.coordinates = \"deformed\" needs displacement columns, and ARAMIS point exports have none"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn aramis_nan_coordinates_are_invalid_points() {
+        let text = "# ID; x_undef [mm]; y_undef [mm]; z_undef [mm]\n\
+                    1; 30,5; 40,25; -0,03125\n\
+                    2; 30,75; 40,25; -0,0625\n\
+                    3; 30,5; 40,5; NaN\n\
+                    # a comment between the points\n\
+                    4; NaN; NaN; NaN\n\
+                    5; 30,75; 40,5; 0,125\n";
+        let c = parse(text).unwrap();
+        assert_eq!(c.format, PointFormat::Aramis);
+        assert_eq!((c.rows, c.uncorrelated), (5, 2));
+        assert_eq!(c.xy, vec![[30.5, 40.25], [30.75, 40.25], [30.75, 40.5]]);
+        assert_eq!(c.z, vec![-0.03125, -0.0625, 0.125]);
+        assert!(c.sigma.iter().all(|s| s.is_nan()) && c.pixel.is_none());
+        // infinity is no ARAMIS marker of an invalid point
+        assert_eq!(
+            err("x_undef;y_undef;z_undef\n1;1;0\n2;-inf;0\n"),
+            "s.csv:3:3: column \"y_undef\" is -inf on a valid point"
+        );
+    }
+
+    #[test]
+    fn comments_blank_lines_and_crlf_keep_lines_and_columns() {
+        assert_eq!(
+            err("X,Y,Z\r\n1,1,0.5\r\n\r\n# note\r\n*** end\r\n2,1,0.25\r\n2,1\r\n"),
+            "s.csv:7:4: row has 2 fields, the header has 3"
+        );
+        // a separator after the last field, as some exports write: more fields than names
+        let c = parse("X,Y,Z\n1,1,0.5,\n2,1,0.25,\n1,2,0.125,\n").unwrap();
+        assert_eq!(c.z, vec![0.5, 0.25, 0.125]);
+    }
+
+    #[test]
+    fn region_edges_are_inside() {
+        let opts = ReadOptions {
+            keep_mm: Some([1.0, 3.0, 10.0, 20.0]),
+            need_pixels: false,
+        };
+        let text = "X,Y,Z\n1,15,0\n0.5,15,0\n3,15,0\n3.5,15,0\n2,10,0\n2,9.5,0\n2,20,0\n2,20.5,0\n";
+        let c = parse_with(text, &opts, PointRules::default()).unwrap();
+        assert_eq!(
+            c.xy,
+            vec![[1.0, 15.0], [3.0, 15.0], [2.0, 10.0], [2.0, 20.0]]
+        );
+        assert_eq!((c.rows, c.outside), (8, 4));
+    }
+
+    #[test]
+    fn plausible_heights_include_their_ends() {
+        let text = "X,Y,Z\n1,1,-0.5\n2,1,0.25\n1,2,0\n3,3,0.3\n4,4,-0.6\n";
+        let within = PointRules {
+            z_range: ZRange::Within([-0.5, 0.25]),
+            ..PointRules::default()
+        };
+        assert_eq!(
+            err_with(text, &OPTS, within),
+            "s.csv:5:5: Z = 0.3 mm is outside the plausible heights [-0.5, 0.25] mm (files.plausible_z_mm = [-0.5, 0.25]); not a surface point: fix the export, set files.plausible_z_mm, or files.outliers = \"drop\" to drop such points"
+        );
+        let drop = PointRules {
+            outliers: OutlierPolicy::Drop,
+            ..within
+        };
+        let c = parse_with(text, &OPTS, drop).unwrap();
+        assert_eq!((c.z, c.outliers), (vec![-0.5, 0.25, 0.0], 2));
+
+        // The median of the points in the region (0.5), not of the whole file (0.75).
+        let opts = ReadOptions {
+            keep_mm: Some([0.0, 10.0, 0.0, 10.0]),
+            need_pixels: false,
+        };
+        let text = "X,Y,Z\n1,1,0.5\n2,1,0.25\n3,1,0.75\n4,1,1\n5,1,0\n50,1,100\n";
+        let about = PointRules {
+            outliers: OutlierPolicy::Drop,
+            z_range: ZRange::AboutMedian(0.25),
+            ..PointRules::default()
+        };
+        let c = parse_with(text, &opts, about).unwrap();
+        assert_eq!(c.z, vec![0.5, 0.25, 0.75]);
+        assert_eq!((c.outside, c.outliers), (1, 2));
+        let about = PointRules {
+            outliers: OutlierPolicy::Error,
+            ..about
+        };
+        let e = err_with(text, &opts, about);
+        assert!(
+            e.starts_with("s.csv:5:5: Z = 1 mm is outside the plausible heights [0.25, 0.75] mm (the median height 0.5 mm +- 0.25 mm)"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn three_points_are_the_fewest() {
+        assert_eq!(
+            err("X,Y,Z,sigma\n1,1,0,0\n2,1,0,0\n0,0,0,-1\n"),
+            "s.csv: only 2 correlated points inside the region of interest (0 outside it, 0 dropped as outliers); check the manifest's region"
+        );
+        let c = parse("X,Y,Z,sigma\n1,1,0,0\n2,1,0,0\n3,1,0,0\n").unwrap();
+        assert_eq!(c.xy, vec![[1.0, 1.0], [2.0, 1.0], [3.0, 1.0]]);
+    }
+
+    #[test]
+    fn median_of_odd_counts_and_of_none() {
+        assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&mut [5.0, -1.0, 4.0, 2.0, 3.0]), 3.0);
+        assert!(median(&mut []).is_nan());
+    }
+
+    #[test]
+    fn utf16_is_told_apart_from_binary() {
+        let utf16 = "u.csv: UTF-16 is not supported, save as UTF-8";
+        let binary = "u.csv: binary data (NUL bytes), not a text export";
+        let msg = |b: &[u8]| decode(Path::new("u.csv"), b).unwrap_err().to_string();
+        assert_eq!(msg(b"\xff\xfeX\0,\0Y\0"), utf16);
+        assert_eq!(msg(b"\xfe\xff\0X\0,\0Y"), utf16);
+        assert_eq!(msg(b"X\0,\0Y\0\n\0"), utf16);
+        assert_eq!(msg(b"\0X\0,\0Y\0\n"), utf16);
+        // NULs in a quarter of the bytes read as UTF-16 without a byte-order mark; fewer, or
+        // fewer than 4 bytes, as binary
+        assert_eq!(msg(b"X\0Y\0abcd"), utf16);
+        assert_eq!(msg(b"X\0Yabcde"), binary);
+        assert_eq!(msg(b"a\0bc"), utf16);
+        assert_eq!(msg(b"a\0b"), binary);
+    }
+
+    #[test]
+    fn a_coordinate_that_overflows_in_mm_is_named() {
+        // 1e306 m is 1e309 mm: past the largest f64
+        assert_eq!(
+            err("X [m],Y,Z,sigma\n1e306,1,0,0\n2,1,0,0\n3,1,0,0\n"),
+            "s.csv:2:1: column \"X [m]\" is 1e306 on a point whose sigma (0) says it correlated (not finite in mm, with any displacement added)"
+        );
+        let drop = PointRules {
+            outliers: OutlierPolicy::Drop,
+            ..PointRules::default()
+        };
+        let c = parse_with(
+            "X,Y,Z,sigma\n1,1,0,0\nNaN,1,0,0.5\n2,1,0,0\n3,1,0,0\n",
+            &OPTS,
+            drop,
+        )
+        .unwrap();
+        assert_eq!((c.rows, c.outliers, c.uncorrelated), (4, 1, 0));
+        assert_eq!(c.xy, vec![[1.0, 1.0], [2.0, 1.0], [3.0, 1.0]]);
+    }
 }
