@@ -117,30 +117,31 @@ fn decode_f32_map<R: Read + Seek>(
     band_check(path, &mut dec, "32-bit float")?;
     match dec.read_image().map_err(|e| tiff_err(path, e))? {
         DecodingResult::F32(data) if data.len() == w * h => Ok(Map2 { nx: w, ny: h, data }),
-        other => Err(IngestError::format(
-            path,
-            format!(
-                "expected 32-bit float samples, found {}",
-                sample_kind(&other)
-            ),
-        )),
+        other => Err(unexpected(path, "32-bit float", w * h, &other)),
     }
 }
 
-fn sample_kind(r: &DecodingResult) -> &'static str {
-    match r {
-        DecodingResult::U8(_) => "8-bit unsigned",
-        DecodingResult::U16(_) => "16-bit unsigned",
-        DecodingResult::U32(_) => "32-bit unsigned",
-        DecodingResult::U64(_) => "64-bit unsigned",
-        DecodingResult::F32(_) => "32-bit float (wrong count)",
-        DecodingResult::F64(_) => "64-bit float",
-        DecodingResult::I8(_) => "8-bit signed",
-        DecodingResult::I16(_) => "16-bit signed",
-        DecodingResult::I32(_) => "32-bit signed",
-        DecodingResult::I64(_) => "64-bit signed",
-        _ => "another sample type",
-    }
+/// The error for decoded samples that are not `count` samples of kind `want`.
+fn unexpected(path: &Path, want: &str, count: usize, got: &DecodingResult) -> IngestError {
+    let (kind, n) = match got {
+        DecodingResult::U8(v) => ("8-bit unsigned", v.len()),
+        DecodingResult::U16(v) => ("16-bit unsigned", v.len()),
+        DecodingResult::U32(v) => ("32-bit unsigned", v.len()),
+        DecodingResult::U64(v) => ("64-bit unsigned", v.len()),
+        DecodingResult::F32(v) => ("32-bit float", v.len()),
+        DecodingResult::F64(v) => ("64-bit float", v.len()),
+        DecodingResult::I8(v) => ("8-bit signed", v.len()),
+        DecodingResult::I16(v) => ("16-bit signed", v.len()),
+        DecodingResult::I32(v) => ("32-bit signed", v.len()),
+        DecodingResult::I64(v) => ("64-bit signed", v.len()),
+        _ => ("another sample type", 0),
+    };
+    let msg = if kind == want {
+        format!("expected {count} {want} samples, found {n}")
+    } else {
+        format!("expected {want} samples, found {kind}")
+    };
+    IngestError::format(path, msg)
 }
 
 /// Reads an 8-bit grayscale TIFF or PNG of any size (within `limits`).
@@ -170,13 +171,7 @@ fn decode_gray8<R: BufRead + Seek>(path: &Path, reader: R, limits: &Limits) -> R
             height: h,
             data,
         }),
-        other => Err(IngestError::format(
-            path,
-            format!(
-                "expected 8-bit unsigned samples, found {}",
-                sample_kind(&other)
-            ),
-        )),
+        other => Err(unexpected(path, "8-bit unsigned", w * h, &other)),
     }
 }
 
@@ -507,7 +502,22 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("expected 8-bit unsigned samples, found 32-bit float"),
+            e.ends_with("expected 8-bit unsigned samples, found 32-bit float"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn samples_of_the_wrong_kind_or_count_are_named() {
+        let p = Path::new("m.tif");
+        let e = unexpected(p, "32-bit float", 4, &DecodingResult::F32(vec![0.0; 3])).to_string();
+        assert!(
+            e.ends_with("expected 4 32-bit float samples, found 3"),
+            "{e}"
+        );
+        let e = unexpected(p, "32-bit float", 4, &DecodingResult::U16(vec![0; 4])).to_string();
+        assert!(
+            e.ends_with("expected 32-bit float samples, found 16-bit unsigned"),
             "{e}"
         );
     }
