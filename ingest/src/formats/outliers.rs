@@ -152,10 +152,13 @@ impl<'a> Neighbours<'a> {
         }
         let r = LINK_SPACINGS * spacing;
         // Cells of half the link distance: the forward cells searched (12) cover 1.9 times
-        // the half disc a point links in.
+        // the half disc a point links in. Cells any smaller than half the first grid's would
+        // be mostly empty, and where the points come in near-coincident pairs (a spacing of
+        // microns over a bed of centimetres) would not fit in memory; larger ones still
+        // cover the link distance.
         Some(Neighbours {
             xy,
-            b: Buckets::new(xy, bounds, r / 2.0),
+            b: Buckets::new(xy, bounds, (r / 2.0).max(cell / 2.0)),
             spacing,
             r2: r * r,
             reach: 2,
@@ -531,6 +534,25 @@ mod tests {
             ny,
             |i, j| if group.contains(&(i, j)) { 1.0 } else { 0.0 },
         )
+    }
+
+    #[test]
+    fn points_in_near_coincident_pairs_fit_in_memory() {
+        // 100 x 100 points 0.24 mm apart, each with a twin 1 um away: the spacing is 1 um,
+        // and cells of half the link distance would number 9e8 over the 24 mm square.
+        let (mut xy, mut z) = exact(100, 100, |i, j| ((i * 7 + j * 3) % 5) as f64 * 0.01);
+        let twins: Vec<[f64; 2]> = xy.iter().map(|p| [p[0] + 0.001, p[1]]).collect();
+        z.extend(z.clone());
+        xy.extend(twins);
+        let nb = Neighbours::new(&xy).unwrap();
+        assert!((nb.spacing - 0.001).abs() < 1e-9, "{}", nb.spacing);
+        assert!(
+            nb.b.nx * nb.b.ny <= 8 * xy.len(),
+            "{} cells",
+            nb.b.nx * nb.b.ny
+        );
+        // Each point links only to its twin, which is no rim: nothing is a spike.
+        assert!(spikes(&xy, &z).iter().all(|d| !d));
     }
 
     #[test]
