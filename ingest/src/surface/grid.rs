@@ -124,4 +124,77 @@ mod tests {
         assert_eq!((g.nx, g.ny), (40, 2));
         assert_eq!(g.y_mm(1), 5.5);
     }
+
+    #[test]
+    fn len_counts_nodes_and_one_empty_axis_empties_the_grid() {
+        let g = Grid {
+            origin_mm: [0.0, 0.0],
+            spacing_mm: 1.0,
+            nx: 3,
+            ny: 4,
+        };
+        assert_eq!(g.len(), 12);
+        assert!(!g.is_empty());
+        for e in [Grid { nx: 0, ..g }, Grid { ny: 0, ..g }] {
+            assert_eq!(e.len(), 0);
+            assert!(e.is_empty());
+        }
+    }
+
+    #[test]
+    fn node_coordinates_and_bounds_keep_their_axes() {
+        // Different origins, counts and a spacing exact in binary, so each axis is told apart
+        // and the values compare exactly.
+        let g = Grid {
+            origin_mm: [-3.0, 7.0],
+            spacing_mm: 0.5,
+            nx: 5,
+            ny: 3,
+        };
+        assert_eq!((g.x_mm(0), g.x_mm(4)), (-3.0, -1.0));
+        assert_eq!((g.y_mm(0), g.y_mm(2)), (7.0, 8.0));
+        // The last node, not one past it.
+        assert_eq!(g.node_bounds_mm(), [-3.0, -1.0, 7.0, 8.0]);
+        // An empty grid has its bounds at the origin rather than underflowing.
+        let e = Grid { nx: 0, ny: 0, ..g };
+        assert_eq!(e.node_bounds_mm(), [-3.0, -3.0, 7.0, 7.0]);
+    }
+
+    #[test]
+    fn maps_are_row_major_with_x_fastest() {
+        // Not square, so a swapped index formula lands elsewhere or out of range.
+        let mut m = Map2::filled(3, 2, 0.0);
+        m.set(2, 0, 1.0);
+        m.set(0, 1, 2.0);
+        m.set(1, 1, 3.0);
+        assert_eq!(m.data, vec![0.0, 0.0, 1.0, 2.0, 3.0, 0.0]);
+        assert_eq!((m.get(2, 0), m.get(0, 1), m.get(1, 1)), (1.0, 2.0, 3.0));
+        let g = Grid {
+            origin_mm: [0.0, 0.0],
+            spacing_mm: 1.0,
+            nx: 3,
+            ny: 2,
+        };
+        let n = Map2::nan(&g);
+        assert_eq!((n.nx, n.ny, n.data.len()), (3, 2, 6));
+        assert!(n.data.iter().all(|v| v.is_nan()));
+    }
+
+    #[test]
+    fn zip_with_keeps_argument_order_and_propagates_nan() {
+        let a = Map2 {
+            nx: 3,
+            ny: 1,
+            data: vec![5.0, 1.0, f32::NAN],
+        };
+        let b = Map2 {
+            nx: 3,
+            ny: 1,
+            data: vec![2.0, f32::NAN, 4.0],
+        };
+        let d = a.zip_with(&b, |x, y| x - y);
+        assert_eq!((d.nx, d.ny), (3, 1));
+        assert_eq!(d.data[0], 3.0);
+        assert!(d.data[1].is_nan() && d.data[2].is_nan());
+    }
 }

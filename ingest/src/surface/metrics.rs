@@ -122,4 +122,68 @@ mod tests {
         assert_eq!(r.thickness.data, vec![0.125]);
         assert_eq!(r.fused_thickness.data, vec![-0.125]);
     }
+
+    #[test]
+    fn maps_keep_their_shape() {
+        let map = |nx, ny, v| Map2::filled(nx, ny, v);
+        let below = Below {
+            fused: map(2, 3, 0.0),
+            height: map(2, 3, 0.0),
+        };
+        let r = compute(&map(2, 3, 0.0), &map(2, 3, 0.0), &below, 0.0625, None);
+        for out in [
+            &r.thickness,
+            &r.densification,
+            &r.fused_thickness,
+            &r.height,
+        ] {
+            assert_eq!((out.nx, out.ny, out.data.len()), (2, 3, 6));
+        }
+    }
+
+    #[test]
+    fn no_data_in_any_input_reaches_exactly_the_maps_built_from_it() {
+        let below = Below {
+            fused: m(&[0.0, 0.0, 0.0]),
+            height: m(&[0.0, 0.0, 0.0]),
+        };
+        // Point 0: no unfused height; point 1: no fused height; point 2: intact.
+        let zu = m(&[f32::NAN, 0.0, 0.0]);
+        let zf = m(&[0.0, f32::NAN, 0.0]);
+        let r = compute(&zu, &zf, &below, 0.0625, None);
+        assert!(r.thickness.data[0].is_nan() && r.densification.data[0].is_nan());
+        assert!(r.fused_thickness.data[0].is_nan() && r.height.data[0].is_nan());
+        // T does not use the fused surface of this layer.
+        assert_eq!(r.thickness.data[1], 0.0625);
+        assert!(r.densification.data[1].is_nan() && r.fused_thickness.data[1].is_nan());
+        assert!(r.height.data[1].is_nan());
+        assert_eq!(r.height.data[2], 0.0625);
+        // A measured thickness with a gap: T, F and H lose the point, D does not.
+        let measured = m(&[0.125, f32::NAN, 0.125]);
+        let r = compute(
+            &m(&[0.0; 3]),
+            &m(&[0.0; 3]),
+            &below,
+            0.0625,
+            Some(&measured),
+        );
+        assert!(r.thickness.data[1].is_nan() && r.fused_thickness.data[1].is_nan());
+        assert!(r.height.data[1].is_nan());
+        assert_eq!(r.densification.data, vec![0.0; 3]);
+        assert_eq!(r.height.data[2], 0.125);
+    }
+
+    #[test]
+    fn height_is_rounded_to_f32_once() {
+        // F = dZ = 2^-24 + 2^-50. Rounded to f32 first, F is 2^-24 and 1 + 2^-24 is a tie
+        // that rounds to even, 1.0; rounded once, 1 + F lies above the tie: 1 + 2^-23.
+        let drop = 2f64.powi(-24) + 2f64.powi(-50);
+        let below = Below {
+            fused: m(&[0.0]),
+            height: m(&[1.0]),
+        };
+        let r = compute(&m(&[0.0]), &m(&[0.0]), &below, drop, None);
+        assert_eq!(r.height.data, vec![1.0 + 2f32.powi(-23)]);
+        assert_eq!(r.fused_thickness.data, vec![2f32.powi(-24)]);
+    }
 }

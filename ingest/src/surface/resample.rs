@@ -1551,6 +1551,365 @@ mod tests {
         );
     }
 
+    /// Each vertex's neighbours read straight off the triangles, sorted.
+    fn neighbours(mesh: &Mesh) -> Vec<Vec<usize>> {
+        let mut nb = vec![Vec::new(); mesh.pts.len()];
+        for t in 0..mesh.tri.len() {
+            let v = mesh.vertices(t);
+            for a in 0..3 {
+                for b in 0..3 {
+                    if a != b && !nb[v[a]].contains(&v[b]) {
+                        nb[v[a]].push(v[b]);
+                    }
+                }
+            }
+        }
+        for list in &mut nb {
+            list.sort_unstable();
+        }
+        nb
+    }
+
+    #[test]
+    fn invalid_max_edge_is_an_error() {
+        let tri = [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]];
+        let grid = Grid::over_region([0.0, 1.0], [0.0, 1.0], 0.25);
+        for bad in [0.0, -0.0, -1.0, f64::NEG_INFINITY, f64::NAN] {
+            let p = ResampleParams {
+                interp: Interp::Linear,
+                max_edge_mm: bad,
+            };
+            let r = resample(&tri, &[1.0, 2.0, 3.0], &grid, &p);
+            // Matched rather than compared: NaN never equals itself.
+            assert!(
+                matches!(r, Err(ResampleError::InvalidMaxEdge(v)) if v.to_bits() == bad.to_bits()),
+                "{bad}: {r:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn max_edge_limit_includes_an_edge_of_exactly_that_length() {
+        // One triangle with longest edge 2 mm (squared 4, exact); z = x + y.
+        let xy = [[0.0, 0.0], [2.0, 0.0], [1.0, 1.0]];
+        let z = [0.0, 2.0, 2.0];
+        let grid = Grid {
+            origin_mm: [1.0, 0.5],
+            spacing_mm: 1.0,
+            nx: 1,
+            ny: 1,
+        };
+        // (1, 0.5) is 0.5 from (1, 1) and farther from the others.
+        for (interp, want) in [
+            (Interp::Linear, 1.5),
+            (Interp::Cubic, 1.5),
+            (Interp::Nearest, 2.0),
+        ] {
+            let at = |max_edge_mm| {
+                let p = ResampleParams {
+                    interp,
+                    max_edge_mm,
+                };
+                run(&xy, &[&z], &grid, &p).unwrap().0[0][0]
+            };
+            let v = at(2.0);
+            assert!((v - want).abs() < 1e-12, "{interp:?}: {v}");
+            assert!(at(2.0 - 1e-9).is_nan(), "{interp:?}");
+        }
+    }
+
+    #[test]
+    fn points_with_any_non_finite_part_are_dropped() {
+        let grid = Grid::over_region([0.0, 1.0], [0.0, 1.0], 0.25);
+        let p = ResampleParams::default();
+        let tri = [[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]];
+        let z = [1.0, 2.0, 3.0];
+        for k in 0..3 {
+            for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+                for axis in 0..2 {
+                    let mut xy = tri;
+                    xy[k][axis] = bad;
+                    assert_eq!(
+                        resample(&xy, &z, &grid, &p),
+                        Err(ResampleError::TooFewPoints(2)),
+                        "point {k}, axis {axis} = {bad}"
+                    );
+                }
+                let mut zz = z;
+                zz[k] = bad;
+                assert_eq!(
+                    resample(&tri, &zz, &grid, &p),
+                    Err(ResampleError::TooFewPoints(2)),
+                    "value {k} = {bad}"
+                );
+                // A gap in one value set removes the point from every set.
+                assert_eq!(
+                    resample_many(&tri, &[&z, &zz], &grid, &p),
+                    Err(ResampleError::TooFewPoints(2)),
+                    "second set, value {k} = {bad}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn nodes_on_the_hull_and_its_corners_have_values() {
+        // An exact 5 x 5 lattice: the hull is its bounding square. Nodes at half the pitch put
+        // the outer nodes on the hull edges, at products that round differently from the data.
+        let pitch = 0.24;
+        let mut xy = Vec::new();
+        for j in 0..5 {
+            for i in 0..5 {
+                xy.push([i as f64 * pitch, j as f64 * pitch]);
+            }
+        }
+        let plane = |x: f64, y: f64| 1.0 + x - 2.0 * y;
+        let z: Vec<f64> = xy.iter().map(|p| plane(p[0], p[1])).collect();
+        let grid = Grid {
+            origin_mm: [0.0, 0.0],
+            spacing_mm: pitch / 2.0,
+            nx: 9,
+            ny: 9,
+        };
+        for interp in [Interp::Cubic, Interp::Linear, Interp::Nearest] {
+            let out = field(&xy, &z, &grid, interp).unwrap();
+            let (err, finite) = max_error(&grid, &out, plane);
+            assert_eq!(finite, grid.len(), "{interp:?}");
+            if interp != Interp::Nearest {
+                assert!(err < 1e-9, "{interp:?}: {err}");
+            }
+        }
+    }
+
+    #[test]
+    fn empty_grids_give_empty_maps() {
+        let xy = lattice(5, 5, 0.24, 0.3, 22);
+        let z: Vec<f64> = xy.iter().map(|p| p[0]).collect();
+        for (nx, ny) in [(0, 3), (3, 0), (0, 0)] {
+            let grid = Grid {
+                origin_mm: [0.3, 0.3],
+                spacing_mm: 0.1,
+                nx,
+                ny,
+            };
+            for interp in [Interp::Cubic, Interp::Linear, Interp::Nearest] {
+                let map = resample(&xy, &z, &grid, &params(interp)).unwrap();
+                assert_eq!((map.nx, map.ny), (nx, ny));
+                assert!(map.data.is_empty());
+            }
+        }
+    }
+
+    #[test]
+    fn bands_far_from_square_keep_each_axis_extent() {
+        // Each band lies farther from the origin along one axis than it extends along the
+        // other, so a bounding box that took one axis's limits from the other would cut it.
+        let pitch = 0.24;
+        for (x0, y0, nx, ny) in [(0.0, 10.0, 17, 5), (10.0, 0.0, 5, 17)] {
+            let xy: Vec<[f64; 2]> = lattice(nx, ny, pitch, 0.3, 23)
+                .into_iter()
+                .map(|p| [p[0] + x0, p[1] + y0])
+                .collect();
+            let plane = |x: f64, y: f64| 0.5 * x + 0.25 * y;
+            let z: Vec<f64> = xy.iter().map(|p| plane(p[0], p[1])).collect();
+            let g = inner_grid(nx, ny, pitch);
+            let grid = Grid {
+                origin_mm: [g.origin_mm[0] + x0, g.origin_mm[1] + y0],
+                ..g
+            };
+            for interp in [Interp::Cubic, Interp::Linear, Interp::Nearest] {
+                let out = field(&xy, &z, &grid, interp).unwrap();
+                let (_, finite) = max_error(&grid, &out, plane);
+                assert_eq!(finite, grid.len(), "{interp:?} band at ({x0}, {y0})");
+            }
+        }
+    }
+
+    #[test]
+    fn longest_edge_is_the_longest_of_all_three() {
+        let xy = lattice(10, 8, 0.24, 0.35, 24);
+        let mesh = mesh_of(&xy);
+        for t in 0..mesh.tri.len() {
+            let c = mesh.corners(t);
+            let d2 = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2);
+            let want = d2(c[0], c[1]).max(d2(c[1], c[2])).max(d2(c[2], c[0]));
+            assert_eq!(mesh.longest_edge2(t), want, "triangle {t}");
+        }
+    }
+
+    #[test]
+    fn adjacency_lists_each_triangle_edge_once_from_both_ends() {
+        let xy = lattice(9, 7, 0.24, 0.3, 25);
+        let mesh = mesh_of(&xy);
+        let adj = Adjacency::build(&mesh);
+        for (i, want) in neighbours(&mesh).iter().enumerate() {
+            let mut got: Vec<usize> = adj.nbr[adj.range(i)].iter().map(|&j| j as usize).collect();
+            got.sort_unstable();
+            assert_eq!(&got, want, "vertex {i}");
+        }
+    }
+
+    #[test]
+    fn colour_classes_are_a_greedy_proper_colouring() {
+        let xy = lattice(12, 9, 0.24, 0.3, 26);
+        let mesh = mesh_of(&xy);
+        let adj = Adjacency::build(&mesh);
+        let n = mesh.pts.len();
+        let (order, classes) = colour(&adj, n);
+        let nb = neighbours(&mesh);
+        let mut class_of = vec![usize::MAX; n];
+        let mut end = 0;
+        for (c, r) in classes.iter().enumerate() {
+            assert_eq!(r.start, end, "classes are contiguous");
+            end = r.end;
+            let verts = &order[r.clone()];
+            assert!(
+                verts.windows(2).all(|w| w[0] < w[1]),
+                "class {c} in index order"
+            );
+            for &v in verts {
+                assert_eq!(class_of[v as usize], usize::MAX, "vertex {v} twice");
+                class_of[v as usize] = c;
+            }
+        }
+        assert_eq!(end, n);
+        for i in 0..n {
+            for &j in &nb[i] {
+                assert_ne!(class_of[i], class_of[j], "neighbours {i} and {j}");
+            }
+            // Greedy in index order: every smaller colour is taken by an earlier neighbour.
+            for smaller in 0..class_of[i] {
+                assert!(
+                    nb[i].iter().any(|&j| j < i && class_of[j] == smaller),
+                    "vertex {i} skipped colour {smaller}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn gradients_solve_the_curvature_system() {
+        // The edge energy differentiated by hand: for the Hermite cubic along e = p_j - p_i
+        // (length L) with end slopes a = g_i . e / L, b = g_j . e / L and rise df,
+        // d/dg_i of the integral of its squared second derivative is
+        // (8 g_i . e + 4 g_j . e - 12 df) e / L^3. Summed over each vertex's edges and halved
+        // it is a dense linear system here, solved directly. The iteration must land within
+        // its 1e-6 tolerance of that solution, on several meshes.
+        for seed in 27..32 {
+            let xy = lattice(8, 7, 0.24, 0.3, seed);
+            let mesh = mesh_of(&xy);
+            let adj = Adjacency::build(&mesh);
+            let system = Curvature::build(&mesh, &adj);
+            let mut rng = Rng(seed + 100);
+            let f: Vec<f64> = xy.iter().map(|_| rng.sym(1.0)).collect();
+            let (g, sweeps) = system.solve(&adj, &f);
+            assert!(sweeps < GRADIENT_MAXITER, "seed {seed}: {sweeps} sweeps");
+            let n = xy.len();
+            let m = 2 * n;
+            let mut a = vec![vec![0.0f64; m + 1]; m];
+            for (i, nb) in neighbours(&mesh).iter().enumerate() {
+                for &j in nb {
+                    let e = [xy[j][0] - xy[i][0], xy[j][1] - xy[i][1]];
+                    let l3 = (e[0] * e[0] + e[1] * e[1]).powf(1.5);
+                    for r in 0..2 {
+                        for c in 0..2 {
+                            a[2 * i + r][2 * i + c] += 4.0 * e[r] * e[c] / l3;
+                            a[2 * i + r][2 * j + c] += 2.0 * e[r] * e[c] / l3;
+                        }
+                        a[2 * i + r][m] += 6.0 * (f[j] - f[i]) * e[r] / l3;
+                    }
+                }
+            }
+            // Gaussian elimination with partial pivoting, then back substitution.
+            for col in 0..m {
+                let p = (col..m)
+                    .max_by(|&x, &y| a[x][col].abs().total_cmp(&a[y][col].abs()))
+                    .unwrap();
+                a.swap(col, p);
+                let pivot = a[col].clone();
+                for row in &mut a[col + 1..] {
+                    let k = row[col] / pivot[col];
+                    for (v, pv) in row[col..].iter_mut().zip(&pivot[col..]) {
+                        *v -= k * pv;
+                    }
+                }
+            }
+            let mut x = vec![0.0; m];
+            for r in (0..m).rev() {
+                let s: f64 = (r + 1..m).map(|c| a[r][c] * x[c]).sum();
+                x[r] = (a[r][m] - s) / a[r][r];
+            }
+            let mut worst: f64 = 0.0;
+            for i in 0..n {
+                for r in 0..2 {
+                    let want = x[2 * i + r];
+                    worst = worst.max((g[i][r] - want).abs() / want.abs().max(1.0));
+                }
+            }
+            assert!(
+                worst < GRADIENT_TOL,
+                "seed {seed}: off the direct solution by {worst}"
+            );
+        }
+    }
+
+    #[test]
+    fn linear_data_converge_in_one_sweep() {
+        // The starting plane fit is exact for linear data (constants included), so the first
+        // sweep changes nothing beyond rounding.
+        let xy = lattice(10, 8, 0.24, 0.3, 29);
+        let grid = inner_grid(10, 8, 0.24);
+        let flat = vec![0.7; xy.len()];
+        let plane: Vec<f64> = xy.iter().map(|p| 0.2 + 3.0 * p[0] - 5.0 * p[1]).collect();
+        let (_, t) = run(&xy, &[&flat, &plane], &grid, &params(Interp::Cubic)).unwrap();
+        assert_eq!(t.sweeps, vec![1, 1]);
+    }
+
+    #[test]
+    fn cross_edge_derivative_is_linear_along_every_edge() {
+        // The Clough-Tocher condition on the outer edges: the derivative across each edge, in
+        // the direction both triangles sharing it use (between their centroids; on the hull,
+        // from the edge midpoint to the centroid), is linear along the edge. Checked with
+        // arbitrary values and gradients by a second difference along the edge of a one-sided
+        // difference quotient: for a cubic the quotient's error is linear along the edge too.
+        let xy = lattice(6, 5, 0.24, 0.35, 30);
+        let mesh = mesh_of(&xy);
+        let mut rng = Rng(31);
+        let f: Vec<f64> = xy.iter().map(|_| rng.sym(1.0)).collect();
+        let g: Vec<[f64; 2]> = xy.iter().map(|_| [rng.sym(5.0), rng.sym(5.0)]).collect();
+        let (mut hull, mut inner) = (0, 0);
+        for t in 0..mesh.tri.len() {
+            let corners = mesh.corners(t);
+            let c = mesh.centroid(t);
+            let value = |p: [f64; 2]| Patch::new(&mesh, t, mesh.barycentric(t, p)).eval(&f, &g);
+            for m in 0..3 {
+                let (a, b) = (corners[m], corners[(m + 1) % 3]);
+                // Pointing into t.
+                let d = match mesh.twin(t, m) {
+                    Some((s, _)) => {
+                        inner += 1;
+                        sub(c, mesh.centroid(s))
+                    }
+                    None => {
+                        hull += 1;
+                        sub(c, [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0])
+                    }
+                };
+                let h = 1e-6;
+                let deriv = |s: f64| {
+                    let p = [a[0] + s * (b[0] - a[0]), a[1] + s * (b[1] - a[1])];
+                    let q = [p[0] + h * d[0], p[1] + h * d[1]];
+                    (value(q) - value(p)) / h
+                };
+                let (d0, d1, d2) = (deriv(0.25), deriv(0.5), deriv(0.75));
+                let scale = d0.abs().max(d1.abs()).max(d2.abs()).max(1.0);
+                let bend = (d0 - 2.0 * d1 + d2).abs() / scale;
+                assert!(bend < 1e-5, "triangle {t} edge {m}: {d0} {d1} {d2}");
+            }
+        }
+        assert!(hull > 0 && inner > 0);
+    }
+
     /// One full surface (425 x 316 jittered control points at 0.240 mm over 102 x 76 mm) onto
     /// the 425 x 316 grid. Run in release mode:
     /// `cargo test --release -p stereoct-ingest resample -- --ignored --nocapture`.
