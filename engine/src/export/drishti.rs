@@ -122,3 +122,125 @@ fn header_text(ctx: &Ctx, vol: &Volume) -> String {
         slab = ctx.nz + 1,
     )
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::tests::{HOLE, NX, NY, NZ, fixture, idx, k, le_u16, value};
+    use super::super::{Dtype, Format};
+    use stereoct_ingest::store::Channel;
+
+    fn i32_at(b: &[u8], at: usize) -> i32 {
+        i32::from_le_bytes(b[at..at + 4].try_into().unwrap())
+    }
+
+    /// The exact line `  <name>...</name>` of a header.
+    fn line<'a>(text: &'a str, name: &str) -> &'a str {
+        let open = format!("  <{name}>");
+        let l = text
+            .lines()
+            .find(|l| l.starts_with(&open))
+            .unwrap_or_else(|| panic!("no <{name}> in\n{text}"));
+        &l[open.len()..l.len() - name.len() - 3]
+    }
+
+    #[test]
+    fn u8_header_and_data_file_byte_by_byte() {
+        let fx = fixture();
+        // 0..254 um: one stored step per um, so stored = 1 + k.
+        let (_, out) = fx.export(Format::Drishti, "t.pvl.nc", |o| {
+            o.range_um = Some((0.0, 254.0));
+        });
+        let text = std::fs::read_to_string(&out).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(
+            lines[..2],
+            ["<!DOCTYPE Drishti_Header>", "<PvlDotNcFileHeader>"]
+        );
+        assert_eq!(lines.last(), Some(&"</PvlDotNcFileHeader>"));
+        assert_eq!(line(&text, "rawfile"), "");
+        assert_eq!(line(&text, "voxeltype"), "float");
+        assert_eq!(line(&text, "pvlvoxeltype"), "unsigned char");
+        // Slowest first: NZ NY NX.
+        assert_eq!(line(&text, "gridsize"), "2 3 4");
+        assert_eq!(line(&text, "voxelunit"), "millimeter");
+        // x first.
+        assert_eq!(line(&text, "voxelsize"), "0.24 0.24 0.06");
+        assert_eq!(line(&text, "slabsize"), "3", "NZ + 1: one slab");
+        assert_eq!(line(&text, "rawmap"), "0 0.254");
+        assert_eq!(line(&text, "pvlmap"), "1 255");
+        let desc = line(&text, "description");
+        assert!(desc.contains("layers 3..4"), "{desc}");
+        assert!(desc.contains("origin (1.5, -2.25, 0.12) mm"), "{desc}");
+        assert!(desc.contains("0.24 x 0.24 x 0.06 mm"), "{desc}");
+
+        let data = std::fs::read(fx.path("t.pvl.nc.001")).unwrap();
+        assert_eq!(data.len(), 13 + NX * NY * NZ);
+        assert_eq!(data[0], 0, "unsigned char");
+        assert_eq!(
+            (i32_at(&data, 1), i32_at(&data, 5), i32_at(&data, 9)),
+            (2, 3, 4)
+        );
+        for z in 0..NZ {
+            for y in 0..NY {
+                for x in 0..NX {
+                    let want = if (x, y, z) == HOLE { 0 } else { 1 + k(x, y, z) };
+                    assert_eq!(u32::from(data[13 + idx(x, y, z)]), want, "({x},{y},{z})");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn u16_is_type_2_little_endian() {
+        let fx = fixture();
+        // 0..655.34 um in 65534 steps of 0.01 um: stored = 1 + 100 k.
+        let (_, out) = fx.export(Format::Drishti, "w.pvl.nc", |o| {
+            o.dtype = Some(Dtype::U16);
+            o.range_um = Some((0.0, 655.34));
+        });
+        let text = std::fs::read_to_string(&out).unwrap();
+        assert_eq!(line(&text, "pvlvoxeltype"), "unsigned short");
+        assert_eq!(line(&text, "pvlmap"), "1 65535");
+        assert_eq!(line(&text, "rawmap"), "0 0.65534");
+        let data = std::fs::read(fx.path("w.pvl.nc.001")).unwrap();
+        assert_eq!(data.len(), 13 + NX * NY * NZ * 2);
+        assert_eq!(data[0], 2);
+        assert_eq!(
+            (i32_at(&data, 1), i32_at(&data, 5), i32_at(&data, 9)),
+            (2, 3, 4)
+        );
+        // (3, 2, 1): k = 124, stored 12401 = 0x3071, low byte first.
+        assert_eq!(data[13 + 2 * idx(3, 2, 1)..][..2], [0x71, 0x30]);
+        for (x, y, z) in [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (3, 1, 1)] {
+            assert_eq!(
+                u32::from(le_u16(&data, 13 + 2 * idx(x, y, z))),
+                1 + 100 * k(x, y, z),
+                "({x},{y},{z})"
+            );
+        }
+        assert_eq!(le_u16(&data, 13 + 2 * idx(HOLE.0, HOLE.1, HOLE.2)), 0);
+    }
+
+    #[test]
+    fn the_mask_is_stored_as_is() {
+        let fx = fixture();
+        let (_, out) = fx.export(Format::Drishti, "g.pvl.nc", |o| {
+            o.channels = vec![Channel::Geometry];
+        });
+        let text = std::fs::read_to_string(&out).unwrap();
+        assert_eq!(line(&text, "voxeltype"), "unsigned char");
+        assert_eq!(line(&text, "rawmap"), "0 255");
+        assert_eq!(line(&text, "pvlmap"), "0 255");
+        let data = std::fs::read(fx.path("g.pvl.nc.001")).unwrap();
+        assert_eq!(data.len(), 13 + NX * NY * NZ);
+        assert_eq!(data[0], 0);
+        for z in 0..NZ {
+            for y in 0..NY {
+                for x in 0..NX {
+                    let want = value(Channel::Geometry, x, y, z) as u8;
+                    assert_eq!(data[13 + idx(x, y, z)], want, "({x},{y},{z})");
+                }
+            }
+        }
+    }
+}

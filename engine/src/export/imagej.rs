@@ -187,3 +187,143 @@ fn write_stack(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use tiff::decoder::Decoder;
+    use tiff::decoder::ifd::Value;
+    use tiff::tags::Tag;
+
+    use super::super::tests::{HOLE, NX, NY, NZ, assert_thickness_f32, fixture, idx, k};
+    use super::super::{Dtype, Format};
+    use super::per_mm;
+
+    #[test]
+    fn pixels_per_mm_are_reduced_fractions() {
+        let r = |s: f64| {
+            let q = per_mm(s);
+            (q.n, q.d)
+        };
+        assert_eq!(r(0.24), (25, 6));
+        assert_eq!(r(0.06), (50, 3));
+        assert_eq!(r(0.1), (10, 1));
+        assert_eq!(r(0.048), (125, 6));
+    }
+
+    /// Every page's tags, checked; returns the strip offsets, the byte order and the bytes.
+    fn pages(
+        path: &std::path::Path,
+        bits: u32,
+        sample_format: u32,
+    ) -> (String, Vec<usize>, Vec<u8>) {
+        let bytes = std::fs::read(path).unwrap();
+        let mut d = Decoder::new(std::io::Cursor::new(bytes.clone())).unwrap();
+        let desc = d.get_tag_ascii_string(Tag::ImageDescription).unwrap();
+        let mut strips = Vec::new();
+        loop {
+            assert_eq!(d.dimensions().unwrap(), (NX as u32, NY as u32));
+            assert_eq!(d.get_tag_u32(Tag::BitsPerSample).unwrap(), bits);
+            assert_eq!(d.get_tag_u32(Tag::SampleFormat).unwrap(), sample_format);
+            assert_eq!(d.get_tag_u32(Tag::SamplesPerPixel).unwrap(), 1);
+            assert_eq!(d.get_tag_u32(Tag::Compression).unwrap(), 1);
+            assert_eq!(d.get_tag_u32(Tag::RowsPerStrip).unwrap(), NY as u32);
+            assert_eq!(d.get_tag(Tag::XResolution).unwrap(), Value::Rational(25, 6));
+            assert_eq!(d.get_tag(Tag::YResolution).unwrap(), Value::Rational(25, 6));
+            assert_eq!(d.get_tag_u32(Tag::ResolutionUnit).unwrap(), 1);
+            let page = (NX * NY) as u32 * bits / 8;
+            assert_eq!(d.get_tag_u32_vec(Tag::StripByteCounts).unwrap(), [page]);
+            let offsets = d.get_tag_u32_vec(Tag::StripOffsets).unwrap();
+            assert_eq!(offsets.len(), 1);
+            strips.push(offsets[0] as usize);
+            if !d.more_images() {
+                break;
+            }
+            d.next_image().unwrap();
+        }
+        assert_eq!(strips.len(), NZ);
+        (desc, strips, bytes)
+    }
+
+    #[test]
+    fn f32_stack_description_tags_and_contiguous_pages() {
+        let fx = fixture();
+        let (_, out) = fx.export(Format::Tiff, "t.tif", |_| {});
+        let (desc, strips, bytes) = pages(&out, 32, 3);
+        assert!(
+            desc.starts_with(
+                "ImageJ=1.11a\nimages=2\nslices=2\nunit=mm\nspacing=0.06\nloop=false\n"
+            ),
+            "{desc:?}"
+        );
+        // The data's min and max (1 and 124 um, as the store's f32 stats) as display range.
+        let key = |k: &str| -> f64 {
+            let l = desc.lines().find_map(|l| l.strip_prefix(k)).unwrap();
+            l.parse().unwrap()
+        };
+        assert!(
+            (key("min=") - f64::from(0.001f32)).abs() < 1e-11,
+            "{desc:?}"
+        );
+        assert!(
+            (key("max=") - f64::from(0.124f32)).abs() < 1e-11,
+            "{desc:?}"
+        );
+        assert!(
+            desc.contains("stereoct_origin_mm=1.5,-2.25,0.12\n"),
+            "{desc:?}"
+        );
+        assert!(desc.contains("stereoct_layers=3..4\n"), "{desc:?}");
+        assert!(desc.contains("stereoct_no_data=NaN\n"), "{desc:?}");
+        let page = NX * NY * 4;
+        assert_eq!(
+            strips[1],
+            strips[0] + page,
+            "ImageJ reads the pages back to back"
+        );
+        // Samples in the byte order the header declares.
+        let little = match &bytes[..4] {
+            b"II*\0" => true,
+            b"MM\0*" => false,
+            other => panic!("{other:?}"),
+        };
+        let mut le = Vec::new();
+        for c in bytes[strips[0]..strips[0] + NZ * page].chunks_exact(4) {
+            let c: [u8; 4] = c.try_into().unwrap();
+            let v = if little {
+                f32::from_le_bytes(c)
+            } else {
+                f32::from_be_bytes(c)
+            };
+            le.extend_from_slice(&v.to_le_bytes());
+        }
+        assert_thickness_f32(&le);
+    }
+
+    #[test]
+    fn u8_stack_carries_a_straight_line_calibration() {
+        let fx = fixture();
+        let (_, out) = fx.export(Format::Tiff, "c.tiff", |o| {
+            o.dtype = Some(Dtype::U8);
+            o.range_um = Some((0.0, 254.0));
+        });
+        let (desc, strips, bytes) = pages(&out, 8, 1);
+        // value = c0 + c1 p with p = 1 at 0 mm.
+        for line in [
+            "cf=0",
+            "c0=-0.001",
+            "c1=0.001",
+            "vunit=mm",
+            "min=1",
+            "max=255",
+            "stereoct_no_data=0",
+        ] {
+            assert!(desc.lines().any(|l| l == line), "{line} in {desc:?}");
+        }
+        assert_eq!(strips[1], strips[0] + NX * NY);
+        let data = &bytes[strips[0]..strips[0] + NX * NY * NZ];
+        for (x, y, z) in [(0, 0, 0), (3, 0, 0), (0, 2, 0), (1, 1, 1), (3, 2, 1)] {
+            assert_eq!(u32::from(data[idx(x, y, z)]), 1 + k(x, y, z));
+        }
+        assert_eq!(data[idx(HOLE.0, HOLE.1, HOLE.2)], 0);
+    }
+}

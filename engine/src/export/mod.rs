@@ -1266,6 +1266,149 @@ pub(crate) fn io_err(path: &Path) -> impl Fn(std::io::Error) -> ExportError + '_
 #[cfg(test)]
 mod tests {
     use super::*;
+    use serde_json::json;
+    use stereoct_ingest::store::{LayerData, StoreHeader};
+    use stereoct_ingest::{Grid, Map2, Mask2};
+
+    // A tiny store shared by the format tests: 4 x 3 nodes, layers 3 and 4, so nx, ny and
+    // nz all differ and an axis swap changes the bytes.
+    pub(super) const NX: usize = 4;
+    pub(super) const NY: usize = 3;
+    pub(super) const NZ: usize = 2;
+    pub(super) const FIRST: u32 = 3;
+    /// The thickness voxel without data.
+    pub(super) const HOLE: (usize, usize, usize) = (2, 1, 1);
+
+    /// `1 + x + 10 y + 100 z`: distinct for every voxel, and readable in the bytes.
+    pub(super) fn k(x: usize, y: usize, z: usize) -> u32 {
+        (1 + x + 10 * y + 100 * z) as u32
+    }
+
+    /// The test store's value: thickness `k` um, the other float channels offset by a
+    /// channel's own amount so arrays cannot be mixed up; geometry a checkerboard.
+    pub(super) fn value(ch: Channel, x: usize, y: usize, z: usize) -> f32 {
+        let k = f64::from(k(x, y, z)) * 0.001;
+        let v = match ch {
+            Channel::Thickness if (x, y, z) == HOLE => f64::NAN,
+            Channel::Thickness => k,
+            Channel::Unfused => k + 1.0,
+            Channel::Fused => k + 2.0,
+            Channel::Densification => k + 3.0,
+            Channel::FusedThickness => k + 4.0,
+            Channel::Height => k + 5.0,
+            Channel::Geometry => {
+                return if (x + y + z).is_multiple_of(2) {
+                    255.0
+                } else {
+                    0.0
+                };
+            }
+        };
+        v as f32
+    }
+
+    /// Index of voxel (x, y, z) in z-major, x-fastest order.
+    pub(super) fn idx(x: usize, y: usize, z: usize) -> usize {
+        (z * NY + y) * NX + x
+    }
+
+    pub(super) struct Fx {
+        pub dir: tempfile::TempDir,
+        pub store: Store,
+    }
+
+    pub(super) fn fixture() -> Fx {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.zarr");
+        let header = StoreHeader {
+            grid: Grid {
+                origin_mm: [1.5, -2.25],
+                spacing_mm: 0.24,
+                nx: NX,
+                ny: NY,
+            },
+            layer_spacing_mm: 0.06,
+            first_layer: FIRST,
+            manifest: json!({}),
+            calibration: json!({}),
+        };
+        let mut store = Store::create(&path, header, false).unwrap();
+        for z in 0..NZ {
+            let map = |ch: Channel| Map2 {
+                nx: NX,
+                ny: NY,
+                data: (0..NY)
+                    .flat_map(|y| (0..NX).map(move |x| value(ch, x, y, z)))
+                    .collect(),
+            };
+            let data = LayerData {
+                layer: FIRST + z as u32,
+                unfused: map(Channel::Unfused),
+                fused: map(Channel::Fused),
+                thickness: map(Channel::Thickness),
+                densification: map(Channel::Densification),
+                fused_thickness: map(Channel::FusedThickness),
+                height: map(Channel::Height),
+                geometry: Mask2 {
+                    nx: NX,
+                    ny: NY,
+                    data: map(Channel::Geometry)
+                        .data
+                        .iter()
+                        .map(|&v| v as u8)
+                        .collect(),
+                },
+            };
+            store.write_layer(&data, json!({})).unwrap();
+        }
+        let store = Store::open(&path).unwrap();
+        Fx { dir, store }
+    }
+
+    impl Fx {
+        /// Exports to `name` beside the store with `set` applied to the options.
+        pub(super) fn export(
+            &self,
+            format: Format,
+            name: &str,
+            set: impl FnOnce(&mut ExportOptions),
+        ) -> (ExportSummary, PathBuf) {
+            let out = self.dir.path().join(name);
+            let mut o = ExportOptions::new(format, &out);
+            set(&mut o);
+            (export(&self.store, &o).unwrap(), out)
+        }
+
+        pub(super) fn path(&self, name: &str) -> PathBuf {
+            self.dir.path().join(name)
+        }
+    }
+
+    pub(super) fn le_f32(b: &[u8], at: usize) -> f32 {
+        f32::from_le_bytes(b[at..at + 4].try_into().unwrap())
+    }
+
+    pub(super) fn le_u16(b: &[u8], at: usize) -> u16 {
+        u16::from_le_bytes(b[at..at + 2].try_into().unwrap())
+    }
+
+    /// Checks little-endian float32 thickness voxels, NaN at the hole.
+    pub(super) fn assert_thickness_f32(b: &[u8]) {
+        assert_eq!(b.len(), NX * NY * NZ * 4);
+        for z in 0..NZ {
+            for y in 0..NY {
+                for x in 0..NX {
+                    let got = le_f32(b, 4 * idx(x, y, z));
+                    if (x, y, z) == HOLE {
+                        assert!(got.is_nan(), "hole stored as {got}");
+                    } else {
+                        let want = (f64::from(k(x, y, z)) * 0.001) as f32;
+                        assert_eq!(got.to_bits(), want.to_bits(), "({x},{y},{z})");
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn layer_ranges_must_be_in_the_store() {
@@ -1346,6 +1489,156 @@ mod tests {
         assert_eq!(enc.code(f32::NEG_INFINITY, &mut c), 1);
         assert_eq!((c.no_data, c.outside), (1, 2));
         assert!(map.decode(0.0).is_nan());
+    }
+
+    #[test]
+    fn summary_geometry_origin_and_counts() {
+        let fx = fixture();
+        let (s, _) = fx.export(Format::Raw, "v.raw", |_| {});
+        assert_eq!(s.dims, [NX, NY, NZ]);
+        assert_eq!(s.layers, [3, 4]);
+        assert_eq!(s.spacing_mm, [0.24, 0.24, 0.06]);
+        // z of layer 3 is (3 - 1) * 0.06: the bottom of the layer, not its middle.
+        assert_eq!(s.origin_mm[..2], [1.5, -2.25]);
+        assert!((s.origin_mm[2] - 0.12).abs() < 1e-12, "{:?}", s.origin_mm);
+        assert_eq!(s.volumes.len(), 1);
+        assert_eq!(s.volumes[0].dtype, "float32");
+        assert_eq!(s.volumes[0].no_data_voxels, 1);
+        assert_eq!(s.voxel_bytes, (NX * NY * NZ * 4) as u64);
+    }
+
+    #[test]
+    fn a_crop_moves_the_origin_to_its_first_node() {
+        let fx = fixture();
+        // x 1.7..2.3 mm is nodes 1..3 (1.5 + 0.24 = 1.74), y -2.3..-1.6 nodes 0..3.
+        let (s, out) = fx.export(Format::Raw, "c.raw", |o| {
+            o.crop_mm = Some([1.7, 2.3, -2.3, -1.6]);
+            o.layers = Some((4, 4));
+        });
+        assert_eq!(s.dims, [2, 3, 1]);
+        assert!((s.origin_mm[0] - 1.74).abs() < 1e-12, "{:?}", s.origin_mm);
+        assert!((s.origin_mm[1] + 2.25).abs() < 1e-12, "{:?}", s.origin_mm);
+        assert!((s.origin_mm[2] - 0.18).abs() < 1e-12, "{:?}", s.origin_mm);
+        let b = std::fs::read(out).unwrap();
+        let got: Vec<u32> = (0..6)
+            .map(|i| (f64::from(le_f32(&b, 4 * i)) * 1000.0).round() as u32)
+            .collect();
+        // Layer 4 is z = 1; (2, 1) is the hole (NaN, which rounds to 0 as u32).
+        assert_eq!(
+            got,
+            [
+                k(1, 0, 1),
+                k(2, 0, 1),
+                k(1, 1, 1),
+                0,
+                k(1, 2, 1),
+                k(2, 2, 1)
+            ]
+        );
+        assert!(le_f32(&b, 12).is_nan());
+    }
+
+    #[test]
+    fn an_integer_range_defaults_to_the_data_span_rounded_outward() {
+        let fx = fixture();
+        let (s, out) = fx.export(Format::Raw, "d.raw", |o| o.dtype = Some(Dtype::U8));
+        let v = &s.volumes[0];
+        assert_eq!(v.range_from, Some(RangeFrom::Data));
+        // Data 1..124 um, the hole skipped: 0..130 um.
+        let ValueMapping::Linear {
+            lo_mm,
+            hi_mm,
+            stored_min,
+            stored_max,
+            step_mm,
+            no_data,
+        } = v.mapping
+        else {
+            panic!("{:?}", v.mapping);
+        };
+        assert_eq!((lo_mm, hi_mm), (0.0, 0.13));
+        assert_eq!((stored_min, stored_max, no_data), (1, 255, 0));
+        assert!((step_mm - 0.13 / 254.0).abs() < 1e-15);
+        let b = std::fs::read(out).unwrap();
+        assert_eq!(b.len(), NX * NY * NZ);
+        // 124 um is 1 + round(0.124 / (0.13 / 254)) = 1 + round(242.28) = 243.
+        assert_eq!(b[idx(3, 2, 1)], 243);
+        assert_eq!(b[idx(HOLE.0, HOLE.1, HOLE.2)], 0);
+        assert_eq!(v.no_data_voxels, 1);
+    }
+
+    #[test]
+    fn a_range_that_cuts_data_is_refused_and_ends_count_as_inside() {
+        let fx = fixture();
+        let out = fx.path("r.raw");
+        let mut o = ExportOptions::new(Format::Raw, &out);
+        o.dtype = Some(Dtype::U8);
+        // Exactly the data's span: nothing is cut.
+        o.range_um = Some((1.0, 124.0));
+        let s = export(&fx.store, &o).unwrap();
+        assert_eq!(s.volumes[0].clipped_voxels, 0);
+        let b = std::fs::read(&out).unwrap();
+        assert_eq!((b[idx(0, 0, 0)], b[idx(3, 2, 1)]), (1, 255));
+        // 0..50 um cuts layer 4 (101..124 um), 11 voxels with data.
+        o.range_um = Some((0.0, 50.0));
+        o.force = true;
+        match export(&fx.store, &o).unwrap_err() {
+            ExportError::RangeCutsData {
+                outside,
+                total,
+                first,
+                last,
+                ..
+            } => assert_eq!((outside, total, first, last), (11, 24, 3, 4)),
+            e => panic!("{e}"),
+        }
+        o.clip = true;
+        let s = export(&fx.store, &o).unwrap();
+        assert_eq!(s.volumes[0].clipped_voxels, 11);
+        let b = std::fs::read(&out).unwrap();
+        assert_eq!(b[idx(0, 0, 1)], 255, "clamped to the top");
+        // 1 um is 1 + round(1 / (50 / 254)) = 1 + round(5.08).
+        assert_eq!(b[idx(0, 0, 0)], 6);
+    }
+
+    #[test]
+    fn rounded_and_default_ranges() {
+        assert_eq!(rounded_span_um(0.001, 0.124), (0.0, 130.0));
+        assert_eq!(rounded_span_um(-0.0035, 0.02), (-10.0, 20.0));
+        assert_eq!(rounded_span_um(0.05, 0.05), (50.0, 60.0));
+        assert_eq!(
+            default_range_um(Channel::Thickness, 9, 0.06),
+            (-100.0, 300.0)
+        );
+        let (lo, hi) = default_range_um(Channel::Height, 5, 0.06);
+        assert_eq!(lo, -200.0);
+        assert!((hi - 500.0).abs() < 1e-9, "{hi}");
+        assert_eq!(default_range_um(Channel::Fused, 5, 0.06), (-200.0, 200.0));
+    }
+
+    #[test]
+    fn mappings_and_their_text() {
+        let enc = Encoding::quant(0.0, 0.254, 255);
+        assert_eq!((enc.bytes(), enc.type_name()), (1, "uint8"));
+        assert_eq!(
+            enc.describe(),
+            "uint8: stored p = 1..255 maps linearly to 0..0.254 mm, v = 0 + (p - 1) * 0.001 \
+             mm; 0 = no data (NaN)"
+        );
+        let m = enc.mapping();
+        assert!((m.decode(11.0) - 0.01).abs() < 1e-12);
+        let wide = Encoding::quant(0.0, 0.65534, 65535);
+        assert_eq!((wide.bytes(), wide.type_name()), (2, "uint16"));
+        assert!((wide.mapping().decode(101.0) - 0.001).abs() < 1e-12);
+        assert_eq!(
+            (Encoding::F32.bytes(), Encoding::F32.type_name()),
+            (4, "float32")
+        );
+        assert_eq!(
+            (Encoding::Mask.bytes(), Encoding::Mask.type_name()),
+            (1, "uint8")
+        );
+        assert_eq!(xml_escape("a<b>&\"'"), "a&lt;b&gt;&amp;&quot;&apos;");
     }
 
     #[test]

@@ -130,3 +130,126 @@ fn header_text(ctx: &Ctx, vol: &Volume, data_file: Option<&str>) -> String {
     }
     h
 }
+
+#[cfg(test)]
+mod tests {
+    use std::io::Read;
+
+    use super::super::tests::{HOLE, NX, NY, NZ, assert_thickness_f32, fixture, idx, k, le_u16};
+    use super::super::{Dtype, Format};
+    use stereoct_ingest::store::Channel;
+
+    /// The header lines and the bytes after the blank line that ends the header.
+    fn split(bytes: &[u8]) -> (Vec<String>, Vec<u8>) {
+        let end = bytes
+            .windows(2)
+            .position(|w| w == b"\n\n")
+            .map_or(bytes.len(), |p| p + 2);
+        let text = std::str::from_utf8(&bytes[..end]).unwrap();
+        (
+            text.lines().map(str::to_string).collect(),
+            bytes[end..].to_vec(),
+        )
+    }
+
+    fn has(lines: &[String], line: &str) {
+        assert!(lines.iter().any(|l| l == line), "no {line:?} in {lines:#?}");
+    }
+
+    #[test]
+    fn attached_float_header_fields_and_voxels() {
+        let fx = fixture();
+        let (_, out) = fx.export(Format::Nrrd, "t.nrrd", |_| {});
+        let (lines, data) = split(&std::fs::read(out).unwrap());
+        assert_eq!(lines[0], "NRRD0004");
+        for l in [
+            "type: float",
+            "dimension: 3",
+            "space: left-posterior-superior",
+            "sizes: 4 3 2",
+            "space directions: (0.24,0,0) (0,0.24,0) (0,0,0.06)",
+            "kinds: domain domain domain",
+            "endian: little",
+            "encoding: raw",
+            "space origin: (1.5,-2.25,0.12)",
+            "space units: \"mm\" \"mm\" \"mm\"",
+            "stereoct_channel:=thickness",
+            "stereoct_layers:=3..4",
+            "stereoct_value_unit:=mm",
+            "stereoct_no_data:=NaN",
+        ] {
+            has(&lines, l);
+        }
+        assert!(!lines.iter().any(|l| l.starts_with("data file")));
+        assert_thickness_f32(&data);
+    }
+
+    #[test]
+    fn detached_u16_names_its_data_and_mapping() {
+        let fx = fixture();
+        let (_, out) = fx.export(Format::Nrrd, "d.nhdr", |o| {
+            o.dtype = Some(Dtype::U16);
+            o.range_um = Some((0.0, 655.34));
+        });
+        let (lines, rest) = split(&std::fs::read(out).unwrap());
+        assert!(rest.is_empty());
+        for l in [
+            "type: uint16",
+            "sizes: 4 3 2",
+            "endian: little",
+            "encoding: raw",
+            "stereoct_range_mm:=0 0.65534",
+            "stereoct_stored_range:=1 65535",
+            "stereoct_no_data:=0",
+            "stereoct_value_unit:=mm",
+        ] {
+            has(&lines, l);
+        }
+        assert_eq!(lines.last().unwrap(), "data file: d.raw");
+        let data = std::fs::read(fx.path("d.raw")).unwrap();
+        assert_eq!(data.len(), NX * NY * NZ * 2);
+        // Stored 1 + 100 k, little-endian; 0 for no data.
+        for z in 0..NZ {
+            for y in 0..NY {
+                for x in 0..NX {
+                    let want = if (x, y, z) == HOLE {
+                        0
+                    } else {
+                        1 + 100 * k(x, y, z)
+                    };
+                    assert_eq!(u32::from(le_u16(&data, 2 * idx(x, y, z))), want);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn gzip_and_the_mask() {
+        let fx = fixture();
+        let (_, out) = fx.export(Format::Nrrd, "g.nrrd", |o| {
+            o.gzip = true;
+            o.channels = vec![Channel::Geometry];
+        });
+        let (lines, data) = split(&std::fs::read(out).unwrap());
+        has(&lines, "type: uint8");
+        has(&lines, "encoding: gzip");
+        has(&lines, "stereoct_values:=0 powder, 255 part");
+        let mut voxels = Vec::new();
+        flate2::read::GzDecoder::new(&data[..])
+            .read_to_end(&mut voxels)
+            .unwrap();
+        assert_eq!(voxels.len(), NX * NY * NZ);
+        for z in 0..NZ {
+            for y in 0..NY {
+                for x in 0..NX {
+                    let want = if (x + y + z).is_multiple_of(2) {
+                        255
+                    } else {
+                        0
+                    };
+                    assert_eq!(voxels[idx(x, y, z)], want);
+                }
+            }
+        }
+    }
+}

@@ -48,3 +48,74 @@ pub(crate) fn write(ctx: &Ctx, vol: &mut Volume, stage: &mut Staging) -> Result<
     stage.write_text(&sidecar, &text)?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use serde_json::{Value, json};
+
+    use super::super::tests::{HOLE, NX, NY, NZ, assert_thickness_f32, fixture, idx, k};
+    use super::super::{Dtype, Format};
+    use stereoct_ingest::store::Channel;
+
+    fn sidecar(path: &std::path::Path) -> Value {
+        serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn float_voxels_and_their_sidecar() {
+        let fx = fixture();
+        let (_, out) = fx.export(Format::Raw, "t.raw", |_| {});
+        assert_thickness_f32(&std::fs::read(&out).unwrap());
+        let s = sidecar(&fx.path("t.raw.json"));
+        assert_eq!(s["file"], "t.raw");
+        assert_eq!(s["channel"], "thickness");
+        assert_eq!(s["layers"], json!([3, 4]));
+        assert_eq!(s["dims"], json!([4, 3, 2]));
+        assert_eq!(s["shape_zyx"], json!([2, 3, 4]));
+        assert_eq!(s["dtype"], "float32");
+        assert_eq!(s["byte_order"], "little");
+        assert_eq!(s["bytes"], json!(NX * NY * NZ * 4));
+        assert_eq!(s["spacing_mm"], json!([0.24, 0.24, 0.06]));
+        let origin: Vec<f64> = serde_json::from_value(s["origin_mm"].clone()).unwrap();
+        assert_eq!(origin[..2], [1.5, -2.25]);
+        assert!((origin[2] - 0.12).abs() < 1e-12, "{origin:?}");
+        assert_eq!(s["unit"], "mm");
+        assert_eq!(s["no_data"], "NaN");
+        assert_eq!(s["value_mapping"]["kind"], "identity");
+    }
+
+    #[test]
+    fn u8_and_mask_sidecars() {
+        let fx = fixture();
+        fx.export(Format::Raw, "q.raw", |o| {
+            o.dtype = Some(Dtype::U8);
+            o.range_um = Some((0.0, 254.0));
+            o.channels = vec![Channel::Thickness, Channel::Geometry];
+        });
+        let data = std::fs::read(fx.path("q-thickness.raw")).unwrap();
+        assert_eq!(data.len(), NX * NY * NZ);
+        for (x, y, z) in [(0, 0, 0), (3, 0, 0), (0, 2, 0), (1, 1, 1), (3, 2, 1)] {
+            assert_eq!(u32::from(data[idx(x, y, z)]), 1 + k(x, y, z));
+        }
+        assert_eq!(data[idx(HOLE.0, HOLE.1, HOLE.2)], 0);
+        let s = sidecar(&fx.path("q-thickness.raw.json"));
+        assert_eq!(s["dtype"], "uint8");
+        assert_eq!(s["bytes"], json!(NX * NY * NZ));
+        assert_eq!(s["no_data"], 0);
+        let m = &s["value_mapping"];
+        assert_eq!(m["kind"], "linear");
+        assert_eq!(m["lo_mm"], 0.0);
+        assert_eq!(m["hi_mm"], 0.254);
+        assert_eq!(
+            (m["stored_min"].clone(), m["stored_max"].clone()),
+            (json!(1), json!(255))
+        );
+        assert_eq!(m["no_data"], 0);
+        assert!((m["step_mm"].as_f64().unwrap() - 0.001).abs() < 1e-15);
+        let g = sidecar(&fx.path("q-geometry.raw.json"));
+        assert_eq!(g["unit"], "mask");
+        assert_eq!(g["no_data"], Value::Null);
+        assert_eq!(g["value_mapping"]["kind"], "mask");
+        assert_eq!(g["file"], "q-geometry.raw");
+    }
+}

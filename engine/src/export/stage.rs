@@ -182,3 +182,74 @@ pub(crate) fn close(w: BufWriter<File>, dest: &Path) -> Result<(), ExportError> 
 pub(crate) fn put(w: &mut impl Write, bytes: &[u8], dest: &Path) -> Result<(), ExportError> {
     w.write_all(bytes).map_err(io_err(dest))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn temporary_names_are_hidden_and_carry_the_process_id() {
+        let pid = std::process::id();
+        assert_eq!(
+            temp_path(Path::new("d/v.nrrd")),
+            PathBuf::from(format!("d/.v.nrrd.partial-{pid}"))
+        );
+        assert_eq!(
+            temp_path(Path::new("v.raw")),
+            PathBuf::from(format!(".v.raw.partial-{pid}"))
+        );
+    }
+
+    #[test]
+    fn commit_moves_data_before_headers_and_drop_cleans_up() {
+        let dir = tempfile::tempdir().unwrap();
+        let (head, data) = (dir.path().join("h.nhdr"), dir.path().join("h.raw"));
+        let mut s = Staging::default();
+        s.write_text(&head, "header").unwrap();
+        let mut w = s.create(&data, false).unwrap();
+        put(&mut w, b"voxels", &data).unwrap();
+        close(w, &data).unwrap();
+        assert!(!head.exists() && temp_path(&head).exists());
+        assert_eq!(s.commit().unwrap(), [data.clone(), head.clone()]);
+        assert_eq!(fs::read(&head).unwrap(), b"header");
+        assert_eq!(fs::read(&data).unwrap(), b"voxels");
+        assert!(!temp_path(&head).exists() && !temp_path(&data).exists());
+
+        let other = dir.path().join("o.raw");
+        let mut s = Staging::default();
+        s.write_text(&other, "x").unwrap();
+        assert!(temp_path(&other).exists());
+        drop(s);
+        assert!(!temp_path(&other).exists() && !other.exists());
+    }
+
+    #[test]
+    fn stale_files_of_gone_processes_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let dest = dir.path().join("v.raw");
+        let p = |n: &str| dir.path().join(n);
+        // No process has this id (Linux ids stay below 2^22); our own id counts as gone.
+        let gone = p(".v.raw.partial-4000000000");
+        let ours = temp_path(&dest);
+        let other = p(".w.raw.partial-4000000000");
+        let odd = p(".v.raw.partial-x");
+        for f in [&gone, &ours, &other, &odd] {
+            fs::write(f, b"left").unwrap();
+        }
+        let gone_dir = p(".v.raw.partial-4000000001");
+        fs::create_dir(&gone_dir).unwrap();
+        let mut removed = remove_stale([dest.as_path(), dest.as_path()]);
+        removed.sort();
+        let mut want = vec![gone.clone(), gone_dir.clone(), ours.clone()];
+        want.sort();
+        assert_eq!(removed, want);
+        assert!(other.exists() && odd.exists());
+        assert!(!gone.exists() && !gone_dir.exists() && !ours.exists());
+        if cfg!(target_os = "linux") && Path::new("/proc/1").exists() {
+            let running = p(".v.raw.partial-1");
+            fs::write(&running, b"busy").unwrap();
+            assert!(remove_stale([dest.as_path()]).is_empty());
+            assert!(running.exists());
+        }
+    }
+}

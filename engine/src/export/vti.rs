@@ -181,3 +181,150 @@ fn patch(
     w.seek(SeekFrom::End(0)).map_err(io_err(path))?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use std::io::Read;
+
+    use super::super::Format;
+    use super::super::tests::{NX, NY, NZ, assert_thickness_f32, fixture, idx, value};
+    use stereoct_ingest::store::Channel;
+
+    fn u64_at(b: &[u8], at: usize) -> u64 {
+        u64::from_le_bytes(b[at..at + 8].try_into().unwrap())
+    }
+
+    fn attr<'a>(element: &'a str, name: &str) -> &'a str {
+        let key = format!(" {name}=\"");
+        let start = element.find(&key).unwrap_or_else(|| panic!("no {name}")) + key.len();
+        &element[start..start + element[start..].find('"').unwrap()]
+    }
+
+    /// The XML before the appended data, the bytes after its `_`, and the DataArray tags.
+    fn split(bytes: &[u8]) -> (String, Vec<u8>, Vec<String>) {
+        let marker = b"<AppendedData encoding=\"raw\">\n   _";
+        let at = bytes
+            .windows(marker.len())
+            .position(|w| w == marker)
+            .unwrap()
+            + marker.len();
+        let xml = String::from_utf8(bytes[..at].to_vec()).unwrap();
+        let arrays = xml
+            .split("<DataArray")
+            .skip(1)
+            .map(|e| e[..e.find("/>").unwrap()].to_string())
+            .collect();
+        let tail = b"\n  </AppendedData>\n</VTKFile>\n";
+        assert!(bytes.ends_with(tail));
+        (xml, bytes[at..bytes.len() - tail.len()].to_vec(), arrays)
+    }
+
+    #[test]
+    fn appended_arrays_with_their_byte_counts() {
+        let fx = fixture();
+        let (_, out) = fx.export(Format::Vti, "v.vti", |o| {
+            o.channels = vec![Channel::Thickness, Channel::Geometry, Channel::Fused];
+        });
+        let (xml, data, arrays) = split(&std::fs::read(out).unwrap());
+        let file = &xml[xml.find("<VTKFile").unwrap()..];
+        assert_eq!(attr(file, "byte_order"), "LittleEndian");
+        assert_eq!(attr(file, "header_type"), "UInt64");
+        assert!(!xml.contains("compressor"));
+        let image = &xml[xml.find("<ImageData").unwrap()..];
+        assert_eq!(attr(image, "WholeExtent"), "0 3 0 2 0 1");
+        assert_eq!(attr(image, "Origin"), "1.5 -2.25 0.12");
+        assert_eq!(attr(image, "Spacing"), "0.24 0.24 0.06");
+        let piece = &xml[xml.find("<Piece").unwrap()..];
+        assert_eq!(attr(piece, "Extent"), "0 3 0 2 0 1");
+        let point = &xml[xml.find("<PointData").unwrap()..];
+        assert_eq!(attr(point, "Scalars"), "thickness");
+
+        let n = NX * NY * NZ;
+        let want = [
+            ("thickness", "Float32", 0),
+            ("geometry", "UInt8", 8 + 4 * n),
+            ("fused", "Float32", 8 + 4 * n + 8 + n),
+        ];
+        assert_eq!(arrays.len(), 3);
+        for (a, (name, ty, offset)) in arrays.iter().zip(want) {
+            assert_eq!(attr(a, "Name"), name);
+            assert_eq!(attr(a, "type"), ty);
+            assert_eq!(attr(a, "format"), "appended");
+            assert_eq!(attr(a, "NumberOfComponents"), "1");
+            assert_eq!(attr(a, "offset"), offset.to_string());
+        }
+        assert_eq!(data.len(), 8 + 4 * n + 8 + n + 8 + 4 * n);
+        assert_eq!(u64_at(&data, 0), (4 * n) as u64);
+        assert_thickness_f32(&data[8..8 + 4 * n]);
+        let g = 8 + 4 * n;
+        assert_eq!(u64_at(&data, g), n as u64);
+        for z in 0..NZ {
+            for y in 0..NY {
+                for x in 0..NX {
+                    let want = value(Channel::Geometry, x, y, z) as u8;
+                    assert_eq!(data[g + 8 + idx(x, y, z)], want);
+                }
+            }
+        }
+        let f = g + 8 + n;
+        assert_eq!(u64_at(&data, f), (4 * n) as u64);
+        let at = f + 8 + 4 * idx(3, 1, 1);
+        let got = f32::from_le_bytes(data[at..at + 4].try_into().unwrap());
+        assert_eq!(got, value(Channel::Fused, 3, 1, 1));
+    }
+
+    #[test]
+    fn zlib_blocks_one_a_layer_and_patched_offsets() {
+        let fx = fixture();
+        let (_, out) = fx.export(Format::Vti, "z.vti", |o| {
+            o.channels = vec![Channel::Thickness, Channel::Geometry];
+            o.gzip = true;
+        });
+        let (xml, data, arrays) = split(&std::fs::read(out).unwrap());
+        let file = &xml[xml.find("<VTKFile").unwrap()..];
+        assert_eq!(attr(file, "compressor"), "vtkZLibDataCompressor");
+        let offsets: Vec<usize> = arrays
+            .iter()
+            .map(|a| attr(a, "offset").trim().parse().unwrap())
+            .collect();
+        assert_eq!(offsets[0], 0);
+        let mut at = 0;
+        let mut bodies = Vec::new();
+        for (a, bytes) in [(0, 4), (1, 1)] {
+            assert_eq!(offsets[a], at, "array {a} starts where the last ended");
+            assert_eq!(u64_at(&data, at), NZ as u64, "blocks");
+            assert_eq!(
+                u64_at(&data, at + 8),
+                (NX * NY * bytes) as u64,
+                "block size"
+            );
+            assert_eq!(u64_at(&data, at + 16), 0, "no partial block");
+            let sizes: Vec<usize> = (0..NZ)
+                .map(|b| u64_at(&data, at + 24 + 8 * b) as usize)
+                .collect();
+            let mut p = at + 24 + 8 * NZ;
+            let mut body = Vec::new();
+            for s in sizes {
+                let mut layer = Vec::new();
+                flate2::read::ZlibDecoder::new(&data[p..p + s])
+                    .read_to_end(&mut layer)
+                    .unwrap();
+                assert_eq!(layer.len(), NX * NY * bytes);
+                body.extend(layer);
+                p += s;
+            }
+            bodies.push(body);
+            at = p;
+        }
+        assert_eq!(at, data.len());
+        assert_thickness_f32(&bodies[0]);
+        for z in 0..NZ {
+            for y in 0..NY {
+                for x in 0..NX {
+                    let want = value(Channel::Geometry, x, y, z) as u8;
+                    assert_eq!(bodies[1][idx(x, y, z)], want);
+                }
+            }
+        }
+    }
+}
