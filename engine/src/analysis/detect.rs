@@ -1540,6 +1540,460 @@ mod tests {
         detect(store, params, &|_| {}).unwrap()
     }
 
+    /// A deterministic value in [0, 1) per index, for generic test data.
+    fn hash01(k: usize) -> f32 {
+        noise(7, k) * 0.5 + 0.5
+    }
+
+    /// Median by sorting: the textbook definition the helpers are held to.
+    fn sorted_median(v: &[f32]) -> f32 {
+        let mut w = v.to_vec();
+        w.sort_by(f32::total_cmp);
+        let n = w.len();
+        if n % 2 == 1 {
+            w[n / 2]
+        } else {
+            0.5 * (w[n / 2 - 1] + w[n / 2])
+        }
+    }
+
+    #[test]
+    fn ranges_text_of_unsorted_repeated_layers() {
+        assert_eq!(layer_ranges(&[9, 3, 2, 3, 5, 4, 10]), "2-5, 9-10");
+        assert_eq!(layer_ranges(&[1, 3]), "1, 3");
+    }
+
+    #[test]
+    fn median_of_unsorted_even_and_odd_sets() {
+        assert_eq!(median(&mut [10.0, 1.0, 7.0, 3.0]), 5.0);
+        assert_eq!(median(&mut [9.0, -1.0, 4.0, 8.0, 0.0]), 4.0);
+        assert_eq!(median(&mut [6.0]), 6.0);
+        assert_eq!(median(&mut [6.0, 2.0]), 4.0);
+    }
+
+    #[test]
+    fn robust_sigma_needs_three_values_and_samples_every_stride() {
+        // |x - 1| = [1, 0, 4]: median 1.
+        assert!((robust_sigma(&[0.0, 1.0, 5.0], 1) - 1.4826).abs() < 1e-6);
+        assert_eq!(robust_sigma(&[0.0, 5.0], 1), 0.0);
+        assert_eq!(robust_sigma(&[0.0, f32::NAN, 5.0], 1), 0.0);
+        // Every second value is [0, 1, 5] again; all six would give a larger spread.
+        let v = [0.0f32, 100.0, 1.0, 100.0, 5.0, 100.0];
+        assert!((robust_sigma(&v, 2) - 1.4826).abs() < 1e-6);
+    }
+
+    #[test]
+    fn smooth_level_is_the_windowed_median_on_the_lattice_and_bilinear_between() {
+        let (nx, ny, step, radius) = (23usize, 17usize, 4usize, 3usize);
+        let data: Vec<f32> = (0..nx * ny).map(|k| 100.0 * hash01(k)).collect();
+        let valid: Vec<bool> = (0..nx * ny).map(|k| k % 7 != 3 && k % 11 != 5).collect();
+        let valid_in = |ci: usize, cj: usize| -> Vec<f32> {
+            let mut v = Vec::new();
+            for j in 0..ny {
+                for i in 0..nx {
+                    let k = j * nx + i;
+                    if i.abs_diff(ci) <= radius && j.abs_diff(cj) <= radius && valid[k] {
+                        v.push(data[k]);
+                    }
+                }
+            }
+            v
+        };
+        // The corner window holds exactly `min_count` valid nodes: it must still count.
+        let min_count = valid_in(0, 0).len();
+        let out = smooth_level(&data, &valid, nx, ny, step, radius, min_count);
+        let coarse = |ci: usize, cj: usize| {
+            let v = valid_in(ci, cj);
+            if v.len() < min_count {
+                f32::NAN
+            } else {
+                sorted_median(&v)
+            }
+        };
+        assert!(coarse(0, 0).is_finite());
+        let mut checked = 0;
+        for cj in (0..ny).step_by(step) {
+            for ci in (0..nx).step_by(step) {
+                let (want, got) = (coarse(ci, cj), out[cj * nx + ci]);
+                if want.is_nan() {
+                    assert!(got.is_nan(), "({ci}, {cj}): {got}");
+                } else {
+                    assert!((want - got).abs() < 1e-4, "({ci}, {cj}): {want} {got}");
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 20);
+        // Halfway along x, along y, and in the middle of a lattice cell.
+        let mid_x = 0.5 * (coarse(4, 8) + coarse(8, 8));
+        assert!((out[8 * nx + 6] - mid_x).abs() < 1e-4);
+        let mid_y = 0.5 * (coarse(8, 4) + coarse(8, 8));
+        assert!((out[6 * nx + 8] - mid_y).abs() < 1e-4);
+        let quarter = 0.75 * coarse(4, 4) + 0.25 * coarse(8, 4);
+        assert!((out[4 * nx + 5] - quarter).abs() < 1e-4);
+        let centre = 0.25 * (coarse(4, 4) + coarse(8, 4) + coarse(4, 8) + coarse(8, 8));
+        assert!((out[6 * nx + 6] - centre).abs() < 1e-4);
+    }
+
+    #[test]
+    fn smooth3_is_the_mean_of_the_finite_neighbours() {
+        let (nx, ny) = (7usize, 5usize);
+        let data: Vec<f32> = (0..nx * ny)
+            .map(|k| {
+                if k % 6 == 2 {
+                    f32::NAN
+                } else {
+                    10.0 * hash01(k)
+                }
+            })
+            .collect();
+        let out = smooth3(&data, nx, ny);
+        for j in 0..ny {
+            for i in 0..nx {
+                let k = j * nx + i;
+                if data[k].is_nan() {
+                    assert!(out[k].is_nan());
+                    continue;
+                }
+                let (mut s, mut n) = (0.0f32, 0);
+                for jj in 0..ny {
+                    for ii in 0..nx {
+                        let v = data[jj * nx + ii];
+                        if ii.abs_diff(i) <= 1 && jj.abs_diff(j) <= 1 && v.is_finite() {
+                            s += v;
+                            n += 1;
+                        }
+                    }
+                }
+                assert!((out[k] - s / n as f32).abs() < 1e-5, "({i}, {j})");
+            }
+        }
+    }
+
+    #[test]
+    fn edge_depth_is_the_chessboard_distance_to_powder_or_the_border() {
+        let (nx, ny) = (13usize, 9usize);
+        let mask: Vec<bool> = (0..nx * ny)
+            .map(|k| !matches!(k, 30 | 31 | 70 | 88))
+            .collect();
+        for cap in [3u8, 8] {
+            let d = edge_depth(&mask, nx, ny, cap);
+            for j in 0..ny {
+                for i in 0..nx {
+                    let k = j * nx + i;
+                    let want = if !mask[k] {
+                        0
+                    } else {
+                        // Outside the grid counts as powder.
+                        let mut m = (i + 1).min(j + 1).min(nx - i).min(ny - j);
+                        for (kk, &p) in mask.iter().enumerate() {
+                            if !p {
+                                m = m.min(i.abs_diff(kk % nx).max(j.abs_diff(kk / nx)));
+                            }
+                        }
+                        m.min(cap as usize)
+                    };
+                    assert_eq!(d[k] as usize, want, "({i}, {j}) cap {cap}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn box_count_counts_the_square_around_each_node() {
+        let (nx, ny, r) = (11usize, 7usize, 2usize);
+        let mask: Vec<bool> = (0..nx * ny).map(|k| hash01(k) > 0.6).collect();
+        let c = box_count(&mask, nx, ny, r);
+        for j in 0..ny {
+            for i in 0..nx {
+                let want = (0..nx * ny)
+                    .filter(|&k| mask[k] && (k % nx).abs_diff(i) <= r && (k / nx).abs_diff(j) <= r)
+                    .count();
+                assert_eq!(c[j * nx + i], want, "({i}, {j})");
+            }
+        }
+    }
+
+    #[test]
+    fn components_join_diagonal_neighbours_only() {
+        // 6 x 4:  x . . . . x
+        //         . x . . . x
+        //         . . x . . .
+        //         x . . . x x
+        let on = [0usize, 5, 7, 11, 14, 18, 22, 23];
+        let mask: Vec<bool> = (0..24).map(|k| on.contains(&k)).collect();
+        let mut c: Vec<Vec<usize>> = components(&mask, 6, 4)
+            .into_iter()
+            .map(|mut v| {
+                v.sort_unstable();
+                v
+            })
+            .collect();
+        c.sort();
+        assert_eq!(c, vec![vec![0, 7, 14], vec![5, 11], vec![18], vec![22, 23]]);
+    }
+
+    #[test]
+    fn lines_run_along_the_spread_axis() {
+        // 8 x 3 grid; along x a line is a row, along y a column.
+        let (nx, ny) = (8usize, 3usize);
+        let lx = Lines {
+            axis: Axis::X,
+            nx,
+            ny,
+        };
+        let ly = Lines {
+            axis: Axis::Y,
+            nx,
+            ny,
+        };
+        assert_eq!((lx.across_len(), lx.along_len()), (3, 8));
+        assert_eq!((ly.across_len(), ly.along_len()), (8, 3));
+        assert_eq!(lx.node(5, 2), 2 * nx + 5);
+        assert_eq!(ly.node(2, 5), 2 * nx + 5);
+        assert_eq!(lx.across_of(2 * nx + 5), 2);
+        assert_eq!(ly.across_of(2 * nx + 5), 5);
+        // Value 10 j + i; row 1 has exactly a quarter of its nodes (2 of 8) valid, row 2 one.
+        let z: Vec<f32> = (0..nx * ny)
+            .map(|k| {
+                let (i, j) = (k % nx, k / nx);
+                if (j == 1 && i >= 2) || (j == 2 && i >= 1) {
+                    f32::NAN
+                } else {
+                    (10 * j + i) as f32
+                }
+            })
+            .collect();
+        let px = lx.profile(&z);
+        assert_eq!(px[0], 3.5);
+        assert_eq!(px[1], 10.5);
+        assert!(px[2].is_nan());
+        // Columns have 3 nodes: 1 valid of 3 is under a quarter only when 4 x 1 < 3, never.
+        let py = ly.profile(&z);
+        assert_eq!(py[0], 10.0);
+        assert_eq!(py[1], 6.0);
+        assert_eq!(py[5], 5.0);
+    }
+
+    #[test]
+    fn solve3_solves_and_refuses_singular_systems() {
+        let m = [[1.0, 2.0, 3.0], [0.0, 1.0, 4.0], [5.0, 6.0, 0.0]];
+        let x = solve3(m, [14.0, 14.0, 17.0]).unwrap();
+        for (a, b) in x.iter().zip([1.0, 2.0, 3.0]) {
+            assert!((a - b).abs() < 1e-9, "{x:?}");
+        }
+        let s = [[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 1.0, 1.0]];
+        assert!(solve3(s, [1.0, 2.0, 3.0]).is_none());
+    }
+
+    #[test]
+    fn peaks_reach_threshold_ties_and_sign() {
+        let v = [0.0f32, 5.0, 3.0, 5.0, 0.0, 0.0, 4.0, 0.0, 2.0, 2.0, 0.0];
+        assert_eq!(peaks(&v, 1.0, 4.0, 1), [1, 3, 6]);
+        // Within reach 2 the second 5 has the first beside it: the earlier one wins a tie.
+        assert_eq!(peaks(&v, 1.0, 4.0, 2), [1, 6]);
+        assert_eq!(peaks(&v, 1.0, 2.0, 1), [1, 3, 6, 8]);
+        let neg: Vec<f32> = v.iter().map(|x| -x).collect();
+        assert_eq!(peaks(&neg, -1.0, 4.0, 1), [1, 3, 6]);
+        assert!(peaks(&neg, 1.0, 0.5, 1).is_empty());
+        let gaps = [f32::NAN, 6.0, f32::NAN, 1.0, f32::NAN];
+        assert_eq!(peaks(&gaps, 1.0, 1.0, 1), [1, 3]);
+    }
+
+    #[test]
+    fn refine_finds_the_vertex_of_a_parabola() {
+        for s in [1.0f32, -1.0] {
+            let v: Vec<f32> = (0..6).map(|x| s * -(x as f32 - 2.3).powi(2)).collect();
+            assert!((refine(&v, 2) - 2.3).abs() < 1e-5, "{}", refine(&v, 2));
+        }
+        let v: Vec<f32> = (0..6).map(|x| -(x as f32 - 3.8).powi(2)).collect();
+        assert!((refine(&v, 4) - 3.8).abs() < 1e-5);
+        assert_eq!(refine(&v, 0), 0.0);
+        assert_eq!(refine(&v, 5), 5.0);
+        // Far off centre the shift stops at half an entry.
+        assert_eq!(refine(&[0.0, 1.0, 100.0], 1), 0.5);
+        assert_eq!(refine(&[100.0, 1.0, 0.0], 1), 1.5);
+    }
+
+    #[test]
+    fn two_sided_takes_the_smaller_offset_from_both_neighbourhoods() {
+        let (gap, outer) = (2usize, 5usize);
+        let mut v: Vec<f32> = (0..20).map(|k| 20.0 * hash01(k) - 10.0).collect();
+        v[9] = f32::NAN;
+        let out = two_sided(&v, gap, outer);
+        let side = |idx: Vec<usize>| -> Option<f32> {
+            let w: Vec<f32> = idx
+                .into_iter()
+                .map(|i| v[i])
+                .filter(|x| x.is_finite())
+                .collect();
+            (w.len() >= 2).then(|| sorted_median(&w))
+        };
+        for j in 0..v.len() {
+            if v[j].is_nan() {
+                assert!(out[j].is_nan());
+                continue;
+            }
+            let left = (j >= gap)
+                .then(|| side((j.saturating_sub(outer)..=j - gap).collect()))
+                .flatten();
+            let right = (j + gap < v.len())
+                .then(|| side((j + gap..=(j + outer).min(v.len() - 1)).collect()))
+                .flatten();
+            let want = match (left, right) {
+                (Some(l), Some(r)) => {
+                    let (a, b) = (v[j] - l, v[j] - r);
+                    if (a > 0.0) != (b > 0.0) {
+                        0.0
+                    } else if a.abs() < b.abs() {
+                        a
+                    } else {
+                        b
+                    }
+                }
+                (Some(l), None) => v[j] - l,
+                (None, Some(r)) => v[j] - r,
+                (None, None) => f32::NAN,
+            };
+            assert!((out[j] - want).abs() < 1e-5, "{j}: {} {want}", out[j]);
+        }
+        // A line stands off both sides; a step's edge off one side only.
+        let mut line = vec![0.0f32; 15];
+        line[7] = 10.0;
+        let l = two_sided(&line, gap, outer);
+        assert_eq!(l[7], 10.0);
+        let step: Vec<f32> = (0..15).map(|k| if k >= 7 { 10.0 } else { 0.0 }).collect();
+        assert_eq!(two_sided(&step, gap, outer)[7], 0.0);
+    }
+
+    #[test]
+    fn half_width_counts_entries_strictly_above_half_the_peak() {
+        assert_eq!(half_width(&[0.0, 5.0, 6.0, 10.0, 6.0, 5.0, 0.0], 3), 1);
+        assert_eq!(half_width(&[0.0, -5.0, -6.0, -10.0, -6.0, -5.0, 0.0], 3), 1);
+        assert_eq!(half_width(&[0.0, 8.0, 8.0, 10.0, 8.0, 8.0, 8.0, 0.0], 3), 2);
+        assert_eq!(half_width(&[8.0, 8.0, 10.0, 8.0, 8.0, 8.0, 8.0], 2), 3);
+        // An entry at exactly half the peak ends the run on either side.
+        assert_eq!(half_width(&[0.0, 6.0, 10.0, 6.0, 6.0, 5.0, 0.0], 2), 1);
+        assert_eq!(half_width(&[0.0, 5.0, 6.0, 6.0, 10.0, 6.0, 0.0], 4), 1);
+        assert_eq!(half_width(&[0.0, 10.0, 0.0], 1), 1);
+        assert_eq!(half_width(&[9.0, 10.0, f32::NAN, 9.0], 1), 1);
+    }
+
+    #[test]
+    fn patch_keeps_the_mask_around_nodes_and_measures_change_per_edge_node() {
+        let (nx, ny) = (10usize, 8usize);
+        let before: Vec<bool> = (0..nx * ny).map(|k| k % 3 == 0).collect();
+        // Nodes (3, 2) and (5, 4) with a margin of 2, clipped at j = 0.
+        let p = Patch::around(&[2 * nx + 3, 4 * nx + 5], &before, nx, ny, 2);
+        assert_eq!((p.i0, p.i1, p.j0, p.j1), (1, 7, 0, 6));
+        assert_eq!(p.mask.len(), 7 * 7);
+        for j in 0..=6 {
+            for i in 1..=7 {
+                assert_eq!(p.mask[j * 7 + i - 1], before[j * nx + i]);
+            }
+        }
+        let q = Patch::around(&[7 * nx + 9], &before, nx, ny, 2);
+        assert_eq!((q.i0, q.i1, q.j0, q.j1), (7, 9, 5, 7));
+        // Three nodes flip inside the patch and one outside; five edge nodes inside.
+        let mut now = before.clone();
+        for k in [nx + 1, 3 * nx + 4, 6 * nx + 7, 7 * nx + 8] {
+            now[k] = !now[k];
+        }
+        let mut depth = vec![2u8; nx * ny];
+        for k in [1, 2, 3, 4, 5, 7 * nx + 2] {
+            depth[k] = 1;
+        }
+        assert!((p.change(&now, &depth, nx) - 3.0 / 5.0).abs() < 1e-12);
+        // Under four edge nodes the change is taken over four.
+        let depth = vec![2u8; nx * ny];
+        assert!((p.change(&now, &depth, nx) - 3.0 / 4.0).abs() < 1e-12);
+        assert_eq!(p.change(&before, &depth, nx), 0.0);
+    }
+
+    #[test]
+    fn lift_flag_marks_the_highest_node_and_the_box_of_those_above_keep() {
+        let grid = Grid {
+            origin_mm: [1.0, 2.0],
+            spacing_mm: 0.5,
+            nx: 6,
+            ny: 4,
+        };
+        // (i, j): (1, 1) 5, (4, 2) 9, (2, 3) 3 = keep (not above), (0, 2) 4.
+        let vals = [(7, 5.0f32), (16, 9.0), (20, 3.0), (12, 4.0)];
+        let f = lift_flag(&grid, 8, &vals, 3.0, 2.0);
+        assert_eq!(f.kind, Kind::Lifting);
+        assert_eq!(f.layer, 8);
+        assert_eq!((f.x_mm, f.y_mm), (3.0, 3.0));
+        assert_eq!(f.bbox_mm, [1.0, 3.0, 2.5, 3.0]);
+        assert_eq!(f.amplitude_um, 9.0);
+        assert_eq!(f.area_mm2, 0.75);
+        assert_eq!(f.score, 4.5);
+        // Nothing above keep: the box is the highest node alone; no noise, no score.
+        let f = lift_flag(&grid, 8, &[(7, 1.0), (16, 2.0)], 3.0, 0.0);
+        assert_eq!(f.bbox_mm, [3.0, 3.0, 3.0, 3.0]);
+        assert_eq!((f.area_mm2, f.score, f.amplitude_um), (0.0, 0.0, 2.0));
+        let f = lift_flag(&grid, 8, &[(7, -1.0), (16, -2.0)], 3.0, 1.0);
+        assert_eq!((f.x_mm, f.y_mm, f.amplitude_um), (1.5, 2.5, 0.0));
+    }
+
+    fn flag(kind: Kind, layer: u32, x: f64, y: f64, amp: f64, score: f64) -> Flag {
+        Flag {
+            kind,
+            layer,
+            x_mm: x,
+            y_mm: y,
+            bbox_mm: [x - 0.5, x + 0.5, y - 0.25, y + 0.25],
+            amplitude_um: amp,
+            area_mm2: 1.0,
+            score,
+        }
+    }
+
+    #[test]
+    fn line_flags_group_by_place_across_the_spread() {
+        // Along x, y places them: 5.0 and 6.0 (exactly 1 mm apart) join, then 7.5 starts
+        // another (over 2 mm off the running centre 5.33); x plays no part.
+        let flags = [
+            flag(Kind::Streak, 3, 10.0, 5.0, 4.0, 2.0),
+            flag(Kind::Streak, 5, 40.0, 6.0, -8.0, 6.0),
+            flag(Kind::Streak, 4, 20.0, 5.0, 5.0, 3.0),
+            flag(Kind::Streak, 9, 25.0, 7.5, 6.0, 1.0),
+            flag(Kind::Gouge, 2, 30.0, 5.2, -20.0, 9.0),
+            flag(Kind::Pocket, 7, 1.0, 1.0, -50.0, 4.0),
+            flag(Kind::Pocket, 7, 3.0, 0.5, -45.0, 3.0),
+        ];
+        let a = group(&flags, Axis::X, &[]);
+        let kinds: Vec<Kind> = a.iter().map(|a| a.kind).collect();
+        assert_eq!(
+            kinds,
+            [
+                Kind::Streak,
+                Kind::Streak,
+                Kind::Gouge,
+                Kind::Pocket,
+                Kind::Pocket
+            ]
+        );
+        let s = &a[0];
+        assert_eq!(s.layers, [3, 4, 5]);
+        assert_eq!((s.first_layer, s.last_layer), (3, 5));
+        assert_eq!(
+            (s.x_mm, s.y_mm, s.amplitude_um, s.score),
+            (40.0, 6.0, -8.0, 6.0)
+        );
+        assert_eq!(s.bbox_mm, [9.5, 40.5, 4.75, 6.25]);
+        assert_eq!(
+            (a[1].layers.as_slice(), a[1].y_mm),
+            ([9u32].as_slice(), 7.5)
+        );
+        assert_eq!(a[2].layers, [2]);
+        // Pockets one by one, ordered by y within a layer.
+        assert_eq!((a[3].y_mm, a[4].y_mm), (0.5, 1.0));
+        // Along y the same flags group by x: all streaks lie apart.
+        let a = group(&flags, Axis::Y, &[]);
+        assert_eq!(a.iter().filter(|a| a.kind == Kind::Streak).count(), 4);
+    }
+
     #[test]
     fn ranges_text() {
         assert_eq!(layer_ranges(&[1, 2, 3, 4, 7, 9, 10]), "1-4, 7, 9-10");
@@ -1735,6 +2189,138 @@ mod tests {
         for f in row55 {
             assert!((4.6..5.8).contains(&f.score), "{} sigmas: {f:?}", f.score);
         }
+    }
+
+    #[test]
+    fn pockets_at_the_depth_area_and_elongation_limits() {
+        // A 0.25 mm grid (exact in binary): 1 mm^2 is 16 nodes, and 18 x 3 nodes is 6:1.
+        let grid = Grid {
+            origin_mm: [1.0, 2.0],
+            spacing_mm: 0.25,
+            nx: 100,
+            ny: 80,
+        };
+        // (i0, j0, width, height, depth um).
+        let pockets = [
+            (10, 10, 18, 3, 50.0f32), // 6:1, kept
+            (50, 10, 19, 3, 50.0),    // over 6:1
+            (10, 40, 4, 4, 50.0),     // exactly 1 mm^2, kept
+            (30, 40, 5, 3, 50.0),     // 15 nodes, short of 1 mm^2
+            (50, 40, 6, 6, 40.0),     // exactly the depth, not below it
+            (70, 40, 6, 6, 41.0),     // kept
+        ];
+        let zu: Vec<f32> = (0..grid.len())
+            .map(|k| {
+                let (i, j) = (k % grid.nx, k / grid.nx);
+                pockets
+                    .iter()
+                    .find(|p| (p.0..p.0 + p.2).contains(&i) && (p.1..p.1 + p.3).contains(&j))
+                    .map_or(0.0, |p| -p.4)
+            })
+            .collect();
+        let zf: Vec<f32> = zu.iter().map(|z| z - 30.0).collect();
+        let mut d = Detector::new(grid, Axis::X, &DetectParams::default());
+        d.push(1, &zu, &zf, vec![0; grid.len()]);
+        let mut found: Vec<Flag> = d.detection().flags_of(Kind::Pocket).cloned().collect();
+        found.sort_by(|a, b| {
+            a.bbox_mm[2]
+                .total_cmp(&b.bbox_mm[2])
+                .then(a.x_mm.total_cmp(&b.x_mm))
+        });
+        let boxes: Vec<[f64; 4]> = found.iter().map(|f| f.bbox_mm).collect();
+        let bbox = |i0: usize, j0: usize, w: usize, h: usize| {
+            [
+                grid.x_mm(i0),
+                grid.x_mm(i0 + w - 1),
+                grid.y_mm(j0),
+                grid.y_mm(j0 + h - 1),
+            ]
+        };
+        assert_eq!(
+            boxes,
+            [bbox(10, 10, 18, 3), bbox(10, 40, 4, 4), bbox(70, 40, 6, 6)]
+        );
+        // The depth-weighted centre of a flat pocket is its middle.
+        let last = &found[2];
+        assert!((last.x_mm - (1.0 + 72.5 * 0.25)).abs() < 1e-9, "{last:?}");
+        assert!((last.y_mm - (2.0 + 42.5 * 0.25)).abs() < 1e-9, "{last:?}");
+        assert_eq!(last.amplitude_um, -41.0);
+        assert_eq!(last.area_mm2, 36.0 * 0.0625);
+        assert_eq!(found[1].area_mm2, 1.0);
+    }
+
+    #[test]
+    fn rises_start_above_onset_over_enough_nodes_and_last_while_above_keep() {
+        let grid = Grid {
+            origin_mm: [0.0, 0.0],
+            spacing_mm: 0.25,
+            nx: 20,
+            ny: 20,
+        };
+        let rise = Rise {
+            onset_um: 12.0,
+            keep_um: 10.0,
+            min_nodes: 8,
+            margin: 2,
+            grid,
+        };
+        let n = grid.len();
+        let rect = |i0: usize, j0: usize, w: usize, h: usize| -> Vec<usize> {
+            (j0..j0 + h)
+                .flat_map(|j| (i0..i0 + w).map(move |i| j * 20 + i))
+                .collect()
+        };
+        // A: 9 nodes just above onset; B: 9 nodes at onset; C: 7 nodes (under min_nodes)
+        // and D: 8 nodes, both well above; E: back at 0 after a 40 um dip in its history.
+        let (a, b, c, d, e) = (
+            rect(2, 2, 3, 3),
+            rect(10, 2, 3, 3),
+            rect(2, 12, 7, 1),
+            rect(12, 12, 4, 2),
+            rect(2, 16, 3, 3),
+        );
+        let layer = |parts: &[(&Vec<usize>, f32)]| {
+            let mut s = vec![0.0f32; n];
+            for (nodes, v) in parts {
+                for &k in *nodes {
+                    s[k] = *v;
+                }
+            }
+            s
+        };
+        let mut r = Riser::new(n);
+        assert!(r.step(1, &vec![0.0; n], None, &rise).is_none());
+        r.push(vec![0.0; n], 4);
+        assert!(r.step(2, &vec![0.0; n], None, &rise).is_none());
+        r.push(layer(&[(&e, -40.0)]), 4);
+        let s3 = layer(&[(&a, 12.5), (&b, 12.0), (&c, 20.0), (&d, 20.0)]);
+        assert_eq!(r.step(3, &s3, None, &rise), Some(0.0));
+        let started: Vec<Vec<usize>> = r
+            .tracks
+            .iter()
+            .map(|t| {
+                let mut v = t.nodes.clone();
+                v.sort_unstable();
+                v
+            })
+            .collect();
+        assert_eq!(started, [a.clone(), d.clone()]);
+        assert_eq!(r.tracks[0].flags[0].amplitude_um, 12.5);
+        r.push(s3, 4);
+        // A stays above keep (against the level it rose from), D falls to keep exactly.
+        let s4 = layer(&[(&a, 11.0), (&d, 10.0)]);
+        r.step(4, &s4, None, &rise);
+        r.push(s4, 4);
+        assert!(r.tracks[0].active && !r.tracks[1].active);
+        let s5 = layer(&[(&a, 10.5)]);
+        r.step(5, &s5, None, &rise);
+        let lens: Vec<usize> = r.tracks.iter().map(|t| t.flags.len()).collect();
+        assert_eq!(lens, [3, 1]);
+        assert_eq!(r.confirmed(3).count(), 1);
+        assert_eq!(r.confirmed(4).count(), 0);
+        assert_eq!(r.confirmed(1).count(), 2);
+        let layers: Vec<u32> = r.tracks[0].flags.iter().map(|f| f.layer).collect();
+        assert_eq!(layers, [3, 4, 5]);
     }
 
     /// What a growing build carries is bounded: history deques stay at their length and the

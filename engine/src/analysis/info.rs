@@ -83,3 +83,114 @@ pub fn info_json(store: &Store) -> Value {
         "per_layer": per_layer,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use stereoct_ingest::store::{LayerData, StoreHeader};
+    use stereoct_ingest::{Grid, Map2, Mask2};
+
+    /// Layers 3 and 4 of a 3 x 2 grid: T `t_mm[layer]` per node, D 0.1 mm in parts (nodes
+    /// 0 and 1) and 0.02 mm in powder, the other channels zero.
+    fn store(dir: &std::path::Path) -> Store {
+        let grid = Grid {
+            origin_mm: [1.5, -2.0],
+            spacing_mm: 0.24,
+            nx: 3,
+            ny: 2,
+        };
+        let header = StoreHeader {
+            grid,
+            layer_spacing_mm: 0.05,
+            first_layer: 3,
+            manifest: json!({"name": "b1"}),
+            calibration: json!({"z_error_um": 6.0}),
+        };
+        let mut s = Store::create(&dir.join("s.zarr"), header, false).unwrap();
+        let t_mm = [
+            [0.06, 0.08, f32::NAN, 0.05, 0.04, f32::NAN],
+            [0.07, -0.01, 0.09, f32::NAN, 0.05, 0.06],
+        ];
+        let map = |v: [f32; 6]| Map2 {
+            nx: 3,
+            ny: 2,
+            data: v.to_vec(),
+        };
+        for (layer, t) in [(3u32, t_mm[0]), (4, t_mm[1])] {
+            let data = LayerData {
+                layer,
+                unfused: map([0.0; 6]),
+                fused: map([0.0; 6]),
+                thickness: map(t),
+                densification: map([0.1, 0.1, 0.02, 0.02, 0.02, 0.02]),
+                fused_thickness: map([0.0; 6]),
+                height: map([0.0; 6]),
+                geometry: Mask2 {
+                    nx: 3,
+                    ny: 2,
+                    data: vec![255, 255, 0, 0, 0, 0],
+                },
+            };
+            s.write_layer(&data, json!(null)).unwrap();
+        }
+        s
+    }
+
+    #[test]
+    fn info_folds_ranges_over_layers_and_places_the_volume() {
+        let dir = tempfile::tempdir().unwrap();
+        let st = store(dir.path());
+        let v = info_json(&st);
+        assert_eq!(v["layers"], json!([3, 4]));
+        assert_eq!(v["layer_range"], json!([3, 4]));
+        // Two layers, slowest axis first.
+        assert_eq!(v["grid"], json!([2, 2, 3]));
+        // f32 values: within 1e-6 relative.
+        let near =
+            |v: &Value, want: f64| (v.as_f64().unwrap() - want).abs() < 1e-6 * want.abs().max(1.0);
+        // Layer 1 would start at 0: layer 3 starts two spacings up.
+        assert!(near(&v["origin_mm"][0], 0.1), "{}", v["origin_mm"]);
+        assert!(near(&v["origin_mm"][1], -2.0) && near(&v["origin_mm"][2], 1.5));
+        assert!(near(&v["spacing_mm"][0], 0.05) && near(&v["spacing_mm"][2], 0.24));
+        let t = &v["channels"][2];
+        assert_eq!(t["name"], json!(Channel::Thickness.name()));
+        // Min and max over both layers; the NaN share averaged over them (2/6 and 1/6).
+        assert!(near(&t["min_mm"], -0.01) && near(&t["max_mm"], 0.09), "{t}");
+        assert!(near(&t["nan_fraction"], 0.25), "{t}");
+        assert!(near(&v["channels"][0]["nan_fraction"], 0.0));
+        let l = &v["per_layer"][1];
+        assert_eq!(l["layer"], json!(4));
+        assert!(near(&l["part_fraction"], 1.0 / 3.0));
+        // Part T (0.07 and -0.01 mm) and powder T (0.09, 0.05, 0.06 mm) in um.
+        assert!(near(&l["thickness_mean_um"]["part"], 30.0), "{l}");
+        assert!(near(&l["thickness_mean_um"]["powder"], 200.0 / 3.0), "{l}");
+        assert!(near(&l["densification_mean_um"]["part"], 100.0), "{l}");
+        assert!(near(&l["densification_mean_um"]["powder"], 20.0), "{l}");
+        let level0 = &v["levels"][0];
+        assert_eq!(level0["grid"], json!([2, 2, 3]));
+        assert!(near(&level0["origin_mm"][0], 0.1));
+    }
+
+    #[test]
+    fn info_of_a_store_without_layers_has_no_ranges() {
+        let dir = tempfile::tempdir().unwrap();
+        let header = StoreHeader {
+            grid: Grid {
+                origin_mm: [0.0, 0.0],
+                spacing_mm: 0.24,
+                nx: 2,
+                ny: 2,
+            },
+            layer_spacing_mm: 0.06,
+            first_layer: 1,
+            manifest: json!({}),
+            calibration: json!({}),
+        };
+        let s = Store::create(&dir.path().join("e.zarr"), header, false).unwrap();
+        let v = info_json(&s);
+        assert_eq!(v["grid"][0], json!(0));
+        let t = &v["channels"][2];
+        assert!(t["min_mm"].is_null() && t["max_mm"].is_null());
+        assert_eq!(t["nan_fraction"], json!(1.0));
+    }
+}

@@ -698,4 +698,241 @@ mod tests {
         assert!((s.std.unwrap_or(0.0) - 1.118_034).abs() < 1e-5);
         assert_eq!(Summary::of(&mut []), Summary::default());
     }
+
+    #[test]
+    fn summary_sorts_unsorted_values() {
+        // Sorted: 1, 2, 3, 4, 10; p99 at 3.96 between 4 and 10, p1 at 0.04 between 1 and 2.
+        let mut v = [10.0f32, 3.0, 1.0, 4.0, 2.0];
+        let s = Summary::of(&mut v);
+        assert_eq!(s.count, 5);
+        assert!((s.mean.unwrap() - 4.0).abs() < 1e-12);
+        // Population variance: (36 + 1 + 9 + 0 + 4) / 5 = 10.
+        assert!((s.std.unwrap() - 10f64.sqrt()).abs() < 1e-12);
+        assert!((s.p99.unwrap() - (4.0 + 0.96 * 6.0)).abs() < 1e-9, "{s:?}");
+        assert!((s.p1.unwrap() - 1.04).abs() < 1e-9, "{s:?}");
+        let one = Summary::of(&mut [7.0]);
+        assert_eq!(
+            (one.mean, one.std, one.p1, one.p99),
+            (Some(7.0), Some(0.0), Some(7.0), Some(7.0))
+        );
+    }
+
+    #[test]
+    fn percentiles_at_the_ends_and_between_order_statistics() {
+        let v = [1.0f32, 2.0, 4.0, 8.0, 16.0];
+        assert_eq!(percentile_sorted(&v, 0.0), 1.0);
+        assert_eq!(percentile_sorted(&v, 100.0), 16.0);
+        assert_eq!(percentile_sorted(&v, 50.0), 4.0);
+        // Position 0.75 x 4 = 3: exactly the fourth value.
+        assert_eq!(percentile_sorted(&v, 75.0), 8.0);
+        // Position 0.6 x 4 = 2.4: 4 + 0.4 x 4.
+        assert!((percentile_sorted(&v, 60.0) - 5.6).abs() < 1e-9);
+        assert!((percentile_sorted(&[1.0, 3.0], 75.0) - 2.5).abs() < 1e-12);
+        assert_eq!(percentile_sorted(&[5.0], 99.0), 5.0);
+        // Out of range is clamped to the ends.
+        assert_eq!(percentile_sorted(&v, 150.0), 16.0);
+        assert_eq!(percentile_sorted(&v, -5.0), 1.0);
+    }
+
+    use serde_json::{Value, json};
+    use stereoct_ingest::Mask2;
+    use stereoct_ingest::store::{LayerData, StoreHeader};
+
+    const NX: usize = 4;
+    const NY: usize = 3;
+    const NAN: f32 = f32::NAN;
+    /// Nodes 0-4 are part, 5-11 powder.
+    const PART: [bool; 12] = [
+        true, true, true, true, true, false, false, false, false, false, false, false,
+    ];
+
+    /// T, D and H (um) of the two layers of [`two_layers`], per node.
+    fn thickness_um(layer: u32) -> [f32; 12] {
+        match layer {
+            5 => [
+                62.5, 31.25, 46.875, NAN, 78.125, 50.0, 55.0, 62.5, NAN, 25.0, 45.0, 70.0,
+            ],
+            _ => [
+                20.0, 55.0, 55.0, 60.0, NAN, 55.0, 55.0, 55.0, NAN, 55.0, 55.0, 55.0,
+            ],
+        }
+    }
+
+    fn densification_um(layer: u32) -> [f32; 12] {
+        match layer {
+            5 => [
+                100.0, 120.0, 80.0, 100.0, NAN, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 40.0,
+            ],
+            _ => [90.0; 12],
+        }
+    }
+
+    fn height_um(layer: u32) -> [f32; 12] {
+        match layer {
+            5 => [
+                40.0, 45.0, 50.0, 45.0, NAN, 500.0, 500.0, 500.0, 500.0, 500.0, 500.0, 500.0,
+            ],
+            _ => [
+                104.0, 100.0, 108.0, 104.0, 104.0, NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            ],
+        }
+    }
+
+    /// A store of layers 5 and 6 on a 4 x 3 grid with the maps above (F = T - D).
+    fn two_layers(dir: &Path, manifest: Value, calibration: Value) -> Store {
+        let grid = Grid {
+            origin_mm: [0.0, 0.0],
+            spacing_mm: 0.24,
+            nx: NX,
+            ny: NY,
+        };
+        let header = StoreHeader {
+            grid,
+            layer_spacing_mm: 0.06,
+            first_layer: 5,
+            manifest,
+            calibration,
+        };
+        let mut store = Store::create(&dir.join("s.zarr"), header, false).unwrap();
+        for layer in [5, 6] {
+            let map = |um: [f32; 12]| Map2 {
+                nx: NX,
+                ny: NY,
+                data: um.iter().map(|v| v / 1000.0).collect(),
+            };
+            let (t, d) = (thickness_um(layer), densification_um(layer));
+            let mut f = [0.0f32; 12];
+            for k in 0..12 {
+                f[k] = t[k] - d[k];
+            }
+            let data = LayerData {
+                layer,
+                unfused: map([0.0; 12]),
+                fused: map([0.0; 12]),
+                thickness: map(t),
+                densification: map(d),
+                fused_thickness: map(f),
+                height: map(height_um(layer)),
+                geometry: Mask2 {
+                    nx: NX,
+                    ny: NY,
+                    data: PART.iter().map(|&p| if p { 255 } else { 0 }).collect(),
+                },
+            };
+            store.write_layer(&data, json!(null)).unwrap();
+        }
+        store
+    }
+
+    fn close(a: Option<f64>, b: f64) -> bool {
+        a.is_some_and(|a| (a - b).abs() < 1e-3)
+    }
+
+    #[test]
+    fn layer_statistics_split_by_geometry_against_the_tolerance() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = two_layers(
+            dir.path(),
+            json!({"layer_thickness_um": 50.0}),
+            json!({"metric_error_um": 12.5}),
+        );
+        let st = compute(&store, &|_| {}).unwrap();
+        assert_eq!((st.nominal_layer_um, st.tolerance_um), (50.0, 12.5));
+        assert_eq!(st.first_layer, 5);
+        let (a, b) = (&st.layers[0], &st.layers[1]);
+        assert_eq!((a.layer, a.n, b.layer, b.n), (5, 1, 6, 2));
+        assert!((a.part_fraction - 5.0 / 12.0).abs() < 1e-12);
+        // Layer 5, T in parts: 62.5 (12.5 off, on the tolerance: inside), 31.25 and 78.125
+        // (outside), 46.875; in powder 25 and 70 of six outside.
+        let t = a.thickness;
+        assert_eq!((t.part.count, t.powder.count), (4, 6));
+        assert!(close(t.part.mean, (62.5 + 31.25 + 46.875 + 78.125) / 4.0));
+        assert!(close(t.powder.mean, 307.5 / 6.0));
+        assert!(close(t.part.p1, 31.25 + 0.03 * 15.625), "{t:?}");
+        assert!((a.thickness_outside_part - 0.5).abs() < 1e-12);
+        assert!((a.thickness_outside_powder - 2.0 / 6.0).abs() < 1e-12);
+        assert!((a.thickness_outside - 0.4).abs() < 1e-12);
+        // D in parts 100, 120, 80, 100: mean 100, population std sqrt(200).
+        let d = a.densification;
+        assert!(
+            close(d.part.mean, 100.0) && close(d.part.std, 200f64.sqrt()),
+            "{d:?}"
+        );
+        assert!(close(d.powder.mean, 100.0 / 7.0));
+        // F = T - D where both are known: parts 62.5 - 100, 31.25 - 120, 46.875 - 80.
+        let f = a.fused_thickness;
+        assert_eq!(f.part.count, 3);
+        assert!(close(f.part.mean, (-37.5 - 88.75 - 33.125) / 3.0), "{f:?}");
+        // H in parts only (the powder's 500 um left out), against N x 50 um.
+        assert!(close(a.height_part.mean, 45.0));
+        assert_eq!(a.height_part.count, 4);
+        assert_eq!(a.nominal_height_um, 50.0);
+        assert!(close(a.height_drift_um, -5.0));
+        assert_eq!(b.nominal_height_um, 100.0);
+        assert!(close(b.height_part.mean, 104.0));
+        assert!(close(b.height_drift_um, 4.0));
+        // Layer 6: only node 0 (30 um off) is outside.
+        assert!((b.thickness_outside_part - 0.25).abs() < 1e-12);
+        assert_eq!(b.thickness_outside_powder, 0.0);
+        // The largest deviation per node over both layers; NaN where neither measured.
+        let m = st.max_deviation.as_ref().unwrap();
+        for k in 0..12 {
+            let devs: Vec<f32> = [thickness_um(5)[k], thickness_um(6)[k]]
+                .iter()
+                .filter(|v| v.is_finite())
+                .map(|v| (v - 50.0).abs())
+                .collect();
+            match devs.iter().copied().reduce(f32::max) {
+                None => assert!(m.data[k].is_nan(), "node {k}"),
+                Some(want) => assert!((m.data[k] - want).abs() < 1e-3, "node {k}: {}", m.data[k]),
+            }
+        }
+        // The CSV carries the same figures.
+        let csv = st.to_csv();
+        let rows: Vec<&str> = csv.lines().collect();
+        assert_eq!(rows.len(), 3);
+        assert!(
+            rows[1].starts_with("5,1,0.416667,50.0000,45.0000,"),
+            "{}",
+            rows[1]
+        );
+        assert!(
+            rows[1].ends_with(",0.400000,0.500000,0.333333"),
+            "{}",
+            rows[1]
+        );
+        assert_eq!(rows[0].split(',').count(), rows[1].split(',').count());
+    }
+
+    #[test]
+    fn tolerance_and_nominal_come_from_the_store_or_defaults() {
+        let case = |manifest: Value, calibration: Value| {
+            let dir = tempfile::tempdir().unwrap();
+            let store = two_layers(dir.path(), manifest, calibration);
+            (nominal_layer_um(&store), tolerance_um(&store).0)
+        };
+        assert_eq!(
+            case(json!({}), json!({"metric_error_um": 9.0})),
+            (60.0, 9.0)
+        );
+        assert_eq!(case(json!({}), json!({"z_error_um": 3.0})), (60.0, 6.0));
+        assert_eq!(
+            case(
+                json!({"layer_thickness_um": 0.0}),
+                json!({"metric_error_um": 0.0, "z_error_um": 3.5})
+            ),
+            (60.0, 7.0)
+        );
+        assert_eq!(
+            case(json!({"layer_thickness_um": 30.0}), json!({})),
+            (30.0, 12.0)
+        );
+        assert_eq!(
+            case(
+                json!({"layer_thickness_um": -5.0}),
+                json!({"z_error_um": -1.0})
+            ),
+            (60.0, 12.0)
+        );
+    }
 }
