@@ -655,4 +655,342 @@ rms: 0.061
         assert_eq!(p.cameras[0].undistort(px), q.cameras[0].undistort(px));
         assert!(parse_calibration(Path::new("x.toml"), "left = 3").is_err());
     }
+
+    /// Two cameras with every number distinct, the right one first in the file: each value
+    /// must come from its own camera and its own place.
+    #[test]
+    fn vic3d_xml_every_field_from_its_camera() {
+        let xml = r#"<?xml version="1.0" encoding="ISO-8859-1"?>
+<!DOCTYPE vpml>
+<project>
+ <calibration lri="calibration">
+  <camera id="1">2099.25 1398.75 11327.25 11330.5 -0.625 -0.1875 0.09375 -0.046875<orientation>-2.5 26.75 -1.25 337.5 -3.375 515.625</orientation>
+  </camera>
+  <camera id="0">2101.5 1402.25 11328.5 11329.75 0.375 -0.125 0.0625 -0.03125<orientation>1.5 -27.25 0.75 -338.5 2.125 512.875</orientation>
+  </camera>
+ </calibration>
+ <projectaois lri="projectaois"><aoinode lri="aoinode">
+   <polygonmask width="4240" height="2824" lri="polygonmask"/></aoinode></projectaois>
+</project>"#;
+        let p = parse_calibration(Path::new("cal.xml"), xml).expect("reads");
+        let want = [
+            (
+                [2101.5, 1402.25, 11328.5, 11329.75, 0.375],
+                [-0.125, 0.0625, -0.03125],
+                [1.5, -27.25, 0.75],
+                [-338.5, 2.125, 512.875],
+            ),
+            (
+                [2099.25, 1398.75, 11327.25, 11330.5, -0.625],
+                [-0.1875, 0.09375, -0.046875],
+                [-2.5, 26.75, -1.25],
+                [337.5, -3.375, 515.625],
+            ),
+        ];
+        for (c, (k, d, a, t)) in p.cameras.iter().zip(want) {
+            let i = &c.intrinsics;
+            assert_eq!([i.cx, i.cy, i.fx, i.fy, i.skew], k);
+            let dd = &c.distortion;
+            assert_eq!(
+                [dd.k1, dd.k2, dd.k3, dd.p1, dd.p2],
+                [d[0], d[1], d[2], 0.0, 0.0]
+            );
+            assert_eq!(c.rotation, rotation_from_cardan_deg(a[0], a[1], a[2]));
+            // Degrees, and R(2, 0) = -sin(beta).
+            assert!((c.rotation[(2, 0)] + a[1].to_radians().sin()).abs() < 1e-15);
+            assert_eq!(c.translation_mm, Vector3::new(t[0], t[1], t[2]));
+        }
+        assert_eq!(p.image_size, Some([4240, 2824]));
+        assert_eq!(p.reprojection_error_px, None);
+    }
+
+    /// The numbers of one `<camera id="ID">` element as written: the 8 before
+    /// `<orientation>` and the 6 inside it.
+    fn written_numbers(xml: &str, id: usize) -> (Vec<f64>, Vec<f64>) {
+        let start = xml
+            .find(&format!("<camera id=\"{id}\">"))
+            .expect("camera element");
+        let rest = &xml[start..];
+        let rest = &rest[rest.find('>').expect("tag end") + 1..];
+        let (own, rest) = rest.split_once("<orientation>").expect("orientation");
+        let (orient, _) = rest.split_once("</orientation>").expect("orientation end");
+        let parse = |s: &str| -> Vec<f64> {
+            s.split_whitespace()
+                .map(|t| t.parse().expect("a number"))
+                .collect()
+        };
+        (parse(own), parse(orient))
+    }
+
+    #[test]
+    fn vic3d_xml_writes_each_number_in_its_place() {
+        let mut p = sample();
+        let angles = [[10.0, -20.0, 30.0], [-5.0, 15.0, 170.0]];
+        let shifts = [[-338.5, 2.125, 512.875], [337.5, -3.375, 515.625]];
+        for (i, c) in p.cameras.iter_mut().enumerate() {
+            let f = i as f64;
+            c.intrinsics = Intrinsics {
+                fx: 11328.5 + f,
+                fy: 11329.75 + f,
+                skew: 0.375 - f,
+                cx: 2101.5 + f,
+                cy: 1402.25 + f,
+            };
+            c.distortion = Distortion {
+                k1: -0.125 - f,
+                k2: 0.0625 + f,
+                k3: -0.03125 - f,
+                p1: 0.0,
+                p2: 0.0,
+            };
+            let [a, b, g] = angles[i];
+            c.rotation = rotation_from_cardan_deg(a, b, g);
+            c.translation_mm = Vector3::from(shifts[i]);
+        }
+        p.image_size = Some([1280, 800]);
+        let xml = to_vic3d_xml(&p).expect("writes");
+        for (i, c) in p.cameras.iter().enumerate() {
+            let (own, orient) = written_numbers(&xml, i);
+            let (k, d) = (&c.intrinsics, &c.distortion);
+            assert_eq!(own, [k.cx, k.cy, k.fx, k.fy, k.skew, d.k1, d.k2, d.k3]);
+            assert_eq!(orient.len(), 6);
+            for j in 0..3 {
+                assert!((orient[j] - angles[i][j]).abs() < 1e-9, "{orient:?}");
+            }
+            assert_eq!(orient[3..], shifts[i]);
+        }
+        assert!(xml.contains("width=\"1280\" height=\"800\""), "{xml}");
+    }
+
+    /// A `cv::FileStorage` file with skew, unequal focal lengths, every distortion term and
+    /// a rotation that is not its own transpose (R = [0.36 0.48 -0.8; -0.8 0.6 0;
+    /// 0.48 0.64 0.6], exact), every number distinct.
+    const DISTINCT_YAML: &str = "%YAML:1.0
+---
+M1: !!opencv-matrix
+   rows: 3
+   cols: 3
+   dt: d
+   data: [ 1001.5, 0.25, 319.75, 0., 1009.5, 241.25, 0., 0., 1. ]
+D1: !!opencv-matrix
+   rows: 1
+   cols: 5
+   dt: d
+   data: [ -0.11, 0.052, 1.3e-3, -2.7e-3, 0.013 ]
+M2: !!opencv-matrix
+   rows: 3
+   cols: 3
+   dt: d
+   data: [ 1004.5, -0.5, 322.25, 0., 1006.75, 238.5, 0., 0., 1. ]
+D2: !!opencv-matrix
+   rows: 1
+   cols: 5
+   dt: d
+   data: [ 0.021, -0.043, 4.1e-4, 6.7e-4, -8.9e-3 ]
+R: !!opencv-matrix
+   rows: 3
+   cols: 3
+   dt: d
+   data: [ 0.36, 0.48, -0.8, -0.8, 0.6, 0., 0.48, 0.64, 0.6 ]
+T: !!opencv-matrix
+   rows: 3
+   cols: 1
+   dt: d
+   data: [ -337.25, 4.5, 81.75 ]
+imageSize: [ 640, 480 ]
+";
+
+    #[test]
+    fn opencv_yaml_every_field_in_its_place() {
+        let p = parse_calibration(Path::new("stereo.yml"), DISTINCT_YAML).expect("reads");
+        let [l, r] = &p.cameras;
+        let k = |c: &Camera| {
+            let i = &c.intrinsics;
+            [i.fx, i.fy, i.skew, i.cx, i.cy]
+        };
+        let d = |c: &Camera| {
+            let d = &c.distortion;
+            [d.k1, d.k2, d.p1, d.p2, d.k3]
+        };
+        assert_eq!(k(l), [1001.5, 1009.5, 0.25, 319.75, 241.25]);
+        assert_eq!(d(l), [-0.11, 0.052, 1.3e-3, -2.7e-3, 0.013]);
+        assert_eq!(k(r), [1004.5, 1006.75, -0.5, 322.25, 238.5]);
+        assert_eq!(d(r), [0.021, -0.043, 4.1e-4, 6.7e-4, -8.9e-3]);
+        // Row-major data; the left camera is the world.
+        let rot = Matrix3::new(0.36, 0.48, -0.8, -0.8, 0.6, 0.0, 0.48, 0.64, 0.6);
+        assert_eq!(l.rotation, Matrix3::identity());
+        assert_eq!(l.translation_mm, Vector3::zeros());
+        assert_eq!(r.rotation, rot);
+        assert_eq!(r.translation_mm, Vector3::new(-337.25, 4.5, 81.75));
+        // x_right = R x_left + T for a point in the left camera's frame.
+        let x = Vector3::new(10.0, -20.0, 600.0);
+        assert!((r.to_camera(&x) - (rot * x + Vector3::new(-337.25, 4.5, 81.75))).norm() < 1e-12);
+        // cv::Size is written width first.
+        assert_eq!(p.image_size, Some([640, 480]));
+        assert_eq!(p.reprojection_error_px, None);
+        // The other spellings of the keys read the same.
+        let renamed = DISTINCT_YAML
+            .replace("M1:", "cameraMatrix1:")
+            .replace("D1:", "distCoeffs1:")
+            .replace("M2:", "K2:")
+            .replace("D2:", "distCoeffs2:");
+        let q = parse_calibration(Path::new("stereo.yml"), &renamed).expect("reads");
+        assert_eq!(p, q);
+    }
+
+    #[test]
+    fn opencv_yaml_distortion_lengths() {
+        // Four coefficients: k3 is 0.
+        let four = DISTINCT_YAML.replace(
+            "cols: 5\n   dt: d\n   data: [ -0.11, 0.052, 1.3e-3, -2.7e-3, 0.013 ]",
+            "cols: 4\n   dt: d\n   data: [ -0.11, 0.052, 1.3e-3, -2.7e-3 ]",
+        );
+        assert_ne!(four, DISTINCT_YAML);
+        let p = parse_calibration(Path::new("s.yml"), &four).expect("reads");
+        assert_eq!(p.cameras[0].distortion.k3, 0.0);
+        assert_eq!(p.cameras[0].distortion.p2, -2.7e-3);
+        // Eight with the rational terms zero: the same as five.
+        let eight = DISTINCT_YAML.replace(
+            "cols: 5\n   dt: d\n   data: [ 0.021, -0.043, 4.1e-4, 6.7e-4, -8.9e-3 ]",
+            "cols: 8\n   dt: d\n   data: [ 0.021, -0.043, 4.1e-4, 6.7e-4, -8.9e-3, 0., 0., 0. ]",
+        );
+        assert_ne!(eight, DISTINCT_YAML);
+        let q = parse_calibration(Path::new("s.yml"), &eight).expect("reads");
+        assert_eq!(
+            q,
+            parse_calibration(Path::new("s.yml"), DISTINCT_YAML).expect("reads")
+        );
+        // A rational term the model lacks, or too few terms: refused.
+        let k4 = eight.replace("-8.9e-3, 0., 0., 0.", "-8.9e-3, 0.2, 0., 0.");
+        let e = parse_calibration(Path::new("s.yml"), &k4).expect_err("k4");
+        assert!(e.to_string().contains("k4"), "{e}");
+        let three = DISTINCT_YAML.replace(
+            "cols: 5\n   dt: d\n   data: [ 0.021, -0.043, 4.1e-4, 6.7e-4, -8.9e-3 ]",
+            "cols: 3\n   dt: d\n   data: [ 0.021, -0.043, 4.1e-4 ]",
+        );
+        let e = parse_calibration(Path::new("s.yml"), &three).expect_err("three");
+        assert!(e.to_string().contains("at least"), "{e}");
+    }
+
+    #[test]
+    fn toml_as_written_by_hand() {
+        let text = "image_size = [4240, 2824]
+reprojection_error_px = 0.064
+
+[left]
+rotation = [[0.36, 0.48, -0.8], [-0.8, 0.6, 0.0], [0.48, 0.64, 0.6]]
+translation_mm = [1.5, -2.5, 600.25]
+
+[left.intrinsics]
+fx = 11328.5
+fy = 11329.75
+skew = 0.375
+cx = 2101.5
+cy = 1402.25
+
+[left.distortion]
+k1 = -0.125
+k2 = 0.0625
+k3 = -0.03125
+p1 = 0.0015
+p2 = -0.0025
+
+[right]
+rotation = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+translation_mm = [-676.5, 3.25, 7.75]
+
+[right.intrinsics]
+fx = 11327.25
+fy = 11330.5
+cx = 2099.25
+cy = 1398.75
+";
+        let p = parse_calibration(Path::new("cal.toml"), text).expect("reads");
+        let [l, r] = &p.cameras;
+        assert_eq!(
+            l.intrinsics,
+            Intrinsics {
+                fx: 11328.5,
+                fy: 11329.75,
+                skew: 0.375,
+                cx: 2101.5,
+                cy: 1402.25
+            }
+        );
+        assert_eq!(
+            l.distortion,
+            Distortion {
+                k1: -0.125,
+                k2: 0.0625,
+                k3: -0.03125,
+                p1: 0.0015,
+                p2: -0.0025
+            }
+        );
+        // The rows as written.
+        assert_eq!(
+            l.rotation,
+            Matrix3::new(0.36, 0.48, -0.8, -0.8, 0.6, 0.0, 0.48, 0.64, 0.6)
+        );
+        assert_eq!(l.translation_mm, Vector3::new(1.5, -2.5, 600.25));
+        // Skew and distortion left out are zero.
+        assert_eq!(r.intrinsics.skew, 0.0);
+        assert_eq!(r.intrinsics.fy, 11330.5);
+        assert_eq!(r.distortion, Distortion::default());
+        assert_eq!(r.translation_mm, Vector3::new(-676.5, 3.25, 7.75));
+        assert_eq!(p.image_size, Some([4240, 2824]));
+        assert_eq!(p.reprojection_error_px, Some(0.064));
+        // And written back, the rows are the rows.
+        let out = to_toml(&p);
+        assert!(
+            out.contains("rotation = [[0.36, 0.48, -0.8], [-0.8, 0.6, 0.0], [0.48, 0.64, 0.6]]"),
+            "{out}"
+        );
+    }
+
+    #[test]
+    fn format_by_content_then_extension() {
+        let d = |name: &str, text: &str| detect(Path::new(name), text);
+        assert_eq!(
+            d("cal.txt", "\u{feff}  <?xml version=\"1.0\"?>"),
+            CalibrationFormat::Vic3dXml
+        );
+        // A project file without a declaration, under another name.
+        assert_eq!(d("run.z3d", "<project>"), CalibrationFormat::Vic3dXml);
+        assert_eq!(d("cal.toml", "%YAML:1.0\n"), CalibrationFormat::OpenCvYaml);
+        assert_eq!(
+            d("cal", "M1: !!opencv-matrix\n"),
+            CalibrationFormat::OpenCvYaml
+        );
+        assert_eq!(d("cal.XML", "junk"), CalibrationFormat::Vic3dXml);
+        assert_eq!(d("cal.Yaml", "junk"), CalibrationFormat::OpenCvYaml);
+        assert_eq!(d("cal.yml", "junk"), CalibrationFormat::OpenCvYaml);
+        assert_eq!(d("cal.toml", "[left]"), CalibrationFormat::Toml);
+        assert_eq!(d("cal", "[left]"), CalibrationFormat::Toml);
+    }
+
+    #[test]
+    fn latin1_file_and_invalid_cameras() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("cal.xml");
+        let xml = to_vic3d_xml(&sample()).expect("writes");
+        // Vic-3D's ISO-8859-1: a project directory named with a u-umlaut (0xFC).
+        let mut bytes = xml
+            .replace("<project>", "<project dir=\"C:/M\u{1}ller\">")
+            .into_bytes();
+        let at = bytes.iter().position(|&b| b == 1).expect("marker");
+        bytes[at] = 0xfc;
+        std::fs::write(&path, &bytes).expect("write");
+        let p = read_calibration(&path).expect("reads latin-1");
+        same_meaning(&sample(), &p);
+        // A focal length of 0 is no camera.
+        let mut bad = sample();
+        bad.cameras[1].intrinsics.fy = 0.0;
+        let xml = to_vic3d_xml(&bad).expect("writes");
+        let e = parse_calibration(Path::new("z.xml"), &xml).expect_err("fy = 0");
+        assert!(
+            e.to_string().contains("z.xml") && e.to_string().contains("focal"),
+            "{e}"
+        );
+    }
 }

@@ -531,4 +531,334 @@ mod tests {
             assert!((a - b).norm() < 1e-9);
         }
     }
+
+    /// Each term alone at (0.3, -0.2), where r^2 = 0.13, r^4 = 0.0169, r^6 = 0.002197:
+    /// OpenCV's `x' (1 + k1 r^2 + k2 r^4 + k3 r^6) + 2 p1 x'y' + p2 (r^2 + 2 x'^2)` and
+    /// `y' (...) + p1 (r^2 + 2 y'^2) + 2 p2 x'y'`, evaluated by hand.
+    #[test]
+    fn distortion_terms_by_hand() {
+        let v = Vector2::new(0.3, -0.2);
+        let zero = Distortion::default();
+        let cases = [
+            (Distortion { k1: 0.1, ..zero }, (0.3 * 1.013, -0.2 * 1.013)),
+            (
+                Distortion { k2: 0.1, ..zero },
+                (0.3 * 1.00169, -0.2 * 1.00169),
+            ),
+            (
+                Distortion { k3: 0.1, ..zero },
+                (0.3 * 1.0002197, -0.2 * 1.0002197),
+            ),
+            (Distortion { k1: -0.1, ..zero }, (0.3 * 0.987, -0.2 * 0.987)),
+            // 2 p1 x y = -0.0012, p1 (r^2 + 2 y^2) = 0.0021.
+            (Distortion { p1: 0.01, ..zero }, (0.2988, -0.1979)),
+            // p2 (r^2 + 2 x^2) = 0.0031, 2 p2 x y = -0.0012.
+            (Distortion { p2: 0.01, ..zero }, (0.3031, -0.2012)),
+        ];
+        for (d, (x, y)) in cases {
+            let got = d.apply(v);
+            assert!(
+                (got - Vector2::new(x, y)).norm() < 1e-15,
+                "{d:?}: {got:?} vs ({x}, {y})"
+            );
+        }
+        // No distortion, or the optical axis: unchanged.
+        assert_eq!(zero.apply(v), v);
+        let strong = Distortion {
+            k1: -0.3,
+            k2: 0.1,
+            k3: 0.05,
+            p1: 0.01,
+            p2: 0.02,
+        };
+        assert_eq!(strong.apply(Vector2::zeros()), Vector2::zeros());
+    }
+
+    /// The Newton step needs the exact derivative: every term against central differences.
+    #[test]
+    fn distortion_jacobian_matches_central_differences() {
+        let d = Distortion {
+            k1: -0.31,
+            k2: 0.17,
+            k3: -0.053,
+            p1: 3.1e-3,
+            p2: -4.3e-3,
+        };
+        for &(x, y) in &[(0.3, -0.2), (-0.45, 0.35), (0.6, 0.5), (-0.1, -0.7)] {
+            let v = Vector2::new(x, y);
+            let j = d.jacobian(v);
+            for k in 0..2 {
+                let mut h = Vector2::zeros();
+                h[k] = 1e-6;
+                let num = (d.apply(v + h) - d.apply(v - h)) / 2e-6;
+                assert!(
+                    (num - j.column(k)).norm() < 1e-8,
+                    "({x}, {y}) column {k}: {num} vs {}",
+                    j.column(k)
+                );
+            }
+        }
+    }
+
+    /// Near the fold of a strong barrel lens (d r_d / d r = 1 - 0.9 r^2 -> 0.1 at r = 1)
+    /// Newton needs many steps, and the answer must still be exact.
+    #[test]
+    fn distortion_removal_converges_near_the_fold() {
+        let d = Distortion {
+            k1: -0.3,
+            ..Distortion::default()
+        };
+        for &(x, y) in &[
+            (1.0, 0.0),
+            (0.0, -1.0),
+            (0.6, 0.8),
+            (-0.7, 0.7),
+            (1.03, 0.0),
+        ] {
+            let v = Vector2::new(x, y);
+            // r_d = r (1 - 0.3 r^2), along the same direction.
+            let r2 = x * x + y * y;
+            let xd = v * (1.0 - 0.3 * r2);
+            assert!((d.apply(v) - xd).norm() < 1e-15);
+            let back = d.remove(xd);
+            // The stopping rule's residual, then the point it implies.
+            assert!((d.apply(back) - xd).norm() < 1e-13, "{v:?} -> {back:?}");
+            assert!((back - v).norm() < 1e-11, "{v:?} -> {back:?}");
+        }
+    }
+
+    /// A camera with every intrinsic distinct and a rotation that is not its own transpose:
+    /// R turns world x into camera y (R = [0 -1 0; 1 0 0; 0 0 1]), t = (10, -20, 500).
+    fn hand_camera(distortion: Distortion) -> Camera {
+        Camera {
+            intrinsics: Intrinsics {
+                fx: 1000.0,
+                fy: 1200.0,
+                skew: 5.0,
+                cx: 300.0,
+                cy: 200.0,
+            },
+            distortion,
+            rotation: Matrix3::new(0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0),
+            translation_mm: Vector3::new(10.0, -20.0, 500.0),
+        }
+    }
+
+    #[test]
+    fn projection_by_hand() {
+        let cam = hand_camera(Distortion::default());
+        // World (50, -50, 100): R X = (50, 50, 100), + t = (60, 30, 600), normalised
+        // (0.1, 0.05); pixel x = 1000 * 0.1 + 5 * 0.05 + 300, y = 1200 * 0.05 + 200.
+        let w = Vector3::new(50.0, -50.0, 100.0);
+        assert!((cam.to_camera(&w) - Vector3::new(60.0, 30.0, 600.0)).norm() < 1e-12);
+        let px = cam.project(&w).expect("in front");
+        assert!((px - Point2::new(400.25, 260.0)).norm() < 1e-9, "{px}");
+        // The centre -R^T t: R^T t = (-20, -10, 500).
+        assert!((cam.centre() - Vector3::new(20.0, 10.0, -500.0)).norm() < 1e-12);
+        // On the optical axis: the principal point.
+        let on_axis = cam.centre() + cam.rotation.transpose() * Vector3::new(0.0, 0.0, 250.0);
+        let px = cam.project(&on_axis).expect("in front");
+        assert!((px - Point2::new(300.0, 200.0)).norm() < 1e-9, "{px}");
+        // Undistorting gives back the normalised coordinates, the skew taken out.
+        let n = cam.undistort(Point2::new(400.25, 260.0));
+        assert!((n - Vector2::new(0.1, 0.05)).norm() < 1e-14, "{n:?}");
+        // The ray from the centre through the pixel passes through the point.
+        let (o, d) = cam.ray(Point2::new(400.25, 260.0));
+        assert!((o - cam.centre()).norm() < 1e-12);
+        let to = (w - o).normalize();
+        assert!((d - to).norm() < 1e-12, "{d:?} vs {to:?}");
+        // Behind the camera, or on its plane: no pixel.
+        assert!(
+            cam.project(&(cam.centre() - on_axis + cam.centre()))
+                .is_none()
+        );
+        assert!(cam.project(&Vector3::new(-30.0, 40.0, -500.0)).is_none());
+    }
+
+    #[test]
+    fn projection_with_distortion_by_hand() {
+        // k1 = 0.1 at normalised (0.1, 0.05): r^2 = 0.0125, factor 1.00125.
+        let cam = hand_camera(Distortion {
+            k1: 0.1,
+            ..Distortion::default()
+        });
+        let w = Vector3::new(50.0, -50.0, 100.0);
+        let px = cam.project(&w).expect("in front");
+        let (xd, yd) = (0.1 * 1.00125, 0.05 * 1.00125);
+        let expect = Point2::new(1000.0 * xd + 5.0 * yd + 300.0, 1200.0 * yd + 200.0);
+        assert!((px - expect).norm() < 1e-9, "{px} vs {expect}");
+        let n = cam.undistort(expect);
+        assert!((n - Vector2::new(0.1, 0.05)).norm() < 1e-13, "{n:?}");
+    }
+
+    /// The exact Jacobian with skew, unequal focal lengths and every distortion term.
+    #[test]
+    fn projection_jacobian_matches_central_differences() {
+        let cam = hand_camera(Distortion {
+            k1: -0.21,
+            k2: 0.13,
+            k3: -0.07,
+            p1: 2.3e-3,
+            p2: -1.7e-3,
+        });
+        for w in [
+            Vector3::new(50.0, -50.0, 100.0),
+            Vector3::new(-120.0, 90.0, -40.0),
+        ] {
+            let (p, j) = cam.project_with_jacobian(&w).expect("in front");
+            assert_eq!(p, cam.project(&w).expect("in front"));
+            for k in 0..3 {
+                let mut h = Vector3::zeros();
+                h[k] = 1e-4;
+                let num = (cam.project(&(w + h)).expect("in") - cam.project(&(w - h)).expect("in"))
+                    / 2e-4;
+                assert!(
+                    (num - j.column(k)).norm() < 1e-6 * num.norm().max(1.0),
+                    "column {k}: {num} vs {}",
+                    j.column(k)
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn validity() {
+        let good = hand_camera(Distortion::default());
+        assert!(good.is_valid());
+        let mut c = good;
+        c.intrinsics.fx = 0.0;
+        assert!(!c.is_valid());
+        let mut c = good;
+        c.intrinsics.fy = -1200.0;
+        assert!(!c.is_valid());
+        let mut c = good;
+        c.distortion.k3 = f64::NAN;
+        assert!(!c.is_valid());
+        let mut c = good;
+        c.translation_mm.z = f64::INFINITY;
+        assert!(!c.is_valid());
+        // A mirror is not a rotation.
+        let mut c = good;
+        c.rotation[(2, 2)] = -1.0;
+        assert!(!c.is_valid());
+    }
+
+    /// A single rotation about one axis by +90 degrees, right-handed.
+    #[test]
+    fn cardan_single_axes_and_order() {
+        let close = |a: Vector3<f64>, b: Vector3<f64>| (a - b).norm() < 1e-12;
+        // alpha about x: y -> z; beta about y: z -> x; gamma about z: x -> y.
+        assert!(close(
+            rotation_from_cardan_deg(90.0, 0.0, 0.0) * Vector3::y(),
+            Vector3::z()
+        ));
+        assert!(close(
+            rotation_from_cardan_deg(0.0, 90.0, 0.0) * Vector3::z(),
+            Vector3::x()
+        ));
+        assert!(close(
+            rotation_from_cardan_deg(0.0, 0.0, 90.0) * Vector3::x(),
+            Vector3::y()
+        ));
+        // R = Rz Ry Rx: x first. With alpha = beta = 90: y -> z (about x) -> x (about y);
+        // the other order would give y -> y -> z.
+        assert!(close(
+            rotation_from_cardan_deg(90.0, 90.0, 0.0) * Vector3::y(),
+            Vector3::x()
+        ));
+        // beta = gamma = 90: z -> x (about y) -> y (about z); Ry Rz would give z -> z -> x.
+        assert!(close(
+            rotation_from_cardan_deg(0.0, 90.0, 90.0) * Vector3::z(),
+            Vector3::y()
+        ));
+        // DICe's matrix, element by element, at alpha 10, beta -20, gamma 30 degrees.
+        let (sx, cx) = 10f64.to_radians().sin_cos();
+        let (sy, cy) = (-20f64).to_radians().sin_cos();
+        let (sz, cz) = 30f64.to_radians().sin_cos();
+        let dice = Matrix3::new(
+            cy * cz,
+            sx * sy * cz - cx * sz,
+            cx * sy * cz + sx * sz,
+            cy * sz,
+            sx * sy * sz + cx * cz,
+            cx * sy * sz - sx * cz,
+            -sy,
+            sx * cy,
+            cx * cy,
+        );
+        let r = rotation_from_cardan_deg(10.0, -20.0, 30.0);
+        assert!((r - dice).norm() < 1e-14, "{r} vs {dice}");
+    }
+
+    #[test]
+    fn cardan_angles_round_trip_over_the_range() {
+        for &(a, b, g) in &[
+            (0.0, 0.0, 0.0),
+            (179.96, 9.0, 0.03),
+            (-170.0, -80.0, 150.0),
+            (45.0, 60.0, -120.0),
+            (-5.0, 85.0, 175.0),
+        ] {
+            let r = rotation_from_cardan_deg(a, b, g);
+            let got = cardan_deg_from_rotation(&r);
+            let want = [a, b, g];
+            for k in 0..3 {
+                assert!((got[k] - want[k]).abs() < 1e-9, "{want:?} -> {got:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn angle_between_the_optical_axes() {
+        // Left R = Rz(90) Ry(20): its axis in the world is R's third row, (-sin 20, 0, cos 20);
+        // right R = Rx(30): (0, sin 30, cos 30). Their angle is acos(cos 20 cos 30).
+        let (s2, c2) = 20f64.to_radians().sin_cos();
+        let (s3, c3) = 30f64.to_radians().sin_cos();
+        let rz = Matrix3::new(0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0);
+        let ry = Matrix3::new(c2, 0.0, s2, 0.0, 1.0, 0.0, -s2, 0.0, c2);
+        let rx = Matrix3::new(1.0, 0.0, 0.0, 0.0, c3, -s3, 0.0, s3, c3);
+        let mut p = pair();
+        p.cameras[0].rotation = rz * ry;
+        p.cameras[1].rotation = rx;
+        let want = (c2 * c3).acos().to_degrees();
+        assert!(
+            (p.camera_angle_deg() - want).abs() < 1e-9,
+            "{}",
+            p.camera_angle_deg()
+        );
+        // The dissertation's rig: 338 mm either side at 600 mm from the aim point.
+        let want = 2.0 * (338.0f64 / 600.0).asin().to_degrees();
+        assert!((pair().camera_angle_deg() - want).abs() < 1e-9);
+    }
+
+    #[test]
+    fn right_from_left_maps_left_camera_coordinates_to_right() {
+        let mut p = pair();
+        p.cameras[0] = hand_camera(Distortion::default());
+        p.cameras[1].translation_mm = Vector3::new(-7.0, 13.0, 590.0);
+        let (rot, t) = p.right_from_left();
+        for w in [Vector3::new(1.0, 2.0, 3.0), Vector3::new(-40.0, 25.0, -6.0)] {
+            let l = p.cameras[0].to_camera(&w);
+            let r = p.cameras[1].to_camera(&w);
+            assert!((rot * l + t - r).norm() < 1e-10);
+        }
+    }
+
+    #[test]
+    fn moved_by_and_projection_matrix_with_an_asymmetric_rotation() {
+        let cam = hand_camera(Distortion::default());
+        let mut p = pair();
+        p.cameras[0] = cam;
+        let by = Vector3::new(7.0, -3.0, 2.0);
+        let q = p.moved_by(by);
+        assert!((q.cameras[0].centre() - cam.centre() - by).norm() < 1e-12);
+        assert_eq!(q.cameras[0].rotation, cam.rotation);
+        let w = Vector3::new(50.0, -50.0, 100.0);
+        let a = cam.project(&w).expect("a");
+        let b = q.cameras[0].project(&(w + by)).expect("b");
+        assert!((a - b).norm() < 1e-9);
+        // [R | t] times the homogeneous point is the camera frame point.
+        let x = cam.projection_matrix() * Vector4::new(w.x, w.y, w.z, 1.0);
+        assert!((x - Vector3::new(60.0, 30.0, 600.0)).norm() < 1e-12, "{x}");
+    }
 }
