@@ -452,6 +452,38 @@ mod tests {
         assert!(dz > 0.5 * expect && dz < 2.0 * expect, "{dz} vs {expect}");
     }
 
+    /// Pixels far from consistent (40 px apart from the epipolar line, so the two rays pass
+    /// far apart, through a distorting lens) still give the least-reprojection-error point:
+    /// the error's gradient there, by central differences, vanishes.
+    #[test]
+    fn triangulation_converges_on_inconsistent_pixels() {
+        let p = pair();
+        let w = Vector3::new(-30.0, 25.0, 1.0);
+        let l = p.cameras[0].project(&w).expect("left") + Vector2::new(15.0, -10.0);
+        let r = p.cameras[1].project(&w).expect("right") + Vector2::new(-20.0, 40.0);
+        let t = p.triangulate(l, r).expect("triangulates");
+        let err = |x: &Vector3<f64>| {
+            let a = p.cameras[0].project(x).expect("left") - l;
+            let b = p.cameras[1].project(x).expect("right") - r;
+            a.norm_squared() + b.norm_squared()
+        };
+        assert!(t.reprojection_px > 5.0, "{}", t.reprojection_px);
+        let h = 1e-5;
+        let gradient = Vector3::from_fn(|k, _| {
+            let (mut a, mut b) = (t.world_mm, t.world_mm);
+            a[k] += h;
+            b[k] -= h;
+            (err(&a) - err(&b)) / (2.0 * h)
+        });
+        // The error changes by about 2 * 20 px * 20 px/mm = 800 a mm where it is not at its
+        // minimum; at the minimum the differences leave only rounding.
+        assert!(
+            gradient.norm() < 1e-3,
+            "gradient {gradient} at {}",
+            t.world_mm
+        );
+    }
+
     /// With noisy pixels the result minimises the reprojection error: no small step in
     /// any direction lowers it, and the exact Jacobian agrees with central differences.
     #[test]
